@@ -1,0 +1,48 @@
+# UltraDP: `make run` runs the main headless job, `make test` the default test suite.
+# Every target sets up what it needs from nothing (Debian packages, .venv) and is idempotent.
+
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+DEB_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri
+SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+
+export MUJOCO_GL := egl
+export PYOPENGL_PLATFORM := egl
+
+.PHONY: run test test-slow bench lint deb venv clean
+
+deb:
+	@missing=$$(for p in $(DEB_PACKAGES); do dpkg-query -W -f='$${Status}' $$p 2>/dev/null | grep -q 'install ok installed' || echo $$p; done); \
+	if [ -n "$$missing" ]; then \
+		echo "installing Debian packages: $$missing"; \
+		$(SUDO) apt-get update -qq && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq --no-install-recommends $$missing; \
+	fi
+
+$(STAMP): pyproject.toml
+	[ -x $(PY) ] || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+run: deb venv
+	$(PY) -m ultradp.cli scene --subject default --seed 0
+
+test: deb venv
+	$(PY) -m pytest -q
+
+test-slow: deb venv
+	$(PY) -m pytest -q -m slow
+
+bench: deb venv
+	$(PY) benchmarks/sim_speed.py
+
+lint: venv
+	$(VENV)/bin/ruff check .
+
+clean:
+	rm -rf $(VENV) out .pytest_cache .ruff_cache

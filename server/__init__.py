@@ -1,0 +1,3 @@
+"""The UltraDP console server (FastAPI around the live scan loop); built in later issues.
+
+It imports from :mod:`ultradp`; the library never imports from here."""

@@ -1,0 +1,46 @@
+"""The ``ultradp`` command and the benchmark script run end to end."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from ultradp.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_scene_command_presses_the_probe_and_reports(tmp_path, capsys):
+    assert main(["scene", "--hold-s", "0.3", "--out", str(tmp_path), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["subject"] == "default"
+    assert summary["contact_fraction"] > 0.5
+    assert 0.5 < summary["true_contact_force_n"] < 8.0
+    assert abs(summary["measured_fz_n_mean_last_100ms"] - summary["true_contact_force_n"]) < 0.3
+    assert summary["robot_contacts"] == []
+    assert (tmp_path / "wrist_camera.png").stat().st_size > 1000
+
+
+def test_scene_command_rejects_a_bad_subject_naming_the_field(tmp_path, capsys):
+    bad = tmp_path / "bad.json"
+    document = json.loads((ROOT / "ultradp/sim/subjects/default.json").read_text())
+    document["bmi"] = 80
+    bad.write_text(json.dumps(document))
+    assert main(["scene", "--subject", str(bad), "--out", str(tmp_path)]) == 2
+    assert "bmi = 80 is out of range; allowed 16 ≤ bmi ≤ 40" in capsys.readouterr().err
+
+
+def test_sim_speed_benchmark_writes_its_table_and_json(tmp_path):
+    out = tmp_path / "sim_speed.json"
+    result = subprocess.run(
+        [sys.executable, "benchmarks/sim_speed.py", "--steps", "200", "--frames", "10", "--out", str(out)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stderr
+    assert "physics_step_us" in result.stdout and "render_ms" in result.stdout
+    figures = json.loads(out.read_text())
+    assert figures["physics_step_us"] > 0 and figures["render_ms"] > 0
+    assert figures["render_size"] == [128, 128]

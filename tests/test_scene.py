@@ -1,0 +1,107 @@
+"""The scene: the subject's body from its document, placement by seed, reported contacts."""
+
+import numpy as np
+import pytest
+
+from tests.conftest import place_probe
+from ultradp.control.joint_hold import JointHold
+from ultradp.sim.scene import Scene, SceneConfig
+from ultradp.sim.sensors import ForceTorqueConfig
+
+
+def test_neck_perimeter_and_length_follow_the_document(ideal_scene, subject):
+    neck = ideal_scene.neck
+    theta = np.linspace(-np.pi, np.pi, 4000, endpoint=False)
+    mid = subject.neck_length_m / 2
+    points = np.array([neck.surface_point(mid, t)[0] for t in theta])
+    perimeter = np.linalg.norm(np.diff(np.vstack([points, points[:1]]), axis=0), axis=1).sum()
+    assert perimeter == pytest.approx(subject.neck_circumference_m, rel=0.01)
+    base, _ = neck.surface_point(0.0, 0.0)
+    top, _ = neck.surface_point(subject.neck_length_m, 0.0)
+    axis = ideal_scene.world_from_subject[:3, 0]
+    assert (top - base) @ axis == pytest.approx(subject.neck_length_m, abs=1e-9)
+
+
+def test_anterolateral_neck_is_flatter_than_a_cylinder(ideal_scene, subject):
+    """Over the probe's 38 mm the skin deviates from a chord by less than a cylinder of the
+    same circumference would (r − √(r² − 19²) ≈ 3.3 mm for a 34 cm neck)."""
+    neck = ideal_scene.neck
+    centre, normal = neck.surface_point(0.05, ideal_scene.scan_line_angle_rad)
+    offsets = np.linspace(-0.019, 0.019, 39)
+    pose = neck.probe_pose(0.05, ideal_scene.scan_line_angle_rad)
+    chord = centre + offsets[:, None] * pose[:3, 1]
+    depth, _ = neck.signed_distance(chord)
+    r = subject.neck_circumference_m / (2 * np.pi)
+    cylinder_sagitta = r - np.sqrt(r**2 - 0.019**2)
+    assert 0.0003 < depth.max() < 0.5 * cylinder_sagitta
+
+
+def test_nearest_surface_point_and_normal(ideal_scene):
+    """A point moved off the skin along the normal has that skin point as its nearest."""
+    neck = ideal_scene.neck
+    rng = np.random.default_rng(0)
+    on_skin = [neck.surface_point(x, t) for x, t in rng.uniform([0.01, -2.5], [0.1, 2.5], (30, 2))]
+    surface_points = np.array([p for p, _ in on_skin])
+    normals = np.array([n for _, n in on_skin])
+    offsets = rng.uniform(-0.01, 0.01, 30)
+    nearest, found_normals, distance = neck.nearest(surface_points + offsets[:, None] * normals)
+    np.testing.assert_allclose(distance, offsets, atol=2e-5)
+    np.testing.assert_allclose(nearest, surface_points, atol=5e-5)
+    np.testing.assert_allclose(found_normals, normals, atol=2e-3)
+
+
+def test_two_scenes_from_one_seed_are_identical(subject, robot):
+    a, b = Scene(subject, seed=11), Scene(subject, seed=11)
+    assert a.placement == b.placement
+    np.testing.assert_array_equal(a.world_from_subject, b.world_from_subject)
+    np.testing.assert_array_equal(a.model.geom_pos, b.model.geom_pos)
+    np.testing.assert_array_equal(a.model.mesh_vert, b.model.mesh_vert)
+    for scene in (a, b):
+        place_probe(scene, robot, 0.04, 0.002)
+        hold = JointHold(robot, scene.joint_state().q)
+        for _ in range(200):
+            state = scene.joint_state()
+            scene.step(hold.torque(state.q, state.dq))
+    np.testing.assert_array_equal(a.data.qpos, b.data.qpos)
+    np.testing.assert_array_equal(a.wrench_reading, b.wrench_reading)  # same sensor noise too
+
+
+def test_two_seeds_place_the_subject_differently(subject):
+    a, b = Scene(subject, seed=1), Scene(subject, seed=2)
+    assert a.placement != b.placement
+    moved = np.linalg.norm(a.world_from_subject[:3, 3] - b.world_from_subject[:3, 3])
+    assert moved > 1e-3
+    assert not np.array_equal(a.model.body("subject").pos, b.model.body("subject").pos)
+    head_a, head_b = a.model.geom("head"), b.model.geom("head")
+    assert not np.allclose(head_a.quat, head_b.quat)  # the head turn differs too
+
+
+def test_the_subject_lies_on_the_table(ideal_scene):
+    from ultradp.sim.scene import TABLE_TOP_Z_M
+
+    torso = ideal_scene.model.geom("torso")
+    bottom = ideal_scene.data.geom_xpos[torso.id][2] - ideal_scene.body.torso.semi_axes[2]
+    assert bottom == pytest.approx(TABLE_TOP_Z_M, abs=1e-6)
+
+
+def test_a_gentle_scan_posture_touches_nothing_but_the_skin(ideal_scene, robot):
+    place_probe(ideal_scene, robot, 0.03, 0.003)
+    assert ideal_scene.contact.contact_fraction == 1.0
+    assert ideal_scene.robot_contacts == []
+
+
+def test_a_robot_link_touching_the_subject_is_reported(subject, robot):
+    scene = Scene(subject, seed=0, config=SceneConfig(force_torque=ForceTorqueConfig.ideal()))
+    place_probe(scene, robot, 0.05, 0.035)  # far too deep: the probe housing enters the neck
+    touching = [c for c in scene.robot_contacts if c.touches_subject]
+    assert touching, "the housing inside the neck must be reported"
+    assert {c.link for c in touching} <= {"probe", "wrist_camera", "tool_mount", "ft_sensor"}
+    assert all(c.other in ("neck", "torso", "head") and c.depth_m > 0 for c in touching)
+
+
+def test_a_link_touching_the_jaw_is_reported(subject, robot):
+    scene = Scene(subject, seed=0, config=SceneConfig(force_torque=ForceTorqueConfig.ideal()))
+    top = subject.neck_length_m + 0.02  # over the jaw: the head is in the way
+    target = scene.neck.probe_pose(top, scene.scan_line_angle_rad, 0.0)
+    scene.reset(robot.inverse_kinematics(target).q)
+    assert any(c.other == "head" for c in scene.robot_contacts)

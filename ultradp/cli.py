@@ -1,0 +1,97 @@
+"""The ``ultradp`` command.
+
+``ultradp scene``: build the scene of a subject and trial seed, put the probe on the start of
+the scan line (above the clavicle) pressed into the skin, let physics run while the robot
+holds that posture, and print what the sensors report. It writes the wrist camera's frame.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _scene(args: argparse.Namespace) -> int:
+    import cv2
+
+    from ultradp.control.joint_hold import JointHold
+    from ultradp.control.robot_model import RobotModel
+    from ultradp.sim.scene import Scene
+    from ultradp.sim.subject import SubjectDocumentError, load_subject
+
+    try:
+        subject = load_subject(args.subject)
+    except (SubjectDocumentError, KeyError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    scene = Scene(subject, seed=args.seed)
+    robot = RobotModel()
+    start = scene.neck.probe_pose(args.height_m, scene.scan_line_angle_rad, args.indentation_m)
+    ik = robot.inverse_kinematics(start)
+    scene.reset(ik.q)
+    hold = JointHold(robot, ik.q)
+    steps = int(round(args.hold_s / 0.001))
+    forces = np.empty(steps)
+    t0 = time.perf_counter()
+    for k in range(steps):
+        state = scene.joint_state()
+        scene.step(hold.torque(state.q, state.dq))
+        forces[k] = scene.wrench_reading[2]
+    step_us = (time.perf_counter() - t0) / max(steps, 1) * 1e6
+    scene.render_camera()  # the first frame also creates the EGL context
+    t0 = time.perf_counter()
+    frame = scene.render_camera()
+    render_ms = (time.perf_counter() - t0) * 1e3
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    depth8 = (np.clip(frame.depth / scene.camera.config.far_m, 0, 1) * 255).astype(np.uint8)
+    image = np.hstack([frame.rgb[..., ::-1], cv2.cvtColor(depth8, cv2.COLOR_GRAY2BGR)])
+    cv2.imwrite(str(out / "wrist_camera.png"), image)
+    pose = scene.probe_pose()
+    summary = {
+        "subject": subject.id,
+        "seed": args.seed,
+        "placement": vars(scene.placement),
+        "probe_position_m": pose[:3].round(4).tolist(),
+        "true_contact_force_n": round(scene.true_contact_force_n(), 3),
+        "measured_fz_n_mean_last_100ms": round(float(forces[-100:].mean()), 3),
+        "contact_fraction": scene.contact.contact_fraction,
+        "robot_contacts": [c.link + "-" + c.other for c in scene.robot_contacts],
+        "sim_time_s": round(scene.time, 3),
+        "physics_step_us": round(step_us, 1),
+        "render_ms": round(render_ms, 2),
+        "camera_image": str(out / "wrist_camera.png"),
+    }
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        width = max(map(len, summary))
+        for key, value in summary.items():
+            print(f"{key:<{width}}  {value}")
+    scene.close()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="ultradp", description=__doc__.splitlines()[0])
+    commands = parser.add_subparsers(dest="command", required=True)
+    scene = commands.add_parser("scene", help="build a scene, press the probe on the neck, report the sensors")
+    scene.add_argument("--subject", default="default", help="subject name or path to a subject document")
+    scene.add_argument("--seed", type=int, default=0, help="trial seed (placement on the table, sensor noise)")
+    scene.add_argument("--height-m", type=float, default=0.015, help="probe height above the clavicle (m)")
+    scene.add_argument("--indentation-m", type=float, default=0.0025, help="initial indentation (m)")
+    scene.add_argument("--hold-s", type=float, default=1.0, help="simulated time to hold the posture (s)")
+    scene.add_argument("--out", default="out", help="folder for the camera image")
+    scene.add_argument("--json", action="store_true", help="print the summary as JSON")
+    scene.set_defaults(run=_scene)
+    args = parser.parse_args(argv)
+    return args.run(args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

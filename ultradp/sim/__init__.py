@@ -1,0 +1,1 @@
+"""The simulated world: subject, body, tissue contact, sensors and the MuJoCo scene."""

@@ -1,0 +1,328 @@
+"""The simulated scene: the Panda with its scanning tool over a supine subject, in MuJoCo.
+
+Assembled in code with ``MjSpec``: the robot from :mod:`ultradp.robot_description` (the same
+URDF Pinocchio loads), a patient table, and the subject's torso, neck and head built from
+the subject document and placed on the table by the trial's seed. The subject is kinematic
+(a mocap body): it yields only through the tissue model, whose wrench acts on the probe;
+its opposite acts on the subject and is reported. MuJoCo's own contacts handle every other
+pair, and any contact between a robot part and the subject or the table is reported.
+
+One :meth:`Scene.step` is 1 ms: the torques and the tissue wrench computed at the current
+state are applied, physics advances, the F/T driver reads the step's interaction wrench
+(1 ms latency, as a real sensor's), and the new state's kinematics, collisions and tissue
+contact are computed, so that everything read after a step describes the same instant.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from ultradp.control.robot_model import READY_Q
+from ultradp.geometry import pose9_from_transform, rot_x, rot_z, transform
+from ultradp.robot_description import (
+    CAMERA_FRAME,
+    FT_SENSOR_LINK,
+    JOINT_ARMATURE,
+    PANDA_JOINTS,
+    PROBE_FACE_FRAME,
+    PROBE_LINK,
+    TOOL,
+    scanning_robot_urdf,
+)
+from ultradp.sim.body import FLATTEN_ANGLE_RAD, BodyGeometry, NeckSurface
+from ultradp.sim.sensors import CameraConfig, CameraFrame, ForceTorqueConfig, ForceTorqueSensor, WristCamera
+from ultradp.sim.subject import PlacementSample, Subject
+from ultradp.sim.tissue import ContactState, TissueModel, TissueParams
+
+TIMESTEP_S = 0.001
+TABLE_TOP_Z_M = 0.30  # world z of the table top; the robot base is at the origin
+TABLE_CENTRE_XY_M = (0.67, 0.05)
+TABLE_SIZE_M = (0.62, 1.90, 0.75)  # width (x), length (y), height below the top
+NECK_NOMINAL_XY_M = (0.64, 0.0)  # where the neck base lies at zero placement offset
+FLOOR_Z_M = TABLE_TOP_Z_M - TABLE_SIZE_M[2]
+
+# Collision groups: robot geoms collide with the environment, never with each other.
+ROBOT_GROUP, ENVIRONMENT_GROUP = 1, 2
+SUBJECT_PARTS = ("torso", "neck", "head")
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """Everything about the scene that is not the subject."""
+
+    tissue: TissueParams = TissueParams()
+    force_torque: ForceTorqueConfig = ForceTorqueConfig()
+    camera: CameraConfig = CameraConfig()
+
+
+@dataclass(frozen=True)
+class RobotContact:
+    """A MuJoCo contact between a robot link and the subject or the table."""
+
+    link: str
+    other: str  # "torso", "neck", "head" or "table"
+    depth_m: float
+    position: tuple[float, float, float]
+
+    @property
+    def touches_subject(self) -> bool:
+        return self.other in SUBJECT_PARTS
+
+
+@dataclass(frozen=True)
+class JointState:
+    """Measured joint positions (rad), velocities (rad/s) and applied torques (N·m)."""
+
+    q: np.ndarray
+    dq: np.ndarray
+    tau: np.ndarray
+
+
+def subject_pose_in_world(placement: PlacementSample, body: BodyGeometry) -> np.ndarray:
+    """World from subject: head toward world +y, anterior up, the subject's right toward the
+    robot (world −x), offset and yawed by the placement."""
+    base = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # columns: subject x, y, z
+    position = np.array(
+        [NECK_NOMINAL_XY_M[0] + placement.x_m, NECK_NOMINAL_XY_M[1] + placement.y_m, TABLE_TOP_Z_M + body.axis_height_m]
+    )
+    return transform(rot_z(placement.yaw_rad) @ base, position)
+
+
+def _quat(R: np.ndarray) -> np.ndarray:
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R).ravel())
+    return q
+
+
+class Scene:
+    """The physics world of one trial: robot, tool, sensors, table and subject."""
+
+    def __init__(self, subject: Subject, seed: int | None = 0, config: SceneConfig = SceneConfig()):
+        self.subject = subject
+        self.seed = seed
+        self.config = config
+        self.placement = subject.placement.sample(seed)
+        self.body = BodyGeometry.from_subject(subject)
+        self.world_from_subject = subject_pose_in_world(self.placement, self.body)
+        self.neck = NeckSurface(self.body, self.world_from_subject)
+        self.spec = self._build_spec()
+        self.model = self.spec.compile()
+        self.data = mujoco.MjData(self.model)
+        self._ids()
+        self.tissue = TissueModel(self.neck, subject.tissue_stiffness_n_per_m, config.tissue)
+        rng = np.random.default_rng(np.random.SeedSequence([0x5E45] + ([] if seed is None else [seed])))
+        self.ft_sensor = ForceTorqueSensor(self.model, self.probe_body, config.force_torque, rng)
+        self.camera = WristCamera(self.model, "wrist_camera", config.camera, rng)
+        self.contact = ContactState.none(config.tissue.n_array)
+        self.robot_contacts: list[RobotContact] = []
+        self.wrench_reading = np.zeros(6)
+        self.reset(READY_Q)
+
+    # ----------------------------------------------------------------- construction
+    @property
+    def scan_line_angle_rad(self) -> float:
+        """Angle θ of the nominal scan line on the neck (over the carotid's side)."""
+        return FLATTEN_ANGLE_RAD if self.subject.scanned_side == "right" else -FLATTEN_ANGLE_RAD
+
+    def _build_spec(self) -> mujoco.MjSpec:
+        urdf = scanning_robot_urdf().replace(
+            "</robot>",
+            '<mujoco><compiler fusestatic="false" discardvisual="true" strippath="false"/></mujoco></robot>',
+        )
+        spec = mujoco.MjSpec.from_string(urdf)
+        spec.option.timestep = TIMESTEP_S
+        spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+        spec.visual.global_.offwidth = max(640, self.config.camera.width)
+        spec.visual.global_.offheight = max(480, self.config.camera.height)
+        spec.visual.map.znear = 0.005
+        spec.stat.extent = 2.0
+
+        for geom in spec.geoms:
+            geom.contype, geom.conaffinity = ROBOT_GROUP, ENVIRONMENT_GROUP
+            geom.rgba = [0.93, 0.93, 0.95, 1.0]
+        for name in PANDA_JOINTS:
+            joint = spec.joint(name)
+            joint.armature = JOINT_ARMATURE
+            limit = joint.actfrcrange[1]  # the URDF's effort limit (N·m)
+            spec.add_actuator(
+                name=name, target=name, trntype=mujoco.mjtTrn.mjTRN_JOINT, ctrllimited=True, ctrlrange=[-limit, limit]
+            )
+
+        probe = spec.body(PROBE_LINK)
+        nose = TOOL.nose_length_m
+        probe.add_geom(
+            name="probe_nose",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            contype=0,
+            conaffinity=0,
+            size=[TOOL.face_width_m / 2, TOOL.face_length_m / 2, nose / 2],
+            pos=[0, 0, TOOL.probe_length_m - nose / 2],
+            rgba=[0.2, 0.2, 0.25, 1],
+        )
+        probe.add_site(name="ft_site", pos=[0, 0, 0])
+        spec.body(PROBE_FACE_FRAME).add_site(name="probe_face", pos=[0, 0, 0])
+        spec.body(FT_SENSOR_LINK).geoms[0].rgba = [0.6, 0.6, 0.62, 1]
+        spec.add_sensor(
+            name="ft_force", type=mujoco.mjtSensor.mjSENS_FORCE, objtype=mujoco.mjtObj.mjOBJ_SITE, objname="ft_site"
+        )
+        spec.add_sensor(
+            name="ft_torque", type=mujoco.mjtSensor.mjSENS_TORQUE, objtype=mujoco.mjtObj.mjOBJ_SITE, objname="ft_site"
+        )
+        cam = self.config.camera
+        # MuJoCo cameras look along their −z with +y up: the optical frame turned by π about x.
+        spec.body(CAMERA_FRAME).add_camera(name="wrist_camera", quat=_quat(rot_x(np.pi)), fovy=cam.fovy_deg)
+
+        world = spec.worldbody
+        env = dict(contype=ENVIRONMENT_GROUP, conaffinity=ROBOT_GROUP)
+        world.add_light(
+            name="ceiling",
+            pos=[0.5, 0.0, 1.8],
+            dir=[0, 0, -1],
+            type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
+            diffuse=[0.7, 0.7, 0.7],
+        )
+        world.add_geom(
+            name="floor",
+            type=mujoco.mjtGeom.mjGEOM_PLANE,
+            size=[3, 3, 0.1],
+            pos=[0, 0, FLOOR_Z_M],
+            rgba=[0.35, 0.37, 0.4, 1],
+            contype=0,
+            conaffinity=0,
+        )
+        world.add_geom(
+            name="pedestal",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            size=[0.15, 0.15, -FLOOR_Z_M / 2],
+            pos=[0, 0, FLOOR_Z_M / 2],
+            rgba=[0.25, 0.25, 0.3, 1],
+            contype=0,
+            conaffinity=0,
+        )
+        w, length, h = TABLE_SIZE_M
+        world.add_geom(
+            name="table",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            size=[w / 2, length / 2, h / 2],
+            pos=[*TABLE_CENTRE_XY_M, TABLE_TOP_Z_M - h / 2],
+            rgba=[0.3, 0.45, 0.6, 1],
+            **env,
+        )
+
+        T = self.world_from_subject
+        subject = world.add_body(name="subject", mocap=True, pos=T[:3, 3], quat=_quat(T[:3, :3]))
+        skin = [0.87, 0.72, 0.62, 1.0]
+        torso = self.body.torso
+        subject.add_geom(
+            name="torso",
+            type=mujoco.mjtGeom.mjGEOM_ELLIPSOID,
+            size=list(torso.semi_axes),
+            pos=list(torso.centre),
+            rgba=skin,
+            **env,
+        )
+        vertices, faces = self.neck.mesh()
+        spec.add_mesh(name="neck_mesh", uservert=vertices.ravel().tolist(), userface=faces.ravel().tolist())
+        subject.add_geom(name="neck", type=mujoco.mjtGeom.mjGEOM_MESH, meshname="neck_mesh", rgba=skin, **env)
+        head = self.body.head
+        turn = self.placement.head_turn_rad * (1.0 if self.subject.scanned_side == "right" else -1.0)
+        pivot = np.array([self.body.neck_length_m, 0.0, 0.0])  # the head turns about the neck axis
+        R_head = rot_x(turn)
+        subject.add_geom(
+            name="head",
+            type=mujoco.mjtGeom.mjGEOM_ELLIPSOID,
+            size=list(head.semi_axes),
+            pos=(pivot + R_head @ (np.array(head.centre) - pivot)).tolist(),
+            quat=_quat(R_head),
+            rgba=skin,
+            **env,
+        )
+        return spec
+
+    def _ids(self) -> None:
+        m = self.model
+        self.probe_body = m.body(PROBE_LINK).id
+        self.face_site = m.site("probe_face").id
+        self.qpos_adr = np.array([m.jnt_qposadr[m.joint(j).id] for j in PANDA_JOINTS])
+        self.dof_adr = np.array([m.jnt_dofadr[m.joint(j).id] for j in PANDA_JOINTS])
+        self.torque_limit = m.actuator_ctrlrange[:, 1].copy()
+        self._other_names = {m.geom(name).id: name for name in (*SUBJECT_PARTS, "table")}
+        self._robot_geoms = {g for g in range(m.ngeom) if m.geom_contype[g] == ROBOT_GROUP}
+
+    # ----------------------------------------------------------------- stepping
+    def reset(self, q: np.ndarray, dq: np.ndarray | None = None) -> None:
+        """Put the robot at joint positions ``q`` (rad), velocities ``dq`` (rad/s), time 0."""
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.qpos[self.qpos_adr] = q
+        self.data.qvel[self.dof_adr] = 0.0 if dq is None else dq
+        mujoco.mj_forward(self.model, self.data)
+        self.wrench_reading = np.zeros(6)
+        self._update_state()
+
+    def step(self, tau: np.ndarray) -> None:
+        """Advance 1 ms applying joint torques ``tau`` (N·m; clipped to the drives' limits)."""
+        m, d = self.model, self.data
+        d.ctrl[:] = np.clip(tau, -self.torque_limit, self.torque_limit)
+        face = d.site_xpos[self.face_site]
+        com = d.xipos[self.probe_body]
+        c = self.contact
+        d.xfrc_applied[self.probe_body, :3] = c.force_on_probe_world
+        d.xfrc_applied[self.probe_body, 3:] = c.torque_on_probe_world + np.cross(face - com, c.force_on_probe_world)
+        mujoco.mj_step2(m, d)
+        self.wrench_reading = self.ft_sensor.measure(m, d, TIMESTEP_S)
+        mujoco.mj_step1(m, d)
+        self._update_state()
+
+    def _update_state(self) -> None:
+        m, d = self.model, self.data
+        vel = np.zeros(6)
+        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_SITE, self.face_site, vel, 0)
+        self.contact = self.tissue.evaluate(
+            d.site_xpos[self.face_site].copy(), d.site_xmat[self.face_site].reshape(3, 3).copy(), vel[3:], vel[:3]
+        )
+        self.robot_contacts = self._robot_contacts()
+
+    def _robot_contacts(self) -> list[RobotContact]:
+        m, d = self.model, self.data
+        found = []
+        for i in range(d.ncon):
+            con = d.contact[i]
+            pair = (int(con.geom1), int(con.geom2))
+            for robot, other in (pair, pair[::-1]):
+                if robot in self._robot_geoms and other in self._other_names:
+                    link = m.body(m.geom_bodyid[robot]).name
+                    found.append(RobotContact(link, self._other_names[other], float(-con.dist), tuple(con.pos)))
+        return found
+
+    # ----------------------------------------------------------------- readings
+    @property
+    def time(self) -> float:
+        """Simulated time (s)."""
+        return float(self.data.time)
+
+    def joint_state(self) -> JointState:
+        d = self.data
+        return JointState(d.qpos[self.qpos_adr].copy(), d.qvel[self.dof_adr].copy(), d.ctrl.copy())
+
+    def probe_transform(self) -> np.ndarray:
+        """True world pose of the probe face (4×4)."""
+        d = self.data
+        return transform(d.site_xmat[self.face_site].reshape(3, 3).copy(), d.site_xpos[self.face_site].copy())
+
+    def probe_pose(self) -> np.ndarray:
+        """The 9-D probe pose of the brief (§2): position (m) and 6-D rotation, world."""
+        return pose9_from_transform(self.probe_transform())
+
+    def render_camera(self) -> CameraFrame:
+        """The wrist camera's masked RGB-D frame at the current state."""
+        return self.camera.render(self.data)
+
+    def true_contact_force_n(self) -> float:
+        """The simulator's true normal contact force F_z (N), for safety judgements in tests."""
+        return float(self.contact.wrench_probe[2])
+
+    def close(self) -> None:
+        self.camera.close()

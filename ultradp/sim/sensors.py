@@ -1,0 +1,166 @@
+"""Simulated sensors: the F/T sensor with its driver, and the wrist RGB-D camera.
+
+The F/T sensor sits between the tool mount and the probe. Its driver removes the probe's
+gravity and inertia (known mass, centre of mass and inertia; the probe's acceleration from
+the robot's kinematics) and reports the contact wrench ``w`` of the brief (§2): the wrench
+the probe exerts on the subject, in the probe frame, at the face centre (N, N·m). The
+reading carries Gaussian noise, a residual bias drawn per scene and a random-walk drift.
+
+The camera renders RGB and depth (z-depth, m) offscreen with EGL; the paper's depth mask
+keeps only pixels in the near range, removing the table and the background.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from ultradp.robot_description import TOOL
+
+
+@dataclass(frozen=True)
+class ForceTorqueConfig:
+    """Noise model of the F/T reading (per axis, standard deviations)."""
+
+    force_noise_n: float = 0.03
+    torque_noise_nm: float = 0.0008
+    force_bias_n: float = 0.05  # residual bias after tare, drawn once per scene
+    torque_bias_nm: float = 0.001
+    force_drift_n_per_sqrt_s: float = 0.004  # random-walk drift
+    torque_drift_nm_per_sqrt_s: float = 0.0001
+
+    @classmethod
+    def ideal(cls) -> ForceTorqueConfig:
+        """No noise, bias or drift."""
+        return cls(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+class ForceTorqueSensor:
+    """The F/T sensor and its driver, reading MuJoCo's force/torque sensors at the probe."""
+
+    def __init__(self, model: mujoco.MjModel, probe_body: int, config: ForceTorqueConfig, rng: np.random.Generator):
+        self.config = config
+        self._rng = rng
+        self._probe = probe_body
+        self._force_adr = model.sensor_adr[model.sensor("ft_force").id]
+        self._torque_adr = model.sensor_adr[model.sensor("ft_torque").id]
+        self._mass = float(model.body_subtreemass[probe_body])
+        self._face = np.array([0.0, 0.0, TOOL.probe_length_m])  # face centre in the sensor frame
+        scale = np.array([config.force_bias_n] * 3 + [config.torque_bias_nm] * 3)
+        self._bias = rng.normal(0.0, 1.0, 6) * scale
+        self._drift = np.zeros(6)
+        self._noise = np.array([config.force_noise_n] * 3 + [config.torque_noise_nm] * 3)
+        self._walk = np.array([config.force_drift_n_per_sqrt_s] * 3 + [config.torque_drift_nm_per_sqrt_s] * 3)
+        self._acc = np.zeros(6)
+        self._vel = np.zeros(6)
+        self._inertia = model.body_inertia[probe_body].copy()  # principal moments (kg·m²)
+
+    def true_contact_wrench(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+        """The contact wrench the sensor's driver recovers, before noise (probe frame, face)."""
+        b = self._probe
+        R = data.xmat[b].reshape(3, 3)  # sensor frame = probe body frame
+        # MuJoCo's force and torque sensors give what the parent (the sensor) exerts on the probe.
+        raw_force = data.sensordata[self._force_adr : self._force_adr + 3]
+        raw_torque = data.sensordata[self._torque_adr : self._torque_adr + 3]
+        mujoco.mj_objectAcceleration(model, data, mujoco.mjtObj.mjOBJ_BODY, b, self._acc, 1)
+        mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_BODY, b, self._vel, 1)
+        # Both in the probe's principal-inertia frame at its centre of mass; lin = a − g.
+        alpha, lin_acc, omega = self._acc[:3], self._acc[3:], self._vel[:3]
+        inertia = self._inertia
+        Iw = inertia * omega
+        angular = inertia * alpha + cross3(omega, Iw)
+        to_sensor = R.T @ data.ximat[b].reshape(3, 3)
+        inertial_force = to_sensor @ (self._mass * lin_acc)
+        com = R.T @ (data.xipos[b] - data.xpos[b])
+        inertial_torque = to_sensor @ angular + cross3(com, inertial_force)
+        force = raw_force - inertial_force
+        torque = raw_torque - inertial_torque - cross3(self._face, force)
+        return np.concatenate([force, torque])
+
+    def measure(self, model: mujoco.MjModel, data: mujoco.MjData, dt: float) -> np.ndarray:
+        """One 1 kHz reading (probe frame, at the face; N, N·m)."""
+        draws = self._rng.standard_normal(12)
+        self._drift += self._walk * np.sqrt(dt) * draws[:6]
+        return self.true_contact_wrench(model, data) + self._bias + self._drift + self._noise * draws[6:]
+
+
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product of two 3-vectors (faster than ``np.cross`` for single vectors)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """The wrist RGB-D camera (a RealSense D405-like unit)."""
+
+    width: int = 128
+    height: int = 128
+    fovy_deg: float = 58.0  # D405 depth field of view is 87° × 58°
+    near_m: float = 0.07  # depth mask: keep pixels with near ≤ depth ≤ far
+    far_m: float = 0.18  # the face centre is 0.147 m away; the table lies beyond 0.185 m
+    depth_noise_m: float = 0.0002
+
+
+@dataclass
+class CameraFrame:
+    """One wrist-camera frame: RGB (H×W×3, uint8), depth (H×W, m) and the depth mask."""
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    mask: np.ndarray
+
+    def masked_rgbd(self) -> np.ndarray:
+        """The policy's 4-channel input (H×W×4, float32): RGB in [0, 1] and depth (m),
+        zero outside the mask."""
+        out = np.concatenate([self.rgb.astype(np.float32) / 255.0, self.depth[..., None].astype(np.float32)], axis=2)
+        out[~self.mask] = 0.0
+        return out
+
+
+class WristCamera:
+    """Offscreen renderer of the wrist camera (created on first use, EGL headless)."""
+
+    def __init__(self, model: mujoco.MjModel, camera: str, config: CameraConfig, rng: np.random.Generator):
+        self.config = config
+        self._model = model
+        self._camera = camera
+        self._rng = rng
+        self._renderer: mujoco.Renderer | None = None
+
+    def _ensure(self) -> mujoco.Renderer:
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self._model, self.config.height, self.config.width)
+            # Shadows and reflections cost ≈20 ms a frame in software GL and a D405 needs neither.
+            self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+            self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        return self._renderer
+
+    def render(self, data: mujoco.MjData) -> CameraFrame:
+        """Render RGB and depth at the current state and apply the depth mask."""
+        renderer = self._ensure()
+        renderer.update_scene(data, camera=self._camera)
+        renderer.disable_depth_rendering()
+        rgb = renderer.render()
+        renderer.enable_depth_rendering()
+        depth = renderer.render()
+        renderer.disable_depth_rendering()
+        if self.config.depth_noise_m > 0:
+            depth = depth + self._rng.normal(0.0, self.config.depth_noise_m, depth.shape).astype(np.float32)
+        mask = (depth >= self.config.near_m) & (depth <= self.config.far_m)
+        return CameraFrame(rgb=rgb, depth=np.where(mask, depth, 0.0).astype(np.float32), mask=mask)
+
+    def segmentation(self, data: mujoco.MjData) -> np.ndarray:
+        """Geom id seen at each pixel (−1 for the background)."""
+        renderer = self._ensure()
+        renderer.update_scene(data, camera=self._camera)
+        renderer.enable_segmentation_rendering()
+        seg = renderer.render()
+        renderer.disable_segmentation_rendering()
+        return np.where(seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM, seg[..., 0], -1)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None

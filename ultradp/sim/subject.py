@@ -1,0 +1,227 @@
+"""The subject document (brief §5): one validated model of the person being scanned.
+
+A subject is a JSON document. It is validated strictly on load: unknown keys, wrong types,
+out-of-range values and impossible combinations raise :class:`SubjectDocumentError`, whose
+message names each offending field and its allowed range. Named subjects ship as JSON files
+in ``ultradp/sim/subjects/``; ``load_subject("default")`` or ``load_subject(path)`` reads one.
+
+Units are SI (m, rad, N/m); see ``docs/subject.md`` for each field and the consistency rules.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic.fields import FieldInfo
+
+SUBJECTS_DIR = Path(__file__).parent / "subjects"
+
+# Half-extent of the region of the table where a neck can lie and the robot still reach it,
+# relative to the nominal neck position (m). Placement offsets plus their jitter must fit.
+TABLE_REACH_X_M = 0.06
+TABLE_REACH_Y_M = 0.10
+HEAD_TURN_LIMIT_RAD = 0.9
+
+
+def bounded(lo: float, hi: float, unit: str, description: str, **kwargs: Any) -> Any:
+    """A field constrained to ``lo ≤ value ≤ hi`` (``unit`` is shown in error messages)."""
+    return Field(ge=lo, le=hi, description=f"{description} [{unit}]", json_schema_extra={"unit": unit}, **kwargs)
+
+
+class StrictModel(BaseModel):
+    """Strict, frozen, closed to unknown keys."""
+
+    model_config = ConfigDict(strict=True, extra="forbid", frozen=True)
+
+
+@dataclass(frozen=True)
+class PlacementSample:
+    """One trial's placement of the subject on the table (m, rad)."""
+
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    head_turn_rad: float
+
+
+class Placement(StrictModel):
+    """Where the subject lies on the table, and how much that varies from trial to trial.
+
+    Offsets are of the neck base from the table's nominal neck position: ``x_m`` across the
+    table (world +x, away from the robot), ``y_m`` along it (world +y, toward the head end),
+    ``yaw_rad`` about world +z, ``head_turn_rad`` the head's rotation about the neck axis away
+    from the scanned side. Each trial draws offset ± jitter uniformly from its seed."""
+
+    x_m: Annotated[float, bounded(-TABLE_REACH_X_M, TABLE_REACH_X_M, "m", "offset across the table")] = 0.0
+    y_m: Annotated[float, bounded(-TABLE_REACH_Y_M, TABLE_REACH_Y_M, "m", "offset along the table")] = 0.0
+    yaw_rad: Annotated[float, bounded(-0.35, 0.35, "rad", "yaw of the body on the table")] = 0.0
+    head_turn_rad: Annotated[
+        float, bounded(0.0, HEAD_TURN_LIMIT_RAD, "rad", "head turned away from the scanned side")
+    ] = 0.35
+    jitter_x_m: Annotated[float, bounded(0.0, TABLE_REACH_X_M, "m", "trial-to-trial spread of x_m")] = 0.02
+    jitter_y_m: Annotated[float, bounded(0.0, TABLE_REACH_Y_M, "m", "trial-to-trial spread of y_m")] = 0.03
+    jitter_yaw_rad: Annotated[float, bounded(0.0, 0.35, "rad", "trial-to-trial spread of yaw_rad")] = 0.12
+    jitter_head_turn_rad: Annotated[float, bounded(0.0, 0.5, "rad", "trial-to-trial spread of head_turn_rad")] = 0.15
+
+    @model_validator(mode="after")
+    def _fits_the_table(self) -> Placement:
+        for name, limit in (("x_m", TABLE_REACH_X_M), ("y_m", TABLE_REACH_Y_M), ("yaw_rad", 0.35)):
+            value, jitter = getattr(self, name), getattr(self, f"jitter_{name}")
+            if abs(value) + jitter > limit + 1e-12:
+                raise ValueError(
+                    f"placement.{name} = {value} with placement.jitter_{name} = {jitter} can place the subject "
+                    f"outside the reachable table region; need |{name}| + jitter_{name} ≤ {limit}"
+                )
+        lo, hi = self.head_turn_rad - self.jitter_head_turn_rad, self.head_turn_rad + self.jitter_head_turn_rad
+        if lo < -0.2 or hi > HEAD_TURN_LIMIT_RAD:
+            raise ValueError(
+                f"placement.head_turn_rad = {self.head_turn_rad} ± placement.jitter_head_turn_rad = "
+                f"{self.jitter_head_turn_rad} leaves the allowed head turn −0.2 … {HEAD_TURN_LIMIT_RAD} rad"
+            )
+        return self
+
+    def sample(self, seed: int | None) -> PlacementSample:
+        """The placement of the trial with this seed; ``None`` gives the nominal placement."""
+        if seed is None:
+            return PlacementSample(self.x_m, self.y_m, self.yaw_rad, self.head_turn_rad)
+        u = np.random.default_rng(np.random.SeedSequence([0x5CA7, seed])).uniform(-1.0, 1.0, size=4)
+        return PlacementSample(
+            x_m=float(self.x_m + u[0] * self.jitter_x_m),
+            y_m=float(self.y_m + u[1] * self.jitter_y_m),
+            yaw_rad=float(self.yaw_rad + u[2] * self.jitter_yaw_rad),
+            head_turn_rad=float(self.head_turn_rad + u[3] * self.jitter_head_turn_rad),
+        )
+
+
+def neck_circumference_band_m(sex: str, bmi: float) -> tuple[float, float]:
+    """The neck circumferences (m) possible for a sex and BMI.
+
+    Neck circumference rises with BMI (r ≈ 0.7; Ben-Noun et al. 2001, whose cut-offs of 37 cm
+    for men and 34 cm for women match BMI 25): centre 24.0 + 0.52·BMI cm for men and
+    21.5 + 0.50·BMI cm for women, ± 6 cm, well beyond the population's spread."""
+    centre_cm = 24.0 + 0.52 * bmi if sex == "male" else 21.5 + 0.50 * bmi
+    return (centre_cm - 6.0) / 100.0, (centre_cm + 6.0) / 100.0
+
+
+class Subject(StrictModel):
+    """A synthetic person to be scanned (brief §5). SI units."""
+
+    id: Annotated[
+        str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$", description="unique name")
+    ]
+    sex: Literal["female", "male"]
+    age_years: Annotated[float, bounded(18, 90, "years", "age")]
+    bmi: Annotated[float, bounded(16, 40, "kg/m²", "body-mass index; drives fat thickness and tissue stiffness")]
+    neck_length_m: Annotated[float, bounded(0.08, 0.16, "m", "clavicle to mandible angle along the neck")]
+    neck_circumference_m: Annotated[float, bounded(0.28, 0.46, "m", "neck circumference")]
+    tissue_stiffness_n_per_m: Annotated[
+        float, bounded(500, 3000, "N/m", "skin–probe stiffness F/δ at small indentation")
+    ]
+    scanned_side: Literal["right", "left"] = "right"
+    placement: Placement = Placement()
+
+    @model_validator(mode="after")
+    def _plausible_body(self) -> Subject:
+        lo, hi = neck_circumference_band_m(self.sex, self.bmi)
+        if not lo <= self.neck_circumference_m <= hi:
+            raise ValueError(
+                f"neck_circumference_m = {self.neck_circumference_m} is impossible for a {self.sex} subject with "
+                f"bmi = {self.bmi}; allowed {lo:.3f} ≤ neck_circumference_m ≤ {hi:.3f} m"
+            )
+        return self
+
+    @classmethod
+    def from_dict(cls, document: Any, source: str = "subject document") -> Subject:
+        """Validate a parsed document; raises :class:`SubjectDocumentError`."""
+        try:
+            return cls.model_validate(document)
+        except ValidationError as error:
+            raise SubjectDocumentError(source, error) from None
+
+    @classmethod
+    def from_json(cls, text: str | bytes, source: str = "subject document") -> Subject:
+        """Validate a JSON document; raises :class:`SubjectDocumentError`."""
+        try:
+            document = json.loads(text)
+        except json.JSONDecodeError as error:
+            raise SubjectDocumentError(source, problems=[("(document)", f"not valid JSON: {error}")]) from None
+        return cls.from_dict(document, source)
+
+
+class SubjectDocumentError(ValueError):
+    """A subject document failed validation. ``problems`` lists ``(field, message)`` pairs."""
+
+    def __init__(
+        self, source: str, error: ValidationError | None = None, problems: list[tuple[str, str]] | None = None
+    ):
+        self.source = source
+        self.problems = problems if problems is not None else [_describe(e, Subject) for e in error.errors()]
+        lines = "\n".join(f"  - {message}" for _, message in self.problems)
+        super().__init__(f"invalid {source}:\n{lines}")
+
+
+def _field_info(model: type[BaseModel], loc: tuple) -> FieldInfo | None:
+    info = None
+    for part in loc:
+        if not isinstance(part, str) or model is None or part not in model.model_fields:
+            return None
+        info = model.model_fields[part]
+        annotation = info.annotation
+        model = annotation if isinstance(annotation, type) and issubclass(annotation, BaseModel) else None
+    return info
+
+
+def _bounds(info: FieldInfo | None) -> tuple[Any, Any, str]:
+    lo = hi = None
+    for meta in info.metadata if info else ():
+        lo = getattr(meta, "ge", lo)
+        hi = getattr(meta, "le", hi)
+    extra = info.json_schema_extra if info and isinstance(info.json_schema_extra, dict) else {}
+    return lo, hi, str(extra.get("unit", ""))
+
+
+def _describe(error: dict, model: type[BaseModel]) -> tuple[str, str]:
+    loc = tuple(error["loc"])
+    field = ".".join(str(part) for part in loc) or "(document)"
+    kind, value = error["type"], error.get("input")
+    info = _field_info(model, loc)
+    if kind == "extra_forbidden":
+        parent = _field_info(model, loc[:-1]) if len(loc) > 1 else None
+        owner = parent.annotation if parent is not None else model
+        allowed = ", ".join(owner.model_fields) if isinstance(owner, type) and issubclass(owner, BaseModel) else "?"
+        return field, f"{field}: unknown field (allowed fields: {allowed})"
+    if kind == "missing":
+        return field, f"{field}: required field is missing"
+    if kind in ("greater_than_equal", "less_than_equal", "greater_than", "less_than"):
+        lo, hi, unit = _bounds(info)
+        return field, f"{field} = {value!r} is out of range; allowed {lo} ≤ {loc[-1]} ≤ {hi} {unit}".rstrip()
+    if kind == "value_error":
+        message = str(error["msg"]).removeprefix("Value error, ")
+        named = message.split(" ", 1)[0]  # validators start their message with the field
+        return (named if not loc or named.startswith(field + ".") else field), message
+    expected = error["msg"]
+    if kind.endswith("_type") and info is not None:
+        lo, hi, unit = _bounds(info)
+        if lo is not None:
+            expected += f" between {lo} and {hi} {unit}".rstrip()
+    return field, f"{field}: {expected} (got {value!r} of type {type(value).__name__})"
+
+
+def subject_names() -> list[str]:
+    """Names of the subjects shipped with the package."""
+    return sorted(path.stem for path in SUBJECTS_DIR.glob("*.json"))
+
+
+def load_subject(name_or_path: str | Path) -> Subject:
+    """A named subject (``"default"``) or a subject document file."""
+    path = Path(name_or_path)
+    if not path.suffix and not path.exists():
+        path = SUBJECTS_DIR / f"{name_or_path}.json"
+        if not path.is_file():
+            raise KeyError(f"unknown subject {str(name_or_path)!r}; named subjects: {', '.join(subject_names())}")
+    return Subject.from_json(path.read_text(), source=f"subject document {path.name}")
