@@ -44,3 +44,10 @@ def test_sim_speed_benchmark_writes_its_table_and_json(tmp_path):
     figures = json.loads(out.read_text())
     assert figures["physics_step_us"] > 0 and figures["render_ms"] > 0
     assert figures["render_size"] == [128, 128]
+
+
+def test_tissue_command_tabulates_the_response(capsys):
+    assert main(["tissue"]) == 0
+    out = capsys.readouterr().out
+    assert "tissue_stiffness_n_per_m = 1200" in out
+    assert "3.0 N   10°" in out and "/ 64" in out

@@ -1,5 +1,8 @@
 """The ``ultradp`` command.
 
+``ultradp tissue``: tabulate a subject's probe–skin response (F/δ against the document's
+stiffness, and how many array elements touch at a given force and roll).
+
 ``ultradp scene``: build the scene of a subject and trial seed, put the probe on the start of
 the scan line (above the clavicle) pressed into the skin, let physics run while the robot
 holds that posture, and print what the sensors report. It writes the wrist camera's frame.
@@ -56,7 +59,7 @@ def _scene(args: argparse.Namespace) -> int:
     summary = {
         "subject": subject.id,
         "seed": args.seed,
-        "placement": vars(scene.placement),
+        "placement": {key: round(value, 4) for key, value in vars(scene.placement).items()},
         "probe_position_m": pose[:3].round(4).tolist(),
         "true_contact_force_n": round(scene.true_contact_force_n(), 3),
         "measured_fz_n_mean_last_100ms": round(float(forces[-100:].mean()), 3),
@@ -77,6 +80,50 @@ def _scene(args: argparse.Namespace) -> int:
     return 0
 
 
+def _tissue(args: argparse.Namespace) -> int:
+    from ultradp.sim.scene import Scene
+    from ultradp.sim.subject import SubjectDocumentError, load_subject
+
+    try:
+        subject = load_subject(args.subject)
+    except (SubjectDocumentError, KeyError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    scene = Scene(subject, seed=None)
+    neck, theta = scene.neck, scene.scan_line_angle_rad
+    zero = np.zeros(3)
+
+    def contact(indentation_m: float, roll_rad: float = 0.0):
+        pose = neck.probe_pose(args.height_m, theta, indentation_m, roll_rad=roll_rad)
+        return scene.tissue.evaluate(pose[:3, 3], pose[:3, :3], zero, zero)
+
+    def at_force(force_n: float, roll_rad: float) -> tuple[float, object]:
+        lo, hi = 0.0, 0.03
+        for _ in range(40):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if contact(mid, roll_rad).wrench_probe[2] < force_n else (lo, mid)
+        return mid, contact(mid, roll_rad)
+
+    k = subject.tissue_stiffness_n_per_m
+    print(
+        f"subject {subject.id}: tissue_stiffness_n_per_m = {k:g}; "
+        f"probe {args.height_m * 1000:.0f} mm above the clavicle"
+    )
+    print(f"{'indentation':>12} {'F_z (N)':>9} {'F/δ (N/m)':>10} {'F/δ / k':>8} {'contact':>8}")
+    for mm in (1, 2, 3, 4, 5, 6, 8):
+        c = contact(mm / 1000)
+        print(
+            f"{mm:>9} mm {c.wrench_probe[2]:>9.3f} {c.wrench_probe[2] / (mm / 1000):>10.0f} "
+            f"{c.wrench_probe[2] / (mm / 1000) / k:>8.3f} {c.contact_fraction:>8.3f}"
+        )
+    print(f"{'force':>8} {'roll':>6} {'indentation':>12} {'elements in contact':>20}")
+    for force, roll_deg in ((0.5, 0), (1.0, 0), (2.0, 0), (3.0, 0), (5.0, 0), (3.0, 10)):
+        d, c = at_force(force, np.radians(roll_deg))
+        n = len(c.element_contact)
+        print(f"{force:>6.1f} N {roll_deg:>4}° {d * 1000:>9.2f} mm {int(c.element_contact.sum()):>14} / {n}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="ultradp", description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest="command", required=True)
@@ -89,6 +136,10 @@ def main(argv: list[str] | None = None) -> int:
     scene.add_argument("--out", default="out", help="folder for the camera image")
     scene.add_argument("--json", action="store_true", help="print the summary as JSON")
     scene.set_defaults(run=_scene)
+    tissue = commands.add_parser("tissue", help="tabulate a subject's tissue response: F/δ and contact vs force")
+    tissue.add_argument("--subject", default="default", help="subject name or path to a subject document")
+    tissue.add_argument("--height-m", type=float, default=0.05, help="probe height above the clavicle (m)")
+    tissue.set_defaults(run=_tissue)
     args = parser.parse_args(argv)
     return args.run(args)
 
