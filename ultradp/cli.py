@@ -16,22 +16,28 @@ import sys
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
+
+from ultradp.control.joint_hold import JointHold
+from ultradp.control.robot_model import RobotModel
+from ultradp.sim.scene import Scene
+from ultradp.sim.subject import Subject, SubjectDocumentError, load_subject
+
+
+class UsageError(Exception):
+    """Bad input from the command line: printed as ``error: …``, exit status 2."""
+
+
+def _subject(args: argparse.Namespace) -> Subject:
+    try:
+        return load_subject(args.subject)
+    except (SubjectDocumentError, KeyError) as error:
+        raise UsageError(str(error).strip("'\"")) from None
 
 
 def _scene(args: argparse.Namespace) -> int:
-    import cv2
-
-    from ultradp.control.joint_hold import JointHold
-    from ultradp.control.robot_model import RobotModel
-    from ultradp.sim.scene import Scene
-    from ultradp.sim.subject import SubjectDocumentError, load_subject
-
-    try:
-        subject = load_subject(args.subject)
-    except (SubjectDocumentError, KeyError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+    subject = _subject(args)
     scene = Scene(subject, seed=args.seed)
     robot = RobotModel()
     start = scene.neck.probe_pose(args.height_m, scene.scan_line_angle_rad, args.indentation_m)
@@ -81,14 +87,7 @@ def _scene(args: argparse.Namespace) -> int:
 
 
 def _tissue(args: argparse.Namespace) -> int:
-    from ultradp.sim.scene import Scene
-    from ultradp.sim.subject import SubjectDocumentError, load_subject
-
-    try:
-        subject = load_subject(args.subject)
-    except (SubjectDocumentError, KeyError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+    subject = _subject(args)
     scene = Scene(subject, seed=None)
     neck, theta = scene.neck, scene.scan_line_angle_rad
     zero = np.zeros(3)
@@ -141,7 +140,11 @@ def main(argv: list[str] | None = None) -> int:
     tissue.add_argument("--height-m", type=float, default=0.05, help="probe height above the clavicle (m)")
     tissue.set_defaults(run=_tissue)
     args = parser.parse_args(argv)
-    return args.run(args)
+    try:
+        return args.run(args)
+    except UsageError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":
