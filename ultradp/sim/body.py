@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from ultradp.geometry import rot_x, rot_y, transform
@@ -97,6 +98,37 @@ def _cross_section(geometry: BodyGeometry) -> tuple[np.ndarray, np.ndarray, np.n
     return theta, r * scale, dr * scale
 
 
+@numba.njit(cache=True, fastmath=False)
+def neck_distance(q, r_table, dr_table, step, length, distance, normal):  # pragma: no cover - compiled
+    """First-order signed distance (m) and outward unit normal of points ``q`` (N×3, subject
+    frame) to the neck surface ρ = r(θ)·s(x), written into ``distance`` and ``normal``.
+
+    With F = ρ − r(θ)s(x): d = F/|∇F| and n = ∇F/|∇F|, ∇F = (−r s'(x), e_ρ − (s r'/ρ) e_θ)."""
+    n_theta = r_table.shape[0]
+    for i in range(q.shape[0]):
+        x, y, z = q[i, 0], q[i, 1], q[i, 2]
+        rho = max(np.sqrt(y * y + z * z), 1e-9)
+        f = (np.arctan2(y, z) + np.pi) / step
+        f0 = np.floor(f)
+        w = f - f0
+        i0 = int(f0) % n_theta
+        i1 = (i0 + 1) % n_theta
+        r = (1.0 - w) * r_table[i0] + w * r_table[i1]
+        dr = (1.0 - w) * dr_table[i0] + w * dr_table[i1]
+        xc = min(max(x, 0.0), length)
+        s = 1.0 + NECK_TAPER * (0.5 - xc / length)
+        ds = -NECK_TAPER / length if 0.0 <= x <= length else 0.0
+        tangential = -s * dr / rho
+        gx = -r * ds
+        gy = (y + tangential * z) / rho
+        gz = (z - tangential * y) / rho
+        norm = np.sqrt(gx * gx + gy * gy + gz * gz)
+        distance[i] = (rho - r * s) / norm
+        normal[i, 0] = gx / norm
+        normal[i, 1] = gy / norm
+        normal[i, 2] = gz / norm
+
+
 class NeckSurface:
     """The neck's skin as one geometric object, queried in world coordinates.
 
@@ -118,6 +150,11 @@ class NeckSurface:
         self._R = self.world_from_subject[:3, :3]
         self._p = self.world_from_subject[:3, 3]
 
+    @property
+    def kernel_args(self) -> tuple[np.ndarray, np.ndarray, float, float]:
+        """The section table and lengths the compiled kernels take: (r, dr/dθ, Δθ, length)."""
+        return self._r, self._dr, self._step, self.length_m
+
     def section_radius(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Mean-section radius r(θ) and dr/dθ (m), linearly interpolated from the table."""
         f = (np.asarray(theta) + np.pi) / self._step
@@ -126,30 +163,16 @@ class NeckSurface:
         w = f - np.floor(f)
         return (1 - w) * self._r[i0] + w * self._r[i1], (1 - w) * self._dr[i0] + w * self._dr[i1]
 
-    def _taper(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        inside = (x >= 0.0) & (x <= self.length_m)
-        xc = np.clip(x, 0.0, self.length_m)
-        return 1.0 + NECK_TAPER * (0.5 - xc / self.length_m), np.where(inside, -NECK_TAPER / self.length_m, 0.0)
-
-    def _implicit(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """F = ρ − r(θ)s(x) and ∇F for points ``q`` (N×3) in the subject frame."""
-        x, y, z = q[:, 0], q[:, 1], q[:, 2]
-        rho = np.maximum(np.hypot(y, z), 1e-9)
-        r, dr = self.section_radius(np.arctan2(y, z))
-        s, ds = self._taper(x)
-        grad = np.empty_like(q)
-        grad[:, 0] = -r * ds
-        tangential = -s * dr / rho  # coefficient of e_θ = (0, z, −y)/ρ
-        grad[:, 1] = (y + tangential * z) / rho
-        grad[:, 2] = (z - tangential * y) / rho
-        return rho - r * s, grad
+    def taper(self, x: np.ndarray) -> np.ndarray:
+        """Scale s(x) of the section at height x along the neck."""
+        return 1.0 + NECK_TAPER * (0.5 - np.clip(x, 0.0, self.length_m) / self.length_m)
 
     def signed_distance(self, points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """First-order signed distance (m, negative inside) and outward unit normals (world)."""
         q = (np.asarray(points_world, dtype=float) - self._p) @ self._R
-        F, grad = self._implicit(q)
-        norm = np.linalg.norm(grad, axis=1)
-        return F / norm, (grad / norm[:, None]) @ self._R.T
+        distance, normal = np.empty(len(q)), np.empty_like(q)
+        neck_distance(q, *self.kernel_args, distance, normal)
+        return distance, normal @ self._R.T
 
     def nearest(self, points_world: np.ndarray, iterations: int = 4) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Nearest surface points (world), outward normals there, and signed distances (m).
@@ -174,9 +197,8 @@ class NeckSurface:
     def surface_point(self, x_m: float, theta_rad: float) -> tuple[np.ndarray, np.ndarray]:
         """The skin point at height ``x_m`` along the neck and angle ``theta_rad`` (world),
         and its outward normal."""
-        r, _ = self.section_radius(np.array([theta_rad]))
-        s, _ = self._taper(np.array([x_m]))
-        q = np.array([[x_m, r[0] * s[0] * np.sin(theta_rad), r[0] * s[0] * np.cos(theta_rad)]])
+        r = self.section_radius(np.array([theta_rad]))[0][0] * self.taper(np.array([x_m]))[0]
+        q = np.array([[x_m, r * np.sin(theta_rad), r * np.cos(theta_rad)]])
         point = q @ self._R.T + self._p
         _, normal = self.signed_distance(point)
         return point[0], normal[0]
@@ -188,7 +210,7 @@ class NeckSurface:
         r, _ = self.section_radius(theta)
         rings = []
         for x in xs:
-            s, _ = self._taper(np.array([x]))
+            s = self.taper(x)
             rings.append(np.stack([np.full(n_theta, x), r * s * np.sin(theta), r * s * np.cos(theta)], axis=1))
         vertices = np.concatenate(rings + [np.array([[xs[0], 0, 0], [xs[-1], 0, 0]])])
         faces = []

@@ -21,7 +21,7 @@ import mujoco
 import numpy as np
 
 from ultradp.control.robot_model import READY_Q
-from ultradp.geometry import pose9_from_transform, rot_x, rot_z, transform
+from ultradp.geometry import cross3, pose9_from_transform, rot_x, rot_z, transform
 from ultradp.robot_description import (
     CAMERA_FRAME,
     FT_SENSOR_LINK,
@@ -270,7 +270,7 @@ class Scene:
         com = d.xipos[self.probe_body]
         c = self.contact
         d.xfrc_applied[self.probe_body, :3] = c.force_on_probe_world
-        d.xfrc_applied[self.probe_body, 3:] = c.torque_on_probe_world + np.cross(face - com, c.force_on_probe_world)
+        d.xfrc_applied[self.probe_body, 3:] = c.torque_on_probe_world + cross3(face - com, c.force_on_probe_world)
         mujoco.mj_step2(m, d)
         self.wrench_reading = self.ft_sensor.measure(m, d, TIMESTEP_S)
         mujoco.mj_step1(m, d)

@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import mujoco
+import numba
 import numpy as np
 
 from ultradp.robot_description import TOOL
@@ -60,24 +61,24 @@ class ForceTorqueSensor:
     def true_contact_wrench(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
         """The contact wrench the sensor's driver recovers, before noise (probe frame, face)."""
         b = self._probe
-        R = data.xmat[b].reshape(3, 3)  # sensor frame = probe body frame
-        # MuJoCo's force and torque sensors give what the parent (the sensor) exerts on the probe.
-        raw_force = data.sensordata[self._force_adr : self._force_adr + 3]
-        raw_torque = data.sensordata[self._torque_adr : self._torque_adr + 3]
+        # Both in the probe's principal-inertia frame at its centre of mass; linear part a − g.
         mujoco.mj_objectAcceleration(model, data, mujoco.mjtObj.mjOBJ_BODY, b, self._acc, 1)
         mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_BODY, b, self._vel, 1)
-        # Both in the probe's principal-inertia frame at its centre of mass; lin = a − g.
-        alpha, lin_acc, omega = self._acc[:3], self._acc[3:], self._vel[:3]
-        inertia = self._inertia
-        Iw = inertia * omega
-        angular = inertia * alpha + cross3(omega, Iw)
-        to_sensor = R.T @ data.ximat[b].reshape(3, 3)
-        inertial_force = to_sensor @ (self._mass * lin_acc)
-        com = R.T @ (data.xipos[b] - data.xpos[b])
-        inertial_torque = to_sensor @ angular + cross3(com, inertial_force)
-        force = raw_force - inertial_force
-        torque = raw_torque - inertial_torque - cross3(self._face, force)
-        return np.concatenate([force, torque])
+        wrench = np.empty(6)
+        _compensate(
+            data.sensordata[self._force_adr : self._force_adr + 3],
+            data.sensordata[self._torque_adr : self._torque_adr + 3],
+            data.xmat[b],
+            data.ximat[b],
+            data.xipos[b] - data.xpos[b],
+            self._acc,
+            self._vel,
+            self._mass,
+            self._inertia,
+            self._face,
+            wrench,
+        )
+        return wrench
 
     def measure(self, model: mujoco.MjModel, data: mujoco.MjData, dt: float) -> np.ndarray:
         """One 1 kHz reading (probe frame, at the face; N, N·m)."""
@@ -86,9 +87,24 @@ class ForceTorqueSensor:
         return self.true_contact_wrench(model, data) + self._bias + self._drift + self._noise * draws[6:]
 
 
-def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Cross product of two 3-vectors (faster than ``np.cross`` for single vectors)."""
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+@numba.njit(cache=True)
+def _compensate(raw_force, raw_torque, xmat, ximat, com_world, acc, vel, mass, inertia, face, out):  # pragma: no cover
+    """The driver's arithmetic. MuJoCo's force and torque sensors give what the sensor exerts
+    on the probe (in the sensor frame, about its origin); subtracting the probe's inertial
+    wrench m(a − g), Iα + ω×Iω + c×m(a − g) leaves the contact wrench, moved to the face."""
+    R = xmat.reshape(3, 3)
+    Ri = ximat.reshape(3, 3)
+    to_sensor = R.T @ Ri
+    alpha, lin, omega = acc[:3], acc[3:], vel[:3]
+    Iw = inertia * omega
+    angular = inertia * alpha + np.cross(omega, Iw)
+    inertial_force = to_sensor @ (mass * lin)
+    com = R.T @ com_world
+    inertial_torque = to_sensor @ angular + np.cross(com, inertial_force)
+    force = raw_force - inertial_force
+    torque = raw_torque - inertial_torque - np.cross(face, force)
+    out[:3] = force
+    out[3:] = torque
 
 
 @dataclass(frozen=True)

@@ -10,14 +10,14 @@ Units are SI (m, rad, N/m); see ``docs/subject.md`` for each field and the consi
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, ClassVar, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
-from pydantic.fields import FieldInfo
+from pydantic import Field, model_validator
+
+from ultradp.documents import DocumentError, StrictModel, bounded
 
 SUBJECTS_DIR = Path(__file__).parent / "subjects"
 
@@ -26,17 +26,6 @@ SUBJECTS_DIR = Path(__file__).parent / "subjects"
 TABLE_REACH_X_M = 0.06
 TABLE_REACH_Y_M = 0.10
 HEAD_TURN_LIMIT_RAD = 0.9
-
-
-def bounded(lo: float, hi: float, unit: str, description: str, **kwargs: Any) -> Any:
-    """A field constrained to ``lo ≤ value ≤ hi`` (``unit`` is shown in error messages)."""
-    return Field(ge=lo, le=hi, description=f"{description} [{unit}]", json_schema_extra={"unit": unit}, **kwargs)
-
-
-class StrictModel(BaseModel):
-    """Strict, frozen, closed to unknown keys."""
-
-    model_config = ConfigDict(strict=True, extra="forbid", frozen=True)
 
 
 @dataclass(frozen=True)
@@ -108,8 +97,15 @@ def neck_circumference_band_m(sex: str, bmi: float) -> tuple[float, float]:
     return (centre_cm - 6.0) / 100.0, (centre_cm + 6.0) / 100.0
 
 
+class SubjectDocumentError(DocumentError):
+    """A subject document failed validation."""
+
+
 class Subject(StrictModel):
     """A synthetic person to be scanned (brief §5). SI units."""
+
+    document_error: ClassVar[type[DocumentError]] = SubjectDocumentError
+    document_kind: ClassVar[str] = "subject document"
 
     id: Annotated[
         str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$", description="unique name")
@@ -135,82 +131,6 @@ class Subject(StrictModel):
             )
         return self
 
-    @classmethod
-    def from_dict(cls, document: Any, source: str = "subject document") -> Subject:
-        """Validate a parsed document; raises :class:`SubjectDocumentError`."""
-        try:
-            return cls.model_validate(document)
-        except ValidationError as error:
-            raise SubjectDocumentError(source, error) from None
-
-    @classmethod
-    def from_json(cls, text: str | bytes, source: str = "subject document") -> Subject:
-        """Validate a JSON document; raises :class:`SubjectDocumentError`."""
-        try:
-            document = json.loads(text)
-        except json.JSONDecodeError as error:
-            raise SubjectDocumentError(source, problems=[("(document)", f"not valid JSON: {error}")]) from None
-        return cls.from_dict(document, source)
-
-
-class SubjectDocumentError(ValueError):
-    """A subject document failed validation. ``problems`` lists ``(field, message)`` pairs."""
-
-    def __init__(
-        self, source: str, error: ValidationError | None = None, problems: list[tuple[str, str]] | None = None
-    ):
-        self.source = source
-        self.problems = problems if problems is not None else [_describe(e, Subject) for e in error.errors()]
-        lines = "\n".join(f"  - {message}" for _, message in self.problems)
-        super().__init__(f"invalid {source}:\n{lines}")
-
-
-def _field_info(model: type[BaseModel], loc: tuple) -> FieldInfo | None:
-    info = None
-    for part in loc:
-        if not isinstance(part, str) or model is None or part not in model.model_fields:
-            return None
-        info = model.model_fields[part]
-        annotation = info.annotation
-        model = annotation if isinstance(annotation, type) and issubclass(annotation, BaseModel) else None
-    return info
-
-
-def _bounds(info: FieldInfo | None) -> tuple[Any, Any, str]:
-    lo = hi = None
-    for meta in info.metadata if info else ():
-        lo = getattr(meta, "ge", lo)
-        hi = getattr(meta, "le", hi)
-    extra = info.json_schema_extra if info and isinstance(info.json_schema_extra, dict) else {}
-    return lo, hi, str(extra.get("unit", ""))
-
-
-def _describe(error: dict, model: type[BaseModel]) -> tuple[str, str]:
-    loc = tuple(error["loc"])
-    field = ".".join(str(part) for part in loc) or "(document)"
-    kind, value = error["type"], error.get("input")
-    info = _field_info(model, loc)
-    if kind == "extra_forbidden":
-        parent = _field_info(model, loc[:-1]) if len(loc) > 1 else None
-        owner = parent.annotation if parent is not None else model
-        allowed = ", ".join(owner.model_fields) if isinstance(owner, type) and issubclass(owner, BaseModel) else "?"
-        return field, f"{field}: unknown field (allowed fields: {allowed})"
-    if kind == "missing":
-        return field, f"{field}: required field is missing"
-    if kind in ("greater_than_equal", "less_than_equal", "greater_than", "less_than"):
-        lo, hi, unit = _bounds(info)
-        return field, f"{field} = {value!r} is out of range; allowed {lo} ≤ {loc[-1]} ≤ {hi} {unit}".rstrip()
-    if kind == "value_error":
-        message = str(error["msg"]).removeprefix("Value error, ")
-        named = message.split(" ", 1)[0]  # validators start their message with the field
-        return (named if not loc or named.startswith(field + ".") else field), message
-    expected = error["msg"]
-    if kind.endswith("_type") and info is not None:
-        lo, hi, unit = _bounds(info)
-        if lo is not None:
-            expected += f" between {lo} and {hi} {unit}".rstrip()
-    return field, f"{field}: {expected} (got {value!r} of type {type(value).__name__})"
-
 
 def subject_names() -> list[str]:
     """Names of the subjects shipped with the package."""
@@ -224,4 +144,4 @@ def load_subject(name_or_path: str | Path) -> Subject:
         path = SUBJECTS_DIR / f"{name_or_path}.json"
         if not path.is_file():
             raise KeyError(f"unknown subject {str(name_or_path)!r}; named subjects: {', '.join(subject_names())}")
-    return Subject.from_json(path.read_text(), source=f"subject document {path.name}")
+    return Subject.from_file(path)

@@ -17,12 +17,13 @@ contact (which array elements touch the skin) is what the ultrasound image reads
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from ultradp.robot_description import TOOL
-from ultradp.sim.body import NeckSurface
+from ultradp.sim.body import NeckSurface, neck_distance
 
 
 @dataclass(frozen=True)
@@ -54,12 +55,14 @@ class ContactState:
     torque_on_probe_world: np.ndarray
     element_indentation_m: np.ndarray  # per array element: max over its rows (m)
     element_coupling: np.ndarray
-    element_contact: np.ndarray = field(init=False)
-    contact_fraction: float = field(init=False)
 
-    def __post_init__(self) -> None:
-        self.element_contact = self.element_coupling >= 0.5
-        self.contact_fraction = float(self.element_contact.mean())
+    @property
+    def element_contact(self) -> np.ndarray:
+        return self.element_coupling >= 0.5
+
+    @property
+    def contact_fraction(self) -> float:
+        return float(self.element_contact.mean())
 
     @classmethod
     def none(cls, n_array: int) -> ContactState:
@@ -80,6 +83,7 @@ class TissueModel:
         xs = (np.arange(params.n_elevation) + 0.5) / params.n_elevation * TOOL.face_width_m - TOOL.face_width_m / 2
         gx, gy = np.meshgrid(xs, ys)  # rows: array elements, columns: elevation rows
         self.elements_local = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], axis=1)
+        self._no_contact = ContactState.none(params.n_array)  # shared: contact states are read-only
 
     def element_force(self, indentation_m: np.ndarray) -> np.ndarray:
         """Static spring force (N) of one element at indentation δ (m); zero for δ ≤ 0."""
@@ -100,38 +104,86 @@ class TissueModel:
         moving at ``lin_vel`` (m/s) and ``ang_vel`` (rad/s), both world; ``skin_vel`` is the
         skin's own velocity (world, m/s), zero by default."""
         p = self.params
-        offsets = self.elements_local @ face_R.T
-        points = face_pos + offsets
-        distance, normal = self.surface.signed_distance(points)
-        indentation = -distance
-        touching = indentation > 0.0
-        if not touching.any():
-            return ContactState.none(p.n_array)
-        velocity = lin_vel + _cross_rows(np.broadcast_to(ang_vel, offsets.shape), offsets)
-        if skin_vel is not None:
-            velocity = velocity - skin_vel
-        normal_speed = -(velocity * normal).sum(axis=1)  # δ̇
-        f_n = np.maximum(self.element_force(indentation) + self.c_element * normal_speed, 0.0) * touching
-        tangential = velocity + normal_speed[:, None] * normal
-        slip = np.sqrt((tangential * tangential).sum(axis=1) + p.slip_speed_m_s**2)
-        forces = f_n[:, None] * normal - (p.gel_friction * f_n / slip)[:, None] * tangential
-        force = forces.sum(axis=0)
-        torque = _cross_rows(offsets, forces).sum(axis=0)
-        wrench_probe = -np.concatenate([force @ face_R, torque @ face_R])
-        rows = (p.n_array, p.n_elevation)
+        surface = self.surface
+        out = np.zeros(6)
+        indentation = np.zeros(p.n_array)
+        coupling = np.zeros(p.n_array)
+        touching = _elastic_bed(
+            np.ascontiguousarray(face_pos, dtype=float),
+            np.ascontiguousarray(face_R, dtype=float),
+            np.ascontiguousarray(lin_vel, dtype=float),
+            np.ascontiguousarray(ang_vel, dtype=float),
+            _ZERO3 if skin_vel is None else np.ascontiguousarray(skin_vel, dtype=float),
+            surface.world_from_subject,
+            *surface.kernel_args,
+            self.elements_local,
+            p.n_elevation,
+            self.k_element,
+            self.c_element,
+            p.stiffening_onset_m,
+            p.stiffening_length_m,
+            p.gel_friction,
+            p.slip_speed_m_s,
+            out,
+            indentation,
+            coupling,
+        )
+        if not touching:
+            return self._no_contact
+        force, torque = out[:3], out[3:]
         return ContactState(
-            wrench_probe=wrench_probe,
+            wrench_probe=-np.concatenate([force @ face_R, torque @ face_R]),
             force_on_probe_world=force,
             torque_on_probe_world=torque,
-            element_indentation_m=np.maximum(indentation, 0.0).reshape(rows).max(axis=1),
-            element_coupling=touching.reshape(rows).mean(axis=1),
+            element_indentation_m=indentation,
+            element_coupling=coupling,
         )
 
 
-def _cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cross product of two N×3 arrays (``np.cross`` is slow for small arrays)."""
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
-    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
-    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-    return out
+_ZERO3 = np.zeros(3)
+
+
+@numba.njit(cache=True)
+def _elastic_bed(  # pragma: no cover - compiled
+    face_pos, face_R, lin_vel, ang_vel, skin_vel, world_from_subject, r_table, dr_table, step, length,
+    elements, n_elevation, k_e, c_e, onset, stiffening_length, mu, slip_speed, out, indentation, coupling,
+):  # fmt: skip
+    """The elastic bed's sums: force and torque (about the face centre) of the subject on the
+    probe (world) into ``out``; per array element the max indentation and the fraction of
+    its rows touching. Returns whether any element touches."""
+    n = elements.shape[0]
+    Rs = world_from_subject[:3, :3]
+    ps = world_from_subject[:3, 3]
+    offsets = elements @ face_R.T
+    q = (face_pos + offsets - ps) @ Rs
+    distance = np.empty(n)
+    normal_s = np.empty((n, 3))
+    neck_distance(q, r_table, dr_table, step, length, distance, normal_s)
+    normal = normal_s @ Rs.T
+    any_touch = False
+    for i in range(n):
+        d = -distance[i]
+        if d <= 0.0:
+            continue
+        any_touch = True
+        j = i // n_elevation
+        coupling[j] += 1.0 / n_elevation
+        indentation[j] = max(indentation[j], d)
+        ox, oy, oz = offsets[i, 0], offsets[i, 1], offsets[i, 2]
+        vx = lin_vel[0] + ang_vel[1] * oz - ang_vel[2] * oy - skin_vel[0]
+        vy = lin_vel[1] + ang_vel[2] * ox - ang_vel[0] * oz - skin_vel[1]
+        vz = lin_vel[2] + ang_vel[0] * oy - ang_vel[1] * ox - skin_vel[2]
+        nx, ny, nz = normal[i, 0], normal[i, 1], normal[i, 2]
+        rate = -(vx * nx + vy * ny + vz * nz)  # δ̇
+        extra = max(d - onset, 0.0)
+        f_n = max(k_e * (d + extra * extra / (2.0 * stiffening_length)) + c_e * rate, 0.0)
+        tx, ty, tz = vx + rate * nx, vy + rate * ny, vz + rate * nz
+        drag = mu * f_n / np.sqrt(tx * tx + ty * ty + tz * tz + slip_speed * slip_speed)
+        fx, fy, fz = f_n * nx - drag * tx, f_n * ny - drag * ty, f_n * nz - drag * tz
+        out[0] += fx
+        out[1] += fy
+        out[2] += fz
+        out[3] += oy * fz - oz * fy
+        out[4] += oz * fx - ox * fz
+        out[5] += ox * fy - oy * fx
+    return any_touch
