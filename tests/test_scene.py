@@ -76,12 +76,31 @@ def test_two_seeds_place_the_subject_differently(subject):
     assert not np.allclose(head_a.quat, head_b.quat)  # the head turn differs too
 
 
-def test_the_subject_lies_on_the_table(ideal_scene):
+def test_the_subject_lies_on_the_table(subject):
     from ultradp.sim.scene import TABLE_TOP_Z_M
 
-    torso = ideal_scene.model.geom("torso")
-    bottom = ideal_scene.data.geom_xpos[torso.id][2] - ideal_scene.body.torso.semi_axes[2]
+    scene = Scene(subject, seed=0, config=SceneConfig(breathing=False))
+    torso = scene.model.geom("torso")
+    bottom = scene.data.geom_xpos[torso.id][2] - scene.body.torso.semi_axes[2]
     assert bottom == pytest.approx(TABLE_TOP_Z_M, abs=1e-6)
+
+
+def test_breathing_moves_the_neck_with_the_documented_amplitude_and_rate(subject, robot):
+    scene = Scene(subject, seed=0)
+    rest = scene._rest_pose[:3, 3].copy()
+    q = scene.joint_state().q
+    heights, velocities = [], []
+    period_steps = int(round(1000 / subject.breathing_rate_hz))
+    for _ in range(period_steps):
+        scene.step(robot.gravity(q))
+        heights.append((scene.world_from_subject[:3, 3] - rest) @ scene._rest_pose[:3, 2])
+        velocities.append(scene.skin_velocity @ scene._rest_pose[:3, 2])
+    heights = np.array(heights)
+    assert heights.max() == pytest.approx(subject.breathing_amplitude_m, rel=0.01)
+    assert heights.min() == pytest.approx(-subject.breathing_amplitude_m, rel=0.01)
+    np.testing.assert_allclose(np.gradient(heights, 0.001)[1:-1], np.array(velocities)[1:-1], atol=1e-5)
+    np.testing.assert_allclose(scene.model.body("subject").pos, rest)  # the model's rest pose is unchanged
+    np.testing.assert_allclose(scene.data.mocap_pos[0], scene.world_from_subject[:3, 3])
 
 
 def test_a_gentle_scan_posture_touches_nothing_but_the_skin(ideal_scene, robot):

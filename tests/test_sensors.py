@@ -10,6 +10,10 @@ from ultradp.sim.scene import Scene, SceneConfig
 from ultradp.sim.sensors import CameraConfig, ForceTorqueConfig
 
 
+def _ft(**values) -> ForceTorqueConfig:
+    return ForceTorqueConfig.ideal().model_copy(update=values)
+
+
 def _hold_and_record(scene, robot, q, steps):
     """Step with the robot holding ``q``; pairs (reading, contact wrench applied that step)."""
     hold = JointHold(robot, q)
@@ -48,7 +52,7 @@ def test_reading_is_zero_in_free_air_in_any_orientation(ideal_scene, robot):
 
 
 def test_noisy_reading_equals_the_applied_wrench_within_the_configured_noise(subject, robot):
-    noise = ForceTorqueConfig(0.05, 0.001, 0.0, 0.0, 0.0, 0.0)
+    noise = ForceTorqueConfig.ideal().model_copy(update={"force_noise_n": 0.05, "torque_noise_nm": 0.001})
     scene = Scene(subject, seed=3, config=SceneConfig(force_torque=noise))
     place_probe(scene, robot, 0.05, 0.003)
     readings, applied = _hold_and_record(scene, robot, scene.joint_state().q, 2000)
@@ -60,14 +64,14 @@ def test_noisy_reading_equals_the_applied_wrench_within_the_configured_noise(sub
 
 
 def test_bias_is_constant_and_drift_wanders(subject, robot):
-    biased = Scene(subject, seed=4, config=SceneConfig(force_torque=ForceTorqueConfig(0, 0, 0.1, 0.001, 0, 0)))
+    biased = Scene(subject, seed=4, config=SceneConfig(force_torque=_ft(force_bias_n=0.1, torque_bias_nm=0.001)))
     place_probe(biased, robot, 0.05, 0.003)
     readings, applied = _hold_and_record(biased, robot, biased.joint_state().q, 200)
     offset = readings - applied
     assert np.abs(offset[0, :3]).max() > 1e-3
     np.testing.assert_allclose(offset, np.broadcast_to(offset[0], offset.shape), atol=1e-9)
 
-    drifting = Scene(subject, seed=4, config=SceneConfig(force_torque=ForceTorqueConfig(0, 0, 0, 0, 0.05, 0.0)))
+    drifting = Scene(subject, seed=4, config=SceneConfig(force_torque=_ft(force_drift_n_per_sqrt_s=0.05)))
     place_probe(drifting, robot, 0.05, 0.003)
     readings, applied = _hold_and_record(drifting, robot, drifting.joint_state().q, 2000)
     offset = readings - applied

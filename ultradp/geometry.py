@@ -1,5 +1,6 @@
 """Rigid-body helpers: rotations, the 9-D pose vector of the brief (§2), relative poses.
 
+``so3_log`` and ``so3_exp`` are compiled (numba) so the 1 kHz kernels can call them.
 Poses are 4×4 homogeneous matrices ``T`` (m) mapping child-frame points into the parent
 frame. The 9-D pose vector is position (3) followed by the first two columns of R (6-D
 rotation, Zhou et al. 2019).
@@ -7,6 +8,7 @@ rotation, Zhou et al. 2019).
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 
@@ -103,15 +105,28 @@ def skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
-def rotation_log(R: np.ndarray) -> np.ndarray:
+@numba.njit(cache=True)
+def so3_log(R: np.ndarray) -> np.ndarray:  # pragma: no cover - compiled
     """Rotation vector (axis · angle, rad) of a rotation matrix."""
-    cos = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
+    cos = min(max((R[0, 0] + R[1, 1] + R[2, 2] - 1.0) * 0.5, -1.0), 1.0)
     angle = np.arccos(cos)
     w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
     if angle < 1e-9:
         return 0.5 * w
-    if np.pi - angle < 1e-6:  # near π: axis from the symmetric part
-        axis = np.sqrt(np.maximum((np.diag(R) + 1.0) / 2.0, 0.0))
-        axis *= np.where(w >= 0, 1.0, -1.0)
-        return angle * axis / np.linalg.norm(axis)
+    if np.pi - angle < 1e-6:  # near π: the axis from the symmetric part
+        axis = np.sqrt(np.maximum((np.diag(R) + 1.0) * 0.5, 0.0))
+        for i in range(3):
+            if w[i] < 0.0:
+                axis[i] = -axis[i]
+        return angle * axis / np.sqrt(axis @ axis)
     return angle / (2.0 * np.sin(angle)) * w
+
+
+@numba.njit(cache=True)
+def so3_exp(w: np.ndarray) -> np.ndarray:  # pragma: no cover - compiled
+    """Rotation matrix of a rotation vector (Rodrigues' formula)."""
+    angle = np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if angle < 1e-12:
+        return np.eye(3) + K
+    return np.eye(3) + np.sin(angle) / angle * K + (1.0 - np.cos(angle)) / (angle * angle) * (K @ K)

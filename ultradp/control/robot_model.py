@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from ultradp.geometry import rotation_log
+from ultradp.geometry import so3_log
 from ultradp.robot_description import JOINT_ARMATURE, PROBE_FACE_FRAME, scanning_robot_urdf
 
 # A comfortable configuration with the flange pointing down, used as the IK seed and the
@@ -36,6 +36,7 @@ class RobotModel:
     """Pinocchio model of the Panda with the scanning tool."""
 
     def __init__(self, urdf: str | None = None):
+        """The model of ``urdf`` (default: the simulator's own scanning robot)."""
         self.model = pin.buildModelFromXML(urdf or scanning_robot_urdf())
         self.model.armature[:] = JOINT_ARMATURE
         self.data = self.model.createData()
@@ -50,6 +51,17 @@ class RobotModel:
         fid = self.face_id if frame is None else (frame if isinstance(frame, int) else self.model.getFrameId(frame))
         pin.framesForwardKinematics(self.model, self.data, q)
         return self.data.oMf[fid].homogeneous.copy()
+
+    def kinematics(self, q: np.ndarray, dq: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Everything the 1 kHz controller needs in one pass: the probe-face pose (4×4), its
+        Jacobian (6×7, ``[v; ω]`` in world axes) and C(q, q̇)q̇ + g(q) (N·m)."""
+        m, d = self.model, self.data
+        pin.forwardKinematics(m, d, q, dq)
+        pin.computeJointJacobians(m, d, q)
+        pin.updateFramePlacement(m, d, self.face_id)
+        J = pin.getFrameJacobian(m, d, self.face_id, pin.LOCAL_WORLD_ALIGNED)
+        nle = pin.nonLinearEffects(m, d, q, dq)
+        return d.oMf[self.face_id].homogeneous, J, nle
 
     def face_jacobian(self, q: np.ndarray) -> np.ndarray:
         """6×7 Jacobian of the probe face, ``[v; ω]`` in world axes."""
@@ -90,7 +102,7 @@ class RobotModel:
         for iteration in range(max_iterations):
             T = self.frame_pose(q)
             e_p = p_t - T[:3, 3]
-            e_r = T[:3, :3] @ rotation_log(T[:3, :3].T @ R_t)
+            e_r = T[:3, :3] @ so3_log(np.ascontiguousarray(T[:3, :3].T @ R_t))
             if np.linalg.norm(e_p) < tol_m and np.linalg.norm(e_r) < tol_rad:
                 return IKResult(q, float(np.linalg.norm(e_p)), float(np.linalg.norm(e_r)), iteration)
             J = self.face_jacobian(q)

@@ -146,9 +146,11 @@ class NeckSurface:
 
     def set_pose(self, world_from_subject: np.ndarray) -> None:
         """Move the subject frame (4×4, world from subject)."""
-        self.world_from_subject = np.array(world_from_subject, dtype=float)
-        self._R = self.world_from_subject[:3, :3]
-        self._p = self.world_from_subject[:3, 3]
+        if not hasattr(self, "world_from_subject"):
+            self.world_from_subject = np.eye(4)
+            self._R = self.world_from_subject[:3, :3]
+            self._p = self.world_from_subject[:3, 3]
+        self.world_from_subject[:] = world_from_subject  # in place: _R and _p are views
 
     @property
     def kernel_args(self) -> tuple[np.ndarray, np.ndarray, float, float]:

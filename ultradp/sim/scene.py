@@ -15,12 +15,14 @@ contact are computed, so that everything read after a step describes the same in
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import mujoco
 import numpy as np
 
 from ultradp.control.robot_model import READY_Q
+from ultradp.documents import StrictModel
 from ultradp.geometry import cross3, pose9_from_transform, rot_x, rot_z, transform
 from ultradp.robot_description import (
     CAMERA_FRAME,
@@ -30,6 +32,7 @@ from ultradp.robot_description import (
     PROBE_FACE_FRAME,
     PROBE_LINK,
     TOOL,
+    TOOL_MOUNT_LINK,
     scanning_robot_urdf,
 )
 from ultradp.sim.body import FLATTEN_ANGLE_RAD, BodyGeometry, NeckSurface
@@ -49,13 +52,13 @@ ROBOT_GROUP, ENVIRONMENT_GROUP = 1, 2
 SUBJECT_PARTS = ("torso", "neck", "head")
 
 
-@dataclass(frozen=True)
-class SceneConfig:
+class SceneConfig(StrictModel):
     """Everything about the scene that is not the subject."""
 
     tissue: TissueParams = TissueParams()
     force_torque: ForceTorqueConfig = ForceTorqueConfig()
     camera: CameraConfig = CameraConfig()
+    breathing: bool = True  # move the subject with its documented breathing
 
 
 @dataclass(frozen=True)
@@ -114,11 +117,16 @@ class Scene:
         self._ids()
         self.tissue = TissueModel(self.neck, subject.tissue_stiffness_n_per_m, config.tissue)
         rng = np.random.default_rng(np.random.SeedSequence([0x5E45] + ([] if seed is None else [seed])))
+        self._breathing_phase = float(rng.uniform(0.0, 2 * np.pi))
+        self._rest_pose = self.world_from_subject.copy()
+        self.skin_velocity = np.zeros(3)
+        self._face_velocity = np.zeros(6)
         self.ft_sensor = ForceTorqueSensor(self.model, self.probe_body, config.force_torque, rng)
         self.camera = WristCamera(self.model, "wrist_camera", config.camera, rng)
         self.contact = ContactState.none(config.tissue.n_array)
         self.robot_contacts: list[RobotContact] = []
         self.wrench_reading = np.zeros(6)
+        self.hand_wrench = np.zeros(6)  # an external wrench on the tool mount (world, at its centre of mass)
         self.reset(READY_Q)
 
     # ----------------------------------------------------------------- construction
@@ -245,6 +253,7 @@ class Scene:
     def _ids(self) -> None:
         m = self.model
         self.probe_body = m.body(PROBE_LINK).id
+        self.mount_body = m.body(TOOL_MOUNT_LINK).id
         self.face_site = m.site("probe_face").id
         self.qpos_adr = np.array([m.jnt_qposadr[m.joint(j).id] for j in PANDA_JOINTS])
         self.dof_adr = np.array([m.jnt_dofadr[m.joint(j).id] for j in PANDA_JOINTS])
@@ -256,6 +265,7 @@ class Scene:
     def reset(self, q: np.ndarray, dq: np.ndarray | None = None) -> None:
         """Put the robot at joint positions ``q`` (rad), velocities ``dq`` (rad/s), time 0."""
         mujoco.mj_resetData(self.model, self.data)
+        self._move_subject()
         self.data.qpos[self.qpos_adr] = q
         self.data.qvel[self.dof_adr] = 0.0 if dq is None else dq
         mujoco.mj_forward(self.model, self.data)
@@ -265,23 +275,40 @@ class Scene:
     def step(self, tau: np.ndarray) -> None:
         """Advance 1 ms applying joint torques ``tau`` (N·m; clipped to the drives' limits)."""
         m, d = self.model, self.data
-        d.ctrl[:] = np.clip(tau, -self.torque_limit, self.torque_limit)
+        np.clip(tau, -self.torque_limit, self.torque_limit, out=d.ctrl)
         face = d.site_xpos[self.face_site]
         com = d.xipos[self.probe_body]
         c = self.contact
         d.xfrc_applied[self.probe_body, :3] = c.force_on_probe_world
         d.xfrc_applied[self.probe_body, 3:] = c.torque_on_probe_world + cross3(face - com, c.force_on_probe_world)
+        d.xfrc_applied[self.mount_body] = self.hand_wrench
         mujoco.mj_step2(m, d)
         self.wrench_reading = self.ft_sensor.measure(m, d, TIMESTEP_S)
+        self._move_subject()
         mujoco.mj_step1(m, d)
         self._update_state()
 
+    def _move_subject(self) -> None:
+        """Breathing: the body rises and falls along its anterior axis (subject +z),
+        d(t) = A sin(2π f t + φ), φ drawn from the trial's seed."""
+        if not self.config.breathing or self.subject.breathing_amplitude_m == 0.0:
+            return
+        omega = 2 * math.pi * self.subject.breathing_rate_hz
+        phase = omega * self.data.time + self._breathing_phase
+        anterior = self._rest_pose[:3, 2]
+        amplitude = self.subject.breathing_amplitude_m
+        position = self._rest_pose[:3, 3] + (amplitude * math.sin(phase)) * anterior
+        self.world_from_subject[:3, 3] = position
+        self.neck.world_from_subject[:3, 3] = position
+        self.data.mocap_pos[0] = position
+        self.skin_velocity = (amplitude * omega * math.cos(phase)) * anterior
+
     def _update_state(self) -> None:
         m, d = self.model, self.data
-        vel = np.zeros(6)
+        vel = self._face_velocity
         mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_SITE, self.face_site, vel, 0)
         self.contact = self.tissue.evaluate(
-            d.site_xpos[self.face_site].copy(), d.site_xmat[self.face_site].reshape(3, 3).copy(), vel[3:], vel[:3]
+            d.site_xpos[self.face_site], d.site_xmat[self.face_site].reshape(3, 3), vel[3:], vel[:3], self.skin_velocity
         )
         self.robot_contacts = self._robot_contacts()
 
@@ -311,6 +338,13 @@ class Scene:
         """True world pose of the probe face (4×4)."""
         d = self.data
         return transform(d.site_xmat[self.face_site].reshape(3, 3).copy(), d.site_xpos[self.face_site].copy())
+
+    def mount_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The tool mount's centre of mass (world, m), rotation, and velocity [v; ω] (world)."""
+        m, d = self.model, self.data
+        vel = np.zeros(6)
+        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, self.mount_body, vel, 0)
+        return d.xipos[self.mount_body].copy(), d.xmat[self.mount_body].reshape(3, 3).copy(), np.r_[vel[3:], vel[:3]]
 
     def probe_pose(self) -> np.ndarray:
         """The 9-D probe pose of the brief (§2): position (m) and 6-D rotation, world."""

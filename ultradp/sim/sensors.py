@@ -13,29 +13,37 @@ keeps only pixels in the near range, removing the table and the background.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated
 
 import mujoco
 import numba
 import numpy as np
 
+from ultradp.documents import StrictModel, bounded
 from ultradp.robot_description import TOOL
 
 
-@dataclass(frozen=True)
-class ForceTorqueConfig:
+class ForceTorqueConfig(StrictModel):
     """Noise model of the F/T reading (per axis, standard deviations)."""
 
-    force_noise_n: float = 0.03
-    torque_noise_nm: float = 0.0008
-    force_bias_n: float = 0.05  # residual bias after tare, drawn once per scene
-    torque_bias_nm: float = 0.001
-    force_drift_n_per_sqrt_s: float = 0.004  # random-walk drift
-    torque_drift_nm_per_sqrt_s: float = 0.0001
+    force_noise_n: Annotated[float, bounded(0.0, 1.0, "N", "white noise")] = 0.03
+    torque_noise_nm: Annotated[float, bounded(0.0, 0.05, "N·m", "white noise")] = 0.0008
+    force_bias_n: Annotated[float, bounded(0.0, 1.0, "N", "residual bias after tare, drawn per scene")] = 0.05
+    torque_bias_nm: Annotated[float, bounded(0.0, 0.05, "N·m", "residual bias after tare")] = 0.001
+    force_drift_n_per_sqrt_s: Annotated[float, bounded(0.0, 0.5, "N/√s", "random-walk drift")] = 0.004
+    torque_drift_nm_per_sqrt_s: Annotated[float, bounded(0.0, 0.01, "N·m/√s", "random-walk drift")] = 0.0001
 
     @classmethod
     def ideal(cls) -> ForceTorqueConfig:
         """No noise, bias or drift."""
-        return cls(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        return cls(
+            force_noise_n=0,
+            torque_noise_nm=0,
+            force_bias_n=0,
+            torque_bias_nm=0,
+            force_drift_n_per_sqrt_s=0,
+            torque_drift_nm_per_sqrt_s=0,
+        )
 
 
 class ForceTorqueSensor:
@@ -107,16 +115,16 @@ def _compensate(raw_force, raw_torque, xmat, ximat, com_world, acc, vel, mass, i
     out[3:] = torque
 
 
-@dataclass(frozen=True)
-class CameraConfig:
+class CameraConfig(StrictModel):
     """The wrist RGB-D camera (a RealSense D405-like unit)."""
 
-    width: int = 128
-    height: int = 128
-    fovy_deg: float = 58.0  # D405 depth field of view is 87° × 58°
-    near_m: float = 0.07  # depth mask: keep pixels with near ≤ depth ≤ far
-    far_m: float = 0.18  # the face centre is 0.147 m away; the table lies beyond 0.185 m
-    depth_noise_m: float = 0.0002
+    width: Annotated[int, bounded(16, 640, "px", "image width")] = 128
+    height: Annotated[int, bounded(16, 480, "px", "image height")] = 128
+    fovy_deg: Annotated[float, bounded(20.0, 90.0, "°", "vertical field of view (D405 depth: 87° × 58°)")] = 58.0
+    near_m: Annotated[float, bounded(0.0, 0.5, "m", "depth mask: nearest depth kept")] = 0.07
+    # The face centre is 0.147 m away; the table lies beyond 0.185 m.
+    far_m: Annotated[float, bounded(0.05, 1.0, "m", "depth mask: farthest depth kept")] = 0.18
+    depth_noise_m: Annotated[float, bounded(0.0, 0.01, "m", "depth noise")] = 0.0002
 
 
 @dataclass

@@ -118,6 +118,8 @@ class Subject(StrictModel):
     tissue_stiffness_n_per_m: Annotated[
         float, bounded(500, 3000, "N/m", "skin–probe stiffness F/δ at small indentation")
     ]
+    breathing_amplitude_m: Annotated[float, bounded(0.0, 0.004, "m", "anterior skin excursion of breathing")] = 0.002
+    breathing_rate_hz: Annotated[float, bounded(0.15, 0.4, "Hz", "breathing rate")] = 0.25
     scanned_side: Literal["right", "left"] = "right"
     placement: Placement = Placement()
 

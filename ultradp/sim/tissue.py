@@ -18,25 +18,26 @@ contact (which array elements touch the skin) is what the ultrasound image reads
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated
 
 import numba
 import numpy as np
 
+from ultradp.documents import StrictModel, bounded
 from ultradp.robot_description import TOOL
 from ultradp.sim.body import NeckSurface, neck_distance
 
 
-@dataclass(frozen=True)
-class TissueParams:
+class TissueParams(StrictModel):
     """Parameters of the elastic bed. SI units."""
 
-    n_array: int = 64  # elements along the array (+y)
-    n_elevation: int = 3  # rows across the face (+x)
-    stiffening_onset_m: float = 0.005  # δ₀
-    stiffening_length_m: float = 0.0025  # ℓ: incremental stiffness doubles 2.5 mm past δ₀
-    damping_n_s_per_m: float = 15.0  # whole-face normal damping c (c_e = c / elements)
-    gel_friction: float = 0.08  # μ: gel-lubricated skin
-    slip_speed_m_s: float = 0.002  # v_s
+    n_array: Annotated[int, bounded(8, 256, "elements", "elements along the array (+y)")] = 64
+    n_elevation: Annotated[int, bounded(1, 9, "rows", "rows across the face (+x)")] = 3
+    stiffening_onset_m: Annotated[float, bounded(0.001, 0.02, "m", "δ₀: indentation where stiffening starts")] = 0.005
+    stiffening_length_m: Annotated[float, bounded(0.0005, 0.02, "m", "ℓ: stiffness doubles ℓ past δ₀")] = 0.0025
+    damping_n_s_per_m: Annotated[float, bounded(0.0, 200.0, "N·s/m", "whole-face normal damping")] = 15.0
+    gel_friction: Annotated[float, bounded(0.0, 1.0, "1", "μ of gel-lubricated skin")] = 0.08
+    slip_speed_m_s: Annotated[float, bounded(1e-4, 0.05, "m/s", "friction regularisation speed")] = 0.002
 
 
 @dataclass
@@ -105,36 +106,20 @@ class TissueModel:
         skin's own velocity (world, m/s), zero by default."""
         p = self.params
         surface = self.surface
-        out = np.zeros(6)
+        out = np.zeros(12)
         indentation = np.zeros(p.n_array)
         coupling = np.zeros(p.n_array)
         touching = _elastic_bed(
-            np.ascontiguousarray(face_pos, dtype=float),
-            np.ascontiguousarray(face_R, dtype=float),
-            np.ascontiguousarray(lin_vel, dtype=float),
-            np.ascontiguousarray(ang_vel, dtype=float),
-            _ZERO3 if skin_vel is None else np.ascontiguousarray(skin_vel, dtype=float),
-            surface.world_from_subject,
-            *surface.kernel_args,
-            self.elements_local,
-            p.n_elevation,
-            self.k_element,
-            self.c_element,
-            p.stiffening_onset_m,
-            p.stiffening_length_m,
-            p.gel_friction,
-            p.slip_speed_m_s,
-            out,
-            indentation,
-            coupling,
-        )
+            face_pos, face_R, lin_vel, ang_vel, _ZERO3 if skin_vel is None else skin_vel, surface.world_from_subject,
+            *surface.kernel_args, self.elements_local, p.n_elevation, self.k_element, self.c_element,
+            p.stiffening_onset_m, p.stiffening_length_m, p.gel_friction, p.slip_speed_m_s, out, indentation, coupling,
+        )  # fmt: skip
         if not touching:
             return self._no_contact
-        force, torque = out[:3], out[3:]
         return ContactState(
-            wrench_probe=-np.concatenate([force @ face_R, torque @ face_R]),
-            force_on_probe_world=force,
-            torque_on_probe_world=torque,
+            wrench_probe=out[6:],
+            force_on_probe_world=out[:3],
+            torque_on_probe_world=out[3:6],
             element_indentation_m=indentation,
             element_coupling=coupling,
         )
@@ -148,9 +133,10 @@ def _elastic_bed(  # pragma: no cover - compiled
     face_pos, face_R, lin_vel, ang_vel, skin_vel, world_from_subject, r_table, dr_table, step, length,
     elements, n_elevation, k_e, c_e, onset, stiffening_length, mu, slip_speed, out, indentation, coupling,
 ):  # fmt: skip
-    """The elastic bed's sums: force and torque (about the face centre) of the subject on the
-    probe (world) into ``out``; per array element the max indentation and the fraction of
-    its rows touching. Returns whether any element touches."""
+    """The elastic bed's sums into ``out``: force and torque (about the face centre) of the
+    subject on the probe (world), then the probe's wrench on the subject in the probe frame;
+    per array element the max indentation and the fraction of its rows touching. Returns
+    whether any element touches."""
     n = elements.shape[0]
     Rs = world_from_subject[:3, :3]
     ps = world_from_subject[:3, 3]
@@ -186,4 +172,7 @@ def _elastic_bed(  # pragma: no cover - compiled
         out[3] += oy * fz - oz * fy
         out[4] += oz * fx - ox * fz
         out[5] += ox * fy - oy * fx
+    for axis in range(3):  # −Rᵀ·(force, torque): the probe's wrench on the subject, probe frame
+        out[6 + axis] = -(face_R[0, axis] * out[0] + face_R[1, axis] * out[1] + face_R[2, axis] * out[2])
+        out[9 + axis] = -(face_R[0, axis] * out[3] + face_R[1, axis] * out[4] + face_R[2, axis] * out[5])
     return any_touch

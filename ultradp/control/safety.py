@@ -1,0 +1,204 @@
+"""The safety envelope of brief §7, checked inside the 1 kHz loop.
+
+The monitor sees only what the robot sees: the F/T reading, the joint state, the probe pose
+and velocity from the robot's kinematics, the robot–subject contact detector, and the
+policy's outputs. Every trip becomes a :class:`SafetyEvent` (time, kind, values, response)
+and one of three responses: ``clamp`` (the command is limited and carries on), ``hold``
+(keep the current pose; force control only if the wrench is valid) or ``retract`` (move
+along −z until ≥ 20 mm clear of the skin, then hold at rest; the scan ends). Refused
+commands (a chunk with NaN or a target outside the workspace) are ``refuse`` events and the
+loop holds. A fault never becomes a command.
+
+Limits are configuration (:class:`SafetyLimits`) and may only be tightened at run time
+(:meth:`SafetyLimits.tightened`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Annotated, Any
+
+import numba
+import numpy as np
+from pydantic import model_validator
+
+from ultradp.documents import DocumentError, StrictModel, bounded
+
+
+class SafetyLimits(StrictModel):
+    """The envelope (defaults from brief §7)."""
+
+    max_desired_force_n: Annotated[float, bounded(0.0, 8.0, "N", "F_d clamp")] = 8.0
+    abort_force_n: Annotated[float, bounded(1.0, 15.0, "N", "measured F_z that aborts and retracts")] = 15.0
+    approach_speed_m_s: Annotated[float, bounded(0.0005, 0.010, "m/s", "descent speed until contact")] = 0.010
+    max_speed_m_s: Annotated[float, bounded(0.001, 0.05, "m/s", "probe speed")] = 0.05
+    max_angular_speed_rad_s: Annotated[float, bounded(0.01, 0.5, "rad/s", "probe angular speed")] = 0.5
+    speed_tolerance: Annotated[float, bounded(1.0, 3.0, "1", "measured speed over limit × this holds")] = 1.5
+    workspace_min_m: tuple[float, float, float] = (0.45, -0.15, 0.33)
+    workspace_max_m: tuple[float, float, float] = (0.85, 0.35, 0.70)
+    watchdog_retract_s: Annotated[float, bounded(0.1, 1.0, "s", "hold this long on a dry stream, then retract")] = 1.0
+    fault_retract_s: Annotated[float, bounded(0.1, 1.0, "s", "hold this long on a faulty sensor, then retract")] = 1.0
+    retract_clearance_m: Annotated[float, bounded(0.02, 0.10, "m", "clearance reached by a retract")] = 0.020
+    retract_speed_m_s: Annotated[float, bounded(0.005, 0.05, "m/s", "speed of a retract")] = 0.02
+    sensor_force_range_n: Annotated[float, bounded(10, 500, "N", "a reading beyond this is a fault")] = 80.0
+    sensor_torque_range_nm: Annotated[float, bounded(0.5, 20, "N·m", "a reading beyond this is a fault")] = 4.0
+
+    @model_validator(mode="after")
+    def _box(self) -> SafetyLimits:
+        for axis, (lo, hi) in enumerate(zip(self.workspace_min_m, self.workspace_max_m, strict=True)):
+            if not lo < hi:
+                raise ValueError(f"workspace_min_m[{axis}] = {lo} must be below workspace_max_m[{axis}] = {hi}")
+        return self
+
+    def tightened(self, changes: dict[str, Any]) -> SafetyLimits:
+        """These limits with ``changes`` applied, refused (``DocumentError``) if any loosens."""
+        new = type(self).from_dict({**self.model_dump(), **changes}, source="safety limits")
+        looser = []
+        for name in changes:
+            old, value = getattr(self, name), getattr(new, name)
+            if name == "workspace_min_m":
+                loosened = any(v < o for v, o in zip(value, old, strict=True))
+            elif name == "workspace_max_m":
+                loosened = any(v > o for v, o in zip(value, old, strict=True))
+            elif name in ("speed_tolerance", "watchdog_retract_s", "fault_retract_s", "sensor_force_range_n",
+                          "sensor_torque_range_nm", "abort_force_n", "max_desired_force_n", "max_speed_m_s",
+                          "max_angular_speed_rad_s", "approach_speed_m_s"):  # fmt: skip
+                loosened = value > old
+            else:  # retract clearance and speed: larger is safer
+                loosened = value < old
+            if loosened:
+                looser.append((name, f"{name} = {value!r} would loosen the current limit {old!r}; limits only tighten"))
+        if looser:
+            raise DocumentError("safety limits", looser)
+        return new
+
+
+@dataclass(frozen=True)
+class SafetyEvent:
+    """One trip of the envelope."""
+
+    t: float  # simulated time (s)
+    kind: str  # force_limit, force_clamp, sensor_fault, robot_contact, speed, workspace, watchdog, policy_output
+    response: str  # clamp, hold, retract, refuse
+    values: dict[str, Any] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"t": self.t, "kind": self.kind, "response": self.response, "values": self.values}
+
+
+class SafetyMonitor:
+    """Checks each 1 kHz step and each submitted chunk; collects events."""
+
+    def __init__(self, limits: SafetyLimits):
+        self.limits = limits
+        self.events: list[SafetyEvent] = []
+        self._numbers = np.array([limits.sensor_force_range_n, limits.sensor_torque_range_nm, limits.abort_force_n,
+                                  limits.max_speed_m_s * limits.speed_tolerance,
+                                  limits.max_angular_speed_rad_s * limits.speed_tolerance])  # fmt: skip
+        self._active: set[str] = set()  # conditions already reported and still present
+
+    def _report(self, t: float, kind: str, response: str, **values: Any) -> SafetyEvent:
+        event = SafetyEvent(t, kind, response, {k: _plain(v) for k, v in values.items()})
+        self.events.append(event)
+        return event
+
+    def _edge(self, t: float, kind: str, present: bool, response: str, key: str | None = None, **values: Any) -> bool:
+        """Report ``kind`` once when the condition ``key`` (default: the kind) appears;
+        returns whether it is present."""
+        key = key or kind
+        if present and key not in self._active:
+            self._active.add(key)
+            self._report(t, kind, response, **values)
+        elif not present:
+            self._active.discard(key)
+        return present
+
+    def check_step(self, t: float, wrench: np.ndarray, q: np.ndarray, dq: np.ndarray, position: np.ndarray,
+                   velocity: np.ndarray, robot_contacts: list) -> str | None:  # fmt: skip
+        """The response this step's readings demand: ``"retract"``, ``"hold"`` or None.
+
+        ``wrench`` is the F/T reading (probe frame), ``position`` and ``velocity`` the probe
+        face's (world, from the kinematics), ``robot_contacts`` the links touching the subject."""
+        lim = self.limits
+        joints_ok = math.isfinite(float(q.sum() + dq.sum()))
+        if self._edge(t, "sensor_fault", not joints_ok, "hold", key="joints", sensor="joint_state"):
+            return "hold"
+        if robot_contacts:
+            touching = [c for c in robot_contacts if c.touches_subject]
+            if touching:
+                self._report(t, "robot_contact", "retract", links=sorted({c.link for c in touching}),
+                             parts=sorted({c.other for c in touching}))  # fmt: skip
+                return "retract"
+        if not self.in_workspace(position):
+            self._report(t, "workspace", "retract", position_m=position)
+            return "retract"
+        code = _check_readings(wrench, velocity, self._numbers)
+        if code == 1:
+            self._edge(t, "sensor_fault", True, "hold", key="wrench", sensor="wrench", wrench=wrench)
+            return "hold"
+        self._active.discard("wrench")
+        if code == 2:
+            self._report(t, "force_limit", "retract", fz_n=wrench[2], limit_n=lim.abort_force_n)
+            return "retract"
+        if code == 3:
+            self._edge(t, "speed", True, "hold", speed_m_s=np.linalg.norm(velocity[:3]),
+                       angular_speed_rad_s=np.linalg.norm(velocity[3:]))  # fmt: skip
+            return "hold"
+        self._active.discard("speed")
+        return None
+
+    def in_workspace(self, position: np.ndarray) -> bool:
+        lo, hi = self.limits.workspace_min_m, self.limits.workspace_max_m
+        x, y, z = float(position[0]), float(position[1]), float(position[2])
+        return lo[0] <= x <= hi[0] and lo[1] <= y <= hi[1] and lo[2] <= z <= hi[2]
+
+    def check_chunk(self, t: float, actions: np.ndarray, targets: list[np.ndarray]) -> bool:
+        """Whether a policy's chunk may run: finite, the right shape, targets in the workspace."""
+        if not isinstance(actions, np.ndarray) or actions.ndim != 2 or actions.shape[1] != 15 or len(actions) < 1:
+            self._report(t, "policy_output", "refuse", reason="shape", shape=getattr(actions, "shape", None))
+            return False
+        if not np.all(np.isfinite(actions)):
+            self._report(t, "policy_output", "refuse", reason="not finite")
+            return False
+        outside = [k for k, T in enumerate(targets) if not self.in_workspace(T[:3, 3])]
+        if outside:
+            self._report(t, "workspace", "refuse", action_index=outside[0], target_m=targets[outside[0]][:3, 3])
+            return False
+        return True
+
+    def clamp_force(self, t: float, force_n: float) -> float:
+        """The requested contact force within [0, max_desired_force_n]."""
+        clamped = min(max(force_n, 0.0), self.limits.max_desired_force_n)
+        self._edge(t, "force_clamp", clamped != force_n, "clamp", requested_n=force_n, clamped_n=clamped)
+        return clamped
+
+    def report(self, t: float, kind: str, response: str, **values: Any) -> SafetyEvent:
+        """Record an event detected outside the monitor (the watchdog, an abort)."""
+        return self._report(t, kind, response, **values)
+
+
+@numba.njit(cache=True)
+def _check_readings(wrench, velocity, limits):  # pragma: no cover - compiled
+    """0 if fine; 1 wrench not finite or beyond the sensor's range; 2 F_z at or over the
+    abort force; 3 probe faster than allowed. ``limits``: force and torque range, abort force,
+    speed and angular speed limits."""
+    for i in range(6):
+        if not np.isfinite(wrench[i]) or abs(wrench[i]) > (limits[0] if i < 3 else limits[1]):
+            return 1
+    if wrench[2] >= limits[2]:
+        return 2
+    speed = np.sqrt(velocity[0] ** 2 + velocity[1] ** 2 + velocity[2] ** 2)
+    turn = np.sqrt(velocity[3] ** 2 + velocity[4] ** 2 + velocity[5] ** 2)
+    if speed > limits[3] or turn > limits[4]:
+        return 3
+    return 0
+
+
+def _plain(value: Any) -> Any:
+    """JSON-friendly values for events."""
+    if isinstance(value, np.ndarray):
+        return [float(v) for v in value]
+    if isinstance(value, np.floating | np.integer):
+        return value.item()
+    return value

@@ -1,0 +1,1 @@
+"""Policies: everything that decides the probe's motion plugs in through :class:`Policy`."""

@@ -1,0 +1,48 @@
+"""The one Policy protocol (brief §9).
+
+A policy sees the observation history (oldest first) and returns a chunk of H actions
+(H × 15: relative pose, 9, and wrench, 6; brief §2) or ``done``. The loop executes the first
+``n_exec`` actions and asks again. Policies see only observations: never ground truth, never
+the subject document.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from ultradp.control.actions import ACTION_DIM
+from ultradp.sim.env import Observation
+
+IDENTITY_POSE = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0])  # no motion, 6-D rotation of I
+
+
+@dataclass(frozen=True)
+class PolicyOutput:
+    """A chunk (H × 15) or the decision to stop."""
+
+    actions: np.ndarray | None
+    done: bool = False
+
+
+@runtime_checkable
+class Policy(Protocol):
+    name: str
+
+    def reset(self, seed: int | None) -> None:
+        """Start a new scan (the seed makes a stochastic policy repeatable)."""
+
+    def act(self, history: Sequence[Observation]) -> PolicyOutput:
+        """The next chunk, or done."""
+
+
+def constant_chunk(horizon: int, translation: np.ndarray, force_n: float) -> np.ndarray:
+    """H actions each moving by ``translation`` (probe frame, m) and requesting ``force_n``."""
+    chunk = np.zeros((horizon, ACTION_DIM))
+    chunk[:, :9] = IDENTITY_POSE
+    chunk[:, :3] = translation
+    chunk[:, 11] = force_n
+    return chunk

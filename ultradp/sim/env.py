@@ -1,0 +1,331 @@
+"""The scan environment: scene, controller, safety monitor and action execution in one loop.
+
+``ScanEnv(subject, config)``; ``reset(seed)`` builds the trial's scene, puts the probe at its
+home pose (``start_gap_m`` above the skin of the subject's *nominal* start point, so the true
+gap varies with the trial's placement) and returns the first :class:`Observation`.
+``submit(actions)`` hands it a policy's chunk (chained from the pose measured now);
+``step()`` runs 100 physics and control steps (Δt = 0.1 s) and returns the next observation.
+``finish(reason)`` ends the scan with a retract, and so does every safety trip that demands
+one; ``done`` is set once the probe is clear and at rest.
+
+Every millisecond (``_tick``): the reference advances, the safety monitor checks the readings,
+the controller computes torques and the scene steps. In the data-collection mode the
+controller only regulates F_z and the reference drives a sonographer's hand instead; a
+retract then switches to the autonomous gains, because a safety retract is the robot's job.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from enum import IntEnum
+from typing import Annotated, Literal
+
+import numpy as np
+
+from ultradp.control.actions import FZ_INDEX, OBSERVATION_DT_S, Keyframe, ReferenceGenerator, chain_targets
+from ultradp.control.controller import ControllerGains, ControlMode, HybridForceImpedanceController
+from ultradp.control.robot_model import RobotModel
+from ultradp.control.safety import SafetyEvent, SafetyLimits, SafetyMonitor
+from ultradp.documents import DocumentError, StrictModel, bounded
+from ultradp.geometry import pose9_from_transform
+from ultradp.robot_description import TOOL, scanning_robot_urdf
+from ultradp.sim.body import NeckSurface
+from ultradp.sim.hand import HandConfig, hand_wrench
+from ultradp.sim.scene import TIMESTEP_S, Scene, SceneConfig, subject_pose_in_world
+from ultradp.sim.subject import Subject
+from ultradp.sim.ultrasound import placeholder_image
+
+STEPS_PER_OBSERVATION = int(round(OBSERVATION_DT_S / TIMESTEP_S))
+
+
+class ConfigError(DocumentError):
+    """A configuration document failed validation."""
+
+
+class EnvConfig(StrictModel):
+    """Everything about a scan that is not the subject or the policy."""
+
+    document_error = ConfigError
+    document_kind = "configuration"
+
+    mode: Literal["autonomous", "data_collection"] = "autonomous"
+    scene: SceneConfig = SceneConfig()
+    controller: ControllerGains = ControllerGains()
+    safety: SafetyLimits = SafetyLimits()
+    hand: HandConfig = HandConfig()
+    n_exec: Annotated[int, bounded(1, 16, "actions", "actions executed per chunk")] = 4
+    horizon: Annotated[int, bounded(1, 64, "actions", "actions per chunk (H)")] = 16
+    max_duration_s: Annotated[float, bounded(1.0, 300.0, "s", "a scan still running then ends as did_not_stop")] = 90.0
+    start_height_m: Annotated[float, bounded(0.0, 0.06, "m", "nominal start point above the clavicle")] = 0.015
+    start_gap_m: Annotated[float, bounded(0.005, 0.08, "m", "home pose above the skin at the start point")] = 0.03
+    reference_lowpass_s: Annotated[float, bounded(0.005, 0.5, "s", "time constant of the reference filter")] = 0.05
+    trace_decimation: Annotated[int, bounded(1, 100, "steps", "controller trace every N ms")] = 10
+    render_camera: bool = True
+    controller_probe_mass_scale: Annotated[
+        float, bounded(0.5, 1.5, "1", "probe mass in the controller's model / true mass (model error)")
+    ] = 1.0
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What a policy sees at time ``t`` (brief §2): nothing else."""
+
+    t: float  # s
+    us: np.ndarray  # ultrasound image, rows × columns, float32 in [0, 1]
+    rgbd: np.ndarray  # wrist camera, H × W × 4 float32 (RGB in [0, 1], depth m; 0 outside the mask)
+    pose: np.ndarray  # 9-D probe pose (world)
+    wrench: np.ndarray  # contact wrench, probe frame, at the face (N, N·m)
+
+
+class EnvState(IntEnum):
+    RUNNING = 0  # following the policy's chunks
+    HOLDING = 1  # a dry action stream or a faulty reading: holding the pose
+    RETRACTING = 2
+    RESTING = 3  # retracted; the scan is over
+
+
+TRACE_FIELDS = ("t", "pose_desired", "pose_measured", "force_desired_n", "wrench_measured", "true_fz_n",
+                "mode", "state", "tau")  # fmt: skip
+
+
+class ScanEnv:
+    """One scan at a time of one subject; see the module docstring."""
+
+    def __init__(self, subject: Subject, config: EnvConfig = EnvConfig()):
+        self.subject = subject
+        self.config = config
+        tool = replace(TOOL, probe_mass_kg=TOOL.probe_mass_kg * config.controller_probe_mass_scale)
+        self.robot = RobotModel(scanning_robot_urdf(tool))
+        self.scene: Scene | None = None
+
+    # ------------------------------------------------------------------ lifecycle
+    def home_pose(self) -> np.ndarray:
+        """The probe's home pose: above the nominal start point of the nominal placement."""
+        scene = self.scene
+        nominal = NeckSurface(scene.body, subject_pose_in_world(self.subject.placement.sample(None), scene.body))
+        start = nominal.probe_pose(self.config.start_height_m, scene.scan_line_angle_rad, -self.config.start_gap_m)
+        return start
+
+    def reset(self, seed: int | None) -> Observation:
+        """A new trial: the scene of ``seed``, the probe at its home pose, time 0."""
+        if self.scene is not None:
+            self.scene.close()
+        cfg = self.config
+        self.seed = seed
+        self.scene = scene = Scene(self.subject, seed=seed, config=cfg.scene)
+        q_home = self.robot.inverse_kinematics(self.home_pose()).q
+        scene.reset(q_home)
+        gains = cfg.controller.data_collection() if cfg.mode == "data_collection" else cfg.controller
+        self.controller = HybridForceImpedanceController(self.robot, gains)
+        self.controller.reset(self.robot.gravity(q_home))
+        self.controller.pose = self.robot.frame_pose(q_home)
+        self.monitor = SafetyMonitor(cfg.safety)
+        lim = cfg.safety
+        self.reference = ReferenceGenerator(self.controller.pose, cfg.reference_lowpass_s, lim.max_speed_m_s,
+                                            lim.max_angular_speed_rad_s)  # fmt: skip
+        self.state = EnvState.RUNNING
+        self.end_reason: str | None = None
+        self._hold_since: float | None = None
+        self._hold_kind: str | None = None
+        self._retract: dict | None = None
+        self._abort_requested = False
+        self._ticks = 0
+        self._traces: dict[str, list] = {name: [] for name in TRACE_FIELDS}
+        self.executed_action = np.full(15, np.nan)
+        self._pending: list[np.ndarray] = []
+        return self.observe()
+
+    @property
+    def done(self) -> bool:
+        return self.state == EnvState.RESTING
+
+    @property
+    def events(self) -> list[SafetyEvent]:
+        return self.monitor.events
+
+    @property
+    def time(self) -> float:
+        return self.scene.time
+
+    def request_abort(self) -> None:
+        """Abort: the first control step that starts after this call commands the retract."""
+        self._abort_requested = True
+
+    def finish(self, reason: str) -> None:
+        """End the scan normally (``policy_stop``, ``did_not_stop``, ...): retract, then rest."""
+        self._start_retract(reason)
+
+    # ------------------------------------------------------------------ policy interface
+    def submit(self, actions: np.ndarray) -> bool:
+        """Run this chunk next (H × 15), chained from the pose measured now; only the first
+        ``n_exec`` actions are executed. Returns False (and holds) if the monitor refuses it."""
+        if self.state in (EnvState.RETRACTING, EnvState.RESTING):
+            return False
+        t = self.time
+        actions = np.asarray(actions, dtype=float) if isinstance(actions, np.ndarray | list) else actions
+        executed = actions[: self.config.n_exec] if isinstance(actions, np.ndarray) and actions.ndim == 2 else actions
+        targets = chain_targets(self.controller.pose, executed) if self._well_formed(executed) else []
+        if not self.monitor.check_chunk(t, executed, targets):
+            self._start_hold("policy_output")
+            return False
+        keyframes = [
+            Keyframe(t + (k + 1) * OBSERVATION_DT_S, T, self.monitor.clamp_force(t, float(a[FZ_INDEX])))
+            for k, (T, a) in enumerate(zip(targets, executed, strict=True))
+        ]
+        self.reference.submit(t, keyframes)
+        self._pending = list(executed)
+        if self.state == EnvState.HOLDING and self._hold_kind in ("watchdog", "policy_output"):
+            self.state, self._hold_since, self._hold_kind = EnvState.RUNNING, None, None
+        return True
+
+    @staticmethod
+    def _well_formed(actions) -> bool:
+        return isinstance(actions, np.ndarray) and actions.ndim == 2 and actions.shape[1] == 15 and \
+            bool(np.all(np.isfinite(actions)))  # fmt: skip
+
+    def step(self) -> Observation:
+        """Advance Δt = 0.1 s (100 control steps) and observe."""
+        running = self._pending and self.state == EnvState.RUNNING
+        self.executed_action = self._pending.pop(0) if running else np.full(15, np.nan)
+        for _ in range(STEPS_PER_OBSERVATION):
+            self._tick()
+            if self.done:
+                break
+        if not self.done and self.state != EnvState.RETRACTING and self.time >= self.config.max_duration_s - 1e-9:
+            self.finish("did_not_stop")
+        return self.observe()
+
+    def observe(self) -> Observation:
+        scene = self.scene
+        rgbd = scene.render_camera().masked_rgbd() if self.config.render_camera else _blank_rgbd(self.config)
+        return Observation(
+            t=round(scene.time, 9),
+            us=placeholder_image(scene.contact),
+            rgbd=rgbd,
+            pose=pose9_from_transform(self.controller.pose),
+            wrench=scene.wrench_reading.copy(),
+        )
+
+    def drain_traces(self) -> dict[str, np.ndarray]:
+        """The controller traces recorded since the last call (decimated), as arrays."""
+        out = {name: np.asarray(values) for name, values in self._traces.items()}
+        self._traces = {name: [] for name in TRACE_FIELDS}
+        return out
+
+    # ------------------------------------------------------------------ the 1 kHz step
+    def _tick(self) -> None:
+        scene, cfg = self.scene, self.config
+        t = scene.time
+        if self._abort_requested and self.state not in (EnvState.RETRACTING, EnvState.RESTING):
+            self.monitor.report(t, "abort", "retract")
+            self._start_retract("abort_request")
+        state = scene.joint_state()
+        wrench = scene.wrench_reading
+        ctl = self.controller
+        response = self.monitor.check_step(t, wrench, state.q, state.dq, ctl.pose[:3, 3], ctl.velocity,
+                                           scene.robot_contacts)  # fmt: skip
+        if response == "retract" and self.state not in (EnvState.RETRACTING, EnvState.RESTING):
+            self._start_retract(f"safety:{self.monitor.events[-1].kind}")
+        elif response == "hold":
+            self._start_hold(self.monitor.events[-1].kind if self.monitor.events else "sensor_fault")
+        elif self.state == EnvState.HOLDING and self._hold_kind in ("sensor_fault", "speed"):
+            self.state, self._hold_since, self._hold_kind = EnvState.RUNNING, None, None
+            self.reference.hold()
+        self._watchdog(t)
+        trusted = self._hold_kind != "sensor_fault"  # the monitor found the readings valid
+        target, force = self._reference(t, trusted)
+        fz = float(wrench[2]) if trusted else math.nan
+        if cfg.mode == "data_collection" and self.state in (EnvState.RUNNING, EnvState.HOLDING):
+            com, _, velocity = scene.mount_state()
+            scene.hand_wrench = hand_wrench(cfg.hand, ctl.pose, target, com, velocity)
+        else:
+            scene.hand_wrench = np.zeros(6)
+        if math.isfinite(float(state.q.sum() + state.dq.sum())):
+            tau = ctl.update(state.q, state.dq, fz, target, force)
+        else:
+            tau = self.robot.gravity(np.nan_to_num(state.q))  # never a command from a faulty reading
+        scene.step(tau)
+        self._ticks += 1
+        if self._ticks % cfg.trace_decimation == 0:
+            self._trace(t, target, force, wrench, tau)
+
+    def _reference(self, t: float, trusted: bool) -> tuple[np.ndarray, float]:
+        if self.state == EnvState.RETRACTING:
+            return self._retract_target(t)
+        if self.state == EnvState.RESTING:
+            return self._retract["rest"], 0.0
+        self.reference.step(t)
+        force = self.reference.force_n if trusted else 0.0
+        return self.reference.pose, force
+
+    def _watchdog(self, t: float) -> None:
+        due = self.reference.last_due_s
+        if self.state == EnvState.RUNNING and due is not None and t > due + 1e-9:
+            self.monitor.report(t, "watchdog", "hold", last_action_due_s=due)
+            self._start_hold("watchdog")
+        limit = self.config.safety.fault_retract_s
+        if self._hold_kind == "watchdog":
+            limit = self.config.safety.watchdog_retract_s
+        if self.state == EnvState.HOLDING and t - self._hold_since >= limit - 1e-9:
+            self.monitor.report(t, self._hold_kind, "retract", held_s=t - self._hold_since)
+            self._start_retract(f"safety:{self._hold_kind}")
+
+    def _start_hold(self, kind: str) -> None:
+        if self.state in (EnvState.RETRACTING, EnvState.RESTING):
+            return
+        if self.state != EnvState.HOLDING:
+            self._hold_since = self.time
+            if kind == "watchdog":
+                self.reference.hold()  # keep the pose, keep force control
+            else:
+                self.reference.hold(self.controller.pose, 0.0)  # no trusted force: hold the measured pose
+        self.state, self._hold_kind = EnvState.HOLDING, kind
+        self._pending = []
+
+    def _start_retract(self, reason: str) -> None:
+        if self.state in (EnvState.RETRACTING, EnvState.RESTING):
+            return
+        if self.config.mode == "data_collection":  # the robot retracts by itself
+            q = self.scene.joint_state().q
+            self.controller = HybridForceImpedanceController(self.robot, self.config.controller)
+            self.controller.reset(self.robot.gravity(q))
+            self.controller.pose = self.robot.frame_pose(q)
+        self.end_reason = self.end_reason or reason
+        self.state = EnvState.RETRACTING
+        self._retract = {"start": self.controller.pose.copy(), "t0": self.time, "liftoff": None}
+        self._pending = []
+
+    def _retract_target(self, t: float) -> tuple[np.ndarray, float]:
+        """Along −z of the probe at the retract speed until ≥ clearance beyond lift-off."""
+        r, lim = self._retract, self.config.safety
+        start = r["start"]
+        beam = start[:3, 2]
+        measured = self.controller.pose[:3, 3]
+        fz = self.scene.wrench_reading[2]
+        if r["liftoff"] is None and not (np.isfinite(fz) and fz > 0.5 * self.config.controller.contact_threshold_n):
+            r["liftoff"] = measured.copy()
+        travelled = lim.retract_speed_m_s * (t - r["t0"])
+        target = start.copy()
+        target[:3, 3] = start[:3, 3] - beam * travelled
+        if r["liftoff"] is not None and (r["liftoff"] - measured) @ beam >= lim.retract_clearance_m:
+            r["rest"] = target
+            self.state = EnvState.RESTING
+        return target, 0.0
+
+    def _trace(self, t: float, target: np.ndarray, force: float, wrench: np.ndarray, tau: np.ndarray) -> None:
+        tr = self._traces
+        tr["t"].append(t)
+        tr["pose_desired"].append(pose9_from_transform(target))
+        tr["pose_measured"].append(pose9_from_transform(self.controller.pose))
+        tr["force_desired_n"].append(self.controller.force_setpoint_n if self.controller.mode == ControlMode.CONTACT
+                                     else force)  # fmt: skip
+        tr["wrench_measured"].append(wrench.copy())
+        tr["true_fz_n"].append(self.scene.true_contact_force_n())
+        tr["mode"].append(int(self.controller.mode))
+        tr["state"].append(int(self.state))
+        tr["tau"].append(tau)
+
+
+def _blank_rgbd(config: EnvConfig) -> np.ndarray:
+    return np.zeros((config.scene.camera.height, config.scene.camera.width, 4), dtype=np.float32)
