@@ -37,3 +37,41 @@ def place_probe(scene: Scene, robot: RobotModel, height_m: float, indentation_m:
     scene.reset(robot.inverse_kinematics(target).q)
     np.testing.assert_allclose(scene.probe_transform(), target, atol=1e-4)
     return target
+
+
+# The conditions every control test runs under (issue: "all with F/T noise and bias on,
+# breathing on, and the controller's model given a 10 % probe-mass error").
+HARSH = {"controller_probe_mass_scale": 1.1, "render_camera": False}
+
+
+def harsh_env(subject: Subject, **config):
+    """A scan environment under HARSH conditions (noise, bias and breathing are the defaults)."""
+    from ultradp.sim.env import EnvConfig, ScanEnv
+
+    cfg = EnvConfig.from_dict({**HARSH, **config})
+    assert cfg.scene.force_torque.force_noise_n > 0 and cfg.scene.force_torque.force_bias_n > 0
+    assert cfg.scene.breathing and subject.breathing_amplitude_m > 0
+    return ScanEnv(subject, cfg)
+
+
+def hold_chunk(env, force_n: float, translation=(0.0, 0.0, 0.0)):
+    """A chunk that requests ``force_n`` and moves by ``translation`` (probe frame) per action."""
+    from ultradp.policies.base import constant_chunk
+
+    return constant_chunk(env.config.horizon, np.asarray(translation, dtype=float), force_n)
+
+
+def run_for(env, seconds: float, chunk=None, record=None):
+    """Step ``seconds`` of simulated time, submitting ``chunk`` every ``n_exec`` steps as the
+    scan loop does; returns the controller traces."""
+    traces = []
+    for k in range(int(round(seconds / 0.1))):
+        if chunk is not None and k % env.config.n_exec == 0:
+            env.submit(chunk)
+        env.step()
+        traces.append(env.drain_traces())
+        if record is not None:
+            record.append(env.observe())
+        if env.done:
+            break
+    return {name: np.concatenate([t[name] for t in traces]) for name in traces[0]}

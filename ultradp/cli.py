@@ -1,5 +1,7 @@
 """The ``ultradp`` command.
 
+``ultradp scan``: run one scan in lockstep, record the episode, print a one-line JSON summary.
+
 ``ultradp tissue``: tabulate a subject's probe–skin response (F/δ against the document's
 stiffness, and how many array elements touch at a given force and roll).
 
@@ -123,6 +125,43 @@ def _tissue(args: argparse.Namespace) -> int:
     return 0
 
 
+def _scan(args: argparse.Namespace) -> int:
+    from ultradp.policies.registry import make_policy
+    from ultradp.scan import run_scan
+    from ultradp.sim.env import ConfigError, EnvConfig
+
+    subject = _subject(args)
+    try:
+        config = EnvConfig.from_file(args.config) if args.config else EnvConfig()
+    except ConfigError as error:
+        raise UsageError(str(error)) from None
+    except OSError as error:
+        raise UsageError(f"cannot read configuration {args.config}: {error.strerror}") from None
+    try:
+        policy = make_policy(args.policy)
+    except KeyError as error:
+        raise UsageError(str(error).strip("'\"")) from None
+    out = Path(args.out)
+    episode = out / f"{subject.id}-{policy.name}-seed{args.seed}.zarr"
+    if episode.exists():
+        raise UsageError(f"episode {episode} already exists; choose another --out or --seed")
+    out.mkdir(parents=True, exist_ok=True)
+    bar = None
+    if sys.stderr.isatty():
+        from tqdm import tqdm
+
+        bar = tqdm(total=config.max_duration_s, unit="sim s", bar_format="{l_bar}{bar}| {n:.1f}/{total:.0f} sim s")
+
+    def progress(t: float) -> None:
+        bar.update(t - bar.n)
+
+    summary = run_scan(subject, policy, config, args.seed, episode, progress if bar else None)
+    if bar:
+        bar.close()
+    print(json.dumps(summary, separators=(",", ":")))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="ultradp", description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest="command", required=True)
@@ -139,6 +178,13 @@ def main(argv: list[str] | None = None) -> int:
     tissue.add_argument("--subject", default="default", help="subject name or path to a subject document")
     tissue.add_argument("--height-m", type=float, default=0.05, help="probe height above the clavicle (m)")
     tissue.set_defaults(run=_tissue)
+    scan = commands.add_parser("scan", help="run one scan in lockstep and record the episode")
+    scan.add_argument("--subject", default="default", help="subject name or path to a subject document")
+    scan.add_argument("--policy", default="scripted", help="registered policy name")
+    scan.add_argument("--out", required=True, help="folder to write the episode into")
+    scan.add_argument("--seed", type=int, default=0, help="trial seed (placement, sensor noise, policy)")
+    scan.add_argument("--config", help="JSON configuration (EnvConfig: controller, safety, scene, ...)")
+    scan.set_defaults(run=_scan)
     args = parser.parse_args(argv)
     try:
         return args.run(args)

@@ -63,6 +63,11 @@ class ReferenceGenerator:
         self._segment_start = (0.0, self.pose.copy(), 0.0)
 
     @property
+    def intent(self) -> np.ndarray:
+        """The unfiltered target being followed now (4×4, world)."""
+        return self._raw.copy()
+
+    @property
     def last_due_s(self) -> float | None:
         """When the last submitted keyframe is due (None when nothing was submitted)."""
         return self._keyframes[-1].t if self._keyframes else None

@@ -54,7 +54,7 @@ class ControllerGains(StrictModel):
     rotational_stiffness_nm_per_rad: Annotated[float, bounded(0, 300, "N·m/rad", "K₁, rotations")] = 40.0
     translational_damping_n_s_per_m: Annotated[float, bounded(0, 500, "N·s/m", "D₁, x and y")] = 90.0
     rotational_damping_nm_s_per_rad: Annotated[float, bounded(0, 50, "N·m·s/rad", "D₁, rotations")] = 2.5
-    force_gain: Annotated[float, bounded(0, 5, "1", "K_f, proportional force feedback")] = 1.0
+    force_gain: Annotated[float, bounded(0, 5, "", "K_f, proportional force feedback")] = 1.0
     force_axis_damping_n_s_per_m: Annotated[float, bounded(0, 500, "N·s/m", "D_f along the beam in contact")] = 100.0
     nullspace_stiffness_nm_per_rad: Annotated[float, bounded(0, 100, "N·m/rad", "K₂ toward the rest posture")] = 10.0
     nullspace_damping_nm_s_per_rad: Annotated[float, bounded(0, 50, "N·m·s/rad", "D₂")] = 6.0
@@ -63,7 +63,7 @@ class ControllerGains(StrictModel):
     contact_threshold_n: Annotated[float, bounded(0.05, 2.0, "N", "measured F_z that means contact")] = 0.3
     force_ramp_n_per_s: Annotated[float, bounded(0.5, 50, "N/s", "rate of F_d after contact")] = 5.0
     torque_rate_limit_nm_per_s: Annotated[float, bounded(10, 1000, "N·m/s", "Franka: 1000 N·m/s")] = 1000.0
-    pinv_damping: Annotated[float, bounded(0, 0.1, "1", "damping of J^{†T}")] = 1e-4
+    pinv_damping: Annotated[float, bounded(0, 0.1, "", "damping of J^{†T}")] = 1e-4
 
     def data_collection(self) -> ControllerGains:
         """The demonstration mode: every stiffness and damping zero except force control."""

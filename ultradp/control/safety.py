@@ -34,7 +34,7 @@ class SafetyLimits(StrictModel):
     approach_speed_m_s: Annotated[float, bounded(0.0005, 0.010, "m/s", "descent speed until contact")] = 0.010
     max_speed_m_s: Annotated[float, bounded(0.001, 0.05, "m/s", "probe speed")] = 0.05
     max_angular_speed_rad_s: Annotated[float, bounded(0.01, 0.5, "rad/s", "probe angular speed")] = 0.5
-    speed_tolerance: Annotated[float, bounded(1.0, 3.0, "1", "measured speed over limit × this holds")] = 1.5
+    speed_tolerance: Annotated[float, bounded(1.0, 3.0, "", "measured speed over limit × this holds")] = 1.5
     workspace_min_m: tuple[float, float, float] = (0.45, -0.15, 0.33)
     workspace_max_m: tuple[float, float, float] = (0.85, 0.35, 0.70)
     watchdog_retract_s: Annotated[float, bounded(0.1, 1.0, "s", "hold this long on a dry stream, then retract")] = 1.0
@@ -124,22 +124,18 @@ class SafetyMonitor:
         joints_ok = math.isfinite(float(q.sum() + dq.sum()))
         if self._edge(t, "sensor_fault", not joints_ok, "hold", key="joints", sensor="joint_state"):
             return "hold"
-        if robot_contacts:
-            touching = [c for c in robot_contacts if c.touches_subject]
-            if touching:
-                self._report(t, "robot_contact", "retract", links=sorted({c.link for c in touching}),
-                             parts=sorted({c.other for c in touching}))  # fmt: skip
-                return "retract"
-        if not self.in_workspace(position):
-            self._report(t, "workspace", "retract", position_m=position)
+        touching = [c for c in robot_contacts if c.touches_subject] if robot_contacts else []
+        if self._edge(t, "robot_contact", bool(touching), "retract", links=sorted({c.link for c in touching}),
+                      parts=sorted({c.other for c in touching})):  # fmt: skip
+            return "retract"
+        if self._edge(t, "workspace", not self.in_workspace(position), "retract", position_m=position):
             return "retract"
         code = _check_readings(wrench, velocity, self._numbers)
         if code == 1:
             self._edge(t, "sensor_fault", True, "hold", key="wrench", sensor="wrench", wrench=wrench)
             return "hold"
         self._active.discard("wrench")
-        if code == 2:
-            self._report(t, "force_limit", "retract", fz_n=wrench[2], limit_n=lim.abort_force_n)
+        if self._edge(t, "force_limit", code == 2, "retract", fz_n=wrench[2], limit_n=lim.abort_force_n):
             return "retract"
         if code == 3:
             self._edge(t, "speed", True, "hold", speed_m_s=np.linalg.norm(velocity[:3]),

@@ -20,10 +20,10 @@ from ultradp.sim.env import Observation
 
 class ScriptedConfig(StrictModel):
     force_n: Annotated[float, bounded(0.5, 8.0, "N", "contact force")] = 2.5
-    contact_fraction: Annotated[float, bounded(0.3, 1.0, "1", "measured F_z / force_n that counts as contact")] = 0.8
+    contact_fraction: Annotated[float, bounded(0.3, 1.0, "", "measured F_z / force_n that counts as contact")] = 0.8
     settle_s: Annotated[float, bounded(0.0, 5.0, "s", "wait in contact before sweeping")] = 1.0
     speed_m_s: Annotated[float, bounded(0.0005, 0.02, "m/s", "sweep speed")] = 0.003
-    sweep_length_m: Annotated[float, bounded(0.005, 0.15, "m", "sweep length")] = 0.06
+    sweep_length_m: Annotated[float, bounded(0.005, 0.15, "m", "sweep length")] = 0.05
     horizon: Annotated[int, bounded(1, 64, "actions", "chunk length")] = 16
 
 

@@ -17,6 +17,7 @@ retract then switches to the autonomous gains, because a safety retract is the r
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from enum import IntEnum
 from typing import Annotated, Literal
@@ -57,13 +58,15 @@ class EnvConfig(StrictModel):
     n_exec: Annotated[int, bounded(1, 16, "actions", "actions executed per chunk")] = 4
     horizon: Annotated[int, bounded(1, 64, "actions", "actions per chunk (H)")] = 16
     max_duration_s: Annotated[float, bounded(1.0, 300.0, "s", "a scan still running then ends as did_not_stop")] = 90.0
-    start_height_m: Annotated[float, bounded(0.0, 0.06, "m", "nominal start point above the clavicle")] = 0.015
+    # Above the clavicle by more than the placement's spread along the neck, so that the probe
+    # lands on the neck for every trial.
+    start_height_m: Annotated[float, bounded(0.0, 0.06, "m", "nominal start point above the clavicle")] = 0.03
     start_gap_m: Annotated[float, bounded(0.005, 0.08, "m", "home pose above the skin at the start point")] = 0.03
     reference_lowpass_s: Annotated[float, bounded(0.005, 0.5, "s", "time constant of the reference filter")] = 0.05
     trace_decimation: Annotated[int, bounded(1, 100, "steps", "controller trace every N ms")] = 10
     render_camera: bool = True
     controller_probe_mass_scale: Annotated[
-        float, bounded(0.5, 1.5, "1", "probe mass in the controller's model / true mass (model error)")
+        float, bounded(0.5, 1.5, "", "probe mass in the controller's model / true mass (model error)")
     ] = 1.0
 
 
@@ -85,8 +88,17 @@ class EnvState(IntEnum):
     RESTING = 3  # retracted; the scan is over
 
 
-TRACE_FIELDS = ("t", "pose_desired", "pose_measured", "force_desired_n", "wrench_measured", "true_fz_n",
-                "mode", "state", "tau")  # fmt: skip
+TRACE_FIELDS = {  # name → shape of one sample
+    "t": (),
+    "pose_desired": (9,),
+    "pose_measured": (9,),
+    "force_desired_n": (),
+    "wrench_measured": (6,),
+    "true_fz_n": (),
+    "mode": (),
+    "state": (),
+    "tau": (7,),
+}
 
 
 class ScanEnv:
@@ -134,6 +146,8 @@ class ScanEnv:
         self._traces: dict[str, list] = {name: [] for name in TRACE_FIELDS}
         self.executed_action = np.full(15, np.nan)
         self._pending: list[np.ndarray] = []
+        self._faults: dict[str, Callable] = {}
+        self.last_wrench = scene.wrench_reading
         return self.observe()
 
     @property
@@ -165,7 +179,10 @@ class ScanEnv:
         t = self.time
         actions = np.asarray(actions, dtype=float) if isinstance(actions, np.ndarray | list) else actions
         executed = actions[: self.config.n_exec] if isinstance(actions, np.ndarray) and actions.ndim == 2 else actions
-        targets = chain_targets(self.controller.pose, executed) if self._well_formed(executed) else []
+        # The robot chains from the measured pose (brief §2); the hand of the data-collection
+        # mode is compliant by design, so a sonographer's chunk continues their own intent.
+        origin = self.reference.intent if self.config.mode == "data_collection" else self.controller.pose
+        targets = chain_targets(origin, executed) if self._well_formed(executed) else []
         if not self.monitor.check_chunk(t, executed, targets):
             self._start_hold("policy_output")
             return False
@@ -189,7 +206,7 @@ class ScanEnv:
         running = self._pending and self.state == EnvState.RUNNING
         self.executed_action = self._pending.pop(0) if running else np.full(15, np.nan)
         for _ in range(STEPS_PER_OBSERVATION):
-            self._tick()
+            self.tick()
             if self.done:
                 break
         if not self.done and self.state != EnvState.RETRACTING and self.time >= self.config.max_duration_s - 1e-9:
@@ -204,17 +221,29 @@ class ScanEnv:
             us=placeholder_image(scene.contact),
             rgbd=rgbd,
             pose=pose9_from_transform(self.controller.pose),
-            wrench=scene.wrench_reading.copy(),
+            wrench=np.array(self.last_wrench, dtype=float),
         )
 
     def drain_traces(self) -> dict[str, np.ndarray]:
         """The controller traces recorded since the last call (decimated), as arrays."""
-        out = {name: np.asarray(values) for name, values in self._traces.items()}
+        out = {name: np.asarray(values, dtype=float).reshape(-1, *TRACE_FIELDS[name])
+               for name, values in self._traces.items()}  # fmt: skip
         self._traces = {name: [] for name in TRACE_FIELDS}
         return out
 
     # ------------------------------------------------------------------ the 1 kHz step
-    def _tick(self) -> None:
+    def inject_sensor_fault(self, sensor: str, fault: Callable[[float, np.ndarray], np.ndarray] | None) -> None:
+        """Fault injection: ``fault(t, reading)`` replaces every reading of ``sensor``
+        (``"wrench"``, ``"q"`` or ``"dq"``) until removed with ``None``."""
+        if sensor not in ("wrench", "q", "dq"):
+            raise ValueError(f"unknown sensor {sensor!r}; faults can be injected into wrench, q, dq")
+        if fault is None:
+            self._faults.pop(sensor, None)
+        else:
+            self._faults[sensor] = fault
+
+    def tick(self) -> None:
+        """One 1 kHz step: reference, safety, control, physics."""
         scene, cfg = self.scene, self.config
         t = scene.time
         if self._abort_requested and self.state not in (EnvState.RETRACTING, EnvState.RESTING):
@@ -222,6 +251,12 @@ class ScanEnv:
             self._start_retract("abort_request")
         state = scene.joint_state()
         wrench = scene.wrench_reading
+        if self._faults:
+            wrench = self._faults["wrench"](t, wrench.copy()) if "wrench" in self._faults else wrench
+            for name in ("q", "dq"):
+                if name in self._faults:
+                    setattr(state, name, self._faults[name](t, getattr(state, name).copy()))
+        self.last_wrench = wrench
         ctl = self.controller
         response = self.monitor.check_step(t, wrench, state.q, state.dq, ctl.pose[:3, 3], ctl.velocity,
                                            scene.robot_contacts)  # fmt: skip
@@ -302,7 +337,7 @@ class ScanEnv:
         start = r["start"]
         beam = start[:3, 2]
         measured = self.controller.pose[:3, 3]
-        fz = self.scene.wrench_reading[2]
+        fz = self.last_wrench[2]
         if r["liftoff"] is None and not (np.isfinite(fz) and fz > 0.5 * self.config.controller.contact_threshold_n):
             r["liftoff"] = measured.copy()
         travelled = lim.retract_speed_m_s * (t - r["t0"])

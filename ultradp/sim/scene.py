@@ -75,7 +75,7 @@ class RobotContact:
         return self.other in SUBJECT_PARTS
 
 
-@dataclass(frozen=True)
+@dataclass
 class JointState:
     """Measured joint positions (rad), velocities (rad/s) and applied torques (N·m)."""
 

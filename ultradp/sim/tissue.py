@@ -36,7 +36,7 @@ class TissueParams(StrictModel):
     stiffening_onset_m: Annotated[float, bounded(0.001, 0.02, "m", "δ₀: indentation where stiffening starts")] = 0.005
     stiffening_length_m: Annotated[float, bounded(0.0005, 0.02, "m", "ℓ: stiffness doubles ℓ past δ₀")] = 0.0025
     damping_n_s_per_m: Annotated[float, bounded(0.0, 200.0, "N·s/m", "whole-face normal damping")] = 15.0
-    gel_friction: Annotated[float, bounded(0.0, 1.0, "1", "μ of gel-lubricated skin")] = 0.08
+    gel_friction: Annotated[float, bounded(0.0, 1.0, "", "μ of gel-lubricated skin")] = 0.08
     slip_speed_m_s: Annotated[float, bounded(1e-4, 0.05, "m/s", "friction regularisation speed")] = 0.002
 
 
@@ -138,9 +138,9 @@ def _elastic_bed(  # pragma: no cover - compiled
     per array element the max indentation and the fraction of its rows touching. Returns
     whether any element touches."""
     n = elements.shape[0]
-    Rs = world_from_subject[:3, :3]
-    ps = world_from_subject[:3, 3]
-    offsets = elements @ face_R.T
+    Rs = np.ascontiguousarray(world_from_subject[:3, :3])
+    ps = world_from_subject[:3, 3].copy()
+    offsets = elements @ np.ascontiguousarray(face_R.T)
     q = (face_pos + offsets - ps) @ Rs
     distance = np.empty(n)
     normal_s = np.empty((n, 3))

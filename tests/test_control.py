@@ -1,0 +1,102 @@
+"""The hybrid force-impedance controller in the scan environment, under harsh conditions."""
+
+import numpy as np
+import pytest
+
+from tests.conftest import harsh_env, hold_chunk, run_for
+from ultradp.control.actions import chain_targets
+from ultradp.control.controller import ControlMode
+from ultradp.geometry import transform
+from ultradp.sim.env import EnvState
+
+
+def _subject_with(subject, **fields):
+    return type(subject).from_dict({**subject.model_dump(), **fields})
+
+
+@pytest.mark.parametrize("stiffness", [500.0, 3000.0])
+def test_force_regulation_and_a_gentle_first_contact(subject, stiffness):
+    env = harsh_env(_subject_with(subject, tissue_stiffness_n_per_m=stiffness))
+    env.reset(None)  # nominal placement: the probe starts exactly 30 mm above the skin
+    traces = run_for(env, 9.0, hold_chunk(env, 3.0))
+    true_fz, t = traces["true_fz_n"], traces["t"]
+    assert traces["mode"][-1] == ControlMode.CONTACT
+    assert true_fz.max() <= 3.0 + 2.0  # first contact never spikes
+    first_contact = t[np.argmax(true_fz > 0.05)]
+    assert first_contact > 2.0  # it descended 30 mm slowly (≤ 10 mm/s)
+    steady = true_fz[t > t[-1] - 2.0]
+    assert np.abs(steady - 3.0).max() <= 0.3, (steady.min(), steady.max())
+
+
+def test_approach_descends_no_faster_than_ten_millimetres_per_second(subject):
+    env = harsh_env(subject)
+    env.reset(None)
+    traces = run_for(env, 2.0, hold_chunk(env, 3.0))
+    z = traces["pose_measured"][:, :3] @ env.controller.pose[:3, 2]  # along the beam
+    speed = np.diff(z) / np.diff(traces["t"])
+    assert traces["mode"][-1] == ControlMode.APPROACH
+    assert speed[50:].mean() > 0.004 and speed.max() <= 0.010
+
+
+def _in_contact(env, seconds=6.0, force=3.0):
+    env.reset(None)
+    run_for(env, seconds, hold_chunk(env, force))
+    assert env.controller.mode == ControlMode.CONTACT
+
+
+def test_a_lateral_step_settles_within_a_second(subject):
+    env = harsh_env(subject)
+    _in_contact(env)
+    start = env.controller.pose.copy()
+    lateral = start[:3, 1]  # the probe's +y, along the array
+    step = start @ transform(np.eye(3), np.array([0.0, 0.005, 0.0]))
+    env.reference.hold(step, 3.0)  # a true step of the target (the reference jumps)
+    positions, forces, times = [], [], []
+    for _ in range(1500):
+        env.tick()
+        positions.append((env.controller.pose[:3, 3] - start[:3, 3]) @ lateral)
+        forces.append(env.scene.true_contact_force_n())
+        times.append(env.time)
+    y, fz, t = np.array(positions), np.array(forces), np.array(times) - times[0]
+    assert y.max() <= 0.005 * 1.2  # overshoot ≤ 20 %
+    outside = np.abs(y - 0.005) > 0.0005  # settled: within 10 % of the step
+    assert t[np.nonzero(outside)[0][-1]] <= 1.0
+    assert np.abs(fz - 3.0).max() <= 1.0
+
+
+def test_data_collection_hand_drags_the_probe_along_the_neck(subject):
+    env = harsh_env(subject, mode="data_collection")
+    _in_contact(env, force=2.5)
+    gains = env.controller.gains
+    assert gains.translational_stiffness_n_per_m == 0 and gains.nullspace_damping_nm_s_per_rad == 0
+    start = env.controller.pose.copy()
+    traces = run_for(env, 5.0, hold_chunk(env, 2.5, (0.0005, 0.0, 0.0)))  # the hand wants 5 mm/s cranially
+    moved = (env.controller.pose[:3, 3] - start[:3, 3]) @ start[:3, 0]
+    assert moved >= 0.02
+    assert np.abs(traces["true_fz_n"] - 2.5).max() <= 0.5
+    assert env.state == EnvState.RUNNING and env.events == []
+
+
+def test_chunk_targets_chain_from_the_measured_pose(subject):
+    env = harsh_env(subject)
+    env.reset(None)
+    measured = env.controller.pose.copy()
+    chunk = hold_chunk(env, 0.0, (0.001, -0.002, 0.0))
+    targets = chain_targets(measured, chunk[:4])
+    np.testing.assert_allclose(targets[3][:3, 3], measured[:3, 3] + measured[:3, :3] @ [0.004, -0.008, 0.0])
+    env.submit(chunk)
+    assert [k.t for k in env.reference._keyframes] == pytest.approx([0.1, 0.2, 0.3, 0.4])
+
+
+def test_reference_respects_the_speed_limit(subject):
+    env = harsh_env(subject)
+    env.reset(None)
+    start = env.reference.pose.copy()
+    env.submit(hold_chunk(env, 0.0, (0.02, 0.0, 0.0)))  # asks for 0.2 m/s
+    speeds = []
+    for _ in range(300):
+        before = env.reference.pose[:3, 3].copy()
+        env.tick()
+        speeds.append(np.linalg.norm(env.reference.pose[:3, 3] - before) / 0.001)
+    assert max(speeds) <= env.config.safety.max_speed_m_s + 1e-9
+    assert np.linalg.norm(env.reference.pose[:3, 3] - start[:3, 3]) > 0.01
