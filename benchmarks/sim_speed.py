@@ -1,10 +1,23 @@
-"""Simulation speed: one 1 kHz physics step with the tissue model, and one RGB-D frame.
+"""Simulation speed: the physics step, the control loop, rendering, and whole scans.
 
-Prints a table and writes ``benchmarks/results/sim_speed.json``. Each figure is the median
-over repeated blocks; the bare ``mj_step`` of the same model is measured in the same run as
-the baseline, and the table reports the ratio to it (the machines are shared and noisy).
+Prints a table and writes ``benchmarks/results/sim_speed.json``:
 
-    python benchmarks/sim_speed.py [--steps 3000] [--frames 200] [--out PATH]
+- ``physics_step_us``: one 1 kHz ``Scene.step`` (MuJoCo, tissue model, F/T driver) in contact;
+  the bare ``mj_step`` of the same model is measured in the same run as the baseline.
+- ``render_ms``: one 128×128 RGB-D frame with the depth mask.
+- ``real_time_factor``: simulated / wall time of a 30 s scripted scan with the wrist RGB-D and
+  the ultrasound placeholder at 10 Hz (the lockstep loop of ``ultradp scan``, policy included,
+  recorder excluded); ``recorded_real_time_factor`` the same with the episode recorder;
+  ``control_only_real_time_factor`` without any observation images (physics, tissue and
+  control alone).
+- ``step_us``: one control step split into physics, dynamics (Pinocchio), control (reference,
+  safety, control law) and rendering (amortised over the 100 steps of an observation).
+  Physics and dynamics are timed alone at the same states; control is the rest of a step.
+
+Each figure is a median over repeated blocks; the machines are shared and noisy, so compare
+ratios measured in one run.
+
+    python benchmarks/sim_speed.py [--steps 3000] [--frames 200] [--scan-s 30] [--out PATH]
 """
 
 from __future__ import annotations
@@ -15,6 +28,7 @@ import ultradp  # selects MuJoCo's headless EGL backend, so it must precede `imp
 import argparse
 import json
 import platform
+import tempfile
 import time
 from pathlib import Path
 
@@ -23,6 +37,9 @@ import numpy as np
 
 from ultradp.control.joint_hold import JointHold
 from ultradp.control.robot_model import RobotModel
+from ultradp.policies.scripted import ScriptedPolicy
+from ultradp.scan import run_scan
+from ultradp.sim.env import EnvConfig, EnvState, ScanEnv
 from ultradp.sim.scene import Scene
 from ultradp.sim.subject import load_subject
 
@@ -53,10 +70,44 @@ def _timed_steps(scene: Scene, hold: JointHold, steps: int) -> float:
     return float(np.median(times))
 
 
+def _scan_real_time_factor(render: bool, seconds: float) -> tuple[float, float]:
+    """(real-time factor, mean control step µs) of the scripted scan loop for ``seconds``."""
+    env = ScanEnv(load_subject("default"), EnvConfig(render_camera=render))
+    policy = ScriptedPolicy()
+    history = [env.reset(0)]
+    policy.reset(0)
+    ticks = 0
+    t0 = time.perf_counter()
+    while env.time < seconds and not env.done:
+        if env.state in (EnvState.RUNNING, EnvState.HOLDING):
+            out = policy.act(history)
+            if out.done:
+                env.finish("policy_stop")
+            else:
+                env.submit(out.actions)
+        for _ in range(env.config.n_exec if env.state == EnvState.RUNNING else 1):
+            history.append(env.step())
+            ticks += 100
+            if env.done:
+                break
+    wall = time.perf_counter() - t0
+    env.scene.close()
+    return env.time / wall, wall / ticks * 1e6
+
+
+def _recorded_real_time_factor() -> float:
+    with tempfile.TemporaryDirectory() as folder:
+        t0 = time.perf_counter()
+        summary = run_scan(load_subject("default"), ScriptedPolicy(), EnvConfig(), 0, f"{folder}/e.zarr")
+        return summary["duration_s"] / (time.perf_counter() - t0)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=3000)
     parser.add_argument("--frames", type=int, default=200)
+    parser.add_argument("--scan-s", type=float, default=30.0, help="simulated seconds of the timed scans")
+    parser.add_argument("--skip-recorded", action="store_true", help="skip the recorded scan")
     parser.add_argument("--out", type=Path, default=RESULTS, help="where to write the JSON")
     args = parser.parse_args()
 
@@ -83,6 +134,19 @@ def main() -> None:
     tissue_s = _median_per_call(lambda: scene.tissue.evaluate(face, R, zero, zero), args.steps)
     scene.render_camera()  # creates the EGL context
     render_s = _median_per_call(scene.render_camera, args.frames)
+    state = scene.joint_state()
+    dynamics_s = _median_per_call(lambda: robot.kinematics(state.q, state.dq), args.steps)
+
+    _scan_real_time_factor(False, 1.0)  # loads the compiled kernels
+    control_rtf, control_tick_us = _scan_real_time_factor(False, args.scan_s)
+    full_rtf, full_tick_us = _scan_real_time_factor(True, args.scan_s)
+    recorded_rtf = None if args.skip_recorded else _recorded_real_time_factor()
+    split = {
+        "physics": step_s * 1e6,
+        "dynamics": dynamics_s * 1e6,
+        "control": control_tick_us - step_s * 1e6 - dynamics_s * 1e6,
+        "rendering": full_tick_us - control_tick_us,
+    }
 
     results = {
         "physics_step_us": step_s * 1e6,
@@ -91,6 +155,11 @@ def main() -> None:
         "tissue_model_us": tissue_s * 1e6,
         "step_with_joint_hold_us": held_s * 1e6,
         "render_ms": render_s * 1e3,
+        "real_time_factor": full_rtf,
+        "recorded_real_time_factor": recorded_rtf,
+        "control_only_real_time_factor": control_rtf,
+        "step_us": split,
+        "scan_s": args.scan_s,
         "render_size": [scene.camera.config.width, scene.camera.config.height],
         "steps": args.steps,
         "frames": args.frames,
@@ -107,7 +176,12 @@ def main() -> None:
         ("tissue_model_us", "TissueModel.evaluate alone", results["tissue_model_us"], "µs"),
         ("step_with_joint_hold_us", "Scene.step + Pinocchio joint hold", results["step_with_joint_hold_us"], "µs"),
         ("render_ms", "one 128×128 RGB-D frame with depth mask", results["render_ms"], "ms"),
+        ("real_time_factor", f"{args.scan_s:g} s scripted scan, RGB-D + US at 10 Hz", full_rtf, "×"),
+        ("control_only_rtf", "the same without images", control_rtf, "×"),
+        *[(f"step_us.{k}", f"per control step: {k}", v, "µs") for k, v in split.items()],
     ]
+    if recorded_rtf is not None:
+        rows.append(("recorded_rtf", "ultradp scan with the recorder", recorded_rtf, "×"))
     print(f"{'metric':<24} {'what':<46} {'value':>10}")
     for key, what, value, unit in rows:
         print(f"{key:<24} {what:<46} {value:>8.2f} {unit}")

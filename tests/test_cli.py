@@ -5,6 +5,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from ultradp.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -51,3 +53,50 @@ def test_tissue_command_tabulates_the_response(capsys):
     out = capsys.readouterr().out
     assert "tissue_stiffness_n_per_m = 1200" in out
     assert "3.0 N   10°" in out and "/ 64" in out
+
+
+def _scan_cli(*args, cwd=ROOT):
+    return subprocess.run([sys.executable, "-m", "ultradp.cli", "scan", *args], cwd=cwd, capture_output=True,
+                          text=True, timeout=600)  # fmt: skip
+
+
+def test_scan_command_records_and_prints_a_json_summary_last(tmp_path):
+    config = tmp_path / "fast.json"
+    config.write_text(json.dumps({"n_exec": 8, "scene": {"camera": {"width": 64, "height": 64}}}))
+    result = _scan_cli("--out", str(tmp_path / "out"), "--seed", "2", "--config", str(config))
+    assert result.returncode == 0, result.stderr
+    summary = json.loads(result.stdout.strip().splitlines()[-1])
+    assert {"duration_s", "mean_fz_n", "max_fz_n", "safety_events", "end_reason", "episode"} <= set(summary)
+    assert summary["end_reason"] == "policy_stop" and summary["safety_events"] == []
+    assert 1.5 < summary["mean_fz_n"] < 3.5 and summary["max_fz_n"] < 8.0
+    assert Path(summary["episode"]).name == "default-scripted-seed2.zarr"
+    assert Path(summary["episode"]).is_dir()
+    assert "it/s" not in result.stderr  # no progress bar when stderr is not a terminal
+
+
+@pytest.mark.parametrize(
+    ("document", "named"),
+    [({"controller": {"force_gain": 99}}, "controller.force_gain = 99 is out of range; allowed 0 ≤ force_gain ≤ 5"),
+     ({"safety": {"abort_force": 10}}, "safety.abort_force: unknown field"),
+     ({"n_exec": "4"}, "n_exec: Input should be a valid integer")],
+)  # fmt: skip
+def test_scan_with_a_bad_configuration_exits_2_and_writes_nothing(tmp_path, document, named):
+    config = tmp_path / "bad.json"
+    config.write_text(json.dumps(document))
+    result = _scan_cli("--out", str(tmp_path / "out"), "--config", str(config))
+    assert result.returncode == 2
+    assert named in result.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_scan_with_a_bad_subject_exits_2_and_writes_nothing(tmp_path):
+    bad = tmp_path / "bad.json"
+    document = json.loads((ROOT / "ultradp/sim/subjects/default.json").read_text())
+    document["neck_length_m"] = 0.5
+    bad.write_text(json.dumps(document))
+    result = _scan_cli("--subject", str(bad), "--out", str(tmp_path / "out"))
+    assert result.returncode == 2 and "neck_length_m = 0.5 is out of range" in result.stderr
+    assert not (tmp_path / "out").exists()
+    result = _scan_cli("--policy", "nobody", "--out", str(tmp_path / "out"))
+    assert result.returncode == 2 and "unknown policy 'nobody'" in result.stderr
+    assert not (tmp_path / "out").exists()

@@ -271,11 +271,12 @@ class ScanEnv:
         trusted = self._hold_kind != "sensor_fault"  # the monitor found the readings valid
         target, force = self._reference(t, trusted)
         fz = float(wrench[2]) if trusted else math.nan
-        if cfg.mode == "data_collection" and self.state in (EnvState.RUNNING, EnvState.HOLDING):
-            com, _, velocity = scene.mount_state()
-            scene.hand_wrench = hand_wrench(cfg.hand, ctl.pose, target, com, velocity)
-        else:
-            scene.hand_wrench = np.zeros(6)
+        if cfg.mode == "data_collection":
+            if self.state in (EnvState.RUNNING, EnvState.HOLDING):
+                com, _, velocity = scene.mount_state()
+                scene.hand_wrench = hand_wrench(cfg.hand, ctl.pose, target, com, velocity)
+            else:
+                scene.hand_wrench = np.zeros(6)  # the robot retracts on its own
         if math.isfinite(float(state.q.sum() + state.dq.sum())):
             tau = ctl.update(state.q, state.dq, fz, target, force)
         else:

@@ -19,11 +19,12 @@ import math
 from dataclasses import dataclass
 
 import mujoco
+import numba
 import numpy as np
 
 from ultradp.control.robot_model import READY_Q
 from ultradp.documents import StrictModel
-from ultradp.geometry import cross3, pose9_from_transform, rot_x, rot_z, transform
+from ultradp.geometry import pose9_from_transform, rot_x, rot_z, transform
 from ultradp.robot_description import (
     CAMERA_FRAME,
     FT_SENSOR_LINK,
@@ -92,6 +93,17 @@ def subject_pose_in_world(placement: PlacementSample, body: BodyGeometry) -> np.
         [NECK_NOMINAL_XY_M[0] + placement.x_m, NECK_NOMINAL_XY_M[1] + placement.y_m, TABLE_TOP_Z_M + body.axis_height_m]
     )
     return transform(rot_z(placement.yaw_rad) @ base, position)
+
+
+@numba.njit(cache=True)
+def _apply_at_com(xfrc, force, torque, point, com):  # pragma: no cover - compiled
+    """MuJoCo's applied wrench of a body (at its centre of mass) from a force and a torque
+    acting about ``point`` (world)."""
+    r0, r1, r2 = point[0] - com[0], point[1] - com[1], point[2] - com[2]
+    xfrc[0], xfrc[1], xfrc[2] = force[0], force[1], force[2]
+    xfrc[3] = torque[0] + r1 * force[2] - r2 * force[1]
+    xfrc[4] = torque[1] + r2 * force[0] - r0 * force[2]
+    xfrc[5] = torque[2] + r0 * force[1] - r1 * force[0]
 
 
 def _quat(R: np.ndarray) -> np.ndarray:
@@ -273,14 +285,13 @@ class Scene:
         self._update_state()
 
     def step(self, tau: np.ndarray) -> None:
-        """Advance 1 ms applying joint torques ``tau`` (N·m; clipped to the drives' limits)."""
+        """Advance 1 ms applying joint torques ``tau`` (N·m; MuJoCo clamps them to the drives'
+        effort limits, the motors' ``ctrlrange``)."""
         m, d = self.model, self.data
-        np.clip(tau, -self.torque_limit, self.torque_limit, out=d.ctrl)
-        face = d.site_xpos[self.face_site]
-        com = d.xipos[self.probe_body]
+        d.ctrl[:] = tau
         c = self.contact
-        d.xfrc_applied[self.probe_body, :3] = c.force_on_probe_world
-        d.xfrc_applied[self.probe_body, 3:] = c.torque_on_probe_world + cross3(face - com, c.force_on_probe_world)
+        _apply_at_com(d.xfrc_applied[self.probe_body], c.force_on_probe_world, c.torque_on_probe_world,
+                      d.site_xpos[self.face_site], d.xipos[self.probe_body])  # fmt: skip
         d.xfrc_applied[self.mount_body] = self.hand_wrench
         mujoco.mj_step2(m, d)
         self.wrench_reading = self.ft_sensor.measure(m, d, TIMESTEP_S)
@@ -332,7 +343,7 @@ class Scene:
 
     def joint_state(self) -> JointState:
         d = self.data
-        return JointState(d.qpos[self.qpos_adr].copy(), d.qvel[self.dof_adr].copy(), d.ctrl.copy())
+        return JointState(d.qpos[self.qpos_adr].copy(), d.qvel[self.dof_adr].copy(), d.actuator_force.copy())
 
     def probe_transform(self) -> np.ndarray:
         """True world pose of the probe face (4×4)."""

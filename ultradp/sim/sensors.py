@@ -12,6 +12,7 @@ keeps only pixels in the near range, removing the table and the background.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Annotated
 
@@ -68,8 +69,17 @@ class ForceTorqueSensor:
 
     def true_contact_wrench(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
         """The contact wrench the sensor's driver recovers, before noise (probe frame, face)."""
+        return self._driver(model, data, _NO_NOISE)
+
+    def measure(self, model: mujoco.MjModel, data: mujoco.MjData, dt: float) -> np.ndarray:
+        """One 1 kHz reading (probe frame, at the face; N, N·m): the contact wrench plus bias,
+        random-walk drift and noise."""
+        draws = self._rng.standard_normal(12)
+        return self._driver(model, data, _reading_error(self._bias, self._drift, self._walk * math.sqrt(dt),
+                                                        self._noise, draws))  # fmt: skip
+
+    def _driver(self, model: mujoco.MjModel, data: mujoco.MjData, error: np.ndarray) -> np.ndarray:
         b = self._probe
-        # Both in the probe's principal-inertia frame at its centre of mass; linear part a − g.
         mujoco.mj_objectAcceleration(model, data, mujoco.mjtObj.mjOBJ_BODY, b, self._acc, 1)
         mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_BODY, b, self._vel, 1)
         wrench = np.empty(6)
@@ -84,22 +94,31 @@ class ForceTorqueSensor:
             self._mass,
             self._inertia,
             self._face,
+            error,
             wrench,
         )
         return wrench
 
-    def measure(self, model: mujoco.MjModel, data: mujoco.MjData, dt: float) -> np.ndarray:
-        """One 1 kHz reading (probe frame, at the face; N, N·m)."""
-        draws = self._rng.standard_normal(12)
-        self._drift += self._walk * np.sqrt(dt) * draws[:6]
-        return self.true_contact_wrench(model, data) + self._bias + self._drift + self._noise * draws[6:]
+
+@numba.njit(cache=True)
+def _reading_error(bias, drift, walk_step, noise, draws):  # pragma: no cover - compiled
+    """Advance the random-walk drift in place; the reading's error: bias + drift + noise."""
+    error = np.empty(6)
+    for i in range(6):
+        drift[i] += walk_step[i] * draws[i]
+        error[i] = bias[i] + drift[i] + noise[i] * draws[6 + i]
+    return error
 
 
 @numba.njit(cache=True)
-def _compensate(raw_force, raw_torque, xmat, ximat, com_world, acc, vel, mass, inertia, face, out):  # pragma: no cover
+def _compensate(
+    raw_force, raw_torque, xmat, ximat, com_world, acc, vel, mass, inertia, face, error, out
+):  # pragma: no cover
     """The driver's arithmetic. MuJoCo's force and torque sensors give what the sensor exerts
     on the probe (in the sensor frame, about its origin); subtracting the probe's inertial
-    wrench m(a − g), Iα + ω×Iω + c×m(a − g) leaves the contact wrench, moved to the face."""
+    wrench m(a − g), Iα + ω×Iω + c×m(a − g) leaves the contact wrench, moved to the face;
+    ``error`` (the reading's bias, drift and noise) is added. ``acc`` and ``vel`` are the
+    probe's, in its principal-inertia frame at its centre of mass (linear acceleration a − g)."""
     R = xmat.reshape(3, 3)
     Ri = ximat.reshape(3, 3)
     to_sensor = R.T @ Ri
@@ -111,8 +130,11 @@ def _compensate(raw_force, raw_torque, xmat, ximat, com_world, acc, vel, mass, i
     inertial_torque = to_sensor @ angular + np.cross(com, inertial_force)
     force = raw_force - inertial_force
     torque = raw_torque - inertial_torque - np.cross(face, force)
-    out[:3] = force
-    out[3:] = torque
+    out[:3] = force + error[:3]
+    out[3:] = torque + error[3:]
+
+
+_NO_NOISE = np.zeros(6)
 
 
 class CameraConfig(StrictModel):
