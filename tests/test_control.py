@@ -50,13 +50,14 @@ def test_a_lateral_step_settles_within_a_second(subject):
     start = env.controller.pose.copy()
     lateral = start[:3, 1]  # the probe's +y, along the array
     step = start @ transform(np.eye(3), np.array([0.0, 0.005, 0.0]))
-    env.reference.hold(step, 3.0)  # a true step of the target (the reference jumps)
+    scene, controller = env.scene, env.controller
     positions, forces, times = [], [], []
-    for _ in range(1500):
-        env.tick()
-        positions.append((env.controller.pose[:3, 3] - start[:3, 3]) @ lateral)
-        forces.append(env.scene.true_contact_force_n())
-        times.append(env.time)
+    for _ in range(1500):  # the controller alone, given a true step of its target
+        state = scene.joint_state()
+        scene.step(controller.update(state.q, state.dq, float(scene.wrench_reading[2]), step, 3.0))
+        positions.append((controller.pose[:3, 3] - start[:3, 3]) @ lateral)
+        forces.append(scene.true_contact_force_n())
+        times.append(scene.time)
     y, fz, t = np.array(positions), np.array(forces), np.array(times) - times[0]
     assert y.max() <= 0.005 * 1.2  # overshoot ≤ 20 %
     outside = np.abs(y - 0.005) > 0.0005  # settled: within 10 % of the step

@@ -49,19 +49,14 @@ def test_a_twenty_newton_reading_starts_the_retract_at_the_next_step(env):
 
 
 def test_a_nan_wrench_holds_and_recovers(env):
-    env.submit(hold_chunk(env, 3.0))
     t0 = env.time
     env.inject_sensor_fault("wrench", lambda t, w: np.full(6, np.nan) if t0 + 0.05 <= t < t0 + 0.35 else w)
-    forces, states, modes = [], [], []
-    for _ in range(600):
-        env.tick()
-        forces.append(env.scene.true_contact_force_n())
-        states.append(env.state)
-        modes.append(env.controller.mode)
-    assert EnvState.HOLDING in states and env.state != EnvState.RETRACTING
-    held = [m for s, m in zip(states, modes, strict=True) if s == EnvState.HOLDING]
-    assert set(held) == {ControlMode.FREE}  # no force feedback from a faulty sensor
-    assert max(forces) < 5.0
+    traces = run_for(env, 1.2, hold_chunk(env, 3.0))  # the loop keeps asking the policy
+    states, modes = traces["state"], traces["mode"]
+    assert EnvState.HOLDING in states and states[-1] == EnvState.RUNNING
+    assert set(modes[states == EnvState.HOLDING]) == {ControlMode.FREE}  # no force feedback from a faulty sensor
+    assert modes[-1] == ControlMode.CONTACT
+    assert traces["true_fz_n"].max() < 5.0
     assert [e.kind for e in env.events] == ["sensor_fault"]
 
 
@@ -134,3 +129,26 @@ def test_limits_only_tighten():
         limits.tightened({"retract_clearance_m": 0.01})  # below its minimum: a range error
     with pytest.raises(DocumentError, match="workspace_min_m"):
         limits.tightened({"workspace_min_m": (0.3, -0.15, 0.33)})
+
+
+class _Failing:
+    name = "failing"
+
+    def reset(self, seed):
+        self.calls = 0
+
+    def act(self, history):
+        self.calls += 1
+        raise RuntimeError("model exploded")
+
+
+def test_a_policy_that_raises_holds_then_retracts(subject, tmp_path):
+    from ultradp.scan import run_scan
+    from ultradp.sim.env import EnvConfig
+
+    policy = _Failing()
+    summary = run_scan(subject, policy, EnvConfig(render_camera=False), 0, tmp_path / "e.zarr")
+    assert summary["end_reason"] == "safety:watchdog"
+    kinds = [(e["kind"], e["response"]) for e in summary["safety_events"]]
+    assert kinds[0] == ("policy_output", "refuse") and ("watchdog", "retract") in kinds
+    assert summary["duration_s"] < 3.0 and policy.calls >= 10

@@ -147,6 +147,7 @@ class ScanEnv:
         self.executed_action = np.full(15, np.nan)
         self._pending: list[np.ndarray] = []
         self._faults: dict[str, Callable] = {}
+        self._stream_due = OBSERVATION_DT_S  # when the last submitted action is due (the first chunk: now)
         self.last_wrench = scene.wrench_reading
         return self.observe()
 
@@ -176,6 +177,8 @@ class ScanEnv:
         ``n_exec`` actions are executed. Returns False (and holds) if the monitor refuses it."""
         if self.state in (EnvState.RETRACTING, EnvState.RESTING):
             return False
+        if self.state == EnvState.HOLDING and self._hold_kind in ("sensor_fault", "speed"):
+            return False  # a fault hold holds; the policy is asked again once it clears
         t = self.time
         actions = np.asarray(actions, dtype=float) if isinstance(actions, np.ndarray | list) else actions
         executed = actions[: self.config.n_exec] if isinstance(actions, np.ndarray) and actions.ndim == 2 else actions
@@ -191,6 +194,7 @@ class ScanEnv:
             for k, (T, a) in enumerate(zip(targets, executed, strict=True))
         ]
         self.reference.submit(t, keyframes)
+        self._stream_due = keyframes[-1].t
         self._pending = list(executed)
         if self.state == EnvState.HOLDING and self._hold_kind in ("watchdog", "policy_output"):
             self.state, self._hold_since, self._hold_kind = EnvState.RUNNING, None, None
@@ -267,6 +271,7 @@ class ScanEnv:
         elif self.state == EnvState.HOLDING and self._hold_kind in ("sensor_fault", "speed"):
             self.state, self._hold_since, self._hold_kind = EnvState.RUNNING, None, None
             self.reference.hold()
+            self._stream_due = t + OBSERVATION_DT_S  # the policy gets one Δt to send the next chunk
         self._watchdog(t)
         trusted = self._hold_kind != "sensor_fault"  # the monitor found the readings valid
         target, force = self._reference(t, trusted)
@@ -296,8 +301,8 @@ class ScanEnv:
         return self.reference.pose, force
 
     def _watchdog(self, t: float) -> None:
-        due = self.reference.last_due_s
-        if self.state == EnvState.RUNNING and due is not None and t > due + 1e-9:
+        due = self._stream_due
+        if self.state == EnvState.RUNNING and t > due + 1e-9:
             self.monitor.report(t, "watchdog", "hold", last_action_due_s=due)
             self._start_hold("watchdog")
         limit = self.config.safety.fault_retract_s
@@ -312,10 +317,10 @@ class ScanEnv:
             return
         if self.state != EnvState.HOLDING:
             self._hold_since = self.time
-            if kind == "watchdog":
-                self.reference.hold()  # keep the pose, keep force control
-            else:
+            if kind == "sensor_fault":
                 self.reference.hold(self.controller.pose, 0.0)  # no trusted force: hold the measured pose
+            else:
+                self.reference.hold()  # keep the pose, keep force control
         self.state, self._hold_kind = EnvState.HOLDING, kind
         self._pending = []
 

@@ -1,0 +1,212 @@
+"""The episode: one schema for the scan recorder, the training dataset and the console's replays.
+
+An episode is a zarr (v3) group, written incrementally while the scan runs:
+
+    attrs     schema, software version, subject snapshot, seed, placement, policy, checkpoint,
+              configuration, times (UTC, RFC 3339), status, end reason, summary, safety
+              events, and ``committed``: how many rows of each stream are complete
+    obs/      t (s), us (uint8), rgb (uint8), depth (uint16, 0.1 mm; 0 = masked), pose (9),
+              wrench (6): one row per observation, Δt = 0.1 s apart
+    action/   executed (15): the action the loop executed in the interval after each
+              observation (NaN while holding or retracting)
+    chunks/   t, obs_index, accepted, actions (H × 15): every chunk the policy returned
+    trace/    the controller at 100 Hz: t, pose_desired, pose_measured, force_desired_n,
+              wrench_measured, true_fz_n, mode, state, tau
+
+Rows are buffered and flushed at least once per second of simulated time and once per
+second of wall time; every file write is atomic (zarr's local store writes a temporary file
+and renames it) and ``committed`` is updated after the data, so an episode whose writer was
+killed still opens, with every row up to its last flush.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zarr
+
+import ultradp
+
+SCHEMA = "ultradp.episode/1"
+DEPTH_SCALE_M = 1e-4  # depth is stored in units of 0.1 mm
+
+
+def utc_now() -> str:
+    """The current time, UTC, RFC 3339."""
+    return datetime.now(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+def _streams(us_shape: tuple[int, int], camera_shape: tuple[int, int], horizon: int) -> dict[str, tuple]:
+    """name → (row shape, dtype, rows per chunk)."""
+    obs, trace = 10, 100  # one second of each
+    h, w = camera_shape
+    return {
+        "obs/t": ((), "f8", obs),
+        "obs/us": (us_shape, "u1", obs),
+        "obs/rgb": ((h, w, 3), "u1", obs),
+        "obs/depth": ((h, w), "u2", obs),
+        "obs/pose": ((9,), "f8", obs),
+        "obs/wrench": ((6,), "f8", obs),
+        "action/executed": ((15,), "f8", obs),
+        "chunks/t": ((), "f8", 4),
+        "chunks/obs_index": ((), "i4", 4),
+        "chunks/accepted": ((), "bool", 4),
+        "chunks/actions": ((horizon, 15), "f8", 4),
+        "trace/t": ((), "f8", trace),
+        "trace/pose_desired": ((9,), "f8", trace),
+        "trace/pose_measured": ((9,), "f8", trace),
+        "trace/force_desired_n": ((), "f8", trace),
+        "trace/wrench_measured": ((6,), "f8", trace),
+        "trace/true_fz_n": ((), "f8", trace),
+        "trace/mode": ((), "i1", trace),
+        "trace/state": ((), "i1", trace),
+        "trace/tau": ((7,), "f8", trace),
+    }
+
+
+class EpisodeWriter:
+    """Writes one episode. ``metadata`` goes into the group's attributes at once."""
+
+    def __init__(self, path: str | Path, metadata: dict[str, Any], us_shape: tuple[int, int],
+                 camera_shape: tuple[int, int], horizon: int):  # fmt: skip
+        self.path = Path(path)
+        if self.path.exists():
+            raise FileExistsError(f"episode {self.path} already exists")
+        self.group = zarr.open_group(str(self.path), mode="w-")
+        self._spec = _streams(us_shape, camera_shape, horizon)
+        self._arrays = {
+            name: self.group.create_array(name, shape=(0, *shape), chunks=(rows, *shape), dtype=dtype)
+            for name, (shape, dtype, rows) in self._spec.items()
+        }
+        self._buffers: dict[str, list] = {name: [] for name in self._spec}
+        self._committed = dict.fromkeys(self._spec, 0)
+        self._events: list[dict] = []
+        self._attrs = {"schema": SCHEMA, "software_version": ultradp.__version__, "created_at": utc_now(),
+                       "status": "recording", **_jsonable(metadata)}  # fmt: skip
+        self._last_flush = (0.0, time.monotonic())
+        self._write_attrs()
+
+    def add_observation(self, obs, executed_action: np.ndarray) -> None:
+        """One observation (:class:`ultradp.sim.env.Observation`) and the action executed after it."""
+        rgbd = obs.rgbd
+        self._push("obs/t", obs.t)
+        self._push("obs/us", np.clip(np.rint(obs.us * 255.0), 0, 255).astype(np.uint8))
+        self._push("obs/rgb", np.clip(np.rint(rgbd[..., :3] * 255.0), 0, 255).astype(np.uint8))
+        self._push("obs/depth", np.clip(np.rint(rgbd[..., 3] / DEPTH_SCALE_M), 0, 65535).astype(np.uint16))
+        self._push("obs/pose", obs.pose)
+        self._push("obs/wrench", obs.wrench)
+        self._push("action/executed", executed_action)
+        self._maybe_flush(obs.t)
+
+    def add_chunk(self, t: float, obs_index: int, actions: Any, accepted: bool) -> None:
+        """A chunk the policy returned (any shape it had is kept if it is H × 15, else NaN)."""
+        horizon = self._spec["chunks/actions"][0][0]
+        stored = np.full((horizon, 15), np.nan)
+        if isinstance(actions, np.ndarray) and actions.ndim == 2 and actions.shape[1] == 15:
+            rows = min(len(actions), horizon)
+            stored[:rows] = actions[:rows]
+        self._push("chunks/t", t)
+        self._push("chunks/obs_index", obs_index)
+        self._push("chunks/accepted", accepted)
+        self._push("chunks/actions", stored)
+
+    def add_traces(self, traces: dict[str, np.ndarray]) -> None:
+        """Controller traces as drained from the environment."""
+        for name, values in traces.items():
+            self._buffers[f"trace/{name}"].extend(values)
+
+    def add_events(self, events: list[dict]) -> None:
+        """Safety events (dicts) since the last call; written with the next flush."""
+        self._events.extend(_jsonable(events))
+
+    def _push(self, name: str, value: Any) -> None:
+        self._buffers[name].append(value)
+
+    def _maybe_flush(self, sim_t: float) -> None:
+        last_sim, last_wall = self._last_flush
+        if sim_t - last_sim >= 1.0 - 1e-9 or time.monotonic() - last_wall >= 1.0:
+            self.flush(sim_t)
+
+    def flush(self, sim_t: float | None = None) -> None:
+        """Write every buffered row, then the attributes that say they are complete."""
+        for name, rows in self._buffers.items():
+            if not rows:
+                continue
+            array, start = self._arrays[name], self._committed[name]
+            data = np.asarray(rows, dtype=array.dtype)
+            array.resize((start + len(data), *array.shape[1:]))
+            array[start:] = data
+            self._committed[name] = start + len(data)
+            rows.clear()
+        self._write_attrs()
+        self._last_flush = (sim_t if sim_t is not None else self._last_flush[0], time.monotonic())
+
+    def _write_attrs(self) -> None:
+        self._attrs["committed"] = dict(self._committed)
+        self._attrs["events"] = list(self._events)
+        self.group.attrs.put(self._attrs)
+
+    def close(self, end_reason: str, summary: dict[str, Any]) -> None:
+        """Flush everything and mark the episode complete."""
+        self._attrs.update(status="complete", end_reason=end_reason, ended_at=utc_now(), summary=_jsonable(summary))
+        self.flush()
+
+
+class Episode:
+    """A recorded episode, read-only. Streams are trimmed to their committed rows."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.group = zarr.open_group(str(self.path), mode="r")
+        self.attrs = dict(self.group.attrs)
+        if self.attrs.get("schema") != SCHEMA:
+            raise ValueError(f"{self.path} is not an UltraDP episode (schema {self.attrs.get('schema')!r})")
+        self.committed: dict[str, int] = self.attrs["committed"]
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        """One stream, e.g. ``episode["obs/pose"]`` or ``episode["trace/true_fz_n"]``."""
+        return self.group[name][: self.committed[name]]
+
+    def __len__(self) -> int:
+        return self.committed["obs/t"]
+
+    @property
+    def rgbd(self) -> np.ndarray:
+        """The wrist camera as the policy saw it: N × H × W × 4 float32 (RGB [0, 1], depth m)."""
+        rgb = self["obs/rgb"].astype(np.float32) / 255.0
+        depth = self["obs/depth"].astype(np.float32) * DEPTH_SCALE_M
+        return np.concatenate([rgb, depth[..., None]], axis=-1)
+
+    @property
+    def events(self) -> list[dict]:
+        return self.attrs.get("events", [])
+
+    @property
+    def complete(self) -> bool:
+        return self.attrs.get("status") == "complete"
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Every stream, trimmed (for comparisons and exports)."""
+        return {name: self[name] for name in self.committed}
+
+
+def _jsonable(value: Any) -> Any:
+    """Plain, strict JSON types: numpy values become numbers and lists, NaN and ±∞ null."""
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple | np.ndarray):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, Path):
+        return str(value)
+    if value is None or isinstance(value, bool | int | float | str):
+        return value
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
