@@ -152,3 +152,13 @@ def test_a_policy_that_raises_holds_then_retracts(subject, tmp_path):
     kinds = [(e["kind"], e["response"]) for e in summary["safety_events"]]
     assert kinds[0] == ("policy_output", "refuse") and ("watchdog", "retract") in kinds
     assert summary["duration_s"] < 3.0 and policy.calls >= 10
+
+
+def test_a_tightened_approach_speed_limit_slows_the_descent(subject):
+    env = harsh_env(subject, safety={"approach_speed_m_s": 0.004})
+    env.reset(None)
+    traces = run_for(env, 2.0, hold_chunk(env, 3.0))
+    z = traces["pose_measured"][:, :3] @ env.controller.pose[:3, 2]
+    speed = np.diff(z) / np.diff(traces["t"])
+    assert env.controller.gains.approach_speed_m_s == 0.004
+    assert 0.002 < speed[100:].mean() <= 0.0045

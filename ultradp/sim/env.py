@@ -128,8 +128,7 @@ class ScanEnv:
         self.scene = scene = Scene(self.subject, seed=seed, config=cfg.scene)
         q_home = self.robot.inverse_kinematics(self.home_pose()).q
         scene.reset(q_home)
-        gains = cfg.controller.data_collection() if cfg.mode == "data_collection" else cfg.controller
-        self.controller = HybridForceImpedanceController(self.robot, gains)
+        self.controller = HybridForceImpedanceController(self.robot, self._gains(cfg.mode))
         self.controller.reset(self.robot.gravity(q_home))
         self.controller.pose = self.robot.frame_pose(q_home)
         self.monitor = SafetyMonitor(cfg.safety)
@@ -150,6 +149,14 @@ class ScanEnv:
         self._stream_due = OBSERVATION_DT_S  # when the last submitted action is due (the first chunk: now)
         self.last_wrench = scene.wrench_reading
         return self.observe()
+
+    def _gains(self, mode: str) -> ControllerGains:
+        """The controller's gains for ``mode``, its approach no faster than the safety limit."""
+        cfg = self.config
+        gains = cfg.controller.model_copy(
+            update={"approach_speed_m_s": min(cfg.controller.approach_speed_m_s, cfg.safety.approach_speed_m_s)}
+        )
+        return gains.data_collection() if mode == "data_collection" else gains
 
     @property
     def done(self) -> bool:
@@ -329,7 +336,7 @@ class ScanEnv:
             return
         if self.config.mode == "data_collection":  # the robot retracts by itself
             q = self.scene.joint_state().q
-            self.controller = HybridForceImpedanceController(self.robot, self.config.controller)
+            self.controller = HybridForceImpedanceController(self.robot, self._gains("autonomous"))
             self.controller.reset(self.robot.gravity(q))
             self.controller.pose = self.robot.frame_pose(q)
         self.end_reason = self.end_reason or reason
