@@ -16,6 +16,7 @@ from ultradp.data.episode import SCHEMA, Episode, EpisodeWriter
 from ultradp.policies.scripted import ScriptedConfig, ScriptedPolicy
 from ultradp.scan import run_scan
 from ultradp.sim.env import EnvConfig, Observation
+from ultradp.sim.truth import FrameTruth
 
 ROOT = Path(__file__).resolve().parents[1]
 SHORT = ScriptedConfig(sweep_length_m=0.01, settle_s=0.5)
@@ -65,13 +66,16 @@ def test_two_runs_with_one_seed_give_identical_episodes(subject, tmp_path):
 
 
 def _observation(t: float) -> Observation:
-    return Observation(t, np.zeros((8, 8), np.float32), np.zeros((4, 4, 4), np.float32), np.ones(9), np.zeros(6))
+    return Observation(t, np.zeros((8, 8), np.uint8), np.zeros((4, 4, 4), np.float32), np.ones(9), np.zeros(6))
+
+
+TRUTH = FrameTruth(True, 63.5, 0.0, 0.015, 0.05, -0.02, False, 1.0)
 
 
 def test_rows_are_committed_every_simulated_second(tmp_path):
     writer = EpisodeWriter(tmp_path / "w.zarr", {"seed": 1}, (8, 8), (4, 4), 16)
     for k in range(25):
-        writer.add_observation(_observation(round(0.1 * k, 9)), np.zeros(15))
+        writer.add_observation(_observation(round(0.1 * k, 9)), np.zeros(15), TRUTH)
         committed = Episode(tmp_path / "w.zarr").committed["obs/t"]
         assert committed >= k + 1 - 10  # never more than a second behind
     assert Episode(tmp_path / "w.zarr").committed["obs/t"] == 21  # flushed at t = 1.0 and 2.0

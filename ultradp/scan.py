@@ -16,7 +16,8 @@ from typing import Any
 import numpy as np
 
 from ultradp.control.controller import ControlMode
-from ultradp.data.episode import EpisodeWriter
+from ultradp.data.episode import Episode, EpisodeWriter
+from ultradp.eval.judge import judge_episode
 from ultradp.policies.base import Policy
 from ultradp.sim.env import EnvConfig, EnvState, ScanEnv
 from ultradp.sim.subject import Subject
@@ -38,6 +39,7 @@ def run_scan(subject: Subject, policy: Policy, config: EnvConfig, seed: int | No
     }
     writer = EpisodeWriter(episode_path, metadata, obs.us.shape, obs.rgbd.shape[:2], config.horizon)
     history = [obs]
+    truth = env.truth
     fz_trace: list[np.ndarray] = []
     mode_trace: list[np.ndarray] = []
     true_trace: list[np.ndarray] = []
@@ -48,8 +50,9 @@ def run_scan(subject: Subject, policy: Policy, config: EnvConfig, seed: int | No
         steps = config.n_exec if env.state == EnvState.RUNNING else 1
         for _ in range(steps):
             obs = env.step()
-            writer.add_observation(history[-1], env.executed_action)
+            writer.add_observation(history[-1], env.executed_action, truth)
             history.append(obs)
+            truth = env.truth
             traces = env.drain_traces()
             writer.add_traces(traces)
             fz_trace.append(traces["wrench_measured"][:, 2])
@@ -61,7 +64,7 @@ def run_scan(subject: Subject, policy: Policy, config: EnvConfig, seed: int | No
                 progress(env.time)
             if env.done or env.state != EnvState.RUNNING:
                 break
-    writer.add_observation(history[-1], np.full(15, np.nan))
+    writer.add_observation(history[-1], np.full(15, np.nan), truth)
     fz, mode, true_fz = np.concatenate(fz_trace), np.concatenate(mode_trace), np.concatenate(true_trace)
     in_contact = mode == ControlMode.CONTACT
     summary = {
@@ -74,10 +77,15 @@ def run_scan(subject: Subject, policy: Policy, config: EnvConfig, seed: int | No
         "true_max_fz_n": round(float(true_fz.max()), 3),
         "safety_events": [e.as_dict() for e in env.events],
         "end_reason": env.end_reason,
+        "stop_t_s": env.stop_time,
         "episode": str(episode_path),
     }
     writer.close(env.end_reason, summary)
     env.scene.close()
+    verdict = judge_episode(Episode(episode_path))
+    summary["verdict"] = {"success": verdict.success, "failure": verdict.failure,
+                          "clear_and_centred_fraction": round(verdict.clear_and_centred_fraction, 3),
+                          "stop_offset_m": round(verdict.stop_offset_m, 4)}  # fmt: skip
     return summary
 
 

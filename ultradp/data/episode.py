@@ -7,6 +7,9 @@ An episode is a zarr (v3) group, written incrementally while the scan runs:
               events, and ``committed``: how many rows of each stream are complete
     obs/      t (s), us (uint8), rgb (uint8), depth (uint16, 0.1 mm; 0 = masked), pose (9),
               wrench (6): one row per observation, Δt = 0.1 s apart
+    gt/       the frame's ground truth (``ultradp.sim.truth``): cca_in_image, cca_column,
+              cca_lateral_m, cca_depth_m, plane_s_m, bifurcation_offset_m,
+              bifurcation_in_view, contact_fraction — for judges, never for policies
     action/   executed (15): the action the loop executed in the interval after each
               observation (NaN while holding or retracting)
     chunks/   t, obs_index, accepted, actions (H × 15): every chunk the policy returned
@@ -53,6 +56,14 @@ def _streams(us_shape: tuple[int, int], camera_shape: tuple[int, int], horizon: 
         "obs/pose": ((9,), "f8", obs),
         "obs/wrench": ((6,), "f8", obs),
         "action/executed": ((15,), "f8", obs),
+        "gt/cca_in_image": ((), "bool", obs),
+        "gt/cca_column": ((), "f8", obs),
+        "gt/cca_lateral_m": ((), "f8", obs),
+        "gt/cca_depth_m": ((), "f8", obs),
+        "gt/plane_s_m": ((), "f8", obs),
+        "gt/bifurcation_offset_m": ((), "f8", obs),
+        "gt/bifurcation_in_view": ((), "bool", obs),
+        "gt/contact_fraction": ((), "f8", obs),
         "chunks/t": ((), "f8", 4),
         "chunks/obs_index": ((), "i4", 4),
         "chunks/accepted": ((), "bool", 4),
@@ -91,16 +102,19 @@ class EpisodeWriter:
         self._last_flush = (0.0, time.monotonic())
         self._write_attrs()
 
-    def add_observation(self, obs, executed_action: np.ndarray) -> None:
-        """One observation (:class:`ultradp.sim.env.Observation`) and the action executed after it."""
+    def add_observation(self, obs, executed_action: np.ndarray, truth) -> None:
+        """One observation (:class:`ultradp.sim.env.Observation`), the action executed after it
+        and the frame's ground truth (:class:`ultradp.sim.truth.FrameTruth`)."""
         rgbd = obs.rgbd
         self._push("obs/t", obs.t)
-        self._push("obs/us", np.clip(np.rint(obs.us * 255.0), 0, 255).astype(np.uint8))
+        self._push("obs/us", obs.us)
         self._push("obs/rgb", np.clip(np.rint(rgbd[..., :3] * 255.0), 0, 255).astype(np.uint8))
         self._push("obs/depth", np.clip(np.rint(rgbd[..., 3] / DEPTH_SCALE_M), 0, 65535).astype(np.uint16))
         self._push("obs/pose", obs.pose)
         self._push("obs/wrench", obs.wrench)
         self._push("action/executed", executed_action)
+        for name, value in truth.as_dict().items():
+            self._push(f"gt/{name}", value)
         self._maybe_flush(obs.t)
 
     def add_chunk(self, t: float, obs_index: int, actions: Any, accepted: bool) -> None:

@@ -15,6 +15,7 @@ toward the head.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numba
@@ -98,7 +99,28 @@ def _cross_section(geometry: BodyGeometry) -> tuple[np.ndarray, np.ndarray, np.n
     return theta, r * scale, dr * scale
 
 
-@numba.njit(cache=True, fastmath=False)
+@numba.njit(cache=True)
+def neck_signed_distance(x, y, z, r_table, dr_table, step, length):  # pragma: no cover - compiled
+    """First-order signed distance (m) of one subject-frame point to the neck surface."""
+    rho = max(math.sqrt(y * y + z * z), 1e-9)
+    f = (math.atan2(y, z) + math.pi) / step
+    f0 = math.floor(f)
+    w = f - f0
+    n_theta = r_table.shape[0]
+    i0 = int(f0) % n_theta
+    i1 = (i0 + 1) % n_theta
+    r = (1.0 - w) * r_table[i0] + w * r_table[i1]
+    dr = (1.0 - w) * dr_table[i0] + w * dr_table[i1]
+    s = 1.0 + NECK_TAPER * (0.5 - min(max(x, 0.0), length) / length)
+    ds = -NECK_TAPER / length if 0.0 <= x <= length else 0.0
+    tangential = -s * dr / rho
+    gx = -r * ds
+    gy = (y + tangential * z) / rho
+    gz = (z - tangential * y) / rho
+    return (rho - r * s) / math.sqrt(gx * gx + gy * gy + gz * gz)
+
+
+@numba.njit(cache=True)
 def neck_distance(q, r_table, dr_table, step, length, distance, normal):  # pragma: no cover - compiled
     """First-order signed distance (m) and outward unit normal of points ``q`` (N×3, subject
     frame) to the neck surface ρ = r(θ)·s(x), written into ``distance`` and ``normal``.

@@ -35,7 +35,6 @@ from ultradp.sim.body import NeckSurface
 from ultradp.sim.hand import HandConfig, hand_wrench
 from ultradp.sim.scene import TIMESTEP_S, Scene, SceneConfig, subject_pose_in_world
 from ultradp.sim.subject import Subject
-from ultradp.sim.ultrasound import placeholder_image
 
 STEPS_PER_OBSERVATION = int(round(OBSERVATION_DT_S / TIMESTEP_S))
 
@@ -75,7 +74,7 @@ class Observation:
     """What a policy sees at time ``t`` (brief §2): nothing else."""
 
     t: float  # s
-    us: np.ndarray  # ultrasound image, rows × columns, float32 in [0, 1]
+    us: np.ndarray  # B-mode image, rows (depth) × columns (array, column 0 at −y), uint8
     rgbd: np.ndarray  # wrist camera, H × W × 4 float32 (RGB in [0, 1], depth m; 0 outside the mask)
     pose: np.ndarray  # 9-D probe pose (world)
     wrench: np.ndarray  # contact wrench, probe frame, at the face (N, N·m)
@@ -137,6 +136,7 @@ class ScanEnv:
                                             lim.max_angular_speed_rad_s)  # fmt: skip
         self.state = EnvState.RUNNING
         self.end_reason: str | None = None
+        self.stop_time: float | None = None  # when the scan's retract began
         self._hold_since: float | None = None
         self._hold_kind: str | None = None
         self._retract: dict | None = None
@@ -225,11 +225,14 @@ class ScanEnv:
         return self.observe()
 
     def observe(self) -> Observation:
+        """The observation now; the frame's ground truth goes to ``self.truth`` (not to policies)."""
         scene = self.scene
         rgbd = scene.render_camera().masked_rgbd() if self.config.render_camera else _blank_rgbd(self.config)
+        us, labels = scene.render_ultrasound()
+        self.truth = scene.ground_truth(labels)
         return Observation(
             t=round(scene.time, 9),
-            us=placeholder_image(scene.contact),
+            us=us,
             rgbd=rgbd,
             pose=pose9_from_transform(self.controller.pose),
             wrench=np.array(self.last_wrench, dtype=float),
@@ -340,6 +343,7 @@ class ScanEnv:
             self.controller.reset(self.robot.gravity(q))
             self.controller.pose = self.robot.frame_pose(q)
         self.end_reason = self.end_reason or reason
+        self.stop_time = self.time
         self.state = EnvState.RETRACTING
         self._retract = {"start": self.controller.pose.copy(), "t0": self.time, "liftoff": None}
         self._pending = []

@@ -16,6 +16,7 @@ contact are computed, so that everything read after a step describes the same in
 from __future__ import annotations
 
 import math
+import zlib
 from dataclasses import dataclass
 
 import mujoco
@@ -36,10 +37,13 @@ from ultradp.robot_description import (
     TOOL_MOUNT_LINK,
     scanning_robot_urdf,
 )
+from ultradp.sim.anatomy import Anatomy, AnatomyMotion
 from ultradp.sim.body import FLATTEN_ANGLE_RAD, BodyGeometry, NeckSurface
 from ultradp.sim.sensors import CameraConfig, CameraFrame, ForceTorqueConfig, ForceTorqueSensor, WristCamera
 from ultradp.sim.subject import PlacementSample, Subject
 from ultradp.sim.tissue import ContactState, TissueModel, TissueParams
+from ultradp.sim.truth import FrameTruth, frame_truth
+from ultradp.sim.ultrasound import UltrasoundConfig, UltrasoundSimulator
 
 TIMESTEP_S = 0.001
 TABLE_TOP_Z_M = 0.30  # world z of the table top; the robot base is at the origin
@@ -59,6 +63,7 @@ class SceneConfig(StrictModel):
     tissue: TissueParams = TissueParams()
     force_torque: ForceTorqueConfig = ForceTorqueConfig()
     camera: CameraConfig = CameraConfig()
+    ultrasound: UltrasoundConfig = UltrasoundConfig()
     breathing: bool = True  # move the subject with its documented breathing
 
 
@@ -135,6 +140,12 @@ class Scene:
         self._face_velocity = np.zeros(6)
         self.ft_sensor = ForceTorqueSensor(self.model, self.probe_body, config.force_torque, rng)
         self.camera = WristCamera(self.model, "wrist_camera", config.camera, rng)
+        self.anatomy = Anatomy.from_subject(subject, self.body)
+        self.motion = AnatomyMotion(subject, seed)
+        self.ultrasound = UltrasoundSimulator(
+            self.anatomy, self.motion, self.neck, subject.tissue_stiffness_n_per_m, config.ultrasound,
+            speckle_seed=zlib.crc32(subject.id.encode()), noise_seed=seed,
+        )  # fmt: skip
         self.contact = ContactState.none(config.tissue.n_array)
         self.robot_contacts: list[RobotContact] = []
         self.wrench_reading = np.zeros(6)
@@ -368,6 +379,33 @@ class Scene:
     def true_contact_force_n(self) -> float:
         """The simulator's true normal contact force F_z (N), for safety judgements in tests."""
         return float(self.contact.wrench_probe[2])
+
+    def probe_pose_over_artery(self, s_m: float, indentation_m: float = 0.0, lateral_m: float = 0.0,
+                               roll_rad: float = 0.0) -> np.ndarray:  # fmt: skip
+        """A transverse probe pose (4×4, world; the oracle's, for experts and tests) on the skin
+        above the CCA's centreline at ``s_m`` along it (rest anatomy, no head motion), moved
+        ``lateral_m`` along the probe's +y, ``indentation_m`` into the skin."""
+        a = self.anatomy
+        centre = a.cca_start + a.cca_dir * s_m
+        world = self.world_from_subject[:3, :3] @ centre + self.world_from_subject[:3, 3]
+        skin, _, _ = self.neck.nearest(world[None])
+        q = np.linalg.inv(self.world_from_subject) @ np.r_[skin[0], 1.0]
+        pose = self.neck.probe_pose(q[0], math.atan2(q[1], q[2]), indentation_m, roll_rad=roll_rad)
+        pose[:3, 3] += pose[:3, 1] * lateral_m
+        return pose
+
+    def render_ultrasound(self) -> tuple[np.ndarray, np.ndarray]:
+        """The B-mode image (uint8) at the current state, and its tissue map (int8 labels)."""
+        cfg = self.config.ultrasound
+        labels = np.empty((cfg.height_px, cfg.width_px), dtype=np.int8)
+        image = self.ultrasound.render(self.probe_transform(), self.contact, self.time, labels)
+        return image, labels
+
+    def ground_truth(self, labels: np.ndarray) -> FrameTruth:
+        """What a judge knows about the current frame (brief §6); ``labels`` from
+        :meth:`render_ultrasound`."""
+        return frame_truth(self.anatomy, self.motion, self.neck, self.probe_transform(), self.contact, self.time,
+                           labels, self.config.ultrasound)  # fmt: skip
 
     def close(self) -> None:
         self.camera.close()

@@ -10,6 +10,7 @@ Units are SI (m, rad, N/m); see ``docs/subject.md`` for each field and the consi
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, ClassVar, Literal
@@ -97,6 +98,22 @@ def neck_circumference_band_m(sex: str, bmi: float) -> tuple[float, float]:
     return (centre_cm - 6.0) / 100.0, (centre_cm + 6.0) / 100.0
 
 
+class HeadMotion(StrictModel):
+    """Small head movements (a sinusoidal sway about the neck axis) and sudden turns."""
+
+    amplitude_rad: Annotated[float, bounded(0.0, 0.15, "rad", "sway amplitude")] = 0.02
+    rate_hz: Annotated[float, bounded(0.0, 0.5, "Hz", "sway rate")] = 0.1
+    sudden_turns_per_min: Annotated[float, bounded(0.0, 3.0, "1/min", "rate of sudden turns")] = 0.0
+    sudden_turn_rad: Annotated[float, bounded(0.0, 0.35, "rad", "size of a sudden turn")] = 0.15
+
+
+# Where the artery may run: its centre's lateral drift from the nominal scan line over the
+# scan (offset plus angle × bifurcation height) and its depth relative to the neck's radius.
+MAX_ARTERY_DRIFT_M = 0.032
+MAX_ARTERY_DEPTH_FRACTION = 0.6
+BRANCH_ROOM_M = 0.012  # the ICA and ECA need this much neck above the bifurcation
+
+
 class SubjectDocumentError(DocumentError):
     """A subject document failed validation."""
 
@@ -120,8 +137,39 @@ class Subject(StrictModel):
     ]
     breathing_amplitude_m: Annotated[float, bounded(0.0, 0.004, "m", "anterior skin excursion of breathing")] = 0.002
     breathing_rate_hz: Annotated[float, bounded(0.15, 0.4, "Hz", "breathing rate")] = 0.25
+    cca_diameter_m: Annotated[float, bounded(0.0045, 0.0085, "m", "CCA lumen diameter")] = 0.0061
+    cca_depth_m: Annotated[float, bounded(0.010, 0.030, "m", "skin to CCA centre at the start")] = 0.017
+    artery_angle_rad: Annotated[float, bounded(-0.35, 0.35, "rad", "CCA to neck axis, coronal plane")] = 0.08
+    lateral_offset_m: Annotated[float, bounded(-0.015, 0.015, "m", "CCA offset from the nominal scan line")] = 0.003
+    bifurcation_height_m: Annotated[float, bounded(0.04, 0.11, "m", "clavicle to bifurcation along the CCA")] = 0.075
+    heart_rate_hz: Annotated[float, bounded(0.8, 1.8, "Hz", "CCA pulsation")] = 1.1
+    ijv_diameter_m: Annotated[float, bounded(0.006, 0.018, "m", "internal jugular vein, uncompressed")] = 0.011
+    head_motion: HeadMotion = HeadMotion()
     scanned_side: Literal["right", "left"] = "right"
     placement: Placement = Placement()
+
+    @model_validator(mode="after")
+    def _artery_inside_the_neck(self) -> Subject:
+        if self.bifurcation_height_m > self.neck_length_m - BRANCH_ROOM_M:
+            raise ValueError(
+                f"bifurcation_height_m = {self.bifurcation_height_m} puts the bifurcation above the neck "
+                f"(neck_length_m = {self.neck_length_m}); need bifurcation_height_m ≤ neck_length_m − {BRANCH_ROOM_M}"
+            )
+        drift = self.lateral_offset_m + math.sin(self.artery_angle_rad) * self.bifurcation_height_m
+        if abs(drift) > MAX_ARTERY_DRIFT_M:
+            raise ValueError(
+                f"artery_angle_rad = {self.artery_angle_rad} with lateral_offset_m = {self.lateral_offset_m} and "
+                f"bifurcation_height_m = {self.bifurcation_height_m} takes the artery {drift * 1000:.0f} mm off "
+                f"the scan line, outside the neck; need |offset + sin(angle)·height| ≤ {MAX_ARTERY_DRIFT_M} m"
+            )
+        radius = self.neck_circumference_m / (2 * math.pi)
+        if self.cca_depth_m + self.cca_diameter_m / 2 > MAX_ARTERY_DEPTH_FRACTION * radius:
+            raise ValueError(
+                f"cca_depth_m = {self.cca_depth_m} puts the artery too deep for a neck of circumference "
+                f"{self.neck_circumference_m} m; need cca_depth_m + cca_diameter_m/2 ≤ {MAX_ARTERY_DEPTH_FRACTION} × "
+                f"{radius:.4f} m"
+            )
+        return self
 
     @model_validator(mode="after")
     def _plausible_body(self) -> Subject:

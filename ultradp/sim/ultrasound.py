@@ -1,20 +1,343 @@
-"""The ultrasound observation. Until the B-mode simulator lands (the anatomy issue), the image
-is a placeholder that shows only what the tissue model knows: which array elements couple
-acoustically. Coupled columns are bright, decaying with depth; uncoupled columns are black."""
+"""A real-time B-mode simulator: a physics-inspired convolution model (after Bürger et al. 2013
+and SonoGym), from the probe pose, each array element's contact and the anatomy at that instant.
+
+Per frame (one compiled kernel, ``_render``):
+
+1. **Tissue map.** Every pixel of the image plane (the probe's x = 0 plane; column 0 at −y,
+   row 0 at the face, 38 mm × 40 mm by default) is moved back to its rest position — toward
+   the skin by the local indentation δ·exp(−depth / 15 mm), then untwisted by the head's motion
+   — and labelled from the anatomy (:mod:`ultradp.sim.anatomy`): skin, fat,
+   sternocleidomastoid, muscle, arterial and venous blood, arterial wall, thyroid, tracheal
+   cartilage and air, bone. Each label has an acoustic impedance Z, a scattering strength and
+   an attenuation (dB/cm/MHz).
+2. **Ray march** down each column (one per array element's share of the aperture): the
+   transmitted amplitude starts at the element's acoustic coupling (zero out of contact, dim
+   under a light touch), loses the two-way attenuation, and at each impedance step reflects
+   r = (Z₂ − Z₁)/(Z₂ + Z₁) — weighted by the incidence (the boundary normal's component
+   along the beam, from the impedance map's gradient) — and transmits √(1 − r²), so air and
+   bone cast shadows.
+3. **Scatterers** are complex Gaussian amplitudes on a 0.2 mm lattice fixed in the tissue
+   (subject) frame, interpolated trilinearly, so speckle stays coherent as the probe moves;
+   boundary echoes are added coherently.
+4. **Point-spread function**: a separable Gaussian (axial σ from the pulse length, lateral
+   from the beam width, widening away from the focus), then **envelope** detection (the
+   modulus of the complex field), electronic noise, **depth gain** (TGC) and **log
+   compression** to uint8 over the dynamic range.
+
+Limits: a single slice (no elevation thickness), no refraction, reverberation, or
+multiple scattering; echogenicities are tuned by eye, not measured.
+"""
 
 from __future__ import annotations
 
+import math
+from typing import Annotated
+
+import numba
 import numpy as np
 
+from ultradp.documents import StrictModel, bounded
+from ultradp.robot_description import TOOL
+from ultradp.sim.anatomy import Anatomy, AnatomyMotion
+from ultradp.sim.body import NeckSurface, neck_signed_distance
 from ultradp.sim.tissue import ContactState
 
-IMAGE_SIZE = (128, 128)  # rows (depth), columns (array, column 0 at the −y edge)
+GEL, SKIN, FAT, MUSCLE, SCM, ARTERY, WALL, VEIN, THYROID, CARTILAGE, AIR, BONE = range(12)
+LABEL_NAMES = ("gel", "skin", "fat", "muscle", "sternocleidomastoid", "arterial blood", "arterial wall",
+               "venous blood", "thyroid", "cartilage", "air", "bone")  # fmt: skip
+#                   gel   skin   fat  muscle  scm  artery  wall  vein  thyroid cartil. air     bone
+IMPEDANCE = np.array([1.50, 1.60, 1.38, 1.65, 1.66, 1.61, 1.75, 1.61, 1.65, 1.80, 0.0004, 7.80])  # MRayl
+SCATTERING = np.array([0.0, 1.0, 0.30, 0.55, 0.42, 0.025, 1.1, 0.04, 0.85, 0.6, 0.0, 0.5])
+ATTENUATION = np.array([0.0, 1.0, 0.5, 0.7, 0.8, 0.15, 0.8, 0.15, 0.8, 1.2, 40.0, 15.0])  # dB/cm/MHz
+SPECKLE_LATTICE_M = 0.0002
+SOUND_SPEED_M_S = 1540.0
 
 
-def placeholder_image(contact: ContactState, size: tuple[int, int] = IMAGE_SIZE) -> np.ndarray:
-    """A (rows × columns) float32 image in [0, 1] from the per-element acoustic coupling."""
-    rows, cols = size
-    coupling = np.interp(np.linspace(0, len(contact.element_coupling) - 1, cols),
-                         np.arange(len(contact.element_coupling)), contact.element_coupling)  # fmt: skip
-    depth_gain = np.exp(-np.arange(rows) / (0.6 * rows))
-    return (depth_gain[:, None] * coupling[None, :]).astype(np.float32)
+class UltrasoundConfig(StrictModel):
+    """The ultrasound machine's settings."""
+
+    width_px: Annotated[int, bounded(32, 512, "px", "image columns")] = 128
+    height_px: Annotated[int, bounded(32, 512, "px", "image rows")] = 128
+    depth_m: Annotated[float, bounded(0.02, 0.08, "m", "imaging depth")] = 0.040
+    frequency_mhz: Annotated[float, bounded(3.0, 15.0, "MHz", "centre frequency")] = 7.5
+    gain_db: Annotated[float, bounded(-30.0, 30.0, "dB", "overall gain")] = 0.0
+    dynamic_range_db: Annotated[float, bounded(20.0, 90.0, "dB", "log-compression range")] = 50.0
+    tgc_db_per_cm: Annotated[float, bounded(0.0, 20.0, "dB/cm", "depth gain")] = 7.0
+    focus_m: Annotated[float, bounded(0.005, 0.08, "m", "lateral focus depth")] = 0.02
+    noise_level: Annotated[float, bounded(0.0, 0.1, "", "electronic noise, relative amplitude")] = 0.0015
+    specular_gain: Annotated[float, bounded(0.0, 50.0, "", "weight of boundary echoes")] = 12.0
+    speckle: bool = True
+
+    @property
+    def lateral_spacing_m(self) -> float:
+        """a: the lateral pixel spacing (m / column)."""
+        return TOOL.face_length_m / self.width_px
+
+
+class UltrasoundSimulator:
+    """B-mode images of one subject's anatomy (subject frame) for a trial's seed."""
+
+    def __init__(
+        self,
+        anatomy: Anatomy,
+        motion: AnatomyMotion,
+        neck: NeckSurface,
+        stiffness_n_per_m: float,
+        config: UltrasoundConfig = UltrasoundConfig(),
+        speckle_seed: int = 0,
+        noise_seed: int | None = 0,
+    ):
+        self.anatomy = anatomy
+        self.motion = motion
+        self.neck = neck
+        self.config = config
+        self.stiffness = stiffness_n_per_m
+        self._packed = anatomy.packed()
+        self._speckle_seed = np.uint64(speckle_seed % (2**63))
+        self._noise_seed = 0 if noise_seed is None else int(noise_seed)
+        self._frame = 0
+        cfg = config
+        self._settings = np.array([
+            TOOL.face_length_m, cfg.depth_m, cfg.frequency_mhz, cfg.gain_db, cfg.dynamic_range_db, cfg.tgc_db_per_cm,
+            cfg.focus_m, cfg.noise_level, cfg.specular_gain, 1.0 if cfg.speckle else 0.0,
+        ])  # fmt: skip
+
+    def _frame_key(self) -> int:
+        """The electronic noise's key for this frame: the trial's seed and the frame count."""
+        return (self._noise_seed * 1_000_003 + self._frame) % (2**62)
+
+    def state(self, t: float, face_subject: np.ndarray, contact: ContactState) -> np.ndarray:
+        """The anatomy's dynamic parameters at time ``t``: CCA scale, IJV scale, head angle."""
+        ijv_pressure = _pressure_over(self.anatomy, face_subject, contact, self.stiffness)
+        return np.array([self.motion.cca_scale(t), self.motion.ijv_scale(ijv_pressure), self.motion.head_angle(t)])
+
+    def render(self, face_world: np.ndarray, contact: ContactState, t: float,
+               labels: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+        """The B-mode image (rows × columns, uint8) for the probe face at ``face_world``
+        (4×4, world) with ``contact`` at time ``t``; ``labels`` (int8, same shape) receives the
+        tissue map if given."""
+        cfg = self.config
+        face_subject = np.linalg.inv(self.neck.world_from_subject) @ face_world
+        dynamic = self.state(t, face_subject, contact)
+        columns = np.arange(cfg.width_px)
+        n = len(contact.element_coupling)
+        element = np.minimum((columns * n) // cfg.width_px, n - 1)
+        coupling = contact.element_coupling[element] * np.clip(0.35 + contact.element_indentation_m[element] / 0.0004,
+                                                                0.0, 1.0)  # fmt: skip
+        image = np.empty((cfg.height_px, cfg.width_px), dtype=np.uint8)
+        label_map = labels if labels is not None else np.empty((cfg.height_px, cfg.width_px), dtype=np.int8)
+        self._frame += 1
+        _render(
+            np.ascontiguousarray(face_subject), self._packed, dynamic, *self.neck.kernel_args,
+            np.ascontiguousarray(coupling), np.ascontiguousarray(contact.element_indentation_m[element]),
+            self._settings, self._speckle_seed, self._frame_key(), IMPEDANCE, SCATTERING, ATTENUATION, image, label_map,
+        )  # fmt: skip
+        return image
+
+
+def _pressure_over(anatomy: Anatomy, face_subject: np.ndarray, contact: ContactState, stiffness: float) -> float:
+    """The probe's pressure (Pa) over the IJV: that of the element above it, decaying over
+    5 mm beyond the face's ends."""
+    from ultradp.sim.anatomy import face_pressure_pa
+
+    plane_point = anatomy.cca_start + anatomy.cca_dir * ((face_subject[:3, 3] - anatomy.cca_start) @ anatomy.cca_dir)
+    ijv = plane_point + anatomy.lateral * anatomy.ijv_offset[0] + anatomy.superficial * anatomy.ijv_offset[1]
+    y = (ijv - face_subject[:3, 3]) @ face_subject[:3, 1]
+    half = TOOL.face_length_m / 2
+    n = len(contact.element_indentation_m)
+    index = int(np.clip((y + half) / TOOL.face_length_m * n, 0, n - 1))
+    pressure = float(face_pressure_pa(contact.element_indentation_m[index : index + 1], stiffness)[0])
+    outside = max(abs(y) - half, 0.0)
+    return pressure * math.exp(-outside / 0.005)
+
+
+@numba.njit(cache=True, inline="always")
+def _hash(ix, iy, iz, seed):  # pragma: no cover - compiled
+    """A uniform value in [−1, 1) for an integer lattice point (splitmix64)."""
+    h = (np.uint64(ix) * np.uint64(0x9E3779B97F4A7C15)) ^ (np.uint64(iy) * np.uint64(0xC2B2AE3D27D4EB4F))
+    h = h ^ (np.uint64(iz) * np.uint64(0x165667B19E3779F9)) ^ seed
+    h = (h ^ (h >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    h = (h ^ (h >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    h = h ^ (h >> np.uint64(31))
+    return (h >> np.uint64(11)) * (2.0 / 9007199254740992.0) - 1.0
+
+
+@numba.njit(cache=True)
+def _speckle(qx, qy, qz, seed):  # pragma: no cover - compiled
+    """Complex scatterer amplitude at a subject-frame point: lattice values interpolated."""
+    fx, fy, fz = qx / SPECKLE_LATTICE_M, qy / SPECKLE_LATTICE_M, qz / SPECKLE_LATTICE_M
+    ix, iy, iz = math.floor(fx), math.floor(fy), math.floor(fz)
+    tx, ty, tz = fx - ix, fy - iy, fz - iz
+    re = 0.0
+    im = 0.0
+    seed2 = seed ^ np.uint64(0x5DEECE66D)
+    for dx in range(2):
+        wx = tx if dx else 1.0 - tx
+        for dy in range(2):
+            wy = ty if dy else 1.0 - ty
+            for dz in range(2):
+                w = wx * wy * (tz if dz else 1.0 - tz)
+                a, b, c = ix + dx + 1048576, iy + dy + 1048576, iz + dz + 1048576
+                re += w * _hash(a, b, c, seed)
+                im += w * _hash(a, b, c, seed2)
+    return re * 1.8, im * 1.8  # ≈ unit mean power after interpolation
+
+
+@numba.njit(cache=True)
+def _label(qx, qy, qz, packed, cca_scale, ijv_scale, depth):  # pragma: no cover - compiled
+    """The tissue at rest-frame point (qx, qy, qz) whose depth below the skin is ``depth``."""
+    fat, scm_lo, scm_hi, scm_t, skin, wall = packed[43], packed[44], packed[45], packed[46], packed[47], packed[48]
+    if depth < 0.0:
+        return GEL
+    if depth < skin:
+        return SKIN
+    # bone and air
+    dy, dz = qy - packed[40], qz - packed[41]
+    if dy * dy + dz * dz < packed[42] * packed[42]:
+        return BONE
+    dy, dz = qy - packed[37], qz - packed[38]
+    rt = packed[39]
+    if dy * dy + dz * dz < rt * rt:
+        return AIR if dy * dy + dz * dz < (rt - 0.002) ** 2 else CARTILAGE
+    # arteries: the CCA with its bulb, then the ICA and ECA
+    vx, vy, vz = qx - packed[0], qy - packed[1], qz - packed[2]
+    s = vx * packed[3] + vy * packed[4] + vz * packed[5]
+    radial2 = vx * vx + vy * vy + vz * vz - s * s
+    s_b, bulb_len, widen = packed[13], packed[49], packed[50]
+    best = 1e9  # (distance to the nearest lumen surface) − wall
+    if s <= s_b:
+        r = packed[12] * cca_scale
+        if s > s_b - bulb_len:
+            r *= 1.0 + widen * 0.5 * (1.0 - math.cos(math.pi * (s - (s_b - bulb_len)) / bulb_len))
+        best = min(best, math.sqrt(max(radial2, 0.0)) - r)
+    for base in (14, 21):
+        wx, wy, wz = qx - packed[base], qy - packed[base + 1], qz - packed[base + 2]
+        sb = wx * packed[base + 3] + wy * packed[base + 4] + wz * packed[base + 5]
+        if sb >= 0.0:
+            rb = packed[base + 6] * cca_scale
+            best = min(best, math.sqrt(max(wx * wx + wy * wy + wz * wz - sb * sb, 0.0)) - rb)
+    if best < 0.0:
+        return ARTERY
+    if best < wall:
+        return WALL
+    # the IJV: an ellipse beside the CCA's axis, flattened along its superficial axis
+    a_l = vx * packed[6] + vy * packed[7] + vz * packed[8] - packed[28]
+    a_s = vx * packed[9] + vy * packed[10] + vz * packed[11] - packed[29]
+    r_ijv = packed[30]
+    el = a_l / (1.2 * r_ijv)
+    es = a_s / (0.8 * r_ijv * ijv_scale)
+    if el * el + es * es < 1.0:
+        return VEIN
+    # thyroid lobe
+    tx, ty, tz = qx - packed[31], qy - packed[32], qz - packed[33]
+    e1 = (tx * packed[3] + ty * packed[4] + tz * packed[5]) / packed[34]
+    e2 = (tx * packed[6] + ty * packed[7] + tz * packed[8]) / packed[35]
+    e3 = (tx * packed[9] + ty * packed[10] + tz * packed[11]) / packed[36]
+    if e1 * e1 + e2 * e2 + e3 * e3 < 1.0:
+        return THYROID
+    if depth < fat:
+        return FAT
+    theta = math.atan2(qy, qz)
+    if depth < fat + scm_t and scm_lo <= theta <= scm_hi:
+        return SCM
+    return MUSCLE
+
+
+@numba.njit(cache=True)
+def _render(face, packed, dynamic, r_table, dr_table, step, length, coupling, indentation, settings, seed, frame,
+            impedance, scattering, attenuation, image, labels):  # pragma: no cover - compiled  # fmt: skip
+    rows, cols = image.shape
+    width, depth_m, f_mhz, gain_db, range_db, tgc, focus, noise_level, spec_gain, speckle_on = settings
+    cca_scale, ijv_scale, head_angle = dynamic[0], dynamic[1], dynamic[2]
+    dz = depth_m / rows
+    dy = width / cols
+    R = face[:3, :3]
+    beam = R[:, 2]
+    re = np.zeros((rows, cols))
+    im = np.zeros((rows, cols))
+    Z = np.empty((rows, cols))
+    scat = np.empty((rows, cols))
+    att = np.empty((rows, cols))
+    decay = np.empty(rows)
+    for i in range(rows):
+        decay[i] = math.exp(-(i + 0.5) * dz / packed[51])
+    # the head's twist, taken at the face's height for the whole image (it varies by < 1 %)
+    angle = head_angle * min(max(face[0, 3] / length, 0.0), 1.0)
+    c, s = math.cos(angle), math.sin(angle)
+    for j in range(cols):
+        y = (j + 0.5) * dy - 0.5 * width
+        for i in range(rows):
+            z = (i + 0.5) * dz
+            shift = indentation[j] * decay[i]
+            px = face[0, 3] + R[0, 1] * y + R[0, 2] * z - beam[0] * shift
+            py = face[1, 3] + R[1, 1] * y + R[1, 2] * z - beam[1] * shift
+            pz = face[2, 3] + R[2, 1] * y + R[2, 2] * z - beam[2] * shift
+            depth = -neck_signed_distance(px, py, pz, r_table, dr_table, step, length)
+            ry, rz = c * py + s * pz, -s * py + c * pz  # rotated by −angle about x: the rest frame
+            label = _label(px, ry, rz, packed, cca_scale, ijv_scale, depth)
+            labels[i, j] = label
+            Z[i, j] = impedance[label]
+            att[i, j] = attenuation[label]
+            scat[i, j] = scattering[label]
+            if speckle_on > 0.5:
+                re[i, j], im[i, j] = _speckle(px, ry, rz, seed)
+            else:
+                re[i, j], im[i, j] = 1.0, 0.0
+    # ray march: transmission, attenuation, specular echoes
+    loss_per_px = 10.0 ** (-2.0 * f_mhz * dz * 100.0 / 20.0)  # two-way, per dB/cm/MHz unit
+    for j in range(cols):
+        amplitude = coupling[j]
+        for i in range(rows):
+            a = amplitude * scat[i, j]
+            re[i, j] *= a
+            im[i, j] *= a
+            if i + 1 < rows and Z[i + 1, j] != Z[i, j]:
+                r = (Z[i + 1, j] - Z[i, j]) / (Z[i + 1, j] + Z[i, j])
+                gz = (Z[i + 1, j] - Z[i, j]) / dz
+                jl, jr = max(j - 1, 0), min(j + 1, cols - 1)
+                gy = (Z[i, jr] - Z[i, jl]) / ((jr - jl) * dy) if jr > jl else 0.0
+                incidence = abs(gz) / math.sqrt(gz * gz + gy * gy)
+                re[i, j] += spec_gain * abs(r) * incidence * amplitude
+                amplitude *= math.sqrt(max(1.0 - r * r, 0.0))
+            amplitude *= loss_per_px ** att[i, j]
+    # point-spread function: separable Gaussian, beam widening away from the focus
+    wavelength = SOUND_SPEED_M_S / (f_mhz * 1e6)
+    sigma_axial = 1.2 * wavelength / dz
+    half_a = max(1, int(math.ceil(2.5 * sigma_axial)))
+    tre = np.zeros((rows, cols))
+    tim = np.zeros((rows, cols))
+    for i in range(rows):
+        for k in range(-half_a, half_a + 1):
+            ii = i + k
+            if 0 <= ii < rows:
+                w = math.exp(-0.5 * (k / sigma_axial) ** 2)
+                for j in range(cols):
+                    tre[i, j] += w * re[ii, j]
+                    tim[i, j] += w * im[ii, j]
+    floor = 10.0 ** (-range_db / 20.0)
+    weights = np.empty(2 * cols + 1)
+    noise_seed = seed ^ np.uint64(frame) * np.uint64(0x2545F4914F6CDD1D)
+    for i in range(rows):
+        z = (i + 0.5) * dz
+        sigma_lat = (0.6 * wavelength * 2.0 + 0.04 * abs(z - focus)) / dy
+        half_l = min(max(1, int(math.ceil(2.5 * sigma_lat))), cols)
+        for k in range(-half_l, half_l + 1):
+            weights[k + half_l] = math.exp(-0.5 * (k / sigma_lat) ** 2)
+        gain = 10.0 ** ((gain_db - 12.0 + tgc * z * 100.0) / 20.0)
+        for j in range(cols):
+            sr = 0.0
+            si = 0.0
+            norm = 0.0
+            for k in range(max(-half_l, -j), min(half_l, cols - 1 - j) + 1):
+                w = weights[k + half_l]
+                sr += w * tre[i, j + k]
+                si += w * tim[i, j + k]
+                norm += w
+            envelope = math.sqrt(sr * sr + si * si) / norm
+            if noise_level > 0.0:
+                nr = noise_level * _hash(i, j, 1, noise_seed)
+                ni = noise_level * _hash(i, j, 2, noise_seed)
+                envelope = math.sqrt((envelope + nr) ** 2 + ni * ni)
+            level = envelope * gain
+            value = 0.0 if level <= floor else 255.0 * (20.0 * math.log10(level) + range_db) / range_db
+            image[i, j] = np.uint8(min(max(value, 0.0), 255.0))

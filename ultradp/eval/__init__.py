@@ -1,0 +1,1 @@
+"""Evaluation: the judge of a scan (and, later, metrics and the harness)."""
