@@ -16,13 +16,15 @@ Per frame (one compiled kernel, ``_render``):
    r = (Z₂ − Z₁)/(Z₂ + Z₁) — weighted by the incidence (the boundary normal's component
    along the beam, from the impedance map's gradient) — and transmits √(1 − r²), so air and
    bone cast shadows.
-3. **Scatterers** are complex Gaussian amplitudes on a 0.2 mm lattice fixed in the tissue
-   (subject) frame, interpolated trilinearly, so speckle stays coherent as the probe moves;
+3. **Scatterers** are complex Gaussian amplitudes on a lattice fixed in the tissue (subject)
+   frame — 0.4 mm across the neck, 1 mm along it, standing in for the elevation beam width of
+   a transverse scan — interpolated trilinearly, so speckle stays coherent as the probe moves;
    boundary echoes are added coherently.
 4. **Point-spread function**: a separable Gaussian (axial σ from the pulse length, lateral
    from the beam width, widening away from the focus), then **envelope** detection (the
    modulus of the complex field), electronic noise, **depth gain** (TGC) and **log
-   compression** to uint8 over the dynamic range.
+   compression** to uint8 over the dynamic range. Columns whose element has no contact
+   neither send nor receive: they are black.
 
 Limits: a single slice (no elevation thickness), no refraction, reverberation, or
 multiple scattering; echogenicities are tuned by eye, not measured.
@@ -49,7 +51,8 @@ LABEL_NAMES = ("gel", "skin", "fat", "muscle", "sternocleidomastoid", "arterial 
 IMPEDANCE = np.array([1.50, 1.60, 1.38, 1.65, 1.66, 1.61, 1.75, 1.61, 1.65, 1.80, 0.0004, 7.80])  # MRayl
 SCATTERING = np.array([0.0, 1.0, 0.30, 0.55, 0.42, 0.025, 1.1, 0.04, 0.85, 0.6, 0.0, 0.5])
 ATTENUATION = np.array([0.0, 1.0, 0.5, 0.7, 0.8, 0.15, 0.8, 0.15, 0.8, 1.2, 40.0, 15.0])  # dB/cm/MHz
-SPECKLE_LATTICE_M = 0.0002
+SPECKLE_LATTICE_M = 0.0004  # across the neck (y, z)
+SPECKLE_LATTICE_X_M = 0.0010  # along the neck: the elevation beam width of a transverse scan
 SOUND_SPEED_M_S = 1540.0
 
 
@@ -165,7 +168,7 @@ def _hash(ix, iy, iz, seed):  # pragma: no cover - compiled
 @numba.njit(cache=True)
 def _speckle(qx, qy, qz, seed):  # pragma: no cover - compiled
     """Complex scatterer amplitude at a subject-frame point: lattice values interpolated."""
-    fx, fy, fz = qx / SPECKLE_LATTICE_M, qy / SPECKLE_LATTICE_M, qz / SPECKLE_LATTICE_M
+    fx, fy, fz = qx / SPECKLE_LATTICE_X_M, qy / SPECKLE_LATTICE_M, qz / SPECKLE_LATTICE_M
     ix, iy, iz = math.floor(fx), math.floor(fy), math.floor(fz)
     tx, ty, tz = fx - ix, fy - iy, fz - iz
     re = 0.0
@@ -315,6 +318,9 @@ def _render(face, packed, dynamic, r_table, dr_table, step, length, coupling, in
                     tre[i, j] += w * re[ii, j]
                     tim[i, j] += w * im[ii, j]
     floor = 10.0 ** (-range_db / 20.0)
+    receive = np.empty(cols)  # an element without contact receives nothing either
+    for j in range(cols):
+        receive[j] = 1.0 if coupling[j] > 0.0 else 0.0
     weights = np.empty(2 * cols + 1)
     noise_seed = seed ^ np.uint64(frame) * np.uint64(0x2545F4914F6CDD1D)
     for i in range(rows):
@@ -338,6 +344,6 @@ def _render(face, packed, dynamic, r_table, dr_table, step, length, coupling, in
                 nr = noise_level * _hash(i, j, 1, noise_seed)
                 ni = noise_level * _hash(i, j, 2, noise_seed)
                 envelope = math.sqrt((envelope + nr) ** 2 + ni * ni)
-            level = envelope * gain
+            level = envelope * gain * receive[j]
             value = 0.0 if level <= floor else 255.0 * (20.0 * math.log10(level) + range_db) / range_db
             image[i, j] = np.uint8(min(max(value, 0.0), 255.0))

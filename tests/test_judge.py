@@ -1,0 +1,79 @@
+"""The scan judge on constructed episodes whose verdicts are known."""
+
+import numpy as np
+import pytest
+
+from ultradp.eval.judge import judge
+
+N, WIDTH = 300, 128
+
+
+def _truth(column=63.5, contact_from=10, stop_offset=0.0, contact=None):
+    t = np.arange(N) * 0.1
+    truth = {
+        "contact_fraction": np.where(np.arange(N) >= contact_from, 1.0, 0.0) if contact is None else contact,
+        "cca_in_image": np.ones(N, bool),
+        "cca_column": np.full(N, column, float),
+        "bifurcation_offset_m": np.linspace(-0.06, stop_offset, N),
+    }
+    return truth, t
+
+
+def _verdict(truth, t, end_reason="policy_stop", events=(), stop=N - 1):
+    return judge(truth, t, stop, end_reason, list(events), WIDTH)
+
+
+def test_a_perfect_scan_succeeds():
+    v = _verdict(*_truth())
+    assert v.success and v.failure is None
+    assert v.scan_start_index == 10 and v.scan_period_s == pytest.approx(28.9)
+    assert v.clear_and_centred_fraction == 1.0 and v.stop_offset_m == pytest.approx(0.0)
+
+
+@pytest.mark.parametrize(("off_by", "success"), [(10.0, True), (12.0, True), (13.5, False), (30.0, False)])
+def test_off_centre_by_a_known_number_of_columns(off_by, success):
+    v = _verdict(*_truth(column=63.5 + off_by))
+    assert v.success is success
+    assert v.failure == (None if success else "drifted off the artery")
+    assert v.centred_fraction == (1.0 if success else 0.0)
+
+
+def test_a_scan_that_never_stops():
+    v = _verdict(*_truth(), end_reason="did_not_stop")
+    assert not v.success and v.failure == "did not stop"
+
+
+@pytest.mark.parametrize(("offset", "failure"), [(0.02, "overshot"), (-0.03, "stopped early"), (0.009, None)])
+def test_where_it_stopped(offset, failure):
+    v = _verdict(*_truth(stop_offset=offset))
+    assert v.failure == failure and v.success is (failure is None)
+    assert v.stop_offset_m == pytest.approx(offset)
+
+
+def test_a_safety_abort():
+    events = [{"t": 12.0, "kind": "force_limit", "response": "retract", "values": {"fz_n": 16.0}}]
+    v = _verdict(*_truth(), end_reason="safety:force_limit", events=events, stop=120)
+    assert not v.success and v.failure == "safety abort" and v.safety_limit_hit
+
+
+def test_a_clamp_is_not_a_safety_abort():
+    events = [{"t": 3.0, "kind": "force_clamp", "response": "clamp", "values": {}}]
+    assert _verdict(*_truth(), events=events).success
+
+
+def test_no_contact_and_lost_contact():
+    truth, t = _truth(contact=np.zeros(N))
+    assert _verdict(truth, t).failure == "no contact"
+    flicker = np.where(np.arange(N) % 2 == 0, 1.0, 0.5)  # half the frames below 80 %
+    truth, t = _truth(contact=flicker)
+    v = _verdict(truth, t)
+    assert v.failure == "lost contact" and v.clear_fraction == pytest.approx(0.5, abs=0.01)
+
+
+def test_the_artery_out_of_the_image_is_not_clear():
+    truth, t = _truth()
+    truth["cca_in_image"][: N // 2] = False
+    truth["cca_column"][: N // 2] = np.nan
+    v = _verdict(truth, t)
+    assert v.clear_and_centred_fraction == pytest.approx((N - N // 2) / (N - 10), abs=1e-9)
+    assert not v.success and v.failure == "drifted off the artery"
