@@ -49,14 +49,19 @@ class StrictModel(BaseModel):
 
     @classmethod
     def from_json(cls, text: str | bytes, source: str | None = None) -> Self:
-        """Validate a JSON document; raises ``cls.document_error``."""
+        """Validate a JSON document (JSON arrays are accepted for tuples); raises
+        ``cls.document_error``."""
         try:
-            document = json.loads(text)
+            json.loads(text)
         except json.JSONDecodeError as error:
             raise cls.document_error(
                 source or cls.document_kind, [("(document)", f"not valid JSON: {error}")]
             ) from None
-        return cls.from_dict(document, source)
+        try:
+            return cls.model_validate_json(text)
+        except ValidationError as error:
+            problems = [_describe(e, cls) for e in error.errors()]
+            raise cls.document_error(source or cls.document_kind, problems) from None
 
     @classmethod
     def from_file(cls, path: str | Path) -> Self:

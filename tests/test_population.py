@@ -1,0 +1,124 @@
+"""Populations, named subjects and sets, the published schemas."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ultradp.sim.anatomy import fat_thickness_m
+from ultradp.sim.population import (
+    POPULATIONS_DIR,
+    Population,
+    PopulationError,
+    json_schemas,
+    load_population,
+    subject_set,
+)
+from ultradp.sim.subject import SUBJECTS_DIR, Subject, SubjectDocumentError, load_subject
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_sampling_is_deterministic_and_subjects_differ():
+    population = load_population("unseen")
+    assert population.sample(3) == load_population("unseen").sample(3)
+    assert population.sample(3) != population.sample(4)
+    assert population.sample(0).id == "unseen-0001"
+
+
+def test_named_subjects_are_the_populations_samples():
+    for name, count in (("train", 21), ("paper", 4)):
+        subjects = load_population(name).subjects()
+        assert len(subjects) == count
+        for subject in subjects:
+            assert load_subject(subject.id) == subject  # the shipped file is what the population gives
+    paper = subject_set("paper")
+    assert [s.id for s in paper] == ["unseen-f1", "unseen-f2", "unseen-m1", "unseen-m2"]
+    assert [s.sex for s in paper] == ["female", "female", "male", "male"]
+    train = subject_set("train")
+    assert [s.id for s in train][:2] == ["train-01", "train-02"] and {s.sex for s in train} == {"female", "male"}
+
+
+def test_sets_are_disjoint():
+    sets = {name: subject_set(name) for name in ("train", "paper", "validation", "unseen", "shifted")}
+    assert [len(s) for s in sets.values()] == [21, 4, 200, 200, 100]
+    ids = [s.id for subjects in sets.values() for s in subjects]
+    assert len(ids) == len(set(ids))
+    seeds = [json.loads(p.read_text())["seed"] for p in POPULATIONS_DIR.glob("*.json")]
+    assert len(seeds) == len(set(seeds))
+    documents = {
+        json.dumps(s.model_dump(exclude={"id"}), sort_keys=True) for subjects in sets.values() for s in subjects
+    }
+    assert len(documents) == len(ids)
+
+
+def test_the_correlations_that_matter():
+    subjects = subject_set("unseen")
+    sex = np.array([s.sex == "male" for s in subjects])
+    bmi = np.array([s.bmi for s in subjects])
+    diameter = np.array([s.cca_diameter_m for s in subjects])
+    assert diameter[sex].mean() > diameter[~sex].mean()
+    for field, sign in (("cca_depth_m", 1), ("neck_circumference_m", 1), ("tissue_stiffness_n_per_m", -1)):
+        values = np.array([getattr(s, field) for s in subjects])
+        assert sign * np.corrcoef(bmi, values)[0, 1] > 0.3, field
+    fat = np.array([fat_thickness_m(b) for b in bmi])
+    assert np.corrcoef(bmi, fat)[0, 1] > 0.9
+
+
+def test_the_shifted_cohort_is_shifted():
+    unseen, shifted = subject_set("unseen"), subject_set("shifted")
+    assert np.mean([s.bmi for s in shifted[:25]]) > np.mean([s.bmi for s in unseen]) + 7
+    assert np.mean([s.neck_length_m for s in shifted[25:50]]) < np.mean([s.neck_length_m for s in unseen]) - 0.02
+    heights = np.array([s.bifurcation_height_m for s in shifted[50:75]])
+    assert np.all((heights <= 0.05) | (heights >= 0.088))
+    assert min(abs(s.artery_angle_rad) for s in shifted[75:]) >= 0.25
+
+
+def _document(**fields):
+    document = json.loads((POPULATIONS_DIR / "unseen.json").read_text())
+    for name, changes in fields.items():
+        document["fields"][name].update(changes)
+    return document
+
+
+@pytest.mark.parametrize(
+    ("changes", "named"),
+    [({"bifurcation_height_m": {"high": 0.10}}, "fields.bifurcation_height_m"),
+     ({"artery_angle_rad": {"low": -0.35, "high": 0.35}}, "fields.artery_angle_rad"),
+     ({"cca_depth_m": {"high": 0.03}}, "fields.cca_depth_m"),
+     ({"bmi": {"low": 10.0}}, "fields.bmi")],
+)  # fmt: skip
+def test_a_population_that_could_make_impossible_anatomy_is_rejected(changes, named):
+    with pytest.raises(PopulationError) as caught:
+        Population.from_json(json.dumps(_document(**changes)))
+    assert any(field == named or message.startswith(named) for field, message in caught.value.problems), caught.value
+
+
+def test_unknown_and_missing_population_fields_are_named():
+    document = _document()
+    document["fields"]["colour"] = {"dist": "uniform", "low": 0, "high": 1}
+    with pytest.raises(PopulationError, match="fields.colour"):
+        Population.from_json(json.dumps(document))
+    document = _document()
+    del document["fields"]["heart_rate_hz"]
+    with pytest.raises(PopulationError, match="fields.heart_rate_hz: missing"):
+        Population.from_json(json.dumps(document))
+
+
+def test_a_subject_with_impossible_anatomy_names_the_field():
+    document = json.loads((SUBJECTS_DIR / "default.json").read_text())
+    with pytest.raises(SubjectDocumentError, match="bifurcation_height_m = 0.11 puts the bifurcation above the neck"):
+        Subject.from_dict({**document, "bifurcation_height_m": 0.11})
+    with pytest.raises(SubjectDocumentError, match="outside the neck") as caught:
+        Subject.from_dict({**document, "artery_angle_rad": 0.35, "lateral_offset_m": 0.015})
+    assert caught.value.problems[0][0] == "artery_angle_rad"
+    with pytest.raises(SubjectDocumentError, match="cca_diameter_m: Input should be a valid number"):
+        Subject.from_dict({**document, "cca_diameter_m": "6 mm"})
+
+
+def test_the_published_schemas_are_up_to_date():
+    for name, text in json_schemas().items():
+        assert (ROOT / "docs" / name).read_text() == text, f"regenerate with python -m ultradp.sim.population ({name})"
+    schema = json.loads((ROOT / "docs" / "subject.schema.json").read_text())
+    assert schema["additionalProperties"] is False and "bifurcation_height_m" in schema["properties"]

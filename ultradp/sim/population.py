@@ -1,0 +1,230 @@
+"""Populations of subjects: distributions per field, the correlations that matter, and a seed.
+
+A population document (``ultradp/sim/populations/*.json``; public format, JSON Schema in
+``docs/population.schema.json``) gives, for each numeric field of the subject document, a
+distribution — ``normal`` (mean, sd), ``uniform`` (low, high) or ``intervals`` (uniform within
+one of several [low, high] intervals) — clipped to [low, high]. Means and standard deviations
+may depend on sex (``{"female": …, "male": …}``), and ``bmi_slope`` adds slope × (BMI − 25), so
+that BMI drives fat thickness (through the anatomy), artery depth, tissue stiffness and neck
+circumference. Sampling is deterministic: subject ``i`` of a population with seed ``s`` is drawn
+from ``SeedSequence([s, i])``; populations' seeds are disjoint.
+
+A population that could produce impossible anatomy — a bifurcation above the neck, an artery
+outside it — is rejected at load, from the extremes of its clipped ranges.
+
+Subject sets by name: ``train`` (the 21 named training subjects), ``paper`` (the paper
+protocol's four unseen subjects), ``validation``, ``unseen`` and ``shifted`` (populations).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Annotated, ClassVar, Literal
+
+import numpy as np
+from pydantic import Field, model_validator
+
+from ultradp.documents import DocumentError, StrictModel, bounded
+from ultradp.sim.subject import (
+    BRANCH_ROOM_M,
+    MAX_ARTERY_DEPTH_FRACTION,
+    MAX_ARTERY_DRIFT_M,
+    SUBJECTS_DIR,
+    HeadMotion,
+    Placement,
+    Subject,
+    load_subject,
+    neck_circumference_band_m,
+)
+
+POPULATIONS_DIR = Path(__file__).parent / "populations"
+NAMED_SETS = {"train": ("train", 21), "paper": ("paper", 4)}
+POPULATION_SETS = {"validation": ("validation",), "unseen": ("unseen",),
+                   "shifted": ("shifted-bmi", "shifted-neck", "shifted-bifurcation", "shifted-angle")}  # fmt: skip
+SAMPLED_FIELDS = ("age_years", "bmi", "neck_length_m", "neck_circumference_m", "tissue_stiffness_n_per_m",
+                  "breathing_amplitude_m", "breathing_rate_hz", "cca_diameter_m", "cca_depth_m", "artery_angle_rad",
+                  "lateral_offset_m", "bifurcation_height_m", "heart_rate_hz", "ijv_diameter_m")  # fmt: skip
+
+PerSex = float | dict[Literal["female", "male"], float]
+
+
+class PopulationError(DocumentError):
+    """A population document failed validation."""
+
+
+class Distribution(StrictModel):
+    """One field's distribution, clipped to [low, high]."""
+
+    dist: Literal["normal", "uniform", "intervals"]
+    low: float
+    high: float
+    mean: PerSex | None = None
+    sd: PerSex | None = None
+    intervals: list[list[float]] | None = None  # [[low, high], …]
+    bmi_slope: float = 0.0  # added: slope × (BMI − 25)
+
+    @model_validator(mode="after")
+    def _complete(self) -> Distribution:
+        if self.low > self.high:
+            raise ValueError(f"low = {self.low} must not exceed high = {self.high}")
+        if self.dist == "normal" and (self.mean is None or self.sd is None):
+            raise ValueError("a normal distribution needs mean and sd")
+        if self.dist == "intervals" and (not self.intervals or any(len(i) != 2 or i[0] > i[1] for i in self.intervals)):
+            raise ValueError("an intervals distribution needs intervals, each [low, high]")
+        return self
+
+    def _value(self, value: PerSex, sex: str) -> float:
+        return float(value[sex]) if isinstance(value, dict) else float(value)
+
+    def draw(self, rng: np.random.Generator, sex: str, bmi: float) -> float:
+        if self.dist == "normal":
+            x = rng.normal(self._value(self.mean, sex), self._value(self.sd, sex))
+        elif self.dist == "uniform":
+            x = rng.uniform(self.low, self.high)
+        else:
+            lo, hi = self.intervals[int(rng.integers(len(self.intervals)))]
+            x = rng.uniform(lo, hi)
+        return float(np.clip(x + self.bmi_slope * (bmi - 25.0), self.low, self.high))
+
+
+class Population(StrictModel):
+    """A cohort: distributions per field, sexes, placement and head motion, and a seed."""
+
+    document_error: ClassVar[type[DocumentError]] = PopulationError
+    document_kind: ClassVar[str] = "population document"
+
+    name: Annotated[str, Field(pattern=r"^[a-z0-9][a-z0-9-]*$")]
+    seed: Annotated[int, Field(ge=0)]
+    size: Annotated[int, bounded(1, 100000, "subjects", "how many subjects")]
+    female_fraction: Annotated[float, bounded(0.0, 1.0, "", "probability of a female subject")] = 0.5
+    sexes: list[Literal["female", "male"]] | None = None  # fixed sexes, one per subject, instead
+    id_format: str = "{name}-{index:04d}"  # index counts from 1
+    ids: list[str] | None = None  # explicit subject ids, one per subject, instead
+    fields: dict[str, Distribution]
+    placement: Placement = Placement()
+    head_motion: HeadMotion = HeadMotion()
+
+    @model_validator(mode="after")
+    def _sound(self) -> Population:
+        unknown = sorted(set(self.fields) - set(SAMPLED_FIELDS))
+        if unknown:
+            raise ValueError(f"fields.{unknown[0]}: not a sampled subject field (sampled: {', '.join(SAMPLED_FIELDS)})")
+        missing = sorted(set(SAMPLED_FIELDS) - set(self.fields))
+        if missing:
+            raise ValueError(f"fields.{missing[0]}: missing; every sampled field needs a distribution")
+        for name in ("sexes", "ids"):
+            given = getattr(self, name)
+            if given is not None and len(given) != self.size:
+                raise ValueError(f"{name}: {len(given)} given for size {self.size}")
+        f = self.fields
+        for name, dist in f.items():
+            info = Subject.model_fields[name]
+            lo = next(m.ge for m in info.metadata if hasattr(m, "ge"))
+            hi = next(m.le for m in info.metadata if hasattr(m, "le"))
+            if dist.low < lo or dist.high > hi:
+                raise ValueError(f"fields.{name}: range [{dist.low}, {dist.high}] leaves the allowed {lo} … {hi}")
+        if f["bifurcation_height_m"].high > f["neck_length_m"].low - BRANCH_ROOM_M:
+            raise ValueError(
+                f"fields.bifurcation_height_m: high = {f['bifurcation_height_m'].high} can put the bifurcation "
+                f"above the shortest neck ({f['neck_length_m'].low} m); need ≤ neck_length_m.low − {BRANCH_ROOM_M}"
+            )
+        drift = (
+            max(abs(f["lateral_offset_m"].low), abs(f["lateral_offset_m"].high))
+            + math.sin(max(abs(f["artery_angle_rad"].low), abs(f["artery_angle_rad"].high)))
+            * f["bifurcation_height_m"].high
+        )
+        if drift > MAX_ARTERY_DRIFT_M:
+            raise ValueError(
+                f"fields.artery_angle_rad: with lateral_offset_m and bifurcation_height_m it can take the artery "
+                f"{drift * 1000:.0f} mm off the scan line, outside the neck (limit {MAX_ARTERY_DRIFT_M * 1000:.0f} mm)"
+            )
+        deepest = f["cca_depth_m"].high + f["cca_diameter_m"].high / 2
+        thinnest = f["neck_circumference_m"].low / (2 * math.pi)
+        if deepest > MAX_ARTERY_DEPTH_FRACTION * thinnest:
+            raise ValueError(
+                f"fields.cca_depth_m: high = {f['cca_depth_m'].high} can put the artery outside the thinnest neck "
+                f"({f['neck_circumference_m'].low} m); need depth + radius ≤ {MAX_ARTERY_DEPTH_FRACTION} × radius"
+            )
+        return self
+
+    def sample(self, index: int) -> Subject:
+        """Subject ``index`` (0-based) of the population."""
+        if not 0 <= index < self.size:
+            raise IndexError(f"population {self.name} has {self.size} subjects; no index {index}")
+        rng = np.random.default_rng(np.random.SeedSequence([self.seed, index]))
+        sex = self.sexes[index] if self.sexes else ("female" if rng.uniform() < self.female_fraction else "male")
+        bmi = self.fields["bmi"].draw(rng, sex, 25.0)
+        values = {"bmi": round(bmi, 2)}
+        for name in SAMPLED_FIELDS:
+            if name != "bmi":
+                values[name] = self.fields[name].draw(rng, sex, bmi)
+        lo, hi = neck_circumference_band_m(sex, bmi)
+        values["neck_circumference_m"] = float(np.clip(values["neck_circumference_m"], lo + 1e-4, hi - 1e-4))
+        length = values["neck_length_m"]
+        values["bifurcation_height_m"] = min(values["bifurcation_height_m"], length - BRANCH_ROOM_M)
+        document = {
+            "id": self.subject_id(index),
+            "sex": sex,
+            **{k: round(v, 6) for k, v in values.items()},
+            "head_motion": self.head_motion.model_dump(),
+            "placement": self.placement.model_dump(),
+        }
+        return Subject.from_dict(document, source=f"subject {index} of population {self.name}")
+
+    def subject_id(self, index: int) -> str:
+        return self.ids[index] if self.ids else self.id_format.format(name=self.name, index=index + 1)
+
+    def subjects(self) -> list[Subject]:
+        return [self.sample(i) for i in range(self.size)]
+
+
+def load_population(name_or_path: str | Path) -> Population:
+    """A shipped population by name (``unseen``) or a population document file."""
+    path = Path(name_or_path)
+    if not path.suffix and not path.exists():
+        path = POPULATIONS_DIR / f"{name_or_path}.json"
+        if not path.is_file():
+            names = ", ".join(sorted(p.stem for p in POPULATIONS_DIR.glob("*.json")))
+            raise KeyError(f"unknown population {str(name_or_path)!r}; shipped: {names}")
+    return Population.from_file(path)
+
+
+def subject_set(name: str) -> list[Subject]:
+    """A set of subjects by name: train, paper, validation, unseen, shifted."""
+    if name in NAMED_SETS:
+        population, size = NAMED_SETS[name]
+        named = load_population(population)
+        return [load_subject(named.subject_id(i)) for i in range(size)]
+    if name in POPULATION_SETS:
+        return [s for population in POPULATION_SETS[name] for s in load_population(population).subjects()]
+    raise KeyError(f"unknown subject set {name!r}; sets: {', '.join([*NAMED_SETS, *POPULATION_SETS])}")
+
+
+def write_named_subjects() -> list[Path]:
+    """(Re)write the named subjects' documents from their populations (train, paper)."""
+    written = []
+    for population in ("train", "paper"):
+        for subject in load_population(population).subjects():
+            path = SUBJECTS_DIR / f"{subject.id}.json"
+            path.write_text(json.dumps(subject.model_dump(), indent=2) + "\n")
+            written.append(path)
+    return written
+
+
+SCHEMAS = {"subject.schema.json": Subject, "population.schema.json": Population}
+DOCS_DIR = Path(__file__).resolve().parents[2] / "docs"
+
+
+def json_schemas() -> dict[str, str]:
+    """The published JSON Schemas of the subject and population documents, by file name."""
+    return {name: json.dumps(model.model_json_schema(), indent=2) + "\n" for name, model in SCHEMAS.items()}
+
+
+if __name__ == "__main__":  # python -m ultradp.sim.population: regenerate what is derived
+    for path in write_named_subjects():
+        print(path)
+    for name, text in json_schemas().items():
+        (DOCS_DIR / name).write_text(text)
+        print(DOCS_DIR / name)
