@@ -100,3 +100,17 @@ def test_scan_with_a_bad_subject_exits_2_and_writes_nothing(tmp_path):
     result = _scan_cli("--policy", "nobody", "--out", str(tmp_path / "out"))
     assert result.returncode == 2 and "unknown policy 'nobody'" in result.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_us_sweep_writes_a_montage_and_an_h264_video(tmp_path, capsys):
+    import av
+    import cv2
+
+    assert main(["us-sweep", "--subject", "train-03", "--out", str(tmp_path), "--frames", "12"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    montage = cv2.imread(result["montage"])
+    assert montage.shape == (512, 2048, 3) and montage.std() > 20
+    with av.open(result["video"]) as container:
+        stream = container.streams.video[0]
+        assert stream.codec_context.name == "h264"
+        assert sum(1 for _ in container.decode(stream)) == 12

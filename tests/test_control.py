@@ -101,3 +101,13 @@ def test_reference_respects_the_speed_limit(subject):
         speeds.append(np.linalg.norm(env.reference.pose[:3, 3] - before) / 0.001)
     assert max(speeds) <= env.config.safety.max_speed_m_s + 1e-9
     assert np.linalg.norm(env.reference.pose[:3, 3] - start[:3, 3]) > 0.01
+
+
+def test_the_ultrasound_observation_comes_from_the_simulator(subject):
+    env = harsh_env(subject)
+    obs = env.reset(None)
+    assert obs.us.dtype == np.uint8 and obs.us.shape == (128, 128)
+    assert obs.us.max() == 0 and env.truth.contact_fraction == 0.0  # in the air: black
+    run_for(env, 6.0, hold_chunk(env, 3.0))
+    obs = env.observe()
+    assert obs.us.mean() > 40 and env.truth.contact_fraction >= 0.8

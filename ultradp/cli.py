@@ -2,6 +2,8 @@
 
 ``ultradp scan``: run one scan in lockstep, record the episode, print a one-line JSON summary.
 
+``ultradp us-sweep``: ultrasound frames along a subject's neck, as a montage and a video.
+
 ``ultradp tissue``: tabulate a subject's probe–skin response (F/δ against the document's
 stiffness, and how many array elements touch at a given force and roll).
 
@@ -162,6 +164,58 @@ def _scan(args: argparse.Namespace) -> int:
     return 0
 
 
+def _us_sweep(args: argparse.Namespace) -> int:
+    from ultradp.data.video import write_mp4
+    from ultradp.sim.scene import SceneConfig
+    from ultradp.sim.ultrasound import UltrasoundConfig
+
+    subject = _subject(args)
+    config = SceneConfig(ultrasound=UltrasoundConfig(width_px=args.size, height_px=args.size))
+    scene = Scene(subject, seed=args.seed, config=config)
+    zero = np.zeros(3)
+
+    def frame(s_m: float, force_n: float, roll_rad: float = 0.0, lift_m: float | None = None) -> np.ndarray:
+        if lift_m is None:  # bisect the indentation that gives force_n
+            lo, hi = 0.0, 0.02
+            for _ in range(30):
+                mid = 0.5 * (lo + hi)
+                pose = scene.probe_pose_over_artery(s_m, mid, roll_rad=roll_rad)
+                fz = scene.tissue.evaluate(pose[:3, 3], pose[:3, :3], zero, zero).wrench_probe[2]
+                lo, hi = (mid, hi) if fz < force_n else (lo, mid)
+        else:
+            pose = scene.probe_pose_over_artery(s_m, -lift_m, roll_rad=roll_rad)
+        contact = scene.tissue.evaluate(pose[:3, 3], pose[:3, :3], zero, zero)
+        return scene.ultrasound.render(pose, contact, 0.0)
+
+    def caption(image: np.ndarray, text: str) -> np.ndarray:
+        out = cv2.cvtColor(cv2.resize(image, (256, 256), interpolation=cv2.INTER_LINEAR), cv2.COLOR_GRAY2BGR)
+        cv2.putText(out, text, (6, 250), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (80, 220, 255), 1, cv2.LINE_AA)
+        return out
+
+    bif = subject.bifurcation_height_m
+    heights = np.linspace(0.0, min(bif + 0.02, subject.neck_length_m - 0.005), args.frames)
+    sweep = [frame(s, args.force_n) for s in heights]
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    picks = np.linspace(0, len(sweep) - 1, 8).astype(int)
+    row1 = [caption(sweep[i], f"{(heights[i] - bif) * 1000:+.0f} mm from bif.") for i in picks]
+    mid = max(0.015, bif - 0.03)
+    conditions = [
+        (frame(mid, 1.0), "1 N"), (frame(mid, 4.0), "4 N"), (frame(mid, 0.3), "0.3 N: light touch"),
+        (frame(mid, args.force_n, roll_rad=np.radians(10)), "10 deg roll"), (frame(mid, 0.0, lift_m=0.003), "lifted"),
+        (frame(bif - 0.008, args.force_n), "8 mm below bif."), (frame(bif + 0.004, args.force_n), "4 mm above bif."),
+        (frame(bif + 0.012, args.force_n), "12 mm above bif."),
+    ]  # fmt: skip
+    row2 = [caption(image, text) for image, text in conditions]
+    montage = np.vstack([np.hstack(row1), np.hstack(row2)])
+    png = out / f"{subject.id}-sweep.png"
+    cv2.imwrite(str(png), montage)
+    mp4 = out / f"{subject.id}-sweep.mp4"
+    write_mp4(sweep, mp4, fps=10)
+    print(json.dumps({"subject": subject.id, "montage": str(png), "video": str(mp4), "frames": len(sweep)}))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="ultradp", description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest="command", required=True)
@@ -185,6 +239,14 @@ def main(argv: list[str] | None = None) -> int:
     scan.add_argument("--seed", type=int, default=0, help="trial seed (placement, sensor noise, policy)")
     scan.add_argument("--config", help="JSON configuration (EnvConfig: controller, safety, scene, ...)")
     scan.set_defaults(run=_scan)
+    sweep = commands.add_parser("us-sweep", help="ultrasound frames along the neck: a montage PNG and an H.264 MP4")
+    sweep.add_argument("--subject", default="default", help="subject name or path to a subject document")
+    sweep.add_argument("--out", required=True, help="folder for the montage and the video")
+    sweep.add_argument("--seed", type=int, default=0, help="trial seed (placement, electronic noise)")
+    sweep.add_argument("--force-n", type=float, default=2.5, help="contact force of the sweep (N)")
+    sweep.add_argument("--frames", type=int, default=60, help="frames along the neck")
+    sweep.add_argument("--size", type=int, default=128, help="image size (pixels)")
+    sweep.set_defaults(run=_us_sweep)
     args = parser.parse_args(argv)
     try:
         return args.run(args)

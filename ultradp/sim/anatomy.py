@@ -29,7 +29,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ultradp.geometry import rot_x
 from ultradp.robot_description import TOOL
 from ultradp.sim.body import FLATTEN_ANGLE_RAD, BodyGeometry, NeckSurface
 from ultradp.sim.subject import Subject
@@ -199,12 +198,3 @@ class AnatomyMotion:
 def face_pressure_pa(indentation_m: np.ndarray, stiffness_n_per_m: float) -> np.ndarray:
     """Per array element, the pressure (Pa) of the elastic bed: k·δ over the face's area."""
     return stiffness_n_per_m * np.maximum(indentation_m, 0.0) / (TOOL.face_length_m * TOOL.face_width_m)
-
-
-def twist(angle_at_top: float, length_m: float, q: np.ndarray) -> np.ndarray:
-    """Rotate subject-frame points about the neck axis by angle · clip(x / length, 0, 1)."""
-    out = np.array(q, dtype=float)
-    for i, point in enumerate(np.atleast_2d(out)):
-        fraction = min(max(point[0] / length_m, 0.0), 1.0)
-        np.atleast_2d(out)[i] = rot_x(angle_at_top * fraction) @ point
-    return out

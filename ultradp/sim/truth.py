@@ -18,6 +18,7 @@ from ultradp.robot_description import TOOL
 from ultradp.sim.anatomy import COMPRESSION_DEPTH_M, Anatomy, AnatomyMotion
 from ultradp.sim.body import NeckSurface
 from ultradp.sim.tissue import ContactState
+from ultradp.sim.ultrasound import ARTERY
 
 BIFURCATION_REGION_M = 0.010  # the CCA counts as "in the image" up to 10 mm past the bifurcation
 
@@ -79,7 +80,5 @@ def frame_truth(anatomy: Anatomy, motion: AnatomyMotion, neck: NeckSurface, face
 
 def arterial_lumens(labels: np.ndarray, min_pixels: int = 6) -> int:
     """How many separate arterial lumens the tissue map shows."""
-    from ultradp.sim.ultrasound import ARTERY
-
     count, _, stats, _ = cv2.connectedComponentsWithStats((labels == ARTERY).astype(np.uint8), connectivity=4)
     return int(np.sum(stats[1:, cv2.CC_STAT_AREA] >= min_pixels))

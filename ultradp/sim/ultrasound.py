@@ -40,7 +40,7 @@ import numpy as np
 
 from ultradp.documents import StrictModel, bounded
 from ultradp.robot_description import TOOL
-from ultradp.sim.anatomy import Anatomy, AnatomyMotion
+from ultradp.sim.anatomy import Anatomy, AnatomyMotion, face_pressure_pa
 from ultradp.sim.body import NeckSurface, neck_signed_distance
 from ultradp.sim.tissue import ContactState
 
@@ -141,8 +141,6 @@ class UltrasoundSimulator:
 def _pressure_over(anatomy: Anatomy, face_subject: np.ndarray, contact: ContactState, stiffness: float) -> float:
     """The probe's pressure (Pa) over the IJV: that of the element above it, decaying over
     5 mm beyond the face's ends."""
-    from ultradp.sim.anatomy import face_pressure_pa
-
     plane_point = anatomy.cca_start + anatomy.cca_dir * ((face_subject[:3, 3] - anatomy.cca_start) @ anatomy.cca_dir)
     ijv = plane_point + anatomy.lateral * anatomy.ijv_offset[0] + anatomy.superficial * anatomy.ijv_offset[1]
     y = (ijv - face_subject[:3, 3]) @ face_subject[:3, 1]
