@@ -6,12 +6,13 @@ Prints a table and writes ``benchmarks/results/sim_speed.json``:
   the bare ``mj_step`` of the same model is measured in the same run as the baseline.
 - ``render_ms``: one 128×128 RGB-D frame with the depth mask.
 - ``real_time_factor``: simulated / wall time of a 30 s scripted scan with the wrist RGB-D and
-  the ultrasound placeholder at 10 Hz (the lockstep loop of ``ultradp scan``, policy included,
+  the B-mode image at 10 Hz (the lockstep loop of ``ultradp scan``, policy included,
   recorder excluded); ``recorded_real_time_factor`` the same with the episode recorder;
   ``control_only_real_time_factor`` without any observation images (physics, tissue and
   control alone).
 - ``step_us``: one control step split into physics, dynamics (Pinocchio), control (reference,
-  safety, control law) and rendering (amortised over the 100 steps of an observation).
+  safety, control law) and rendering (wrist RGB-D and B-mode, amortised over the 100 steps of
+  an observation).
   Physics and dynamics are timed alone at the same states; control is the rest of a step.
 
 Each figure is a median over repeated blocks; the machines are shared and noisy, so compare
@@ -71,8 +72,9 @@ def _timed_steps(scene: Scene, hold: JointHold, steps: int) -> float:
 
 
 def _scan_real_time_factor(render: bool, seconds: float) -> tuple[float, float]:
-    """(real-time factor, mean control step µs) of the scripted scan loop for ``seconds``."""
-    env = ScanEnv(load_subject("default"), EnvConfig(render_camera=render))
+    """(real-time factor, mean control step µs) of the scripted scan loop for ``seconds``,
+    with or without the observation images (wrist RGB-D and B-mode)."""
+    env = ScanEnv(load_subject("default"), EnvConfig(render_camera=render, render_ultrasound=render))
     policy = ScriptedPolicy()
     history = [env.reset(0)]
     policy.reset(0)

@@ -15,7 +15,6 @@ Limits are configuration (:class:`SafetyLimits`) and may only be tightened at ru
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Annotated, Any
 
@@ -114,14 +113,14 @@ class SafetyMonitor:
             self._active.discard(key)
         return present
 
-    def check_step(self, t: float, wrench: np.ndarray, q: np.ndarray, dq: np.ndarray, position: np.ndarray,
+    def check_step(self, t: float, wrench: np.ndarray, joints_ok: bool, position: np.ndarray,
                    velocity: np.ndarray, robot_contacts: list) -> str | None:  # fmt: skip
         """The response this step's readings demand: ``"retract"``, ``"hold"`` or None.
 
-        ``wrench`` is the F/T reading (probe frame), ``position`` and ``velocity`` the probe
-        face's (world, from the kinematics), ``robot_contacts`` the links touching the subject."""
+        ``wrench`` is the F/T reading (probe frame), ``joints_ok`` whether the joint state is
+        finite, ``position`` and ``velocity`` the probe face's (world, from the kinematics),
+        ``robot_contacts`` the links touching the subject."""
         lim = self.limits
-        joints_ok = math.isfinite(float(q.sum() + dq.sum()))
         if self._edge(t, "sensor_fault", not joints_ok, "hold", key="joints", sensor="joint_state"):
             return "hold"
         touching = [c for c in robot_contacts if c.touches_subject] if robot_contacts else []

@@ -100,8 +100,10 @@ def _cross_section(geometry: BodyGeometry) -> tuple[np.ndarray, np.ndarray, np.n
 
 
 @numba.njit(cache=True)
-def neck_signed_distance(x, y, z, r_table, dr_table, step, length):  # pragma: no cover - compiled
-    """First-order signed distance (m) of one subject-frame point to the neck surface."""
+def neck_point_distance(x, y, z, r_table, dr_table, step, length):  # pragma: no cover - compiled
+    """First-order signed distance (m) of one subject-frame point to the neck surface
+    ρ = r(θ)·s(x), and the outward unit normal there: with F = ρ − r(θ)s(x),
+    d = F/|∇F| and n = ∇F/|∇F|, ∇F = (−r s'(x), e_ρ − (s r'/ρ) e_θ)."""
     rho = max(math.sqrt(y * y + z * z), 1e-9)
     f = (math.atan2(y, z) + math.pi) / step
     f0 = math.floor(f)
@@ -117,38 +119,20 @@ def neck_signed_distance(x, y, z, r_table, dr_table, step, length):  # pragma: n
     gx = -r * ds
     gy = (y + tangential * z) / rho
     gz = (z - tangential * y) / rho
-    return (rho - r * s) / math.sqrt(gx * gx + gy * gy + gz * gz)
+    norm = math.sqrt(gx * gx + gy * gy + gz * gz)
+    return (rho - r * s) / norm, gx / norm, gy / norm, gz / norm
 
 
 @numba.njit(cache=True)
 def neck_distance(q, r_table, dr_table, step, length, distance, normal):  # pragma: no cover - compiled
-    """First-order signed distance (m) and outward unit normal of points ``q`` (N×3, subject
-    frame) to the neck surface ρ = r(θ)·s(x), written into ``distance`` and ``normal``.
-
-    With F = ρ − r(θ)s(x): d = F/|∇F| and n = ∇F/|∇F|, ∇F = (−r s'(x), e_ρ − (s r'/ρ) e_θ)."""
-    n_theta = r_table.shape[0]
+    """:func:`neck_point_distance` for points ``q`` (N×3, subject frame), into ``distance`` and
+    ``normal``."""
     for i in range(q.shape[0]):
-        x, y, z = q[i, 0], q[i, 1], q[i, 2]
-        rho = max(np.sqrt(y * y + z * z), 1e-9)
-        f = (np.arctan2(y, z) + np.pi) / step
-        f0 = np.floor(f)
-        w = f - f0
-        i0 = int(f0) % n_theta
-        i1 = (i0 + 1) % n_theta
-        r = (1.0 - w) * r_table[i0] + w * r_table[i1]
-        dr = (1.0 - w) * dr_table[i0] + w * dr_table[i1]
-        xc = min(max(x, 0.0), length)
-        s = 1.0 + NECK_TAPER * (0.5 - xc / length)
-        ds = -NECK_TAPER / length if 0.0 <= x <= length else 0.0
-        tangential = -s * dr / rho
-        gx = -r * ds
-        gy = (y + tangential * z) / rho
-        gz = (z - tangential * y) / rho
-        norm = np.sqrt(gx * gx + gy * gy + gz * gz)
-        distance[i] = (rho - r * s) / norm
-        normal[i, 0] = gx / norm
-        normal[i, 1] = gy / norm
-        normal[i, 2] = gz / norm
+        d, nx, ny, nz = neck_point_distance(q[i, 0], q[i, 1], q[i, 2], r_table, dr_table, step, length)
+        distance[i] = d
+        normal[i, 0] = nx
+        normal[i, 1] = ny
+        normal[i, 2] = nz
 
 
 class NeckSurface:

@@ -64,6 +64,7 @@ class EnvConfig(StrictModel):
     reference_lowpass_s: Annotated[float, bounded(0.005, 0.5, "s", "time constant of the reference filter")] = 0.05
     trace_decimation: Annotated[int, bounded(1, 100, "steps", "controller trace every N ms")] = 10
     render_camera: bool = True
+    render_ultrasound: bool = True  # off only to time the control loop alone (no images, no image truth)
     controller_probe_mass_scale: Annotated[
         float, bounded(0.5, 1.5, "", "probe mass in the controller's model / true mass (model error)")
     ] = 1.0
@@ -228,7 +229,11 @@ class ScanEnv:
         """The observation now; the frame's ground truth goes to ``self.truth`` (not to policies)."""
         scene = self.scene
         rgbd = scene.render_camera().masked_rgbd() if self.config.render_camera else _blank_rgbd(self.config)
-        us, labels = scene.render_ultrasound()
+        if self.config.render_ultrasound:
+            us, labels = scene.render_ultrasound()
+        else:
+            shape = (self.config.scene.ultrasound.height_px, self.config.scene.ultrasound.width_px)
+            us, labels = np.zeros(shape, np.uint8), np.zeros(shape, np.int8)
         self.truth = scene.ground_truth(labels)
         return Observation(
             t=round(scene.time, 9),
@@ -272,8 +277,8 @@ class ScanEnv:
                     setattr(state, name, self._faults[name](t, getattr(state, name).copy()))
         self.last_wrench = wrench
         ctl = self.controller
-        response = self.monitor.check_step(t, wrench, state.q, state.dq, ctl.pose[:3, 3], ctl.velocity,
-                                           scene.robot_contacts)  # fmt: skip
+        joints_ok = math.isfinite(float(state.q.sum() + state.dq.sum()))
+        response = self.monitor.check_step(t, wrench, joints_ok, ctl.pose[:3, 3], ctl.velocity, scene.robot_contacts)
         if response == "retract" and self.state not in (EnvState.RETRACTING, EnvState.RESTING):
             self._start_retract(f"safety:{self.monitor.events[-1].kind}")
         elif response == "hold":
@@ -292,7 +297,7 @@ class ScanEnv:
                 scene.hand_wrench = hand_wrench(cfg.hand, ctl.pose, target, com, velocity)
             else:
                 scene.hand_wrench = np.zeros(6)  # the robot retracts on its own
-        if math.isfinite(float(state.q.sum() + state.dq.sum())):
+        if joints_ok:
             tau = ctl.update(state.q, state.dq, fz, target, force)
         else:
             tau = self.robot.gravity(np.nan_to_num(state.q))  # never a command from a faulty reading

@@ -136,6 +136,8 @@ class Scene:
         rng = np.random.default_rng(np.random.SeedSequence([0x5E45] + ([] if seed is None else [seed])))
         self._breathing_phase = float(rng.uniform(0.0, 2 * np.pi))
         self._rest_pose = self.world_from_subject.copy()
+        self._rest_position = tuple(self._rest_pose[:3, 3])
+        self._anterior = tuple(self._rest_pose[:3, 2])
         self.skin_velocity = np.zeros(3)
         self._face_velocity = np.zeros(6)
         self.ft_sensor = ForceTorqueSensor(self.model, self.probe_body, config.force_torque, rng)
@@ -317,13 +319,14 @@ class Scene:
             return
         omega = 2 * math.pi * self.subject.breathing_rate_hz
         phase = omega * self.data.time + self._breathing_phase
-        anterior = self._rest_pose[:3, 2]
         amplitude = self.subject.breathing_amplitude_m
-        position = self._rest_pose[:3, 3] + (amplitude * math.sin(phase)) * anterior
+        rise, rate = amplitude * math.sin(phase), amplitude * omega * math.cos(phase)
+        (rx, ry, rz), (ax, ay, az) = self._rest_position, self._anterior
+        position = (rx + rise * ax, ry + rise * ay, rz + rise * az)
         self.world_from_subject[:3, 3] = position
         self.neck.world_from_subject[:3, 3] = position
         self.data.mocap_pos[0] = position
-        self.skin_velocity = (amplitude * omega * math.cos(phase)) * anterior
+        self.skin_velocity[:] = (rate * ax, rate * ay, rate * az)
 
     def _update_state(self) -> None:
         m, d = self.model, self.data

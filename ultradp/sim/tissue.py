@@ -25,7 +25,7 @@ import numpy as np
 
 from ultradp.documents import StrictModel, bounded
 from ultradp.robot_description import TOOL
-from ultradp.sim.body import NeckSurface, neck_distance
+from ultradp.sim.body import NeckSurface, neck_point_distance
 
 
 class TissueParams(StrictModel):
@@ -138,28 +138,32 @@ def _elastic_bed(  # pragma: no cover - compiled
     per array element the max indentation and the fraction of its rows touching. Returns
     whether any element touches."""
     n = elements.shape[0]
-    Rs = np.ascontiguousarray(world_from_subject[:3, :3])
-    ps = world_from_subject[:3, 3].copy()
-    offsets = elements @ np.ascontiguousarray(face_R.T)
-    q = (face_pos + offsets - ps) @ Rs
-    distance = np.empty(n)
-    normal_s = np.empty((n, 3))
-    neck_distance(q, r_table, dr_table, step, length, distance, normal_s)
-    normal = normal_s @ Rs.T
+    Rs = world_from_subject[:3, :3]
+    ps = world_from_subject[:3, 3]
     any_touch = False
     for i in range(n):
-        d = -distance[i]
+        ex, ey = elements[i, 0], elements[i, 1]  # the face is flat: element z = 0
+        ox = face_R[0, 0] * ex + face_R[0, 1] * ey
+        oy = face_R[1, 0] * ex + face_R[1, 1] * ey
+        oz = face_R[2, 0] * ex + face_R[2, 1] * ey
+        wx, wy, wz = face_pos[0] + ox - ps[0], face_pos[1] + oy - ps[1], face_pos[2] + oz - ps[2]
+        qx = Rs[0, 0] * wx + Rs[1, 0] * wy + Rs[2, 0] * wz  # into the subject frame
+        qy = Rs[0, 1] * wx + Rs[1, 1] * wy + Rs[2, 1] * wz
+        qz = Rs[0, 2] * wx + Rs[1, 2] * wy + Rs[2, 2] * wz
+        distance, sx, sy, sz = neck_point_distance(qx, qy, qz, r_table, dr_table, step, length)
+        d = -distance
         if d <= 0.0:
             continue
         any_touch = True
         j = i // n_elevation
         coupling[j] += 1.0 / n_elevation
         indentation[j] = max(indentation[j], d)
-        ox, oy, oz = offsets[i, 0], offsets[i, 1], offsets[i, 2]
         vx = lin_vel[0] + ang_vel[1] * oz - ang_vel[2] * oy - skin_vel[0]
         vy = lin_vel[1] + ang_vel[2] * ox - ang_vel[0] * oz - skin_vel[1]
         vz = lin_vel[2] + ang_vel[0] * oy - ang_vel[1] * ox - skin_vel[2]
-        nx, ny, nz = normal[i, 0], normal[i, 1], normal[i, 2]
+        nx = Rs[0, 0] * sx + Rs[0, 1] * sy + Rs[0, 2] * sz  # the normal back into world
+        ny = Rs[1, 0] * sx + Rs[1, 1] * sy + Rs[1, 2] * sz
+        nz = Rs[2, 0] * sx + Rs[2, 1] * sy + Rs[2, 2] * sz
         rate = -(vx * nx + vy * ny + vz * nz)  # δ̇
         extra = max(d - onset, 0.0)
         f_n = max(k_e * (d + extra * extra / (2.0 * stiffening_length)) + c_e * rate, 0.0)

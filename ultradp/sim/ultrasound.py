@@ -41,7 +41,7 @@ import numpy as np
 from ultradp.documents import StrictModel, bounded
 from ultradp.robot_description import TOOL
 from ultradp.sim.anatomy import Anatomy, AnatomyMotion, face_pressure_pa
-from ultradp.sim.body import NeckSurface, neck_signed_distance
+from ultradp.sim.body import NeckSurface, neck_point_distance
 from ultradp.sim.tissue import ContactState
 
 GEL, SKIN, FAT, MUSCLE, SCM, ARTERY, WALL, VEIN, THYROID, CARTILAGE, AIR, BONE = range(12)
@@ -273,7 +273,7 @@ def _render(face, packed, dynamic, r_table, dr_table, step, length, coupling, in
             px = face[0, 3] + R[0, 1] * y + R[0, 2] * z - beam[0] * shift
             py = face[1, 3] + R[1, 1] * y + R[1, 2] * z - beam[1] * shift
             pz = face[2, 3] + R[2, 1] * y + R[2, 2] * z - beam[2] * shift
-            depth = -neck_signed_distance(px, py, pz, r_table, dr_table, step, length)
+            depth = -neck_point_distance(px, py, pz, r_table, dr_table, step, length)[0]
             ry, rz = c * py + s * pz, -s * py + c * pz  # rotated by −angle about x: the rest frame
             label = _label(px, ry, rz, packed, cca_scale, ijv_scale, depth)
             labels[i, j] = label
