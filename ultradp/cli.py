@@ -143,6 +143,8 @@ def _scan(args: argparse.Namespace) -> int:
         policy = make_policy(args.policy)
     except KeyError as error:
         raise UsageError(str(error).strip("'\"")) from None
+    if getattr(policy, "mode", None) and not (args.config and "mode" in json.loads(Path(args.config).read_text())):
+        config = config.model_copy(update={"mode": policy.mode})  # a demonstrator records in its own mode
     out = Path(args.out)
     episode = out / f"{subject.id}-{policy.name}-seed{args.seed}.zarr"
     if episode.exists():

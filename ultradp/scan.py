@@ -29,6 +29,8 @@ def run_scan(subject: Subject, policy: Policy, config: EnvConfig, seed: int | No
     env = ScanEnv(subject, config)
     obs = env.reset(seed)
     policy.reset(seed)
+    if hasattr(policy, "bind"):  # a demonstrator: it receives the ground truth (docs/expert.md)
+        policy.bind(env.oracle)
     metadata = {
         "subject": subject.model_dump(),
         "seed": seed,
@@ -80,6 +82,8 @@ def run_scan(subject: Subject, policy: Policy, config: EnvConfig, seed: int | No
         "stop_t_s": env.stop_time,
         "episode": str(episode_path),
     }
+    if hasattr(policy, "diagnostics"):
+        writer.set_metadata(policy_diagnostics=policy.diagnostics())
     writer.close(env.end_reason, summary)
     env.scene.close()
     verdict = judge_episode(Episode(episode_path))

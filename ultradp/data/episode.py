@@ -165,6 +165,10 @@ class EpisodeWriter:
         self._attrs["events"] = list(self._events)
         self.group.attrs.put(self._attrs)
 
+    def set_metadata(self, **values: Any) -> None:
+        """Add attributes (written with the next flush)."""
+        self._attrs.update(_jsonable(values))
+
     def close(self, end_reason: str, summary: dict[str, Any]) -> None:
         """Flush everything and mark the episode complete."""
         self._attrs.update(status="complete", end_reason=end_reason, ended_at=utc_now(), summary=_jsonable(summary))

@@ -5,10 +5,12 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from ultradp.policies.base import Policy
+from ultradp.policies.expert import ExpertPolicy
 from ultradp.policies.scripted import ScriptedPolicy
 
 POLICIES: dict[str, Callable[[], Policy]] = {
     "scripted": ScriptedPolicy,
+    "expert": ExpertPolicy,
 }
 
 

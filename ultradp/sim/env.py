@@ -81,6 +81,18 @@ class Observation:
     wrench: np.ndarray  # contact wrench, probe frame, at the face (N, N·m)
 
 
+class Oracle:
+    """Ground truth for demonstrators only (the scripted sonographer): the truth of the last
+    observation (``ultradp.sim.truth.FrameTruth``). Policies that learn never receive one."""
+
+    def __init__(self, env: ScanEnv):
+        self._env = env
+
+    @property
+    def truth(self):
+        return self._env.truth
+
+
 class EnvState(IntEnum):
     RUNNING = 0  # following the policy's chunks
     HOLDING = 1  # a dry action stream or a faulty reading: holding the pose
@@ -158,6 +170,10 @@ class ScanEnv:
             update={"approach_speed_m_s": min(cfg.controller.approach_speed_m_s, cfg.safety.approach_speed_m_s)}
         )
         return gains.data_collection() if mode == "data_collection" else gains
+
+    @property
+    def oracle(self) -> Oracle:
+        return Oracle(self)
 
     @property
     def done(self) -> bool:

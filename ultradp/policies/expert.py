@@ -1,0 +1,208 @@
+"""The scripted sonographer (``expert``): the demonstrator of docs/expert.md.
+
+It has oracle access (``bind(oracle)``) to the trial's per-frame ground truth and records in
+the data-collection mode: its chunks are the sonographer's intended hand motion, relative
+poses in the probe frame. Every number below is the behaviour model's (docs/expert.md).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from ultradp.control.actions import ACTION_DIM, OBSERVATION_DT_S
+from ultradp.eval.judge import CENTRED_FRACTION_OF_WIDTH, CONTACT_CLEAR
+from ultradp.geometry import rot_x
+from ultradp.policies.base import IDENTITY_POSE, PolicyOutput
+from ultradp.sim.env import Observation, Oracle
+
+STRATEGIES = ("press harder", "tilt", "slide back")
+STRATEGY_SHARES = (0.4, 0.3, 0.3)
+DEGRADED_FOR_S = 0.3  # before a correction is drawn
+CORRECTION_S = 1.0
+PRESS_EXTRA_N = 1.2
+TILT_RAD = math.radians(4.0)
+SLIDE_BACK_M = 0.005
+ALIGN_STEP_M = 0.003  # per Δt while aligning in the air
+IMAGE_WIDTH_M = 0.038
+LAPSES_PER_MIN = 2.0
+LAPSE_RECOVERY_S = 1.5  # a roll slip levels out with this time constant
+
+
+@dataclass(frozen=True)
+class ExpertStyle:
+    """One scan's way of scanning (drawn from the seed)."""
+
+    speed_m_s: float
+    force_n: float
+    centring_gain: float
+    lateral_bias_m: float
+    roll_rad: float
+    stop_margin_m: float
+    settle_s: float
+    tremor_m_per_sqrt_s: float = 0.0004
+
+    @classmethod
+    def draw(cls, rng: np.random.Generator) -> ExpertStyle:
+        return cls(
+            speed_m_s=float(rng.uniform(0.002, 0.004)),
+            force_n=float(rng.uniform(1.5, 4.0)),
+            centring_gain=float(rng.uniform(0.3, 0.6)),
+            lateral_bias_m=float(rng.normal(0.0, 0.0005)),
+            roll_rad=float(rng.normal(0.0, math.radians(2.0))),
+            stop_margin_m=float(rng.uniform(0.0, 0.005)),
+            settle_s=float(rng.uniform(0.5, 1.5)),
+        )
+
+
+def _action(dx: float = 0.0, dy: float = 0.0, roll: float = 0.0, force: float = 0.0) -> np.ndarray:
+    action = np.zeros(ACTION_DIM)
+    action[:9] = IDENTITY_POSE
+    action[:3] = (dx, dy, 0.0)
+    if roll:
+        R = rot_x(roll)
+        action[3:9] = np.concatenate([R[:, 0], R[:, 1]])
+    action[11] = force
+    return action
+
+
+class ExpertPolicy:
+    name = "expert"
+    mode = "data_collection"  # how its scans are recorded (docs/expert.md)
+
+    def __init__(self, horizon: int = 16, n_exec: int = 4):
+        self.horizon = horizon
+        self.n_exec = n_exec
+        self.oracle: Oracle | None = None
+        self.reset(None)
+
+    def bind(self, oracle: Oracle) -> None:
+        """Give the demonstrator its ground truth (called by the loop after ``reset``)."""
+        self.oracle = oracle
+
+    def reset(self, seed: int | None) -> None:
+        self._rng = np.random.default_rng(np.random.SeedSequence([0xE4, 0x9E] + ([] if seed is None else [seed])))
+        self.style = ExpertStyle.draw(self._rng)
+        self.phase = "align"
+        self._since = 0.0
+        self._degraded_since: float | None = None
+        self._correction: tuple[str, float] | None = None  # (strategy, start time)
+        self._tilt_sign = 1.0
+        self._roll = 0.0  # roll applied so far, relative to the start of the ascent
+        self.corrections: list[tuple[float, str]] = []
+        times = np.cumsum(self._rng.exponential(60.0 / LAPSES_PER_MIN, size=16))
+        self._lapses: list[tuple[float, str, float]] = []  # (start, "slip" | "roll", signed size)
+        for t in times[times < 90.0]:
+            sign = float(self._rng.choice([-1.0, 1.0]))
+            if self._rng.uniform() < 0.5:
+                self._lapses.append((float(t), "slip", sign * float(self._rng.uniform(0.004, 0.006))))
+            else:
+                self._lapses.append(
+                    (float(t), "roll", sign * float(self._rng.uniform(math.radians(6), math.radians(9))))
+                )
+        self._lapse_index = 0
+
+    def diagnostics(self) -> dict:
+        """What the recorder keeps of the expert: its style and every correction."""
+        return {"style": vars(self.style), "corrections": [{"t": t, "strategy": s} for t, s in self.corrections]}
+
+    # ------------------------------------------------------------------ the scan
+    def act(self, history: Sequence[Observation]) -> PolicyOutput:
+        if self.oracle is None:
+            raise RuntimeError("the expert needs its oracle: call bind(oracle) after reset")
+        obs, truth, st = history[-1], self.oracle.truth, self.style
+        t = obs.t
+        error = truth.cca_lateral_m - st.lateral_bias_m  # Δy that centres the artery (brief §2)
+        if self.phase == "align":
+            if abs(error) <= 0.001:
+                self.phase, self._since = "approach", t
+            else:
+                step = float(np.clip(error, -ALIGN_STEP_M, ALIGN_STEP_M))
+                return PolicyOutput(self._chunk([_action(dy=step)]))
+        if self.phase == "approach":
+            if obs.wrench[2] >= 0.8 * st.force_n:
+                self.phase, self._since = "settle", t
+            return PolicyOutput(self._chunk([], force=st.force_n))
+        if self.phase == "settle":
+            if t - self._since >= st.settle_s:
+                self.phase = "ascend"
+            return PolicyOutput(self._chunk([], force=st.force_n))
+        if truth.bifurcation_in_view and truth.bifurcation_offset_m >= st.stop_margin_m:
+            return PolicyOutput(None, done=True)
+        return PolicyOutput(self._ascend(obs, truth, error))
+
+    def _ascend(self, obs: Observation, truth, error: float) -> np.ndarray:
+        st = self.style
+        force = st.force_n + 1.5 * (1.0 - truth.contact_fraction)
+        self._update_correction(obs, truth, error)
+        dx, tilt = st.speed_m_s * OBSERVATION_DT_S, 0.0
+        if self._correction is not None:
+            kind, _ = self._correction
+            if kind == "press harder":
+                force += PRESS_EXTRA_N
+            elif kind == "tilt":
+                tilt = self._tilt_sign * TILT_RAD
+            else:  # slide back
+                dx = -SLIDE_BACK_M * OBSERVATION_DT_S / CORRECTION_S
+        slip, roll_slip = self._lapses_at(obs.t)
+        goal = st.roll_rad + tilt + roll_slip  # the probe's roll relative to the start of the ascent
+        roll, self._roll = goal - self._roll, goal
+        force = float(np.clip(force, 1.0, 5.0))
+        actions = []
+        for k in range(self.n_exec):
+            tremor = self._rng.normal(0.0, st.tremor_m_per_sqrt_s) * math.sqrt(OBSERVATION_DT_S)
+            dy = st.centring_gain * error / self.n_exec + tremor + (slip if k == 0 else 0.0)
+            actions.append(_action(dx=dx, dy=dy, roll=roll if k == 0 else 0.0, force=force))
+        return self._chunk(actions, force=force, dx=dx)
+
+    def _lapses_at(self, t: float) -> tuple[float, float]:
+        """The hand's lapses (docs/expert.md): a lateral slip (m) starting now, and the roll
+        (rad) left of roll slips, which level out with LAPSE_RECOVERY_S."""
+        slip = 0.0
+        while self._lapse_index < len(self._lapses) and self._lapses[self._lapse_index][0] <= t:
+            start, kind, size = self._lapses[self._lapse_index]
+            if kind == "slip":
+                slip += size
+            self._lapse_index += 1
+        roll = sum(
+            size * math.exp(-(t - start) / LAPSE_RECOVERY_S)
+            for start, kind, size in self._lapses[: self._lapse_index]
+            if kind == "roll"
+        )
+        return slip, roll
+
+    def _tilt_direction(self, obs: Observation, error: float) -> float:
+        """+1 rolls the probe's +y edge into the skin (about +x); toward the side whose
+        columns went black, else away from the artery's side."""
+        dark = obs.us.max(axis=0) == 0
+        half = len(dark) // 2
+        left, right = dark[:half].sum(), dark[half:].sum()
+        if left != right:
+            return 1.0 if right > left else -1.0
+        return -1.0 if error > 0 else 1.0
+
+    def _update_correction(self, obs: Observation, truth, error: float) -> None:
+        t = obs.t
+        centred = truth.cca_in_image and abs(truth.cca_lateral_m) <= CENTRED_FRACTION_OF_WIDTH * IMAGE_WIDTH_M
+        degraded = not (centred and truth.contact_fraction >= CONTACT_CLEAR)
+        if self._correction is not None:
+            if t - self._correction[1] < CORRECTION_S - 1e-9:
+                return
+            self._correction, self._degraded_since = None, None
+        if not degraded:
+            self._degraded_since = None
+            return
+        self._degraded_since = t if self._degraded_since is None else self._degraded_since
+        if t - self._degraded_since >= DEGRADED_FOR_S - 1e-9:
+            kind = STRATEGIES[int(self._rng.choice(len(STRATEGIES), p=STRATEGY_SHARES))]
+            self._correction = (kind, t)
+            self._tilt_sign = self._tilt_direction(obs, error)
+            self.corrections.append((t, kind))
+
+    def _chunk(self, actions: list[np.ndarray], force: float = 0.0, dx: float = 0.0) -> np.ndarray:
+        """The plan: the given actions, then the same motion continued, H actions in all."""
+        rest = [_action(dx=dx, force=force) for _ in range(self.horizon - len(actions))]
+        return np.stack(actions + rest)[: self.horizon]
