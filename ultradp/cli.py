@@ -218,6 +218,31 @@ def _us_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+def _dataset_generate(args: argparse.Namespace) -> int:
+    from ultradp.data.generate import generate
+    from ultradp.data.store import StoreError
+
+    bar = None
+    if sys.stderr.isatty():
+        from tqdm import tqdm
+
+        bar = tqdm(unit="scan")
+
+    def progress(done: int, total: int) -> None:
+        bar.total = total
+        bar.update(done - bar.n)
+
+    try:
+        figures = generate(Path(args.out), args.set, args.scans_per_subject, args.seed, args.workers, args.policy,
+                           args.overwrite, progress if bar else None)  # fmt: skip
+    except (StoreError, KeyError) as error:
+        raise UsageError(str(error).strip("'\"")) from None
+    if bar:
+        bar.close()
+    print(json.dumps(figures))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="ultradp", description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest="command", required=True)
@@ -230,6 +255,16 @@ def main(argv: list[str] | None = None) -> int:
     scene.add_argument("--out", default="out", help="folder for the camera image")
     scene.add_argument("--json", action="store_true", help="print the summary as JSON")
     scene.set_defaults(run=_scene)
+    dataset = commands.add_parser("dataset", help="demonstration datasets").add_subparsers(dest="verb", required=True)
+    gen = dataset.add_parser("generate", help="expert demonstrations into an episode store (resumable)")
+    gen.add_argument("--out", required=True, help="dataset folder (episodes/, replay.zarr, dataset.json)")
+    gen.add_argument("--set", default="train", help="subject set: train, paper, validation, unseen, shifted")
+    gen.add_argument("--scans-per-subject", type=int, default=10)
+    gen.add_argument("--seed", type=int, default=0)
+    gen.add_argument("--workers", type=int, default=2)
+    gen.add_argument("--policy", default="expert")
+    gen.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
+    gen.set_defaults(run=_dataset_generate)
     tissue = commands.add_parser("tissue", help="tabulate a subject's tissue response: F/δ and contact vs force")
     tissue.add_argument("--subject", default="default", help="subject name or path to a subject document")
     tissue.add_argument("--height-m", type=float, default=0.05, help="probe height above the clavicle (m)")

@@ -98,7 +98,7 @@ class EpisodeWriter:
         self._committed = dict.fromkeys(self._spec, 0)
         self._events: list[dict] = []
         self._attrs = {"schema": SCHEMA, "software_version": ultradp.__version__, "created_at": utc_now(),
-                       "status": "recording", **_jsonable(metadata)}  # fmt: skip
+                       "status": "recording", **jsonable(metadata)}  # fmt: skip
         self._last_flush = (0.0, time.monotonic())
         self._write_attrs()
 
@@ -136,7 +136,7 @@ class EpisodeWriter:
 
     def add_events(self, events: list[dict]) -> None:
         """Safety events (dicts) since the last call; written with the next flush."""
-        self._events.extend(_jsonable(events))
+        self._events.extend(jsonable(events))
 
     def _push(self, name: str, value: Any) -> None:
         self._buffers[name].append(value)
@@ -167,11 +167,11 @@ class EpisodeWriter:
 
     def set_metadata(self, **values: Any) -> None:
         """Add attributes (written with the next flush)."""
-        self._attrs.update(_jsonable(values))
+        self._attrs.update(jsonable(values))
 
     def close(self, end_reason: str, summary: dict[str, Any]) -> None:
         """Flush everything and mark the episode complete."""
-        self._attrs.update(status="complete", end_reason=end_reason, ended_at=utc_now(), summary=_jsonable(summary))
+        self._attrs.update(status="complete", end_reason=end_reason, ended_at=utc_now(), summary=jsonable(summary))
         self.flush()
 
 
@@ -213,12 +213,12 @@ class Episode:
         return {name: self[name] for name in self.committed}
 
 
-def _jsonable(value: Any) -> Any:
+def jsonable(value: Any) -> Any:
     """Plain, strict JSON types: numpy values become numbers and lists, NaN and ±∞ null."""
     if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
+        return {str(k): jsonable(v) for k, v in value.items()}
     if isinstance(value, list | tuple | np.ndarray):
-        return [_jsonable(v) for v in value]
+        return [jsonable(v) for v in value]
     if isinstance(value, np.generic):
         value = value.item()
     if isinstance(value, float) and not math.isfinite(value):

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import collections
 import json
+import multiprocessing
 import tempfile
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -40,6 +41,9 @@ def _one(job: tuple[dict, int, str]) -> dict:
         "duration_s": summary["duration_s"],
         "mean_fz_n": summary["mean_fz_n"],
         "corrections": corrections,
+        "touched": sorted(
+            {p for e in summary["safety_events"] if e["kind"] == "robot_contact" for p in e["values"]["parts"]}
+        ),
     }
 
 
@@ -54,7 +58,7 @@ def main() -> None:
     args = parser.parse_args()
     subjects = subject_set(args.set)[: args.limit]
     jobs = [(s.model_dump(), args.seed + i, args.policy) for i, s in enumerate(subjects)]
-    with ProcessPoolExecutor(args.workers) as pool:
+    with ProcessPoolExecutor(args.workers, mp_context=multiprocessing.get_context("spawn")) as pool:
         trials = list(pool.map(_one, jobs))
     failures = collections.Counter(t["failure"] or "success" for t in trials)
     result = {

@@ -43,6 +43,7 @@ class ExpertStyle:
     roll_rad: float
     stop_margin_m: float
     settle_s: float
+    start_s_m: float  # where along the CCA it makes contact (above the clavicle)
     tremor_m_per_sqrt_s: float = 0.0004
 
     @classmethod
@@ -55,6 +56,7 @@ class ExpertStyle:
             roll_rad=float(rng.normal(0.0, math.radians(2.0))),
             stop_margin_m=float(rng.uniform(0.0, 0.005)),
             settle_s=float(rng.uniform(0.5, 1.5)),
+            start_s_m=float(rng.uniform(0.02, 0.03)),
         )
 
 
@@ -116,12 +118,13 @@ class ExpertPolicy:
         obs, truth, st = history[-1], self.oracle.truth, self.style
         t = obs.t
         error = truth.cca_lateral_m - st.lateral_bias_m  # Δy that centres the artery (brief §2)
-        if self.phase == "align":
-            if abs(error) <= 0.001:
+        if self.phase == "align":  # in the air: over the artery, at the start height
+            along = st.start_s_m - truth.plane_s_m
+            if abs(error) <= 0.001 and abs(along) <= 0.002:
                 self.phase, self._since = "approach", t
             else:
-                step = float(np.clip(error, -ALIGN_STEP_M, ALIGN_STEP_M))
-                return PolicyOutput(self._chunk([_action(dy=step)]))
+                steps = np.clip([along, error], -ALIGN_STEP_M, ALIGN_STEP_M)
+                return PolicyOutput(self._chunk([_action(dx=float(steps[0]), dy=float(steps[1]))]))
         if self.phase == "approach":
             if obs.wrench[2] >= 0.8 * st.force_n:
                 self.phase, self._since = "settle", t

@@ -1,0 +1,102 @@
+"""``ultradp dataset generate``: expert demonstrations into an episode store.
+
+By default the paper-scale dataset: the 21 training subjects × 10 scans, each scan with its
+own seed (placement, sensor noise, the expert's style), recorded in the data-collection mode,
+in parallel over processes (spawned, so that no OpenGL context or thread is forked). Each scan
+is first a full episode under ``<out>/episodes/``; the
+main process appends finished episodes to ``<out>/replay.zarr`` in plan order, so the store
+is deterministic for a seed. Interrupted, it resumes: committed episodes are kept, an episode
+left incomplete is recorded again.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import shutil
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+from ultradp.data.episode import Episode
+from ultradp.data.store import ReplayBuffer, StoreError, episode_pairs
+from ultradp.policies.registry import make_policy
+from ultradp.scan import run_scan
+from ultradp.sim.env import EnvConfig
+from ultradp.sim.population import subject_set
+from ultradp.sim.subject import Subject
+
+
+@dataclass(frozen=True)
+class Job:
+    subject: dict
+    seed: int
+    episode: str
+    policy: str
+
+
+def plan(subjects: list[Subject], scans_per_subject: int, seed: int, out: Path, policy: str) -> list[Job]:
+    """One job per scan; seeds are disjoint across subjects and scans."""
+    return [
+        Job(s.model_dump(), seed * 1_000_000 + i * 1000 + k, str(out / "episodes" / f"{s.id}-{k:02d}.zarr"), policy)
+        for i, s in enumerate(subjects)
+        for k in range(scans_per_subject)
+    ]
+
+
+def _record(job: Job) -> str:
+    path = Path(job.episode)
+    if path.exists():
+        try:
+            if Episode(path).complete:
+                return job.episode
+        except Exception:  # a partial folder from an interrupted run: record it again
+            pass
+        shutil.rmtree(path)
+    policy = make_policy(job.policy)
+    config = EnvConfig(mode=getattr(policy, "mode", "autonomous"))
+    run_scan(Subject.from_dict(job.subject), policy, config, job.seed, path)
+    return job.episode
+
+
+def generate(out: Path, subject_set_name: str = "train", scans_per_subject: int = 10, seed: int = 0,
+             workers: int = 2, policy: str = "expert", overwrite: bool = False, progress=None) -> dict:  # fmt: skip
+    """Generate (or resume) a dataset; returns the figures of ``benchmarks/results/dataset.json``."""
+    store_path = out / "replay.zarr"
+    if overwrite and out.exists():
+        shutil.rmtree(out)
+    jobs = plan(subject_set(subject_set_name), scans_per_subject, seed, out, policy)
+    manifest = {"set": subject_set_name, "scans_per_subject": scans_per_subject, "seed": seed, "policy": policy}
+    manifest_path = out / "dataset.json"
+    if store_path.exists():
+        previous = json.loads(manifest_path.read_text()) if manifest_path.is_file() else None
+        if previous != manifest:
+            raise StoreError(f"{store_path} was made with {previous}, not {manifest}; use --overwrite to replace it")
+        store = ReplayBuffer.open(store_path, mode="a")
+    else:
+        out.mkdir(parents=True, exist_ok=True)
+        manifest_path.write_text(json.dumps(manifest, indent=2) + "\n")
+        store = ReplayBuffer.create(store_path)
+    done = store.n_episodes
+    started = time.perf_counter()
+    recorded = 0
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        for job, episode in zip(jobs[done:], pool.map(_record, jobs[done:]), strict=True):
+            rows, meta = episode_pairs(Episode(episode))
+            store.append(rows, meta | {"job_seed": job.seed})
+            recorded += 1
+            if progress:
+                progress(store.n_episodes, len(jobs))
+    minutes = (time.perf_counter() - started) / 60
+    store.write_normalization()
+    size = sum(p.stat().st_size for p in store_path.rglob("*") if p.is_file())
+    verdicts = [e["verdict"] for e in store.episodes]
+    return {
+        "episodes": store.n_episodes,
+        "pairs": store.n_rows,
+        "bytes_on_disk": size,
+        "scans_per_minute": recorded / minutes if recorded and minutes > 0 else None,
+        "expert_success_rate": sum(bool(v and v["success"]) for v in verdicts) / max(len(verdicts), 1),
+        "workers": workers,
+    }
