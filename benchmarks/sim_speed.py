@@ -27,7 +27,6 @@ import ultradp  # selects MuJoCo's headless EGL backend, so it must precede `imp
 
 # isort: split
 import argparse
-import json
 import platform
 import tempfile
 import time
@@ -35,6 +34,7 @@ from pathlib import Path
 
 import mujoco
 import numpy as np
+from results_file import write_results
 
 from ultradp.control.joint_hold import JointHold
 from ultradp.control.robot_model import RobotModel
@@ -187,9 +187,7 @@ def main() -> None:
     print(f"{'metric':<24} {'what':<46} {'value':>10}")
     for key, what, value, unit in rows:
         print(f"{key:<24} {what:<46} {value:>8.2f} {unit}")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(results, indent=2) + "\n")
-    print(f"wrote {args.out}")
+    write_results(args.out, results)
     scene.close()
 
 

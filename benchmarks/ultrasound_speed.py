@@ -14,7 +14,6 @@ import ultradp  # selects MuJoCo's headless EGL backend, so it must precede `imp
 
 # isort: split
 import argparse
-import json
 import os
 import platform
 import time
@@ -22,6 +21,7 @@ from pathlib import Path
 
 import numba
 import numpy as np
+from results_file import write_results
 
 from ultradp.sim.scene import Scene, SceneConfig
 from ultradp.sim.subject import load_subject
@@ -78,9 +78,7 @@ def main() -> None:
     for key in ("fps_128", "fps_256", "camera_rgbd_fps_128"):
         print(f"{key:<22} {results[key]:>10.1f}")
     print(f"{'load_average':<22} {results['load_average']:>10.2f}")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(results, indent=2) + "\n")
-    print(f"wrote {args.out}")
+    write_results(args.out, results)
 
 
 if __name__ == "__main__":
