@@ -4,6 +4,11 @@ A policy sees the observation history (oldest first) and returns a chunk of H ac
 (H × 15: relative pose, 9, and wrench, 6; brief §2) or ``done``. The loop executes the first
 ``n_exec`` actions and asks again. Policies see only observations: never ground truth, never
 the subject document.
+
+Demonstrators are the one exception, by design: the scripted sonographer (``expert``) also
+has ``bind(oracle)``, which the loop calls after ``reset`` to hand it the trial's ground truth,
+and a ``mode`` (``"data_collection"``) in which its scans are recorded. A policy that learns
+has neither.
 """
 
 from __future__ import annotations
