@@ -100,3 +100,9 @@ def test_generating_twice_with_one_seed_gives_identical_data(tmp_path):
     assert again["episodes"] == 4 and again["scans_per_minute"] is None
     with pytest.raises(StoreError, match="use --overwrite"):
         generate(tmp_path / "a", "paper", 1, seed=4, workers=2)
+
+
+def test_each_episode_in_the_store_carries_its_verdict(episodes):
+    _, meta = episode_pairs(Episode(episodes[0]))
+    assert meta["verdict"]["success"] in (True, False) and "failure" in meta["verdict"]
+    assert Episode(episodes[0]).attrs["summary"]["verdict"]["success"] == meta["verdict"]["success"]

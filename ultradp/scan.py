@@ -90,6 +90,8 @@ def run_scan(subject: Subject, policy: Policy, config: EnvConfig, seed: int | No
     summary["verdict"] = {"success": verdict.success, "failure": verdict.failure,
                           "clear_and_centred_fraction": round(verdict.clear_and_centred_fraction, 3),
                           "stop_offset_m": round(verdict.stop_offset_m, 4)}  # fmt: skip
+    writer.set_metadata(verdict=verdict.as_dict(), summary=summary)
+    writer.flush()
     return summary
 
 

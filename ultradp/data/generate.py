@@ -97,6 +97,6 @@ def generate(out: Path, subject_set_name: str = "train", scans_per_subject: int 
         "pairs": store.n_rows,
         "bytes_on_disk": size,
         "scans_per_minute": recorded / minutes if recorded and minutes > 0 else None,
-        "expert_success_rate": sum(bool(v and v["success"]) for v in verdicts) / max(len(verdicts), 1),
+        "success_rate": sum(bool(v and v["success"]) for v in verdicts) / max(len(verdicts), 1),
         "workers": workers,
     }

@@ -76,7 +76,7 @@ def episode_pairs(episode: Episode) -> tuple[dict[str, np.ndarray], dict[str, An
         "placement": a["placement"],
         "policy": a["policy"],
         "end_reason": a.get("end_reason"),
-        "verdict": a.get("summary", {}).get("verdict"),
+        "verdict": a.get("verdict"),
         "length": n,
     }
     return rows, meta
