@@ -16,7 +16,7 @@ def test_the_expert_scans_the_default_subject(subject, tmp_path):
                        tmp_path / "e.zarr")  # fmt: skip
     assert summary["end_reason"] == "policy_stop" and summary["safety_events"] == []
     verdict = summary["verdict"]
-    assert verdict["success"] and verdict["clear_and_centred_fraction"] > 0.9
+    assert verdict["success"] and verdict["clear_and_centred_fraction"] > 0.75
     assert 0.0 <= verdict["stop_offset_m"] <= 0.010
 
 

@@ -30,6 +30,7 @@ ALIGN_STEP_M = 0.003  # per Δt while aligning in the air
 IMAGE_WIDTH_M = 0.038
 LAPSES_PER_MIN = 2.0
 LAPSE_RECOVERY_S = 1.5  # a roll slip levels out with this time constant
+MAX_ROLL_RATE_RAD_S = 0.2  # how fast a hand rolls the probe (the face swings about the grip)
 
 
 @dataclass(frozen=True)
@@ -152,7 +153,9 @@ class ExpertPolicy:
                 dx = -SLIDE_BACK_M * OBSERVATION_DT_S / CORRECTION_S
         slip, roll_slip = self._lapses_at(obs.t)
         goal = st.roll_rad + tilt + roll_slip  # the probe's roll relative to the start of the ascent
-        roll, self._roll = goal - self._roll, goal
+        step = MAX_ROLL_RATE_RAD_S * OBSERVATION_DT_S * self.n_exec  # over this chunk's executed actions
+        roll = float(np.clip(goal - self._roll, -step, step))
+        self._roll += roll
         force = float(np.clip(force, 1.0, 5.0))
         actions = []
         for k in range(self.n_exec):
