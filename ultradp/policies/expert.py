@@ -17,6 +17,7 @@ from ultradp.control.actions import ACTION_DIM, OBSERVATION_DT_S
 from ultradp.eval.judge import CENTRED_FRACTION_OF_WIDTH, CONTACT_CLEAR
 from ultradp.geometry import rot_x
 from ultradp.policies.base import IDENTITY_POSE, PolicyOutput
+from ultradp.robot_description import TOOL
 from ultradp.sim.env import Observation, Oracle
 
 STRATEGIES = ("press harder", "tilt", "slide back")
@@ -27,7 +28,6 @@ PRESS_EXTRA_N = 1.2
 TILT_RAD = math.radians(4.0)
 SLIDE_BACK_M = 0.005
 ALIGN_STEP_M = 0.003  # per Δt while aligning in the air
-IMAGE_WIDTH_M = 0.038
 LAPSES_PER_MIN = 2.0
 LAPSE_RECOVERY_S = 1.5  # a roll slip levels out with this time constant
 MAX_ROLL_RATE_RAD_S = 0.2  # how fast a hand rolls the probe (the face swings about the grip)
@@ -192,7 +192,7 @@ class ExpertPolicy:
 
     def _update_correction(self, obs: Observation, truth, error: float) -> None:
         t = obs.t
-        centred = truth.cca_in_image and abs(truth.cca_lateral_m) <= CENTRED_FRACTION_OF_WIDTH * IMAGE_WIDTH_M
+        centred = truth.cca_in_image and abs(truth.cca_lateral_m) <= CENTRED_FRACTION_OF_WIDTH * TOOL.face_length_m
         degraded = not (centred and truth.contact_fraction >= CONTACT_CLEAR)
         if self._correction is not None:
             if t - self._correction[1] < CORRECTION_S - 1e-9:
