@@ -68,7 +68,7 @@ def test_a_nan_wrench_that_persists_retracts(env):
 
 def test_a_dry_action_stream_holds_then_retracts_after_one_second(env):
     env.submit(hold_chunk(env, 3.0))
-    due = env.reference.last_due_s
+    due = env.stream_due_s
     t_hold = _tick_until(env, lambda: env.state == EnvState.HOLDING)
     assert t_hold == pytest.approx(due, abs=2.5e-3)  # the first step after the last action was due
     assert env.controller.mode == ControlMode.CONTACT  # holding with force control

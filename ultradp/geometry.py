@@ -95,16 +95,6 @@ def look_at_optical(eye: np.ndarray, target: np.ndarray, right: np.ndarray) -> n
     return np.stack([x, np.cross(z, x), z], axis=1)
 
 
-def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Cross product of two 3-vectors (several times faster than ``np.cross`` for one pair)."""
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
-
-
-def skew(v: np.ndarray) -> np.ndarray:
-    """The cross-product matrix of a 3-vector."""
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
 @numba.njit(cache=True)
 def so3_log(R: np.ndarray) -> np.ndarray:  # pragma: no cover - compiled
     """Rotation vector (axis · angle, rad) of a rotation matrix."""

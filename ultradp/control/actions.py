@@ -67,11 +67,6 @@ class ReferenceGenerator:
         """The unfiltered target being followed now (4×4, world)."""
         return self._raw.copy()
 
-    @property
-    def last_due_s(self) -> float | None:
-        """When the last submitted keyframe is due (None when nothing was submitted)."""
-        return self._keyframes[-1].t if self._keyframes else None
-
     def submit(self, t: float, keyframes: list[Keyframe]) -> None:
         """Follow ``keyframes`` from now (``t``), starting where the reference is."""
         self._keyframes = list(keyframes)

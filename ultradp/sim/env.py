@@ -172,6 +172,11 @@ class ScanEnv:
         return gains.data_collection() if mode == "data_collection" else gains
 
     @property
+    def stream_due_s(self) -> float:
+        """When the last submitted action is due (s); the watchdog holds after it."""
+        return self._stream_due
+
+    @property
     def oracle(self) -> Oracle:
         return Oracle(self)
 

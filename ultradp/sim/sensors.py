@@ -67,10 +67,6 @@ class ForceTorqueSensor:
         self._vel = np.zeros(6)
         self._inertia = model.body_inertia[probe_body].copy()  # principal moments (kg·m²)
 
-    def true_contact_wrench(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
-        """The contact wrench the sensor's driver recovers, before noise (probe frame, face)."""
-        return self._driver(model, data, _NO_NOISE)
-
     def measure(self, model: mujoco.MjModel, data: mujoco.MjData, dt: float) -> np.ndarray:
         """One 1 kHz reading (probe frame, at the face; N, N·m): the contact wrench plus bias,
         random-walk drift and noise."""
@@ -132,9 +128,6 @@ def _compensate(
     torque = raw_torque - inertial_torque - np.cross(face, force)
     out[:3] = force + error[:3]
     out[3:] = torque + error[3:]
-
-
-_NO_NOISE = np.zeros(6)
 
 
 class CameraConfig(StrictModel):

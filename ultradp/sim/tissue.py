@@ -86,13 +86,6 @@ class TissueModel:
         self.elements_local = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], axis=1)
         self._no_contact = ContactState.none(params.n_array)  # shared: contact states are read-only
 
-    def element_force(self, indentation_m: np.ndarray) -> np.ndarray:
-        """Static spring force (N) of one element at indentation δ (m); zero for δ ≤ 0."""
-        p = self.params
-        d = np.maximum(indentation_m, 0.0)
-        extra = np.maximum(d - p.stiffening_onset_m, 0.0)
-        return self.k_element * (d + extra * extra / (2 * p.stiffening_length_m))
-
     def evaluate(
         self,
         face_pos: np.ndarray,
