@@ -7,6 +7,12 @@
 ``ultradp tissue``: tabulate a subject's probe–skin response (F/δ against the document's
 stiffness, and how many array elements touch at a given force and roll).
 
+``ultradp dataset generate``: expert demonstrations into an episode store (resumable).
+
+``ultradp pretrain``: train the landmark network and write its checkpoint and model card;
+``--evaluate`` measures a checkpoint (the shipped one by default) on unseen subjects' frames.
+Both print a JSON line last.
+
 ``ultradp scene``: build the scene of a subject and trial seed, put the probe on the start of
 the scan line (above the clavicle) pressed into the skin, let physics run while the robot
 holds that posture, and print what the sensors report. It writes the wrist camera's frame.
@@ -243,6 +249,36 @@ def _dataset_generate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _pretrain(args: argparse.Namespace) -> int:
+    import torch
+
+    from ultradp.documents import DocumentError
+    from ultradp.models.landmark import SHIPPED_WEIGHTS
+    from ultradp.train.pretrain import PretrainConfig, evaluate_checkpoint, pretrain
+
+    torch.set_num_threads(args.threads)
+    try:
+        config = PretrainConfig.from_file(args.config) if args.config else None
+        if args.evaluate:
+            weights = Path(args.weights) if args.weights else SHIPPED_WEIGHTS
+            metrics = evaluate_checkpoint(weights, config, args.workers)
+        else:
+            config = config or PretrainConfig()
+            if args.epochs is not None:
+                config = config.model_copy(update={"epochs": args.epochs})
+            out = (
+                Path(args.weights)
+                if args.weights
+                else Path("runs") / time.strftime("pretrain-%Y%m%dT%H%M%SZ", time.gmtime()) / "landmark.pt"
+            )
+            metrics = pretrain(config, out, args.workers, args.overwrite, log=lambda line: print(line, file=sys.stderr))
+            metrics = {"weights": str(out), **metrics}
+    except (DocumentError, FileNotFoundError, FileExistsError, ValueError, KeyError) as error:
+        raise UsageError(str(error).strip("'\"")) from None
+    print(json.dumps(metrics))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="ultradp", description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest="command", required=True)
@@ -265,6 +301,16 @@ def main(argv: list[str] | None = None) -> int:
     gen.add_argument("--policy", default="expert")
     gen.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
     gen.set_defaults(run=_dataset_generate)
+    pre = commands.add_parser("pretrain", help="train the landmark network (or --evaluate a checkpoint)")
+    pre.add_argument("--evaluate", action="store_true", help="only measure a checkpoint on unseen subjects' frames")
+    pre.add_argument("--weights", help="checkpoint to write (training; default runs/pretrain-<time>/landmark.pt) "
+                                       "or to measure (--evaluate; default the shipped one)")  # fmt: skip
+    pre.add_argument("--config", help="JSON PretrainConfig (network, frame sets, schedule)")
+    pre.add_argument("--epochs", type=int, help="override the recipe's epochs")
+    pre.add_argument("--workers", type=int, default=2, help="processes generating frames")
+    pre.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    pre.add_argument("--overwrite", action="store_true", help="replace an existing checkpoint at --weights")
+    pre.set_defaults(run=_pretrain)
     tissue = commands.add_parser("tissue", help="tabulate a subject's tissue response: F/δ and contact vs force")
     tissue.add_argument("--subject", default="default", help="subject name or path to a subject document")
     tissue.add_argument("--height-m", type=float, default=0.05, help="probe height above the clavicle (m)")

@@ -45,19 +45,20 @@ def plan(subjects: list[Subject], scans_per_subject: int, seed: int, out: Path, 
     ]
 
 
-def _record(job: Job) -> str:
+def _record(job: Job) -> bool:
+    """Record the job's episode unless a complete one is there; True if it was recorded now."""
     path = Path(job.episode)
     if path.exists():
         try:
             if Episode(path).complete:
-                return job.episode
+                return False
         except Exception:  # a partial folder from an interrupted run: record it again
             pass
         shutil.rmtree(path)
     policy = make_policy(job.policy)
     config = EnvConfig(mode=getattr(policy, "mode", "autonomous"))
     run_scan(Subject.from_dict(job.subject), policy, config, job.seed, path)
-    return job.episode
+    return True
 
 
 def generate(out: Path, subject_set_name: str = "train", scans_per_subject: int = 10, seed: int = 0,
@@ -82,10 +83,10 @@ def generate(out: Path, subject_set_name: str = "train", scans_per_subject: int 
     started = time.perf_counter()
     recorded = 0
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        for job, episode in zip(jobs[done:], pool.map(_record, jobs[done:]), strict=True):
-            rows, meta = episode_pairs(Episode(episode))
+        for job, recorded_now in zip(jobs[done:], pool.map(_record, jobs[done:]), strict=True):
+            rows, meta = episode_pairs(Episode(job.episode))
             store.append(rows, meta | {"job_seed": job.seed})
-            recorded += 1
+            recorded += recorded_now
             if progress:
                 progress(store.n_episodes, len(jobs))
     minutes = (time.perf_counter() - started) / 60

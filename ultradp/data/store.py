@@ -16,6 +16,9 @@ network's labels). An episode contributes its frames from the start to the stop 
 ``done``; the retract that follows is not a demonstration); its last frame, which has no next
 pose, is dropped.
 
+Images are stored in chunks of a few rows (≈128 KiB, one decompression per training read)
+gathered into shards (≈4 MiB files); low-dimensional keys in 1024-row chunks.
+
 Appending writes an episode's rows first and commits it last (``meta/episode_ends`` and
 ``committed``), with zarr's atomic file writes, so a writer killed mid-episode leaves every
 earlier episode intact; the partial one is detectable (``partial_rows``) and ignored.
@@ -80,6 +83,15 @@ def episode_pairs(episode: Episode) -> tuple[dict[str, np.ndarray], dict[str, An
         "length": n,
     }
     return rows, meta
+
+
+def _chunking(row_bytes: int) -> tuple[int, int]:
+    """Rows per chunk and per shard for a key: a training sample reads a few neighbouring
+    rows, so image chunks are small (≈128 KiB: one decompression per read) and gathered into
+    shards (≈4 MiB files) to keep the file count low; low-dimensional keys, read whole, get
+    1024-row chunks."""
+    chunk = max(1, min(1024, (128 << 10) // max(1, row_bytes)))
+    return chunk, chunk * 32
 
 
 class ReplayBuffer:
@@ -158,9 +170,9 @@ class ReplayBuffer:
         if not keys:
             keys = {k: {"shape": list(v.shape[1:]), "dtype": str(v.dtype)} for k, v in rows.items()}
             for k, v in rows.items():
-                rows_per_chunk = max(1, min(256, (4 << 20) // max(1, v[0].nbytes)))
-                self.group.create_array(f"data/{k}", shape=(0, *v.shape[1:]), chunks=(rows_per_chunk, *v.shape[1:]),
-                                        dtype=v.dtype)  # fmt: skip
+                chunk, shard = _chunking(v[0].nbytes)
+                self.group.create_array(f"data/{k}", shape=(0, *v.shape[1:]), chunks=(chunk, *v.shape[1:]),
+                                        shards=(shard, *v.shape[1:]), dtype=v.dtype)  # fmt: skip
             self.attrs["keys"] = keys
         if set(rows) != set(keys):
             raise StoreError(f"episode keys {sorted(rows)} do not match the store's {sorted(keys)} at {self.path}")

@@ -122,11 +122,8 @@ class UltrasoundSimulator:
         cfg = self.config
         face_subject = np.linalg.inv(self.neck.world_from_subject) @ face_world
         dynamic = self.state(t, face_subject, contact)
-        columns = np.arange(cfg.width_px)
-        n = len(contact.element_coupling)
-        element = np.minimum((columns * n) // cfg.width_px, n - 1)
-        coupling = contact.element_coupling[element] * np.clip(0.35 + contact.element_indentation_m[element] / 0.0004,
-                                                                0.0, 1.0)  # fmt: skip
+        element = column_elements(cfg.width_px, len(contact.element_coupling))
+        coupling = column_coupling(contact, cfg.width_px)
         image = np.empty((cfg.height_px, cfg.width_px), dtype=np.uint8)
         label_map = labels if labels is not None else np.empty((cfg.height_px, cfg.width_px), dtype=np.int8)
         self._frame += 1
@@ -136,6 +133,18 @@ class UltrasoundSimulator:
             self._settings, self._speckle_seed, self._frame_key(), IMPEDANCE, SCATTERING, ATTENUATION, image, label_map,
         )  # fmt: skip
         return image
+
+
+def column_elements(width_px: int, n_elements: int) -> np.ndarray:
+    """The array element under each image column."""
+    return np.minimum((np.arange(width_px) * n_elements) // width_px, n_elements - 1)
+
+
+def column_coupling(contact: ContactState, width_px: int) -> np.ndarray:
+    """Per image column, the acoustic coupling in [0, 1]: the element's skin contact, faded
+    in over the first 0.4 mm of indentation (a touch without pressure couples poorly)."""
+    element = column_elements(width_px, len(contact.element_coupling))
+    return contact.element_coupling[element] * np.clip(0.35 + contact.element_indentation_m[element] / 0.0004, 0.0, 1.0)
 
 
 def _pressure_over(anatomy: Anatomy, face_subject: np.ndarray, contact: ContactState, stiffness: float) -> float:

@@ -1,0 +1,132 @@
+"""The landmark network: labelled frames, the checkpoint, the shipped detector."""
+
+import numpy as np
+import pytest
+import torch
+
+from ultradp.models.landmark import (
+    SHIPPED_WEIGHTS,
+    LandmarkConfig,
+    LandmarkDetector,
+    LandmarkNet,
+    load_checkpoint,
+    save_checkpoint,
+)
+from ultradp.sim.population import load_population
+from ultradp.sim.scene import Scene
+from ultradp.train.landmark_frames import subject_frames
+from ultradp.train.pretrain import roc_auc
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return subject_frames(load_population("train").sample(2), 80, seed=5)
+
+
+def test_frames_cover_the_mix_and_label_only_visible_arteries(frames):
+    kinds = np.bincount(frames["kind"], minlength=3) / len(frames["kind"])
+    assert 0.35 < kinds[0] < 0.75 and 0.15 < kinds[1] < 0.45 and 0.04 < kinds[2] < 0.3
+    present = frames["present"]
+    assert 0.4 < present.mean() < 0.9  # about a third without the CCA
+    assert not present[frames["contact_fraction"] == 0].any()  # a lifted probe shows nothing
+    assert np.all(frames["coupling"][present] >= 0.5)
+    columns = frames["column"]
+    assert np.all((columns[present] >= 0) & (columns[present] <= 127)) and np.isnan(columns[~present]).all()
+    beside = frames["kind"] == 1
+    assert present[beside].mean() < 0.4 < present[frames["kind"] == 0].mean()
+
+
+def test_frames_are_deterministic_for_a_seed(frames):
+    again = subject_frames(load_population("train").sample(2), 80, seed=5)
+    for key in frames:
+        np.testing.assert_array_equal(frames[key], again[key])
+
+
+def test_roc_auc_matches_its_definition():
+    rng = np.random.default_rng(0)
+    labels = rng.uniform(size=200) < 0.4
+    scores = rng.normal(size=200) + labels
+    pairs = [(p > n) + 0.5 * (p == n) for p in scores[labels] for n in scores[~labels]]
+    assert roc_auc(scores, labels) == pytest.approx(np.mean(pairs))
+
+
+def test_checkpoint_round_trips_and_refuses_other_files(tmp_path):
+    net = LandmarkNet(LandmarkConfig(width=8))
+    path = save_checkpoint(net, tmp_path / "l.pt", {"note": "test"})
+    loaded, metadata = load_checkpoint(path)
+    assert metadata == {"note": "test"} and loaded.config.width == 8
+    x = torch.rand(2, 1, 128, 128)
+    with torch.inference_mode():
+        torch.testing.assert_close(loaded(x)[1], net.eval()(x)[1], atol=2e-3, rtol=0)  # fp16 storage
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="junk.pt is not a landmark checkpoint"):
+        load_checkpoint(tmp_path / "junk.pt")
+
+
+def test_the_shipped_weights_are_small_and_have_a_model_card():
+    assert SHIPPED_WEIGHTS.stat().st_size <= 25 * 2**20
+    card = SHIPPED_WEIGHTS.with_suffix(".md").read_text()
+    _, metadata = load_checkpoint()
+    metrics = metadata["unseen_metrics"]
+    assert f"{metrics['presence_accuracy']:.2%}" in card and f"{metrics['x_mae_px']:.2f} px" in card
+    assert metadata["commit"] and metadata["train_wall_s"] > 0
+
+
+def test_the_shipped_detector_finds_the_artery_of_an_unseen_subject():
+    """Frames rendered here, on a subject of the unseen population, over and beside the CCA."""
+    from ultradp.sim.truth import frame_truth
+
+    detector = LandmarkDetector()
+    scene = Scene(load_population("unseen").sample(7), seed=11)
+    zero = np.zeros(3)
+    errors, misses = [], 0
+    for s, lateral in [(0.01, 0.0), (0.025, 0.006), (0.035, -0.008), (0.045, 0.003)]:
+        pose = scene.probe_pose_over_artery(s, 0.0025, lateral_m=lateral)
+        contact = scene.tissue.evaluate(pose[:3, 3], pose[:3, :3], zero, zero)
+        labels = np.empty((128, 128), dtype=np.int8)
+        image = scene.ultrasound.render(pose, contact, 0.0, labels)
+        truth = frame_truth(scene.anatomy, scene.motion, scene.neck, pose, contact, 0.0, labels,
+                            scene.config.ultrasound)  # fmt: skip
+        found = detector.detect(image)
+        misses += not found.found
+        if found.found:
+            errors.append(abs(found.column - truth.cca_column))
+    lifted = scene.probe_pose_over_artery(0.02, -0.004)
+    blank = scene.ultrasound.render(lifted, scene.tissue.evaluate(lifted[:3, 3], lifted[:3, :3], zero, zero), 0.0)
+    assert misses == 0 and max(errors) < 4.0
+    assert not detector.detect(blank).found
+    with pytest.raises(ValueError, match=r"frames of shape \(64, 64\)"):
+        detector.detect(np.zeros((64, 64), dtype=np.uint8))
+
+
+def test_pretrain_command_trains_evaluates_and_refuses_to_overwrite(tmp_path, monkeypatch, capsys):
+    """A tiny recipe end to end: frames generated and cached, a checkpoint with its card, the
+    evaluation's JSON line last, and bad input refused with exit status 2."""
+    import json
+
+    from ultradp.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    recipe = {
+        "net": {"width": 8},
+        "train_frames": {"population": "train", "subjects": 2, "per_subject": 24, "seed": 9},
+        "validation_frames": {"population": "validation", "subjects": 1, "per_subject": 12, "seed": 9},
+        "eval_frames": {"population": "unseen", "subjects": 1, "per_subject": 12, "seed": 9},
+        "epochs": 1, "batch_size": 16, "warmup_steps": 1,
+    }  # fmt: skip
+    (tmp_path / "recipe.json").write_text(json.dumps(recipe))
+    weights = tmp_path / "out" / "landmark.pt"
+    args = ["pretrain", "--config", "recipe.json", "--weights", str(weights), "--workers", "1"]
+    assert main(args) == 0
+    trained = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert weights.is_file() and weights.with_suffix(".md").is_file()
+    assert len(list(tmp_path.glob("data/landmark/*.zarr"))) == 3  # train, validation, unseen frames cached
+    assert main(["pretrain", "--evaluate", "--weights", str(weights), "--workers", "1"]) == 0
+    measured = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert {"presence_accuracy", "roc_auc", "x_mae_px"} <= set(measured)
+    assert measured["presence_accuracy"] == trained["presence_accuracy"] and measured["frames"] == 12
+    before = weights.read_bytes()
+    assert main(args) == 2 and "already exists; pass --overwrite" in capsys.readouterr().err
+    assert weights.read_bytes() == before
+    assert main(["pretrain", "--evaluate", "--weights", "missing.pt"]) == 2
+    assert "no landmark checkpoint at missing.pt" in capsys.readouterr().err

@@ -1,0 +1,110 @@
+"""The torch training dataset and loader over a replay buffer."""
+
+import numpy as np
+import pytest
+import torch
+
+from ultradp.data.episode import DEPTH_SCALE_M
+from ultradp.data.store import ReplayBuffer, StoreError
+from ultradp.data.training import DemonstrationDataset, split_episodes, training_loader
+from ultradp.geometry import pose9_from_transform, relative_pose, rot_x, rot_z, transform, transform_from_pose9
+
+H = W = 32
+
+
+def _episode(rng: np.random.Generator, n: int) -> dict[str, np.ndarray]:
+    """A random smooth trajectory with its relative-pose actions, and random images."""
+    steps = np.cumsum(rng.normal(0, 0.002, (n + 1, 3)), axis=0) + [0.5, 0.0, 0.3]
+    T = [transform(rot_z(0.1 * k / n) @ rot_x(np.pi), p) for k, p in enumerate(steps)]
+    poses = np.stack([pose9_from_transform(t) for t in T])
+    wrench = rng.normal(0, 1, (n + 1, 6)) + [0, 0, 2.5, 0, 0, 0]
+    actions = np.stack([np.r_[pose9_from_transform(relative_pose(T[k], T[k + 1])), wrench[k]] for k in range(n)])
+    depth = rng.integers(0, 1800, (n, H, W)).astype(np.uint16)
+    depth[:, :, : W // 4] = 0  # masked background
+    return {
+        "t": np.arange(n) * 0.1,
+        "us": rng.integers(0, 256, (n, H, W), dtype=np.uint8),
+        "rgb": rng.integers(0, 256, (n, H, W, 3), dtype=np.uint8),
+        "depth": depth,
+        "pose": poses[:n],
+        "wrench": wrench[:n],
+        "action": actions,
+        "cca_in_image": np.ones(n, dtype=bool),
+        "cca_column": np.full(n, 64.0),
+    }
+
+
+@pytest.fixture(scope="module")
+def store_path(tmp_path_factory):
+    path = tmp_path_factory.mktemp("store") / "replay.zarr"
+    store = ReplayBuffer.create(path)
+    rng = np.random.default_rng(0)
+    for i, n in enumerate((30, 45, 25)):
+        store.append(_episode(rng, n), {"subject": {"id": f"s{i}"}, "seed": i, "length": n})
+    store.write_normalization()
+    return path
+
+
+def test_samples_are_normalised_masked_and_padded(store_path):
+    data = DemonstrationDataset(store_path, n_obs=2, horizon=16, image_shapes={"us": (H, W), "rgb": (H, W, 3)})
+    store = ReplayBuffer.open(store_path)
+    assert len(data) == store.n_rows == 100
+    sample = data[0]
+    assert sample["us"].shape == (2, 1, H, W) and sample["rgbd"].shape == (2, 4, H, W)
+    assert sample["pose"].shape == (2, 9) and sample["wrench"].shape == (2, 6) and sample["action"].shape == (16, 15)
+    torch.testing.assert_close(sample["us"][0], sample["us"][1])  # the first frame repeated at the episode's start
+    rgbd = sample["rgbd"][1]
+    assert torch.all(rgbd[:3, :, : W // 4] == 0)  # RGB zero where the depth mask removed the pixel
+    raw = store.episode(0)
+    np.testing.assert_allclose(rgbd[3].numpy(), raw["depth"][0] * DEPTH_SCALE_M, rtol=1e-6)
+    stacked = torch.stack([data[i]["action"] for i in range(len(data))])
+    positions = stacked[..., :3].reshape(-1, 3)
+    assert positions.min() >= -1 - 1e-5 and positions.max() <= 1 + 1e-5
+    assert positions.min() < -0.99 and positions.max() > 0.99  # the full range is used
+    last = data[29]["action"]  # episode 0's last row: 15 of its 16 actions are past the end
+    identity = data.normalizers["action"].normalize(np.r_[0, 0, 0, 1, 0, 0, 0, 1, 0, np.zeros(6)])[:9]
+    np.testing.assert_allclose(last[1:, :9].numpy(), np.tile(identity, (15, 1)), atol=1e-6)
+
+
+def test_augmentation_moves_poses_and_leaves_actions(store_path):
+    plain = DemonstrationDataset(store_path)
+    augmented = DemonstrationDataset(store_path, augment=True)
+    torch.manual_seed(3)
+    a, b = plain[40], augmented[40]
+    torch.testing.assert_close(a["action"], b["action"])
+    assert not torch.allclose(a["pose"], b["pose"])
+    pose = [transform_from_pose9(plain.normalizers["pose"].unnormalize(p.double().numpy())) for p in b["pose"]]
+    step = relative_pose(pose[0], pose[1])  # the augmented window's own motion ...
+    original = [transform_from_pose9(plain.normalizers["pose"].unnormalize(p.double().numpy())) for p in a["pose"]]
+    np.testing.assert_allclose(step, relative_pose(original[0], original[1]), atol=1e-5)  # ... is the recorded one
+
+
+def test_the_loader_with_two_workers_delivers_every_row_once(store_path):
+    data = DemonstrationDataset(store_path)
+    data[0]  # the parent process has used zarr before the workers fork
+    loader = training_loader(data, batch_size=10, workers=2, shuffle=False)
+    batches = list(loader)
+    assert sum(len(b["action"]) for b in batches) == len(data)
+    torch.testing.assert_close(
+        torch.cat([b["wrench"] for b in batches])[:5], torch.stack([data[i]["wrench"] for i in range(5)])
+    )
+
+
+def test_episode_split_is_disjoint_and_selects_rows(store_path):
+    train, val = split_episodes(3, 1 / 3, seed=0)
+    assert sorted(train + val) == [0, 1, 2] and len(val) == 1
+    data = DemonstrationDataset(store_path, episodes=val)
+    assert len(data) == (30, 45, 25)[val[0]]
+
+
+def test_bad_stores_and_shapes_are_named(store_path, tmp_path):
+    with pytest.raises(StoreError, match=r"observation 'us' .* has shape \[32, 32\], expected \[128, 128\]"):
+        DemonstrationDataset(store_path, image_shapes={"us": (128, 128)})
+    bare = ReplayBuffer.create(tmp_path / "bare.zarr")
+    bare.append(_episode(np.random.default_rng(1), 10), {"seed": 0})
+    with pytest.raises(StoreError, match=r"no normalisation file at .*bare.zarr/normalization.json"):
+        DemonstrationDataset(tmp_path / "bare.zarr")
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "zarr.json").write_text('{"zarr_format": 3, "node_type": "group", "attributes": {}}')
+    with pytest.raises(StoreError, match="holds something else"):
+        DemonstrationDataset(tmp_path / "other")

@@ -1,0 +1,125 @@
+"""The training dataset: a replay buffer's observation–action windows as torch tensors.
+
+One sample (brief §2, the paper's eq. 2–3) at row t of an episode:
+
+    us      (n_obs, 1, H, W)  float32 in [0, 1]: the B-mode images
+    rgbd    (n_obs, 4, h, w)  float32: the depth-masked wrist image, RGB in [0, 1] and depth
+                              in m, both 0 outside the mask (as ``Observation.rgbd``)
+    pose    (n_obs, 9)        the probe pose in world, min-max normalised (6-D rotation kept)
+    wrench  (n_obs, 6)        the recorded contact wrench, min-max normalised
+    action  (horizon, 15)     A_t … A_{t+H−1}: relative pose (probe frame at each step) and
+                              wrench, min-max normalised (6-D rotation kept)
+
+Windows are padded at episode edges as :class:`~ultradp.data.sequences.SequenceSampler`
+documents. With ``augment``, every sample's pose window is moved by one random rigid transform
+(the paper's augmentation): absolute poses change, the relative actions stay consistent.
+Image arrays are read from the zarr store on demand (small chunks make that one
+decompression per key); the low-dimensional keys are held in memory.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from ultradp.data.episode import DEPTH_SCALE_M
+from ultradp.data.sequences import ROTATION_DIMS, MinMaxNormalizer, SequenceSampler, augment_poses
+from ultradp.data.store import LOW_DIM_KEYS, ReplayBuffer, StoreError
+
+LOW_DIM_SHAPES = {"pose": [9], "wrench": [6], "action": [15]}
+
+
+def normalizers(store: ReplayBuffer) -> dict[str, MinMaxNormalizer]:
+    """The store's min-max normalisers for ``pose``, ``wrench`` and ``action``."""
+    stats = store.normalization()
+    keep = {"pose": ROTATION_DIMS, "wrench": None, "action": ROTATION_DIMS}
+    return {k: MinMaxNormalizer(stats[k]["min"], stats[k]["max"], keep=keep[k]) for k in LOW_DIM_KEYS}
+
+
+class DemonstrationDataset(Dataset):
+    """Every row of the chosen episodes of a store as one training sample.
+
+    ``image_shapes`` (optional) is what the model expects, e.g. ``{"us": (128, 128), "rgb":
+    (128, 128, 3)}``; a store recorded at another size is refused with both shapes named.
+    """
+
+    def __init__(self, store: str | Path, n_obs: int = 2, horizon: int = 16, episodes: Sequence[int] | None = None,
+                 augment: bool = False, image_shapes: dict[str, tuple[int, ...]] | None = None):  # fmt: skip
+        self.buffer = ReplayBuffer.open(store)
+        self.path = self.buffer.path
+        if self.buffer.n_episodes == 0:
+            raise StoreError(f"the store at {self.path} holds no committed episode")
+        keys = self.buffer.attrs["keys"]
+        for key, shape in {**LOW_DIM_SHAPES, **(image_shapes or {})}.items():
+            if key not in keys:
+                raise StoreError(f"the store at {self.path} has no key {key!r}")
+            if keys[key]["shape"] != list(shape):
+                raise StoreError(f"observation '{key}' in the store at {self.path} has shape {keys[key]['shape']}, "
+                                 f"expected {list(shape)}")  # fmt: skip
+        self.normalizers = normalizers(self.buffer)
+        self.n_obs, self.horizon, self.augment = n_obs, horizon, augment
+        ends = self.buffer.episode_ends
+        self.sampler = SequenceSampler(ends, n_obs, horizon)
+        chosen = range(len(ends)) if episodes is None else episodes
+        starts = np.r_[0, ends[:-1]]
+        self.rows = np.concatenate([np.arange(starts[e], ends[e]) for e in chosen]).astype(np.int64)
+        n = self.buffer.n_rows
+        self._low = {k: np.asarray(self.buffer.array(k)[:n], dtype=np.float64) for k in LOW_DIM_KEYS}
+        self._images: dict | None = None  # opened in the process that reads (zarr's I/O thread does not survive a fork)
+        self._images_pid = -1
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "buffer": None, "_images": None, "_images_pid": -1}
+
+    def _read(self, key: str, rows: np.ndarray) -> np.ndarray:
+        if self._images_pid != os.getpid():
+            buffer = ReplayBuffer.open(self.path)
+            self._images = {k: buffer.array(k) for k in ("us", "rgb", "depth")}
+            self._images_pid = os.getpid()
+        lo = int(rows.min())
+        block = self._images[key][lo : int(rows.max()) + 1]
+        return block[rows - lo]
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        row = int(self.rows[index])
+        window = self.sampler.window(row)
+        sample = self.sampler.sample(row, self._low, ("pose", "wrench"))
+        pose = sample["pose"]
+        if self.augment:
+            pose = augment_poses(pose, np.random.default_rng(int(torch.randint(2**62, ()).item())))
+        us = self._read("us", window.obs_rows).astype(np.float32) / 255.0
+        rgb = self._read("rgb", window.obs_rows).astype(np.float32) / 255.0
+        depth = self._read("depth", window.obs_rows).astype(np.float32) * np.float32(DEPTH_SCALE_M)
+        rgb[depth == 0] = 0.0
+        rgbd = np.concatenate([rgb, depth[..., None]], axis=-1).transpose(0, 3, 1, 2)
+        n = self.normalizers
+        return {
+            "us": torch.from_numpy(np.ascontiguousarray(us[:, None])),
+            "rgbd": torch.from_numpy(np.ascontiguousarray(rgbd)),
+            "pose": torch.from_numpy(n["pose"].normalize(pose).astype(np.float32)),
+            "wrench": torch.from_numpy(n["wrench"].normalize(sample["wrench"]).astype(np.float32)),
+            "action": torch.from_numpy(n["action"].normalize(sample["action"]).astype(np.float32)),
+        }
+
+
+def split_episodes(n_episodes: int, validation_fraction: float, seed: int = 0) -> tuple[list[int], list[int]]:
+    """A seeded split of episode indices into training and validation (by episode, never by row)."""
+    order = np.random.default_rng(seed).permutation(n_episodes)
+    n_val = int(round(n_episodes * validation_fraction))
+    return sorted(order[n_val:].tolist()), sorted(order[:n_val].tolist())
+
+
+def training_loader(dataset: Dataset, batch_size: int = 64, workers: int = 2, seed: int = 0,
+                    shuffle: bool = True) -> DataLoader:  # fmt: skip
+    """The training loader: shuffled, seeded, ``workers`` processes that stay alive across epochs."""
+    generator = torch.Generator().manual_seed(seed)
+    return DataLoader(dataset, batch_size=batch_size, shuffle=shuffle, num_workers=workers, generator=generator,
+                      persistent_workers=workers > 0, drop_last=shuffle, pin_memory=False)  # fmt: skip

@@ -1,0 +1,1 @@
+"""Neural networks: the ResNet-18-topology image trunk and the landmark network."""

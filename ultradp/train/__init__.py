@@ -1,0 +1,1 @@
+"""Training entry points: the landmark network (`ultradp pretrain`)."""
