@@ -20,7 +20,7 @@ import platform
 import time
 from pathlib import Path
 
-from results_file import write_results
+from results_file import print_table, write_results
 
 from ultradp.data.generate import generate
 from ultradp.data.training import DemonstrationDataset, training_loader
@@ -75,9 +75,7 @@ def main() -> None:
         "python": platform.python_version(),
         "measured_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
-    print(f"{'figure':<40} value")
-    for key, value in results.items():
-        print(f"{key:<40} {value}")
+    print_table(results)
     write_results(args.results, results)
 
 

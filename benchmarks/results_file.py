@@ -6,6 +6,14 @@ import json
 from pathlib import Path
 
 
+def print_table(results: dict) -> None:
+    """The figures as a two-column table."""
+    width = max(len(k) for k in results) + 2
+    print(f"{'figure':<{width}}value")
+    for key, value in results.items():
+        print(f"{key:<{width}}{value}")
+
+
 def write_results(path: Path, results: dict) -> None:
     """Write ``results`` as indented JSON at ``path`` (folders made) and say where."""
     path.parent.mkdir(parents=True, exist_ok=True)

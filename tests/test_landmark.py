@@ -59,7 +59,7 @@ def test_checkpoint_round_trips_and_refuses_other_files(tmp_path):
     with torch.inference_mode():
         torch.testing.assert_close(loaded(x)[1], net.eval()(x)[1], atol=2e-3, rtol=0)  # fp16 storage
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
-    with pytest.raises(ValueError, match="junk.pt is not a landmark checkpoint"):
+    with pytest.raises(ValueError, match="junk.pt is not a readable landmark checkpoint"):
         load_checkpoint(tmp_path / "junk.pt")
 
 

@@ -3,46 +3,17 @@
 import numpy as np
 import pytest
 import torch
+from synthetic import H, W, episode_rows, synthetic_store
 
 from ultradp.data.episode import DEPTH_SCALE_M
 from ultradp.data.store import ReplayBuffer, StoreError
 from ultradp.data.training import DemonstrationDataset, split_episodes, training_loader
-from ultradp.geometry import pose9_from_transform, relative_pose, rot_x, rot_z, transform, transform_from_pose9
-
-H = W = 32
-
-
-def _episode(rng: np.random.Generator, n: int) -> dict[str, np.ndarray]:
-    """A random smooth trajectory with its relative-pose actions, and random images."""
-    steps = np.cumsum(rng.normal(0, 0.002, (n + 1, 3)), axis=0) + [0.5, 0.0, 0.3]
-    T = [transform(rot_z(0.1 * k / n) @ rot_x(np.pi), p) for k, p in enumerate(steps)]
-    poses = np.stack([pose9_from_transform(t) for t in T])
-    wrench = rng.normal(0, 1, (n + 1, 6)) + [0, 0, 2.5, 0, 0, 0]
-    actions = np.stack([np.r_[pose9_from_transform(relative_pose(T[k], T[k + 1])), wrench[k]] for k in range(n)])
-    depth = rng.integers(0, 1800, (n, H, W)).astype(np.uint16)
-    depth[:, :, : W // 4] = 0  # masked background
-    return {
-        "t": np.arange(n) * 0.1,
-        "us": rng.integers(0, 256, (n, H, W), dtype=np.uint8),
-        "rgb": rng.integers(0, 256, (n, H, W, 3), dtype=np.uint8),
-        "depth": depth,
-        "pose": poses[:n],
-        "wrench": wrench[:n],
-        "action": actions,
-        "cca_in_image": np.ones(n, dtype=bool),
-        "cca_column": np.full(n, 64.0),
-    }
+from ultradp.geometry import relative_pose, transform_from_pose9
 
 
 @pytest.fixture(scope="module")
 def store_path(tmp_path_factory):
-    path = tmp_path_factory.mktemp("store") / "replay.zarr"
-    store = ReplayBuffer.create(path)
-    rng = np.random.default_rng(0)
-    for i, n in enumerate((30, 45, 25)):
-        store.append(_episode(rng, n), {"subject": {"id": f"s{i}"}, "seed": i, "length": n})
-    store.write_normalization()
-    return path
+    return synthetic_store(tmp_path_factory.mktemp("store") / "replay.zarr")
 
 
 def test_samples_are_normalised_masked_and_padded(store_path):
@@ -101,7 +72,7 @@ def test_bad_stores_and_shapes_are_named(store_path, tmp_path):
     with pytest.raises(StoreError, match=r"observation 'us' .* has shape \[32, 32\], expected \[128, 128\]"):
         DemonstrationDataset(store_path, image_shapes={"us": (128, 128)})
     bare = ReplayBuffer.create(tmp_path / "bare.zarr")
-    bare.append(_episode(np.random.default_rng(1), 10), {"seed": 0})
+    bare.append(episode_rows(np.random.default_rng(1), 10), {"seed": 0})
     with pytest.raises(StoreError, match=r"no normalisation file at .*bare.zarr/normalization.json"):
         DemonstrationDataset(tmp_path / "bare.zarr")
     (tmp_path / "other").mkdir()

@@ -13,6 +13,13 @@ stiffness, and how many array elements touch at a given force and roll).
 ``--evaluate`` measures a checkpoint (the shipped one by default) on unseen subjects' frames.
 Both print a JSON line last.
 
+``ultradp train --config NAME``: train UltraDP, an ablation or BC from a shipped recipe
+(``ultradp/train/configs``) or a recipe file; ``--resume`` continues a run folder. Under
+``torchrun`` it trains with DistributedDataParallel.
+
+``ultradp eval``: registered policies closed-loop on a subject set (paired trials, judged),
+resumable; prints the summary as JSON last.
+
 ``ultradp scene``: build the scene of a subject and trial seed, put the probe on the start of
 the scan line (above the clavicle) pressed into the skin, let physics run while the robot
 holds that posture, and print what the sensors report. It writes the wrist camera's frame.
@@ -147,7 +154,7 @@ def _scan(args: argparse.Namespace) -> int:
         raise UsageError(f"cannot read configuration {args.config}: {error.strerror}") from None
     try:
         policy = make_policy(args.policy)
-    except KeyError as error:
+    except (KeyError, ValueError) as error:  # an unknown name, a missing or unfit checkpoint
         raise UsageError(str(error).strip("'\"")) from None
     if getattr(policy, "mode", None) and not (args.config and "mode" in json.loads(Path(args.config).read_text())):
         config = config.model_copy(update={"mode": policy.mode})  # a demonstrator records in its own mode
@@ -224,23 +231,29 @@ def _us_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
-def _dataset_generate(args: argparse.Namespace) -> int:
-    from ultradp.data.generate import generate
-    from ultradp.data.store import StoreError
+def _count_bar(unit: str):
+    """A progress bar on a terminal (else none) and its ``progress(done, total)`` callback."""
+    if not sys.stderr.isatty():
+        return None, None
+    from tqdm import tqdm
 
-    bar = None
-    if sys.stderr.isatty():
-        from tqdm import tqdm
-
-        bar = tqdm(unit="scan")
+    bar = tqdm(unit=unit)
 
     def progress(done: int, total: int) -> None:
         bar.total = total
         bar.update(done - bar.n)
 
+    return bar, progress
+
+
+def _dataset_generate(args: argparse.Namespace) -> int:
+    from ultradp.data.generate import generate
+    from ultradp.data.store import StoreError
+
+    bar, progress = _count_bar("scan")
     try:
         figures = generate(Path(args.out), args.set, args.scans_per_subject, args.seed, args.workers, args.policy,
-                           args.overwrite, progress if bar else None)  # fmt: skip
+                           args.overwrite, progress)  # fmt: skip
     except (StoreError, KeyError) as error:
         raise UsageError(str(error).strip("'\"")) from None
     if bar:
@@ -279,6 +292,51 @@ def _pretrain(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train(args: argparse.Namespace) -> int:
+    import torch
+
+    from ultradp.data.store import StoreError
+    from ultradp.documents import DocumentError
+    from ultradp.train.policy import load_train_config, train
+
+    torch.set_num_threads(args.threads)
+    try:
+        config = load_train_config(args.config)
+        out = Path(args.out) if args.out else Path("runs") / f"train-{config.name}"
+        if (out / "state.pt").exists() and not (args.resume or args.overwrite):
+            raise UsageError(f"{out} holds a training run; pass --resume to continue it or --overwrite to restart")
+        if args.overwrite and (out / "state.pt").exists():
+            (out / "state.pt").unlink()
+        result = train(config, out, resume=args.resume, log=lambda line: print(line, file=sys.stderr),
+                       progress=sys.stderr.isatty())  # fmt: skip
+    except (DocumentError, StoreError, FileNotFoundError, ValueError, KeyError) as error:
+        raise UsageError(str(error).strip("'\"")) from None
+    last = result["history"][-1] if result["history"] else {}
+    print(json.dumps({"checkpoint": result.get("checkpoint"), "epochs": result["epochs"], **last}))
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from ultradp.eval.harness import evaluate
+    from ultradp.sim.population import load_population, subject_set
+
+    try:
+        if args.population:
+            population = load_population(args.population)
+            subjects = [population.sample(i) for i in range(min(args.count or population.size, population.size))]
+        else:
+            subjects = subject_set(args.subjects)[: args.count]
+        out = Path(args.out) if args.out else Path("runs") / f"eval-{args.subjects if not args.population else 'pop'}"
+        bar, progress = _count_bar("trial")
+        summary = evaluate(args.policy or ["ultradp"], subjects, args.trials, args.seed, out, args.workers, progress)
+        if bar:
+            bar.close()
+    except (KeyError, ValueError) as error:
+        raise UsageError(str(error).strip("'\"")) from None
+    print(json.dumps(summary))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="ultradp", description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest="command", required=True)
@@ -311,6 +369,25 @@ def main(argv: list[str] | None = None) -> int:
     pre.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     pre.add_argument("--overwrite", action="store_true", help="replace an existing checkpoint at --weights")
     pre.set_defaults(run=_pretrain)
+    tr = commands.add_parser("train", help="train UltraDP, an ablation or BC on the demonstration store")
+    tr.add_argument(
+        "--config", default="ultradp", help="recipe name (ultradp, bc, ultradp-no-wrench, ...) or JSON file"
+    )
+    tr.add_argument("--out", help="run folder (default runs/train-<recipe name>)")
+    tr.add_argument("--resume", action="store_true", help="continue the run in --out")
+    tr.add_argument("--overwrite", action="store_true", help="start --out afresh")
+    tr.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    tr.set_defaults(run=_train)
+    ev = commands.add_parser("eval", help="policies closed-loop on a subject set, paired and judged")
+    ev.add_argument("--policy", action="append", help="registered policy (repeat for several; default ultradp)")
+    ev.add_argument("--subjects", default="paper", help="subject set: train, paper, validation, unseen, shifted")
+    ev.add_argument("--population", help="a population document instead of a named set")
+    ev.add_argument("--count", type=int, help="the first N subjects of the set or population")
+    ev.add_argument("--trials", type=int, default=5, help="trials per subject")
+    ev.add_argument("--seed", type=int, default=0, help="base seed of the paired trials")
+    ev.add_argument("--workers", type=int, default=2, help="worker processes")
+    ev.add_argument("--out", help="folder for trials.jsonl and summary.json (default runs/eval-<set>)")
+    ev.set_defaults(run=_eval)
     tissue = commands.add_parser("tissue", help="tabulate a subject's tissue response: F/δ and contact vs force")
     tissue.add_argument("--subject", default="default", help="subject name or path to a subject document")
     tissue.add_argument("--height-m", type=float, default=0.05, help="probe height above the clavicle (m)")

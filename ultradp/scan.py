@@ -104,8 +104,10 @@ def _ask(env: ScanEnv, policy: Policy, history: list, writer: EpisodeWriter) -> 
     if out.done:
         env.finish("policy_stop")
         return
-    accepted = env.submit(out.actions)
-    writer.add_chunk(env.time, len(history) - 1, out.actions, accepted)
+    # No chunk (a policy that refuses its own output) is submitted as a non-finite one: refused, held.
+    actions = out.actions if out.actions is not None else np.full((env.config.horizon, 15), np.nan)
+    accepted = env.submit(actions)
+    writer.add_chunk(env.time, len(history) - 1, actions, accepted)
 
 
 def _config_of(policy: Policy) -> Any:

@@ -2,13 +2,14 @@
 
 One sample (brief §2, the paper's eq. 2–3) at row t of an episode:
 
-    us      (n_obs, 1, H, W)  float32 in [0, 1]: the B-mode images
+    us      (n_obs, 1, H, W)  float32 in [0, 1]: the B-mode images (or, given cached trunk
+                              features, ``us_features`` (n_obs, C, h, w) instead)
     rgbd    (n_obs, 4, h, w)  float32: the depth-masked wrist image, RGB in [0, 1] and depth
                               in m, both 0 outside the mask (as ``Observation.rgbd``)
     pose    (n_obs, 9)        the probe pose in world, min-max normalised (6-D rotation kept)
     wrench  (n_obs, 6)        the recorded contact wrench, min-max normalised
     action  (horizon, 15)     A_t … A_{t+H−1}: relative pose (probe frame at each step) and
-                              wrench, min-max normalised (6-D rotation kept)
+                              wrench, min-max normalised in every dimension (``UNSCALED``)
 
 Windows are padded at episode edges as :class:`~ultradp.data.sequences.SequenceSampler`
 documents. With ``augment``, every sample's pose window is moved by one random rigid transform
@@ -34,11 +35,22 @@ from ultradp.data.store import LOW_DIM_KEYS, ReplayBuffer, StoreError
 LOW_DIM_SHAPES = {"pose": [9], "wrench": [6], "action": [15]}
 
 
+# Dimensions left unscaled per key: the absolute pose's 6-D rotation already spans [−1, 1]; the
+# relative actions' rotation stays within a few hundredths of the identity's, so it is scaled
+# like every other action dimension (unscaled, a denoiser's residual error of a few hundredths
+# would be a rotation of a few hundredths of a radian per step).
+UNSCALED = {"pose": ROTATION_DIMS, "wrench": None, "action": None}
+
+
+def make_normalizers(stats: dict[str, dict[str, np.ndarray]]) -> dict[str, MinMaxNormalizer]:
+    """Min-max normalisers for ``pose``, ``wrench`` and ``action`` from per-dimension min and max."""
+    return {k: MinMaxNormalizer(np.asarray(stats[k]["min"]), np.asarray(stats[k]["max"]), keep=UNSCALED[k])
+            for k in LOW_DIM_KEYS}  # fmt: skip
+
+
 def normalizers(store: ReplayBuffer) -> dict[str, MinMaxNormalizer]:
     """The store's min-max normalisers for ``pose``, ``wrench`` and ``action``."""
-    stats = store.normalization()
-    keep = {"pose": ROTATION_DIMS, "wrench": None, "action": ROTATION_DIMS}
-    return {k: MinMaxNormalizer(stats[k]["min"], stats[k]["max"], keep=keep[k]) for k in LOW_DIM_KEYS}
+    return make_normalizers(store.normalization())
 
 
 class DemonstrationDataset(Dataset):
@@ -49,7 +61,8 @@ class DemonstrationDataset(Dataset):
     """
 
     def __init__(self, store: str | Path, n_obs: int = 2, horizon: int = 16, episodes: Sequence[int] | None = None,
-                 augment: bool = False, image_shapes: dict[str, tuple[int, ...]] | None = None):  # fmt: skip
+                 augment: bool = False, image_shapes: dict[str, tuple[int, ...]] | None = None,
+                 us_features: np.ndarray | None = None):  # fmt: skip
         self.buffer = ReplayBuffer.open(store)
         self.path = self.buffer.path
         if self.buffer.n_episodes == 0:
@@ -70,6 +83,9 @@ class DemonstrationDataset(Dataset):
         self.rows = np.concatenate([np.arange(starts[e], ends[e]) for e in chosen]).astype(np.int64)
         n = self.buffer.n_rows
         self._low = {k: np.asarray(self.buffer.array(k)[:n], dtype=np.float64) for k in LOW_DIM_KEYS}
+        if us_features is not None and len(us_features) != n:
+            raise StoreError(f"{len(us_features)} cached ultrasound features for the {n} rows of {self.path}")
+        self.us_features = us_features
         self._images: dict | None = None  # opened in the process that reads (zarr's I/O thread does not survive a fork)
         self._images_pid = -1
 
@@ -95,14 +111,17 @@ class DemonstrationDataset(Dataset):
         pose = sample["pose"]
         if self.augment:
             pose = augment_poses(pose, np.random.default_rng(int(torch.randint(2**62, ()).item())))
-        us = self._read("us", window.obs_rows).astype(np.float32) / 255.0
         rgb = self._read("rgb", window.obs_rows).astype(np.float32) / 255.0
         depth = self._read("depth", window.obs_rows).astype(np.float32) * np.float32(DEPTH_SCALE_M)
         rgb[depth == 0] = 0.0
         rgbd = np.concatenate([rgb, depth[..., None]], axis=-1).transpose(0, 3, 1, 2)
         n = self.normalizers
+        if self.us_features is not None:
+            us = {"us_features": torch.from_numpy(np.ascontiguousarray(self.us_features[window.obs_rows]))}
+        else:
+            us = {"us": torch.from_numpy(self._read("us", window.obs_rows)[:, None].astype(np.float32) / 255.0)}
         return {
-            "us": torch.from_numpy(np.ascontiguousarray(us[:, None])),
+            **us,
             "rgbd": torch.from_numpy(np.ascontiguousarray(rgbd)),
             "pose": torch.from_numpy(n["pose"].normalize(pose).astype(np.float32)),
             "wrench": torch.from_numpy(n["wrench"].normalize(sample["wrench"]).astype(np.float32)),

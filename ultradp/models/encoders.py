@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ultradp.models.landmark import IMAGE_MEAN, IMAGE_STD
+from ultradp.models.landmark import standardise
 from ultradp.models.resnet import ResNet18Trunk, group_norm
 
 DEPTH_FAR_M = 0.18  # the wrist camera's depth mask keeps 0.07–0.18 m
@@ -46,14 +46,14 @@ class ObservationEncoder(nn.Module):
     """A window of observations → one condition vector (B, cond_dim)."""
 
     def __init__(self, n_obs: int, use_us: bool, use_rgbd: bool, use_pose: bool, use_wrench: bool, us_width: int,
-                 rgbd_px: int, rgbd_width: int, image_dim: int, low_dim: int):  # fmt: skip
+                 us_px: int, rgbd_px: int, rgbd_width: int, image_dim: int, low_dim: int):  # fmt: skip
         super().__init__()
         self.use = {"us": use_us, "rgbd": use_rgbd, "pose": use_pose, "wrench": use_wrench}
         self.rgbd_px = rgbd_px
         per_step = 0
         if use_us:
             self.us_trunk = ResNet18Trunk(1, us_width)
-            self.us_head = MapProjection(self.us_trunk.out_channels, 16, 16, image_dim)
+            self.us_head = MapProjection(self.us_trunk.out_channels, max(1, (us_px // 32) ** 2), 16, image_dim)
             per_step += image_dim
         if use_rgbd:
             self.rgbd_trunk = ResNet18Trunk(4, rgbd_width)
@@ -72,7 +72,7 @@ class ObservationEncoder(nn.Module):
 
     def us_features(self, us: Tensor) -> Tensor:
         """B-mode frames (N, 1, H, W) in [0, 1] → trunk feature maps (the cacheable part)."""
-        return self.us_trunk((us - IMAGE_MEAN) / IMAGE_STD)
+        return self.us_trunk(standardise(us))
 
     def rgbd_input(self, rgbd: Tensor) -> Tensor:
         """(N, 4, h, w) RGB in [0, 1] and depth in m → the trunk's input at ``rgbd_px``."""

@@ -22,6 +22,7 @@ import torch
 from torch import Tensor, nn
 
 from ultradp.documents import StrictModel, bounded
+from ultradp.models.checkpoints import read_checkpoint
 from ultradp.models.resnet import ResNet18Trunk, group_norm
 
 FORMAT = "ultradp.landmark/1"
@@ -57,9 +58,22 @@ class LandmarkNet(nn.Module):
             nn.Linear(config.hidden, 2),
         )
 
-    def forward(self, frames: Tensor) -> tuple[Tensor, Tensor]:
-        out = self.heads(self.trunk((frames - IMAGE_MEAN) / IMAGE_STD))
+    def features(self, frames: Tensor) -> Tensor:
+        """The trunk's feature map (B, 8·width, H/32, W/32) of frames in [0, 1]."""
+        return self.trunk(standardise(frames))
+
+    def read_heads(self, features: Tensor) -> tuple[Tensor, Tensor]:
+        """(presence logit, column fraction) from the trunk's feature map."""
+        out = self.heads(features)
         return out[:, 0], torch.sigmoid(out[:, 1])
+
+    def forward(self, frames: Tensor) -> tuple[Tensor, Tensor]:
+        return self.read_heads(self.features(frames))
+
+
+def standardise(frames: Tensor) -> Tensor:
+    """B-mode frames in [0, 1] → the trunk's input (fixed mean and spread)."""
+    return (frames - IMAGE_MEAN) / IMAGE_STD
 
 
 def stored_precision(state: dict[str, Tensor]) -> dict[str, Tensor]:
@@ -77,15 +91,7 @@ def save_checkpoint(net: LandmarkNet, path: Path, metadata: dict[str, Any]) -> P
 
 def load_checkpoint(path: str | Path = SHIPPED_WEIGHTS) -> tuple[LandmarkNet, dict[str, Any]]:
     """A landmark network (fp32, eval mode) and its checkpoint metadata."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no landmark checkpoint at {path}; train one with `ultradp pretrain`")
-    try:
-        document = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:  # torch raises pickle, zip and runtime errors for a foreign file
-        raise ValueError(f"{path} is not a landmark checkpoint ({type(error).__name__})") from None
-    if not isinstance(document, dict) or document.get("format") != FORMAT:
-        raise ValueError(f"{path} is not a landmark checkpoint (format {FORMAT!r})")
+    document = read_checkpoint(Path(path), FORMAT, "landmark")
     net = LandmarkNet(LandmarkConfig.from_dict(document["config"]))
     net.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in document["state_dict"].items()})
     return net.eval(), document["metadata"]

@@ -1,0 +1,125 @@
+"""Latency of one action chunk on 2 CPU threads: the shipped UltraDP beside the reference.
+
+UltraDP is timed through ``LearnedPolicy.act`` — everything a query costs: the new frame
+through the landmark trunk (the window's older frame is cached), the detector's heads, the
+wrist encoder, DDIM denoising with guidance, unnormalisation. Observations are a recorded
+scan's (``--episode``) or, by default, one rendered here.
+
+The reference is Diffusion Policy's real-world configuration (brief §8/§11) built with the same
+libraries: two ResNet-18 (torchvision, BatchNorm replaced by GroupNorm) on 128×128 images of
+two observation steps, global pooling, a conditional 1-D U-Net with down_dims (256, 512,
+1024), kernel 5, horizon 16, DDIM 16 steps — both images of both steps encoded every query,
+as the reference code does.
+
+    python benchmarks/policy_latency.py [--queries 60] [--checkpoint ultradp/models/weights/ultradp.pt]
+"""
+
+from __future__ import annotations
+
+import ultradp  # selects MuJoCo's headless EGL backend, so it must precede `import mujoco`
+
+# isort: split
+import argparse
+import platform
+import time
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+import torch
+import torchvision
+from results_file import print_table, write_results
+from torch import nn
+
+from ultradp.models.policy_net import PolicyNetConfig, ddim_scheduler
+from ultradp.models.unet1d import ConditionalUnet1D
+from ultradp.policies.learned import CHECKPOINTS_DIR, LearnedPolicy
+from ultradp.sim.env import EnvConfig, ScanEnv
+from ultradp.sim.subject import load_subject
+
+RESULTS = Path(__file__).parent / "results" / "policy_latency.json"
+
+
+class ReferencePolicy(nn.Module):
+    """Diffusion Policy's real-world image configuration (brief §8)."""
+
+    def __init__(self):
+        super().__init__()
+
+        def resnet18() -> nn.Module:
+            net = torchvision.models.resnet18(weights=None, norm_layer=partial(nn.GroupNorm, 8))
+            net.fc = nn.Identity()
+            return net
+
+        self.encoders = nn.ModuleList([resnet18(), resnet18()])
+        self.unet = ConditionalUnet1D(15, 2 * (2 * 512 + 9 + 6), (256, 512, 1024), 128, 5)
+        self.scheduler = ddim_scheduler(PolicyNetConfig(inference_steps=16))
+
+    @torch.inference_mode()
+    def act(self, images: list[torch.Tensor], low_dim: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        features = [encoder(x) for encoder, x in zip(self.encoders, images, strict=True)]  # (2 steps, 512) each
+        cond = torch.cat([*features, low_dim], dim=-1).reshape(1, -1)
+        x = torch.randn((1, 16, 15), generator=generator)
+        for k in self.scheduler.timesteps:
+            x = self.scheduler.step(self.unet(x, k, cond), k, x).prev_sample
+        return x
+
+
+def percentiles(samples: list[float]) -> tuple[float, float]:
+    ms = np.asarray(samples) * 1000
+    return float(np.percentile(ms, 50)), float(np.percentile(ms, 95))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--queries", type=int, default=60)
+    parser.add_argument("--checkpoint", type=Path, default=CHECKPOINTS_DIR / "ultradp.pt")
+    parser.add_argument("--results", type=Path, default=RESULTS)
+    args = parser.parse_args()
+    torch.set_num_threads(2)
+    env = ScanEnv(load_subject("default"), EnvConfig())
+    observations = [env.reset(0)]
+    for _ in range(args.queries + 2):
+        observations.append(env.step())
+    env.scene.close()
+
+    policy = LearnedPolicy(args.checkpoint, threads=2)
+    policy.reset(0)
+    times = []
+    for k in range(2, len(observations)):
+        t0 = time.perf_counter()
+        policy.act(observations[: k + 1])
+        times.append(time.perf_counter() - t0)
+    ultradp_p50, ultradp_p95 = percentiles(times[2:])
+
+    reference = ReferencePolicy().eval()
+    generator = torch.Generator().manual_seed(0)
+    image = torch.rand(2, 3, 128, 128)
+    low_dim = torch.randn(2, 15)
+    ref_times = []
+    for _ in range(max(8, args.queries // 4)):
+        t0 = time.perf_counter()
+        reference.act([image, image.clone()], low_dim, generator)
+        ref_times.append(time.perf_counter() - t0)
+    reference_p50, reference_p95 = percentiles(ref_times[2:])
+    results = {
+        "ultradp_p50_ms": ultradp_p50,
+        "ultradp_p95_ms": ultradp_p95,
+        "reference_p50_ms": reference_p50,
+        "reference_p95_ms": reference_p95,
+        "speedup": reference_p50 / ultradp_p50,
+        "queries": len(times) - 2,
+        "threads": torch.get_num_threads(),
+        "checkpoint": str(args.checkpoint),
+        "inference_steps": policy.scheduler.num_inference_steps,
+        "ultradp": ultradp.__version__,
+        "torch": str(torch.__version__),
+        "python": platform.python_version(),
+        "measured_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+    print_table(results)
+    write_results(args.results, results)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,218 @@
+"""UltraDP and BC on a tiny synthetic dataset: training, checkpoints, guidance, ablations, DDP."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+from synthetic import H, W, synthetic_store
+
+from ultradp.models.landmark import LandmarkConfig, LandmarkNet, save_checkpoint
+from ultradp.models.policy_net import PolicyNet, PolicyNetConfig
+from ultradp.policies.learned import CheckpointError, InferenceConfig, LearnedPolicy
+from ultradp.sim.env import Observation
+from ultradp.train.policy import TrainConfig, train
+
+TINY_NET = {"us_width": 8, "us_px": H, "rgbd_px": 32, "rgbd_width": 8, "image_dim": 16, "low_dim": 8,
+            "down_dims": [16, 32], "step_embed_dim": 16, "horizon": 8, "n_exec": 4, "inference_steps": 4,
+            "bc_hidden": 64}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """A synthetic store and a tiny landmark network of its image size."""
+    root = tmp_path_factory.mktemp("tiny")
+    store = synthetic_store(root / "data" / "replay.zarr", lengths=(24, 20, 22))
+    torch.manual_seed(0)
+    landmark = save_checkpoint(LandmarkNet(LandmarkConfig(width=8, image_height_px=H, image_width_px=W)),
+                               root / "landmark.pt", {})  # fmt: skip
+    return root, store, landmark
+
+
+def recipe(tiny, name="tiny", **overrides) -> TrainConfig:
+    root, store, landmark = tiny
+    net = {**TINY_NET, **overrides.pop("net", {})}
+    base = {"name": name, "net": net, "dataset": str(store), "landmark_weights": str(landmark), "epochs": 2,
+            "batch_size": 16, "warmup_steps": 5, "lr": 1e-3, "workers": 0, "validation_fraction": 0.34}  # fmt: skip
+    return TrainConfig.from_dict({**base, **overrides})
+
+
+def observation(t: float, rng: np.random.Generator) -> Observation:
+    us = rng.integers(0, 255, (H, W)).astype(np.uint8)
+    return Observation(t, us, rng.uniform(0, 1, (H, W, 4)).astype(np.float32),
+                       np.r_[0.5, 0.0, 0.3, 1, 0, 0, 0, -1, 0], np.r_[0, 0, 2.5, 0, 0, 0])  # fmt: skip
+
+
+def test_a_tiny_policy_overfits_a_tiny_dataset(tiny):
+    """One fixed batch of 16 training samples (for the diffusion loss, fixed noise and diffusion
+    steps too), 200 optimiser steps: the loss falls tenfold."""
+    from ultradp.data.training import DemonstrationDataset
+    from ultradp.models.policy_net import ddpm_scheduler
+    from ultradp.train.policy import build_net, cache_us_features
+
+    config = recipe(tiny)
+    features = cache_us_features(tiny[1], tiny[2])
+    data = DemonstrationDataset(tiny[1], 2, 8, us_features=features)
+    batch = {k: torch.stack([data[i][k] for i in range(0, 64, 4)]) for k in data[0]}
+    for kind in ("bc", "diffusion"):
+        torch.manual_seed(0)
+        net = build_net(config.model_copy(update={"net": config.net.model_copy(update={"kind": kind})}))
+        optimiser = torch.optim.AdamW([p for p in net.parameters() if p.requires_grad], lr=3e-3)
+        scheduler, losses = ddpm_scheduler(net.config), []
+        for _ in range(200):
+            loss = net(batch, scheduler, torch.Generator().manual_seed(0))
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+            losses.append(loss.item())
+        first, last = np.mean(losses[:5]), np.mean(losses[-20:])
+        assert last < first / 10, (kind, first, last)
+
+
+def test_training_resumes_and_the_checkpoint_acts_identically_after_loading(tiny, tmp_path):
+    config = recipe(tiny, epochs=2)
+    first = train(config, tmp_path / "run", log=lambda line: None)
+    assert len(first["history"]) == 2 and "val_loss" in first["history"][0]
+    longer = config.model_copy(update={"epochs": 3})
+    with pytest.raises(ValueError, match="another recipe"):
+        train(longer, tmp_path / "run", resume=True, log=lambda line: None)
+    rng = np.random.default_rng(0)
+    history = [observation(0.1 * k, rng) for k in range(3)]
+    a = LearnedPolicy(first["checkpoint"], threads=None)
+    b = LearnedPolicy(first["checkpoint"], threads=None)
+    a.reset(7), b.reset(7)
+    out_a, out_b = a.act(history), b.act(history)
+    np.testing.assert_array_equal(out_a.actions, out_b.actions)
+    assert out_a.actions.shape == (8, 15) and np.all(np.isfinite(out_a.actions))
+    b.reset(8)
+    assert not np.array_equal(b.act(history).actions, out_a.actions)  # the seed matters
+    with torch.no_grad():
+        next(b.net.denoiser.parameters()).fill_(float("nan"))  # a broken network
+    refused = b.act(history)
+    assert refused.actions is None and not refused.done  # never a NaN chunk: the loop holds
+    assert b.last_diagnostics["refused"] == "non-finite chunk"
+
+
+def test_bad_checkpoints_and_observations_are_named(tiny, tmp_path):
+    config = recipe(tiny, epochs=1)
+    checkpoint = train(config, tmp_path / "run", log=lambda line: None)["checkpoint"]
+    (tmp_path / "corrupt.pt").write_bytes(b"\x00" * 100)
+    with pytest.raises(CheckpointError, match="corrupt.pt is not a readable policy checkpoint"):
+        LearnedPolicy(tmp_path / "corrupt.pt")
+    with pytest.raises(CheckpointError, match="no policy checkpoint at"):
+        LearnedPolicy(tmp_path / "missing.pt")
+    document = torch.load(checkpoint, weights_only=True)
+    document["config"]["net"]["image_dim"] = 24  # a checkpoint from another config
+    torch.save(document, tmp_path / "other.pt")
+    with pytest.raises(CheckpointError, match="does not fit its recipe"):
+        LearnedPolicy(tmp_path / "other.pt")
+    policy = LearnedPolicy(checkpoint, threads=None)
+    rng = np.random.default_rng(0)
+    good = observation(0.0, rng)
+    bad = Observation(0.0, np.zeros((64, 64), np.uint8), good.rgbd, good.pose, good.wrench)
+    with pytest.raises(ValueError, match=r"field 'us' has shape \(64, 64\)"):
+        policy.act([bad])
+
+
+def test_guidance_adds_kappa_of_the_centring_motion(tiny, tmp_path):
+    """Same noise with and without guidance, on observations other than those the checkpoint
+    was calibrated on: the executed lateral motion grows by κ·Δy* (within ±20 %), the other
+    components' means move by less than 0.1 σ."""
+    config = recipe(tiny, epochs=10, validation_fraction=0.0)
+    checkpoint = train(config, tmp_path / "run", log=lambda line: None)["checkpoint"]
+    policy = LearnedPolicy(checkpoint, InferenceConfig(kappa=0.5), threads=None)
+    rng = np.random.default_rng(1)
+    history = [observation(0.1 * k, rng) for k in range(2)]
+    with torch.inference_mode():
+        cond = policy.net.encoder(policy._batch(history))
+    delta_y = 0.004  # Δy* (m): an artery 4 mm off centre, to the probe's +y
+    kappa, n_exec = 0.5, policy.n_exec
+    plain, guided = [], []
+    for seed in range(64):
+        for shift, out in ((0.0, plain), (policy.guidance_gain * kappa * delta_y / n_exec, guided)):
+            policy.generator.manual_seed(seed)
+            with torch.inference_mode():
+                chunk = policy.denoise(cond, shift)[0].double().numpy()
+            out.append(policy.normalizers["action"].unnormalize(chunk))
+    plain, guided = np.array(plain), np.array(guided)
+    added = (guided[:, :n_exec, 1].sum(axis=1) - plain[:, :n_exec, 1].sum(axis=1)).mean()
+    assert added == pytest.approx(kappa * delta_y, rel=0.2)
+    spread = plain.reshape(-1, 15).std(axis=0) + 1e-12
+    moved = np.abs(guided.reshape(-1, 15).mean(axis=0) - plain.reshape(-1, 15).mean(axis=0)) / spread
+    others = [d for d in range(15) if d != 1 and plain.reshape(-1, 15)[:, d].std() > 1e-6]
+    assert moved[others].max() < 0.1, moved
+
+
+def test_ablations_really_drop_their_inputs():
+    torch.manual_seed(0)
+    batch = {"us_features": torch.randn(2, 2, 64, 1, 1), "rgbd": torch.rand(2, 2, 4, H, W),
+             "pose": torch.randn(2, 2, 9), "wrench": torch.randn(2, 2, 6)}  # fmt: skip
+    for drop in ("wrench", "pose"):
+        net = PolicyNet(PolicyNetConfig.from_dict({**TINY_NET, f"use_{drop}": False})).eval()
+        assert not hasattr(net.encoder, f"{drop}_mlp")
+        changed = {**batch, drop: batch[drop] + 5.0}
+        torch.testing.assert_close(net.encoder(changed), net.encoder(batch))
+    full = PolicyNet(PolicyNetConfig.from_dict(TINY_NET)).eval()
+    assert not torch.allclose(full.encoder({**batch, "wrench": batch["wrench"] + 5.0}), full.encoder(batch))
+
+
+def test_normalisation_round_trips(tiny):
+    from ultradp.data.store import ReplayBuffer
+    from ultradp.data.training import normalizers
+
+    store = ReplayBuffer.open(tiny[1])
+    for key, normalizer in normalizers(store).items():
+        values = store.array(key)[:]
+        np.testing.assert_allclose(normalizer.unnormalize(normalizer.normalize(values)), values, atol=1e-12)
+
+
+def test_two_ddp_processes_hold_identical_weights(tiny, tmp_path):
+    import socket
+
+    import torch.multiprocessing as mp
+
+    config = recipe(tiny, epochs=1, validation_fraction=0.0)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    runs = [str(tmp_path / f"rank{r}") for r in range(2)]
+    context = mp.get_context("spawn")
+    processes = [context.Process(target=_ddp_rank, args=(r, config.model_dump_json(), runs[r], port))
+                 for r in range(2)]  # fmt: skip
+    for p in processes:
+        p.start()
+    for p in processes:
+        p.join(120)
+    assert [p.exitcode for p in processes] == [0, 0]
+    weights = [torch.load(os.path.join(run, "weights.pt"), weights_only=True) for run in runs]
+    assert weights[0].keys() == weights[1].keys()
+    for key in weights[0]:
+        torch.testing.assert_close(weights[0][key], weights[1][key], rtol=0, atol=0)
+    assert (tmp_path / "rank0" / "policy.pt").is_file() and not (tmp_path / "rank1" / "policy.pt").exists()
+
+
+def _ddp_rank(rank: int, config_json: str, run_dir: str, port: int) -> None:
+    """One DDP process: trains, then saves its own copy of the trained (non-EMA) weights."""
+    os.environ.update({"WORLD_SIZE": "2", "RANK": str(rank), "LOCAL_RANK": str(rank), "MASTER_ADDR": "127.0.0.1",
+                       "MASTER_PORT": str(port)})  # fmt: skip
+    from pathlib import Path
+
+    torch.set_num_threads(1)
+    result = train(TrainConfig.from_json(config_json), Path(run_dir), log=lambda line: None)
+    torch.save(result["net"].state_dict(), Path(run_dir) / "weights.pt")
+
+
+def test_train_command_refuses_to_overwrite_a_run_and_names_unknown_recipes(tiny, tmp_path, capsys):
+    from ultradp.cli import main
+
+    (tmp_path / "recipe.json").write_text(recipe(tiny, epochs=1).model_dump_json())
+    args = ["train", "--config", str(tmp_path / "recipe.json"), "--out", str(tmp_path / "run"), "--threads", "1"]
+    assert main(args) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["epochs"] == 1
+    assert (tmp_path / "run" / "policy.pt").is_file() and (tmp_path / "run" / "policy.md").is_file()
+    before = (tmp_path / "run" / "state.pt").read_bytes()
+    assert main(args) == 2 and "pass --resume" in capsys.readouterr().err
+    assert (tmp_path / "run" / "state.pt").read_bytes() == before
+    assert main(["train", "--config", "no-such-recipe"]) == 2
+    assert "unknown training config 'no-such-recipe'" in capsys.readouterr().err

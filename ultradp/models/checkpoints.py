@@ -1,0 +1,23 @@
+"""Reading the project's checkpoint files: one place that turns a missing, corrupt or foreign
+file into an error that names it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch
+
+
+def read_checkpoint(path: Path, expected_format: str, kind: str, error: type[Exception] = ValueError) -> dict[str, Any]:
+    """The document of a ``kind`` checkpoint (tensors on the CPU, no code run from the file);
+    ``error`` (with the path in its message) when it is missing, unreadable or another format."""
+    if not path.is_file():
+        raise (FileNotFoundError if error is ValueError else error)(f"no {kind} checkpoint at {path}")
+    try:
+        document = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises pickle, zip and runtime errors for a corrupt or foreign file
+        raise error(f"{path} is not a readable {kind} checkpoint ({type(exc).__name__})") from None
+    if not isinstance(document, dict) or document.get("format") != expected_format:
+        raise error(f"{path} is not a {kind} checkpoint (format {expected_format!r})")
+    return document

@@ -1,0 +1,364 @@
+"""``ultradp train``: UltraDP, its ablations and BC, trained on the demonstration store.
+
+One named recipe per variant (``ultradp/train/configs/<name>.json``, a :class:`TrainConfig`).
+The run folder holds ``state.pt`` (everything needed to resume: weights, EMA, optimiser,
+learning-rate schedule, epoch, random states), ``policy.pt`` (the exported checkpoint: EMA
+weights in fp16, the recipe, the store's normalisation, the landmark weights' hash),
+``log.jsonl`` (one line per epoch) and TensorBoard logs under ``tb/``.
+
+Training follows Diffusion Policy (brief §11) where it can on 2 CPU cores: AdamW (betas 0.95,
+0.999), linear warm-up then cosine decay, an EMA of the weights (power 0.75, at most 0.9999)
+that is what gets validated and exported, episodes split into training and validation (by
+episode, seeded), the paper's pose augmentation. The ultrasound trunk is the frozen landmark
+trunk, so its feature maps are computed once per stored frame and cached beside the store
+(``features/us-<weights hash>.npy``); the wrist RGB-D trunk is trained at ``rgbd_px``.
+
+Under ``torchrun`` (``WORLD_SIZE`` > 1) the same loop trains with DistributedDataParallel
+(gloo on CPUs, NCCL on GPUs): each process takes its share of every epoch's batches and the
+gradients are averaged, so every process holds the same weights.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import time
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from diffusers.optimization import get_cosine_schedule_with_warmup
+from diffusers.training_utils import EMAModel
+from pydantic import Field
+from torch.utils.data import DataLoader, DistributedSampler
+
+import ultradp
+from ultradp.data.store import ReplayBuffer
+from ultradp.data.training import DemonstrationDataset, split_episodes
+from ultradp.documents import StrictModel, bounded
+from ultradp.models.landmark import SHIPPED_WEIGHTS, frames_tensor, load_checkpoint
+from ultradp.models.policy_net import PolicyNet, PolicyNetConfig, ddpm_scheduler
+from ultradp.train.pretrain import git_commit
+
+CONFIGS_DIR = Path(__file__).parent / "configs"
+POLICY_FORMAT = "ultradp.policy/1"
+
+
+class TrainConfig(StrictModel):
+    """A training recipe."""
+
+    name: Annotated[str, Field(pattern=r"^[a-z0-9][a-z0-9-]*$")]
+    net: PolicyNetConfig = PolicyNetConfig()
+    dataset: str = "data/paper/replay.zarr"
+    landmark_weights: str | None = None  # None: the shipped landmark network
+    epochs: Annotated[int, bounded(1, 10000, "epochs", "passes over the training rows")] = 20
+    max_minutes: Annotated[float, bounded(0.1, 10000.0, "min", "stop and export after this wall time")] = 170.0
+    batch_size: Annotated[int, bounded(1, 4096, "samples", "batch size per process")] = 64
+    lr: Annotated[float, bounded(1e-7, 1.0, "", "peak learning rate")] = 5e-4
+    weight_decay: Annotated[float, bounded(0.0, 1.0, "", "AdamW weight decay")] = 1e-6
+    warmup_steps: Annotated[int, bounded(0, 100000, "steps", "linear warm-up")] = 500
+    ema_power: Annotated[float, bounded(0.0, 1.0, "", "EMA warm-up power")] = 0.75
+    ema_max: Annotated[float, bounded(0.0, 1.0, "", "EMA decay ceiling")] = 0.9999
+    validation_fraction: Annotated[float, bounded(0.0, 0.5, "", "episodes held out for the validation loss")] = 0.1
+    validation_batches: Annotated[int, bounded(1, 10000, "batches", "validation batches per epoch")] = 20
+    augment: bool = True
+    workers: Annotated[int, bounded(0, 64, "processes", "loader workers")] = 2
+    seed: Annotated[int, Field(ge=0)] = 0
+
+
+def load_train_config(name_or_path: str) -> TrainConfig:
+    """A shipped recipe by name (``ultradp``, ``bc``, ``ultradp-no-wrench`` …) or a JSON file."""
+    path = Path(name_or_path)
+    if not path.suffix:  # a name, even where a folder of that name exists here
+        path = CONFIGS_DIR / f"{name_or_path}.json"
+        if not path.is_file():
+            names = ", ".join(sorted(p.stem for p in CONFIGS_DIR.glob("*.json")))
+            raise KeyError(f"unknown training config {name_or_path!r}; shipped: {names}")
+    return TrainConfig.from_file(path)
+
+
+def file_sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+@torch.inference_mode()
+def cache_us_features(store_path: Path, landmark_weights: Path, batch: int = 256) -> np.ndarray:
+    """The frozen trunk's feature maps of every stored B-mode frame (fp16, memory-mapped),
+    computed once and kept in ``<dataset>/features/``."""
+    store = ReplayBuffer.open(store_path)
+    digest = file_sha256(landmark_weights)[:12]
+    path = store_path.parent / "features" / f"us-{digest}-{store.n_rows}.npy"
+    if path.is_file():
+        return np.load(path, mmap_mode="r")
+    net, _ = load_checkpoint(landmark_weights)
+    cfg = net.config
+    shape = (store.n_rows, net.trunk.out_channels, cfg.image_height_px // 32, cfg.image_width_px // 32)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_suffix(".partial.npy")
+    out = np.lib.format.open_memmap(partial, mode="w+", dtype=np.float16, shape=shape)
+    us = store.array("us")
+    for start in range(0, store.n_rows, batch):
+        frames = frames_tensor(us[start : start + batch])
+        out[start : start + len(frames)] = net.features(frames).numpy().astype(np.float16)
+    out.flush()
+    del out
+    partial.rename(path)
+    return np.load(path, mmap_mode="r")
+
+
+def _distributed() -> tuple[int, int]:
+    """(rank, world size), starting the process group under ``torchrun``."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    return (dist.get_rank(), world) if world > 1 else (0, 1)
+
+
+def build_net(config: TrainConfig) -> PolicyNet:
+    """The recipe's network with the landmark trunk loaded into its ultrasound encoder."""
+    net = PolicyNet(config.net)
+    if config.net.use_us:
+        landmark, _ = load_checkpoint(landmark_path(config))
+        if landmark.config.width != config.net.us_width:
+            raise ValueError(f"net.us_width = {config.net.us_width}, the landmark network's is {landmark.config.width}")
+        net.encoder.us_trunk.load_state_dict(landmark.trunk.state_dict())
+    return net
+
+
+def landmark_path(config: TrainConfig) -> Path:
+    return Path(config.landmark_weights) if config.landmark_weights else SHIPPED_WEIGHTS
+
+
+def export_policy(net: PolicyNet, config: TrainConfig, store: ReplayBuffer, path: Path, metadata: dict) -> Path:
+    """The deployable checkpoint: fp16 weights (without the frozen ultrasound trunk, which is
+    the landmark network's and is loaded from it), recipe, normalisation, landmark hash."""
+    frozen = config.net.use_us and config.net.freeze_us
+    state = {
+        k: v.detach().to(torch.float16) if v.is_floating_point() else v
+        for k, v in net.state_dict().items()
+        if not (frozen and k.startswith("encoder.us_trunk."))
+    }
+    stats = store.normalization()
+    document = {
+        "format": POLICY_FORMAT,
+        "config": config.model_dump(mode="json"),
+        "state_dict": state,
+        "normalization": {k: {s: v.tolist() for s, v in d.items()} for k, d in stats.items()},
+        "landmark_sha256": file_sha256(landmark_path(config)),
+        "metadata": metadata,
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    torch.save(document, tmp)
+    tmp.rename(path)
+    return path
+
+
+def _loader(data: DemonstrationDataset, config: TrainConfig, shuffle: bool, rank: int, world: int,
+            seed: int) -> DataLoader:  # fmt: skip
+    sampler = DistributedSampler(data, world, rank, shuffle=shuffle, seed=seed) if world > 1 else None
+    generator = torch.Generator().manual_seed(seed)
+    return DataLoader(data, batch_size=config.batch_size, shuffle=shuffle and sampler is None, sampler=sampler,
+                      num_workers=config.workers, generator=generator, drop_last=shuffle,
+                      persistent_workers=config.workers > 0)  # fmt: skip
+
+
+def train(config: TrainConfig, run_dir: Path, resume: bool = False, log=print, progress: bool = False) -> dict:
+    """Train (or resume) the recipe into ``run_dir``; returns the epochs done, the history, the
+    trained network (``net``, its last weights) and, on rank 0, the exported ``checkpoint``."""
+    rank, world = _distributed()
+    torch.manual_seed(config.seed + rank)
+    store_path = Path(config.dataset)
+    store = ReplayBuffer.open(store_path)
+    features = None
+    if config.net.use_us and config.net.freeze_us:
+        features = cache_us_features(store_path, landmark_path(config)) if rank == 0 else None
+        if world > 1:
+            dist.barrier()
+            features = features if features is not None else cache_us_features(store_path, landmark_path(config))
+    train_eps, val_eps = split_episodes(store.n_episodes, config.validation_fraction, config.seed)
+    n = config.net
+    shapes = {"us": (128, 128)} if n.use_us and not n.freeze_us else {}
+    train_data = DemonstrationDataset(store_path, n.n_obs, n.horizon, train_eps, config.augment, shapes, features)
+    val_data = (
+        DemonstrationDataset(store_path, n.n_obs, n.horizon, val_eps, False, shapes, features) if val_eps else None
+    )
+    net = build_net(config)
+    model = torch.nn.parallel.DistributedDataParallel(net) if world > 1 else net
+    trainable = [p for p in net.parameters() if p.requires_grad]
+    optimiser = torch.optim.AdamW(trainable, lr=config.lr, betas=(0.95, 0.999), weight_decay=config.weight_decay)
+    loader = _loader(train_data, config, True, rank, world, config.seed)
+    total = config.epochs * len(loader)
+    lr_schedule = get_cosine_schedule_with_warmup(optimiser, config.warmup_steps, total)
+    ema = EMAModel(trainable, decay=config.ema_max, power=config.ema_power, use_ema_warmup=True)
+    scheduler = ddpm_scheduler(n) if n.kind == "diffusion" else None
+    generator = torch.Generator().manual_seed(config.seed * 1000 + rank)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    state_path, epoch, history, wall_before = run_dir / "state.pt", 0, [], 0.0
+    if resume and state_path.is_file():
+        state = torch.load(state_path, map_location="cpu", weights_only=False)
+        if state["config"] != config.model_dump(mode="json"):
+            raise ValueError(f"{state_path} was trained with another recipe; start a new run folder")
+        net.load_state_dict(state["net"])
+        optimiser.load_state_dict(state["optimiser"])
+        lr_schedule.load_state_dict(state["lr_schedule"])
+        ema.load_state_dict(state["ema"])
+        generator.set_state(state["generator"])
+        torch.set_rng_state(state["torch_rng"])
+        epoch, history, wall_before = state["epoch"], state["history"], state["wall_s"]
+    writer = None
+    if rank == 0:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(run_dir / "tb"))
+    t0 = time.perf_counter()
+    step = epoch * len(loader)
+    while epoch < config.epochs and wall_before + time.perf_counter() - t0 < config.max_minutes * 60:
+        if world > 1:
+            loader.sampler.set_epoch(epoch)
+        net.train()
+        losses = []
+        bar = None
+        if progress and rank == 0:
+            from tqdm import tqdm
+
+            bar = tqdm(total=len(loader), desc=f"epoch {epoch + 1}/{config.epochs}", leave=False)
+        for batch in loader:
+            loss = model(batch, scheduler, generator)  # through DDP's forward where distributed
+            optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            optimiser.step()
+            lr_schedule.step()
+            ema.step(trainable)
+            losses.append(loss.item())
+            step += 1
+            if writer and step % 20 == 0:
+                writer.add_scalar("loss/train", losses[-1], step)
+                writer.add_scalar("lr", lr_schedule.get_last_lr()[0], step)
+            if bar:
+                bar.update()
+        if bar:
+            bar.close()
+        epoch += 1
+        record = {"epoch": epoch, "step": step, "train_loss": float(np.mean(losses)),
+                  "wall_s": wall_before + time.perf_counter() - t0}  # fmt: skip
+        if rank == 0:
+            if val_data is not None:
+                record["val_loss"] = validation_loss(net, ema, trainable, val_data, config, scheduler)
+                writer.add_scalar("loss/val", record["val_loss"], step)
+            history.append(record)
+            log(json.dumps(record))
+            (run_dir / "log.jsonl").open("a").write(json.dumps(record) + "\n")
+            torch.save({
+                "config": config.model_dump(mode="json"), "net": net.state_dict(), "optimiser": optimiser.state_dict(),
+                "lr_schedule": lr_schedule.state_dict(), "ema": ema.state_dict(), "generator": generator.get_state(),
+                "torch_rng": torch.get_rng_state(), "epoch": epoch, "history": history, "wall_s": record["wall_s"],
+            }, state_path.with_suffix(".tmp"))  # fmt: skip
+            state_path.with_suffix(".tmp").rename(state_path)
+    result = {"epochs": epoch, "history": history, "net": net}
+    if rank == 0:
+        with ema_weights(ema, trainable):
+            metadata = {
+                "commit": git_commit(), "ultradp": ultradp.__version__, "torch": str(torch.__version__),
+                "python": platform.python_version(), "threads": torch.get_num_threads(), "world_size": world,
+                "trained_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "train_episodes": train_eps,
+                "validation_episodes": val_eps, "train_rows": len(train_data), "history": history,
+                "parameters": sum(p.numel() for p in net.parameters()),
+            }  # fmt: skip
+            export_policy(net, config, store, run_dir / "policy.pt", metadata)
+        from ultradp.policies.learned import calibrate_guidance
+
+        calibration = val_data if val_data is not None else train_data
+        picks = np.linspace(0, len(calibration) - 1, min(8, len(calibration))).astype(int)
+        calibrate_guidance(run_dir / "policy.pt", [calibration[int(i)] for i in picks])
+        write_policy_card(run_dir / "policy.pt")
+        writer.close()
+        result["checkpoint"] = str(run_dir / "policy.pt")
+    if world > 1:
+        dist.barrier()
+    return result
+
+
+class ema_weights:
+    """Context: the EMA weights in place of the trained ones, restored on exit."""
+
+    def __init__(self, ema: EMAModel, parameters: list[torch.nn.Parameter]):
+        self.ema, self.parameters = ema, parameters
+
+    def __enter__(self):
+        self.ema.store(self.parameters)
+        self.ema.copy_to(self.parameters)
+
+    def __exit__(self, *exc):
+        self.ema.restore(self.parameters)
+
+
+@torch.no_grad()
+def validation_loss(net: PolicyNet, ema: EMAModel, trainable, data: DemonstrationDataset, config: TrainConfig,
+                    scheduler) -> float:  # fmt: skip
+    """The EMA network's loss on held-out episodes (fixed noise and batches, so epochs compare)."""
+    loader = DataLoader(data, batch_size=config.batch_size, shuffle=True, num_workers=0,
+                        generator=torch.Generator().manual_seed(12345))  # fmt: skip
+    generator = torch.Generator().manual_seed(54321)
+    net.eval()
+    losses = []
+    with ema_weights(ema, trainable):
+        for k, batch in enumerate(loader):
+            if k >= config.validation_batches:
+                break
+            losses.append(net(batch, scheduler, generator).item())
+    net.train()
+    return float(np.mean(losses))
+
+
+def write_policy_card(checkpoint: Path) -> Path:
+    """``<checkpoint>.md``: the recipe, data, training curve, wall time and guidance calibration."""
+    document = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    c, m = document["config"], document["metadata"]
+    net = c["net"]
+    history = m.get("history", [])
+    inputs = [name for name in ("us", "rgbd", "pose", "wrench") if net[f"use_{name}"]]
+    lines = [
+        f"# {c['name']} — model card",
+        "",
+        f"{'UltraDP: a diffusion policy' if net['kind'] == 'diffusion' else 'BC: behaviour cloning'} over "
+        f"{', '.join(inputs)} (`ultradp.models.policy_net`, `ultradp.policies.learned`). Simulated data only.",
+        "",
+        "## Recipe",
+        f"- `ultradp train --config {c['name']}` ({CONFIGS_DIR.name}/{c['name']}.json); the full recipe is stored in "
+        "the checkpoint.",
+        f"- n_obs {net['n_obs']}, horizon {net['horizon']}, n_exec {net['n_exec']}; ultrasound trunk: the landmark "
+        f"network's (frozen: {net['freeze_us']}); wrist RGB-D at {net['rgbd_px']} px, trunk width {net['rgbd_width']}; "
+        f"U-Net down_dims {net['down_dims']}, kernel {net['kernel']}; DDPM {net['train_steps']} steps "
+        f"(squared cosine), DDIM {net['inference_steps']} steps at inference.",
+        f"- {c['epochs']} epochs planned (stop after {c['max_minutes']} min), batch {c['batch_size']}, AdamW lr "
+        f"{c['lr']}, warm-up {c['warmup_steps']}, EMA power {c['ema_power']}, augmentation {c['augment']}, seed "
+        f"{c['seed']}.",
+        "",
+        "## Data",
+        f"- `{c['dataset']}`: {len(m.get('train_episodes', []))} training episodes ({m.get('train_rows')} samples), "
+        f"{len(m.get('validation_episodes', []))} validation episodes (held out by episode).",
+        "",
+        "## Training",
+        f"- Trained {m.get('trained_at')} at commit `{m.get('commit')}`, torch {m.get('torch')}, "
+        f"{m.get('threads')} CPU threads, world size {m.get('world_size')}; {m.get('parameters', 0):,} parameters.",
+        "",
+        "| epoch | train loss | validation loss | wall (min) |",
+        "|---|---|---|---|",
+        *[
+            f"| {h['epoch']} | {h['train_loss']:.4f} | {h.get('val_loss', float('nan')):.4f} | {h['wall_s'] / 60:.1f} |"
+            for h in history
+        ],
+        "",
+        "## Guidance calibration",
+        f"- Realised fraction of a requested lateral shift: {m.get('guidance_realized_fraction', float('nan')):.3f}; "
+        f"guidance_gain {document.get('guidance_gain', 1.0):.3f} (see `ultradp.policies.learned`).",
+        "",
+    ]
+    path = checkpoint.with_suffix(".md")
+    path.write_text("\n".join(lines))
+    return path
