@@ -354,6 +354,7 @@ def write_policy_card(checkpoint: Path) -> Path:
             for h in history
         ],
         "",
+        *([f"- Stopped {m['stopped']}.", ""] if m.get("stopped") else []),
         "## Guidance calibration",
         f"- Realised fraction of a requested lateral shift: {m.get('guidance_realized_fraction', float('nan')):.3f}; "
         f"guidance_gain {document.get('guidance_gain', 1.0):.3f} (see `ultradp.policies.learned`).",
