@@ -11,16 +11,15 @@ writes ``benchmarks/results/dataset.json``. ``--reuse`` keeps a complete dataset
 
 from __future__ import annotations
 
-import ultradp  # selects MuJoCo's headless EGL backend, so it must precede `import mujoco`
+import ultradp  # noqa: F401  (selects MuJoCo's headless EGL backend, so it must precede `import mujoco`)
 
 # isort: split
 import argparse
 import json
-import platform
 import time
 from pathlib import Path
 
-from results_file import print_table, write_results
+from results_file import report
 
 from ultradp.data.generate import generate
 from ultradp.data.training import DemonstrationDataset, training_loader
@@ -71,12 +70,8 @@ def main() -> None:
         "loader_baseline_no_workers_samples_per_s": baseline,
         "loader_speedup_vs_no_workers": rate / baseline,
         "loader_batch_size": 64,
-        "ultradp": ultradp.__version__,
-        "python": platform.python_version(),
-        "measured_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
-    print_table(results)
-    write_results(args.results, results)
+    report(args.results, results)
 
 
 if __name__ == "__main__":

@@ -16,11 +16,10 @@ as the reference code does.
 
 from __future__ import annotations
 
-import ultradp  # selects MuJoCo's headless EGL backend, so it must precede `import mujoco`
+import ultradp  # noqa: F401  (selects MuJoCo's headless EGL backend, so it must precede `import mujoco`)
 
 # isort: split
 import argparse
-import platform
 import time
 from functools import partial
 from pathlib import Path
@@ -28,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import torchvision
-from results_file import print_table, write_results
+from results_file import report
 from torch import nn
 
 from ultradp.models.policy_net import PolicyNetConfig, ddim_scheduler
@@ -112,13 +111,9 @@ def main() -> None:
         "threads": torch.get_num_threads(),
         "checkpoint": str(args.checkpoint),
         "inference_steps": policy.scheduler.num_inference_steps,
-        "ultradp": ultradp.__version__,
         "torch": str(torch.__version__),
-        "python": platform.python_version(),
-        "measured_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
-    print_table(results)
-    write_results(args.results, results)
+    report(args.results, results)
 
 
 if __name__ == "__main__":

@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import json
+import platform
+import time
 from pathlib import Path
+
+import ultradp
 
 
 def print_table(results: dict) -> None:
@@ -19,3 +23,17 @@ def write_results(path: Path, results: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(results, indent=2) + "\n")
     print(f"wrote {path}")
+
+
+def report(path: Path, results: dict) -> dict:
+    """``results`` with the provenance every benchmark records (version, Python, UTC time),
+    printed as a table and written as JSON at ``path``."""
+    results = {
+        **results,
+        "ultradp": ultradp.__version__,
+        "python": platform.python_version(),
+        "measured_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+    print_table(results)
+    write_results(path, results)
+    return results
