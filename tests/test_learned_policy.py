@@ -216,3 +216,12 @@ def test_train_command_refuses_to_overwrite_a_run_and_names_unknown_recipes(tiny
     assert (tmp_path / "run" / "state.pt").read_bytes() == before
     assert main(["train", "--config", "no-such-recipe"]) == 2
     assert "unknown training config 'no-such-recipe'" in capsys.readouterr().err
+
+
+def test_a_scan_records_the_checkpoint_hash(tiny, tmp_path):
+    """run_scan records ``policy.checkpoint_hash``; a learned policy must provide it."""
+    import hashlib
+
+    checkpoint = train(recipe(tiny, epochs=1), tmp_path / "run", log=lambda line: None)["checkpoint"]
+    policy = LearnedPolicy(checkpoint, threads=None)
+    assert policy.checkpoint_hash == hashlib.sha256(open(checkpoint, "rb").read()).hexdigest()

@@ -128,9 +128,8 @@ class LearnedPolicy:
         if threads:
             torch.set_num_threads(threads)
         self.net, document, self.normalizers = load_policy_checkpoint(checkpoint)
-        self.document_metadata = document["metadata"]
         self.checkpoint = Path(checkpoint)
-        self.checkpoint_sha256 = hashlib.sha256(self.checkpoint.read_bytes()).hexdigest()
+        self.checkpoint_hash = hashlib.sha256(self.checkpoint.read_bytes()).hexdigest()
         self.recipe = document["config"]
         self.config = self.net.config
         self.inference = inference
