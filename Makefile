@@ -30,7 +30,7 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 run: deb venv
-	$(PY) -m ultradp.cli scan --subject default --policy scripted --seed 0 --out runs/$$(date -u +%Y%m%dT%H%M%SZ)
+	$(PY) -m ultradp.cli scan --subject default --policy ultradp --seed 0 --out runs/$$(date -u +%Y%m%dT%H%M%SZ)
 
 test: deb venv
 	$(PY) -m pytest -q

@@ -32,7 +32,8 @@ from torch import nn
 
 from ultradp.models.policy_net import PolicyNetConfig, ddim_scheduler
 from ultradp.models.unet1d import ConditionalUnet1D
-from ultradp.policies.learned import CHECKPOINTS_DIR, LearnedPolicy
+from ultradp.policies.learned import LearnedPolicy
+from ultradp.policies.registry import CHECKPOINTS_DIR
 from ultradp.sim.env import EnvConfig, ScanEnv
 from ultradp.sim.subject import load_subject
 

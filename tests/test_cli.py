@@ -63,7 +63,7 @@ def _scan_cli(*args, cwd=ROOT):
 def test_scan_command_records_and_prints_a_json_summary_last(tmp_path):
     config = tmp_path / "fast.json"
     config.write_text(json.dumps({"n_exec": 8, "scene": {"camera": {"width": 64, "height": 64}}}))
-    result = _scan_cli("--out", str(tmp_path / "out"), "--seed", "2", "--config", str(config))
+    result = _scan_cli("--policy", "scripted", "--out", str(tmp_path / "out"), "--seed", "2", "--config", str(config))
     assert result.returncode == 0, result.stderr
     summary = json.loads(result.stdout.strip().splitlines()[-1])
     assert {"duration_s", "mean_fz_n", "max_fz_n", "safety_events", "end_reason", "episode"} <= set(summary)

@@ -21,7 +21,8 @@ def test_wilson_interval_matches_known_values():
 def _trial(policy, subject, seed, success):
     return {"policy": policy, "subject": subject, "seed": seed, "trial": 0, "success": success,
             "failure": None if success else "overshot", "mean_fz_n": 2.0, "max_fz_n": 3.0,
-            "force_rate_n_per_s": 0.2, "duration_s": 30.0, "safety_events": 0}  # fmt: skip
+            "force_rate_n_per_s": 0.2, "duration_s": 30.0, "safety_events": 0,
+            "clear_and_centred_fraction": 0.8 if success else 0.3}  # fmt: skip
 
 
 def test_paired_comparison_counts_discordant_pairs_only():
@@ -63,3 +64,71 @@ def test_policies_receive_only_observations(subject, tmp_path):
             assert type(obs) is Observation
             assert set(vars(obs)) == fields
     assert not hasattr(spy, "oracle")  # the loop binds an oracle only to a policy that asks for one
+
+
+def test_policy_specs_carry_validated_inference_settings():
+    from ultradp.policies.registry import parse_spec
+
+    assert parse_spec("ultradp") == ("ultradp", {})
+    assert parse_spec("ultradp:kappa=1.0,guidance=false") == ("ultradp", {"kappa": 1.0, "guidance": False})
+    with pytest.raises(KeyError, match="unknown policy 'ultradpp'; registered: bc, expert"):
+        parse_spec("ultradpp:kappa=1")
+    with pytest.raises(ValueError, match="policy 'expert' takes no settings"):
+        parse_spec("expert:kappa=1")
+    with pytest.raises(ValueError, match="'kappa' of 'ultradp:kappa' is not key=value"):
+        parse_spec("ultradp:kappa")
+
+
+def test_tuning_prefers_success_then_centring_then_the_smaller_kappa():
+    from ultradp.eval.tune import choose as choose_kappa
+
+    figures = {
+        0.0: {"success_rate": 0.5, "clear_and_centred": 0.9},
+        0.5: {"success_rate": 0.75, "clear_and_centred": 0.6},
+        1.0: {"success_rate": 0.75, "clear_and_centred": 0.7},
+    }
+    assert choose_kappa(figures) == 1.0
+    figures[0.5]["clear_and_centred"] = 0.7
+    assert choose_kappa(figures) == 0.5
+
+
+class ReplayPolicy:
+    """Returns, at observation i, what the recording did next: the exact relative poses and wrenches."""
+
+    name = "replay"
+
+    def __init__(self, poses, wrenches, motion=True):
+        from ultradp.geometry import pose9_from_transform, relative_pose, transform_from_pose9
+
+        T = [transform_from_pose9(p) for p in poses]
+        still = np.r_[0, 0, 0, 1, 0, 0, 0, 1, 0]
+        self.actions = [
+            np.r_[pose9_from_transform(relative_pose(T[i], T[i + 1])) if motion else still, wrenches[i]]
+            for i in range(len(T) - 1)
+        ]
+
+    def reset(self, seed):
+        pass
+
+    def act(self, history):
+        i = len(history) - 1
+        chunk = [self.actions[min(i + k, len(self.actions) - 1)] for k in range(16)]
+        return PolicyOutput(np.stack(chunk))
+
+
+def test_open_loop_figures_are_zero_for_the_recording_itself_and_its_motion_for_a_still_policy(subject, tmp_path):
+    from ultradp.data.episode import Episode
+    from ultradp.eval.open_loop import open_loop
+
+    run_scan(subject, SpyPolicy(), EnvConfig(render_camera=False), 0, tmp_path / "e.zarr")
+    episode = Episode(tmp_path / "e.zarr")
+    poses, wrenches = episode["obs/pose"], episode["obs/wrench"]
+    exact = open_loop(ReplayPolicy(poses, wrenches), episode, n_exec=4)
+    assert exact["chunks"] == (len(poses) - 1) // 4 and exact["refused"] == 0
+    assert exact["position_error_mm"] < 1e-6 and exact["rotation_error_deg"] < 1e-3
+    assert exact["force_error_n"] < 1e-12 and exact["torque_error_nm"] < 1e-12
+    assert exact["force_rate_n_per_s"] == pytest.approx(exact["recorded_force_rate_n_per_s"])
+    still = open_loop(ReplayPolicy(poses, wrenches, motion=False), episode, n_exec=4)
+    moved = [1000 * np.linalg.norm(poses[t + k + 1, :3] - poses[t, :3])
+             for t in range(0, len(poses) - 4, 4) for k in range(4)]  # fmt: skip
+    assert still["position_error_mm"] == pytest.approx(np.mean(moved)) and np.mean(moved) > 0.5

@@ -8,9 +8,10 @@ import pytest
 import torch
 from synthetic import H, W, synthetic_store
 
+from ultradp.documents import DocumentError
 from ultradp.models.landmark import LandmarkConfig, LandmarkNet, save_checkpoint
 from ultradp.models.policy_net import PolicyNet, PolicyNetConfig
-from ultradp.policies.learned import CheckpointError, InferenceConfig, LearnedPolicy
+from ultradp.policies.learned import CheckpointError, LearnedPolicy
 from ultradp.sim.env import Observation
 from ultradp.train.policy import TrainConfig, train
 
@@ -74,9 +75,14 @@ def test_training_resumes_and_the_checkpoint_acts_identically_after_loading(tiny
     config = recipe(tiny, epochs=2)
     first = train(config, tmp_path / "run", log=lambda line: None)
     assert len(first["history"]) == 2 and "val_loss" in first["history"][0]
-    longer = config.model_copy(update={"epochs": 3})
+    other = config.model_copy(update={"lr": 2e-3})
     with pytest.raises(ValueError, match="another recipe"):
-        train(longer, tmp_path / "run", resume=True, log=lambda line: None)
+        train(other, tmp_path / "run", resume=True, log=lambda line: None)
+    (tmp_path / "extended").mkdir()
+    (tmp_path / "extended" / "state.pt").write_bytes((tmp_path / "run" / "state.pt").read_bytes())
+    extended = train(config.model_copy(update={"epochs": 3}), tmp_path / "extended", resume=True, log=lambda x: None)
+    assert [h["epoch"] for h in extended["history"]] == [1, 2, 3]  # a resumed run may be extended
+    assert extended["history"][:2] == first["history"]
     rng = np.random.default_rng(0)
     history = [observation(0.1 * k, rng) for k in range(3)]
     a = LearnedPolicy(first["checkpoint"], threads=None)
@@ -113,6 +119,29 @@ def test_bad_checkpoints_and_observations_are_named(tiny, tmp_path):
     bad = Observation(0.0, np.zeros((64, 64), np.uint8), good.rgbd, good.pose, good.wrench)
     with pytest.raises(ValueError, match=r"field 'us' has shape \(64, 64\)"):
         policy.act([bad])
+    with pytest.raises(DocumentError, match="kappa"):  # inference settings are validated, named
+        LearnedPolicy(checkpoint, {"kappa": 5.0}, threads=None)
+    with pytest.raises(DocumentError, match="kapa"):
+        LearnedPolicy(checkpoint, {"kapa": 0.5}, threads=None)
+    assert LearnedPolicy(checkpoint, {"kappa": 1.5}, threads=None).inference.kappa == 1.5
+
+
+def test_the_stopping_rule_counts_advance_not_lateral_centring(tiny, tmp_path):
+    checkpoint = train(recipe(tiny, epochs=1), tmp_path / "run", log=lambda line: None)["checkpoint"]
+    policy = LearnedPolicy(checkpoint, threads=None)
+    touching = np.r_[0, 0, 2.0, 0, 0, 0]
+
+    def chunk(dx, dy):
+        return np.tile(np.r_[dx, dy, 0, 1, 0, 0, 0, 1, 0, touching], (16, 1))
+
+    def obs(t):
+        return Observation(t, np.zeros((H, W), np.uint8), np.zeros((H, W, 4), np.float32), np.zeros(9), touching)
+
+    policy.reset(0)
+    assert not policy._stop(obs(0.0), chunk(0.0, 0.001))  # contact starts; too early to stop
+    assert [policy._stop(obs(t), chunk(0.0, 0.001)) for t in (8.0, 8.4, 8.8)] == [False, True, True]
+    policy.reset(0)  # 16 mm of lateral centring per chunk is still "still"; 3.2 mm of advance is not
+    assert not any(policy._stop(obs(t), chunk(0.0002, 0.0)) for t in (0.0, 8.0, 8.4, 8.8, 9.2))
 
 
 def test_guidance_adds_kappa_of_the_centring_motion(tiny, tmp_path):
@@ -121,7 +150,7 @@ def test_guidance_adds_kappa_of_the_centring_motion(tiny, tmp_path):
     components' means move by less than 0.1 σ."""
     config = recipe(tiny, epochs=10, validation_fraction=0.0)
     checkpoint = train(config, tmp_path / "run", log=lambda line: None)["checkpoint"]
-    policy = LearnedPolicy(checkpoint, InferenceConfig(kappa=0.5), threads=None)
+    policy = LearnedPolicy(checkpoint, {"kappa": 0.5}, threads=None)
     rng = np.random.default_rng(1)
     history = [observation(0.1 * k, rng) for k in range(2)]
     with torch.inference_mode():

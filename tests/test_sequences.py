@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from ultradp.data.sequences import MinMaxNormalizer, SequenceSampler, augment_poses
+from ultradp.data.sequences import AffineNormalizer, SequenceSampler, augment_poses
 from ultradp.geometry import pose9_from_transform, relative_pose, rot_x, transform, transform_from_pose9
 from ultradp.policies.base import IDENTITY_POSE
 
@@ -55,11 +55,24 @@ def test_min_max_normalisation():
     x = rng.uniform(-3, 5, size=(100, 15))
     x[:, 10] = 0.7  # a near-constant dimension
     x[:, 3:9] = rng.uniform(-1, 1, size=(100, 6))
-    norm = MinMaxNormalizer(x.min(0), x.max(0))
+    norm = AffineNormalizer.min_max(x.min(0), x.max(0))
     y = norm.normalize(x)
     free = [i for i in range(15) if i not in range(3, 9) and i != 10]
     np.testing.assert_allclose(y[:, free].min(0), -1.0)
     np.testing.assert_allclose(y[:, free].max(0), 1.0)
     np.testing.assert_allclose(y[:, 10], 0.0)  # only shifted
     np.testing.assert_array_equal(y[:, 3:9], x[:, 3:9])  # the 6-D rotation untouched
+    np.testing.assert_allclose(norm.unnormalize(y), x, atol=1e-12)
+
+
+def test_standard_normalisation():
+    rng = np.random.default_rng(1)
+    x = rng.normal(0.2, 3e-4, size=(500, 15))
+    x[:, 4] = 1.0  # a constant dimension
+    norm = AffineNormalizer.standard(x.mean(0), x.std(0))
+    y = norm.normalize(x)
+    live = [i for i in range(15) if i != 4]
+    np.testing.assert_allclose(y[:, live].mean(0), 0.0, atol=1e-9)
+    np.testing.assert_allclose(y[:, live].std(0), 1.0, atol=1e-9)
+    np.testing.assert_allclose(y[:, 4], 0.0)  # only shifted
     np.testing.assert_allclose(norm.unnormalize(y), x, atol=1e-12)

@@ -28,10 +28,10 @@ def test_samples_are_normalised_masked_and_padded(store_path):
     assert torch.all(rgbd[:3, :, : W // 4] == 0)  # RGB zero where the depth mask removed the pixel
     raw = store.episode(0)
     np.testing.assert_allclose(rgbd[3].numpy(), raw["depth"][0] * DEPTH_SCALE_M, rtol=1e-6)
-    stacked = torch.stack([data[i]["action"] for i in range(len(data))])
-    positions = stacked[..., :3].reshape(-1, 3)
-    assert positions.min() >= -1 - 1e-5 and positions.max() <= 1 + 1e-5
-    assert positions.min() < -0.99 and positions.max() > 0.99  # the full range is used
+    first = torch.stack([data[i]["action"][0] for i in range(len(data))]).double().numpy()  # each row's own A_t
+    np.testing.assert_allclose(data.normalizers["action"].unnormalize(first), store.array("action")[:100], atol=1e-6)
+    np.testing.assert_allclose(first[:, :3].mean(0), 0.0, atol=1e-5)  # standardised
+    np.testing.assert_allclose(first[:, :3].std(0), 1.0, atol=1e-4)
     last = data[29]["action"]  # episode 0's last row: 15 of its 16 actions are past the end
     identity = data.normalizers["action"].normalize(np.r_[0, 0, 0, 1, 0, 0, 0, 1, 0, np.zeros(6)])[:9]
     np.testing.assert_allclose(last[1:, :9].numpy(), np.tile(identity, (15, 1)), atol=1e-6)

@@ -18,7 +18,15 @@ Both print a JSON line last.
 ``torchrun`` it trains with DistributedDataParallel.
 
 ``ultradp eval``: registered policies closed-loop on a subject set (paired trials, judged),
-resumable; prints the summary as JSON last.
+resumable; prints the summary as JSON last. A learned policy may carry inference settings,
+``--policy ultradp:kappa=1.0``.
+
+``ultradp open-loop``: recorded demonstrations fed to a policy, its chunks compared with what
+followed (tracking, force and torque errors, force rate); prints JSON last.
+
+``ultradp tune``: choose one inference setting of a learned policy (κ, the stopping
+threshold, …) on the validation population and store it in the shipped checkpoint (and its
+model card).
 
 ``ultradp scene``: build the scene of a subject and trial seed, put the probe on the start of
 the scan line (above the clavicle) pressed into the skin, let physics run while the robot
@@ -337,6 +345,43 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _open_loop(args: argparse.Namespace) -> int:
+    from ultradp.eval.open_loop import open_loop_study
+    from ultradp.policies.registry import make_policy
+
+    episodes = sorted(p for p in Path(args.episodes).glob("*.zarr") if p.is_dir())
+    if args.subject:
+        episodes = [p for p in episodes if p.name.startswith(f"{args.subject}-")]
+    episodes = episodes[: args.count]
+    if not episodes:
+        raise UsageError(f"no recorded episodes in {args.episodes}" + (f" of {args.subject}" if args.subject else ""))
+    try:
+        policy = make_policy(args.policy)
+    except (KeyError, ValueError) as error:
+        raise UsageError(str(error).strip("'\"")) from None
+    study = open_loop_study(policy, episodes, getattr(policy, "n_exec", 4))
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(study, indent=2) + "\n")
+    print(json.dumps({k: v for k, v in study.items() if k != "per_episode"}))
+    return 0
+
+
+def _tune(args: argparse.Namespace) -> int:
+    from ultradp.eval.tune import tune_setting
+
+    try:
+        bar, progress = _count_bar("trial")
+        record = tune_setting(args.policy, args.setting, args.values, args.count, args.trials, args.seed,
+                              Path(args.out) if args.out else None, args.workers, progress)  # fmt: skip
+        if bar:
+            bar.close()
+    except (KeyError, ValueError) as error:
+        raise UsageError(str(error).strip("'\"")) from None
+    print(json.dumps(record))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="ultradp", description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest="command", required=True)
@@ -388,13 +433,30 @@ def main(argv: list[str] | None = None) -> int:
     ev.add_argument("--workers", type=int, default=2, help="worker processes")
     ev.add_argument("--out", help="folder for trials.jsonl and summary.json (default runs/eval-<set>)")
     ev.set_defaults(run=_eval)
+    ol = commands.add_parser("open-loop", help="recorded demonstrations fed to a policy (paper Table I)")
+    ol.add_argument("--policy", default="ultradp", help="registered policy (or spec)")
+    ol.add_argument("--episodes", default="data/paper/episodes", help="folder of recorded episodes (*.zarr)")
+    ol.add_argument("--subject", help="only this subject's episodes")
+    ol.add_argument("--count", type=int, help="the first N episodes")
+    ol.add_argument("--out", help="JSON file for the per-episode figures")
+    ol.set_defaults(run=_open_loop)
+    tu = commands.add_parser("tune", help="choose an inference setting (κ, …) on the validation population")
+    tu.add_argument("--policy", default="ultradp", help="learned policy whose shipped checkpoint gets the choice")
+    tu.add_argument("--setting", default="kappa", help="the InferenceConfig field to choose (kappa, stop_motion_m, …)")
+    tu.add_argument("--values", type=float, nargs="+", default=[0.0, 0.5, 1.0], help="candidate values")
+    tu.add_argument("--count", type=int, default=12, help="the first N validation subjects")
+    tu.add_argument("--trials", type=int, default=1, help="trials per subject and κ")
+    tu.add_argument("--seed", type=int, default=0, help="base seed of the paired trials")
+    tu.add_argument("--workers", type=int, default=2, help="worker processes")
+    tu.add_argument("--out", help="folder for the trials (default runs/tune-<policy>-<setting>-<checkpoint hash>)")
+    tu.set_defaults(run=_tune)
     tissue = commands.add_parser("tissue", help="tabulate a subject's tissue response: F/δ and contact vs force")
     tissue.add_argument("--subject", default="default", help="subject name or path to a subject document")
     tissue.add_argument("--height-m", type=float, default=0.05, help="probe height above the clavicle (m)")
     tissue.set_defaults(run=_tissue)
     scan = commands.add_parser("scan", help="run one scan in lockstep and record the episode")
     scan.add_argument("--subject", default="default", help="subject name or path to a subject document")
-    scan.add_argument("--policy", default="scripted", help="registered policy name")
+    scan.add_argument("--policy", default="ultradp", help="registered policy name (or spec, ultradp:kappa=0.5)")
     scan.add_argument("--out", required=True, help="folder to write the episode into")
     scan.add_argument("--seed", type=int, default=0, help="trial seed (placement, sensor noise, policy)")
     scan.add_argument("--config", help="JSON configuration (EnvConfig: controller, safety, scene, ...)")

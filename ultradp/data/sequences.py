@@ -8,9 +8,9 @@
 - :func:`augment_poses`: the paper's augmentation — a trajectory's poses moved by one random
   rigid transform in the world frame. Relative actions T_k⁻¹·T_{k+1} are unchanged by it, so
   actions and observations stay consistent.
-- :class:`MinMaxNormalizer`: per dimension to [−1, 1] (Diffusion Policy's), near-constant
-  dimensions only shifted, the 6-D rotation of poses and actions left as it is (already in
-  [−1, 1]).
+- :class:`AffineNormalizer`: per dimension x ↦ x·scale + offset, built either min-max to
+  [−1, 1] (Diffusion Policy's; the 6-D rotation of poses left as it is, already in [−1, 1]) or
+  standardised to zero mean and unit variance; near-constant dimensions only shifted.
 """
 
 from __future__ import annotations
@@ -76,18 +76,31 @@ def augment_poses(poses: np.ndarray, rng: np.random.Generator, max_translation_m
     return np.stack([pose9_from_transform(about @ transform_from_pose9(p)) for p in poses])
 
 
-class MinMaxNormalizer:
-    """x ↦ 2(x − min)/(max − min) − 1 per dimension; inverse with :meth:`unnormalize`."""
+class AffineNormalizer:
+    """x ↦ x·scale + offset per dimension; inverse with :meth:`unnormalize`."""
 
-    def __init__(self, minimum: np.ndarray, maximum: np.ndarray, keep: slice | None = ROTATION_DIMS,
-                 eps: float = 1e-4):  # fmt: skip
+    def __init__(self, scale: np.ndarray, offset: np.ndarray):
+        self.scale, self.offset = np.asarray(scale, dtype=float), np.asarray(offset, dtype=float)
+
+    @classmethod
+    def min_max(cls, minimum: np.ndarray, maximum: np.ndarray, keep: slice | None = ROTATION_DIMS,
+                eps: float = 1e-4) -> AffineNormalizer:  # fmt: skip
+        """[min, max] ↦ [−1, 1]; dimensions spanning less than ``eps`` only shifted, ``keep`` untouched."""
         lo, hi = np.asarray(minimum, dtype=float), np.asarray(maximum, dtype=float)
         span = hi - lo
         constant = span < eps
-        self.scale = np.where(constant, 1.0, 2.0 / np.where(constant, 1.0, span))
-        self.offset = np.where(constant, -lo, -lo * self.scale - 1.0)  # near-constant: only shifted
+        scale = np.where(constant, 1.0, 2.0 / np.where(constant, 1.0, span))
+        offset = np.where(constant, -lo, -lo * scale - 1.0)
         if keep is not None:
-            self.scale[keep], self.offset[keep] = 1.0, 0.0
+            scale[keep], offset[keep] = 1.0, 0.0
+        return cls(scale, offset)
+
+    @classmethod
+    def standard(cls, mean: np.ndarray, std: np.ndarray, eps: float = 1e-6) -> AffineNormalizer:
+        """(x − mean)/std; dimensions with a spread below ``eps`` only shifted."""
+        mean, std = np.asarray(mean, dtype=float), np.asarray(std, dtype=float)
+        scale = np.where(std < eps, 1.0, 1.0 / np.where(std < eps, 1.0, std))
+        return cls(scale, -mean * scale)
 
     def normalize(self, x: np.ndarray) -> np.ndarray:
         return x * self.scale + self.offset

@@ -6,7 +6,7 @@ Policy's layout, for training.
     <store> attrs               schema, keys and shapes, one metadata record per episode
                                 (subject snapshot, seed, placement, policy, end reason,
                                 verdict, source episode), ``committed`` episode count
-    <store>/normalization.json  per-dimension min and max of actions and low-dimensional
+    <store>/normalization.json  per-dimension min, max, mean, std of actions and low-dimensional
                                 observations (written by :meth:`ReplayBuffer.write_normalization`)
 
 Keys: ``us`` (H×W uint8), ``rgb`` (H×W×3 uint8), ``depth`` (H×W uint16, 0.1 mm), ``pose`` (9),
@@ -38,6 +38,7 @@ from ultradp.geometry import pose9_from_transform, relative_pose, transform_from
 
 SCHEMA = "ultradp.replay/1"
 LOW_DIM_KEYS = ("pose", "wrench", "action")
+NORMALIZATION_STATS = ("min", "max", "mean", "std")
 
 
 class StoreError(ValueError):
@@ -197,11 +198,12 @@ class ReplayBuffer:
         self.group.attrs.put(self.attrs)
 
     def write_normalization(self) -> Path:
-        """Per-dimension min and max of the low-dimensional keys → ``normalization.json``."""
+        """Per-dimension min, max, mean and standard deviation of the low-dimensional keys →
+        ``normalization.json``."""
         stats = {}
         for key in LOW_DIM_KEYS:
-            values = self.array(key)[: self.n_rows]
-            stats[key] = {"min": values.min(axis=0).tolist(), "max": values.max(axis=0).tolist()}
+            values = np.asarray(self.array(key)[: self.n_rows], dtype=np.float64)
+            stats[key] = {name: getattr(values, name)(axis=0).tolist() for name in NORMALIZATION_STATS}
         path = self.path / "normalization.json"
         path.write_text(json.dumps({"schema": SCHEMA, "episodes": self.n_episodes, **stats}, indent=2) + "\n")
         return path
@@ -211,4 +213,7 @@ class ReplayBuffer:
         if not path.is_file():
             raise StoreError(f"no normalisation file at {path}; write it with ReplayBuffer.write_normalization()")
         document = json.loads(path.read_text())
-        return {k: {s: np.asarray(document[k][s]) for s in ("min", "max")} for k in LOW_DIM_KEYS}
+        missing = [f"{k}.{s}" for k in LOW_DIM_KEYS for s in NORMALIZATION_STATS if s not in document.get(k, {})]
+        if missing:
+            raise StoreError(f"{path} lacks {', '.join(missing)}; rewrite it with ReplayBuffer.write_normalization()")
+        return {k: {s: np.asarray(document[k][s]) for s in NORMALIZATION_STATS} for k in LOW_DIM_KEYS}

@@ -9,7 +9,7 @@ One sample (brief §2, the paper's eq. 2–3) at row t of an episode:
     pose    (n_obs, 9)        the probe pose in world, min-max normalised (6-D rotation kept)
     wrench  (n_obs, 6)        the recorded contact wrench, min-max normalised
     action  (horizon, 15)     A_t … A_{t+H−1}: relative pose (probe frame at each step) and
-                              wrench, min-max normalised in every dimension (``UNSCALED``)
+                              wrench, standardised in every dimension (:func:`make_normalizers`)
 
 Windows are padded at episode edges as :class:`~ultradp.data.sequences.SequenceSampler`
 documents. With ``augment``, every sample's pose window is moved by one random rigid transform
@@ -29,27 +29,27 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from ultradp.data.episode import DEPTH_SCALE_M
-from ultradp.data.sequences import ROTATION_DIMS, MinMaxNormalizer, SequenceSampler, augment_poses
+from ultradp.data.sequences import ROTATION_DIMS, AffineNormalizer, SequenceSampler, augment_poses
 from ultradp.data.store import LOW_DIM_KEYS, ReplayBuffer, StoreError
 
 LOW_DIM_SHAPES = {"pose": [9], "wrench": [6], "action": [15]}
 
 
-# Dimensions left unscaled per key: the absolute pose's 6-D rotation already spans [−1, 1]; the
-# relative actions' rotation stays within a few hundredths of the identity's, so it is scaled
-# like every other action dimension (unscaled, a denoiser's residual error of a few hundredths
-# would be a rotation of a few hundredths of a radian per step).
-UNSCALED = {"pose": ROTATION_DIMS, "wrench": None, "action": None}
+def make_normalizers(stats: dict[str, dict[str, np.ndarray]]) -> dict[str, AffineNormalizer]:
+    """The normalisers of ``pose`` and ``wrench`` (min-max to [−1, 1], the absolute pose's 6-D
+    rotation kept as it is) and of ``action`` (standardised, decision 26: per-step motions are
+    a few tenths of a millimetre beside rare jumps of several, so min-max would squeeze the
+    motion that matters into a few hundredths of the range)."""
+    s = {k: {name: np.asarray(v) for name, v in d.items()} for k, d in stats.items()}
+    return {
+        "pose": AffineNormalizer.min_max(s["pose"]["min"], s["pose"]["max"], keep=ROTATION_DIMS),
+        "wrench": AffineNormalizer.min_max(s["wrench"]["min"], s["wrench"]["max"], keep=None),
+        "action": AffineNormalizer.standard(s["action"]["mean"], s["action"]["std"]),
+    }
 
 
-def make_normalizers(stats: dict[str, dict[str, np.ndarray]]) -> dict[str, MinMaxNormalizer]:
-    """Min-max normalisers for ``pose``, ``wrench`` and ``action`` from per-dimension min and max."""
-    return {k: MinMaxNormalizer(np.asarray(stats[k]["min"]), np.asarray(stats[k]["max"]), keep=UNSCALED[k])
-            for k in LOW_DIM_KEYS}  # fmt: skip
-
-
-def normalizers(store: ReplayBuffer) -> dict[str, MinMaxNormalizer]:
-    """The store's min-max normalisers for ``pose``, ``wrench`` and ``action``."""
+def normalizers(store: ReplayBuffer) -> dict[str, AffineNormalizer]:
+    """The store's normalisers for ``pose``, ``wrench`` and ``action``."""
     return make_normalizers(store.normalization())
 
 

@@ -11,6 +11,7 @@ success with McNemar's exact test.
 
     ultradp eval --policy ultradp --policy bc --subjects paper [--trials 5] [--out runs/eval]
     ultradp eval --policy expert --population ultradp/sim/populations/unseen.json --count 100
+    ultradp eval --policy scripted --subjects unseen --trials 1    # how hard the task is untrained
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ import itertools
 import json
 import math
 import multiprocessing
+import os
+import sys
 import tempfile
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
@@ -54,12 +57,16 @@ def run_trial(job: dict) -> dict:
     """One judged trial; ``job``: subject (document), seed, policy (name), trial (index)."""
     subject = Subject.from_dict(job["subject"])
     policy = make_policy(job["policy"])
+    if "torch" in sys.modules:  # a learned policy: the workers share the cores
+        sys.modules["torch"].set_num_threads(job.get("threads", 1))
     config = EnvConfig(render_camera=job.get("render_camera", True), mode=getattr(policy, "mode", "autonomous"))
     with tempfile.TemporaryDirectory() as folder:
         summary = run_scan(subject, policy, config, job["seed"], Path(folder) / "e.zarr")
         episode = Episode(Path(folder) / "e.zarr")
         verdict = episode.attrs["verdict"]
         rate = force_rate_n_per_s(episode, verdict["scan_start_index"] or 0, verdict["stop_index"] or 0)
+        corrections = episode.attrs.get("policy_diagnostics", {}).get("corrections")
+    touched = {p for e in summary["safety_events"] if e["kind"] == "robot_contact" for p in e["values"]["parts"]}
     return {
         "policy": job["policy"],
         "subject": subject.id,
@@ -72,6 +79,8 @@ def run_trial(job: dict) -> dict:
         "max_fz_n": summary["max_fz_n"],
         "force_rate_n_per_s": rate,
         "safety_events": sum(e["response"] in ("hold", "retract") for e in summary["safety_events"]),
+        "touched": sorted(touched),  # body parts a robot link touched (robot_contact events)
+        **({"corrections": len(corrections)} if corrections is not None else {}),  # the expert's (docs/expert.md)
     }
 
 
@@ -100,6 +109,7 @@ def summarise(trials: list[dict]) -> dict:
             "success_rate": wins / len(rows),
             "success_ci95": wilson_interval(wins, len(rows)),
             "outcomes": failures,
+            "clear_and_centred": float(np.mean([r["clear_and_centred_fraction"] for r in rows])),
             "mean_fz_n": float(np.mean([r["mean_fz_n"] for r in rows])),
             "max_fz_n": float(np.max([r["max_fz_n"] for r in rows])),
             "force_rate_n_per_s": float(np.nanmean([r["force_rate_n_per_s"] for r in rows])),
@@ -125,11 +135,12 @@ def evaluate(policies: list[str], subjects: list[Subject], trials: int, seed: in
     for name in policies:  # fail before any work on an unknown name or a missing checkpoint
         make_policy(name)
     out.mkdir(parents=True, exist_ok=True)
+    threads = max(1, (os.cpu_count() or 1) // workers)
     records = out / "trials.jsonl"
     done = [json.loads(line) for line in records.read_text().splitlines()] if records.is_file() else []
     have = {(r["policy"], r["subject"], r["seed"]) for r in done}
     jobs = [
-        {"subject": s.model_dump(), "seed": seed + 1000 * i + j, "policy": name, "trial": j}
+        {"subject": s.model_dump(), "seed": seed + 1000 * i + j, "policy": name, "trial": j, "threads": threads}
         for i, s in enumerate(subjects)
         for j in range(trials)
         for name in policies

@@ -47,16 +47,22 @@ class PolicyNetConfig(StrictModel):
     bc_hidden: Annotated[int, bounded(32, 4096, "", "BC head's hidden width")] = 512
 
 
+# The clean-sample estimate is clipped to ±CLIP: actions are standardised (decision 26), and the
+# rare largest demonstrated motions lie about 11 standard deviations out (the default store: 10.7).
+CLIP = 12.0
+
+
 def ddpm_scheduler(config: PolicyNetConfig) -> DDPMScheduler:
     """Training noise schedule: DDPM, squared-cosine betas, ε-prediction, clipped samples."""
     return DDPMScheduler(num_train_timesteps=config.train_steps, beta_schedule="squaredcos_cap_v2",
-                         clip_sample=True, prediction_type="epsilon")  # fmt: skip
+                         clip_sample=True, clip_sample_range=CLIP, prediction_type="epsilon")  # fmt: skip
 
 
 def ddim_scheduler(config: PolicyNetConfig) -> DDIMScheduler:
     """The inference sampler: DDIM (η = 0) over ``inference_steps`` of the same schedule."""
     scheduler = DDIMScheduler(num_train_timesteps=config.train_steps, beta_schedule="squaredcos_cap_v2",
-                              clip_sample=True, prediction_type="epsilon", set_alpha_to_one=True)  # fmt: skip
+                              clip_sample=True, clip_sample_range=CLIP, prediction_type="epsilon",
+                              set_alpha_to_one=True)  # fmt: skip
     scheduler.set_timesteps(config.inference_steps)
     return scheduler
 

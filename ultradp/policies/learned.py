@@ -24,12 +24,13 @@ therefore the fraction of the centring motion that guidance adds to a chunk's ex
 lateral motion, whatever the sampler and its number of steps.
 Guidance is off when the detector finds no artery, and for ``guidance = False`` (the ablation).
 
-**Stopping** (brief §2, from the policy's own outputs): demonstrations end with the probe
-still at the bifurcation, and the training windows past an episode's end hold still, so a
-policy that has reached the end predicts no motion. ``done`` when the predicted chunk's total
-translation stays below ``stop_motion_m`` for ``stop_patience`` consecutive queries, once
-``min_scan_s`` of simulated time have passed since the probe touched the skin (F_z above
-``contact_n``).
+**Stopping** (brief §2, from the policy's own outputs): demonstrations end at the
+bifurcation, and the training windows past an episode's end hold still, so a policy that has
+reached the end predicts no advance. ``done`` when the predicted chunk's total translation
+along the neck and the probe axis (x and z of the probe frame; the lateral y is left out, as
+it carries the centring guidance adds) stays below ``stop_motion_m`` for ``stop_patience``
+consecutive queries, once ``min_scan_s`` of simulated time have passed since the probe
+touched the skin (F_z above ``contact_n``).
 
 A chunk that comes out non-finite is never handed on: the policy returns no actions, which
 the loop treats as a refused chunk (a hold).
@@ -45,7 +46,7 @@ from typing import Annotated
 import numpy as np
 import torch
 
-from ultradp.data.sequences import MinMaxNormalizer
+from ultradp.data.sequences import AffineNormalizer
 from ultradp.data.training import make_normalizers
 from ultradp.documents import StrictModel, bounded
 from ultradp.models.checkpoints import read_checkpoint
@@ -55,7 +56,6 @@ from ultradp.policies.base import PolicyOutput
 from ultradp.robot_description import TOOL
 from ultradp.sim.env import Observation
 
-CHECKPOINTS_DIR = Path(__file__).resolve().parents[1] / "models" / "weights"
 LATERAL = 1  # action dimension of the lateral (probe +y) translation
 
 
@@ -70,13 +70,13 @@ class InferenceConfig(StrictModel):
     kappa: Annotated[float, bounded(0.0, 2.0, "", "fraction of Δy* guidance adds per executed chunk")] = 0.5
     inference_steps: Annotated[int, bounded(1, 100, "steps", "DDIM steps (None: the recipe's)")] | None = None
     n_exec: Annotated[int, bounded(1, 16, "steps", "actions executed per chunk (None: the recipe's)")] | None = None
-    stop_motion_m: Annotated[float, bounded(0.0, 0.05, "m", "chunk translation below which it counts as still")] = 0.002
+    stop_motion_m: Annotated[float, bounded(0.0, 0.05, "m", "chunk advance (x, z) counted as still")] = 0.002
     stop_patience: Annotated[int, bounded(1, 20, "queries", "consecutive still chunks that end the scan")] = 3
     min_scan_s: Annotated[float, bounded(0.0, 60.0, "s", "no stop before this long in contact")] = 8.0
     contact_n: Annotated[float, bounded(0.0, 5.0, "N", "F_z that counts as touching the skin")] = 0.5
 
 
-def load_policy_checkpoint(path: str | Path) -> tuple[PolicyNet, dict, dict[str, MinMaxNormalizer]]:
+def load_policy_checkpoint(path: str | Path) -> tuple[PolicyNet, dict, dict[str, AffineNormalizer]]:
     """The network (fp32, eval), the checkpoint document and the normalisers; every mismatch
     is a :class:`CheckpointError` that says what."""
     from ultradp.train.policy import POLICY_FORMAT, TrainConfig, build_net
@@ -98,7 +98,11 @@ def load_policy_checkpoint(path: str | Path) -> tuple[PolicyNet, dict, dict[str,
     if missing or unexpected:
         raise CheckpointError(f"{path} does not fit its recipe '{config.name}': missing {missing[:3]}, "
                               f"unexpected {unexpected[:3]}")  # fmt: skip
-    return net.eval(), document, make_normalizers(document["normalization"])
+    try:
+        normalizers = make_normalizers(document["normalization"])
+    except KeyError as error:  # a checkpoint from before actions were standardised (decision 26)
+        raise CheckpointError(f"{path} lacks the normalisation statistic {error}; retrain it") from None
+    return net.eval(), document, normalizers
 
 
 def calibrate_guidance(checkpoint: Path, samples: list[dict[str, torch.Tensor]]) -> float:
@@ -123,8 +127,10 @@ class LearnedPolicy:
 
     mode = "autonomous"
 
-    def __init__(self, checkpoint: str | Path, inference: InferenceConfig = InferenceConfig(), name: str | None = None,
+    def __init__(self, checkpoint: str | Path, overrides: dict | None = None, name: str | None = None,
                  threads: int | None = 2):  # fmt: skip
+        """``overrides``: :class:`InferenceConfig` fields over the checkpoint's own (those chosen
+        on the validation population by ``ultradp tune``, else the defaults)."""
         if threads:
             torch.set_num_threads(threads)
         self.net, document, self.normalizers = load_policy_checkpoint(checkpoint)
@@ -132,13 +138,14 @@ class LearnedPolicy:
         self.checkpoint_hash = hashlib.sha256(self.checkpoint.read_bytes()).hexdigest()
         self.recipe = document["config"]
         self.config = self.net.config
-        self.inference = inference
+        self.inference = InferenceConfig.from_dict({**document.get("inference", {}), **(overrides or {})},
+                                                   source=f"inference settings of {self.checkpoint.name}")  # fmt: skip
         self.name = name or self.recipe["name"]
-        self.n_exec = inference.n_exec or self.config.n_exec
+        self.n_exec = self.inference.n_exec or self.config.n_exec
         landmark_path = self.recipe.get("landmark_weights") or SHIPPED_WEIGHTS
         self.landmark, _ = load_checkpoint(landmark_path)
         self.scheduler = ddim_scheduler(self.config.model_copy(
-            update={"inference_steps": inference.inference_steps or self.config.inference_steps}))  # fmt: skip
+            update={"inference_steps": self.inference.inference_steps or self.config.inference_steps}))  # fmt: skip
         self.guidance_gain = float(document.get("guidance_gain", 1.0))
         self.width = self.landmark.config.image_width_px
         self.spacing_m = TOOL.face_length_m / self.width
@@ -242,7 +249,7 @@ class LearnedPolicy:
     def _stop(self, latest: Observation, actions: np.ndarray) -> bool:
         if self._contact_t is None and latest.wrench[2] > self.inference.contact_n:
             self._contact_t = latest.t
-        motion = float(np.linalg.norm(actions[:, :3].sum(axis=0)))
+        motion = float(np.linalg.norm(actions[:, [0, 2]].sum(axis=0)))  # advance: probe x and z, not lateral y
         self._still = self._still + 1 if motion < self.inference.stop_motion_m else 0
         in_contact_s = latest.t - self._contact_t if self._contact_t is not None else 0.0
         return in_contact_s >= self.inference.min_scan_s and self._still >= self.inference.stop_patience

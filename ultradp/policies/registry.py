@@ -1,43 +1,67 @@
 """Policies by name, as the CLI, the evaluation harness and the console ask for them.
 
 Learned policies load their shipped checkpoint (``ultradp/models/weights/<recipe>.pt``) when
-made; variants that differ only in how they run (guidance off) share a checkpoint.
+made; variants that differ only in how they run (guidance off) share a checkpoint. A learned
+policy's name may carry inference settings (:class:`~ultradp.policies.learned.InferenceConfig`
+fields) after a colon, ``ultradp:kappa=1.0,inference_steps=4``; the whole spec is the
+policy's name, so trials of two settings stay apart in an evaluation.
 """
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
+from pathlib import Path
 
 from ultradp.policies.base import Policy
 from ultradp.policies.expert import ExpertPolicy
 from ultradp.policies.scripted import ScriptedPolicy
 
+CHECKPOINTS_DIR = Path(__file__).resolve().parents[1] / "models" / "weights"
 
-def _learned(recipe: str, name: str, **inference) -> Callable[[], Policy]:
-    def make() -> Policy:
-        from ultradp.policies.learned import CHECKPOINTS_DIR, InferenceConfig, LearnedPolicy
-
-        return LearnedPolicy(CHECKPOINTS_DIR / f"{recipe}.pt", InferenceConfig(**inference), name=name)
-
-    return make
-
-
-POLICIES: dict[str, Callable[[], Policy]] = {
-    "scripted": ScriptedPolicy,
-    "expert": ExpertPolicy,
-    "ultradp": _learned("ultradp", "ultradp"),
-    "ultradp-no-guidance": _learned("ultradp", "ultradp-no-guidance", guidance=False),
-    "ultradp-no-wrench": _learned("ultradp-no-wrench", "ultradp-no-wrench"),
-    "ultradp-no-pose": _learned("ultradp-no-pose", "ultradp-no-pose"),
-    "ultradp-no-wrench-pose": _learned("ultradp-no-wrench-pose", "ultradp-no-wrench-pose"),
-    "bc": _learned("bc", "bc"),
+# name → (recipe whose shipped checkpoint it loads, the inference settings it fixes)
+LEARNED: dict[str, tuple[str, dict]] = {
+    "ultradp": ("ultradp", {}),
+    "ultradp-no-guidance": ("ultradp", {"guidance": False}),
+    "ultradp-no-wrench": ("ultradp-no-wrench", {}),
+    "ultradp-no-pose": ("ultradp-no-pose", {}),
+    "ultradp-no-wrench-pose": ("ultradp-no-wrench-pose", {}),
+    "bc": ("bc", {}),
 }
+SCRIPTED: dict[str, Callable[[], Policy]] = {"scripted": ScriptedPolicy, "expert": ExpertPolicy}
+POLICIES = sorted([*SCRIPTED, *LEARNED])
 
 
-def make_policy(name: str) -> Policy:
-    """A fresh policy by name; ``KeyError`` lists the registered names."""
-    try:
-        factory = POLICIES[name]
-    except KeyError:
-        raise KeyError(f"unknown policy {name!r}; registered: {', '.join(sorted(POLICIES))}") from None
-    return factory()
+def parse_spec(spec: str) -> tuple[str, dict]:
+    """``name[:key=value,…]`` → the registered name and its settings (values as JSON, else text)."""
+    name, _, settings = spec.partition(":")
+    if name not in LEARNED and name not in SCRIPTED:
+        raise KeyError(f"unknown policy {name!r}; registered: {', '.join(POLICIES)}")
+    if settings and name not in LEARNED:
+        raise ValueError(f"policy {name!r} takes no settings (got {settings!r})")
+    overrides = {}
+    for item in filter(None, settings.split(",")):
+        key, equals, value = item.partition("=")
+        if not equals:
+            raise ValueError(f"policy setting {item!r} of {spec!r} is not key=value")
+        try:
+            overrides[key.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            overrides[key.strip()] = value
+    return name, overrides
+
+
+def make_policy(spec: str) -> Policy:
+    """A fresh policy by name or spec; ``KeyError`` lists the registered names, ``ValueError``
+    names a malformed or invalid setting."""
+    name, overrides = parse_spec(spec)
+    if name in SCRIPTED:
+        return SCRIPTED[name]()
+    from ultradp.policies.learned import LearnedPolicy
+
+    return LearnedPolicy(checkpoint_path(name), {**LEARNED[name][1], **overrides}, name=spec)
+
+
+def checkpoint_path(name: str) -> Path:
+    """The shipped checkpoint a learned policy loads."""
+    return CHECKPOINTS_DIR / f"{LEARNED[name][0]}.pt"

@@ -2,7 +2,8 @@
 
 One named recipe per variant (``ultradp/train/configs/<name>.json``, a :class:`TrainConfig`).
 The run folder holds ``state.pt`` (everything needed to resume: weights, EMA, optimiser,
-learning-rate schedule, epoch, random states), ``policy.pt`` (the exported checkpoint: EMA
+learning-rate schedule, epoch, random states; a resumed run may change only ``epochs`` and
+``max_minutes``, and its cosine schedule follows the new length), ``policy.pt`` (the exported checkpoint: EMA
 weights in fp16, the recipe, the store's normalisation, the landmark weights' hash),
 ``log.jsonl`` (one line per epoch) and TensorBoard logs under ``tb/``.
 
@@ -201,7 +202,7 @@ def train(config: TrainConfig, run_dir: Path, resume: bool = False, log=print, p
     state_path, epoch, history, wall_before = run_dir / "state.pt", 0, [], 0.0
     if resume and state_path.is_file():
         state = torch.load(state_path, map_location="cpu", weights_only=False)
-        if state["config"] != config.model_dump(mode="json"):
+        if _recipe(state["config"]) != _recipe(config.model_dump(mode="json")):
             raise ValueError(f"{state_path} was trained with another recipe; start a new run folder")
         net.load_state_dict(state["net"])
         optimiser.load_state_dict(state["optimiser"])
@@ -283,6 +284,51 @@ def train(config: TrainConfig, run_dir: Path, resume: bool = False, log=print, p
     return result
 
 
+def _guidance_lines(document: dict) -> list[str]:
+    """The model card's guidance calibration."""
+    m = document["metadata"]
+    lines = [
+        "## Guidance calibration",
+        f"- Realised fraction of a requested lateral shift: {m.get('guidance_realized_fraction', float('nan')):.3f}; "
+        f"guidance_gain {document.get('guidance_gain', 1.0):.3f} (see `ultradp.policies.learned`).",
+        "",
+    ]
+    return lines
+
+
+def _tuning_lines(tuning: list[dict]) -> list[str]:
+    """The model card's account of ``ultradp tune`` (closed loop on the validation population)."""
+    if not tuning:
+        return ["## Validation (closed loop)", "- Not tuned: the inference settings are the defaults.", ""]
+    lines = ["## Validation (closed loop): inference settings chosen by `ultradp tune`", ""]
+    for record in tuning:
+        setting = record["setting"]
+        lines += [
+            f"### `{setting}` = {record['chosen']}",
+            f"- {record['subjects']} subjects of the `{record['set']}` population × {record['trials']} trial(s), "
+            f"paired seeds from {record['seed']}; the settings chosen above it in place.",
+            "",
+            f"| {setting} | trials | success | clear & centred | outcomes |",
+            "|---|---|---|---|---|",
+            *[
+                f"| {c['value']} | {c['trials']} | {c['success_rate']:.1%} | {c['clear_and_centred']:.2f} | "
+                + ", ".join(f"{k} {v}" for k, v in sorted(c["outcomes"].items()))
+                + " |"
+                for c in record["candidates"]
+            ],
+            "",
+        ]
+    return lines
+
+
+RUN_LENGTH_FIELDS = ("epochs", "max_minutes")  # a resumed run may be extended; the cosine schedule follows
+
+
+def _recipe(config: dict) -> dict:
+    """A config without its run-length fields: what must match for a run to be resumed."""
+    return {k: v for k, v in config.items() if k not in RUN_LENGTH_FIELDS}
+
+
 class ema_weights:
     """Context: the EMA weights in place of the trained ones, restored on exit."""
 
@@ -355,10 +401,8 @@ def write_policy_card(checkpoint: Path) -> Path:
         ],
         "",
         *([f"- Stopped {m['stopped']}.", ""] if m.get("stopped") else []),
-        "## Guidance calibration",
-        f"- Realised fraction of a requested lateral shift: {m.get('guidance_realized_fraction', float('nan')):.3f}; "
-        f"guidance_gain {document.get('guidance_gain', 1.0):.3f} (see `ultradp.policies.learned`).",
-        "",
+        *(_guidance_lines(document) if net["kind"] == "diffusion" else []),
+        *_tuning_lines(m.get("tuning", [])),
     ]
     path = checkpoint.with_suffix(".md")
     path.write_text("\n".join(lines))
