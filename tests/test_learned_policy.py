@@ -254,3 +254,24 @@ def test_a_scan_records_the_checkpoint_hash(tiny, tmp_path):
     checkpoint = train(recipe(tiny, epochs=1), tmp_path / "run", log=lambda line: None)["checkpoint"]
     policy = LearnedPolicy(checkpoint, threads=None)
     assert policy.checkpoint_hash == hashlib.sha256(open(checkpoint, "rb").read()).hexdigest()
+
+
+@pytest.mark.parametrize("name", ["ultradp", "bc"])
+def test_the_shipped_checkpoints_load_with_their_cards_and_act(name):
+    from ultradp.policies.registry import checkpoint_path, make_policy
+
+    path = checkpoint_path(name)
+    assert path.stat().st_size <= 25 * 2**20
+    card = path.with_suffix(".md").read_text()
+    assert f"`ultradp train --config {name}`" in card and "| epoch | train loss | validation loss |" in card
+    policy = make_policy(name)
+    h, w = policy.landmark.config.image_height_px, policy.landmark.config.image_width_px
+    rng = np.random.default_rng(0)
+    pose, wrench = np.r_[0.6, 0.05, 0.45, 1, 0, 0, 0, -1, 0], np.r_[0, 0, 2.0, 0, 0, 0]
+    images = [(rng.integers(0, 255, (h, w)).astype(np.uint8), rng.uniform(0, 0.2, (96, 128, 4)).astype(np.float32))
+              for _ in range(2)]  # fmt: skip
+    history = [Observation(0.1 * k, us, rgbd, pose, wrench) for k, (us, rgbd) in enumerate(images)]
+    out = policy.act(history)
+    assert out.actions.shape == (policy.config.horizon, 15) and np.all(np.isfinite(out.actions))
+    if name == "ultradp":  # the settings chosen on the validation population are the ones it runs with
+        assert policy.inference.kappa == 0.5 and policy.inference.stop_motion_m == 0.003

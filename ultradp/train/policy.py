@@ -379,8 +379,12 @@ def write_policy_card(checkpoint: Path) -> Path:
         "the checkpoint.",
         f"- n_obs {net['n_obs']}, horizon {net['horizon']}, n_exec {net['n_exec']}; ultrasound trunk: the landmark "
         f"network's (frozen: {net['freeze_us']}); wrist RGB-D at {net['rgbd_px']} px, trunk width {net['rgbd_width']}; "
-        f"U-Net down_dims {net['down_dims']}, kernel {net['kernel']}; DDPM {net['train_steps']} steps "
-        f"(squared cosine), DDIM {net['inference_steps']} steps at inference.",
+        + (
+            f"U-Net down_dims {net['down_dims']}, kernel {net['kernel']}; DDPM {net['train_steps']} steps "
+            f"(squared cosine), DDIM {net['inference_steps']} steps at inference."
+            if net["kind"] == "diffusion"
+            else f"an MLP (hidden width {net['bc_hidden']}) regressing the chunk, mean-squared error."
+        ),
         f"- {c['epochs']} epochs planned (stop after {c['max_minutes']} min), batch {c['batch_size']}, AdamW lr "
         f"{c['lr']}, warm-up {c['warmup_steps']}, EMA power {c['ema_power']}, augmentation {c['augment']}, seed "
         f"{c['seed']}.",
