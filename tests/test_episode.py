@@ -90,7 +90,7 @@ def test_an_existing_episode_is_never_overwritten(tmp_path):
 def test_a_killed_scan_leaves_a_readable_episode(tmp_path):
     env = {**os.environ, "MUJOCO_GL": "egl"}
     process = subprocess.Popen(
-        [sys.executable, "-m", "ultradp.cli", "scan", "--out", str(tmp_path), "--seed", "3"],
+        [sys.executable, "-m", "ultradp.cli", "scan", "--policy", "scripted", "--out", str(tmp_path), "--seed", "3"],
         cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
     )  # fmt: skip
     path = tmp_path / "default-scripted-seed3.zarr"
