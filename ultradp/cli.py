@@ -382,6 +382,13 @@ def _tune(args: argparse.Namespace) -> int:
     return 0
 
 
+def _trial_arguments(parser: argparse.ArgumentParser, trials: int) -> None:
+    """The paired-trial options of ``eval`` and ``tune``."""
+    parser.add_argument("--trials", type=int, default=trials, help="trials per subject (and candidate)")
+    parser.add_argument("--seed", type=int, default=0, help="base seed of the paired trials")
+    parser.add_argument("--workers", type=int, default=2, help="worker processes")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="ultradp", description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest="command", required=True)
@@ -428,9 +435,7 @@ def main(argv: list[str] | None = None) -> int:
     ev.add_argument("--subjects", default="paper", help="subject set: train, paper, validation, unseen, shifted")
     ev.add_argument("--population", help="a population document instead of a named set")
     ev.add_argument("--count", type=int, help="the first N subjects of the set or population")
-    ev.add_argument("--trials", type=int, default=5, help="trials per subject")
-    ev.add_argument("--seed", type=int, default=0, help="base seed of the paired trials")
-    ev.add_argument("--workers", type=int, default=2, help="worker processes")
+    _trial_arguments(ev, trials=5)
     ev.add_argument("--out", help="folder for trials.jsonl and summary.json (default runs/eval-<set>)")
     ev.set_defaults(run=_eval)
     ol = commands.add_parser("open-loop", help="recorded demonstrations fed to a policy (paper Table I)")
@@ -445,9 +450,7 @@ def main(argv: list[str] | None = None) -> int:
     tu.add_argument("--setting", default="kappa", help="the InferenceConfig field to choose (kappa, stop_motion_m, …)")
     tu.add_argument("--values", type=float, nargs="+", default=[0.0, 0.5, 1.0], help="candidate values")
     tu.add_argument("--count", type=int, default=12, help="the first N validation subjects")
-    tu.add_argument("--trials", type=int, default=1, help="trials per subject and κ")
-    tu.add_argument("--seed", type=int, default=0, help="base seed of the paired trials")
-    tu.add_argument("--workers", type=int, default=2, help="worker processes")
+    _trial_arguments(tu, trials=1)
     tu.add_argument("--out", help="folder for the trials (default runs/tune-<policy>-<setting>-<checkpoint hash>)")
     tu.set_defaults(run=_tune)
     tissue = commands.add_parser("tissue", help="tabulate a subject's tissue response: F/δ and contact vs force")

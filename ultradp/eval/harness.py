@@ -59,7 +59,7 @@ def run_trial(job: dict) -> dict:
     policy = make_policy(job["policy"])
     if "torch" in sys.modules:  # a learned policy: the workers share the cores
         sys.modules["torch"].set_num_threads(job.get("threads", 1))
-    config = EnvConfig(render_camera=job.get("render_camera", True), mode=getattr(policy, "mode", "autonomous"))
+    config = EnvConfig(mode=getattr(policy, "mode", "autonomous"))
     with tempfile.TemporaryDirectory() as folder:
         summary = run_scan(subject, policy, config, job["seed"], Path(folder) / "e.zarr")
         episode = Episode(Path(folder) / "e.zarr")

@@ -29,8 +29,6 @@ from ultradp.geometry import transform_from_pose9
 from ultradp.policies.base import Policy
 from ultradp.sim.env import Observation
 
-DT_S = 0.1
-
 
 def observations(episode: Episode) -> list[Observation]:
     """The recorded observations, as the policy received them."""
@@ -67,6 +65,7 @@ def open_loop(policy: Policy, episode: Episode, n_exec: int) -> dict:
             fz_rec.append(obs[t + k].wrench[2])
     if not pos:
         return {"chunks": 0, "refused": refused}
+    dt_s = float(np.median(np.diff(episode["obs/t"])))  # the observation period (0.1 s)
     return {
         "chunks": len(pos) // n_exec,
         "refused": refused,
@@ -74,8 +73,8 @@ def open_loop(policy: Policy, episode: Episode, n_exec: int) -> dict:
         "rotation_error_deg": float(np.mean(rot)),
         "force_error_n": float(np.mean(force)),
         "torque_error_nm": float(np.mean(torque)),
-        "force_rate_n_per_s": float(np.mean(np.abs(np.diff(fz_pred))) / DT_S),
-        "recorded_force_rate_n_per_s": float(np.mean(np.abs(np.diff(fz_rec))) / DT_S),
+        "force_rate_n_per_s": float(np.mean(np.abs(np.diff(fz_pred))) / dt_s),
+        "recorded_force_rate_n_per_s": float(np.mean(np.abs(np.diff(fz_rec))) / dt_s),
     }
 
 

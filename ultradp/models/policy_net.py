@@ -47,8 +47,10 @@ class PolicyNetConfig(StrictModel):
     bc_hidden: Annotated[int, bounded(32, 4096, "", "BC head's hidden width")] = 512
 
 
-# The clean-sample estimate is clipped to ±CLIP: actions are standardised (decision 26), and the
-# rare largest demonstrated motions lie about 11 standard deviations out (the default store: 10.7).
+# The clean-sample estimate is clipped to ±CLIP: actions are standardised (decision 26). In the
+# default store every translation and wrench value lies within ±10.7 σ; only the near-constant
+# entries of the relative rotation reach further (up to 28.8 σ in 0.1 % of rows, where 12 σ is
+# within 3·10⁻⁴ of the value).
 CLIP = 12.0
 
 
