@@ -6,7 +6,8 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
-DEB_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri
+# EGL for MuJoCo's headless rendering; PostgreSQL for the console's persistence tests.
+DEB_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri postgresql
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
 export MUJOCO_GL := egl
@@ -29,8 +30,10 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
+# The console on embedded defaults: SQLite and recordings in var/console, the bundled UltraDP
+# policy, 127.0.0.1:8000. It prints where the API and the first start's tokens are.
 run: deb venv
-	$(PY) -m ultradp.cli scan --subject default --policy ultradp --seed 0 --out runs/$$(date -u +%Y%m%dT%H%M%SZ)
+	$(PY) -m ultradp.cli serve
 
 test: deb venv
 	$(PY) -m pytest -q

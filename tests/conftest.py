@@ -75,3 +75,13 @@ def run_for(env, seconds: float, chunk=None, record=None):
         if env.done:
             break
     return {name: np.concatenate([t[name] for t in traces]) for name in traces[0]}
+
+
+@pytest.fixture(scope="session")
+def postgres():
+    """A PostgreSQL server for the session (tests/postgres.py)."""
+    from postgres import PostgresServer
+
+    server = PostgresServer()
+    yield server
+    server.stop()

@@ -39,6 +39,9 @@ shipped checkpoint and its model card, or ``weights/vs.json``).
 ``ultradp scene``: build the scene of a subject and trial seed, put the probe on the start of
 the scan line (above the clavicle) pressed into the skin, let physics run while the robot
 holds that posture, and print what the sensors report. It writes the wrist camera's frame.
+
+``ultradp serve`` and ``ultradp tokens`` come from the console (``server.cli``), which adds them
+through the ``ultradp.commands`` entry points.
 """
 
 from __future__ import annotations
@@ -47,6 +50,7 @@ import argparse
 import json
 import sys
 import time
+from importlib.metadata import entry_points
 from pathlib import Path
 
 import cv2
@@ -158,7 +162,7 @@ def _tissue(args: argparse.Namespace) -> int:
 
 def _scan(args: argparse.Namespace) -> int:
     from ultradp.policies.registry import make_policy
-    from ultradp.scan import run_scan
+    from ultradp.scan import ScanHooks, run_scan, scan_config
     from ultradp.sim.env import ConfigError, EnvConfig
 
     subject = _subject(args)
@@ -172,8 +176,8 @@ def _scan(args: argparse.Namespace) -> int:
         policy = make_policy(args.policy)
     except (KeyError, ValueError) as error:  # an unknown name, a missing or unfit checkpoint
         raise UsageError(str(error).strip("'\"")) from None
-    if getattr(policy, "mode", None) and not (args.config and "mode" in json.loads(Path(args.config).read_text())):
-        config = config.model_copy(update={"mode": policy.mode})  # a demonstrator records in its own mode
+    if not (args.config and "mode" in json.loads(Path(args.config).read_text())):
+        config = scan_config(policy, config)
     out = Path(args.out)
     episode = out / f"{subject.id}-{policy.name}-seed{args.seed}.zarr"
     if episode.exists():
@@ -185,10 +189,10 @@ def _scan(args: argparse.Namespace) -> int:
 
         bar = tqdm(total=config.max_duration_s, unit="sim s", bar_format="{l_bar}{bar}| {n:.1f}/{total:.0f} sim s")
 
-    def progress(t: float) -> None:
-        bar.update(t - bar.n)
+    def progress(env, obs) -> None:
+        bar.update(obs.t - bar.n)
 
-    summary = run_scan(subject, policy, config, args.seed, episode, progress if bar else None)
+    summary = run_scan(subject, policy, config, args.seed, episode, ScanHooks(on_observation=progress if bar else None))
     if bar:
         bar.close()
     print(json.dumps(summary, separators=(",", ":")))
@@ -550,6 +554,8 @@ def main(argv: list[str] | None = None) -> int:
     sweep.add_argument("--frames", type=int, default=60, help="frames along the neck")
     sweep.add_argument("--size", type=int, default=128, help="image size (pixels)")
     sweep.set_defaults(run=_us_sweep)
+    for plugin in entry_points(group="ultradp.commands"):  # the console's `serve` and `tokens`
+        plugin.load()(commands, UsageError)
     args = parser.parse_args(argv)
     try:
         return args.run(args)

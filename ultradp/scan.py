@@ -5,11 +5,16 @@ actions (0.1 s each), and asks again with the latest observations. While the env
 holds (a refused chunk, a dry stream, a faulty reading) the policy is asked every Δt; during
 a retract it is not asked at all. A policy that raises is a ``policy_output`` fault: nothing
 is executed, so the watchdog holds and then retracts.
+
+Callers watch and steer a scan through :class:`ScanHooks` without changing its path: the
+console paces the 1 kHz steps to the wall clock, delivers abort requests at the start of a step
+and follows the scan's state; the CLI draws a progress bar.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -19,18 +24,43 @@ from ultradp.control.controller import ControlMode
 from ultradp.data.episode import Episode, EpisodeWriter
 from ultradp.eval.judge import judge_episode
 from ultradp.policies.base import Policy
-from ultradp.sim.env import EnvConfig, EnvState, ScanEnv
+from ultradp.sim.env import EnvConfig, EnvState, Observation, ScanEnv
 from ultradp.sim.subject import Subject
 
 
+@dataclass
+class ScanHooks:
+    """Callbacks into one scan; each may be left out.
+
+    ``on_start(env)`` runs once the trial is reset, before the first step; ``before_tick(t)`` at
+    the start of every 1 kHz control step (sim time, s), before the step reads its abort flag
+    (:meth:`ScanEnv.request_abort`); ``on_observation(env, obs)`` after every Δt = 0.1 s.
+    """
+
+    on_start: Callable[[ScanEnv], None] | None = None
+    before_tick: Callable[[float], None] | None = None
+    on_observation: Callable[[ScanEnv, Observation], None] | None = None
+
+
+def scan_config(policy: Policy, config: EnvConfig | None = None) -> EnvConfig:
+    """The environment configuration a policy scans with: a demonstrator records in its own mode."""
+    config = config or EnvConfig()
+    mode = getattr(policy, "mode", None)
+    return config.model_copy(update={"mode": mode}) if mode else config
+
+
 def run_scan(subject: Subject, policy: Policy, config: EnvConfig, seed: int | None, episode_path: str | Path,
-             progress: Callable[[float], None] | None = None) -> dict[str, Any]:  # fmt: skip
+             hooks: ScanHooks | None = None) -> dict[str, Any]:  # fmt: skip
     """Run one scan and record it at ``episode_path``; returns the summary."""
+    hooks = hooks or ScanHooks()
     env = ScanEnv(subject, config)
+    env.before_tick = hooks.before_tick
     obs = env.reset(seed)
     policy.reset(seed)
     if hasattr(policy, "bind"):  # a demonstrator: it receives the ground truth (docs/expert.md)
         policy.bind(env.oracle)
+    if hooks.on_start:
+        hooks.on_start(env)
     metadata = {
         "subject": subject.model_dump(),
         "seed": seed,
@@ -62,8 +92,8 @@ def run_scan(subject: Subject, policy: Policy, config: EnvConfig, seed: int | No
             true_trace.append(traces["true_fz_n"])
             writer.add_events([e.as_dict() for e in env.events[n_events:]])
             n_events = len(env.events)
-            if progress:
-                progress(env.time)
+            if hooks.on_observation:
+                hooks.on_observation(env, obs)
             if env.done or env.state != EnvState.RUNNING:
                 break
     writer.add_observation(history[-1], np.full(15, np.nan), truth)

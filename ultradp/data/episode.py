@@ -25,6 +25,8 @@ killed still opens, with every row up to its last flush.
 from __future__ import annotations
 
 import math
+import os
+import shutil
 import time
 from datetime import UTC, datetime
 from pathlib import Path
@@ -88,19 +90,24 @@ class EpisodeWriter:
         self.path = Path(path)
         if self.path.exists():
             raise FileExistsError(f"episode {self.path} already exists")
-        self.group = zarr.open_group(str(self.path), mode="w-")
         self._spec = _streams(us_shape, camera_shape, horizon)
-        self._arrays = {
-            name: self.group.create_array(name, shape=(0, *shape), chunks=(rows, *shape), dtype=dtype)
-            for name, (shape, dtype, rows) in self._spec.items()
-        }
-        self._buffers: dict[str, list] = {name: [] for name in self._spec}
         self._committed = dict.fromkeys(self._spec, 0)
         self._events: list[dict] = []
         self._attrs = {"schema": SCHEMA, "software_version": ultradp.__version__, "created_at": utc_now(),
                        "status": "recording", **jsonable(metadata)}  # fmt: skip
-        self._last_flush = (0.0, time.monotonic())
+        # The empty episode is built beside its path and renamed into place (atomic), so a writer
+        # killed at any moment leaves either no episode or one that opens.
+        creating = self.path.with_name(f".{self.path.name}.creating-{os.getpid()}")
+        shutil.rmtree(creating, ignore_errors=True)
+        self.group = zarr.open_group(str(creating), mode="w-")
+        for name, (shape, dtype, rows) in self._spec.items():
+            self.group.create_array(name, shape=(0, *shape), chunks=(rows, *shape), dtype=dtype)
         self._write_attrs()
+        os.rename(creating, self.path)
+        self.group = zarr.open_group(str(self.path), mode="r+")
+        self._arrays = {name: self.group[name] for name in self._spec}
+        self._buffers: dict[str, list] = {name: [] for name in self._spec}
+        self._last_flush = (0.0, time.monotonic())
 
     def add_observation(self, obs, executed_action: np.ndarray, truth) -> None:
         """One observation (:class:`ultradp.sim.env.Observation`), the action executed after it

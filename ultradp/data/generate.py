@@ -22,8 +22,7 @@ from pathlib import Path
 from ultradp.data.episode import Episode
 from ultradp.data.store import ReplayBuffer, StoreError, episode_pairs
 from ultradp.policies.registry import make_policy
-from ultradp.scan import run_scan
-from ultradp.sim.env import EnvConfig
+from ultradp.scan import run_scan, scan_config
 from ultradp.sim.population import subject_set
 from ultradp.sim.subject import Subject
 
@@ -56,8 +55,7 @@ def _record(job: Job) -> bool:
             pass
         shutil.rmtree(path)
     policy = make_policy(job.policy)
-    config = EnvConfig(mode=getattr(policy, "mode", "autonomous"))
-    run_scan(Subject.from_dict(job.subject), policy, config, job.seed, path)
+    run_scan(Subject.from_dict(job.subject), policy, scan_config(policy), job.seed, path)
     return True
 
 

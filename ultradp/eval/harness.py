@@ -43,8 +43,7 @@ from ultradp.eval.judge import Verdict, episode_truth
 from ultradp.models.landmark import LandmarkDetector
 from ultradp.policies.registry import make_policy
 from ultradp.robot_description import TOOL
-from ultradp.scan import run_scan
-from ultradp.sim.env import EnvConfig
+from ultradp.scan import run_scan, scan_config
 from ultradp.sim.subject import Subject
 
 # The landmark network's import above loads torch when a worker starts, before any EGL context
@@ -117,7 +116,7 @@ def run_trial(job: dict) -> dict:
     policy = make_policy(job["policy"])
     if "torch" in sys.modules:  # a learned policy or the landmark network: the workers share the cores
         sys.modules["torch"].set_num_threads(job.get("threads", 1))
-    config = EnvConfig(mode=getattr(policy, "mode", "autonomous"))
+    config = scan_config(policy)
     reference = Path(job["reference"]) if job.get("reference") else None
     with tempfile.TemporaryDirectory() as folder:
         path = Path(folder) / "e.zarr"

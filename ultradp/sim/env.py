@@ -122,6 +122,7 @@ class ScanEnv:
         tool = replace(TOOL, probe_mass_kg=TOOL.probe_mass_kg * config.controller_probe_mass_scale)
         self.robot = RobotModel(scanning_robot_urdf(tool))
         self.scene: Scene | None = None
+        self.before_tick: Callable[[float], None] | None = None  # called at the start of every step (sim s)
 
     # ------------------------------------------------------------------ lifecycle
     def home_pose(self) -> np.ndarray:
@@ -153,7 +154,7 @@ class ScanEnv:
         self._hold_since: float | None = None
         self._hold_kind: str | None = None
         self._retract: dict | None = None
-        self._abort_requested = False
+        self._abort_requested: str | None = None  # the end reason of a requested abort
         self._ticks = 0
         self._traces: dict[str, list] = {name: [] for name in TRACE_FIELDS}
         self.executed_action = np.full(15, np.nan)
@@ -192,9 +193,10 @@ class ScanEnv:
     def time(self) -> float:
         return self.scene.time
 
-    def request_abort(self) -> None:
-        """Abort: the first control step that starts after this call commands the retract."""
-        self._abort_requested = True
+    def request_abort(self, reason: str = "abort_request") -> None:
+        """Abort: the first control step that starts after this call commands the retract and
+        ends the scan with ``reason`` (``abort_request``, ``robot_stop``, ``shutdown``, …)."""
+        self._abort_requested = self._abort_requested or reason
 
     def finish(self, reason: str) -> None:
         """End the scan normally (``policy_stop``, ``did_not_stop``, ...): retract, then rest."""
@@ -286,9 +288,11 @@ class ScanEnv:
         """One 1 kHz step: reference, safety, control, physics."""
         scene, cfg = self.scene, self.config
         t = scene.time
+        if self.before_tick is not None:
+            self.before_tick(t)
         if self._abort_requested and self.state not in (EnvState.RETRACTING, EnvState.RESTING):
-            self.monitor.report(t, "abort", "retract")
-            self._start_retract("abort_request")
+            self.monitor.report(t, "abort", "retract", reason=self._abort_requested)
+            self._start_retract(self._abort_requested)
         state = scene.joint_state()
         wrench = scene.wrench_reading
         if self._faults:

@@ -1,0 +1,446 @@
+"""The console's HTTP API, ``/api/v1`` (brief §10; the route × role table is docs/api.md).
+
+Every route declares the roles it admits (:func:`access`); the declaration is both the check
+and the ``x-roles`` entry of the OpenAPI document, from which docs/api.md's table is tested.
+Handlers are plain functions (FastAPI runs them in its thread pool); the scan loop runs in the
+:class:`~server.manager.ScanManager`'s own thread.
+"""
+
+from __future__ import annotations
+
+import base64
+import hashlib
+import json
+import logging
+import sys
+from contextlib import asynccontextmanager
+from datetime import timedelta
+from typing import Annotated, Any
+
+from fastapi import Depends, FastAPI, Header, Path, Query, Request, Response
+from fastapi.responses import JSONResponse
+from sqlalchemy import delete, select
+from sqlalchemy.exc import IntegrityError
+
+from server import problems
+from server.auth import (
+    COOKIE,
+    ROLES,
+    AuthError,
+    Caller,
+    authenticate,
+    aware_utc,
+    bootstrap_tokens,
+    close_session,
+    open_session,
+)
+from server.db import AuditRow, Database, IdempotencyRow, ScanRow, SubjectRow, migrate, utcnow
+from server.manager import ScanManager, current_limits
+from server.problems import Problem
+from server.schemas import (
+    RobotStatus,
+    ScanCreate,
+    ScanDetail,
+    ScanList,
+    ScanSummary,
+    SessionCreate,
+    SessionInfo,
+    scan_detail,
+    scan_summary,
+)
+from server.settings import ServerSettings
+from ultradp import __version__
+from ultradp.policies.registry import LEARNED, POLICIES, checkpoint_path
+from ultradp.sim.subject import Subject, load_subject, subject_names
+
+log = logging.getLogger("ultradp.server")
+PREFIX = "/api/v1"
+IDEMPOTENCY_HOURS = 24
+ALL = ROLES
+WATCHERS = ("clinician", "operator", "integration")
+STARTERS = ("clinician", "integration")
+STATES = ("queued", "running", "retracting", "succeeded", "aborted", "failed", "interrupted")
+
+
+def access(*roles: str) -> dict[str, Any]:
+    """The route's admitted roles: an authorising dependency and the ``x-roles`` OpenAPI entry."""
+
+    def authorise(request: Request) -> Caller:
+        caller = request.app.state.authenticate(request)
+        if caller.role not in roles:
+            raise AuthError(403, f"role {caller.role!r} may not {request.method} {request.url.path}", "Authorization")
+        request.state.caller = caller
+        return caller
+
+    return {"dependencies": [Depends(authorise)], "openapi_extra": {"x-roles": list(roles)}}
+
+
+def caller_of(request: Request) -> Caller:
+    return request.state.caller
+
+
+def create_app(settings: ServerSettings, manager: ScanManager | None = None) -> FastAPI:
+    """The app for ``settings``; ``manager`` replaces the default scan manager (tests)."""
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        migrate(settings.database_url)
+        created = bootstrap_tokens(db, settings.tokens_file)
+        if created:
+            log.warning("first start: one token per role written to %s (mode 0600)", settings.tokens_file)
+            if sys.stdout.isatty():  # shown to the person who started it, never to a log file
+                print("\n".join(f"  {role:<12} {secret}" for role, secret in created.items()), flush=True)
+        app.state.manager.start()
+        yield
+        app.state.manager.shutdown()
+
+    db = Database(settings.database_url)
+    app = FastAPI(title="UltraDP console", version=__version__, lifespan=lifespan, openapi_url=None, docs_url=None,
+                  redoc_url=None, description="Start, abort and follow robotic carotid ultrasound scans.")  # fmt: skip
+    app.state.settings, app.state.db = settings, db
+    app.state.manager = manager or ScanManager(db, settings.recordings_dir, queue_size=settings.queue_size,
+                                               fault_injection=settings.fault_injection)  # fmt: skip
+    if settings.unpaced and manager is None:
+        from server.manager import Unpaced
+
+        app.state.manager.pacer = Unpaced()
+
+    def authenticate_request(request: Request) -> Caller:
+        host = request.headers.get("host", "")
+        own = {f"http://{host}", f"https://{host}", *settings.allowed_origins}
+        return authenticate(db, request.method, request.headers.get("authorization"), request.cookies.get(COOKIE),
+                            request.headers.get("origin"), own)  # fmt: skip
+
+    app.state.authenticate = authenticate_request
+    problems.install(app)
+    api = app  # routes carry the full path: the route × role test enumerates app.routes
+    _health_routes(app)
+    _session_routes(api)
+    _scan_routes(api)
+    _robot_routes(api)
+    _catalogue_routes(api)
+    _admin_routes(api)
+    _doc_routes(api, app)
+    return app
+
+
+# ------------------------------------------------------------------------------------ health
+def _health_routes(app: FastAPI) -> None:
+    @app.get("/healthz", tags=["health"], openapi_extra={"x-roles": ["public"]})
+    def healthz() -> dict[str, str]:
+        """The process answers."""
+        return {"status": "ok"}
+
+    @app.get("/readyz", tags=["health"], openapi_extra={"x-roles": ["public"]})
+    def readyz(request: Request) -> JSONResponse:
+        """The database answers, the recordings folder is writable and the scan loop runs."""
+        state = request.app.state
+        checks = {"database": True, "recordings": True, "scan_loop": state.manager.alive}
+        try:
+            state.db.ping()
+        except Exception:
+            checks["database"] = False
+        probe = state.settings.recordings_dir / ".ready"
+        try:
+            probe.write_text("ok")
+            probe.unlink()
+        except OSError:
+            checks["recordings"] = False
+        ready = all(checks.values())
+        body = {"status": "ready" if ready else "unavailable", "checks": checks}
+        return JSONResponse(body, status_code=200 if ready else 503, headers=None if ready else {"Retry-After": "5"})
+
+
+# ----------------------------------------------------------------------------------- sessions
+def _session_routes(api: FastAPI) -> None:
+    @api.post(PREFIX + "/session", tags=["session"], response_model=SessionInfo, openapi_extra={"x-roles": ["public"]})
+    def sign_in(body: SessionCreate, request: Request, response: Response) -> SessionInfo:
+        """Exchange a token for an HttpOnly, SameSite=Strict session cookie (browsers)."""
+        db: Database = request.app.state.db
+        host = request.headers.get("host", "")
+        origin = request.headers.get("origin")
+        own = {f"http://{host}", f"https://{host}", *request.app.state.settings.allowed_origins}
+        if origin is not None and origin not in own:
+            raise AuthError(403, f"requests from origin {origin!r} are refused", "Origin")
+        cookie, token = open_session(db, body.token)
+        max_age = int((aware_utc(token.expires_at) - utcnow()).total_seconds())
+        response.set_cookie(COOKIE, cookie, max_age=max_age, httponly=True, samesite="strict", path="/",
+                            secure=request.url.scheme == "https")  # fmt: skip
+        db.audit("sign_in", token.id, token.role)
+        return SessionInfo(role=token.role, token_name=token.name, expires_at=aware_utc(token.expires_at))
+
+    @api.delete(PREFIX + "/session", tags=["session"], status_code=204, **access(*ALL))
+    def sign_out(request: Request) -> Response:
+        """End the browser session (its cookie is cleared)."""
+        close_session(request.app.state.db, request.cookies.get(COOKIE))
+        response = Response(status_code=204)
+        response.delete_cookie(COOKIE, path="/")
+        return response
+
+
+# -------------------------------------------------------------------------------------- scans
+def _scan_routes(api: FastAPI) -> None:
+    @api.post(
+        PREFIX + "/scans",
+        tags=["scans"],
+        status_code=202,
+        response_model=ScanDetail,
+        **access(*STARTERS),
+        responses={
+            409: {"description": "robot stopped, queue full, or the same Idempotency-Key in flight"},
+            422: {"description": "an invalid field, or an Idempotency-Key reused with another body"},
+        },
+    )
+    def start_scan(
+        body: ScanCreate,
+        request: Request,
+        idempotency_key: Annotated[str | None, Header(min_length=1, max_length=200)] = None,
+    ) -> JSONResponse:
+        """Queue a scan of a subject with a policy; 202 with its ``Location``."""
+        state, caller = request.app.state, caller_of(request)
+        db: Database = state.db
+        subject = _resolve_subject(db, body.subject)
+        body_hash = hashlib.sha256(json.dumps(body.model_dump(mode="json"), sort_keys=True).encode()).hexdigest()
+        if idempotency_key is not None:
+            replay = _claim_key(db, caller.token_id, idempotency_key, body_hash)
+            if replay is not None:
+                return _accepted(replay)
+        try:
+            try:
+                state.manager.policy(body.policy)
+            except (KeyError, ValueError) as error:
+                raise Problem(422, str(error).strip("'\""), "body.policy") from None
+            row = state.manager.submit(subject, body.policy, body.options, caller.token_id)
+        except BaseException:
+            if idempotency_key is not None:  # a rejected request leaves no key behind
+                with db.session() as s:
+                    s.execute(delete(IdempotencyRow).where(IdempotencyRow.caller == caller.token_id,
+                                                           IdempotencyRow.key == idempotency_key))  # fmt: skip
+            raise
+        if idempotency_key is not None:
+            with db.session() as s:
+                key_row = s.get(IdempotencyRow, (caller.token_id, idempotency_key))
+                key_row.in_flight, key_row.scan_id = False, row.id
+        db.audit("scan_start", caller.token_id, caller.role, row.id, subject=subject.id, policy=body.policy)
+        return _accepted(row)
+
+    @api.get(PREFIX + "/scans", tags=["scans"], response_model=ScanList, **access(*WATCHERS))
+    def list_scans(
+        request: Request,
+        state: Annotated[str | None, Query(description=f"one of {', '.join(STATES)}")] = None,
+        subject: Annotated[str | None, Query(max_length=64)] = None,
+        policy: Annotated[str | None, Query(max_length=200)] = None,
+        limit: Annotated[int, Query(ge=1, le=100)] = 20,
+        cursor: Annotated[str | None, Query(max_length=100, description="next_cursor of the previous page")] = None,
+    ) -> ScanList:
+        """Scans, newest first, filtered; cursor pagination."""
+        if state is not None and state not in STATES:
+            raise Problem(422, f"state {state!r} is not one of {', '.join(STATES)}", "query.state")
+        query = select(ScanRow).order_by(ScanRow.seq.desc()).limit(limit + 1)
+        if cursor is not None:
+            query = query.where(ScanRow.seq < _decode_cursor(cursor))
+        if state is not None:
+            query = query.where(ScanRow.state == state)
+        if subject is not None:
+            query = query.where(ScanRow.subject_id == subject)
+        if policy is not None:
+            query = query.where(ScanRow.policy == policy)
+        with request.app.state.db.session() as s:
+            rows = list(s.scalars(query))
+        more = len(rows) > limit
+        rows = rows[:limit]
+        next_cursor = base64.urlsafe_b64encode(str(rows[-1].seq).encode()).decode() if more else None
+        manager = request.app.state.manager
+        return ScanList(items=[scan_summary(r, manager.live(r.id)) for r in rows], next_cursor=next_cursor)
+
+    @api.get(PREFIX + "/scans/{scan_id}", tags=["scans"], response_model=ScanDetail, **access(*WATCHERS))
+    def get_scan(request: Request, scan_id: Annotated[str, Path(max_length=36)]) -> ScanDetail:
+        """One scan: state, end reason, progress, live metrics, safety events, versions, subject snapshot."""
+        manager = request.app.state.manager
+        return scan_detail(manager._row(scan_id), manager.live(scan_id))
+
+    @api.post(PREFIX + "/scans/{scan_id}/abort", tags=["scans"], status_code=202, response_model=ScanSummary,
+              **access(*ALL), responses={409: {"description": "the scan is already terminal"}})  # fmt: skip
+    def abort_scan(request: Request, scan_id: Annotated[str, Path(max_length=36)]) -> JSONResponse:
+        """Abort: a queued scan is cancelled; a running one retracts ≥ 20 mm, then ends ``aborted``."""
+        manager, caller = request.app.state.manager, caller_of(request)
+        state = manager.abort(scan_id)
+        request.app.state.db.audit("scan_abort", caller.token_id, caller.role, scan_id, state=state)
+        row = manager._row(scan_id)
+        return JSONResponse(scan_summary(row, manager.live(scan_id)).model_dump(mode="json"), status_code=202)
+
+    @api.post(PREFIX + "/scans/{scan_id}/heartbeat", tags=["scans"], status_code=204, **access(*STARTERS))
+    def heartbeat(request: Request, scan_id: Annotated[str, Path(max_length=36)]) -> Response:
+        """Keep a scan that asked for heartbeats (``options.heartbeat_timeout_s``) alive."""
+        manager = request.app.state.manager
+        row = manager._row(scan_id)
+        if row.created_by != caller_of(request).token_id:
+            raise AuthError(403, "only the client that started a scan sends its heartbeats", "Authorization")
+        manager.heartbeat(scan_id)
+        return Response(status_code=204)
+
+
+def _accepted(row: ScanRow) -> JSONResponse:
+    body = scan_detail(row, None).model_dump(mode="json")
+    return JSONResponse(body, status_code=202, headers={"Location": f"{PREFIX}/scans/{row.id}"})
+
+
+def _claim_key(db: Database, caller: str, key: str, body_hash: str) -> ScanRow | None:
+    """Claim an Idempotency-Key: None if it is new (now in flight); the original scan for a replay."""
+    cutoff = utcnow() - timedelta(hours=IDEMPOTENCY_HOURS)
+    try:
+        with db.session() as s:
+            row = s.get(IdempotencyRow, (caller, key))
+            if row is not None and aware_utc(row.created_at) < cutoff:
+                s.delete(row)
+                s.flush()
+                row = None
+            if row is None:
+                s.add(IdempotencyRow(caller=caller, key=key, body_hash=body_hash))
+                return None
+    except IntegrityError:  # a concurrent request claimed it between our read and our write
+        raise Problem(409, "a request with this Idempotency-Key is still in flight", "header.Idempotency-Key") from None
+    if row.body_hash != body_hash:
+        raise Problem(422, "this Idempotency-Key was used with a different body", "header.Idempotency-Key")
+    if row.in_flight:
+        raise Problem(409, "a request with this Idempotency-Key is still in flight", "header.Idempotency-Key")
+    with db.session() as s:
+        return s.scalars(select(ScanRow).where(ScanRow.id == row.scan_id)).one()
+
+
+def _decode_cursor(cursor: str) -> int:
+    try:
+        seq = int(base64.urlsafe_b64decode(cursor.encode()).decode())
+    except (ValueError, UnicodeDecodeError):
+        seq = -1
+    if not 0 < seq < 2**62:
+        raise Problem(422, f"cursor {cursor!r} is not a cursor this server issued", "query.cursor")
+    return seq
+
+
+def _resolve_subject(db: Database, subject_id: str) -> Subject:
+    with db.session() as s:
+        row = s.get(SubjectRow, subject_id)
+    if row is not None:
+        return Subject.from_dict(row.document)
+    if subject_id in subject_names():
+        return load_subject(subject_id)
+    raise Problem(422, f"unknown subject {subject_id!r}; GET {PREFIX}/subjects lists them", "body.subject")
+
+
+# -------------------------------------------------------------------------------------- robot
+def _robot_routes(api: FastAPI) -> None:
+    @api.get(PREFIX + "/robot", tags=["robot"], response_model=RobotStatus, **access(*WATCHERS, "admin"))
+    def robot(request: Request) -> RobotStatus:
+        """The robot: latched stop, the scan it runs, the queue."""
+        return RobotStatus(**request.app.state.manager.robot())
+
+    @api.post(PREFIX + "/robot/stop", tags=["robot"], status_code=202, response_model=RobotStatus, **access(*ALL))
+    def stop(request: Request) -> JSONResponse:
+        """Latch the robot stopped: the queue is cancelled, a running scan retracts; new scans get 409 until reset."""
+        caller = caller_of(request)
+        status = request.app.state.manager.stop_robot(caller.token_id)
+        request.app.state.db.audit("robot_stop", caller.token_id, caller.role)
+        return JSONResponse(RobotStatus(**status).model_dump(mode="json"), status_code=202)
+
+    @api.post(PREFIX + "/robot/reset", tags=["robot"], response_model=RobotStatus, **access("clinician", "admin"),
+              responses={409: {"description": "a scan is still retracting"}})  # fmt: skip
+    def reset(request: Request) -> RobotStatus:
+        """Release a latched stop once nothing moves."""
+        caller = caller_of(request)
+        status = request.app.state.manager.reset_robot()
+        request.app.state.db.audit("robot_reset", caller.token_id, caller.role)
+        return RobotStatus(**status)
+
+
+# ---------------------------------------------------------------------------- subjects, policies
+def _catalogue_routes(api: FastAPI) -> None:
+    @api.get(PREFIX + "/subjects", tags=["subjects"], **access(*WATCHERS))
+    def subjects(request: Request) -> dict[str, list[dict]]:
+        """The shipped subjects and those created here."""
+        with request.app.state.db.session() as s:
+            created = [{"id": r.id, "source": "created", "created_at": r.created_at.isoformat()}
+                       for r in s.scalars(select(SubjectRow).order_by(SubjectRow.id))]  # fmt: skip
+        return {"items": [{"id": name, "source": "shipped"} for name in subject_names()] + created}
+
+    @api.get(PREFIX + "/subjects/{subject_id}", tags=["subjects"], **access(*WATCHERS))
+    def subject(request: Request, subject_id: Annotated[str, Path(max_length=64)]) -> dict[str, Any]:
+        """One subject document."""
+        with request.app.state.db.session() as s:
+            row = s.get(SubjectRow, subject_id)
+        if row is not None:
+            return row.document
+        if subject_id in subject_names():
+            return load_subject(subject_id).model_dump(mode="json")
+        raise Problem(404, f"no subject {subject_id!r}", "path.subject_id")
+
+    @api.post(PREFIX + "/subjects", tags=["subjects"], status_code=201, **access("clinician"),
+              responses={409: {"description": "a subject with this id exists"}})  # fmt: skip
+    def create_subject(request: Request, document: dict[str, Any]) -> JSONResponse:
+        """Create a subject from a subject document (docs/subject.md); every field is validated."""
+        caller = caller_of(request)
+        subject = Subject.from_dict(document, source="subject document")
+        db: Database = request.app.state.db
+        if subject.id in subject_names():
+            raise Problem(409, f"subject {subject.id!r} is a shipped subject", "body.id")
+        try:
+            with db.session() as s:
+                s.add(SubjectRow(id=subject.id, document=subject.model_dump(mode="json"), created_by=caller.token_id))
+        except IntegrityError:
+            raise Problem(409, f"subject {subject.id!r} exists", "body.id") from None
+        db.audit("subject_create", caller.token_id, caller.role, subject.id)
+        return JSONResponse(subject.model_dump(mode="json"), status_code=201,
+                            headers={"Location": f"{PREFIX}/subjects/{subject.id}"})  # fmt: skip
+
+    @api.get(PREFIX + "/policies", tags=["policies"], **access(*WATCHERS))
+    def policies(request: Request) -> dict[str, Any]:
+        """The registered policies; learned ones with whether their checkpoint is shipped."""
+        items = []
+        for name in POLICIES:
+            item: dict[str, Any] = {"name": name, "kind": "learned" if name in LEARNED else "scripted"}
+            if name in LEARNED:
+                item["available"] = checkpoint_path(name).is_file()
+            items.append(item)
+        return {"default": request.app.state.settings.default_policy, "items": items}
+
+
+# --------------------------------------------------------------------------------------- admin
+def _admin_routes(api: FastAPI) -> None:
+    @api.get(PREFIX + "/safety", tags=["safety"], **access("admin"))
+    def get_safety(request: Request) -> dict[str, Any]:
+        """The safety limits in force (brief §7's defaults, possibly tightened)."""
+        return current_limits(request.app.state.db).model_dump(mode="json")
+
+    @api.put(PREFIX + "/safety", tags=["safety"], **access("admin"),
+             responses={409: {"description": "a scan is queued or running"}})  # fmt: skip
+    def put_safety(request: Request, changes: dict[str, Any]) -> dict[str, Any]:
+        """Tighten limits (only tightening; only while no scan is queued or running)."""
+        caller, db, manager = caller_of(request), request.app.state.db, request.app.state.manager
+        robot = manager.robot()
+        if robot["current_scan"] or robot["queued"]:
+            raise Problem(409, "safety settings change only between scans", "robot")
+        current = current_limits(db)
+        try:
+            new = current.tightened(changes)
+        except Exception as error:
+            error.field_prefix = "body"
+            raise
+        db.put_setting("safety", new.model_dump(mode="json"))
+        db.audit("safety_change", caller.token_id, caller.role, detail_changes=changes)
+        return new.model_dump(mode="json")
+
+    @api.get(PREFIX + "/audit", tags=["audit"], **access("admin"))
+    def audit(request: Request, limit: Annotated[int, Query(ge=1, le=500)] = 100) -> dict[str, list[dict]]:
+        """The newest audit entries."""
+        with request.app.state.db.session() as s:
+            rows = list(s.scalars(select(AuditRow).order_by(AuditRow.id.desc()).limit(limit)))
+        return {"items": [{"at": r.at.isoformat(), "actor": r.actor, "role": r.role, "action": r.action,
+                           "target": r.target, "detail": r.detail} for r in rows]}  # fmt: skip
+
+
+def _doc_routes(api: FastAPI, app: FastAPI) -> None:
+    @api.get(PREFIX + "/openapi.json", tags=["docs"], include_in_schema=False, **access(*ALL))
+    def openapi() -> dict[str, Any]:
+        """The OpenAPI document (each operation's admitted roles under ``x-roles``)."""
+        return app.openapi()

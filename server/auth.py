@@ -1,0 +1,158 @@
+"""Roles, bearer tokens, browser sessions and the Origin rule (brief §10).
+
+Tokens are random (256 bits), shown once, and stored only as their SHA-256 with a role and an
+expiry. A browser exchanges a token at ``POST /api/v1/session`` for a session cookie (HttpOnly,
+SameSite=Strict) that carries the token's role until the token's expiry. A request is
+authorised by ``Authorization: Bearer`` or by the cookie; a request whose ``Origin`` is not
+the server's own is refused, and a cookie-authorised request that changes state must carry a
+matching Origin. Tokens are never read from query strings.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import secrets
+import uuid
+from dataclasses import dataclass
+from datetime import UTC, datetime, timedelta
+from pathlib import Path
+
+from sqlalchemy import select
+
+from server.db import Database, SessionRow, TokenRow, utcnow
+
+ROLES = ("clinician", "operator", "rater", "integration", "admin")
+TOKEN_PREFIX = "udp_"
+COOKIE = "ultradp_session"
+SAFE_METHODS = ("GET", "HEAD", "OPTIONS")
+DEFAULT_TOKEN_DAYS = 90
+
+
+@dataclass(frozen=True)
+class Caller:
+    """Who is asking: the token's id (the scope of idempotency keys and the audit's actor) and role."""
+
+    token_id: str
+    role: str
+    by_cookie: bool = False
+
+
+class AuthError(Exception):
+    """401 (no or bad credentials) or 403 (a foreign Origin, a role not allowed)."""
+
+    def __init__(self, status: int, detail: str, field: str):
+        super().__init__(detail)
+        self.status, self.detail, self.field = status, detail, field
+
+
+def digest(secret: str) -> str:
+    return hashlib.sha256(secret.encode()).hexdigest()
+
+
+def create_token(db: Database, role: str, name: str, days: float = DEFAULT_TOKEN_DAYS) -> tuple[str, TokenRow]:
+    """A new token of ``role``; returns the secret (shown once) and its row."""
+    if role not in ROLES:
+        raise ValueError(f"unknown role {role!r}; roles: {', '.join(ROLES)}")
+    if not days > 0:
+        raise ValueError(f"a token's lifetime must be positive (got {days} days)")
+    secret = TOKEN_PREFIX + secrets.token_urlsafe(32)
+    row = TokenRow(id=str(uuid.uuid4()), name=name, role=role, token_hash=digest(secret),
+                   expires_at=utcnow() + timedelta(days=days))  # fmt: skip
+    with db.session() as s:
+        s.add(row)
+    return secret, row
+
+
+def revoke_token(db: Database, token_id: str) -> bool:
+    """Revoke a token and end its sessions; False if there is no such live token."""
+    with db.session() as s:
+        row = s.get(TokenRow, token_id)
+        if row is None or row.revoked_at is not None:
+            return False
+        row.revoked_at = utcnow()
+        for session in s.scalars(select(SessionRow).where(SessionRow.token_id == token_id)):
+            s.delete(session)
+        return True
+
+
+def list_tokens(db: Database) -> list[TokenRow]:
+    with db.session() as s:
+        return list(s.scalars(select(TokenRow).order_by(TokenRow.created_at)))
+
+
+def bootstrap_tokens(db: Database, path: Path) -> dict[str, str] | None:
+    """On the first start (no token at all): one token per role, written once to ``path``
+    (mode 0600). Returns the secrets, or None when tokens already exist."""
+    with db.session() as s:
+        if s.scalars(select(TokenRow).limit(1)).first() is not None:
+            return None
+    secrets_by_role = {role: create_token(db, role, f"initial {role}")[0] for role in ROLES}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write("# UltraDP console tokens, one per role; shown once. Revoke with `ultradp tokens revoke`.\n")
+        for role, secret in secrets_by_role.items():
+            f.write(f"{role}={secret}\n")
+    os.chmod(path, 0o600)
+    return secrets_by_role
+
+
+def _live_token(db: Database, secret: str) -> TokenRow | None:
+    now = utcnow()
+    with db.session() as s:
+        row = s.scalars(select(TokenRow).where(TokenRow.token_hash == digest(secret))).first()
+    if row is None or row.revoked_at is not None or aware_utc(row.expires_at) <= now:
+        return None
+    return row
+
+
+def open_session(db: Database, secret: str) -> tuple[str, TokenRow]:
+    """A session cookie value for a live token, valid until the token expires."""
+    row = _live_token(db, secret)
+    if row is None:
+        raise AuthError(401, "the token is unknown, revoked or expired", "token")
+    cookie = secrets.token_urlsafe(32)
+    with db.session() as s:
+        s.add(SessionRow(cookie_hash=digest(cookie), token_id=row.id, expires_at=row.expires_at))
+    return cookie, row
+
+
+def close_session(db: Database, cookie: str | None) -> None:
+    if not cookie:
+        return
+    with db.session() as s:
+        row = s.get(SessionRow, digest(cookie))
+        if row is not None:
+            s.delete(row)
+
+
+def authenticate(db: Database, method: str, authorization: str | None, cookie: str | None, origin: str | None,
+                 own_origins: set[str]) -> Caller:  # fmt: skip
+    """The caller of a request, or :class:`AuthError`."""
+    if origin is not None and origin not in own_origins:
+        raise AuthError(403, f"requests from origin {origin!r} are refused", "Origin")
+    if authorization:
+        scheme, _, secret = authorization.partition(" ")
+        if scheme.lower() != "bearer" or not secret.strip():
+            raise AuthError(401, "the Authorization header must be 'Bearer <token>'", "Authorization")
+        row = _live_token(db, secret.strip())
+        if row is None:
+            raise AuthError(401, "the bearer token is unknown, revoked or expired", "Authorization")
+        return Caller(row.id, row.role)
+    if cookie:
+        if method not in SAFE_METHODS and origin is None:
+            raise AuthError(403, "a cookie-authorised request that changes state must carry its Origin", "Origin")
+        with db.session() as s:
+            session = s.get(SessionRow, digest(cookie))
+            token = s.get(TokenRow, session.token_id) if session else None
+        expired = session is None or aware_utc(session.expires_at) <= utcnow()
+        if expired or token is None or token.revoked_at is not None:
+            raise AuthError(401, "the session is unknown or expired; sign in again", COOKIE)
+        return Caller(token.id, token.role, by_cookie=True)
+    raise AuthError(401, "authentication required: a bearer token or a session cookie", "Authorization")
+
+
+def aware_utc(t: datetime) -> datetime:
+    """SQLite returns naive datetimes for timezone-aware columns; they are UTC."""
+    return t if t.tzinfo else t.replace(tzinfo=UTC)

@@ -1,0 +1,112 @@
+"""RFC 9457 problem details: every error the API returns names the field it is about.
+
+A problem document is ``application/problem+json`` with ``type``, ``title``, ``status``,
+``detail`` and ``errors``: a list of ``{"field": ..., "message": ...}`` where ``field`` is a
+dotted path into the request (``body.options.seed``, ``header.Idempotency-Key``,
+``path.scan_id``, ``query.cursor``).
+"""
+
+from __future__ import annotations
+
+import logging
+from http import HTTPStatus
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from sqlalchemy.exc import OperationalError
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from server.auth import AuthError
+from server.manager import Conflict, FaultInjectionDisabled, NotFound
+from ultradp.documents import DocumentError
+
+log = logging.getLogger("ultradp.server")
+MEDIA_TYPE = "application/problem+json"
+
+
+class Problem(Exception):
+    """Raise to answer with a problem document."""
+
+    def __init__(self, status: int, detail: str, field: str, headers: dict[str, str] | None = None):
+        super().__init__(detail)
+        self.status, self.detail, self.field, self.headers = status, detail, field, headers
+
+
+def problem_response(status: int, detail: str, errors: list[dict], headers: dict[str, str] | None = None,
+                     instance: str | None = None) -> JSONResponse:  # fmt: skip
+    title = HTTPStatus(status).phrase
+    body = {"type": f"https://ultradp.invalid/problems/{status}", "title": title, "status": status,
+            "detail": detail, "errors": errors}  # fmt: skip
+    if instance:
+        body["instance"] = instance
+    return JSONResponse(body, status_code=status, media_type=MEDIA_TYPE, headers=headers)
+
+
+def _one(status: int, detail: str, field: str, request: Request, headers=None) -> JSONResponse:
+    return problem_response(status, detail, [{"field": field, "message": detail}], headers, request.url.path)
+
+
+def _validation_field(loc: tuple) -> str:
+    parts = [str(p) for p in loc]
+    if parts and parts[0] == "header" and len(parts) > 1:
+        parts[1] = parts[1].replace("_", "-").title()
+    return ".".join(parts) if parts else "body"
+
+
+def install(app: FastAPI) -> None:
+    """Register the handlers that turn every failure into a problem document."""
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(request: Request, error: RequestValidationError):
+        errors = []
+        for e in error.errors():
+            field = _validation_field(tuple(e.get("loc", ())))
+            errors.append({"field": field, "message": e.get("msg", "invalid")})
+        detail = "; ".join(f"{e['field']}: {e['message']}" for e in errors[:5]) or "the request is invalid"
+        return problem_response(422, detail, errors, instance=request.url.path)
+
+    @app.exception_handler(Problem)
+    async def _problem(request: Request, error: Problem):
+        return _one(error.status, error.detail, error.field, request, error.headers)
+
+    @app.exception_handler(AuthError)
+    async def _auth(request: Request, error: AuthError):
+        headers = {"WWW-Authenticate": "Bearer"} if error.status == 401 else None
+        return _one(error.status, error.detail, error.field, request, headers)
+
+    @app.exception_handler(Conflict)
+    async def _conflict(request: Request, error: Conflict):
+        return _one(409, error.detail, error.field, request)
+
+    @app.exception_handler(NotFound)
+    async def _not_found(request: Request, error: NotFound):
+        return _one(404, error.detail, error.field, request)
+
+    @app.exception_handler(FaultInjectionDisabled)
+    async def _faults(request: Request, error: FaultInjectionDisabled):
+        return _one(422, "fault injection is disabled on this server", "body.options.faults", request)
+
+    @app.exception_handler(DocumentError)
+    async def _document(request: Request, error: DocumentError):
+        prefix = getattr(error, "field_prefix", "body")
+        errors = [{"field": f"{prefix}.{field}" if field else prefix, "message": message}
+                  for field, message in error.problems]  # fmt: skip
+        detail = "; ".join(e["message"] for e in errors[:5]) or str(error)
+        return problem_response(422, f"invalid {error.source}: {detail}", errors, instance=request.url.path)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, error: StarletteHTTPException):
+        field = "path" if error.status_code in (404, 405) else "request"
+        detail = f"no route {request.method} {request.url.path}" if error.status_code == 404 else str(error.detail)
+        return _one(error.status_code, detail, field, request, getattr(error, "headers", None))
+
+    @app.exception_handler(OperationalError)
+    async def _database_down(request: Request, error: OperationalError):
+        log.error("database unavailable: %s", error.orig)
+        return _one(503, "the database is unavailable; retry shortly", "database", request, {"Retry-After": "5"})
+
+    @app.exception_handler(Exception)
+    async def _unexpected(request: Request, error: Exception):  # never expected: logged, answered as a problem
+        log.exception("unhandled error on %s %s", request.method, request.url.path)
+        return _one(500, f"internal error ({type(error).__name__})", "request", request)

@@ -1,0 +1,103 @@
+"""The API's request and response models (pydantic, with examples for the OpenAPI document)."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from server.auth import aware_utc
+from server.db import ScanRow
+from server.manager import LiveScan, ScanOptions
+
+
+class ScanCreate(BaseModel):
+    """``POST /scans``: what to scan, with which policy, how."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={"examples": [{"subject": "unseen-f1", "policy": "ultradp", "options": {"seed": 3}}]},
+    )
+    subject: str = Field(min_length=1, max_length=64, description="a subject id (GET /subjects)")
+    policy: str = Field("ultradp", min_length=1, max_length=200, description="a policy spec (GET /policies)")
+    options: ScanOptions = ScanOptions()
+
+
+class ScanSummary(BaseModel):
+    """A scan in a listing."""
+
+    id: str
+    state: str = Field(description="queued, running, retracting, succeeded, aborted, failed or interrupted")
+    end_reason: str | None = Field(description="completed, policy_stop, did_not_stop, abort_request, robot_stop, "
+                                               "safety:<kind>, shutdown or crash")  # fmt: skip
+    subject_id: str
+    policy: str
+    progress: float = Field(description="progress along the CCA to the bifurcation, 0–1 (simulator truth)")
+    created_at: datetime
+    started_at: datetime | None
+    ended_at: datetime | None
+
+
+class ScanDetail(ScanSummary):
+    """One scan in full."""
+
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "id": "0b9f3c7e-2d1a-4f4e-9a51-5a3c2f1d7e10", "state": "running", "end_reason": None, "subject_id": "unseen-f1",
+        "policy": "ultradp", "progress": 0.42, "created_at": "2026-12-15T09:00:00Z",
+        "started_at": "2026-12-15T09:00:01Z", "ended_at": None, "options": {"seed": 3},
+        "metrics": {"sim_time_s": 8.4, "fz_n": 2.1}, "safety_events": [], "software_version": "0.1.0",
+        "checkpoint_hash": "sha256:…", "subject": {"id": "unseen-f1"}, "verdict": None}]})  # fmt: skip
+    options: dict[str, Any]
+    metrics: dict[str, Any] = Field(description="live: sim time (s), F_z now and max (N), contact, pacing lag (ms), "
+                                                "abort latency (wall ms) and delay (sim ms)")  # fmt: skip
+    safety_events: list[dict[str, Any]]
+    software_version: str
+    checkpoint_hash: str | None
+    subject: dict[str, Any] = Field(description="the snapshot of the subject document scanned")
+    verdict: dict[str, Any] | None = Field(description="the judge's verdict once the scan ended (brief §6)")
+
+
+class ScanList(BaseModel):
+    items: list[ScanSummary]
+    next_cursor: str | None = Field(description="pass as ?cursor= for the next page; null on the last")
+
+
+class RobotStatus(BaseModel):
+    stopped: bool = Field(description="latched by POST /robot/stop until POST /robot/reset")
+    stopped_at: str | None
+    stopped_by: str | None = Field(description="token id of who stopped it")
+    current_scan: str | None
+    queued: int
+    loop_alive: bool
+
+
+class SessionCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"token": "udp_…"}]})
+    token: str = Field(min_length=1, max_length=200, description="a bearer token")
+
+
+class SessionInfo(BaseModel):
+    role: str
+    token_name: str
+    expires_at: datetime
+
+
+def _times(row: ScanRow) -> dict[str, Any]:
+    return {name: aware_utc(getattr(row, name)) if getattr(row, name) else None
+            for name in ("created_at", "started_at", "ended_at")}  # fmt: skip
+
+
+def scan_summary(row: ScanRow, live: LiveScan | None) -> ScanSummary:
+    """The listing entry; a running scan's live state wins over its last database write."""
+    return ScanSummary(id=row.id, state=live.state if live else row.state, end_reason=row.end_reason,
+                       subject_id=row.subject_id, policy=row.policy,
+                       progress=live.progress if live else row.progress, **_times(row))  # fmt: skip
+
+
+def scan_detail(row: ScanRow, live: LiveScan | None) -> ScanDetail:
+    summary = scan_summary(row, live)
+    return ScanDetail(**summary.model_dump(), options=row.options, metrics=live.metrics() if live else row.metrics,
+                      safety_events=live.events if live else row.safety_events, software_version=row.software_version,
+                      checkpoint_hash=row.checkpoint_hash, subject=row.subject,
+                      verdict=(row.summary or {}).get("verdict"))  # fmt: skip

@@ -1,0 +1,47 @@
+"""The server's settings: flags of ``ultradp serve``, else environment variables, else defaults.
+
+Defaults are the embedded ones: data under ``var/console`` (SQLite database, recordings, the
+tokens file), bound to 127.0.0.1:8000, the bundled UltraDP policy, real-time pacing.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from pydantic import BaseModel, Field
+
+
+class ServerSettings(BaseModel):
+    data_dir: Path = Field(Path("var/console"), description="database (SQLite default), recordings, tokens file")
+    database_url: str = Field("", description="SQLAlchemy URL; empty: SQLite in data_dir (DATABASE_URL)")
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)
+    default_policy: str = "ultradp"
+    queue_size: int = Field(4, ge=1, le=64, description="scans that may wait behind the running one")
+    unpaced: bool = Field(False, description="run scans as fast as possible instead of in real time (tests)")
+    fault_injection: bool = Field(False, description="accept options.faults (tests, the reliability campaign)")
+    allowed_origins: list[str] = Field(default_factory=list, description="origins besides the server's own")
+
+    def model_post_init(self, _context) -> None:
+        if not self.database_url:
+            self.database_url = f"sqlite:///{(self.data_dir / 'console.db').resolve()}"
+
+    @property
+    def recordings_dir(self) -> Path:
+        return self.data_dir / "recordings"
+
+    @property
+    def tokens_file(self) -> Path:
+        return self.data_dir / "tokens.txt"
+
+    @classmethod
+    def from_env(cls, **overrides) -> ServerSettings:
+        """Settings from ``ULTRADP_DATA`` and ``DATABASE_URL``, then ``overrides`` (non-None flags)."""
+        values: dict = {}
+        if os.environ.get("ULTRADP_DATA"):
+            values["data_dir"] = Path(os.environ["ULTRADP_DATA"])
+        if os.environ.get("DATABASE_URL"):
+            values["database_url"] = os.environ["DATABASE_URL"]
+        values.update({k: v for k, v in overrides.items() if v is not None})
+        return cls(**values)

@@ -1,0 +1,150 @@
+"""Roles, tokens, sessions and origins (brief §10): every route of the app against docs/api.md's
+table, on a live server, with every role and with bad credentials; no token in any log line."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+from fastapi.routing import APIRoute
+from live_server import ROOT, LiveServer
+
+from server.app import create_app
+from server.auth import COOKIE, ROLES
+from server.settings import ServerSettings
+
+DOC = ROOT / "docs" / "api.md"
+
+
+def documented_table() -> dict[tuple[str, str], tuple[set[str], bool]]:
+    """docs/api.md's route × role table: (method, path) → (admitted roles, public)."""
+    table = {}
+    for line in DOC.read_text().splitlines():
+        match = re.match(r"\| `(\w+) (\S+)` \|(.*)\|\s*$", line)
+        if match:
+            cells = [c.strip() for c in match.group(3).split("|")]
+            roles = {role for role, cell in zip(ROLES, cells, strict=False) if cell == "✓"}
+            table[(match.group(1), match.group(2))] = (roles, cells[len(ROLES)] == "yes")
+    return table
+
+
+def app_routes(tmp_path: Path) -> dict[tuple[str, str], list[str]]:
+    app = create_app(ServerSettings(data_dir=tmp_path / "enumerate"))
+    routes = {}
+    for route in app.routes:
+        assert isinstance(route, APIRoute), f"route {route} is not an APIRoute: it would escape the table"
+        for method in route.methods:
+            routes[(method, route.path)] = route.openapi_extra["x-roles"]
+    return routes
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    live = LiveServer(tmp_path_factory.mktemp("console"), "--unpaced").start()
+    yield live
+    live.kill()
+
+
+def call(server: LiveServer, method: str, path: str, headers: dict | None = None, cookies: dict | None = None):
+    url = server.url + path.replace("{scan_id}", "no-such-scan").replace("{subject_id}", "no-such-subject")
+    body = {} if method in ("POST", "PUT") else None
+    with httpx.Client(cookies=cookies, timeout=30) as client:
+        return client.request(method, url, json=body, headers=headers or {})
+
+
+def test_the_table_lists_every_route_of_the_app(tmp_path):
+    table, routes = documented_table(), app_routes(tmp_path)
+    assert set(table) == set(routes), f"undocumented: {set(routes) - set(table)}; stale: {set(table) - set(routes)}"
+    for key, declared in routes.items():
+        roles, public = table[key]
+        assert public == (declared == ["public"]), key
+        if not public:
+            assert roles == set(declared), (key, roles, declared)
+
+
+def test_every_route_admits_exactly_its_roles(server, tmp_path):
+    tokens = server.tokens
+    for (method, path), (roles, public) in sorted(documented_table().items()):
+        anonymous = call(server, method, path)
+        if public:
+            assert anonymous.status_code not in (401, 403), (method, path, anonymous.text)
+            continue
+        assert anonymous.status_code == 401, (method, path, anonymous.status_code)
+        assert anonymous.json()["errors"][0]["field"] == "Authorization"
+        for role in ROLES:
+            response = call(server, method, path, {"Authorization": f"Bearer {tokens[role]}"})
+            if role in roles:
+                assert response.status_code not in (401, 403), (method, path, role, response.text)
+            else:
+                assert response.status_code == 403, (method, path, role, response.status_code)
+                assert response.headers["content-type"].startswith("application/problem+json")
+    with server.client("admin") as admin:  # the matrix stopped the robot: release it
+        assert admin.post("/robot/reset").status_code == 200
+
+
+def tokens_cli(server: LiveServer, *args: str) -> subprocess.CompletedProcess:
+    command = [sys.executable, "-m", "ultradp.cli", "tokens", *args, "--data", str(server.data)]
+    return subprocess.run(command, capture_output=True, text=True, check=True, cwd=ROOT)
+
+
+def test_bad_credentials_are_refused(server):
+    expired = tokens_cli(server, "create", "--role", "clinician", "--days", "0.00001").stdout.strip()
+    time.sleep(1.0)
+    revocable = tokens_cli(server, "create", "--role", "operator")
+    token_id = revocable.stderr.split()[1]
+    tokens_cli(server, "revoke", token_id)
+    listing = tokens_cli(server, "list").stdout
+    assert token_id in listing and "revoked" in listing and "udp_" not in listing
+    cases = {
+        "expired": {"Authorization": f"Bearer {expired}"},
+        "revoked": {"Authorization": f"Bearer {revocable.stdout.strip()}"},
+        "forged": {"Authorization": "Bearer udp_" + "A" * 43},
+        "malformed": {"Authorization": "Basic dXNlcjpwYXNz"},
+    }
+    for name, headers in cases.items():
+        response = call(server, "GET", "/api/v1/scans", headers)
+        assert response.status_code == 401, name
+        assert response.headers["www-authenticate"] == "Bearer"
+    secret = server.tokens["clinician"]
+    in_query = httpx.get(f"{server.url}/api/v1/scans", params={"token": secret, "access_token": secret})
+    assert in_query.status_code == 401  # never read from a query string
+
+
+def test_sessions_and_origins(server):
+    secret = server.tokens["clinician"]
+    own = server.url
+    with httpx.Client(base_url=own) as browser:
+        signed_in = browser.post("/api/v1/session", json={"token": secret}, headers={"Origin": own})
+        assert signed_in.status_code == 200 and signed_in.json()["role"] == "clinician"
+        set_cookie = signed_in.headers["set-cookie"].lower()
+        assert "httponly" in set_cookie and "samesite=strict" in set_cookie
+        cookie = browser.cookies[COOKIE]
+        assert browser.get("/api/v1/scans").status_code == 200  # a navigation: no Origin needed
+        assert browser.post("/api/v1/robot/stop").status_code == 403  # a state change without its Origin
+        assert browser.get("/api/v1/robot").json()["stopped"] is False
+        foreign = browser.post("/api/v1/robot/stop", headers={"Origin": "https://evil.example"})
+        assert foreign.status_code == 403 and foreign.json()["errors"][0]["field"] == "Origin"
+        assert browser.post("/api/v1/robot/stop", headers={"Origin": own}).status_code == 202
+        assert browser.post("/api/v1/robot/reset", headers={"Origin": own}).status_code == 200
+        assert browser.delete("/api/v1/session", headers={"Origin": own}).status_code == 204
+    assert call(server, "GET", "/api/v1/scans", cookies={COOKIE: cookie}).status_code == 401  # signed out
+    bearer_foreign = call(server, "GET", "/api/v1/scans", {"Authorization": f"Bearer {secret}", "Origin": "null"})
+    assert bearer_foreign.status_code == 403
+    bad_sign_in = httpx.post(f"{own}/api/v1/session", json={"token": "udp_nope"})
+    assert bad_sign_in.status_code == 401 and bad_sign_in.json()["errors"][0]["field"] == "token"
+
+
+def test_no_token_in_any_log_line(server):
+    # Runs last in this module: every request above (tokens in headers, bodies, a query string,
+    # cookies) has been logged by now.
+    secrets = list(server.tokens.values())
+    log = server.log.read_text()
+    assert "/api/v1/scans" in log
+    for secret in secrets:
+        assert secret not in log
+    assert "udp_" not in log and "access_token=" not in log

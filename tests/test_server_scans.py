@@ -1,0 +1,364 @@
+"""The console's scan lifecycle against a live uvicorn (brief §10): start, follow, abort, robot
+stop, idempotency, SIGTERM and SIGKILL, safety settings, bad input."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import random
+import signal
+import time
+from datetime import datetime
+
+import numpy as np
+import pytest
+import sqlalchemy
+from live_server import LiveServer, wait_for, wait_terminal
+
+from server.schemas import ScanCreate
+from ultradp.control.safety import SafetyLimits
+from ultradp.data.episode import Episode
+from ultradp.policies.scripted import ScriptedPolicy
+from ultradp.scan import run_scan
+from ultradp.sim.env import EnvConfig, EnvState
+from ultradp.sim.subject import load_subject
+
+EXPERT = {"subject": "default", "policy": "expert"}
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    live = LiveServer(tmp_path_factory.mktemp("console"), "--unpaced", "--fault-injection").start()
+    yield live
+    live.kill()
+
+
+@pytest.fixture
+def clinician(server):
+    with server.client("clinician") as client:
+        yield client
+
+
+def start(client, body=EXPERT, **headers):
+    response = client.post("/scans", json=body, headers=headers)
+    assert response.status_code == 202, response.text
+    return response
+
+
+def scanning(scan) -> bool:
+    """The probe is on the neck and moving along it."""
+    return scan["state"] == "running" and scan["metrics"].get("in_contact") and scan["progress"] > 0.1
+
+
+def test_full_lifecycle_with_the_expert(server, clinician):
+    response = start(clinician)
+    scan = response.json()
+    assert scan["state"] == "queued"
+    assert response.headers["Location"] == f"/api/v1/scans/{scan['id']}"
+    seen = {scan["state"]}
+    deadline = time.monotonic() + 240
+    while scan["state"] not in ("succeeded", "aborted", "failed", "interrupted") and time.monotonic() < deadline:
+        scan = clinician.get(response.headers["Location"].removeprefix("/api/v1")).json()
+        seen.add(scan["state"])
+        time.sleep(0.02)
+    assert scan["state"] == "succeeded" and scan["end_reason"] == "policy_stop", scan
+    assert {"queued", "running", "retracting", "succeeded"} == seen, seen
+    assert scan["verdict"]["success"] is True
+    assert scan["progress"] == pytest.approx(1.0, abs=0.05)
+    assert scan["software_version"] and scan["subject"]["id"] == "default"
+    assert scan["metrics"]["max_fz_n"] < 8.0
+    listing = clinician.get("/scans", params={"subject": "default"}).json()
+    assert scan["id"] in [item["id"] for item in listing["items"]]
+    episode = Episode(server.data / "recordings" / f"{scan['id']}.zarr")
+    assert episode.complete and len(episode) > 100
+    with server.client("admin") as admin:
+        actions = [(e["action"], e["target"]) for e in admin.get("/audit").json()["items"]]
+    assert ("scan_start", scan["id"]) in actions
+
+
+def test_abort_mid_scan_retracts_at_the_next_control_step(server, clinician):
+    scan = start(clinician).json()
+    wait_for(clinician, scan["id"], scanning, what="scanned")
+    response = clinician.post(f"/scans/{scan['id']}/abort")
+    assert response.status_code == 202 and response.json()["state"] in ("running", "retracting")
+    retracting = wait_for(clinician, scan["id"], lambda s: s["state"] != "running", what="left running")
+    assert retracting["state"] == "retracting", retracting
+    done = wait_terminal(clinician, scan["id"])
+    assert done["state"] == "aborted" and done["end_reason"] == "abort_request"
+    assert 0.0 <= done["metrics"]["abort_sim_delay_ms"] <= 1.0 + 1e-6
+    assert done["metrics"]["abort_latency_ms"] >= 0.0
+    # The recording: the step at the abort event commands the retract, and the probe ends ≥ 20 mm away.
+    episode = Episode(server.data / "recordings" / f"{scan['id']}.zarr")
+    (abort,) = [e for e in episode.events if e["kind"] == "abort"]
+    t, state = episode["trace/t"], episode["trace/state"]
+    assert np.all(state[t < abort["t"] - 1e-9] < EnvState.RETRACTING)
+    assert state[np.searchsorted(t, abort["t"] - 1e-9)] == EnvState.RETRACTING
+    obs_t, pose = episode["obs/t"], episode["obs/pose"]
+    at_abort = pose[np.searchsorted(obs_t, abort["t"]) - 1, :3]
+    assert np.linalg.norm(pose[-1, :3] - at_abort) >= 0.020
+    assert episode["trace/true_fz_n"][-1] == 0.0
+    again = clinician.post(f"/scans/{scan['id']}/abort")
+    assert again.status_code == 409 and again.json()["errors"][0]["field"] == "scan_id"
+
+
+def test_abort_of_a_queued_scan_cancels_it_without_motion(server, clinician):
+    first = start(clinician).json()
+    queued = start(clinician).json()
+    response = clinician.post(f"/scans/{queued['id']}/abort")
+    assert response.status_code == 202 and response.json()["state"] == "aborted"
+    clinician.post(f"/scans/{first['id']}/abort")
+    wait_terminal(clinician, first["id"])
+    cancelled = clinician.get(f"/scans/{queued['id']}").json()
+    assert cancelled["state"] == "aborted" and cancelled["started_at"] is None
+    assert not (server.data / "recordings" / f"{queued['id']}.zarr").exists()
+
+
+def test_robot_stop_latches_until_reset(server, clinician):
+    scan = start(clinician).json()
+    wait_for(clinician, scan["id"], lambda s: s["state"] == "running", what="ran")
+    with server.client("rater") as rater:  # any role may stop the robot
+        stopped = rater.post("/robot/stop")
+    assert stopped.status_code == 202 and stopped.json()["stopped"] is True
+    done = wait_terminal(clinician, scan["id"])
+    assert done["state"] == "aborted" and done["end_reason"] == "robot_stop"
+    refused = clinician.post("/scans", json=EXPERT)
+    assert refused.status_code == 409 and refused.json()["errors"][0]["field"] == "robot"
+    assert clinician.get("/robot").json()["stopped"] is True
+    assert clinician.post("/robot/reset").status_code == 200
+    assert clinician.get("/robot").json()["stopped"] is False
+    again = start(clinician).json()
+    clinician.post(f"/scans/{again['id']}/abort")
+    wait_terminal(clinician, again["id"])
+
+
+def test_idempotency_keys(server, clinician, tmp_path):
+    body = {"subject": "default", "policy": "expert", "options": {"seed": 5, "max_duration_s": 2.0}}
+    first = start(clinician, body, **{"Idempotency-Key": "order-1"})
+    second = start(clinician, body, **{"Idempotency-Key": "order-1"})
+    assert second.json()["id"] == first.json()["id"]
+    assert second.headers["Location"] == first.headers["Location"]
+    different = clinician.post("/scans", json={**body, "options": {"seed": 6}}, headers={"Idempotency-Key": "order-1"})
+    assert different.status_code == 422 and different.json()["errors"][0]["field"] == "header.Idempotency-Key"
+    with server.client("integration") as other:  # keys are scoped to the caller
+        theirs = start(other, body, **{"Idempotency-Key": "order-1"})
+    assert theirs.json()["id"] != first.json()["id"]
+    for scan in (first.json(), theirs.json()):
+        wait_terminal(clinician, scan["id"])
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def database_url(request) -> str | None:
+    """The persistence tests run on both databases (PostgreSQL: a fresh database each)."""
+    return request.getfixturevalue("postgres").new_database() if request.param == "postgresql" else None
+
+
+def scan_states(server: LiveServer) -> dict[str, str]:
+    engine = sqlalchemy.create_engine(server.database_url)
+    with engine.connect() as connection:
+        if engine.dialect.name == "sqlite":
+            assert connection.exec_driver_sql("PRAGMA integrity_check").scalar() == "ok"
+        states = dict(connection.exec_driver_sql("SELECT id, state FROM scans").fetchall())
+    engine.dispose()
+    return states
+
+
+def test_idempotency_in_flight_and_across_a_restart(tmp_path, database_url):
+    server = LiveServer(tmp_path / "console", "--unpaced", database_url=database_url).start()
+    body = {"subject": "default", "policy": "scripted", "options": {"max_duration_s": 2.0}}
+    try:
+        with server.client("integration") as client:
+            first = start(client, body, **{"Idempotency-Key": "restart-1"}).json()
+            ended = wait_terminal(client, first["id"])
+        # A request with this key still in flight (its row claimed, no scan yet) → 409, nothing queued.
+        engine = sqlalchemy.create_engine(server.database_url)
+        body_hash = hashlib.sha256(json.dumps(ScanCreate(**body).model_dump(mode="json"), sort_keys=True).encode())
+        with engine.begin() as connection:
+            connection.execute(sqlalchemy.text(
+                "INSERT INTO idempotency_keys (caller, key, body_hash, created_at, in_flight) "
+                "SELECT created_by, 'order-2', :hash, CURRENT_TIMESTAMP, true FROM scans WHERE id = :id"),
+                {"hash": body_hash.hexdigest(), "id": first["id"]})  # fmt: skip
+        engine.dispose()
+        with server.client("integration") as client:
+            in_flight = client.post("/scans", json=body, headers={"Idempotency-Key": "order-2"})
+        assert in_flight.status_code == 409 and in_flight.json()["errors"][0]["field"] == "header.Idempotency-Key"
+        assert list(scan_states(server)) == [first["id"]]
+        server.stop()
+        server.start()
+        with server.client("integration") as client:
+            again = start(client, body, **{"Idempotency-Key": "restart-1"})
+            different = client.post("/scans", json={**body, "options": {}}, headers={"Idempotency-Key": "restart-1"})
+        assert again.status_code == 202 and again.headers["Location"] == f"/api/v1/scans/{first['id']}"
+        assert again.json()["id"] == first["id"] and again.json()["state"] == ended["state"]
+        assert different.status_code == 422
+    finally:
+        server.kill()
+
+
+def test_bad_input_names_the_field_and_changes_nothing(server, clinician):
+    before = clinician.get("/scans", params={"limit": 100}).json()["items"]
+    cases = [
+        ({"subject": "nobody", "policy": "expert"}, "body.subject"),
+        ({"subject": "default", "policy": "nonsense"}, "body.policy"),
+        ({"subject": "default", "options": {"seed": -1}}, "body.options.seed"),
+        ({"subject": "default", "options": {"speed": 2}}, "body.options.speed"),
+        ({"policy": "expert"}, "body.subject"),
+    ]
+    for body, field in cases:
+        response = clinician.post("/scans", json=body, headers={"Idempotency-Key": f"bad-{field}"})
+        assert response.status_code == 422, (body, response.text)
+        assert response.headers["content-type"].startswith("application/problem+json")
+        assert field in [e["field"] for e in response.json()["errors"]], response.json()
+    assert clinician.get("/scans", params={"limit": 100}).json()["items"] == before
+    # The keys of rejected requests were not kept: a valid body may use them.
+    ok = start(clinician, {**EXPERT, "options": {"max_duration_s": 1.0}}, **{"Idempotency-Key": "bad-body.subject"})
+    wait_terminal(clinician, ok.json()["id"])
+    assert clinician.get("/scans", params={"cursor": "!!"}).json()["errors"][0]["field"] == "query.cursor"
+    assert clinician.get("/scans/unknown").status_code == 404
+
+
+def test_safety_settings_only_tighten(server):
+    with server.client("admin") as admin:
+        limits = admin.get("/safety").json()
+        looser = admin.put("/safety", json={"abort_force_n": limits["abort_force_n"] + 5})
+        assert looser.status_code == 422 and "abort_force_n" in looser.text
+        assert admin.get("/safety").json() == limits
+        tighter = admin.put("/safety", json={"abort_force_n": 12.0})
+        assert tighter.status_code == 200 and tighter.json()["abort_force_n"] == 12.0
+        back = admin.put("/safety", json={"abort_force_n": limits["abort_force_n"]})
+        assert back.status_code == 422 and admin.get("/safety").json()["abort_force_n"] == 12.0
+        unknown = admin.put("/safety", json={"bravery": 1})
+        assert unknown.status_code == 422 and "bravery" in unknown.text
+
+
+def test_sigterm_retracts_and_ends_with_shutdown(tmp_path, database_url):
+    server = LiveServer(tmp_path / "console", "--unpaced", database_url=database_url).start()
+    try:
+        with server.client("clinician") as client:
+            scan = start(client).json()
+            wait_for(client, scan["id"], scanning, what="scanned")
+        assert server.stop() in (0, -signal.SIGTERM)  # uvicorn re-raises the signal after a graceful exit
+        assert "Application shutdown complete" in server.log.read_text()
+        server.start()
+        with server.client("clinician") as client:
+            ended = client.get(f"/scans/{scan['id']}").json()
+        assert ended["state"] == "aborted" and ended["end_reason"] == "shutdown", ended
+        assert Episode(server.data / "recordings" / f"{scan['id']}.zarr").complete
+    finally:
+        server.kill()
+
+
+def test_sigkill_at_random_moments_leaves_interrupted_readable_scans(tmp_path, database_url):
+    server = LiveServer(tmp_path / "console", "--unpaced", database_url=database_url).start()
+    rng = random.Random(7)
+    killed = []
+    try:
+        for _seed in range(5):
+            with server.client("clinician") as client:
+                scan = start(client, {**EXPERT, "options": {"seed": _seed}}).json()
+            time.sleep(rng.uniform(0.2, 6.0))
+            server.kill()
+            killed.append(scan["id"])
+            server.start()
+            with server.client("clinician") as client:
+                after = client.get(f"/scans/{scan['id']}").json()
+            assert after["state"] == "interrupted" and after["end_reason"] == "crash", after
+            recording = server.data / "recordings" / f"{scan['id']}.zarr"
+            if recording.exists():
+                episode = Episode(recording)
+                for name in ("obs/t", "obs/us", "trace/t"):
+                    assert len(episode[name]) == episode.committed[name]
+        states = scan_states(server)
+        assert [states[i] for i in killed] == ["interrupted"] * 5
+    finally:
+        server.kill()
+
+
+def test_a_scan_that_asks_for_heartbeats_retracts_without_them(server, clinician):
+    options = {"heartbeat_timeout_s": 0.5, "max_duration_s": 6.0}
+    kept = start(clinician, {**EXPERT, "options": options}).json()
+    while (scan := clinician.get(f"/scans/{kept['id']}").json())["state"] in ("queued", "running", "retracting"):
+        if scan["state"] == "running":
+            assert clinician.post(f"/scans/{kept['id']}/heartbeat").status_code == 204
+        time.sleep(0.1)
+    assert scan["end_reason"] == "did_not_stop", scan  # ran its 6 s: the heartbeats kept it alive
+    with server.client("integration") as other:  # only the client that started it sends its heartbeats
+        assert other.post(f"/scans/{kept['id']}/heartbeat").status_code == 403
+    lost = start(clinician, {**EXPERT, "options": {**options, "faults": {"at_s": 2.0, "client": "silent"}}}).json()
+    while clinician.get(f"/scans/{lost['id']}").json()["state"] in ("queued", "running"):
+        clinician.post(f"/scans/{lost['id']}/heartbeat")
+        time.sleep(0.1)
+    ended = wait_terminal(clinician, lost["id"])
+    assert ended["state"] == "failed" and ended["end_reason"] == "safety:heartbeat", ended
+    assert 2.0 <= ended["metrics"]["sim_time_s"] < 6.0
+
+
+@pytest.mark.parametrize(
+    ("faults", "end_reason"),
+    [
+        ({"sensor": "wrench_nan"}, "safety:sensor_fault"),
+        ({"policy": "silent"}, "safety:policy_output"),  # lockstep: no chunk is a refused one, not a late one
+        ({"policy": "nan"}, "safety:policy_output"),
+        ({"policy": "raise"}, "safety:watchdog"),  # nothing submitted: the stream runs dry
+        ({"process": "crash"}, "crash"),
+    ],
+)
+def test_injected_faults_become_a_hold_or_a_retract(server, clinician, faults, end_reason):
+    body = {**EXPERT, "options": {"max_duration_s": 20.0, "faults": {"at_s": 6.0, **faults}}}
+    ended = wait_terminal(clinician, start(clinician, body).json()["id"])
+    assert ended["state"] == "failed" and ended["end_reason"] == end_reason, ended
+    assert clinician.get("/robot").json()["loop_alive"] is True  # the loop survives a crashed scan
+    if end_reason != "crash":
+        kinds = [e["kind"] for e in ended["safety_events"]]
+        assert end_reason.removeprefix("safety:") in kinds
+
+
+def test_fault_injection_is_refused_unless_enabled(tmp_path):
+    server = LiveServer(tmp_path / "console", "--unpaced").start()
+    try:
+        with server.client("clinician") as client:
+            response = client.post("/scans", json={**EXPERT, "options": {"faults": {"process": "kill"}}})
+            assert response.status_code == 422 and response.json()["errors"][0]["field"] == "body.options.faults"
+            assert client.get("/scans").json()["items"] == []
+    finally:
+        server.kill()
+
+
+def test_live_pacing_follows_the_wall_clock(tmp_path):
+    """The one paced test: 3 s of scan take about 3 s of wall time, and an abort reaches the loop
+    within a control step of simulated time."""
+    server = LiveServer(tmp_path / "console").start()
+    try:
+        with server.client("clinician") as client:
+            scan = start(client, {"subject": "default", "policy": "scripted", "options": {"max_duration_s": 3.0}})
+            ended = wait_terminal(client, scan.json()["id"])
+            started, stopped = (datetime.fromisoformat(ended[k]) for k in ("started_at", "ended_at"))
+            assert (stopped - started).total_seconds() >= 0.95 * ended["metrics"]["sim_time_s"]
+            assert ended["metrics"]["sim_time_s"] >= 3.0
+            scan = start(client, EXPERT).json()
+            wait_for(client, scan["id"], lambda s: s["metrics"].get("sim_time_s", 0) > 1.0, what="ran 1 s")
+            client.post(f"/scans/{scan['id']}/abort")
+            aborted = wait_terminal(client, scan["id"])
+        assert aborted["end_reason"] == "abort_request"
+        assert 0.0 <= aborted["metrics"]["abort_sim_delay_ms"] <= 1.0 + 1e-6
+        assert 0.0 <= aborted["metrics"]["abort_latency_ms"] < 1000.0
+    finally:
+        server.kill()
+
+
+def test_a_console_scan_is_the_command_lines_episode(server, clinician, tmp_path):
+    """Same subject, policy and seed: the console's recording equals ``run_scan``'s, row for row,
+    also for the second scan of a policy the server keeps between scans."""
+    options = {"seed": 4, "max_duration_s": 3.0}
+    ids = [start(clinician, {"subject": "default", "policy": "scripted", "options": options}).json()["id"]
+           for _ in range(2)]  # fmt: skip
+    for scan_id in ids:
+        wait_terminal(clinician, scan_id)
+    with server.client("admin") as admin:
+        limits = SafetyLimits.from_json(admin.get("/safety").text)
+    config = EnvConfig(max_duration_s=3.0, safety=limits)
+    run_scan(load_subject("default"), ScriptedPolicy(), config, 4, tmp_path / "cli.zarr")
+    expected = Episode(tmp_path / "cli.zarr")
+    for scan_id in ids:
+        console = Episode(server.data / "recordings" / f"{scan_id}.zarr")
+        for name in ("obs/pose", "obs/wrench", "obs/us", "trace/tau", "action/executed"):
+            np.testing.assert_array_equal(console[name], expected[name], err_msg=name)
