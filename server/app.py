@@ -12,6 +12,9 @@ import base64
 import hashlib
 import json
 import logging
+import os
+import pathlib
+import shutil
 import sys
 from contextlib import asynccontextmanager
 from datetime import timedelta
@@ -31,6 +34,7 @@ from server.auth import (
     authenticate,
     aware_utc,
     bootstrap_tokens,
+    check_origin,
     close_session,
     open_session,
 )
@@ -38,6 +42,8 @@ from server.db import AuditRow, Database, IdempotencyRow, ScanRow, SubjectRow, m
 from server.manager import ScanManager, current_limits
 from server.problems import Problem
 from server.schemas import (
+    POLICY_SPEC,
+    SUBJECT_ID,
     RobotStatus,
     ScanCreate,
     ScanDetail,
@@ -56,9 +62,13 @@ from ultradp.sim.subject import Subject, load_subject, subject_names
 log = logging.getLogger("ultradp.server")
 PREFIX = "/api/v1"
 IDEMPOTENCY_HOURS = 24
+IN_FLIGHT_LIMIT = timedelta(seconds=60)  # a claim older than this with no scan was abandoned
+MIN_FREE_BYTES = 256 * 2**20  # a 90 s scan records ≈ 30 MB
 ALL = ROLES
 WATCHERS = ("clinician", "operator", "integration")
 STARTERS = ("clinician", "integration")
+SCAN_ID = r"^[A-Za-z0-9-]+$"  # a UUID; anything else of these characters is a 404
+PRINTABLE = r"^[\x21-\x7e]+$"  # visible ASCII: no NUL, no spaces
 STATES = ("queued", "running", "retracting", "succeeded", "aborted", "failed", "interrupted")
 
 
@@ -73,6 +83,17 @@ def access(*roles: str) -> dict[str, Any]:
         return caller
 
     return {"dependencies": [Depends(authorise)], "openapi_extra": {"x-roles": list(roles)}}
+
+
+def own_origins(request: Request) -> set[str]:
+    """The origins a browser shows for this server: its loopback names and bind address at its
+    port, and the configured ``allowed_origins``; never the request's own Host header, which a
+    DNS-rebinding page controls."""
+    settings = request.app.state.settings
+    names = {"127.0.0.1", "localhost", "[::1]"} | ({settings.host} if settings.host not in ("0.0.0.0", "::") else set())
+    return {f"{scheme}://{name}:{settings.port}" for name in names for scheme in ("http", "https")} | set(
+        settings.allowed_origins
+    )
 
 
 def caller_of(request: Request) -> Caller:
@@ -107,10 +128,8 @@ def create_app(settings: ServerSettings, manager: ScanManager | None = None) -> 
         app.state.manager.pacer = Unpaced()
 
     def authenticate_request(request: Request) -> Caller:
-        host = request.headers.get("host", "")
-        own = {f"http://{host}", f"https://{host}", *settings.allowed_origins}
         return authenticate(db, request.method, request.headers.get("authorization"), request.cookies.get(COOKIE),
-                            request.headers.get("origin"), own)  # fmt: skip
+                            request.headers.get("origin"), own_origins(request))  # fmt: skip
 
     app.state.authenticate = authenticate_request
     problems.install(app)
@@ -158,11 +177,7 @@ def _session_routes(api: FastAPI) -> None:
     def sign_in(body: SessionCreate, request: Request, response: Response) -> SessionInfo:
         """Exchange a token for an HttpOnly, SameSite=Strict session cookie (browsers)."""
         db: Database = request.app.state.db
-        host = request.headers.get("host", "")
-        origin = request.headers.get("origin")
-        own = {f"http://{host}", f"https://{host}", *request.app.state.settings.allowed_origins}
-        if origin is not None and origin not in own:
-            raise AuthError(403, f"requests from origin {origin!r} are refused", "Origin")
+        check_origin(request.headers.get("origin"), own_origins(request))
         cookie, token = open_session(db, body.token)
         max_age = int((aware_utc(token.expires_at) - utcnow()).total_seconds())
         response.set_cookie(COOKIE, cookie, max_age=max_age, httponly=True, samesite="strict", path="/",
@@ -195,44 +210,45 @@ def _scan_routes(api: FastAPI) -> None:
     def start_scan(
         body: ScanCreate,
         request: Request,
-        idempotency_key: Annotated[str | None, Header(min_length=1, max_length=200)] = None,
+        idempotency_key: Annotated[str | None, Header(min_length=1, max_length=200, pattern=PRINTABLE)] = None,
     ) -> JSONResponse:
         """Queue a scan of a subject with a policy; 202 with its ``Location``."""
         state, caller = request.app.state, caller_of(request)
         db: Database = state.db
-        subject = _resolve_subject(db, body.subject)
+        body = body.model_copy(update={"policy": body.policy or state.settings.default_policy})
         body_hash = hashlib.sha256(json.dumps(body.model_dump(mode="json"), sort_keys=True).encode()).hexdigest()
-        if idempotency_key is not None:
+        if idempotency_key is not None:  # a replay answers as the original did, whatever changed since
             replay = _claim_key(db, caller.token_id, idempotency_key, body_hash)
             if replay is not None:
                 return _accepted(replay)
         try:
+            subject = _resolve_subject(db, body.subject)
+            _require_disk(state.settings.recordings_dir)
             try:
                 state.manager.policy(body.policy)
             except (KeyError, ValueError) as error:
                 raise Problem(422, str(error).strip("'\""), "body.policy") from None
-            row = state.manager.submit(subject, body.policy, body.options, caller.token_id)
+            audit = AuditRow(action="scan_start", actor=caller.token_id, role=caller.role,
+                             detail={"subject": subject.id, "policy": body.policy})  # fmt: skip
+            row = state.manager.submit(subject, body.policy, body.options, caller.token_id, idempotency_key, audit)
         except BaseException:
             if idempotency_key is not None:  # a rejected request leaves no key behind
                 with db.session() as s:
                     s.execute(delete(IdempotencyRow).where(IdempotencyRow.caller == caller.token_id,
                                                            IdempotencyRow.key == idempotency_key))  # fmt: skip
             raise
-        if idempotency_key is not None:
-            with db.session() as s:
-                key_row = s.get(IdempotencyRow, (caller.token_id, idempotency_key))
-                key_row.in_flight, key_row.scan_id = False, row.id
-        db.audit("scan_start", caller.token_id, caller.role, row.id, subject=subject.id, policy=body.policy)
         return _accepted(row)
 
     @api.get(PREFIX + "/scans", tags=["scans"], response_model=ScanList, **access(*WATCHERS))
     def list_scans(
         request: Request,
         state: Annotated[str | None, Query(description=f"one of {', '.join(STATES)}")] = None,
-        subject: Annotated[str | None, Query(max_length=64)] = None,
-        policy: Annotated[str | None, Query(max_length=200)] = None,
+        subject: Annotated[str | None, Query(max_length=64, pattern=SUBJECT_ID)] = None,
+        policy: Annotated[str | None, Query(max_length=200, pattern=POLICY_SPEC)] = None,
         limit: Annotated[int, Query(ge=1, le=100)] = 20,
-        cursor: Annotated[str | None, Query(max_length=100, description="next_cursor of the previous page")] = None,
+        cursor: Annotated[
+            str | None, Query(max_length=100, pattern=PRINTABLE, description="the last page's next_cursor")
+        ] = None,
     ) -> ScanList:
         """Scans, newest first, filtered; cursor pagination."""
         if state is not None and state not in STATES:
@@ -255,14 +271,14 @@ def _scan_routes(api: FastAPI) -> None:
         return ScanList(items=[scan_summary(r, manager.live(r.id)) for r in rows], next_cursor=next_cursor)
 
     @api.get(PREFIX + "/scans/{scan_id}", tags=["scans"], response_model=ScanDetail, **access(*WATCHERS))
-    def get_scan(request: Request, scan_id: Annotated[str, Path(max_length=36)]) -> ScanDetail:
+    def get_scan(request: Request, scan_id: Annotated[str, Path(max_length=36, pattern=SCAN_ID)]) -> ScanDetail:
         """One scan: state, end reason, progress, live metrics, safety events, versions, subject snapshot."""
         manager = request.app.state.manager
         return scan_detail(manager._row(scan_id), manager.live(scan_id))
 
     @api.post(PREFIX + "/scans/{scan_id}/abort", tags=["scans"], status_code=202, response_model=ScanSummary,
               **access(*ALL), responses={409: {"description": "the scan is already terminal"}})  # fmt: skip
-    def abort_scan(request: Request, scan_id: Annotated[str, Path(max_length=36)]) -> JSONResponse:
+    def abort_scan(request: Request, scan_id: Annotated[str, Path(max_length=36, pattern=SCAN_ID)]) -> JSONResponse:
         """Abort: a queued scan is cancelled; a running one retracts ≥ 20 mm, then ends ``aborted``."""
         manager, caller = request.app.state.manager, caller_of(request)
         state = manager.abort(scan_id)
@@ -271,7 +287,7 @@ def _scan_routes(api: FastAPI) -> None:
         return JSONResponse(scan_summary(row, manager.live(scan_id)).model_dump(mode="json"), status_code=202)
 
     @api.post(PREFIX + "/scans/{scan_id}/heartbeat", tags=["scans"], status_code=204, **access(*STARTERS))
-    def heartbeat(request: Request, scan_id: Annotated[str, Path(max_length=36)]) -> Response:
+    def heartbeat(request: Request, scan_id: Annotated[str, Path(max_length=36, pattern=SCAN_ID)]) -> Response:
         """Keep a scan that asked for heartbeats (``options.heartbeat_timeout_s``) alive."""
         manager = request.app.state.manager
         row = manager._row(scan_id)
@@ -292,8 +308,9 @@ def _claim_key(db: Database, caller: str, key: str, body_hash: str) -> ScanRow |
     try:
         with db.session() as s:
             row = s.get(IdempotencyRow, (caller, key))
-            if row is not None and aware_utc(row.created_at) < cutoff:
-                s.delete(row)
+            abandoned = row is not None and row.in_flight and aware_utc(row.created_at) < utcnow() - IN_FLIGHT_LIMIT
+            if row is not None and (aware_utc(row.created_at) < cutoff or abandoned):
+                s.delete(row)  # expired, or claimed by a request that died before it queued its scan
                 s.flush()
                 row = None
             if row is None:
@@ -307,6 +324,16 @@ def _claim_key(db: Database, caller: str, key: str, body_hash: str) -> ScanRow |
         raise Problem(409, "a request with this Idempotency-Key is still in flight", "header.Idempotency-Key")
     with db.session() as s:
         return s.scalars(select(ScanRow).where(ScanRow.id == row.scan_id)).one()
+
+
+def _require_disk(recordings: pathlib.Path) -> None:
+    """503 while the recordings folder cannot take a scan (unwritable, or under 256 MB free)."""
+    try:
+        free = shutil.disk_usage(recordings).free
+    except OSError:
+        free = 0
+    if free < MIN_FREE_BYTES or not os.access(recordings, os.W_OK):
+        raise Problem(503, "the recordings disk is full or unavailable; retry later", "disk", {"Retry-After": "30"})
 
 
 def _decode_cursor(cursor: str) -> int:
@@ -365,7 +392,9 @@ def _catalogue_routes(api: FastAPI) -> None:
         return {"items": [{"id": name, "source": "shipped"} for name in subject_names()] + created}
 
     @api.get(PREFIX + "/subjects/{subject_id}", tags=["subjects"], **access(*WATCHERS))
-    def subject(request: Request, subject_id: Annotated[str, Path(max_length=64)]) -> dict[str, Any]:
+    def subject(
+        request: Request, subject_id: Annotated[str, Path(max_length=64, pattern=SUBJECT_ID)]
+    ) -> dict[str, Any]:
         """One subject document."""
         with request.app.state.db.session() as s:
             row = s.get(SubjectRow, subject_id)

@@ -89,12 +89,13 @@ def bootstrap_tokens(db: Database, path: Path) -> dict[str, str] | None:
             return None
     secrets_by_role = {role: create_token(db, role, f"initial {role}")[0] for role in ROLES}
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    if path.is_symlink() or path.exists():
+        path.unlink()  # a file of an earlier database: replaced, never followed if a link
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
     with os.fdopen(fd, "w") as f:
         f.write("# UltraDP console tokens, one per role; shown once. Revoke with `ultradp tokens revoke`.\n")
         for role, secret in secrets_by_role.items():
             f.write(f"{role}={secret}\n")
-    os.chmod(path, 0o600)
     return secrets_by_role
 
 
@@ -127,11 +128,16 @@ def close_session(db: Database, cookie: str | None) -> None:
             s.delete(row)
 
 
+def check_origin(origin: str | None, own_origins: set[str]) -> None:
+    """Refuse a request from a foreign origin (403); one without an Origin header passes."""
+    if origin is not None and origin not in own_origins:
+        raise AuthError(403, f"requests from origin {origin!r} are refused", "Origin")
+
+
 def authenticate(db: Database, method: str, authorization: str | None, cookie: str | None, origin: str | None,
                  own_origins: set[str]) -> Caller:  # fmt: skip
     """The caller of a request, or :class:`AuthError`."""
-    if origin is not None and origin not in own_origins:
-        raise AuthError(403, f"requests from origin {origin!r} are refused", "Origin")
+    check_origin(origin, own_origins)
     if authorization:
         scheme, _, secret = authorization.partition(" ")
         if scheme.lower() != "bearer" or not secret.strip():

@@ -25,12 +25,12 @@ import json
 import logging
 import math
 import os
-import queue
 import signal
 import threading
 import time
 import traceback
 import uuid
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,9 +42,10 @@ from sqlalchemy import select
 
 # The learned policies' torch and torchvision load before MuJoCo's first EGL render (decision 29).
 import ultradp.policies.learned  # noqa: F401
-from server.db import Database, ScanRow, utcnow
+from server.db import AuditRow, Database, IdempotencyRow, ScanRow, utcnow
 from ultradp import __version__
 from ultradp.control.safety import SafetyLimits
+from ultradp.data.episode import jsonable
 from ultradp.policies.base import Policy, PolicyOutput
 from ultradp.policies.registry import make_policy
 from ultradp.scan import ScanHooks, run_scan, scan_config
@@ -231,7 +232,11 @@ def _rounded(value: Any) -> Any:
 
 
 class ScanManager:
-    """See the module docstring. ``policy_factory(spec)`` makes a policy (the registry's)."""
+    """See the module docstring. ``policy_factory(spec)`` makes a policy (the registry's).
+
+    The robot's latch and the running scan's abort live in memory first and in the database
+    second, so a stop or an abort reaches the loop even while the database is down.
+    """
 
     def __init__(self, db: Database, recordings: Path, pacer: Pacer | None = None, queue_size: int = 4,
                  policy_factory: Callable[[str], Policy] = make_policy, fault_injection: bool = False):  # fmt: skip
@@ -240,8 +245,11 @@ class ScanManager:
         self.pacer = pacer or WallClockPacer()
         self.policy_factory = policy_factory
         self.fault_injection = fault_injection
-        self._queue: queue.Queue[ScanJob] = queue.Queue(maxsize=queue_size)
+        self.queue_size = queue_size
+        self._pending: deque[ScanJob] = deque()
         self._lock = threading.RLock()
+        self._wake = threading.Condition(self._lock)
+        self._stopped: dict[str, Any] = {"stopped": False}  # the robot's latch (persisted as setting "robot")
         self._live: LiveScan | None = None
         # (end reason, perf_counter and sim time at the request) of the abort for the running scan
         self._abort: tuple[str, float, float] | None = None
@@ -257,8 +265,9 @@ class ScanManager:
         """Mark every scan left non-terminal by a previous process ``interrupted``; start the loop."""
         with self.db.session() as s:
             for row in s.scalars(select(ScanRow).where(ScanRow.state.in_(ACTIVE))):
-                row.state, row.end_reason, row.ended_at = "interrupted", row.end_reason or "crash", utcnow()
                 log.warning("scan %s was %s when the server stopped: now interrupted", row.id, row.state)
+                row.state, row.end_reason, row.ended_at = "interrupted", row.end_reason or "crash", utcnow()
+        self._stopped = self.db.get_setting("robot") or {"stopped": False}
         self.recordings.mkdir(parents=True, exist_ok=True)
         self._thread = threading.Thread(target=self._loop, name="scan-loop", daemon=True)
         self._thread.start()
@@ -267,9 +276,10 @@ class ScanManager:
         """Retract and end the running scan with ``shutdown``, cancel the queue, stop the loop."""
         with self._lock:
             self._closing.set()
-            self._cancel_queue("shutdown")
             if self._live is not None:
                 self._abort = self._abort or self._request("shutdown")
+            self._wake.notify_all()
+        self._cancel_queue("shutdown")
         if self._thread is not None:
             self._thread.join(timeout_s)
 
@@ -279,33 +289,41 @@ class ScanManager:
 
     # -------------------------------------------------------------------- requests
     def policy(self, spec: str) -> Policy:
-        """The policy of ``spec``, made once and kept (``KeyError``/``ValueError`` name the fault)."""
+        """The policy of ``spec``, made once and kept (``KeyError``/``ValueError`` name the fault).
+        It is made outside the lock: loading a checkpoint must not delay an abort."""
         with self._lock:
-            if spec not in self._policies:
-                if len(self._policies) >= 8:
+            policy = self._policies.get(spec)
+        if policy is None:
+            policy = self.policy_factory(spec)
+            with self._lock:
+                if spec not in self._policies and len(self._policies) >= 8:
                     self._policies.pop(next(iter(self._policies)))
-                self._policies[spec] = self.policy_factory(spec)
-            return self._policies[spec]
+                policy = self._policies.setdefault(spec, policy)
+        return policy
 
     def robot(self) -> dict[str, Any]:
-        latch = self.db.get_setting("robot") or {"stopped": False}
-        live = self._live
+        latch, live = self._stopped, self._live
         return {"stopped": bool(latch.get("stopped")), "stopped_at": latch.get("at"), "stopped_by": latch.get("by"),
-                "current_scan": live.id if live else None, "queued": self._queue.qsize(),
+                "current_scan": live.id if live else None, "queued": len(self._pending),
                 "loop_alive": self.alive}  # fmt: skip
 
-    def submit(self, subject: Subject, policy_spec: str, options: ScanOptions, caller: str) -> ScanRow:
-        """Queue a scan (state ``queued``); :class:`Conflict` if the robot is stopped or the queue full."""
+    def submit(self, subject: Subject, policy_spec: str, options: ScanOptions, caller: str,
+               idempotency_key: str | None = None, audit: AuditRow | None = None) -> ScanRow:  # fmt: skip
+        """Queue a scan (state ``queued``); in the same transaction its row, the caller's claimed
+        ``idempotency_key`` and the ``audit`` entry are written. :class:`Conflict` if the robot
+        is stopped or the queue full, :class:`Unavailable` if the scan loop is not running."""
         if options.faults is not None and not self.fault_injection:
             raise FaultInjectionDisabled()
         policy = self.policy(policy_spec)
         with self._lock:
-            if self.robot()["stopped"]:
+            if not self.alive:
+                raise Unavailable("the scan loop is not running; see the server log")
+            if self._stopped.get("stopped"):
                 raise Conflict("the robot is stopped; POST /api/v1/robot/reset before starting a scan", "robot")
             if self._closing.is_set():
                 raise Conflict("the server is shutting down", "robot")
-            if self._queue.full():
-                raise Conflict(f"the scan queue is full ({self._queue.maxsize} waiting)", "queue")
+            if len(self._pending) >= self.queue_size:
+                raise Conflict(f"the scan queue is full ({self.queue_size} waiting)", "queue")
             scan_id = str(uuid.uuid4())
             row = ScanRow(id=scan_id, state="queued", subject_id=subject.id, subject=subject.model_dump(mode="json"),
                           policy=policy_spec, options=options.model_dump(mode="json"), created_by=caller,
@@ -314,29 +332,39 @@ class ScanManager:
                           safety_events=[])  # fmt: skip
             with self.db.session() as s:
                 s.add(row)
-            self._queue.put_nowait(ScanJob(scan_id, subject, policy_spec, options, caller, Path(row.recording)))
+                if idempotency_key is not None:
+                    key = s.get(IdempotencyRow, (caller, idempotency_key))
+                    key.in_flight, key.scan_id = False, scan_id
+                if audit is not None:
+                    audit.target = scan_id
+                    s.add(audit)
+            self._pending.append(ScanJob(scan_id, subject, policy_spec, options, caller, Path(row.recording)))
+            self._wake.notify_all()
         return row
 
     def abort(self, scan_id: str, reason: str = "abort_request") -> str:
         """Abort a queued (→ aborted), running or retracting scan; returns its state after the call."""
         with self._lock:
+            live = self._live
+            if live is not None and live.id == scan_id:  # from memory: no database in the way
+                self._abort = self._abort or self._request(reason)
+                return live.state
             row = self._row(scan_id)
             if row.state in TERMINAL:
                 raise Conflict(f"scan {scan_id} is already {row.state}", "scan_id")
-            live = self._live
-            if live is not None and live.id == scan_id:
-                self._abort = self._abort or self._request(reason)
-                return live.state
-            self._end(scan_id, "aborted", reason)
+            self._end(scan_id, "aborted", reason)  # the database first: a failed write changes nothing
+            self._pending = deque(job for job in self._pending if job.id != scan_id)
             return "aborted"
 
     def stop_robot(self, caller: str) -> dict[str, Any]:
-        """Latch the robot stopped: cancel the queue, retract the running scan (``robot_stop``)."""
+        """Latch the robot stopped: retract the running scan (``robot_stop``), cancel the queue.
+        The latch and the retract take effect in memory before anything is written."""
         with self._lock:
-            self.db.put_setting("robot", {"stopped": True, "at": utcnow().isoformat(), "by": caller})
-            self._cancel_queue("robot_stop")
             if self._live is not None:
                 self._abort = self._abort or self._request("robot_stop")
+            self._stopped = {"stopped": True, "at": utcnow().isoformat(), "by": caller}
+        self.db.put_setting("robot", self._stopped)
+        self._cancel_queue("robot_stop")
         return self.robot()
 
     def reset_robot(self) -> dict[str, Any]:
@@ -345,6 +373,7 @@ class ScanManager:
             if self._live is not None:
                 raise Conflict(f"scan {self._live.id} is still {self._live.state}; reset after it ends", "robot")
             self.db.put_setting("robot", {"stopped": False})
+            self._stopped = {"stopped": False}
         return self.robot()
 
     def _request(self, reason: str) -> tuple[str, float, float]:
@@ -368,27 +397,48 @@ class ScanManager:
     def _loop(self) -> None:
         while not self._closing.is_set():
             try:
-                job = self._queue.get(timeout=0.1)
-            except queue.Empty:
-                continue
-            with self._lock:
-                if self._row(job.id).state != "queued" or self._closing.is_set():
-                    continue  # cancelled while it waited
-                self._live = LiveScan(job.id)
-                self._abort = None
+                job = self._next()
+                if job is not None:
+                    self._run_job(job)
+            except Exception:  # never let the loop die (a database outage): log, pause, go on
+                log.exception("scan loop error")
+                time.sleep(1.0)
+
+    def _next(self) -> ScanJob | None:
+        """The next job, now ``running`` and live; None if there is none (or it may not run)."""
+        with self._wake:
+            if not self._pending:
+                self._wake.wait(0.2)
+                return None
+            job = self._pending.popleft()
+            try:
+                if self._closing.is_set() or self._stopped.get("stopped"):
+                    self._end(job.id, "aborted", "shutdown" if self._closing.is_set() else "robot_stop")
+                    return None
                 with self.db.session() as s:
                     row = s.scalars(select(ScanRow).where(ScanRow.id == job.id)).one()
+                    if row.state != "queued":
+                        return None
                     row.state, row.started_at = "running", utcnow()
-            try:
-                self._run(job)
-            except Exception as error:  # the loop survives; the scan ends as a crash, its recording kept
-                log.error("scan %s crashed: %s\n%s", job.id, error, traceback.format_exc())
-                self._finish(job.id, "crash", None)
-            finally:
-                with self._lock:
-                    self._live, self._env, self._abort = None, None, None
+            except Exception:
+                self._pending.appendleft(job)  # the database is down: the job waits for it
+                raise
+            self._live, self._abort = LiveScan(job.id), None
+            return job
 
-    def _run(self, job: ScanJob) -> None:
+    def _run_job(self, job: ScanJob) -> None:
+        summary, end_reason = None, "crash"
+        try:
+            summary = self._run(job)
+            end_reason = summary["end_reason"]
+        except Exception as error:  # the scan ends as a crash, its recording kept; the loop goes on
+            log.error("scan %s crashed: %s\n%s", job.id, error, traceback.format_exc())
+        finally:
+            self._finish(job.id, end_reason, summary)
+            with self._lock:
+                self._live, self._env, self._abort = None, None, None
+
+    def _run(self, job: ScanJob) -> dict[str, Any]:
         live, options, faults = self._live, job.options, job.options.faults
         policy = self.policy(job.policy)
         if faults and faults.policy:
@@ -412,7 +462,8 @@ class ScanManager:
                 self._inject(env, faults)
             if (options.heartbeat_timeout_s and self._abort is None
                     and time.perf_counter() - self._heartbeat > options.heartbeat_timeout_s):  # fmt: skip
-                self._abort = ("safety:heartbeat", time.perf_counter(), t)
+                with self._lock:  # a user's abort that just arrived wins
+                    self._abort = self._abort or ("safety:heartbeat", time.perf_counter(), t)
             abort = self._abort
             if abort is not None and live.abort_latency_ms is None and env.state < EnvState.RETRACTING:
                 env.request_abort(abort[0])  # this step commands the retract
@@ -438,10 +489,8 @@ class ScanManager:
                 last_write[0] = now
                 self._publish(live)
 
-        summary = run_scan(job.subject, policy, config, options.seed, job.recording,
-                           ScanHooks(on_start, before_tick, on_observation))  # fmt: skip
-        self._env = None
-        self._finish(job.id, summary["end_reason"], summary)
+        return run_scan(job.subject, policy, config, options.seed, job.recording,
+                        ScanHooks(on_start, before_tick, on_observation))  # fmt: skip
 
     def _inject(self, env: ScanEnv, faults: FaultPlan) -> None:
         if faults.process == "kill":
@@ -466,22 +515,34 @@ class ScanManager:
         return row
 
     def _publish(self, live: LiveScan) -> None:
-        with self.db.session() as s:
-            row = s.scalars(select(ScanRow).where(ScanRow.id == live.id)).one()
-            row.state, row.progress = live.state, live.progress
-            row.metrics, row.safety_events = live.metrics(), live.events
+        """Write the live state; best effort (the scan goes on through a database outage)."""
+        try:
+            with self.db.session() as s:
+                row = s.scalars(select(ScanRow).where(ScanRow.id == live.id)).one()
+                row.state, row.progress = live.state, live.progress
+                row.metrics, row.safety_events = jsonable(live.metrics()), jsonable(live.events)
+        except Exception as error:
+            log.warning("scan %s: live state not written (%s)", live.id, error)
 
     def _finish(self, scan_id: str, end_reason: str, summary: dict | None) -> None:
+        """Write the terminal state; retried while the database is down (up to a minute)."""
         log.info("scan %s ended: %s (%s)", scan_id, terminal_state(end_reason), end_reason)
         live = self._live
-        with self.db.session() as s:
-            row = s.scalars(select(ScanRow).where(ScanRow.id == scan_id)).one()
-            row.state, row.end_reason, row.ended_at = terminal_state(end_reason), end_reason, utcnow()
-            if live is not None:
-                row.progress, row.metrics, row.safety_events = live.progress, live.metrics(), live.events
-            if summary is not None:
-                row.summary = _jsonable(summary)
-                row.safety_events = _jsonable(summary["safety_events"])
+        for attempt in range(60):
+            try:
+                with self.db.session() as s:
+                    row = s.scalars(select(ScanRow).where(ScanRow.id == scan_id)).one()
+                    row.state, row.end_reason, row.ended_at = terminal_state(end_reason), end_reason, utcnow()
+                    if live is not None:
+                        row.progress, row.metrics = live.progress, jsonable(live.metrics())
+                        row.safety_events = jsonable(live.events)
+                    if summary is not None:
+                        row.summary = jsonable(summary)
+                        row.safety_events = jsonable(summary["safety_events"])
+                return
+            except Exception as error:
+                log.warning("scan %s: terminal state not written, attempt %d (%s)", scan_id, attempt + 1, error)
+                time.sleep(1.0)
 
     def _end(self, scan_id: str, state: str, end_reason: str) -> None:
         with self.db.session() as s:
@@ -489,20 +550,18 @@ class ScanManager:
             row.state, row.end_reason, row.ended_at = state, end_reason, utcnow()
 
     def _cancel_queue(self, reason: str) -> None:
-        while True:
-            try:
-                job = self._queue.get_nowait()
-            except queue.Empty:
-                return
-            if self._row(job.id).state == "queued":
-                self._end(job.id, "aborted", reason)
+        """End every queued scan ``aborted`` with ``reason``; a job leaves the queue once its row says so."""
+        with self._lock:
+            jobs = list(self._pending)
+        for job in jobs:
+            self._end(job.id, "aborted", reason)
+            with self._lock:
+                self._pending = deque(j for j in self._pending if j.id != job.id)
+
+
+class Unavailable(Exception):
+    """A dependency of the request is down (503 with Retry-After)."""
 
 
 class FaultInjectionDisabled(Exception):
     """``options.faults`` on a server that was not started with fault injection."""
-
-
-def _jsonable(value: Any) -> Any:
-    from ultradp.data.episode import jsonable
-
-    return jsonable(value)

@@ -14,11 +14,12 @@ from http import HTTPStatus
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
-from sqlalchemy.exc import OperationalError
+from sqlalchemy.exc import DataError, DBAPIError
+from sqlalchemy.exc import TimeoutError as PoolTimeout
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from server.auth import AuthError
-from server.manager import Conflict, FaultInjectionDisabled, NotFound
+from server.manager import Conflict, FaultInjectionDisabled, NotFound, Unavailable
 from ultradp.documents import DocumentError
 
 log = logging.getLogger("ultradp.server")
@@ -101,10 +102,22 @@ def install(app: FastAPI) -> None:
         detail = f"no route {request.method} {request.url.path}" if error.status_code == 404 else str(error.detail)
         return _one(error.status_code, detail, field, request, getattr(error, "headers", None))
 
-    @app.exception_handler(OperationalError)
-    async def _database_down(request: Request, error: OperationalError):
+    @app.exception_handler(DataError)
+    async def _unstorable(request: Request, error: DataError):
+        return _one(422, "a value of the request cannot be stored (e.g. a NUL character)", "request", request)
+
+    @app.exception_handler(DBAPIError)
+    async def _database_down(request: Request, error: DBAPIError):
         log.error("database unavailable: %s", error.orig)
         return _one(503, "the database is unavailable; retry shortly", "database", request, {"Retry-After": "5"})
+
+    @app.exception_handler(PoolTimeout)
+    async def _database_busy(request: Request, error: PoolTimeout):
+        return _one(503, "the database is busy; retry shortly", "database", request, {"Retry-After": "2"})
+
+    @app.exception_handler(Unavailable)
+    async def _unavailable(request: Request, error: Unavailable):
+        return _one(503, str(error), "scan_loop", request, {"Retry-After": "5"})
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, error: Exception):  # never expected: logged, answered as a problem

@@ -11,6 +11,9 @@ from server.auth import aware_utc
 from server.db import ScanRow
 from server.manager import LiveScan, ScanOptions
 
+SUBJECT_ID = r"^[A-Za-z0-9][A-Za-z0-9_.-]*$"  # as the subject document's id
+POLICY_SPEC = r"^[A-Za-z0-9_.:=,+-]+$"  # name[:key=value,…]
+
 
 class ScanCreate(BaseModel):
     """``POST /scans``: what to scan, with which policy, how."""
@@ -19,8 +22,14 @@ class ScanCreate(BaseModel):
         extra="forbid",
         json_schema_extra={"examples": [{"subject": "unseen-f1", "policy": "ultradp", "options": {"seed": 3}}]},
     )
-    subject: str = Field(min_length=1, max_length=64, description="a subject id (GET /subjects)")
-    policy: str = Field("ultradp", min_length=1, max_length=200, description="a policy spec (GET /policies)")
+    subject: str = Field(min_length=1, max_length=64, pattern=SUBJECT_ID, description="a subject id (GET /subjects)")
+    policy: str | None = Field(
+        None,
+        min_length=1,
+        max_length=200,
+        pattern=POLICY_SPEC,
+        description="a policy spec (GET /policies); the server's default if absent",
+    )
     options: ScanOptions = ScanOptions()
 
 
@@ -74,7 +83,7 @@ class RobotStatus(BaseModel):
 
 class SessionCreate(BaseModel):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"token": "udp_…"}]})
-    token: str = Field(min_length=1, max_length=200, description="a bearer token")
+    token: str = Field(min_length=1, max_length=200, pattern=r"^[\x21-\x7e]+$", description="a bearer token")
 
 
 class SessionInfo(BaseModel):

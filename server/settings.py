@@ -21,7 +21,10 @@ class ServerSettings(BaseModel):
     queue_size: int = Field(4, ge=1, le=64, description="scans that may wait behind the running one")
     unpaced: bool = Field(False, description="run scans as fast as possible instead of in real time (tests)")
     fault_injection: bool = Field(False, description="accept options.faults (tests, the reliability campaign)")
-    allowed_origins: list[str] = Field(default_factory=list, description="origins besides the server's own")
+    allowed_origins: list[str] = Field(
+        default_factory=list,
+        description="origins besides http(s)://127.0.0.1|localhost:<port> (a reverse proxy's; ULTRADP_ALLOWED_ORIGINS)",
+    )
 
     def model_post_init(self, _context) -> None:
         if not self.database_url:
@@ -43,5 +46,9 @@ class ServerSettings(BaseModel):
             values["data_dir"] = Path(os.environ["ULTRADP_DATA"])
         if os.environ.get("DATABASE_URL"):
             values["database_url"] = os.environ["DATABASE_URL"]
+        if os.environ.get("ULTRADP_ALLOWED_ORIGINS"):
+            values["allowed_origins"] = [
+                o.strip() for o in os.environ["ULTRADP_ALLOWED_ORIGINS"].split(",") if o.strip()
+            ]
         values.update({k: v for k, v in overrides.items() if v is not None})
         return cls(**values)

@@ -362,3 +362,44 @@ def test_a_console_scan_is_the_command_lines_episode(server, clinician, tmp_path
         console = Episode(server.data / "recordings" / f"{scan_id}.zarr")
         for name in ("obs/pose", "obs/wrench", "obs/us", "trace/tau", "action/executed"):
             np.testing.assert_array_equal(console[name], expected[name], err_msg=name)
+
+
+def test_the_default_policy_is_the_bundled_ultradp(server, clinician):
+    response = start(clinician, {"subject": "default"})
+    scan = response.json()
+    assert scan["policy"] == "ultradp" and scan["checkpoint_hash"]
+    assert clinician.post(f"/scans/{scan['id']}/abort").status_code == 202
+    assert wait_terminal(clinician, scan["id"])["state"] == "aborted"
+    policies = clinician.get("/policies").json()
+    assert policies["default"] == "ultradp"
+    assert {"name": "ultradp", "kind": "learned", "available": True} in policies["items"]
+
+
+def test_the_queue_is_bounded_and_a_cancelled_scan_frees_its_place(server, clinician):
+    running = start(clinician).json()
+    queued = [start(clinician).json() for _ in range(4)]
+    full = clinician.post("/scans", json=EXPERT)
+    assert full.status_code == 409 and full.json()["errors"][0]["field"] == "queue"
+    assert clinician.get("/robot").json()["queued"] == 4
+    assert clinician.post(f"/scans/{queued[0]['id']}/abort").json()["state"] == "aborted"
+    assert clinician.get("/robot").json()["queued"] == 3
+    queued.append(start(clinician).json())
+    with server.client("operator") as operator:  # the robot stop cancels the queue and ends the scan
+        operator.post("/robot/stop")
+    for scan in [running, *queued[1:]]:
+        ended = wait_terminal(clinician, scan["id"])
+        assert ended["state"] == "aborted" and ended["end_reason"] == "robot_stop", ended
+    assert clinician.post("/robot/reset").status_code == 200
+
+
+def test_a_sensor_fault_is_recorded_on_postgresql(tmp_path, postgres):
+    server = LiveServer(tmp_path / "console", "--unpaced", "--fault-injection",
+                        database_url=postgres.new_database()).start()  # fmt: skip
+    try:
+        with server.client("clinician") as client:
+            body = {**EXPERT, "options": {"max_duration_s": 10.0, "faults": {"at_s": 6.0, "sensor": "wrench_nan"}}}
+            ended = wait_terminal(client, start(client, body).json()["id"])
+        assert ended["state"] == "failed" and ended["end_reason"] == "safety:sensor_fault", ended
+        assert "sensor_fault" in [e["kind"] for e in ended["safety_events"]]
+    finally:
+        server.kill()
