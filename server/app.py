@@ -20,10 +20,11 @@ from contextlib import asynccontextmanager
 from datetime import timedelta
 from typing import Annotated, Any
 
-from fastapi import Depends, FastAPI, Header, Path, Query, Request, Response
+from fastapi import Depends, FastAPI, Header, Path, Query, Request, Response, WebSocket, WebSocketDisconnect
 from fastapi.responses import JSONResponse
 from sqlalchemy import delete, select
 from sqlalchemy.exc import IntegrityError
+from starlette.concurrency import run_in_threadpool
 
 from server import problems
 from server.auth import (
@@ -85,7 +86,7 @@ def access(*roles: str) -> dict[str, Any]:
     return {"dependencies": [Depends(authorise)], "openapi_extra": {"x-roles": list(roles)}}
 
 
-def own_origins(request: Request) -> set[str]:
+def own_origins(request: Request | WebSocket) -> set[str]:
     """The origins a browser shows for this server: its loopback names and bind address at its
     port, and the configured ``allowed_origins``; never the request's own Host header, which a
     DNS-rebinding page controls."""
@@ -140,6 +141,7 @@ def create_app(settings: ServerSettings, manager: ScanManager | None = None) -> 
     _robot_routes(api)
     _catalogue_routes(api)
     _admin_routes(api)
+    _telemetry_routes(api)
     _doc_routes(api, app)
     return app
 
@@ -466,6 +468,41 @@ def _admin_routes(api: FastAPI) -> None:
             rows = list(s.scalars(select(AuditRow).order_by(AuditRow.id.desc()).limit(limit)))
         return {"items": [{"at": r.at.isoformat(), "actor": r.actor, "role": r.role, "action": r.action,
                            "target": r.target, "detail": r.detail} for r in rows]}  # fmt: skip
+
+
+# ---------------------------------------------------------------------------------- telemetry
+WEBSOCKET_ROLES = {PREFIX + "/telemetry": WATCHERS}  # the route × role table's WebSocket rows
+
+
+def _telemetry_routes(api: FastAPI) -> None:
+    @api.websocket(PREFIX + "/telemetry")
+    async def telemetry(websocket: WebSocket, since: Annotated[int | None, Query(ge=0)] = None) -> None:
+        """The stream (server.telemetry): a ``hello`` with the current and oldest kept ``seq``, then
+        events (every one after ``since``, in order) and frames (newest wins), as JSON messages."""
+        state = websocket.app.state
+        try:
+            caller = await run_in_threadpool(
+                authenticate, state.db, "GET", websocket.headers.get("authorization"), websocket.cookies.get(COOKIE),
+                websocket.headers.get("origin"), own_origins(websocket))  # fmt: skip
+            if caller.role not in WEBSOCKET_ROLES[PREFIX + "/telemetry"]:
+                raise AuthError(403, f"role {caller.role!r} may not watch scans", "Authorization")
+        except AuthError as error:
+            log.info("telemetry refused: %s", error.detail)
+            await websocket.close(code=1008, reason=error.detail[:120])
+            return
+        hub = state.manager.telemetry
+        await websocket.accept()
+        subscriber = hub.subscribe(since)
+        try:
+            await websocket.send_json({"type": "hello", "seq": hub.seq, "oldest_seq": hub.oldest_seq(),
+                                       "role": caller.role})  # fmt: skip
+            while (message := await subscriber.next()) is not None:
+                await websocket.send_json(message)
+            await websocket.close(code=1013, reason="too slow for the event stream: reconnect with since=")
+        except (WebSocketDisconnect, RuntimeError):
+            pass
+        finally:
+            hub.unsubscribe(subscriber)
 
 
 def _doc_routes(api: FastAPI, app: FastAPI) -> None:

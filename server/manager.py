@@ -43,6 +43,7 @@ from sqlalchemy import select
 # The learned policies' torch and torchvision load before MuJoCo's first EGL render (decision 29).
 import ultradp.policies.learned  # noqa: F401
 from server.db import AuditRow, Database, IdempotencyRow, ScanRow, utcnow
+from server.telemetry import Telemetry, jpeg_base64
 from ultradp import __version__
 from ultradp.control.safety import SafetyLimits
 from ultradp.data.episode import jsonable
@@ -218,12 +219,14 @@ class LiveScan:
     max_fz_n: float = 0.0
     in_contact: bool = False
     lag_ms: float = 0.0
+    max_lag_ms: float = 0.0
     abort_latency_ms: float | None = None
     abort_sim_delay_ms: float | None = None
     events: list[dict] = field(default_factory=list)
 
     def metrics(self) -> dict[str, Any]:
-        keys = ("sim_time_s", "fz_n", "max_fz_n", "in_contact", "lag_ms", "abort_latency_ms", "abort_sim_delay_ms")
+        keys = ("sim_time_s", "fz_n", "max_fz_n", "in_contact", "lag_ms", "max_lag_ms", "abort_latency_ms",
+                "abort_sim_delay_ms")  # fmt: skip
         return {k: _rounded(getattr(self, k)) for k in keys}
 
 
@@ -239,8 +242,10 @@ class ScanManager:
     """
 
     def __init__(self, db: Database, recordings: Path, pacer: Pacer | None = None, queue_size: int = 4,
-                 policy_factory: Callable[[str], Policy] = make_policy, fault_injection: bool = False):  # fmt: skip
+                 policy_factory: Callable[[str], Policy] = make_policy, fault_injection: bool = False,
+                 telemetry: Telemetry | None = None):  # fmt: skip
         self.db = db
+        self.telemetry = telemetry or Telemetry()
         self.recordings = recordings
         self.pacer = pacer or WallClockPacer()
         self.policy_factory = policy_factory
@@ -305,7 +310,8 @@ class ScanManager:
         latch, live = self._stopped, self._live
         return {"stopped": bool(latch.get("stopped")), "stopped_at": latch.get("at"), "stopped_by": latch.get("by"),
                 "current_scan": live.id if live else None, "queued": len(self._pending),
-                "loop_alive": self.alive}  # fmt: skip
+                "loop_alive": self.alive, "lag_ms": round(live.lag_ms, 3) if live else 0.0,
+                "max_lag_ms": round(live.max_lag_ms, 3) if live else 0.0}  # fmt: skip
 
     def submit(self, subject: Subject, policy_spec: str, options: ScanOptions, caller: str,
                idempotency_key: str | None = None, audit: AuditRow | None = None) -> ScanRow:  # fmt: skip
@@ -340,6 +346,7 @@ class ScanManager:
                     s.add(audit)
             self._pending.append(ScanJob(scan_id, subject, policy_spec, options, caller, Path(row.recording)))
             self._wake.notify_all()
+        self.telemetry.publish_event("state", scan_id, state="queued", end_reason=None)
         return row
 
     def abort(self, scan_id: str, reason: str = "abort_request") -> str:
@@ -424,7 +431,8 @@ class ScanManager:
                 self._pending.appendleft(job)  # the database is down: the job waits for it
                 raise
             self._live, self._abort = LiveScan(job.id), None
-            return job
+        self.telemetry.publish_event("state", job.id, state="running", end_reason=None)
+        return job
 
     def _run_job(self, job: ScanJob) -> None:
         summary, end_reason = None, "crash"
@@ -480,10 +488,17 @@ class ScanManager:
             live.max_fz_n = max(live.max_fz_n, live.fz_n) if math.isfinite(live.fz_n) else live.max_fz_n
             live.in_contact = truth.contact_fraction > 0
             live.lag_ms = self.pacer.lag_s * 1e3
+            live.max_lag_ms = max(live.max_lag_ms, live.lag_ms)
+            for event in env.events[len(live.events) :]:
+                self.telemetry.publish_event("safety", job.id, **jsonable(event.as_dict()))
             live.events = [e.as_dict() for e in env.events]
             state = "retracting" if env.state >= EnvState.RETRACTING else "running"
             changed = state != live.state
             live.state = state
+            if changed:
+                self.telemetry.publish_event("state", job.id, state=state, end_reason=None)
+            if self.telemetry.frame_due():
+                self.telemetry.publish_frame(_frame(job.id, live, obs, env))
             now = time.perf_counter()
             if changed or now - last_write[0] >= 0.5:
                 last_write[0] = now
@@ -527,6 +542,7 @@ class ScanManager:
     def _finish(self, scan_id: str, end_reason: str, summary: dict | None) -> None:
         """Write the terminal state; retried while the database is down (up to a minute)."""
         log.info("scan %s ended: %s (%s)", scan_id, terminal_state(end_reason), end_reason)
+        self.telemetry.publish_event("state", scan_id, state=terminal_state(end_reason), end_reason=end_reason)
         live = self._live
         for attempt in range(60):
             try:
@@ -548,6 +564,7 @@ class ScanManager:
         with self.db.session() as s:
             row = s.scalars(select(ScanRow).where(ScanRow.id == scan_id)).one()
             row.state, row.end_reason, row.ended_at = state, end_reason, utcnow()
+        self.telemetry.publish_event("state", scan_id, state=state, end_reason=end_reason)
 
     def _cancel_queue(self, reason: str) -> None:
         """End every queued scan ``aborted`` with ``reason``; a job leaves the queue once its row says so."""
@@ -557,6 +574,15 @@ class ScanManager:
             self._end(job.id, "aborted", reason)
             with self._lock:
                 self._pending = deque(j for j in self._pending if j.id != job.id)
+
+
+def _frame(scan_id: str, live: LiveScan, obs: Observation, env: ScanEnv) -> dict[str, Any]:
+    """One telemetry frame: the images as JPEG, the force and torque now, the live metrics."""
+    rgb = np.clip(np.rint(obs.rgbd[..., :3] * 255.0), 0, 255).astype(np.uint8)
+    return {"scan_id": scan_id, "t": obs.t, "state": live.state, "progress": round(live.progress, 4),
+            "ultrasound_jpeg": jpeg_base64(obs.us), "camera_jpeg": jpeg_base64(rgb),
+            "fz_n": jsonable(float(obs.wrench[2])), "fz_desired_n": jsonable(float(env.reference.force_n)),
+            "torque_nm": jsonable([float(v) for v in obs.wrench[3:]]), "metrics": jsonable(live.metrics())}  # fmt: skip
 
 
 class Unavailable(Exception):

@@ -79,6 +79,8 @@ class RobotStatus(BaseModel):
     current_scan: str | None
     queued: int
     loop_alive: bool
+    lag_ms: float = Field(description="how far the running scan's sim time is behind the wall clock now (ms)")
+    max_lag_ms: float = Field(description="the running scan's largest lag so far (ms)")
 
 
 class SessionCreate(BaseModel):

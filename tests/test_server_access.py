@@ -7,14 +7,17 @@ import re
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import httpx
 import pytest
-from fastapi.routing import APIRoute
+from fastapi.routing import APIRoute, APIWebSocketRoute
 from live_server import ROOT, LiveServer
+from websockets.exceptions import InvalidStatus
+from websockets.sync.client import connect
 
-from server.app import create_app
+from server.app import WEBSOCKET_ROLES, create_app
 from server.auth import COOKIE, ROLES
 from server.settings import ServerSettings
 
@@ -37,7 +40,10 @@ def app_routes(tmp_path: Path) -> dict[tuple[str, str], list[str]]:
     app = create_app(ServerSettings(data_dir=tmp_path / "enumerate"))
     routes = {}
     for route in app.routes:
-        assert isinstance(route, APIRoute), f"route {route} is not an APIRoute: it would escape the table"
+        if isinstance(route, APIWebSocketRoute):
+            routes[("WS", route.path)] = list(WEBSOCKET_ROLES[route.path])
+            continue
+        assert isinstance(route, APIRoute), f"route {route} is neither HTTP nor WebSocket: it would escape the table"
         for method in route.methods:
             routes[(method, route.path)] = route.openapi_extra["x-roles"]
     return routes
@@ -50,7 +56,21 @@ def server(tmp_path_factory):
     live.kill()
 
 
+@dataclass
+class Handshake:
+    status_code: int
+
+
 def call(server: LiveServer, method: str, path: str, headers: dict | None = None, cookies: dict | None = None):
+    """The route's answer; a WebSocket route's is its handshake: 101 accepted, else the refusal."""
+    if method == "WS":
+        headers = {**(headers or {}), **({"Cookie": "; ".join(f"{k}={v}" for k, v in cookies.items())} if cookies
+                                         else {})}  # fmt: skip
+        try:
+            with connect(server.url.replace("http", "ws") + path, additional_headers=headers, open_timeout=10):
+                return Handshake(101)
+        except InvalidStatus as refused:
+            return Handshake(refused.response.status_code)
     url = server.url + path.replace("{scan_id}", "no-such-scan").replace("{subject_id}", "no-such-subject")
     body = {} if method in ("POST", "PUT") else None
     with httpx.Client(cookies=cookies, timeout=30) as client:
@@ -74,15 +94,19 @@ def test_every_route_admits_exactly_its_roles(server, tmp_path):
         if public:
             assert anonymous.status_code not in (401, 403), (method, path, anonymous.text)
             continue
-        assert anonymous.status_code == 401, (method, path, anonymous.status_code)
-        assert anonymous.json()["errors"][0]["field"] == "Authorization"
+        if method == "WS":  # a refused handshake is a 403 whatever the reason
+            assert anonymous.status_code == 403, (method, path, anonymous.status_code)
+        else:
+            assert anonymous.status_code == 401, (method, path, anonymous.status_code)
+            assert anonymous.json()["errors"][0]["field"] == "Authorization"
         for role in ROLES:
             response = call(server, method, path, {"Authorization": f"Bearer {tokens[role]}"})
             if role in roles:
                 assert response.status_code not in (401, 403), (method, path, role, response.text)
             else:
                 assert response.status_code == 403, (method, path, role, response.status_code)
-                assert response.headers["content-type"].startswith("application/problem+json")
+                if method != "WS":
+                    assert response.headers["content-type"].startswith("application/problem+json")
     with server.client("admin") as admin:  # the matrix stopped the robot: release it
         assert admin.post("/robot/reset").status_code == 200
 
