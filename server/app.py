@@ -8,7 +8,9 @@ Handlers are plain functions (FastAPI runs them in its thread pool); the scan lo
 
 from __future__ import annotations
 
+import asyncio
 import base64
+import contextlib
 import hashlib
 import json
 import logging
@@ -20,6 +22,8 @@ from contextlib import asynccontextmanager
 from datetime import timedelta
 from typing import Annotated, Any
 
+import httpx
+import websockets.asyncio.client
 from fastapi import Depends, FastAPI, Header, Path, Query, Request, Response, WebSocket, WebSocketDisconnect
 from fastapi.responses import JSONResponse
 from sqlalchemy import delete, select
@@ -113,14 +117,20 @@ def create_app(settings: ServerSettings, manager: ScanManager | None = None) -> 
             log.warning("first start: one token per role written to %s (mode 0600)", settings.tokens_file)
             if sys.stdout.isatty():  # shown to the person who started it, never to a log file
                 print("\n".join(f"  {role:<12} {secret}" for role, secret in created.items()), flush=True)
+        if settings.view:
+            from server.view import LiveView
+
+            app.state.manager.view = app.state.view = LiveView()
         app.state.manager.start()
         yield
         app.state.manager.shutdown()
+        if app.state.view is not None:
+            app.state.view.close()
 
     db = Database(settings.database_url)
     app = FastAPI(title="UltraDP console", version=__version__, lifespan=lifespan, openapi_url=None, docs_url=None,
                   redoc_url=None, description="Start, abort and follow robotic carotid ultrasound scans.")  # fmt: skip
-    app.state.settings, app.state.db = settings, db
+    app.state.settings, app.state.db, app.state.view = settings, db, None
     app.state.manager = manager or ScanManager(db, settings.recordings_dir, queue_size=settings.queue_size,
                                                fault_injection=settings.fault_injection)  # fmt: skip
     if settings.unpaced and manager is None:
@@ -142,6 +152,7 @@ def create_app(settings: ServerSettings, manager: ScanManager | None = None) -> 
     _catalogue_routes(api)
     _admin_routes(api)
     _telemetry_routes(api)
+    _view_routes(api)
     _doc_routes(api, app)
     return app
 
@@ -471,7 +482,24 @@ def _admin_routes(api: FastAPI) -> None:
 
 
 # ---------------------------------------------------------------------------------- telemetry
-WEBSOCKET_ROLES = {PREFIX + "/telemetry": WATCHERS}  # the route × role table's WebSocket rows
+WEBSOCKET_ROLES = {PREFIX + "/telemetry": WATCHERS, PREFIX + "/view": WATCHERS}  # the table's WebSocket rows
+
+
+async def _authorise_websocket(websocket: WebSocket) -> Caller | None:
+    """The caller of a WebSocket upgrade (bearer header or cookie; Origin rule), or None after
+    refusing the handshake (a 403)."""
+    state = websocket.app.state
+    try:
+        caller = await run_in_threadpool(
+            authenticate, state.db, "GET", websocket.headers.get("authorization"), websocket.cookies.get(COOKIE),
+            websocket.headers.get("origin"), own_origins(websocket))  # fmt: skip
+        if caller.role not in WEBSOCKET_ROLES[websocket.scope["path"]]:
+            raise AuthError(403, f"role {caller.role!r} may not watch scans", "Authorization")
+    except AuthError as error:
+        log.info("websocket %s refused: %s", websocket.scope["path"], error.detail)
+        await websocket.close(code=1008, reason=error.detail[:120])
+        return None
+    return caller
 
 
 def _telemetry_routes(api: FastAPI) -> None:
@@ -479,18 +507,10 @@ def _telemetry_routes(api: FastAPI) -> None:
     async def telemetry(websocket: WebSocket, since: Annotated[int | None, Query(ge=0)] = None) -> None:
         """The stream (server.telemetry): a ``hello`` with the current and oldest kept ``seq``, then
         events (every one after ``since``, in order) and frames (newest wins), as JSON messages."""
-        state = websocket.app.state
-        try:
-            caller = await run_in_threadpool(
-                authenticate, state.db, "GET", websocket.headers.get("authorization"), websocket.cookies.get(COOKIE),
-                websocket.headers.get("origin"), own_origins(websocket))  # fmt: skip
-            if caller.role not in WEBSOCKET_ROLES[PREFIX + "/telemetry"]:
-                raise AuthError(403, f"role {caller.role!r} may not watch scans", "Authorization")
-        except AuthError as error:
-            log.info("telemetry refused: %s", error.detail)
-            await websocket.close(code=1008, reason=error.detail[:120])
+        caller = await _authorise_websocket(websocket)
+        if caller is None:
             return
-        hub = state.manager.telemetry
+        hub = websocket.app.state.manager.telemetry
         await websocket.accept()
         subscriber = hub.subscribe(since)
         try:
@@ -503,6 +523,56 @@ def _telemetry_routes(api: FastAPI) -> None:
             pass
         finally:
             hub.unsubscribe(subscriber)
+
+
+# ------------------------------------------------------------------------------------ 3D view
+def _view_routes(api: FastAPI) -> None:
+    @api.get(PREFIX + "/view/{path:path}", tags=["view"], include_in_schema=False, **access(*WATCHERS))
+    async def view_page(request: Request, path: str) -> Response:
+        """The Viser client (one self-contained page), fetched from Viser on 127.0.0.1."""
+        view = request.app.state.view
+        if view is None:
+            raise Problem(404, "the 3D view is not running on this server", "path")
+        async with httpx.AsyncClient(timeout=10) as client:
+            upstream = await client.get(f"http://127.0.0.1:{view.port}/{path}")
+        media = upstream.headers.get("content-type", "application/octet-stream")
+        return Response(upstream.content, status_code=upstream.status_code, media_type=media,
+                        headers={"Cache-Control": "no-store"})  # fmt: skip
+
+    @api.websocket(PREFIX + "/view")
+    async def view_socket(websocket: WebSocket) -> None:
+        """The page's websocket, forwarded both ways to Viser's (same origin as the page)."""
+        if await _authorise_websocket(websocket) is None:
+            return
+        view = websocket.app.state.view
+        if view is None:
+            await websocket.close(code=1011, reason="the 3D view is not running")
+            return
+        offered = [p.strip() for p in websocket.headers.get("sec-websocket-protocol", "").split(",") if p.strip()]
+        async with websockets.asyncio.client.connect(f"ws://127.0.0.1:{view.port}", subprotocols=offered or None,
+                                                     max_size=None, open_timeout=10) as upstream:  # fmt: skip
+            await websocket.accept(subprotocol=upstream.subprotocol)
+
+            async def downstream() -> None:
+                async for message in upstream:
+                    if isinstance(message, bytes):
+                        await websocket.send_bytes(message)
+                    else:
+                        await websocket.send_text(message)
+
+            async def upstream_pump() -> None:
+                while True:
+                    message = await websocket.receive()
+                    if message["type"] == "websocket.disconnect":
+                        return
+                    await upstream.send(message["bytes"] if message.get("bytes") is not None else message["text"])
+
+            tasks = [asyncio.create_task(downstream()), asyncio.create_task(upstream_pump())]
+            done, pending = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+            for task in pending:
+                task.cancel()
+        with contextlib.suppress(RuntimeError, WebSocketDisconnect):
+            await websocket.close()
 
 
 def _doc_routes(api: FastAPI, app: FastAPI) -> None:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 import re
 
-SECRET = re.compile(r"(udp_[A-Za-z0-9_\-]+|(?i:bearer)\s+\S+|ultradp_session=[^;\s]+)")
+SECRET = re.compile(r"(udp_[A-Za-z0-9_\-]+|(?i:bearer)\s+[A-Za-z0-9._~+/=-]{16,}|ultradp_session=[^;\s]+)")
 QUERY = re.compile(r"(\"[A-Z]+ [^\s?\"]+)\?[^\s\"]*")
 
 

@@ -246,6 +246,7 @@ class ScanManager:
                  telemetry: Telemetry | None = None):  # fmt: skip
         self.db = db
         self.telemetry = telemetry or Telemetry()
+        self.view = None  # a server.view.LiveView, set by the app when the 3D view runs
         self.recordings = recordings
         self.pacer = pacer or WallClockPacer()
         self.policy_factory = policy_factory
@@ -461,6 +462,8 @@ class ScanManager:
         def on_start(env: ScanEnv) -> None:
             env_ref.append(env)
             self._env = env
+            if self.view is not None:
+                self.view.show_subject(job.id, env.scene.neck.world_from_subject, *env.scene.neck.mesh())
             self.pacer.start()
 
         def before_tick(t: float) -> None:
@@ -490,7 +493,7 @@ class ScanManager:
             live.lag_ms = self.pacer.lag_s * 1e3
             live.max_lag_ms = max(live.max_lag_ms, live.lag_ms)
             for event in env.events[len(live.events) :]:
-                self.telemetry.publish_event("safety", job.id, **jsonable(event.as_dict()))
+                self.telemetry.publish_event("safety", job.id, event=jsonable(event.as_dict()))
             live.events = [e.as_dict() for e in env.events]
             state = "retracting" if env.state >= EnvState.RETRACTING else "running"
             changed = state != live.state
@@ -499,6 +502,10 @@ class ScanManager:
                 self.telemetry.publish_event("state", job.id, state=state, end_reason=None)
             if self.telemetry.frame_due():
                 self.telemetry.publish_frame(_frame(job.id, live, obs, env))
+            if self.view is not None and self.view.due():
+                rgb = np.clip(np.rint(obs.rgbd[..., :3] * 255.0), 0, 255).astype(np.uint8)
+                self.view.update(env.scene.joint_state().q, obs.pose, obs.us, rgb, obs.t, float(obs.wrench[2]),
+                                 float(env.reference.force_n), state, live.progress, live.events)  # fmt: skip
             now = time.perf_counter()
             if changed or now - last_write[0] >= 0.5:
                 last_write[0] = now

@@ -21,6 +21,7 @@ class ServerSettings(BaseModel):
     queue_size: int = Field(4, ge=1, le=64, description="scans that may wait behind the running one")
     unpaced: bool = Field(False, description="run scans as fast as possible instead of in real time (tests)")
     fault_injection: bool = Field(False, description="accept options.faults (tests, the reliability campaign)")
+    view: bool = Field(True, description="run the Viser 3D view (on 127.0.0.1, proxied at /api/v1/view/)")
     allowed_origins: list[str] = Field(
         default_factory=list,
         description="origins besides http(s)://127.0.0.1|localhost:<port> (a reverse proxy's; ULTRADP_ALLOWED_ORIGINS)",

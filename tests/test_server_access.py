@@ -71,7 +71,8 @@ def call(server: LiveServer, method: str, path: str, headers: dict | None = None
                 return Handshake(101)
         except InvalidStatus as refused:
             return Handshake(refused.response.status_code)
-    url = server.url + path.replace("{scan_id}", "no-such-scan").replace("{subject_id}", "no-such-subject")
+    path = path.replace("{scan_id}", "no-such-scan").replace("{subject_id}", "no-such-subject")
+    url = server.url + path.replace("{path:path}", "")
     body = {} if method in ("POST", "PUT") else None
     with httpx.Client(cookies=cookies, timeout=30) as client:
         return client.request(method, url, json=body, headers=headers or {})

@@ -12,7 +12,7 @@ import cv2
 import httpx
 import numpy as np
 import pytest
-from live_server import LiveServer, wait_terminal
+from live_server import LiveServer, wait_for, wait_terminal
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
@@ -65,14 +65,16 @@ def test_a_reconnecting_client_receives_every_event_it_missed_in_order(server):
         start_seq = json.loads(steady.recv(timeout=10))["seq"]
         json.loads(flaky.recv(timeout=10))
         with server.client("clinician") as client:
-            scan = client.post("/scans", json=SHORT).json()
-        # The flaky client leaves after the scan's first event and comes back after its end.
-        while True:
-            first = json.loads(flaky.recv(timeout=60))
-            if first["type"] == "event":
-                break
-        flaky.close()
-        everything = events_until_terminal(steady, scan["id"])
+            scan = client.post("/scans", json={**SHORT, "options": {"max_duration_s": 60.0}}).json()
+            # The flaky client leaves after the scan's first event and comes back after its end.
+            while True:
+                first = json.loads(flaky.recv(timeout=60))
+                if first["type"] == "event":
+                    break
+            flaky.close()
+            wait_for(client, scan["id"], lambda s: s["metrics"].get("sim_time_s", 0) > 1.0, what="ran 1 s")
+            client.post(f"/scans/{scan['id']}/abort")  # a safety event (the abort) in what it misses
+            everything = events_until_terminal(steady, scan["id"])
     with stream(server, since=first["seq"]) as back:
         hello = json.loads(back.recv(timeout=10))
         assert hello["oldest_seq"] <= first["seq"] + 1
@@ -82,7 +84,8 @@ def test_a_reconnecting_client_receives_every_event_it_missed_in_order(server):
     assert [e["seq"] for e in missed] == [s for s in seqs if s > first["seq"]]
     assert missed == [e for e in everything if e["seq"] > first["seq"]]
     states = [e["state"] for e in everything if e["kind"] == "state" and e["scan_id"] == scan["id"]]
-    assert states == ["queued", "running", "retracting", "failed"]  # did_not_stop after 3 s
+    assert states == ["queued", "running", "retracting", "aborted"]
+    assert [e["event"]["kind"] for e in missed if e["kind"] == "safety"] == ["abort"]
 
 
 def test_frames_carry_decodable_images_and_forces(server):

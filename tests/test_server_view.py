@@ -1,0 +1,85 @@
+"""The live 3D view behind the console's proxy: refused without credentials or from a foreign
+Origin, Viser bound to loopback only, and its websocket forwarded from the console's own origin."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import httpx
+import pytest
+import viser
+from live_server import LiveServer, wait_terminal
+from websockets.exceptions import InvalidStatus
+from websockets.sync.client import connect
+
+from server.auth import COOKIE
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    live = LiveServer(tmp_path_factory.mktemp("console"), "--unpaced").start()
+    yield live
+    live.kill()
+
+
+def listening_addresses(pid: int) -> list[tuple[str, int]]:
+    """The (address, port) of every TCP socket process ``pid`` listens on (from /proc)."""
+    inodes = set()
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        target = os.readlink(fd) if fd.is_symlink() else ""
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    found = []
+    for table in ("tcp", "tcp6"):
+        for line in Path(f"/proc/net/{table}").read_text().splitlines()[1:]:
+            fields = line.split()
+            local, state, inode = fields[1], fields[3], fields[9]
+            if state == "0A" and inode in inodes:  # LISTEN
+                address, port = local.split(":")
+                found.append((address, int(port, 16)))
+    return found
+
+
+def test_viser_listens_on_loopback_only(server):
+    sockets = listening_addresses(server.process.pid)
+    assert len(sockets) >= 2, sockets  # the API and Viser
+    assert {address for address, _ in sockets} == {"0100007F"}, sockets  # 127.0.0.1, nothing else
+
+
+def test_the_view_is_refused_without_credentials_or_from_a_foreign_origin(server):
+    assert httpx.get(f"{server.url}/api/v1/view/").status_code == 401
+    foreign = httpx.get(f"{server.url}/api/v1/view/", headers={"Origin": "https://evil.example",
+                        "Authorization": f"Bearer {server.tokens['clinician']}"})  # fmt: skip
+    assert foreign.status_code == 403
+    with server.client("rater") as rater:  # raters see only blinded replays
+        assert rater.get("/view/").status_code == 403
+    url = f"{server.url.replace('http', 'ws')}/api/v1/view"
+    for headers in (
+        {},
+        {"Cookie": f"{COOKIE}=forged", "Origin": server.url},
+        {"Authorization": f"Bearer {server.tokens['clinician']}", "Origin": "https://evil.example"},
+    ):
+        with pytest.raises(InvalidStatus) as refused:
+            connect(url, additional_headers=headers, open_timeout=10)
+        assert refused.value.response.status_code == 403
+
+
+def test_the_page_and_its_websocket_come_from_the_consoles_own_origin(server):
+    with httpx.Client(base_url=server.url) as browser:
+        browser.post("/api/v1/session", json={"token": server.tokens["operator"]}, headers={"Origin": server.url})
+        page = browser.get("/api/v1/view/")
+        assert page.status_code == 200 and "Viser" in page.text and page.headers["content-type"].startswith("text/html")
+        cookie = browser.cookies[COOKIE]
+    # The client derives its websocket from the page's URL (same origin, the path without the slash).
+    with server.client("clinician") as client:
+        scan = client.post("/scans", json={"subject": "default", "policy": "scripted",
+                                           "options": {"max_duration_s": 8.0}}).json()  # fmt: skip
+        with connect(f"{server.url.replace('http', 'ws')}/api/v1/view", open_timeout=10,
+                     additional_headers={"Cookie": f"{COOKIE}={cookie}", "Origin": server.url},
+                     subprotocols=[f"viser-v{viser.__version__}"], max_size=None) as ws:  # fmt: skip
+            assert ws.subprotocol == f"viser-v{viser.__version__}"
+            received = [ws.recv(timeout=20) for _ in range(2)]  # the scene as it stands
+            received.append(ws.recv(timeout=20))  # and an update from the running scan
+        wait_terminal(client, scan["id"])
+    assert all(isinstance(m, bytes) and m for m in received)  # Viser's msgpack scene messages
