@@ -501,11 +501,12 @@ class ScanManager:
             if changed:
                 self.telemetry.publish_event("state", job.id, state=state, end_reason=None)
             if self.telemetry.frame_due():
-                self.telemetry.publish_frame(_frame(job.id, live, obs, env))
+                self.telemetry.publish_frame({**_frame(job.id, live, obs, env), "artery_column": artery_column(policy)})
             if self.view is not None and self.view.due():
                 rgb = np.clip(np.rint(obs.rgbd[..., :3] * 255.0), 0, 255).astype(np.uint8)
                 self.view.update(env.scene.joint_state().q, obs.pose, obs.us, rgb, obs.t, float(obs.wrench[2]),
-                                 float(env.reference.force_n), state, live.progress, live.events)  # fmt: skip
+                                 float(env.reference.force_n), state, live.progress, live.events,
+                                 artery_column(policy))  # fmt: skip
             now = time.perf_counter()
             if changed or now - last_write[0] >= 0.5:
                 last_write[0] = now
@@ -581,6 +582,13 @@ class ScanManager:
             self._end(job.id, "aborted", reason)
             with self._lock:
                 self._pending = deque(j for j in self._pending if j.id != job.id)
+
+
+def artery_column(policy: Policy) -> float | None:
+    """The image column where the policy's landmark network last found the artery (learned
+    policies report it in ``last_diagnostics``); None without a detection or a detector."""
+    column = (getattr(policy, "last_diagnostics", None) or {}).get("landmark_column")
+    return float(column) if column is not None and math.isfinite(column) else None
 
 
 def _frame(scan_id: str, live: LiveScan, obs: Observation, env: ScanEnv) -> dict[str, Any]:

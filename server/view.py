@@ -94,9 +94,11 @@ class LiveView:
         return self.watched and time.monotonic() - self._last >= UPDATE_INTERVAL_S - 1e-3
 
     def update(self, q: np.ndarray, probe_pose9: np.ndarray, us: np.ndarray, rgb: np.ndarray, t: float,
-               fz: float, fz_desired: float, state: str, progress: float, events: list[dict]) -> None:  # fmt: skip
-        """The robot, the probe and its image plane, the panels; called from the scan thread."""
-        us = np.repeat(us[..., None], 3, axis=2) if us.ndim == 2 else us
+               fz: float, fz_desired: float, state: str, progress: float, events: list[dict],
+               artery_column: float | None = None) -> None:  # fmt: skip
+        """The robot, the probe and its image plane, the panels; called from the scan thread.
+        ``artery_column``: the policy's landmark detection (image column), marked in red."""
+        us = mark_column(us, artery_column)
         with self._lock:
             self._last = time.monotonic()
             self.robot.update_cfg(np.asarray(q[:7], dtype=float))
@@ -118,6 +120,16 @@ class LiveView:
 
     def close(self) -> None:
         self.server.stop()
+
+
+def mark_column(us: np.ndarray, column: float | None) -> np.ndarray:
+    """The grey B-mode image as RGB with the detected artery column drawn in red (as the paper's
+    figure marks it); unmarked when the policy detected nothing or has no detector."""
+    rgb = np.repeat(us[..., None], 3, axis=2) if us.ndim == 2 else us.copy()
+    if column is not None and np.isfinite(column):
+        c = int(round(float(np.clip(column, 0, rgb.shape[1] - 1))))
+        rgb[:, max(c - 1, 0) : c + 1] = (220, 30, 30)
+    return rgb
 
 
 def _plane_rotation() -> np.ndarray:

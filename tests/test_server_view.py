@@ -7,6 +7,7 @@ import os
 from pathlib import Path
 
 import httpx
+import numpy as np
 import pytest
 import viser
 from live_server import LiveServer, wait_terminal
@@ -14,6 +15,9 @@ from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
 from server.auth import COOKIE
+from server.manager import artery_column
+from server.view import mark_column
+from ultradp.policies.visual_servo import VisualServoPolicy
 
 
 @pytest.fixture(scope="module")
@@ -83,3 +87,16 @@ def test_the_page_and_its_websocket_come_from_the_consoles_own_origin(server):
             received.append(ws.recv(timeout=20))  # and an update from the running scan
         wait_terminal(client, scan["id"])
     assert all(isinstance(m, bytes) and m for m in received)  # Viser's msgpack scene messages
+
+
+def test_the_detected_artery_column_is_marked_in_red():
+    us = np.full((128, 128), 90, np.uint8)
+    marked = mark_column(us, 40.4)
+    assert marked.shape == (128, 128, 3)
+    assert np.all(marked[:, 40] == (220, 30, 30)) and np.all(marked[:, 45] == 90)
+    assert np.array_equal(mark_column(us, None), np.repeat(us[..., None], 3, axis=2))  # nothing detected
+    policy = VisualServoPolicy.from_file()
+    policy.reset(0)
+    assert artery_column(policy) is None
+    policy.last_diagnostics = {"landmark_found": True, "landmark_column": 63.5}
+    assert artery_column(policy) == 63.5

@@ -91,6 +91,7 @@ class VisualServoPolicy:
 
     def reset(self, seed: int | None) -> None:
         self.phase = "align"
+        self.last_diagnostics: dict = {}  # the latest detection, for watchers (the console's view)
         self._home: tuple[np.ndarray, np.ndarray] | None = None
         self._contact: np.ndarray | None = None  # position at contact (world)
         self._since = 0.0
@@ -127,6 +128,8 @@ class VisualServoPolicy:
         step = self._in_probe(R, heading * cfg.speed_m_s * OBSERVATION_DT_S)
         chunk = constant_chunk(cfg.horizon, step, cfg.force_n)
         landmark = self.detector.detect(obs.us)
+        self.last_diagnostics = {"landmark_found": landmark.found,
+                                 "landmark_column": landmark.column if landmark.found else None}  # fmt: skip
         if landmark.found:  # image-space servoing: centre the artery over the executed actions
             centring_m = self.spacing_m * (landmark.column - (self.width - 1) / 2)  # Δy* (brief §2)
             chunk[: cfg.n_exec, 1] += cfg.servo_gain * centring_m / cfg.n_exec
