@@ -43,8 +43,9 @@ def _serve(args: argparse.Namespace, usage_error: type[Exception]) -> int:
     configure_logging()
     app = create_app(settings)
     url = f"http://{settings.host}:{settings.port}"
-    print(f"UltraDP console on {url} (OpenAPI: {url}/api/v1/openapi.json); data in {settings.data_dir}; "
-          f"tokens of the first start in {settings.tokens_file}", flush=True)  # fmt: skip
+    print(f"UltraDP console on {url} (OpenAPI: {url}/api/v1/openapi.json, 3D view: {url}/api/v1/view/ after "
+          f"POST /api/v1/session); data in {settings.data_dir}; tokens of the first start in {settings.tokens_file}",
+          flush=True)  # fmt: skip
     uvicorn.run(app, host=settings.host, port=settings.port, log_config=None, access_log=True)
     return 0
 
