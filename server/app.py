@@ -287,7 +287,7 @@ def _scan_routes(api: FastAPI) -> None:
     def get_scan(request: Request, scan_id: Annotated[str, Path(max_length=36, pattern=SCAN_ID)]) -> ScanDetail:
         """One scan: state, end reason, progress, live metrics, safety events, versions, subject snapshot."""
         manager = request.app.state.manager
-        return scan_detail(manager._row(scan_id), manager.live(scan_id))
+        return scan_detail(manager.scan_row(scan_id), manager.live(scan_id))
 
     @api.post(PREFIX + "/scans/{scan_id}/abort", tags=["scans"], status_code=202, response_model=ScanSummary,
               **access(*ALL), responses={409: {"description": "the scan is already terminal"}})  # fmt: skip
@@ -296,14 +296,14 @@ def _scan_routes(api: FastAPI) -> None:
         manager, caller = request.app.state.manager, caller_of(request)
         state = manager.abort(scan_id)
         request.app.state.db.audit("scan_abort", caller.token_id, caller.role, scan_id, state=state)
-        row = manager._row(scan_id)
+        row = manager.scan_row(scan_id)
         return JSONResponse(scan_summary(row, manager.live(scan_id)).model_dump(mode="json"), status_code=202)
 
     @api.post(PREFIX + "/scans/{scan_id}/heartbeat", tags=["scans"], status_code=204, **access(*STARTERS))
     def heartbeat(request: Request, scan_id: Annotated[str, Path(max_length=36, pattern=SCAN_ID)]) -> Response:
         """Keep a scan that asked for heartbeats (``options.heartbeat_timeout_s``) alive."""
         manager = request.app.state.manager
-        row = manager._row(scan_id)
+        row = manager.scan_row(scan_id)
         if row.created_by != caller_of(request).token_id:
             raise AuthError(403, "only the client that started a scan sends its heartbeats", "Authorization")
         manager.heartbeat(scan_id)

@@ -357,7 +357,7 @@ class ScanManager:
             if live is not None and live.id == scan_id:  # from memory: no database in the way
                 self._abort = self._abort or self._request(reason)
                 return live.state
-            row = self._row(scan_id)
+            row = self.scan_row(scan_id)
             if row.state in TERMINAL:
                 raise Conflict(f"scan {scan_id} is already {row.state}", "scan_id")
             self._end(scan_id, "aborted", reason)  # the database first: a failed write changes nothing
@@ -392,7 +392,7 @@ class ScanManager:
         with self._lock:
             live = self._live
             if live is None or live.id != scan_id:
-                self._row(scan_id)  # 404 for an unknown scan
+                self.scan_row(scan_id)  # 404 for an unknown scan
                 raise Conflict(f"scan {scan_id} is not running", "scan_id")
             if not self._heartbeats_lost:
                 self._heartbeat = time.perf_counter()
@@ -530,7 +530,8 @@ class ScanManager:
                 env.inject_sensor_fault("wrench", lambda t, w: frozen.copy())
 
     # -------------------------------------------------------------------- records
-    def _row(self, scan_id: str) -> ScanRow:
+    def scan_row(self, scan_id: str) -> ScanRow:
+        """The scan's database row; :class:`NotFound` naming ``scan_id``."""
         with self.db.session() as s:
             row = s.scalars(select(ScanRow).where(ScanRow.id == scan_id)).first()
         if row is None:
