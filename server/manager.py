@@ -46,7 +46,7 @@ from server.db import AuditRow, Database, IdempotencyRow, ScanRow, utcnow
 from server.telemetry import Telemetry, jpeg_base64
 from ultradp import __version__
 from ultradp.control.safety import SafetyLimits
-from ultradp.data.episode import jsonable
+from ultradp.data.episode import jsonable, rgb_uint8
 from ultradp.policies.base import Policy, PolicyOutput
 from ultradp.policies.registry import make_policy
 from ultradp.scan import ScanHooks, run_scan, scan_config
@@ -500,10 +500,12 @@ class ScanManager:
             live.state = state
             if changed:
                 self.telemetry.publish_event("state", job.id, state=state, end_reason=None)
-            if self.telemetry.frame_due():
-                self.telemetry.publish_frame({**_frame(job.id, live, obs, env), "artery_column": artery_column(policy)})
-            if self.view is not None and self.view.due():
-                rgb = np.clip(np.rint(obs.rgbd[..., :3] * 255.0), 0, 255).astype(np.uint8)
+            stream, view = self.telemetry.frame_due(), self.view is not None and self.view.due()
+            rgb = rgb_uint8(obs.rgbd) if stream or view else None  # once, for whoever watches
+            if stream:
+                frame = _frame(job.id, live, obs, env, rgb)
+                self.telemetry.publish_frame({**frame, "artery_column": artery_column(policy)})
+            if view:
                 self.view.update(env.scene.joint_state().q, obs.pose, obs.us, rgb, obs.t, float(obs.wrench[2]),
                                  float(env.reference.force_n), state, live.progress, live.events,
                                  artery_column(policy))  # fmt: skip
@@ -592,9 +594,8 @@ def artery_column(policy: Policy) -> float | None:
     return float(column) if column is not None and math.isfinite(column) else None
 
 
-def _frame(scan_id: str, live: LiveScan, obs: Observation, env: ScanEnv) -> dict[str, Any]:
+def _frame(scan_id: str, live: LiveScan, obs: Observation, env: ScanEnv, rgb: np.ndarray) -> dict[str, Any]:
     """One telemetry frame: the images as JPEG, the force and torque now, the live metrics."""
-    rgb = np.clip(np.rint(obs.rgbd[..., :3] * 255.0), 0, 255).astype(np.uint8)
     return {"scan_id": scan_id, "t": obs.t, "state": live.state, "progress": round(live.progress, 4),
             "ultrasound_jpeg": jpeg_base64(obs.us), "camera_jpeg": jpeg_base64(rgb),
             "fz_n": jsonable(float(obs.wrench[2])), "fz_desired_n": jsonable(float(env.reference.force_n)),

@@ -46,6 +46,11 @@ def utc_now() -> str:
     return datetime.now(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
+def rgb_uint8(rgbd: np.ndarray) -> np.ndarray:
+    """The RGB of a wrist RGB-D frame (float, [0, 1]) as 8-bit, as recorded and streamed."""
+    return np.clip(np.rint(rgbd[..., :3] * 255.0), 0, 255).astype(np.uint8)
+
+
 def _streams(us_shape: tuple[int, int], camera_shape: tuple[int, int], horizon: int) -> dict[str, tuple]:
     """name → (row shape, dtype, rows per chunk)."""
     obs, trace = 10, 100  # one second of each
@@ -115,7 +120,7 @@ class EpisodeWriter:
         rgbd = obs.rgbd
         self._push("obs/t", obs.t)
         self._push("obs/us", obs.us)
-        self._push("obs/rgb", np.clip(np.rint(rgbd[..., :3] * 255.0), 0, 255).astype(np.uint8))
+        self._push("obs/rgb", rgb_uint8(rgbd))
         self._push("obs/depth", np.clip(np.rint(rgbd[..., 3] / DEPTH_SCALE_M), 0, 65535).astype(np.uint16))
         self._push("obs/pose", obs.pose)
         self._push("obs/wrench", obs.wrench)
