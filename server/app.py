@@ -131,12 +131,9 @@ def create_app(settings: ServerSettings, manager: ScanManager | None = None) -> 
     app = FastAPI(title="UltraDP console", version=__version__, lifespan=lifespan, openapi_url=None, docs_url=None,
                   redoc_url=None, description="Start, abort and follow robotic carotid ultrasound scans.")  # fmt: skip
     app.state.settings, app.state.db, app.state.view = settings, db, None
-    app.state.manager = manager or ScanManager(db, settings.recordings_dir, queue_size=settings.queue_size,
+    app.state.manager = manager or ScanManager(db, settings.recordings_dir, paced=not settings.unpaced,
+                                               queue_size=settings.queue_size,
                                                fault_injection=settings.fault_injection)  # fmt: skip
-    if settings.unpaced and manager is None:
-        from server.manager import Unpaced
-
-        app.state.manager.pacer = Unpaced()
 
     def authenticate_request(request: Request) -> Caller:
         return authenticate(db, request.method, request.headers.get("authorization"), request.cookies.get(COOKIE),
@@ -513,16 +510,33 @@ def _telemetry_routes(api: FastAPI) -> None:
         hub = websocket.app.state.manager.telemetry
         await websocket.accept()
         subscriber = hub.subscribe(since)
+        # A client that leaves is noticed at once, not at the next message (which, between scans,
+        # may never come: the handler would outlive its client and hold up the server's shutdown).
+        left = asyncio.create_task(_until_disconnect(websocket))
         try:
             await websocket.send_json({"type": "hello", "seq": hub.seq, "oldest_seq": hub.oldest_seq(),
                                        "role": caller.role})  # fmt: skip
-            while (message := await subscriber.next()) is not None:
-                await websocket.send_json(message)
-            await websocket.close(code=1013, reason="too slow for the event stream: reconnect with since=")
+            while True:
+                message = asyncio.create_task(subscriber.next())
+                await asyncio.wait((message, left), return_when=asyncio.FIRST_COMPLETED)
+                if left.done():
+                    message.cancel()
+                    return
+                if message.result() is None:
+                    await websocket.close(code=1013, reason="too slow for the event stream: reconnect with since=")
+                    return
+                await websocket.send_json(message.result())
         except (WebSocketDisconnect, RuntimeError):
             pass
         finally:
+            left.cancel()
             hub.unsubscribe(subscriber)
+
+
+async def _until_disconnect(websocket: WebSocket) -> None:
+    """Return when the client disconnects (what it sends is ignored)."""
+    while (await websocket.receive())["type"] != "websocket.disconnect":
+        pass
 
 
 # ------------------------------------------------------------------------------------ 3D view

@@ -1,56 +1,51 @@
-"""The scan manager: one robot, one scan at a time, in its own thread (brief §10).
+"""The scan manager: one robot, one scan at a time (brief §10).
 
-The thread takes scans from a bounded queue and runs each through the library's one scan path,
-:func:`ultradp.scan.run_scan`, with :class:`~ultradp.scan.ScanHooks` that
+A thread of the server takes scans from a bounded queue and hands each to the robot process
+(:mod:`server.robot`), which runs it through the library's one scan path,
+:func:`ultradp.scan.run_scan`, paced to the wall clock with the policy thinking while the robot
+moves (a server started ``--unpaced``, the tests', runs in lockstep instead: the same episode as
+``ultradp scan``'s for the same seed). The thread
 
-- pace every 1 kHz control step to the wall clock (:class:`WallClockPacer`; tests inject
-  :class:`Unpaced`); the simulated clock waits for the policy as in ``ultradp scan``, so a
-  console scan is the same episode as the command line's for the same seed;
-- deliver an abort, a robot stop, a lost heartbeat or a shutdown at the start of the next
-  step, where :meth:`ScanEnv.request_abort` turns it into a retract, and measure the wall-clock
-  latency from the request's arrival to that step;
-- publish the live state (state, progress, force, lag) and write it to the database at most
-  twice a second; state changes are written at once.
+- writes an abort, a robot stop or a shutdown into the memory the loop reads at the start of
+  every 1 kHz step, where :meth:`ScanEnv.request_abort` turns it into a retract; the loop
+  measures the wall-clock latency from the request's arrival to that step;
+- follows the loop's messages: the live state (state, progress, force, lag and its p99,
+  skipped steps), written to the database at most twice a second and at once on a state
+  change; state changes and safety events, published as numbered telemetry events; frames
+  for the telemetry stream and updates of the 3D view, which the loop sends only while
+  someone watches.
 
 States: ``queued → running → retracting → succeeded | aborted | failed``; ``queued → aborted``
 cancels without motion; scans found non-terminal at start become ``interrupted``. Fault
-injection (:class:`FaultPlan`) reaches the sensor, the policy, the client's heartbeat and the
-process itself, for the tests and the reliability campaign; a server accepts it only when
-started with fault injection enabled.
+injection (:class:`~server.robot.FaultPlan`) reaches the sensor, the policy, the client's
+heartbeat and the process itself, for the tests and the reliability campaign; a server accepts
+it only when started with fault injection enabled. A robot process that dies ends its scan
+``failed``/``crash`` and is started again.
 """
 
 from __future__ import annotations
 
 import json
 import logging
-import math
-import os
-import signal
 import threading
 import time
-import traceback
 import uuid
 from collections import deque
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal, Protocol
+from typing import Any
 
-import numpy as np
-from pydantic import BaseModel, Field
 from sqlalchemy import select
 
-# The learned policies' torch and torchvision load before MuJoCo's first EGL render (decision 29).
-import ultradp.policies.learned  # noqa: F401
 from server.db import AuditRow, Database, IdempotencyRow, ScanRow, utcnow
-from server.telemetry import Telemetry, jpeg_base64
+from server.robot import LiveScan, RobotProcess, ScanOptions
+from server.telemetry import Telemetry
+from server.view import ViewFrame
 from ultradp import __version__
 from ultradp.control.safety import SafetyLimits
-from ultradp.data.episode import jsonable, rgb_uint8
-from ultradp.policies.base import Policy, PolicyOutput
+from ultradp.data.episode import jsonable
+from ultradp.policies.base import Policy
 from ultradp.policies.registry import make_policy
-from ultradp.scan import ScanHooks, run_scan, scan_config
-from ultradp.sim.env import EnvConfig, EnvState, Observation, ScanEnv
 from ultradp.sim.subject import Subject
 
 log = logging.getLogger("ultradp.server.manager")
@@ -58,6 +53,7 @@ log = logging.getLogger("ultradp.server.manager")
 TERMINAL = ("succeeded", "aborted", "failed", "interrupted")
 ACTIVE = ("queued", "running", "retracting")
 ABORTING_REASONS = ("abort_request", "robot_stop", "shutdown")
+READY_TIMEOUT_S = 120.0  # the robot process loads torch, the policies' code and the compiled numerics
 
 
 def terminal_state(end_reason: str) -> str:
@@ -90,113 +86,7 @@ class NotFound(Exception):
         self.detail, self.field = detail, field
 
 
-# ---------------------------------------------------------------------------------------- pacing
-class Pacer(Protocol):
-    def start(self) -> None:
-        """A scan begins: sim time 0 is now."""
-
-    def wait_until(self, sim_t: float) -> None:
-        """Return when the wall clock has reached ``sim_t`` (s) of the scan."""
-
-    @property
-    def lag_s(self) -> float:
-        """How far the simulation is behind the wall clock now (s)."""
-
-
-class Unpaced:
-    """No pacing: the scan runs as fast as the machine allows (tests, replays)."""
-
-    lag_s = 0.0
-
-    def start(self) -> None:
-        pass
-
-    def wait_until(self, sim_t: float) -> None:
-        pass
-
-
-class WallClockPacer:
-    """Sim time follows the wall clock: each step waits until its time has come. A simulation
-    that falls behind (while the policy thinks) runs unpaced until it catches up; one more than
-    ``resync_s`` behind is re-anchored rather than replayed at full speed."""
-
-    def __init__(self, resync_s: float = 0.5):
-        self.resync_s = resync_s
-        self.lag_s = 0.0
-        self.resyncs = 0
-        self._origin = 0.0
-
-    def start(self) -> None:
-        self._origin = time.perf_counter()
-        self.lag_s, self.resyncs = 0.0, 0
-
-    def wait_until(self, sim_t: float) -> None:
-        ahead = self._origin + sim_t - time.perf_counter()
-        if ahead > 0.0005:
-            time.sleep(ahead)
-            ahead = 0.0
-        self.lag_s = -ahead if ahead < 0 else 0.0
-        if self.lag_s > self.resync_s:
-            self._origin += self.lag_s
-            self.resyncs += 1
-
-
-# ------------------------------------------------------------------------------- fault injection
-class FaultPlan(BaseModel):
-    """Faults to inject into one scan from sim time ``at_s`` (accepted only by a server started
-    with fault injection enabled)."""
-
-    model_config = {"extra": "forbid"}
-    at_s: float = Field(1.0, ge=0.0, le=300.0, description="sim time when the faults begin (s)")
-    sensor: Literal["wrench_nan", "wrench_frozen"] | None = Field(
-        None, description="the F/T reading becomes NaN, or freezes at its last value (stale)"
-    )
-    policy: Literal["raise", "nan", "silent"] | None = Field(
-        None, description="the policy raises, returns NaN actions, or returns nothing"
-    )
-    client: Literal["silent"] | None = Field(None, description="the client's heartbeats stop reaching the loop")
-    process: Literal["crash", "kill"] | None = Field(
-        None, description="the scan loop raises (a crash), or the server process is SIGKILLed"
-    )
-
-
-class FaultyPolicy:
-    """A policy whose outputs turn faulty from ``at_s``: the policy fault hook."""
-
-    def __init__(self, policy: Policy, kind: str, at_s: float):
-        self.inner, self.kind, self.at_s = policy, kind, at_s
-        self.name = policy.name
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self.inner, name)
-
-    def reset(self, seed: int | None) -> None:
-        self.inner.reset(seed)
-
-    def act(self, history: Sequence[Observation]) -> PolicyOutput:
-        out = self.inner.act(history)
-        if history[-1].t < self.at_s or out.done:
-            return out
-        if self.kind == "raise":
-            raise RuntimeError("injected policy fault")
-        if self.kind == "nan":
-            return PolicyOutput(np.full_like(out.actions, np.nan))
-        return PolicyOutput(None)
-
-
 # ---------------------------------------------------------------------------------------- scans
-class ScanOptions(BaseModel):
-    """How a scan runs (the body's ``options``)."""
-
-    model_config = {"extra": "forbid"}
-    seed: int = Field(0, ge=0, le=2**31 - 1, description="the trial's seed (placement, breathing, noise)")
-    max_duration_s: float = Field(90.0, ge=1.0, le=300.0, description="a scan still running then ends did_not_stop")
-    heartbeat_timeout_s: float | None = Field(
-        None, gt=0.0, le=60.0, description="require POST /scans/{id}/heartbeat at least this often (wall s)"
-    )
-    faults: FaultPlan | None = Field(None, description="fault injection (servers started with it enabled only)")
-
-
 @dataclass
 class ScanJob:
     id: str
@@ -207,49 +97,20 @@ class ScanJob:
     recording: Path
 
 
-@dataclass
-class LiveScan:
-    """What the loop publishes about the scan it runs (read by the API)."""
-
-    id: str
-    state: str = "running"
-    sim_time_s: float = 0.0
-    progress: float = 0.0
-    fz_n: float = 0.0
-    max_fz_n: float = 0.0
-    in_contact: bool = False
-    lag_ms: float = 0.0
-    max_lag_ms: float = 0.0
-    abort_latency_ms: float | None = None
-    abort_sim_delay_ms: float | None = None
-    events: list[dict] = field(default_factory=list)
-
-    def metrics(self) -> dict[str, Any]:
-        keys = ("sim_time_s", "fz_n", "max_fz_n", "in_contact", "lag_ms", "max_lag_ms", "abort_latency_ms",
-                "abort_sim_delay_ms")  # fmt: skip
-        return {k: _rounded(getattr(self, k)) for k in keys}
-
-
-def _rounded(value: Any) -> Any:
-    return round(value, 4) if isinstance(value, float) and math.isfinite(value) else value
-
-
 class ScanManager:
-    """See the module docstring. ``policy_factory(spec)`` makes a policy (the registry's).
+    """See the module docstring.
 
     The robot's latch and the running scan's abort live in memory first and in the database
     second, so a stop or an abort reaches the loop even while the database is down.
     """
 
-    def __init__(self, db: Database, recordings: Path, pacer: Pacer | None = None, queue_size: int = 4,
-                 policy_factory: Callable[[str], Policy] = make_policy, fault_injection: bool = False,
-                 telemetry: Telemetry | None = None):  # fmt: skip
+    def __init__(self, db: Database, recordings: Path, paced: bool = True, queue_size: int = 4,
+                 fault_injection: bool = False, telemetry: Telemetry | None = None):  # fmt: skip
         self.db = db
         self.telemetry = telemetry or Telemetry()
         self.view = None  # a server.view.LiveView, set by the app when the 3D view runs
         self.recordings = recordings
-        self.pacer = pacer or WallClockPacer()
-        self.policy_factory = policy_factory
+        self.robot_process = RobotProcess(paced)
         self.fault_injection = fault_injection
         self.queue_size = queue_size
         self._pending: deque[ScanJob] = deque()
@@ -257,11 +118,7 @@ class ScanManager:
         self._wake = threading.Condition(self._lock)
         self._stopped: dict[str, Any] = {"stopped": False}  # the robot's latch (persisted as setting "robot")
         self._live: LiveScan | None = None
-        # (end reason, perf_counter and sim time at the request) of the abort for the running scan
-        self._abort: tuple[str, float, float] | None = None
-        self._env: ScanEnv | None = None
-        self._heartbeat = 0.0
-        self._heartbeats_lost = False  # the client fault hook: heartbeats stop reaching the loop
+        self._abort: str | None = None  # the end reason of the abort requested for the running scan
         self._closing = threading.Event()
         self._thread: threading.Thread | None = None
         self._policies: dict[str, Policy] = {}
@@ -275,6 +132,7 @@ class ScanManager:
                 row.state, row.end_reason, row.ended_at = "interrupted", row.end_reason or "crash", utcnow()
         self._stopped = self.db.get_setting("robot") or {"stopped": False}
         self.recordings.mkdir(parents=True, exist_ok=True)
+        self.robot_process.start()
         self._thread = threading.Thread(target=self._loop, name="scan-loop", daemon=True)
         self._thread.start()
 
@@ -283,11 +141,12 @@ class ScanManager:
         with self._lock:
             self._closing.set()
             if self._live is not None:
-                self._abort = self._abort or self._request("shutdown")
+                self._request_abort("shutdown")
             self._wake.notify_all()
         self._cancel_queue("shutdown")
         if self._thread is not None:
             self._thread.join(timeout_s)
+        self.robot_process.stop()
 
     @property
     def alive(self) -> bool:
@@ -300,7 +159,7 @@ class ScanManager:
         with self._lock:
             policy = self._policies.get(spec)
         if policy is None:
-            policy = self.policy_factory(spec)
+            policy = make_policy(spec)
             with self._lock:
                 if spec not in self._policies and len(self._policies) >= 8:
                     self._policies.pop(next(iter(self._policies)))
@@ -311,8 +170,9 @@ class ScanManager:
         latch, live = self._stopped, self._live
         return {"stopped": bool(latch.get("stopped")), "stopped_at": latch.get("at"), "stopped_by": latch.get("by"),
                 "current_scan": live.id if live else None, "queued": len(self._pending),
-                "loop_alive": self.alive, "lag_ms": round(live.lag_ms, 3) if live else 0.0,
-                "max_lag_ms": round(live.max_lag_ms, 3) if live else 0.0}  # fmt: skip
+                "loop_alive": self.alive, "paced": self.robot_process.paced,
+                **{k: round(getattr(live, k), 3) if live else 0.0 for k in ("lag_ms", "max_lag_ms", "lag_p99_ms")},
+                "skipped_steps": live.skipped_steps if live else 0}  # fmt: skip
 
     def submit(self, subject: Subject, policy_spec: str, options: ScanOptions, caller: str,
                idempotency_key: str | None = None, audit: AuditRow | None = None) -> ScanRow:  # fmt: skip
@@ -355,7 +215,7 @@ class ScanManager:
         with self._lock:
             live = self._live
             if live is not None and live.id == scan_id:  # from memory: no database in the way
-                self._abort = self._abort or self._request(reason)
+                self._request_abort(reason)
                 return live.state
             row = self.scan_row(scan_id)
             if row.state in TERMINAL:
@@ -369,7 +229,7 @@ class ScanManager:
         The latch and the retract take effect in memory before anything is written."""
         with self._lock:
             if self._live is not None:
-                self._abort = self._abort or self._request("robot_stop")
+                self._request_abort("robot_stop")
             self._stopped = {"stopped": True, "at": utcnow().isoformat(), "by": caller}
         self.db.put_setting("robot", self._stopped)
         self._cancel_queue("robot_stop")
@@ -384,9 +244,10 @@ class ScanManager:
             self._stopped = {"stopped": False}
         return self.robot()
 
-    def _request(self, reason: str) -> tuple[str, float, float]:
-        env = self._env
-        return reason, time.perf_counter(), env.time if env is not None else 0.0
+    def _request_abort(self, reason: str) -> None:
+        """The running scan's abort, in the memory its loop reads every step (the first reason wins)."""
+        self._abort = self._abort or reason
+        self.robot_process.shared.request_abort(reason)
 
     def heartbeat(self, scan_id: str) -> None:
         with self._lock:
@@ -394,8 +255,7 @@ class ScanManager:
             if live is None or live.id != scan_id:
                 self.scan_row(scan_id)  # 404 for an unknown scan
                 raise Conflict(f"scan {scan_id} is not running", "scan_id")
-            if not self._heartbeats_lost:
-                self._heartbeat = time.perf_counter()
+            self.robot_process.shared.heartbeat.value = time.perf_counter()
 
     def live(self, scan_id: str) -> LiveScan | None:
         live = self._live
@@ -405,6 +265,11 @@ class ScanManager:
     def _loop(self) -> None:
         while not self._closing.is_set():
             try:
+                if not self.robot_process.wait_ready(READY_TIMEOUT_S):
+                    log.error("the robot process did not start; starting it again")
+                    self.robot_process.stop()
+                    self.robot_process.start()
+                    continue
                 job = self._next()
                 if job is not None:
                     self._run_job(job)
@@ -432,6 +297,7 @@ class ScanManager:
                 self._pending.appendleft(job)  # the database is down: the job waits for it
                 raise
             self._live, self._abort = LiveScan(job.id), None
+            self.robot_process.prepare()  # from here an abort reaches the loop
         self.telemetry.publish_event("state", job.id, state="running", end_reason=None)
         return job
 
@@ -441,95 +307,51 @@ class ScanManager:
             summary = self._run(job)
             end_reason = summary["end_reason"]
         except Exception as error:  # the scan ends as a crash, its recording kept; the loop goes on
-            log.error("scan %s crashed: %s\n%s", job.id, error, traceback.format_exc())
+            log.error("scan %s crashed: %s", job.id, error)
         finally:
             self._finish(job.id, end_reason, summary)
             with self._lock:
-                self._live, self._env, self._abort = None, None, None
+                self._live, self._abort = None, None
 
     def _run(self, job: ScanJob) -> dict[str, Any]:
-        live, options, faults = self._live, job.options, job.options.faults
-        policy = self.policy(job.policy)
-        if faults and faults.policy:
-            policy = FaultyPolicy(policy, faults.policy, faults.at_s)
-        limits = current_limits(self.db)
-        config = scan_config(policy, EnvConfig(max_duration_s=options.max_duration_s, safety=limits))
-        env_ref: list[ScanEnv] = []
-        self._heartbeat, self._heartbeats_lost = time.perf_counter(), False
-        last_write = [0.0]
-        start_offset = [math.nan]
-
-        def on_start(env: ScanEnv) -> None:
-            env_ref.append(env)
-            self._env = env
-            if self.view is not None:
-                self.view.show_subject(job.id, env.scene.neck.world_from_subject, *env.scene.neck.mesh())
-            self.pacer.start()
-
-        def before_tick(t: float) -> None:
-            self.pacer.wait_until(t)
-            env = env_ref[0]
-            if faults and t >= faults.at_s:
-                self._inject(env, faults)
-            if (options.heartbeat_timeout_s and self._abort is None
-                    and time.perf_counter() - self._heartbeat > options.heartbeat_timeout_s):  # fmt: skip
-                with self._lock:  # a user's abort that just arrived wins
-                    self._abort = self._abort or ("safety:heartbeat", time.perf_counter(), t)
-            abort = self._abort
-            if abort is not None and live.abort_latency_ms is None and env.state < EnvState.RETRACTING:
-                env.request_abort(abort[0])  # this step commands the retract
-                live.abort_latency_ms = (time.perf_counter() - abort[1]) * 1e3
-                live.abort_sim_delay_ms = (t - abort[2]) * 1e3
-
-        def on_observation(env: ScanEnv, obs: Observation) -> None:
-            truth = env.truth
-            if math.isnan(start_offset[0]):
-                start_offset[0] = truth.bifurcation_offset_m
-            if start_offset[0] < 0:
-                live.progress = float(np.clip(1.0 - truth.bifurcation_offset_m / start_offset[0], 0.0, 1.0))
-            live.sim_time_s, live.fz_n = obs.t, float(obs.wrench[2])
-            live.max_fz_n = max(live.max_fz_n, live.fz_n) if math.isfinite(live.fz_n) else live.max_fz_n
-            live.in_contact = truth.contact_fraction > 0
-            live.lag_ms = self.pacer.lag_s * 1e3
-            live.max_lag_ms = max(live.max_lag_ms, live.lag_ms)
-            for event in env.events[len(live.events) :]:
-                self.telemetry.publish_event("safety", job.id, event=jsonable(event.as_dict()))
-            live.events = [e.as_dict() for e in env.events]
-            state = "retracting" if env.state >= EnvState.RETRACTING else "running"
-            changed = state != live.state
-            live.state = state
-            if changed:
-                self.telemetry.publish_event("state", job.id, state=state, end_reason=None)
-            stream, view = self.telemetry.frame_due(), self.view is not None and self.view.due()
-            rgb = rgb_uint8(obs.rgbd) if stream or view else None  # once, for whoever watches
-            if stream:
-                frame = _frame(job.id, live, obs, env, rgb)
-                self.telemetry.publish_frame({**frame, "artery_column": artery_column(policy)})
-            if view:
-                self.view.update(env.scene.joint_state().q, obs.pose, obs.us, rgb, obs.t, float(obs.wrench[2]),
-                                 float(env.reference.force_n), state, live.progress, live.events,
-                                 artery_column(policy))  # fmt: skip
-            now = time.perf_counter()
-            if changed or now - last_write[0] >= 0.5:
-                last_write[0] = now
-                self._publish(live)
-
-        return run_scan(job.subject, policy, config, options.seed, job.recording,
-                        ScanHooks(on_start, before_tick, on_observation))  # fmt: skip
-
-    def _inject(self, env: ScanEnv, faults: FaultPlan) -> None:
-        if faults.process == "kill":
-            os.kill(os.getpid(), signal.SIGKILL)
-        if faults.process == "crash":
-            raise RuntimeError("injected crash of the scan loop")
-        if faults.client == "silent":
-            self._heartbeats_lost = True
-        if faults.sensor and "wrench" not in env._faults:
-            if faults.sensor == "wrench_nan":
-                env.inject_sensor_fault("wrench", lambda t, w: np.full_like(w, np.nan))
-            else:
-                frozen = env.last_wrench.copy()
-                env.inject_sensor_fault("wrench", lambda t, w: frozen.copy())
+        """Hand the job to the robot process and follow its messages until the scan ends."""
+        live, robot = self._live, self.robot_process
+        robot.run({"id": job.id, "subject": job.subject, "policy": job.policy, "options": job.options,
+                   "recording": str(job.recording), "limits": current_limits(self.db)})  # fmt: skip
+        last_write = 0.0
+        while True:
+            robot.shared.watched[0] = self.telemetry.watching
+            robot.shared.watched[1] = self.view is not None and self.view.watched
+            message = robot.receive(0.5)
+            if message is None:
+                if not robot.alive:
+                    robot.start()  # for the next scan
+                    raise RuntimeError("the robot process died")
+                continue
+            kind, payload = message
+            if kind == "done":
+                if "error" in payload:
+                    raise RuntimeError(payload["error"])
+                return payload["summary"]
+            if kind == "live":
+                for event in payload["events"][len(live.events) :]:
+                    self.telemetry.publish_event("safety", job.id, event=jsonable(event))
+                changed = payload["state"] != live.state
+                for name, value in payload.items():
+                    if name != "id":
+                        setattr(live, name, value)
+                if changed:
+                    self.telemetry.publish_event("state", job.id, state=live.state, end_reason=None)
+                now = time.perf_counter()
+                if changed or now - last_write >= 0.5:
+                    last_write = now
+                    self._publish(live)
+            elif kind == "frame":
+                self.telemetry.publish_frame(payload)
+            elif kind == "view" and self.view is not None:
+                self.view.update(ViewFrame(**payload))
+            elif kind == "subject" and self.view is not None:
+                self.view.show_subject(job.id, payload["world_from_subject"], payload["vertices"], payload["faces"])
 
     # -------------------------------------------------------------------- records
     def scan_row(self, scan_id: str) -> ScanRow:
@@ -585,21 +407,6 @@ class ScanManager:
             self._end(job.id, "aborted", reason)
             with self._lock:
                 self._pending = deque(j for j in self._pending if j.id != job.id)
-
-
-def artery_column(policy: Policy) -> float | None:
-    """The image column where the policy's landmark network last found the artery (learned
-    policies report it in ``last_diagnostics``); None without a detection or a detector."""
-    column = (getattr(policy, "last_diagnostics", None) or {}).get("landmark_column")
-    return float(column) if column is not None and math.isfinite(column) else None
-
-
-def _frame(scan_id: str, live: LiveScan, obs: Observation, env: ScanEnv, rgb: np.ndarray) -> dict[str, Any]:
-    """One telemetry frame: the images as JPEG, the force and torque now, the live metrics."""
-    return {"scan_id": scan_id, "t": obs.t, "state": live.state, "progress": round(live.progress, 4),
-            "ultrasound_jpeg": jpeg_base64(obs.us), "camera_jpeg": jpeg_base64(rgb),
-            "fz_n": jsonable(float(obs.wrench[2])), "fz_desired_n": jsonable(float(env.reference.force_n)),
-            "torque_nm": jsonable([float(v) for v in obs.wrench[3:]]), "metrics": jsonable(live.metrics())}  # fmt: skip
 
 
 class Unavailable(Exception):

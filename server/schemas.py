@@ -9,7 +9,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from server.auth import aware_utc
 from server.db import ScanRow
-from server.manager import LiveScan, ScanOptions
+from server.robot import LiveScan, ScanOptions
 
 SUBJECT_ID = r"^[A-Za-z0-9][A-Za-z0-9_.-]*$"  # as the subject document's id
 POLICY_SPEC = r"^[A-Za-z0-9_.:=,+-]+$"  # name[:key=value,…]
@@ -58,8 +58,9 @@ class ScanDetail(ScanSummary):
         "metrics": {"sim_time_s": 8.4, "fz_n": 2.1}, "safety_events": [], "software_version": "0.1.0",
         "checkpoint_hash": "sha256:…", "subject": {"id": "unseen-f1"}, "verdict": None}]})  # fmt: skip
     options: dict[str, Any]
-    metrics: dict[str, Any] = Field(description="live: sim time (s), F_z now and max (N), contact, pacing lag (ms), "
-                                                "abort latency (wall ms) and delay (sim ms)")  # fmt: skip
+    metrics: dict[str, Any] = Field(description="live: sim time (s), F_z now and max (N), contact, pacing lag now, "
+                                                "max and p99 (ms), skipped steps, abort latency (wall ms), delay (sim "
+                                                "ms), Unix time of the step that commanded the retract")  # fmt: skip
     safety_events: list[dict[str, Any]]
     software_version: str
     checkpoint_hash: str | None
@@ -81,6 +82,14 @@ class RobotStatus(BaseModel):
     loop_alive: bool
     lag_ms: float = Field(description="how far the running scan's sim time is behind the wall clock now (ms)")
     max_lag_ms: float = Field(description="the running scan's largest lag so far (ms)")
+    lag_p99_ms: float = Field(
+        description="the 99th percentile of the running scan's per-step lag (ms), updated twice a second"
+    )
+    skipped_steps: int = Field(
+        description="1 ms control periods the running scan skipped: a lag past the "
+        "safety envelope's max_lag_s holds the scan and is skipped, never run late"
+    )
+    paced: bool = Field(description="scans run paced to the wall clock (false: as fast as possible, in lockstep)")
 
 
 class SessionCreate(BaseModel):

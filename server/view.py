@@ -4,8 +4,9 @@ Viser binds 127.0.0.1 on an ephemeral port; ``server.app`` serves its page and f
 websocket at ``/api/v1/view/`` behind the console's authentication and Origin rule. The scene:
 the Panda (the project's one URDF, through yourdfpy and ViserUrdf) posed from the measured joint
 angles, the subject's neck surface, the probe's frame with the B-mode image drawn in its image
-plane; panels with the ultrasound and wrist-camera images, a rolling F_z chart (measured and
-desired) and the scan's state and safety events. The view only shows: nothing in it reaches the
+plane; panels with the ultrasound and wrist-camera images, rolling charts of F_z (measured and
+desired) and of the contact torques τ_x, τ_y (measured, and the policy's prediction, which is
+reported, never commanded), and the scan's state and safety events. The view only shows: nothing in it reaches the
 scan manager. Updates come from the scan thread at most every 0.1 s, and only while someone
 watches.
 """
@@ -17,6 +18,7 @@ import tempfile
 import threading
 import time
 from collections import deque
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +31,24 @@ from ultradp.robot_description import TOOL, scanning_robot_urdf
 
 CHART_SECONDS = 10.0
 UPDATE_INTERVAL_S = 0.1
+
+
+@dataclass
+class ViewFrame:
+    """What the view shows of one observation (world frame; wrench in the probe frame)."""
+
+    t: float  # sim time (s)
+    q: np.ndarray  # joint angles (rad)
+    probe_pose9: np.ndarray
+    us: np.ndarray  # B-mode, uint8
+    rgb: np.ndarray  # wrist camera, uint8
+    wrench: np.ndarray  # measured contact wrench (N, N·m)
+    fz_desired_n: float
+    torque_predicted_nm: np.ndarray  # the executed action's predicted τ (NaN while not running a chunk)
+    state: str
+    progress: float
+    events: list[dict]
+    artery_column: float | None = None  # the policy's landmark detection (image column)
 
 
 def _free_port() -> int:
@@ -60,15 +80,27 @@ class LiveView:
         self.status = gui.add_markdown("**No scan running**")
         self.us_image = gui.add_image(np.zeros((128, 128, 3), np.uint8), label="Ultrasound")
         self.camera_image = gui.add_image(np.zeros((64, 64, 3), np.uint8), label="Wrist camera")
-        self._trace: deque[tuple[float, float, float]] = deque(maxlen=int(CHART_SECONDS / UPDATE_INTERVAL_S))
-        self.chart = gui.add_uplot(
-            data=(np.zeros(1), np.zeros(1), np.zeros(1)),
+        self._trace: deque[tuple[float, ...]] = deque(maxlen=int(CHART_SECONDS / UPDATE_INTERVAL_S))
+        self.force_chart = gui.add_uplot(
+            data=(np.zeros(1),) * 3,
             series=(
                 {"label": "t (s)"},
                 {"label": "F_z measured (N)", "stroke": "#d62728"},
                 {"label": "F_z desired (N)", "stroke": "#1f77b4"},
             ),  # fmt: skip
             title="Contact force",
+            aspect=2.0,
+        )
+        self.torque_chart = gui.add_uplot(
+            data=(np.zeros(1),) * 5,
+            series=(
+                {"label": "t (s)"},
+                {"label": "τ_x measured (N·m)", "stroke": "#d62728"},
+                {"label": "τ_x predicted (N·m)", "stroke": "#ff9896", "dash": [4, 4]},
+                {"label": "τ_y measured (N·m)", "stroke": "#1f77b4"},
+                {"label": "τ_y predicted (N·m)", "stroke": "#aec7e8", "dash": [4, 4]},
+            ),  # fmt: skip
+            title="Contact torque (probe frame)",
             aspect=2.0,
         )
         self.events = gui.add_markdown("")
@@ -93,29 +125,31 @@ class LiveView:
     def due(self) -> bool:
         return self.watched and time.monotonic() - self._last >= UPDATE_INTERVAL_S - 1e-3
 
-    def update(self, q: np.ndarray, probe_pose9: np.ndarray, us: np.ndarray, rgb: np.ndarray, t: float,
-               fz: float, fz_desired: float, state: str, progress: float, events: list[dict],
-               artery_column: float | None = None) -> None:  # fmt: skip
+    def update(self, frame: ViewFrame) -> None:
         """The robot, the probe and its image plane, the panels; called from the scan thread.
-        ``artery_column``: the policy's landmark detection (image column), marked in red."""
-        us = mark_column(us, artery_column)
+        The artery column the policy detected is marked in red."""
+        us = mark_column(frame.us, frame.artery_column)
+        fz = float(frame.wrench[2])
         with self._lock:
             self._last = time.monotonic()
-            self.robot.update_cfg(np.asarray(q[:7], dtype=float))
-            pose = transform_from_pose9(probe_pose9)
+            self.robot.update_cfg(np.asarray(frame.q[:7], dtype=float))
+            pose = transform_from_pose9(frame.probe_pose9)
             self.probe.position, self.probe.wxyz = pose[:3, 3], _wxyz(pose[:3, :3])
             depth = TOOL.face_length_m  # the image plane hangs below the face, as wide as the array
             self.plane = self.server.scene.add_image("/probe/image", us, render_width=TOOL.face_length_m,
                                                      render_height=depth, position=(0.0, 0.0, depth / 2),
                                                      wxyz=_wxyz(_plane_rotation()))  # fmt: skip
             self.us_image.image = us
-            self.camera_image.image = rgb
-            self._trace.append((t, fz if np.isfinite(fz) else np.nan, fz_desired))
-            columns = np.asarray(self._trace).T
-            self.chart.data = tuple(columns)
-            self.status.content = f"**{state}** — t = {t:.1f} s, progress {progress * 100:.0f} %, F_z {fz:.2f} N"
-            if events:
-                lines = [f"- {e['t']:.2f} s `{e['kind']}` → {e['response']}" for e in events[-5:]]
+            self.camera_image.image = frame.rgb
+            tau, predicted = frame.wrench[3:5], frame.torque_predicted_nm[:2]
+            self._trace.append((frame.t, fz, frame.fz_desired_n, tau[0], predicted[0], tau[1], predicted[1]))
+            columns = np.asarray(self._trace, dtype=float).T  # NaN leaves a gap in a chart
+            self.force_chart.data = tuple(columns[:3])
+            self.torque_chart.data = (columns[0], *columns[3:])
+            self.status.content = (f"**{frame.state}** — t = {frame.t:.1f} s, progress {frame.progress * 100:.0f} %, "
+                                   f"F_z {fz:.2f} N")  # fmt: skip
+            if frame.events:
+                lines = [f"- {e['t']:.2f} s `{e['kind']}` → {e['response']}" for e in frame.events[-5:]]
                 self.events.content = "**Safety events**\n" + "\n".join(lines)
 
     def close(self) -> None:

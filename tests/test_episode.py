@@ -76,9 +76,25 @@ def test_rows_are_committed_every_simulated_second(tmp_path):
     writer = EpisodeWriter(tmp_path / "w.zarr", {"seed": 1}, (8, 8), (4, 4), 16)
     for k in range(25):
         writer.add_observation(_observation(round(0.1 * k, 9)), np.zeros(15), TRUTH)
+        writer.wait()  # the files are written in the background
         committed = Episode(tmp_path / "w.zarr").committed["obs/t"]
         assert committed >= k + 1 - 10  # never more than a second behind
     assert Episode(tmp_path / "w.zarr").committed["obs/t"] == 21  # flushed at t = 1.0 and 2.0
+
+
+def test_a_failed_background_write_raises_in_the_scans_thread(tmp_path, monkeypatch):
+    writer = EpisodeWriter(tmp_path / "f.zarr", {"seed": 1}, (8, 8), (4, 4), 16)
+    writer.add_observation(_observation(0.0), np.zeros(15), TRUTH)
+
+    def full_disk(self, shape):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(type(writer.group["obs/t"]), "resize", full_disk)
+    writer.flush(wait=False)  # the write fails in the writer's thread ...
+    with pytest.raises(OSError, match="a write failed") as raised:
+        writer.wait()  # ... and is raised here
+    assert "No space left" in str(raised.value.__cause__)
+    assert Episode(tmp_path / "f.zarr").committed["obs/t"] == 0  # the episode still opens
 
 
 def test_an_existing_episode_is_never_overwritten(tmp_path):

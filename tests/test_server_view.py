@@ -15,8 +15,8 @@ from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
 from server.auth import COOKIE
-from server.manager import artery_column
-from server.view import mark_column
+from server.robot import artery_column
+from server.view import LiveView, ViewFrame, mark_column
 from ultradp.policies.visual_servo import VisualServoPolicy
 
 
@@ -100,3 +100,21 @@ def test_the_detected_artery_column_is_marked_in_red():
     assert artery_column(policy) is None
     policy.last_diagnostics = {"landmark_found": True, "landmark_column": 63.5}
     assert artery_column(policy) == 63.5
+
+
+def test_the_charts_trace_force_and_torque_measured_against_desired_and_predicted():
+    view = LiveView()
+    try:
+        for k, predicted in enumerate(([0.01, -0.02, 0.0], [np.nan] * 3)):  # the second: holding, no chunk
+            view.update(ViewFrame(t=0.1 * k, q=np.zeros(9), probe_pose9=np.r_[0.6, 0.1, 0.5, 1, 0, 0, 0, 1, 0],
+                                  us=np.zeros((128, 128), np.uint8), rgb=np.zeros((64, 64, 3), np.uint8),
+                                  wrench=np.array([0.1, 0.2, 2.0 + k, 0.03, -0.04, 0.0]), fz_desired_n=2.5,
+                                  torque_predicted_nm=np.array(predicted), state="running", progress=0.1,
+                                  events=[]))  # fmt: skip
+        t, fz, fz_desired = view.force_chart.data
+        assert np.allclose(t, [0.0, 0.1]) and np.allclose(fz, [2.0, 3.0]) and np.allclose(fz_desired, 2.5)
+        _, tau_x, tau_x_predicted, tau_y, tau_y_predicted = view.torque_chart.data
+        assert np.allclose(tau_x, 0.03) and np.allclose(tau_y, -0.04)
+        assert tau_x_predicted[0] == 0.01 and tau_y_predicted[0] == -0.02 and np.isnan(tau_x_predicted[1])
+    finally:
+        view.close()

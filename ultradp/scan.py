@@ -1,10 +1,17 @@
-"""One scan, start to end: environment, policy and recorder in lockstep (brief §2 and §9).
+"""One scan, start to end: environment, policy and recorder (brief §2 and §9).
 
-The simulated clock waits for the policy: the loop asks it for a chunk, executes ``n_exec``
-actions (0.1 s each), and asks again with the latest observations. While the environment
-holds (a refused chunk, a dry stream, a faulty reading) the policy is asked every Δt; during
-a retract it is not asked at all. A policy that raises is a ``policy_output`` fault: nothing
-is executed, so the watchdog holds and then retracts.
+In lockstep (evaluation, data generation, ``ultradp scan``) the simulated clock waits for the
+policy: the loop asks it for a chunk once the last one's ``n_exec`` actions (0.1 s each) are
+executed, with the latest observations. A paced run (the console, whose clock is the wall
+clock) lets the policy think in its own thread while the robot moves, as a real robot must: it
+is asked ``WallClockPacer.ask_ahead_steps`` Δt before the running chunk is spent, and its chunk
+takes over when it is, chained from the pose measured at the request, the actions whose time
+has passed skipped; a chunk later than that leaves the stream dry, and the watchdog holds
+(brief §7). The robot waits at its home pose for the first chunk before the clock starts.
+
+While the environment holds (a refused chunk, a dry stream, a faulty reading) the policy is
+asked every Δt; during a retract it is not asked at all. A policy that raises is a
+``policy_output`` fault: nothing is executed, so the watchdog holds and then retracts.
 
 Callers watch and steer a scan through :class:`ScanHooks` without changing its path: the
 console paces the 1 kHz steps to the wall clock, delivers abort requests at the start of a step
@@ -13,18 +20,23 @@ and follows the scan's state; the CLI draws a progress bar.
 
 from __future__ import annotations
 
+import time
+from array import array
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ultradp.control.actions import OBSERVATION_DT_S
 from ultradp.control.controller import ControlMode
 from ultradp.data.episode import Episode, EpisodeWriter
 from ultradp.eval.judge import judge_episode
-from ultradp.policies.base import Policy
+from ultradp.policies.base import Policy, PolicyOutput
 from ultradp.sim.env import EnvConfig, EnvState, Observation, ScanEnv
+from ultradp.sim.scene import TIMESTEP_S
 from ultradp.sim.subject import Subject
 
 
@@ -42,6 +54,58 @@ class ScanHooks:
     on_observation: Callable[[ScanEnv, Observation], None] | None = None
 
 
+class WallClockPacer:
+    """Paces a scan's 1 kHz steps to the wall clock and measures how late each starts.
+
+    A step whose time has not come waits; one that starts late (its lag: sim time behind the
+    wall clock) runs at once, so a loop that fell behind catches up. Past the safety envelope's
+    ``max_lag_s`` the scan holds and the pacer re-anchors (:meth:`resync`): the periods it fell
+    behind are skipped, never run late at the speed of a catch-up.
+
+    ``ask_ahead_steps``: how many Δt before a chunk is needed the policy is asked. Brief §2 asks
+    for a chunk within one Δt; on two cores, beside the simulator, UltraDP's takes 80–180 ms
+    (its 57 ms alone), so the console asks two Δt ahead (decision 30).
+    """
+
+    def __init__(self, ask_ahead_steps: int = 2):
+        self.ask_ahead_steps = ask_ahead_steps  # the policy is asked this many Δt before it is needed
+        self.start()
+
+    def start(self) -> None:
+        """A scan begins: its sim time 0 is now."""
+        self._origin = time.perf_counter()
+        self.lag_s = 0.0
+        self.skipped_steps = 0  # control periods skipped by re-anchoring
+        self.lags_s = array("d")  # every step's lag (s)
+
+    def wait_until(self, sim_t: float) -> None:
+        """Return when the wall clock has reached ``sim_t`` (s) of the scan."""
+        ahead = self._origin + sim_t - time.perf_counter()
+        if ahead > 0.0005:
+            time.sleep(ahead)
+        self.lag_s = max(time.perf_counter() - self._origin - sim_t, 0.0)
+        self.lags_s.append(self.lag_s)
+
+    def resync(self) -> None:
+        """Re-anchor sim time to now: the lag is skipped (counted in ``skipped_steps``)."""
+        self.skipped_steps += int(round(self.lag_s / TIMESTEP_S))
+        self._origin += self.lag_s
+        self.lag_s = 0.0
+
+    def lag_percentile_ms(self, q: float) -> float:
+        """The ``q``-th percentile of the steps' lag so far (ms)."""
+        return float(np.percentile(np.frombuffer(self.lags_s), q) * 1e3) if len(self.lags_s) else 0.0
+
+
+def warm_up(subject: Subject) -> None:
+    """Take one control step of a throwaway trial, so that the compiled numerics are loaded
+    (≈0.1 s, once per process) before a paced scan's clock starts rather than in its first step."""
+    env = ScanEnv(subject, EnvConfig(render_camera=False, render_ultrasound=False))
+    env.reset(0)
+    env.tick()
+    env.scene.close()
+
+
 def scan_config(policy: Policy, config: EnvConfig | None = None) -> EnvConfig:
     """The environment configuration a policy scans with: a demonstrator records in its own mode."""
     config = config or EnvConfig()
@@ -50,11 +114,13 @@ def scan_config(policy: Policy, config: EnvConfig | None = None) -> EnvConfig:
 
 
 def run_scan(subject: Subject, policy: Policy, config: EnvConfig, seed: int | None, episode_path: str | Path,
-             hooks: ScanHooks | None = None) -> dict[str, Any]:  # fmt: skip
-    """Run one scan and record it at ``episode_path``; returns the summary."""
+             hooks: ScanHooks | None = None, pacer: WallClockPacer | None = None) -> dict[str, Any]:  # fmt: skip
+    """Run one scan and record it at ``episode_path``; returns the summary. With a ``pacer`` the
+    scan runs paced to the wall clock, and the policy thinks while the robot moves (module
+    docstring); without, in lockstep."""
     hooks = hooks or ScanHooks()
     env = ScanEnv(subject, config)
-    env.before_tick = hooks.before_tick
+    env.before_tick = _paced(env, pacer, hooks.before_tick) if pacer is not None else hooks.before_tick
     obs = env.reset(seed)
     policy.reset(seed)
     if hasattr(policy, "bind"):  # a demonstrator: it receives the ground truth (docs/expert.md)
@@ -68,6 +134,7 @@ def run_scan(subject: Subject, policy: Policy, config: EnvConfig, seed: int | No
         "policy": {"name": policy.name, "config": _config_of(policy)},
         "checkpoint": getattr(policy, "checkpoint_hash", None),
         "config": config.model_dump(),
+        "paced": pacer is not None,
     }
     writer = EpisodeWriter(episode_path, metadata, obs.us.shape, obs.rgbd.shape[:2], config.horizon)
     history = [obs]
@@ -76,26 +143,30 @@ def run_scan(subject: Subject, policy: Policy, config: EnvConfig, seed: int | No
     mode_trace: list[np.ndarray] = []
     true_trace: list[np.ndarray] = []
     n_events = 0
+    thinker = _Thinker(policy, ahead=pacer.ask_ahead_steps if pacer is not None else None)
+    if pacer is not None:  # the robot waits at its home pose for the first chunk, then the clock starts
+        thinker.ask(env, history)
+        thinker.apply(env, writer)
+        pacer.start()
     while not env.done:
-        if env.state in (EnvState.RUNNING, EnvState.HOLDING):
-            _ask(env, policy, history, writer)
-        steps = config.n_exec if env.state == EnvState.RUNNING else 1
-        for _ in range(steps):
-            obs = env.step()
-            writer.add_observation(history[-1], env.executed_action, truth)
-            history.append(obs)
-            truth = env.truth
-            traces = env.drain_traces()
-            writer.add_traces(traces)
-            fz_trace.append(traces["wrench_measured"][:, 2])
-            mode_trace.append(traces["mode"])
-            true_trace.append(traces["true_fz_n"])
-            writer.add_events([e.as_dict() for e in env.events[n_events:]])
-            n_events = len(env.events)
-            if hooks.on_observation:
-                hooks.on_observation(env, obs)
-            if env.done or env.state != EnvState.RUNNING:
-                break
+        if thinker.idle and env.state in (EnvState.RUNNING, EnvState.HOLDING) and env.actions_left <= thinker.lead:
+            thinker.ask(env, history)
+        if thinker.answered and env.actions_left == 0:  # a chunk takes over when the last one is spent
+            thinker.apply(env, writer)
+        obs = env.step()
+        writer.add_observation(history[-1], env.executed_action, truth)
+        history.append(obs)
+        truth = env.truth
+        traces = env.drain_traces()
+        writer.add_traces(traces)
+        fz_trace.append(traces["wrench_measured"][:, 2])
+        mode_trace.append(traces["mode"])
+        true_trace.append(traces["true_fz_n"])
+        writer.add_events([e.as_dict() for e in env.events[n_events:]])
+        n_events = len(env.events)
+        if hooks.on_observation:
+            hooks.on_observation(env, obs)
+    thinker.close()
     writer.add_observation(history[-1], np.full(15, np.nan), truth)
     fz, mode, true_fz = np.concatenate(fz_trace), np.concatenate(mode_trace), np.concatenate(true_trace)
     in_contact = mode == ControlMode.CONTACT
@@ -125,21 +196,83 @@ def run_scan(subject: Subject, policy: Policy, config: EnvConfig, seed: int | No
     return summary
 
 
-def _ask(env: ScanEnv, policy: Policy, history: list, writer: EpisodeWriter) -> None:
+def _paced(env: ScanEnv, pacer: WallClockPacer, before_tick: Callable[[float], None] | None) -> Callable:
+    """The step hook of a paced scan: wait for the step's time; a lag past ``max_lag_s`` holds
+    the scan (a retract goes on) and is skipped; then the caller's hook."""
+    bound = env.config.safety.max_lag_s
+
+    def tick(t: float) -> None:
+        pacer.wait_until(t)
+        if pacer.lag_s > bound:
+            env.hold("lag", lag_s=round(pacer.lag_s, 4), max_lag_s=bound)
+            pacer.resync()
+        if before_tick is not None:
+            before_tick(t)
+
+    return tick
+
+
+class _Thinker:
+    """Asks the policy for chunks and hands them to the environment: at once, in lockstep; in a
+    thread of its own while the robot moves, ``ahead`` observation steps before the running
+    chunk is spent, when paced."""
+
+    def __init__(self, policy: Policy, ahead: int | None):
+        self.policy = policy
+        self.lead = ahead or 0  # ask when this many actions of the chunk are left
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="policy") if ahead else None
+        self._answer: Future | None = None
+        self._outcome: PolicyOutput | Exception | None = None  # the lockstep answer
+        self._request: tuple[int, float, np.ndarray] | None = None  # obs index, sim time, pose
+
+    @property
+    def idle(self) -> bool:
+        return self._request is None
+
+    @property
+    def answered(self) -> bool:
+        return self._request is not None and (self._answer is None or self._answer.done())
+
+    def ask(self, env: ScanEnv, history: list) -> None:
+        self._request = (len(history) - 1, env.time, env.chain_origin())
+        if self._pool is None:
+            self._outcome = _think(self.policy, history)
+        else:
+            self._answer = self._pool.submit(_think, self.policy, list(history))
+
+    def apply(self, env: ScanEnv, writer: EpisodeWriter) -> None:
+        """Submit the answer; a chunk chains from the pose measured when it was requested."""
+        obs_index, asked_t, origin = self._request
+        outcome = self._answer.result() if self._answer is not None else self._outcome
+        self._request, self._answer, self._outcome = None, None, None
+        if isinstance(outcome, Exception):  # a policy fault is a safety event, never a crash of the loop
+            env.monitor.report(env.time, "policy_output", "refuse", reason=f"{type(outcome).__name__}: {outcome}")
+            return
+        if outcome.done:
+            env.finish("policy_stop")
+            return
+        # No chunk (a policy that refuses its own output) is submitted as a non-finite one: refused, held.
+        actions = outcome.actions if outcome.actions is not None else np.full((env.config.horizon, 15), np.nan)
+        elapsed = int(round((env.time - asked_t) / OBSERVATION_DT_S))
+        if isinstance(actions, np.ndarray) and actions.ndim == 2 and elapsed >= len(actions):
+            accepted = False  # every action's time has passed: the stream stays dry, the watchdog holds
+        else:
+            accepted = env.submit(actions, origin, elapsed)
+        writer.add_chunk(env.time, obs_index, actions, accepted)
+
+    def close(self) -> None:
+        """Wait for a question still out (the policy is not shared with the next scan mid-thought)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+
+
+def _think(policy: Policy, history: list) -> PolicyOutput | Exception:
     try:
-        out = policy.act(history)
-    except Exception as error:  # a policy fault is a safety event, never a crash of the loop
-        env.monitor.report(env.time, "policy_output", "refuse", reason=f"{type(error).__name__}: {error}")
-        return
-    if out.done:
-        env.finish("policy_stop")
-        return
-    # No chunk (a policy that refuses its own output) is submitted as a non-finite one: refused, held.
-    actions = out.actions if out.actions is not None else np.full((env.config.horizon, 15), np.nan)
-    accepted = env.submit(actions)
-    writer.add_chunk(env.time, len(history) - 1, actions, accepted)
+        return policy.act(history)
+    except Exception as error:
+        return error
 
 
 def _config_of(policy: Policy) -> Any:
     config = getattr(policy, "config", None)
-    return config.model_dump() if hasattr(config, "model_dump") else None
+    return config.model_dump() if hasattr(config, "model_dump") else config if isinstance(config, dict) else None

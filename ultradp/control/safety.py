@@ -38,6 +38,7 @@ class SafetyLimits(StrictModel):
     workspace_max_m: tuple[float, float, float] = (0.85, 0.35, 0.70)
     watchdog_retract_s: Annotated[float, bounded(0.1, 1.0, "s", "hold this long on a dry stream, then retract")] = 1.0
     fault_retract_s: Annotated[float, bounded(0.1, 1.0, "s", "hold this long on a faulty sensor, then retract")] = 1.0
+    max_lag_s: Annotated[float, bounded(0.01, 0.1, "s", "a paced scan this far behind the wall clock holds")] = 0.1
     retract_clearance_m: Annotated[float, bounded(0.02, 0.10, "m", "clearance reached by a retract")] = 0.020
     retract_speed_m_s: Annotated[float, bounded(0.005, 0.05, "m/s", "speed of a retract")] = 0.02
     sensor_force_range_n: Annotated[float, bounded(10, 500, "N", "a reading beyond this is a fault")] = 80.0
@@ -62,7 +63,7 @@ class SafetyLimits(StrictModel):
                 loosened = any(v > o for v, o in zip(value, old, strict=True))
             elif name in ("speed_tolerance", "watchdog_retract_s", "fault_retract_s", "sensor_force_range_n",
                           "sensor_torque_range_nm", "abort_force_n", "max_desired_force_n", "max_speed_m_s",
-                          "max_angular_speed_rad_s", "approach_speed_m_s"):  # fmt: skip
+                          "max_angular_speed_rad_s", "approach_speed_m_s", "max_lag_s"):  # fmt: skip
                 loosened = value > old
             else:  # retract clearance and speed: larger is safer
                 loosened = value < old

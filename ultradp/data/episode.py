@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 import os
 import shutil
+import threading
 import time
 from datetime import UTC, datetime
 from pathlib import Path
@@ -107,12 +108,14 @@ class EpisodeWriter:
         self.group = zarr.open_group(str(creating), mode="w-")
         for name, (shape, dtype, rows) in self._spec.items():
             self.group.create_array(name, shape=(0, *shape), chunks=(rows, *shape), dtype=dtype)
-        self._write_attrs()
+        self.group.attrs.put({**self._attrs, "committed": dict(self._committed), "events": []})
         os.rename(creating, self.path)
         self.group = zarr.open_group(str(self.path), mode="r+")
         self._arrays = {name: self.group[name] for name in self._spec}
         self._buffers: dict[str, list] = {name: [] for name in self._spec}
         self._last_flush = (0.0, time.monotonic())
+        self._writing: threading.Thread | None = None
+        self._write_error: BaseException | None = None
 
     def add_observation(self, obs, executed_action: np.ndarray, truth) -> None:
         """One observation (:class:`ultradp.sim.env.Observation`), the action executed after it
@@ -156,26 +159,43 @@ class EpisodeWriter:
     def _maybe_flush(self, sim_t: float) -> None:
         last_sim, last_wall = self._last_flush
         if sim_t - last_sim >= 1.0 - 1e-9 or time.monotonic() - last_wall >= 1.0:
-            self.flush(sim_t)
+            self.flush(sim_t, wait=False)
 
-    def flush(self, sim_t: float | None = None) -> None:
-        """Write every buffered row, then the attributes that say they are complete."""
-        for name, rows in self._buffers.items():
-            if not rows:
-                continue
-            array, start = self._arrays[name], self._committed[name]
-            data = np.asarray(rows, dtype=array.dtype)
-            array.resize((start + len(data), *array.shape[1:]))
-            array[start:] = data
-            self._committed[name] = start + len(data)
-            rows.clear()
-        self._write_attrs()
+    def flush(self, sim_t: float | None = None, wait: bool = True) -> None:
+        """Write every buffered row, then the attributes that say they are complete. The files
+        are written by a thread of their own (a paced loop must not wait ≈0.1 s for them), one
+        flush after the other; ``wait`` returns once they are on disk. A failed write raises
+        here, at the next flush."""
+        batch = {name: rows for name, rows in self._buffers.items() if rows}
+        self._buffers = {name: [] for name in self._spec}
+        attrs = {**self._attrs, "events": list(self._events)}
+        self.wait()
+        self._writing = threading.Thread(target=self._write, args=(batch, attrs), name="episode-writer")
+        self._writing.start()
         self._last_flush = (sim_t if sim_t is not None else self._last_flush[0], time.monotonic())
+        if wait:
+            self.wait()
 
-    def _write_attrs(self) -> None:
-        self._attrs["committed"] = dict(self._committed)
-        self._attrs["events"] = list(self._events)
-        self.group.attrs.put(self._attrs)
+    def wait(self) -> None:
+        """Return once every flush so far is on disk (raises if one failed)."""
+        if self._writing is not None:
+            self._writing.join()
+            self._writing = None
+        if self._write_error is not None:
+            error, self._write_error = self._write_error, None
+            raise OSError(f"episode {self.path}: a write failed") from error
+
+    def _write(self, batch: dict[str, list], attrs: dict[str, Any]) -> None:
+        try:
+            for name, rows in batch.items():
+                array, start = self._arrays[name], self._committed[name]
+                data = np.asarray(rows, dtype=array.dtype)
+                array.resize((start + len(data), *array.shape[1:]))
+                array[start:] = data
+                self._committed[name] = start + len(data)
+            self.group.attrs.put({**attrs, "committed": dict(self._committed)})
+        except BaseException as error:  # handed to the loop's thread at the next flush
+            self._write_error = error
 
     def set_metadata(self, **values: Any) -> None:
         """Add attributes (written with the next flush)."""

@@ -20,7 +20,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from enum import IntEnum
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 
@@ -99,6 +99,8 @@ class EnvState(IntEnum):
     RETRACTING = 2
     RESTING = 3  # retracted; the scan is over
 
+
+RESUMABLE_HOLDS = ("watchdog", "policy_output", "lag")  # holds that the next accepted chunk ends
 
 TRACE_FIELDS = {  # name → shape of one sample
     "t": (),
@@ -203,23 +205,38 @@ class ScanEnv:
         self._start_retract(reason)
 
     # ------------------------------------------------------------------ policy interface
-    def submit(self, actions: np.ndarray) -> bool:
-        """Run this chunk next (H × 15), chained from the pose measured now; only the first
-        ``n_exec`` actions are executed. Returns False (and holds) if the monitor refuses it."""
+    @property
+    def actions_left(self) -> int:
+        """How many actions of the running chunk are still to be executed."""
+        return len(self._pending)
+
+    def chain_origin(self) -> np.ndarray:
+        """The pose a chunk requested now chains from (world, 4×4): the measured pose (brief §2);
+        the hand of the data-collection mode is compliant by design, so a sonographer's chunk
+        continues their own intent."""
+        return (self.reference.intent if self.config.mode == "data_collection" else self.controller.pose).copy()
+
+    def submit(self, actions: np.ndarray, origin: np.ndarray | None = None, elapsed: int = 0) -> bool:
+        """Run this chunk next (H × 15), chained from ``origin`` (default: :meth:`chain_origin`
+        now). A chunk requested ``elapsed`` observation steps ago (a policy that thought while
+        the robot moved) skips the actions whose time has passed. The next ``n_exec`` actions
+        are executed. Returns False (and holds) if the monitor refuses it."""
         if self.state in (EnvState.RETRACTING, EnvState.RESTING):
             return False
         if self.state == EnvState.HOLDING and self._hold_kind in ("sensor_fault", "speed"):
             return False  # a fault hold holds; the policy is asked again once it clears
         t = self.time
         actions = np.asarray(actions, dtype=float) if isinstance(actions, np.ndarray | list) else actions
-        executed = actions[: self.config.n_exec] if isinstance(actions, np.ndarray) and actions.ndim == 2 else actions
-        # The robot chains from the measured pose (brief §2); the hand of the data-collection
-        # mode is compliant by design, so a sonographer's chunk continues their own intent.
-        origin = self.reference.intent if self.config.mode == "data_collection" else self.controller.pose
-        targets = chain_targets(origin, executed) if self._well_formed(executed) else []
-        if not self.monitor.check_chunk(t, executed, targets):
+        chunk = isinstance(actions, np.ndarray) and actions.ndim == 2
+        if chunk and not 0 <= elapsed < len(actions):
+            raise ValueError(f"elapsed = {elapsed}: a chunk of {len(actions)} actions has none left to run")
+        head = actions[: elapsed + self.config.n_exec] if chunk else actions  # the passed actions and the next
+        origin = self.chain_origin() if origin is None else origin
+        targets = chain_targets(origin, head) if self._well_formed(head) else []
+        if not self.monitor.check_chunk(t, head, targets):
             self._start_hold("policy_output")
             return False
+        executed, targets = head[elapsed:], targets[elapsed:]
         keyframes = [
             Keyframe(t + (k + 1) * OBSERVATION_DT_S, T, self.monitor.clamp_force(t, float(a[FZ_INDEX])))
             for k, (T, a) in enumerate(zip(targets, executed, strict=True))
@@ -227,9 +244,18 @@ class ScanEnv:
         self.reference.submit(t, keyframes)
         self._stream_due = keyframes[-1].t
         self._pending = list(executed)
-        if self.state == EnvState.HOLDING and self._hold_kind in ("watchdog", "policy_output"):
+        if self.state == EnvState.HOLDING and self._hold_kind in RESUMABLE_HOLDS:
             self.state, self._hold_since, self._hold_kind = EnvState.RUNNING, None, None
         return True
+
+    def hold(self, kind: str, **values: Any) -> None:
+        """Hold the pose with force control and report ``kind`` (a hold detected outside the
+        environment, e.g. ``lag``: the paced loop fell too far behind the wall clock); the next
+        accepted chunk resumes the scan, and a hold longer than ``fault_retract_s`` retracts."""
+        if self.state in (EnvState.RETRACTING, EnvState.RESTING):
+            return
+        self.monitor.report(self.time, kind, "hold", **values)
+        self._start_hold(kind)
 
     @staticmethod
     def _well_formed(actions) -> bool:

@@ -1,0 +1,413 @@
+"""The robot process: the scan loop, its policy and its recorder, apart from the web server.
+
+The 1 kHz control loop and the policy are Python. In the server's process they would share one
+interpreter lock with the request handlers, the telemetry and the database, and a loaded server
+makes every control step and every policy query wait for it (measured with 10 viewers and two
+status pollers: a 40 ms UltraDP query took 1.2 s and the scan held on a dry stream). So the
+scan manager (``server.manager``) starts this process once and drives it:
+
+- jobs go in over a queue (a dict); each runs through the library's one scan path,
+  :func:`ultradp.scan.run_scan`, paced to the wall clock with its policy in a process of its
+  own (:class:`~ultradp.policies.remote.RemotePolicy`), or in lockstep under ``--unpaced``,
+  with the fault hooks of :class:`FaultPlan`;
+- what the server needs comes back over a queue: the live state after every observation,
+  telemetry frames (JPEG-encoded here) and 3D-view updates while someone watches, the
+  subject's surface at the start, the summary (or the crash) at the end;
+- an abort, a robot stop or a shutdown is written by the server into shared memory
+  (:class:`Shared`) and read by the loop at the start of every step, so it never waits for a
+  message, a lock or the server's interpreter; heartbeats arrive the same way.
+
+The process dies with the server (``PR_SET_PDEATHSIG``) and ignores SIGINT/SIGTERM: a shutdown
+reaches it as an abort from the server, which retracts the robot first. It asks the kernel for a
+higher scheduling priority than the server's (``ROBOT_NICE``; it needs CAP_SYS_NICE, and without
+it runs at the server's priority, with a warning), as a real robot's control process would, and
+gives the policy one thread of torch: one core for the policy, one for the 1 kHz loop.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import multiprocessing as mp
+import os
+import queue
+import signal
+import time
+import traceback
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, Field
+
+from ultradp.policies.base import Policy, PolicyOutput
+from ultradp.policies.remote import die_with_parent
+from ultradp.sim.env import Observation
+
+ABORT_REASONS = ("", "abort_request", "robot_stop", "shutdown", "safety:heartbeat")
+FRAME_INTERVAL_S = 0.1  # telemetry frames and view updates, on average at most this often (wall)
+ROBOT_NICE = -10  # the robot process's scheduling priority (the server's is 0)
+KEPT_POLICIES = 2  # policies kept loaded (paced, each is a process with its own torch)
+log = logging.getLogger("ultradp.server.robot")
+
+
+# ------------------------------------------------------------------------------- fault injection
+class FaultPlan(BaseModel):
+    """Faults to inject into one scan from sim time ``at_s`` (accepted only by a server started
+    with fault injection enabled)."""
+
+    model_config = {"extra": "forbid"}
+    at_s: float = Field(1.0, ge=0.0, le=300.0, description="sim time when the faults begin (s)")
+    sensor: Literal["wrench_nan", "wrench_frozen"] | None = Field(
+        None, description="the F/T reading becomes NaN, or freezes at its last value (stale)"
+    )
+    policy: Literal["raise", "nan", "silent"] | None = Field(
+        None, description="the policy raises, returns NaN actions, or returns nothing"
+    )
+    client: Literal["silent"] | None = Field(None, description="the client's heartbeats stop reaching the loop")
+    process: Literal["crash", "kill"] | None = Field(
+        None, description="the scan loop raises (a crash), or the server process is SIGKILLed"
+    )
+
+
+class FaultyPolicy:
+    """A policy whose outputs turn faulty from ``at_s``: the policy fault hook."""
+
+    def __init__(self, policy: Policy, kind: str, at_s: float):
+        self.inner, self.kind, self.at_s = policy, kind, at_s
+        self.name = policy.name
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.inner, name)
+
+    def reset(self, seed: int | None) -> None:
+        self.inner.reset(seed)
+
+    def act(self, history: Sequence[Observation]) -> PolicyOutput:
+        out = self.inner.act(history)
+        if history[-1].t < self.at_s or out.done:
+            return out
+        if self.kind == "raise":
+            raise RuntimeError("injected policy fault")
+        if self.kind == "nan":
+            return PolicyOutput(np.full_like(out.actions, np.nan))
+        return PolicyOutput(None)
+
+
+# ---------------------------------------------------------------------------------------- scans
+class ScanOptions(BaseModel):
+    """How a scan runs (the body's ``options``)."""
+
+    model_config = {"extra": "forbid"}
+    seed: int = Field(0, ge=0, le=2**31 - 1, description="the trial's seed (placement, breathing, noise)")
+    max_duration_s: float = Field(90.0, ge=1.0, le=300.0, description="a scan still running then ends did_not_stop")
+    heartbeat_timeout_s: float | None = Field(
+        None, gt=0.0, le=60.0, description="require POST /scans/{id}/heartbeat at least this often (wall s)"
+    )
+    faults: FaultPlan | None = Field(None, description="fault injection (servers started with it enabled only)")
+
+
+@dataclass
+class LiveScan:
+    """What the loop publishes about the scan it runs (read by the API)."""
+
+    id: str
+    state: str = "running"
+    sim_time_s: float = 0.0
+    progress: float = 0.0
+    fz_n: float = 0.0
+    max_fz_n: float = 0.0
+    in_contact: bool = False
+    wall_time_s: float = 0.0  # wall clock since the first observation (sim_time_s / this: the speed)
+    lag_ms: float = 0.0
+    max_lag_ms: float = 0.0
+    lag_p99_ms: float = 0.0
+    skipped_steps: int = 0
+    abort_latency_ms: float | None = None
+    abort_sim_delay_ms: float | None = None
+    abort_step_unix_s: float | None = None  # wall clock (Unix time) at the step that commanded the retract
+    events: list[dict] = field(default_factory=list)
+
+    def metrics(self) -> dict[str, Any]:
+        keys = ("sim_time_s", "wall_time_s", "fz_n", "max_fz_n", "in_contact", "lag_ms", "max_lag_ms", "lag_p99_ms",
+                "skipped_steps", "abort_latency_ms", "abort_sim_delay_ms", "abort_step_unix_s")  # fmt: skip
+        return {k: _rounded(getattr(self, k)) for k in keys}
+
+
+def _rounded(value: Any) -> Any:
+    return round(value, 4) if isinstance(value, float) and math.isfinite(value) else value
+
+
+def artery_column(policy: Policy) -> float | None:
+    """The image column where the policy's landmark network last found the artery (learned
+    policies report it in ``last_diagnostics``); None without a detection or a detector."""
+    column = (getattr(policy, "last_diagnostics", None) or {}).get("landmark_column")
+    return float(column) if column is not None and math.isfinite(column) else None
+
+
+# ------------------------------------------------------------------------- shared between processes
+class Shared:
+    """Memory both processes see, without locks: each field has one writer.
+
+    ``abort``: [reason code (index into ABORT_REASONS; 0: none), perf_counter at the request,
+    sim time at the request], written by the server (the code last); ``heartbeat``: perf_counter
+    of the client's last heartbeat (server); ``sim_time``: the running scan's sim time (loop);
+    ``watched``: [someone streams telemetry, someone watches the 3D view] (server).
+    ``time.perf_counter`` is CLOCK_MONOTONIC on Linux, one clock for both processes.
+    """
+
+    def __init__(self, context: Any):
+        self.abort = context.Array("d", 3, lock=False)
+        self.heartbeat = context.Value("d", 0.0, lock=False)
+        self.sim_time = context.Value("d", 0.0, lock=False)
+        self.watched = context.Array("b", 2, lock=False)
+
+    def request_abort(self, reason: str) -> None:
+        if self.abort[0] == 0:
+            self.abort[1], self.abort[2] = time.perf_counter(), self.sim_time.value
+            self.abort[0] = ABORT_REASONS.index(reason)
+
+    def pending_abort(self) -> tuple[str, float, float] | None:
+        code = int(self.abort[0])
+        return (ABORT_REASONS[code], self.abort[1], self.abort[2]) if code else None
+
+
+class RobotProcess:
+    """The server's handle on the robot process."""
+
+    def __init__(self, paced: bool):
+        self.paced = paced
+        self._context = mp.get_context("spawn")  # never fork a threaded server (EGL, torch, uvicorn)
+        self.shared = Shared(self._context)
+        self._process: Any = None
+        self._ready = False
+
+    def start(self) -> None:
+        self._jobs, self._messages = self._context.Queue(), self._context.Queue()
+        self._ready = False
+        # Not a daemon: its policies run in processes of their own. It stops with the manager, or
+        # dies with the server's process.
+        self._process = self._context.Process(target=robot_main, name="ultradp-robot", daemon=False,
+                                              args=(self._jobs, self._messages, self.shared, self.paced))  # fmt: skip
+        self._process.start()
+
+    @property
+    def alive(self) -> bool:
+        return self._process is not None and self._process.is_alive()
+
+    def wait_ready(self, timeout_s: float) -> bool:
+        """Whether the process has loaded (torch, the compiled numerics) and waits for jobs."""
+        while not self._ready:
+            message = self.receive(timeout_s)
+            if message is None:
+                return False
+            self._ready = message[0] == "ready"
+        return True
+
+    def prepare(self) -> None:
+        """A scan is about to start: no abort pending, the heartbeat fresh, sim time 0."""
+        self.shared.abort[0] = 0
+        self.shared.heartbeat.value = time.perf_counter()
+        self.shared.sim_time.value = 0.0
+
+    def run(self, job: dict[str, Any]) -> None:
+        """Start a scan (after :meth:`prepare`); its messages follow through :meth:`receive`."""
+        self._jobs.put(job)
+
+    def receive(self, timeout_s: float) -> tuple[str, Any] | None:
+        try:
+            return self._messages.get(timeout=timeout_s)
+        except queue.Empty:
+            return None
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        if self._process is None:
+            return
+        if self._process.is_alive():
+            self._jobs.put(None)
+            self._process.join(timeout_s)
+        if self._process.is_alive():
+            self._process.kill()
+            self._process.join(5)
+
+
+# ------------------------------------------------------------------------------- in the process
+def robot_main(jobs: Any, messages: Any, shared: Shared, paced: bool) -> None:
+    """The process: load, say ``ready``, then run each job until ``None``."""
+    die_with_parent()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, ROBOT_NICE)
+    except OSError as error:
+        log.warning("the robot process runs at the server's priority (%s): load on the server can delay it", error)
+    # The learned policies' torch and torchvision load before MuJoCo's first EGL render (decision 29).
+    import torch
+
+    import ultradp.policies.learned  # noqa: F401
+
+    torch.set_num_threads(1)
+    from ultradp.scan import WallClockPacer, warm_up
+    from ultradp.sim.subject import load_subject
+
+    pacer = None
+    if paced:
+        pacer = WallClockPacer()
+        warm_up(load_subject("default"))  # the compiled numerics load before the first scan's clock starts
+    policies: dict[str, Policy] = {}
+    messages.put(("ready", None))
+    while (job := jobs.get()) is not None:
+        try:
+            messages.put(("done", {"summary": _scan(job, shared, messages, pacer, policies)}))
+        except Exception as error:  # the scan ends as a crash, its recording kept; the process goes on
+            messages.put(("done", {"error": f"{type(error).__name__}: {error}\n{traceback.format_exc()}"}))
+    for policy in policies.values():
+        if hasattr(policy, "close"):
+            policy.close()
+
+
+def _scan(job: dict[str, Any], shared: Shared, messages: Any, pacer: Any, policies: dict[str, Policy]) -> dict:
+    """Run one job — ``id``, ``subject`` (Subject), ``policy`` (a spec), ``options`` (ScanOptions),
+    ``recording`` (the episode's path), ``limits`` (SafetyLimits) — and return its summary."""
+    from server.telemetry import jpeg_base64
+    from ultradp.data.episode import jsonable, rgb_uint8
+    from ultradp.scan import ScanHooks, run_scan, scan_config
+    from ultradp.sim.env import EnvConfig, EnvState, ScanEnv
+
+    options: ScanOptions = job["options"]
+    faults = options.faults
+    policy = _policy(job["policy"], policies, paced=pacer is not None)
+    if faults and faults.policy:
+        policy = FaultyPolicy(policy, faults.policy, faults.at_s)
+    config = scan_config(policy, EnvConfig(max_duration_s=options.max_duration_s, safety=job["limits"]))
+    live = LiveScan(job["id"])
+    env_ref: list[ScanEnv] = []
+    heartbeats = {"lost": False, "last": shared.heartbeat.value}
+    start_offset = [math.nan]
+    stream_due, view_due = _Due(FRAME_INTERVAL_S), _Due(FRAME_INTERVAL_S)
+    started = [math.nan]
+
+    def on_start(env: ScanEnv) -> None:
+        env_ref.append(env)
+        neck = env.scene.neck
+        vertices, faces = neck.mesh()
+        messages.put(("subject", {"world_from_subject": neck.world_from_subject, "vertices": vertices,
+                                  "faces": faces}))  # fmt: skip
+
+    def before_tick(t: float) -> None:
+        shared.sim_time.value = t
+        env = env_ref[0]
+        if faults and t >= faults.at_s:
+            _inject(env, faults, heartbeats)
+        if not heartbeats["lost"]:
+            heartbeats["last"] = shared.heartbeat.value
+        timeout = options.heartbeat_timeout_s
+        if timeout and shared.abort[0] == 0 and time.perf_counter() - heartbeats["last"] > timeout:
+            shared.request_abort("safety:heartbeat")  # a user's abort that just arrived wins
+        abort = shared.pending_abort()
+        if abort is not None and live.abort_latency_ms is None and env.state < EnvState.RETRACTING:
+            env.request_abort(abort[0])  # this step commands the retract
+            live.abort_latency_ms = (time.perf_counter() - abort[1]) * 1e3
+            live.abort_step_unix_s = time.time()
+            live.abort_sim_delay_ms = (t - abort[2]) * 1e3
+
+    def on_observation(env: ScanEnv, obs: Observation) -> None:
+        truth = env.truth
+        if math.isnan(start_offset[0]):
+            start_offset[0] = truth.bifurcation_offset_m
+        if start_offset[0] < 0:
+            live.progress = float(np.clip(1.0 - truth.bifurcation_offset_m / start_offset[0], 0.0, 1.0))
+        if math.isnan(started[0]):
+            started[0] = time.perf_counter()
+        live.sim_time_s, live.fz_n = obs.t, float(obs.wrench[2])
+        live.wall_time_s = time.perf_counter() - started[0]
+        live.max_fz_n = max(live.max_fz_n, live.fz_n) if math.isfinite(live.fz_n) else live.max_fz_n
+        live.in_contact = truth.contact_fraction > 0
+        if pacer is not None:
+            live.lag_ms, live.skipped_steps = pacer.lag_s * 1e3, pacer.skipped_steps
+            if int(round(obs.t * 10)) % 5 == 0:  # twice a second of the scan
+                live.lag_p99_ms, live.max_lag_ms = pacer.lag_percentile_ms(99), pacer.lag_percentile_ms(100)
+        live.events = [e.as_dict() for e in env.events]
+        live.state = "retracting" if env.state >= EnvState.RETRACTING else "running"
+        messages.put(("live", jsonable(asdict(live))))
+        stream = shared.watched[0] and stream_due()
+        view = shared.watched[1] and view_due()
+        if not (stream or view):
+            return
+        rgb, column = rgb_uint8(obs.rgbd), artery_column(policy)  # once, for whoever watches
+        if stream:
+            messages.put(("frame", {
+                "scan_id": live.id, "t": obs.t, "state": live.state, "progress": round(live.progress, 4),
+                "ultrasound_jpeg": jpeg_base64(obs.us), "camera_jpeg": jpeg_base64(rgb),
+                "fz_n": jsonable(float(obs.wrench[2])), "fz_desired_n": jsonable(float(env.reference.force_n)),
+                "torque_nm": jsonable([float(v) for v in obs.wrench[3:]]), "metrics": jsonable(live.metrics()),
+                "artery_column": column}))  # fmt: skip
+        if view:
+            messages.put(("view", {
+                "t": obs.t, "q": env.scene.joint_state().q.copy(), "probe_pose9": obs.pose, "us": obs.us, "rgb": rgb,
+                "wrench": obs.wrench, "fz_desired_n": float(env.reference.force_n),
+                "torque_predicted_nm": env.executed_action[12:15].copy(), "state": live.state,
+                "progress": live.progress, "events": live.events, "artery_column": column}))  # fmt: skip
+
+    summary = run_scan(job["subject"], policy, config, options.seed, job["recording"],
+                       ScanHooks(on_start, before_tick, on_observation), pacer)  # fmt: skip
+    if pacer is not None:  # the whole scan's figures
+        live.lag_p99_ms, live.max_lag_ms = pacer.lag_percentile_ms(99), pacer.lag_percentile_ms(100)
+        live.skipped_steps = pacer.skipped_steps
+    messages.put(("live", jsonable(asdict(live))))
+    return summary
+
+
+def _policy(spec: str, policies: dict[str, Policy], paced: bool) -> Policy:
+    """The policy of ``spec``, made once and kept (the last ``KEPT_POLICIES``). Paced, it runs in
+    a process of its own (``RemotePolicy``: it would fight the 1 kHz loop over the interpreter
+    lock); a demonstrator, which needs the trial's ground truth, runs here."""
+    from ultradp.policies.registry import make_policy
+    from ultradp.policies.remote import RemotePolicy
+
+    if spec in policies:
+        return policies[spec]
+    if len(policies) >= KEPT_POLICIES:
+        evicted = policies.pop(next(iter(policies)))
+        if hasattr(evicted, "close"):
+            evicted.close()
+    try:
+        policy = RemotePolicy(spec) if paced else make_policy(spec)
+    except ValueError as error:
+        if "demonstrator" not in str(error):
+            raise
+        policy = make_policy(spec)
+    policies[spec] = policy
+    return policy
+
+
+class _Due:
+    """A rate limit: true at most once per ``interval_s`` on average (wall), so that observations
+    that come every 0.1 s with a little jitter each get through, and faster ones do not."""
+
+    def __init__(self, interval_s: float):
+        self.interval_s, self._due = interval_s, -math.inf
+
+    def __call__(self) -> bool:
+        now = time.monotonic()
+        if now < self._due:
+            return False
+        self._due = max(self._due, now - self.interval_s) + self.interval_s
+        return True
+
+
+def _inject(env: Any, faults: FaultPlan, heartbeats: dict) -> None:
+    if faults.process == "kill":
+        os.kill(os.getppid(), signal.SIGKILL)  # the server; this process follows it (PR_SET_PDEATHSIG)
+        time.sleep(10)
+    if faults.process == "crash":
+        raise RuntimeError("injected crash of the scan loop")
+    if faults.client == "silent":
+        heartbeats["lost"] = True
+    if faults.sensor and "wrench" not in env._faults:
+        if faults.sensor == "wrench_nan":
+            env.inject_sensor_fault("wrench", lambda t, w: np.full_like(w, np.nan))
+        else:
+            frozen = env.last_wrench.copy()
+            env.inject_sensor_fault("wrench", lambda t, w: frozen.copy())

@@ -1,0 +1,140 @@
+"""The scan loop paced to the wall clock (brief §2, §7): the policy thinks while the robot moves,
+a chunk chains from the pose at its request and skips the action whose time has passed, a late
+chunk is the watchdog's, and a loop that falls too far behind holds instead of running late."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from ultradp.data.episode import Episode
+from ultradp.policies.base import PolicyOutput, constant_chunk
+from ultradp.scan import ScanHooks, WallClockPacer, run_scan, warm_up
+from ultradp.sim.env import EnvConfig
+
+FAST = EnvConfig(render_camera=False, render_ultrasound=False, max_duration_s=2.0)
+
+
+@pytest.fixture(autouse=True)
+def warm(subject):
+    warm_up(subject)  # as the console does before its first scan
+
+
+class IndexedPolicy:
+    """Descends slowly; action k of every chunk asks for F_z = 1 + 0.1·k, so the executed actions
+    show which index of their chunk ran. Each answer takes ``think_s`` of wall time."""
+
+    name = "indexed"
+
+    def __init__(self, think_s: float):
+        self.think_s = think_s
+        self.threads: set[str] = set()
+        self.asked_at: list[float] = []
+
+    def reset(self, seed):
+        pass
+
+    def act(self, history):
+        self.threads.add(threading.current_thread().name)
+        self.asked_at.append(history[-1].t)
+        time.sleep(self.think_s)
+        chunk = constant_chunk(16, np.array([0.0, 0.0, 0.0005]), 1.0)
+        chunk[:, 9 + 2] = 1.0 + 0.1 * np.arange(16)
+        return PolicyOutput(chunk)
+
+
+def test_a_paced_policy_thinks_while_the_robot_moves(subject, tmp_path):
+    policy = IndexedPolicy(think_s=0.04)  # UltraDP's ≈40 ms on two cores (benchmarks/policy_latency.py)
+    pacer = WallClockPacer()
+    started = time.perf_counter()
+    summary = run_scan(subject, policy, FAST, 0, tmp_path / "paced.zarr", pacer=pacer)
+    wall_s = time.perf_counter() - started
+    episode = Episode(tmp_path / "paced.zarr")
+    assert policy.threads == {"policy_0"}  # not the loop's thread
+    assert summary["end_reason"] == "did_not_stop"
+    assert not [e for e in summary["safety_events"] if e["kind"] in ("watchdog", "lag")]
+    # Asked two Δt before a chunk's 4 actions are spent; the next chunk runs from its index 2 on.
+    assert np.allclose(np.diff(policy.asked_at[1:]), 0.4)
+    fz = episode["action/executed"][:, 11]
+    ran = fz[np.isfinite(fz)]
+    assert len(ran) >= 15 and set(np.round(ran[4:], 3)) == {1.2, 1.3, 1.4, 1.5}
+    assert np.allclose(ran[:4], [1.0, 1.1, 1.2, 1.3])  # the first chunk, asked before the clock started
+    assert episode.attrs["paced"] is True
+    assert 2.0 <= wall_s < 6.0 and pacer.skipped_steps == 0  # the scan took about its sim time
+    assert pacer.lag_percentile_ms(50) < 5.0
+
+
+def test_the_lockstep_loop_runs_every_chunk_from_its_first_action(subject, tmp_path):
+    policy = IndexedPolicy(think_s=0.0)
+    run_scan(subject, policy, FAST, 0, tmp_path / "lockstep.zarr")
+    fz = Episode(tmp_path / "lockstep.zarr")["action/executed"][:, 11]
+    assert set(np.round(fz[np.isfinite(fz)], 3)) == {1.0, 1.1, 1.2, 1.3}
+    assert policy.threads == {threading.current_thread().name}
+
+
+def test_a_chunk_later_than_its_lead_is_held_by_the_watchdog_and_skips_what_has_passed(subject, tmp_path):
+    policy = IndexedPolicy(think_s=0.25)  # asked two Δt ahead, it takes three: the stream runs dry
+    summary = run_scan(subject, policy, FAST, 0, tmp_path / "late.zarr", pacer=WallClockPacer())
+    kinds = [e["kind"] for e in summary["safety_events"]]
+    assert "watchdog" in kinds
+    fz = Episode(tmp_path / "late.zarr")["action/executed"][:, 11]
+    ran = set(np.round(fz[np.isfinite(fz)][4:], 3))
+    assert ran and min(ran) >= 1.3  # a chunk that arrived three steps after its request starts at index 3
+
+
+def test_a_loop_past_the_lag_bound_holds_and_skips_instead_of_running_late(subject, tmp_path):
+    policy = IndexedPolicy(think_s=0.0)
+    stalled = []
+
+    def stall(t: float) -> None:  # the machine stalls the loop once, for 0.3 s, at 1 s of sim time
+        if t >= 1.0 and not stalled:
+            stalled.append(t)
+            time.sleep(0.3)
+
+    pacer = WallClockPacer()
+    config = FAST.model_copy(update={"max_duration_s": 3.0})
+    summary = run_scan(subject, policy, config, 0, tmp_path / "lag.zarr", ScanHooks(before_tick=stall), pacer)
+    lag_events = [e for e in summary["safety_events"] if e["kind"] == "lag"]
+    assert len(lag_events) == 1 and lag_events[0]["response"] == "hold"
+    assert lag_events[0]["values"]["lag_s"] > config.safety.max_lag_s
+    assert 250 <= pacer.skipped_steps <= 400  # the stall was skipped, not caught up at full speed
+    assert sum(lag > config.safety.max_lag_s for lag in pacer.lags_s) == 1  # the next step was on time again
+    states = Episode(tmp_path / "lag.zarr")["trace/state"]
+    assert 1 in states  # it held (EnvState.HOLDING) and then went on
+    assert summary["end_reason"] == "did_not_stop"
+
+
+def test_a_remote_policy_answers_as_the_policy_itself(subject):
+    from ultradp.policies.registry import make_policy
+    from ultradp.policies.remote import RemotePolicy
+    from ultradp.sim.env import ScanEnv
+
+    env = ScanEnv(subject, EnvConfig(render_camera=False))
+    history = [env.reset(3)]
+    local, remote = make_policy("vs"), RemotePolicy("vs")  # stateful, with a landmark detector
+    try:
+        local.reset(3)
+        remote.reset(3)
+        for _ in range(12):
+            a, b = local.act(history), remote.act(history)
+            assert a.done == b.done and np.array_equal(a.actions, b.actions)
+            assert remote.last_diagnostics == local.last_diagnostics
+            if not a.done:
+                env.submit(a.actions)
+            history.append(env.step())
+        assert remote.name == local.name and remote.config == local.config.model_dump(mode="json")
+    finally:
+        remote.close()
+        env.scene.close()
+
+
+def test_a_demonstrator_is_not_run_remotely_and_a_bad_spec_names_itself():
+    from ultradp.policies.remote import RemotePolicy
+
+    with pytest.raises(ValueError, match="demonstrator"):
+        RemotePolicy("expert")
+    with pytest.raises(KeyError, match="no-such-policy"):
+        RemotePolicy("no-such-policy")

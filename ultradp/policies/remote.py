@@ -1,0 +1,140 @@
+"""A policy in a process of its own, for scans paced to the wall clock.
+
+In a paced scan the policy thinks while the 1 kHz loop runs (``ultradp.scan``). In one process
+the two threads share the interpreter lock: the loop gives it up at every step's sleep and
+every MuJoCo call, the policy at every torch operation, and each waits for the other at every
+hand-over. Measured on two cores: UltraDP's 57 ms query took 300–530 ms beside the loop, so
+every chunk came 2–6 Δt late. :class:`RemotePolicy` keeps the policy in a process of its own
+with one torch thread; the loop's thread only waits on a pipe. It is a :class:`Policy` like any
+other: the observations it has not sent yet go with each query (the process keeps the history),
+and the answer comes back with the policy's ``last_diagnostics``. Everything that comes back is
+plain (numbers, arrays, dicts, built-in exceptions), so the caller never imports torch by
+unpickling it (decision 29: torch after MuJoCo's first EGL render crashes).
+
+Demonstrators (``bind``) need the trial's ground truth, which lives in the loop's process: they
+are refused here (:class:`ValueError`) and run in the loop's process.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import multiprocessing as mp
+import pickle
+import signal
+from collections.abc import Sequence
+from typing import Any
+
+from ultradp.policies.base import PolicyOutput
+from ultradp.sim.env import Observation
+
+
+class RemotePolicy:
+    """The registry's policy of ``spec`` in a process of its own (``threads`` torch threads)."""
+
+    def __init__(self, spec: str, threads: int = 1):
+        context = mp.get_context("spawn")
+        self._conn, theirs = context.Pipe()
+        self._process = context.Process(target=_serve, args=(theirs, spec, threads), name=f"policy {spec}",
+                                        daemon=True)  # fmt: skip
+        self._process.start()
+        theirs.close()
+        info = self._receive()
+        self.name, self.mode, self.config = info["name"], info["mode"], info["config"]
+        self.checkpoint_hash = info["checkpoint_hash"]
+        self.last_diagnostics: dict[str, Any] = {}
+        self._sent = 0
+
+    def reset(self, seed: int | None) -> None:
+        self._call("reset", seed)
+        self._sent, self.last_diagnostics = 0, {}
+
+    def act(self, history: Sequence[Observation]) -> PolicyOutput:
+        """The next chunk for ``history`` (the observations not yet sent go with the query)."""
+        new, self._sent = list(history[self._sent :]), len(history)
+        output, self.last_diagnostics = self._call("act", new)
+        return output
+
+    def diagnostics(self) -> dict[str, Any] | None:
+        """The policy's own diagnostics (``diagnostics()``), None if it has none."""
+        return self._call("diagnostics", None)
+
+    def close(self) -> None:
+        if self._process.is_alive():
+            self._conn.send(("close", None))
+            self._process.join(5)
+        if self._process.is_alive():
+            self._process.kill()
+
+    def _call(self, method: str, argument: Any) -> Any:
+        self._conn.send((method, argument))
+        return self._receive()
+
+    def _receive(self) -> Any:
+        try:
+            kind, value = self._conn.recv()
+        except EOFError:
+            raise RuntimeError(f"the policy process exited ({self._process.exitcode})") from None
+        if kind == "error":
+            raise value
+        return value
+
+
+def die_with_parent() -> None:
+    """Linux: SIGKILL this process when its parent dies (SIGKILLed included)."""
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+def _serve(conn: Any, spec: str, threads: int) -> None:
+    """The policy process: make the policy, then answer ``reset``/``act``/``diagnostics``."""
+    die_with_parent()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # its caller ends it
+    import torch
+
+    from ultradp.policies.registry import make_policy
+
+    try:
+        policy = make_policy(spec)
+        if hasattr(policy, "bind"):
+            raise ValueError(f"{spec!r} is a demonstrator: it needs the trial's ground truth, in the scan's process")
+    except Exception as error:
+        conn.send(("error", _portable(error)))
+        return
+    torch.set_num_threads(threads)  # after the policy is made: a learned policy sets its own default
+    config = getattr(policy, "config", None)
+    config = config.model_dump(mode="json") if hasattr(config, "model_dump") else None  # plain: no torch to unpickle
+    conn.send(("ok", {"name": policy.name, "mode": getattr(policy, "mode", None), "checkpoint_hash":
+                      getattr(policy, "checkpoint_hash", None), "config": config}))  # fmt: skip
+    history: list[Observation] = []
+    while True:
+        try:
+            method, argument = conn.recv()
+        except EOFError:
+            return
+        if method == "close":
+            return
+        try:
+            if method == "reset":
+                history.clear()
+                answer = policy.reset(argument)
+            elif method == "act":
+                history.extend(argument)
+                answer = (policy.act(history), getattr(policy, "last_diagnostics", None) or {})
+            else:
+                answer = policy.diagnostics() if hasattr(policy, "diagnostics") else None
+            conn.send(("ok", answer))
+        except Exception as error:  # the caller raises it: a policy fault, as in its own process
+            conn.send(("error", _portable(error)))
+
+
+def _portable(error: Exception) -> Exception:
+    """``error`` if it is a built-in exception that survives pickling, else a RuntimeError that
+    says what it was (unpickling the policy's own classes could import torch in the caller)."""
+    if type(error).__module__ == "builtins":
+        try:
+            return pickle.loads(pickle.dumps(error))
+        except Exception:
+            pass
+    return RuntimeError(f"{type(error).__name__}: {error}")
