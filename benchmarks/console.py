@@ -12,7 +12,9 @@ streams that decode every frame's two JPEGs, and ``--pollers`` clients that poll
    latency from the client's send (Unix time, this process) to the start of the 1 kHz step
    that commanded the retract (Unix time, recorded by the loop in ``metrics.abort_step_unix_s``);
 3. **headroom**: the first phase's scan again on a console started ``--unpaced`` (lockstep,
-   as fast as the machine allows) under the same load: sim time / the loop's wall time.
+   as fast as the machine allows) under the same load: sim time / the loop's wall time
+   (``unpaced_headroom``); beside it, the paced loop's own wall time / busy time
+   (``paced_headroom``: how much faster than real time it could have run, its policy apart).
 
     python benchmarks/console.py [--viewers 10] [--pollers 2] [--aborts 100] [--policy ultradp]
 
@@ -218,6 +220,7 @@ def main() -> None:
         "lag_holds": sum(e["kind"] == "lag" for e in scan["safety_events"]),
         "watchdog_holds": sum(e["kind"] == "watchdog" for e in scan["safety_events"]),
         "unpaced_headroom": round(fast["metrics"]["sim_time_s"] / fast["metrics"]["wall_time_s"], 2),
+        "paced_headroom": metrics["paced_headroom"],
         "aborts": len(lat),
         **{f"abort_latency_p{q}_ms": round(float(np.percentile(lat, q)), 2) for q in (50, 95, 99)},
         "abort_latency_max_ms": round(float(lat.max()), 2),

@@ -20,8 +20,9 @@ scan manager (``server.manager``) starts this process once and drives it:
 The process dies with the server (``PR_SET_PDEATHSIG``) and ignores SIGINT/SIGTERM: a shutdown
 reaches it as an abort from the server, which retracts the robot first. It asks the kernel for a
 higher scheduling priority than the server's (``ROBOT_NICE``; it needs CAP_SYS_NICE, and without
-it runs at the server's priority, with a warning), as a real robot's control process would, and
-gives the policy one thread of torch: one core for the policy, one for the 1 kHz loop.
+it runs at the server's priority, with a warning), as a real robot's control process would.
+A paced scan's policy runs in a process of its own with one torch thread: one core for the
+policy, one for the 1 kHz loop.
 """
 
 from __future__ import annotations
@@ -120,6 +121,7 @@ class LiveScan:
     max_fz_n: float = 0.0
     in_contact: bool = False
     wall_time_s: float = 0.0  # wall clock since the first observation (sim_time_s / this: the speed)
+    paced_headroom: float = 0.0  # paced: wall time / the loop's busy time (how much faster it could run)
     lag_ms: float = 0.0
     max_lag_ms: float = 0.0
     lag_p99_ms: float = 0.0
@@ -130,8 +132,9 @@ class LiveScan:
     events: list[dict] = field(default_factory=list)
 
     def metrics(self) -> dict[str, Any]:
-        keys = ("sim_time_s", "wall_time_s", "fz_n", "max_fz_n", "in_contact", "lag_ms", "max_lag_ms", "lag_p99_ms",
-                "skipped_steps", "abort_latency_ms", "abort_sim_delay_ms", "abort_step_unix_s")  # fmt: skip
+        keys = ("sim_time_s", "wall_time_s", "paced_headroom", "fz_n", "max_fz_n", "in_contact", "lag_ms",
+                "max_lag_ms", "lag_p99_ms", "skipped_steps", "abort_latency_ms", "abort_sim_delay_ms",
+                "abort_step_unix_s")  # fmt: skip
         return {k: _rounded(getattr(self, k)) for k in keys}
 
 
@@ -243,11 +246,7 @@ def robot_main(jobs: Any, messages: Any, shared: Shared, paced: bool) -> None:
     except OSError as error:
         log.warning("the robot process runs at the server's priority (%s): load on the server can delay it", error)
     # The learned policies' torch and torchvision load before MuJoCo's first EGL render (decision 29).
-    import torch
-
     import ultradp.policies.learned  # noqa: F401
-
-    torch.set_num_threads(1)
     from ultradp.scan import WallClockPacer, warm_up
     from ultradp.sim.subject import load_subject
 
@@ -326,6 +325,7 @@ def _scan(job: dict[str, Any], shared: Shared, messages: Any, pacer: Any, polici
         live.in_contact = truth.contact_fraction > 0
         if pacer is not None:
             live.lag_ms, live.skipped_steps = pacer.lag_s * 1e3, pacer.skipped_steps
+            live.paced_headroom = pacer.headroom
             if int(round(obs.t * 10)) % 5 == 0:  # twice a second of the scan
                 live.lag_p99_ms, live.max_lag_ms = pacer.lag_percentile_ms(99), pacer.lag_percentile_ms(100)
         live.events = [e.as_dict() for e in env.events]

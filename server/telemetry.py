@@ -7,12 +7,13 @@ Two kinds of message reach a subscriber:
   ``log_size`` of them, a subscriber that (re)connects with ``since=N`` first receives every
   event after ``N`` still in the log, and one too slow to take its events is disconnected
   (to reconnect with ``since``) rather than skipped;
-- **frames** — at most 10 Hz: the ultrasound image and the wrist camera's RGB as JPEG (base64),
-  the latest force and torque samples, the scan's live metrics. Each subscriber has a slot for
-  one frame; a newer frame replaces an unsent one (newest wins), so a slow viewer sees fewer
-  frames and never slows the scan loop, which only ever writes into slots.
+- **frames** — at most 10 Hz, sent by the robot process while someone subscribes: the
+  ultrasound image and the wrist camera's RGB as JPEG (base64), the latest force and torque
+  samples, the scan's live metrics. Each subscriber has a slot for one frame; a newer frame
+  replaces an unsent one (newest wins), so a slow viewer sees fewer frames and never slows the
+  scan loop, which only ever writes into slots.
 
-Publishing is thread-safe (the scan thread and request threads publish); subscribers are
+Publishing is thread-safe (the scan manager's thread and request threads publish); subscribers are
 consumed from the server's asyncio loop.
 """
 
@@ -30,7 +31,6 @@ import cv2
 import numpy as np
 
 MAX_QUEUED_EVENTS = 1000  # per subscriber: beyond this it is disconnected, to replay with since=
-FRAME_INTERVAL_S = 0.1
 
 
 @dataclass
@@ -71,7 +71,6 @@ class Telemetry:
         self._log: deque[dict] = deque(maxlen=log_size)
         self._seq = 0
         self._subscribers: list[Subscriber] = []
-        self._last_frame = 0.0
 
     @property
     def seq(self) -> int:
@@ -96,13 +95,8 @@ class Telemetry:
                 sub._notify()
             return self._seq
 
-    def frame_due(self) -> bool:
-        """Whether a frame should be built now (someone watches; ≥ 0.1 s since the last)."""
-        return bool(self._subscribers) and time.monotonic() - self._last_frame >= FRAME_INTERVAL_S - 1e-3
-
     def publish_frame(self, frame: dict) -> None:
         with self._lock:
-            self._last_frame = time.monotonic()
             message = {"type": "frame", **frame}
             for sub in self._subscribers:
                 if sub.frame is not None:

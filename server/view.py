@@ -6,9 +6,10 @@ the Panda (the project's one URDF, through yourdfpy and ViserUrdf) posed from th
 angles, the subject's neck surface, the probe's frame with the B-mode image drawn in its image
 plane; panels with the ultrasound and wrist-camera images, rolling charts of F_z (measured and
 desired) and of the contact torques τ_x, τ_y (measured, and the policy's prediction, which is
-reported, never commanded), and the scan's state and safety events. The view only shows: nothing in it reaches the
-scan manager. Updates come from the scan thread at most every 0.1 s, and only while someone
-watches.
+reported, never commanded), and the scan's state and safety events. Each client has a scene of
+its own (:class:`ClientScene`), which it may freeze while the others follow the scan. The view
+only shows: nothing in it reaches the scan manager. Updates come from the scan manager's thread
+at most every 0.1 s, and only while someone watches.
 """
 
 from __future__ import annotations
@@ -16,7 +17,6 @@ from __future__ import annotations
 import socket
 import tempfile
 import threading
-import time
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,7 +30,7 @@ from ultradp.geometry import transform_from_pose9
 from ultradp.robot_description import TOOL, scanning_robot_urdf
 
 CHART_SECONDS = 10.0
-UPDATE_INTERVAL_S = 0.1
+UPDATE_INTERVAL_S = 0.1  # the robot process sends an update at most this often
 
 
 @dataclass
@@ -61,22 +61,19 @@ def _wxyz(rotation: np.ndarray) -> np.ndarray:
     return viser.transforms.SO3.from_matrix(rotation).wxyz
 
 
-class LiveView:
-    """See the module docstring; ``port`` is Viser's (loopback only)."""
+class ClientScene:
+    """One client's scene and panels (``target``: a Viser client, or the server for all): the
+    robot, the neck, the probe and its image plane, the images, the charts, the state and the
+    safety events. Each client has its own, so that one can be frozen (or replay a recorded
+    scan) while the others follow the live scan."""
 
-    def __init__(self):
-        self.port = _free_port()
-        self.server = viser.ViserServer(host="127.0.0.1", port=self.port, label="UltraDP scan", verbose=False)
-        self._lock = threading.Lock()
-        with tempfile.TemporaryDirectory() as folder:
-            path = Path(folder) / "robot.urdf"
-            path.write_text(scanning_robot_urdf(TOOL))
-            urdf = yourdfpy.URDF.load(str(path), load_meshes=True, build_scene_graph=True)
-        self.robot = ViserUrdf(self.server, urdf, root_node_name="/robot")
-        self.probe = self.server.scene.add_frame("/probe", axes_length=0.03, axes_radius=0.001)
-        self.plane = None
-        self.neck = None
-        gui = self.server.gui
+    def __init__(self, target: viser.ViserServer | viser.ClientHandle, urdf: yourdfpy.URDF):
+        self.target = target
+        self.robot = ViserUrdf(target, urdf, root_node_name="/robot")
+        self.probe = target.scene.add_frame("/probe", axes_length=0.03, axes_radius=0.001)
+        gui = target.gui
+        self.frozen = gui.add_checkbox("Freeze this view", initial_value=False,
+                                       hint="stop following the scan here; other viewers go on")  # fmt: skip
         self.status = gui.add_markdown("**No scan running**")
         self.us_image = gui.add_image(np.zeros((128, 128, 3), np.uint8), label="Ultrasound")
         self.camera_image = gui.add_image(np.zeros((64, 64, 3), np.uint8), label="Wrist camera")
@@ -104,53 +101,87 @@ class LiveView:
             aspect=2.0,
         )
         self.events = gui.add_markdown("")
-        self._last = 0.0
+
+    def show_subject(self, scan_id: str, world_vertices: np.ndarray, faces: np.ndarray) -> None:
+        """A new scan: the subject's neck surface (world) and clean charts."""
+        self.target.scene.add_mesh_simple("/subject/neck", world_vertices, faces, color=(230, 190, 170), opacity=0.85)
+        self._trace.clear()
+        self.status.content = f"**Scan** `{scan_id}` — starting"
+        self.events.content = ""
+
+    def update(self, frame: ViewFrame) -> None:
+        """The robot, the probe and its image plane, the panels. The artery column the policy
+        detected is marked in red."""
+        us = mark_column(frame.us, frame.artery_column)
+        fz = float(frame.wrench[2])
+        self.robot.update_cfg(np.asarray(frame.q[:7], dtype=float))
+        pose = transform_from_pose9(frame.probe_pose9)
+        self.probe.position, self.probe.wxyz = pose[:3, 3], _wxyz(pose[:3, :3])
+        depth = TOOL.face_length_m  # the image plane hangs below the face, as wide as the array
+        self.target.scene.add_image("/probe/image", us, render_width=TOOL.face_length_m, render_height=depth,
+                                    position=(0.0, 0.0, depth / 2), wxyz=_wxyz(_plane_rotation()))  # fmt: skip
+        self.us_image.image = us
+        self.camera_image.image = frame.rgb
+        tau, predicted = frame.wrench[3:5], frame.torque_predicted_nm[:2]
+        self._trace.append((frame.t, fz, frame.fz_desired_n, tau[0], predicted[0], tau[1], predicted[1]))
+        columns = np.asarray(self._trace, dtype=float).T  # NaN leaves a gap in a chart
+        self.force_chart.data = tuple(columns[:3])
+        self.torque_chart.data = (columns[0], *columns[3:])
+        self.status.content = (f"**{frame.state}** — t = {frame.t:.1f} s, progress {frame.progress * 100:.0f} %, "
+                               f"F_z {fz:.2f} N")  # fmt: skip
+        if frame.events:
+            lines = [f"- {e['t']:.2f} s `{e['kind']}` → {e['response']}" for e in frame.events[-5:]]
+            self.events.content = "**Safety events**\n" + "\n".join(lines)
+
+
+class LiveView:
+    """See the module docstring; ``port`` is Viser's (loopback only). Every client that
+    connects gets its own :class:`ClientScene` (``scenes``, by client id), which follows the
+    live scan unless frozen."""
+
+    def __init__(self):
+        self.port = _free_port()
+        self.server = viser.ViserServer(host="127.0.0.1", port=self.port, label="UltraDP scan", verbose=False)
+        self._lock = threading.Lock()
+        with tempfile.TemporaryDirectory() as folder:
+            path = Path(folder) / "robot.urdf"
+            path.write_text(scanning_robot_urdf(TOOL))
+            self._urdf = yourdfpy.URDF.load(str(path), load_meshes=True, build_scene_graph=True)
+        self.scenes: dict[int, ClientScene] = {}
+        self._subject: tuple[str, np.ndarray, np.ndarray] | None = None  # the running scan's neck (world)
+        self.server.on_client_connect(self._connect)
+        self.server.on_client_disconnect(self._disconnect)
+
+    def _connect(self, client: viser.ClientHandle) -> None:
+        scene = ClientScene(client, self._urdf)
+        with self._lock:
+            if self._subject is not None:
+                scene.show_subject(*self._subject)
+            self.scenes[client.client_id] = scene
+
+    def _disconnect(self, client: viser.ClientHandle) -> None:
+        with self._lock:
+            self.scenes.pop(client.client_id, None)
 
     @property
     def watched(self) -> bool:
-        return bool(self.server.get_clients())
+        return bool(self.scenes)
 
     def show_subject(self, scan_id: str, neck_world_from_subject: np.ndarray, vertices: np.ndarray,
                      faces: np.ndarray) -> None:  # fmt: skip
-        """A new scan: the subject's neck surface (subject frame → world) and a clean chart."""
+        """A new scan: the subject's neck surface (subject frame → world), for every client."""
+        world = (neck_world_from_subject[:3, :3] @ vertices.T).T + neck_world_from_subject[:3, 3]
         with self._lock:
-            world = (neck_world_from_subject[:3, :3] @ vertices.T).T + neck_world_from_subject[:3, 3]
-            self.neck = self.server.scene.add_mesh_simple("/subject/neck", world.astype(np.float32),
-                                                          faces.astype(np.uint32), color=(230, 190, 170),
-                                                          opacity=0.85)  # fmt: skip
-            self._trace.clear()
-            self.status.content = f"**Scan** `{scan_id}` — starting"
-            self.events.content = ""
-
-    def due(self) -> bool:
-        return self.watched and time.monotonic() - self._last >= UPDATE_INTERVAL_S - 1e-3
+            self._subject = (scan_id, world.astype(np.float32), faces.astype(np.uint32))
+            for scene in self.scenes.values():
+                scene.show_subject(*self._subject)
 
     def update(self, frame: ViewFrame) -> None:
-        """The robot, the probe and its image plane, the panels; called from the scan thread.
-        The artery column the policy detected is marked in red."""
-        us = mark_column(frame.us, frame.artery_column)
-        fz = float(frame.wrench[2])
+        """Every client's scene that follows the live scan; called from the scan manager's thread."""
         with self._lock:
-            self._last = time.monotonic()
-            self.robot.update_cfg(np.asarray(frame.q[:7], dtype=float))
-            pose = transform_from_pose9(frame.probe_pose9)
-            self.probe.position, self.probe.wxyz = pose[:3, 3], _wxyz(pose[:3, :3])
-            depth = TOOL.face_length_m  # the image plane hangs below the face, as wide as the array
-            self.plane = self.server.scene.add_image("/probe/image", us, render_width=TOOL.face_length_m,
-                                                     render_height=depth, position=(0.0, 0.0, depth / 2),
-                                                     wxyz=_wxyz(_plane_rotation()))  # fmt: skip
-            self.us_image.image = us
-            self.camera_image.image = frame.rgb
-            tau, predicted = frame.wrench[3:5], frame.torque_predicted_nm[:2]
-            self._trace.append((frame.t, fz, frame.fz_desired_n, tau[0], predicted[0], tau[1], predicted[1]))
-            columns = np.asarray(self._trace, dtype=float).T  # NaN leaves a gap in a chart
-            self.force_chart.data = tuple(columns[:3])
-            self.torque_chart.data = (columns[0], *columns[3:])
-            self.status.content = (f"**{frame.state}** — t = {frame.t:.1f} s, progress {frame.progress * 100:.0f} %, "
-                                   f"F_z {fz:.2f} N")  # fmt: skip
-            if frame.events:
-                lines = [f"- {e['t']:.2f} s `{e['kind']}` → {e['response']}" for e in frame.events[-5:]]
-                self.events.content = "**Safety events**\n" + "\n".join(lines)
+            for scene in self.scenes.values():
+                if not scene.frozen.value:
+                    scene.update(frame)
 
     def close(self) -> None:
         self.server.stop()

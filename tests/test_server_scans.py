@@ -324,8 +324,9 @@ def test_fault_injection_is_refused_unless_enabled(tmp_path):
 
 
 def test_live_pacing_follows_the_wall_clock(tmp_path):
-    """The one paced test: 3 s of scan take about 3 s of wall time, and an abort reaches the loop
-    within a control step of simulated time."""
+    """The one paced test: 3 s of scan take about 3 s of wall time, the policy (in a process of
+    its own) is asked two steps ahead, and an abort reaches the loop within a control step of
+    simulated time."""
     server = LiveServer(tmp_path / "console").start()
     try:
         with server.client("clinician") as client:
@@ -334,6 +335,12 @@ def test_live_pacing_follows_the_wall_clock(tmp_path):
             started, stopped = (datetime.fromisoformat(ended[k]) for k in ("started_at", "ended_at"))
             assert (stopped - started).total_seconds() >= 0.95 * ended["metrics"]["sim_time_s"]
             assert ended["metrics"]["sim_time_s"] >= 3.0
+            assert ended["metrics"]["wall_time_s"] >= 0.95 * ended["metrics"]["sim_time_s"]
+            assert ended["metrics"]["lag_p99_ms"] >= 0.0 and ended["metrics"]["skipped_steps"] == 0
+            episode = Episode(tmp_path / "console" / "recordings" / f"{ended['id']}.zarr")
+            asked_ahead = np.round(episode["chunks/t"] / 0.1) - episode["chunks/obs_index"]
+            assert episode.attrs["paced"] is True and asked_ahead[0] == 0  # the first chunk: before the clock
+            assert np.median(asked_ahead[1:]) == 2 and asked_ahead.min() >= 0
             scan = start(client, EXPERT).json()
             wait_for(client, scan["id"], lambda s: s["metrics"].get("sim_time_s", 0) > 1.0, what="ran 1 s")
             client.post(f"/scans/{scan['id']}/abort")

@@ -4,19 +4,22 @@ Origin, Viser bound to loopback only, and its websocket forwarded from the conso
 from __future__ import annotations
 
 import os
+import time
 from pathlib import Path
 
 import httpx
+import msgspec
 import numpy as np
 import pytest
 import viser
 from live_server import LiveServer, wait_terminal
+from viser._messages import ViewerCameraMessage
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
 from server.auth import COOKIE
 from server.robot import artery_column
-from server.view import LiveView, ViewFrame, mark_column
+from server.view import ClientScene, LiveView, ViewFrame, mark_column
 from ultradp.policies.visual_servo import VisualServoPolicy
 
 
@@ -83,8 +86,8 @@ def test_the_page_and_its_websocket_come_from_the_consoles_own_origin(server):
                      additional_headers={"Cookie": f"{COOKIE}={cookie}", "Origin": server.url},
                      subprotocols=[f"viser-v{viser.__version__}"], max_size=None) as ws:  # fmt: skip
             assert ws.subprotocol == f"viser-v{viser.__version__}"
-            received = [ws.recv(timeout=20) for _ in range(2)]  # the scene as it stands
-            received.append(ws.recv(timeout=20))  # and an update from the running scan
+            ws.send(CAMERA)  # through the proxy to Viser: this client now has its own scene
+            received = [ws.recv(timeout=20) for _ in range(3)]  # the scene, the panels, updates of the scan
         wait_terminal(client, scan["id"])
     assert all(isinstance(m, bytes) and m for m in received)  # Viser's msgpack scene messages
 
@@ -102,19 +105,62 @@ def test_the_detected_artery_column_is_marked_in_red():
     assert artery_column(policy) == 63.5
 
 
+def _frame(k: int, predicted=(0.01, -0.02, 0.0)) -> ViewFrame:
+    return ViewFrame(t=0.1 * k, q=np.zeros(9), probe_pose9=np.r_[0.6, 0.1, 0.5, 1, 0, 0, 0, 1, 0],
+                     us=np.zeros((128, 128), np.uint8), rgb=np.zeros((64, 64, 3), np.uint8),
+                     wrench=np.array([0.1, 0.2, 2.0 + k, 0.03, -0.04, 0.0]), fz_desired_n=2.5,
+                     torque_predicted_nm=np.array(predicted, dtype=float), state="running", progress=0.1,
+                     events=[])  # fmt: skip
+
+
 def test_the_charts_trace_force_and_torque_measured_against_desired_and_predicted():
     view = LiveView()
     try:
-        for k, predicted in enumerate(([0.01, -0.02, 0.0], [np.nan] * 3)):  # the second: holding, no chunk
-            view.update(ViewFrame(t=0.1 * k, q=np.zeros(9), probe_pose9=np.r_[0.6, 0.1, 0.5, 1, 0, 0, 0, 1, 0],
-                                  us=np.zeros((128, 128), np.uint8), rgb=np.zeros((64, 64, 3), np.uint8),
-                                  wrench=np.array([0.1, 0.2, 2.0 + k, 0.03, -0.04, 0.0]), fz_desired_n=2.5,
-                                  torque_predicted_nm=np.array(predicted), state="running", progress=0.1,
-                                  events=[]))  # fmt: skip
-        t, fz, fz_desired = view.force_chart.data
+        scene = ClientScene(view.server, view._urdf)
+        scene.update(_frame(0))
+        scene.update(_frame(1, predicted=[np.nan] * 3))  # holding: no chunk runs
+        t, fz, fz_desired = scene.force_chart.data
         assert np.allclose(t, [0.0, 0.1]) and np.allclose(fz, [2.0, 3.0]) and np.allclose(fz_desired, 2.5)
-        _, tau_x, tau_x_predicted, tau_y, tau_y_predicted = view.torque_chart.data
+        _, tau_x, tau_x_predicted, tau_y, tau_y_predicted = scene.torque_chart.data
         assert np.allclose(tau_x, 0.03) and np.allclose(tau_y, -0.04)
         assert tau_x_predicted[0] == 0.01 and tau_y_predicted[0] == -0.02 and np.isnan(tau_x_predicted[1])
+    finally:
+        view.close()
+
+
+CAMERA = msgspec.msgpack.encode(  # what a browser's Viser client reports first (then it counts as connected)
+    ViewerCameraMessage(wxyz=(1.0, 0.0, 0.0, 0.0), position=(1.0, 1.0, 1.0), fov=1.0, near=0.01, far=100.0,
+                        image_height=480, image_width=640, look_at=(0.0, 0.0, 0.0),
+                        up_direction=(0.0, 0.0, 1.0)).as_serializable_dict()
+)  # fmt: skip
+
+
+def _viser_client(view: LiveView):
+    """A protocol-level Viser client, connected directly (as the console's proxy does)."""
+    ws = connect(f"ws://127.0.0.1:{view.port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None,
+                 open_timeout=10)  # fmt: skip
+    ws.send(CAMERA)
+    return ws
+
+
+def _until(predicate, timeout_s: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.05)
+
+
+def test_each_client_has_its_own_scene_and_a_frozen_one_stops_following():
+    view = LiveView()
+    try:
+        with _viser_client(view), _viser_client(view):
+            _until(lambda: len(view.scenes) == 2)
+            first, second = view.scenes.values()
+            assert first.target is not second.target  # one scene and panel set per client
+            view.update(_frame(0))
+            first.frozen.value = True  # as the client's own checkbox does
+            view.update(_frame(1))
+            assert np.allclose(first.force_chart.data[1], [2.0]) and np.allclose(second.force_chart.data[1], [2.0, 3.0])
+        _until(lambda: not view.watched)  # the scenes go with their clients
     finally:
         view.close()

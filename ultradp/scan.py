@@ -76,6 +76,7 @@ class WallClockPacer:
         self._origin = time.perf_counter()
         self.lag_s = 0.0
         self.skipped_steps = 0  # control periods skipped by re-anchoring
+        self.waited_s = 0.0  # wall time spent waiting for steps' times
         self.lags_s = array("d")  # every step's lag (s)
 
     def wait_until(self, sim_t: float) -> None:
@@ -83,6 +84,7 @@ class WallClockPacer:
         ahead = self._origin + sim_t - time.perf_counter()
         if ahead > 0.0005:
             time.sleep(ahead)
+            self.waited_s += ahead
         self.lag_s = max(time.perf_counter() - self._origin - sim_t, 0.0)
         self.lags_s.append(self.lag_s)
 
@@ -91,6 +93,12 @@ class WallClockPacer:
         self.skipped_steps += int(round(self.lag_s / TIMESTEP_S))
         self._origin += self.lag_s
         self.lag_s = 0.0
+
+    @property
+    def headroom(self) -> float:
+        """How much faster than real time the loop could have run: wall time / busy time."""
+        wall = time.perf_counter() - self._origin
+        return wall / max(wall - self.waited_s, 1e-9)
 
     def lag_percentile_ms(self, q: float) -> float:
         """The ``q``-th percentile of the steps' lag so far (ms)."""
