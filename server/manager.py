@@ -351,7 +351,7 @@ class ScanManager:
             elif kind == "view" and self.view is not None:
                 self.view.update(ViewFrame(**payload))
             elif kind == "subject" and self.view is not None:
-                self.view.show_subject(job.id, payload["world_from_subject"], payload["vertices"], payload["faces"])
+                self.view.show_subject(job.id, payload)
 
     # -------------------------------------------------------------------- records
     def scan_row(self, scan_id: str) -> ScanRow:

@@ -289,10 +289,7 @@ def _scan(job: dict[str, Any], shared: Shared, messages: Any, pacer: Any, polici
 
     def on_start(env: ScanEnv) -> None:
         env_ref.append(env)
-        neck = env.scene.neck
-        vertices, faces = neck.mesh()
-        messages.put(("subject", {"world_from_subject": neck.world_from_subject, "vertices": vertices,
-                                  "faces": faces}))  # fmt: skip
+        messages.put(("subject", env.scene.body_meshes()))
 
     def before_tick(t: float) -> None:
         shared.sim_time.value = t
@@ -363,7 +360,7 @@ def _policy(spec: str, policies: dict[str, Policy], paced: bool) -> Policy:
     """The policy of ``spec``, made once and kept (the last ``KEPT_POLICIES``). Paced, it runs in
     a process of its own (``RemotePolicy``: it would fight the 1 kHz loop over the interpreter
     lock); a demonstrator, which needs the trial's ground truth, runs here."""
-    from ultradp.policies.registry import make_policy
+    from ultradp.policies.registry import SCRIPTED, make_policy, parse_spec
     from ultradp.policies.remote import RemotePolicy
 
     if spec in policies:
@@ -372,13 +369,9 @@ def _policy(spec: str, policies: dict[str, Policy], paced: bool) -> Policy:
         evicted = policies.pop(next(iter(policies)))
         if hasattr(evicted, "close"):
             evicted.close()
-    try:
-        policy = RemotePolicy(spec) if paced else make_policy(spec)
-    except ValueError as error:
-        if "demonstrator" not in str(error):
-            raise
-        policy = make_policy(spec)
-    policies[spec] = policy
+    name = parse_spec(spec)[0]
+    demonstrator = name in SCRIPTED and hasattr(SCRIPTED[name], "bind")
+    policies[spec] = policy = RemotePolicy(spec) if paced and not demonstrator else make_policy(spec)
     return policy
 
 

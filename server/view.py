@@ -3,13 +3,13 @@
 Viser binds 127.0.0.1 on an ephemeral port; ``server.app`` serves its page and forwards its
 websocket at ``/api/v1/view/`` behind the console's authentication and Origin rule. The scene:
 the Panda (the project's one URDF, through yourdfpy and ViserUrdf) posed from the measured joint
-angles, the subject's neck surface, the probe's frame with the B-mode image drawn in its image
-plane; panels with the ultrasound and wrist-camera images, rolling charts of F_z (measured and
-desired) and of the contact torques τ_x, τ_y (measured, and the policy's prediction, which is
-reported, never commanded), and the scan's state and safety events. Each client has a scene of
-its own (:class:`ClientScene`), which it may freeze while the others follow the scan. The view
-only shows: nothing in it reaches the scan manager. Updates come from the scan manager's thread
-at most every 0.1 s, and only while someone watches.
+angles, the subject's body (torso, neck surface, head) on its table, the probe's frame with the
+B-mode image drawn in its image plane; panels with the ultrasound and wrist-camera images,
+rolling charts of F_z (measured and desired) and of the contact torques τ_x, τ_y (measured, and
+the policy's prediction, which is reported, never commanded), and the scan's state and safety
+events. Each client has a scene of its own (:class:`ClientScene`), which it may freeze while the
+others follow the scan. The view only shows: nothing in it reaches the scan manager. Updates
+come from the scan manager's thread at most every 0.1 s, and only while someone watches.
 """
 
 from __future__ import annotations
@@ -102,9 +102,12 @@ class ClientScene:
         )
         self.events = gui.add_markdown("")
 
-    def show_subject(self, scan_id: str, world_vertices: np.ndarray, faces: np.ndarray) -> None:
-        """A new scan: the subject's neck surface (world) and clean charts."""
-        self.target.scene.add_mesh_simple("/subject/neck", world_vertices, faces, color=(230, 190, 170), opacity=0.85)
+    def show_subject(self, scan_id: str, meshes: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
+        """A new scan: the subject's body (torso, neck, head) and the table (world) and clean charts."""
+        for name, (vertices, faces) in meshes.items():
+            color, opacity = ((90, 115, 150), 1.0) if name == "table" else ((230, 190, 170), 0.85)
+            self.target.scene.add_mesh_simple(f"/subject/{name}", vertices.astype(np.float32), faces.astype(np.uint32),
+                                              color=color, opacity=opacity)  # fmt: skip
         self._trace.clear()
         self.status.content = f"**Scan** `{scan_id}` — starting"
         self.events.content = ""
@@ -148,7 +151,7 @@ class LiveView:
             path.write_text(scanning_robot_urdf(TOOL))
             self._urdf = yourdfpy.URDF.load(str(path), load_meshes=True, build_scene_graph=True)
         self.scenes: dict[int, ClientScene] = {}
-        self._subject: tuple[str, np.ndarray, np.ndarray] | None = None  # the running scan's neck (world)
+        self._subject: tuple[str, dict] | None = None  # the running scan's id and body meshes (world)
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
 
@@ -167,12 +170,10 @@ class LiveView:
     def watched(self) -> bool:
         return bool(self.scenes)
 
-    def show_subject(self, scan_id: str, neck_world_from_subject: np.ndarray, vertices: np.ndarray,
-                     faces: np.ndarray) -> None:  # fmt: skip
-        """A new scan: the subject's neck surface (subject frame → world), for every client."""
-        world = (neck_world_from_subject[:3, :3] @ vertices.T).T + neck_world_from_subject[:3, 3]
+    def show_subject(self, scan_id: str, meshes: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
+        """A new scan: the subject's body and the table (``Scene.body_meshes``), for every client."""
         with self._lock:
-            self._subject = (scan_id, world.astype(np.float32), faces.astype(np.uint32))
+            self._subject = (scan_id, meshes)
             for scene in self.scenes.values():
                 scene.show_subject(*self._subject)
 

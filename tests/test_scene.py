@@ -124,3 +124,29 @@ def test_a_link_touching_the_jaw_is_reported(subject, robot):
     target = scene.neck.probe_pose(top, scene.scan_line_angle_rad, 0.0)
     scene.reset(robot.inverse_kinematics(target).q)
     assert any(c.other == "head" for c in scene.robot_contacts)
+
+
+def test_the_body_meshes_cover_the_simulated_geoms(subject):
+    """What the 3D view draws is where the physics has the subject: every mesh vertex lies on
+    its geom's surface (ellipsoids, box), the neck on the neck surface's own mesh."""
+    from ultradp.sim.scene import Scene
+
+    scene = Scene(subject, seed=5)
+    try:
+        meshes = scene.body_meshes()
+        assert set(meshes) == {"torso", "neck", "head", "table"}
+        m, d = scene.model, scene.data
+        for name in ("torso", "head"):
+            g = m.geom(name).id
+            vertices, faces = meshes[name]
+            local = (vertices - d.geom_xpos[g]) @ d.geom_xmat[g].reshape(3, 3)  # world → geom frame
+            assert np.allclose(np.sum((local / m.geom_size[g]) ** 2, axis=1), 1.0)
+            assert faces.max() < len(vertices) and faces.shape[1] == 3
+        g = m.geom("table").id
+        local = (meshes["table"][0] - d.geom_xpos[g]) @ d.geom_xmat[g].reshape(3, 3)
+        assert np.allclose(np.abs(local), m.geom_size[g])
+        neck, _ = meshes["neck"]
+        assert np.allclose(neck.mean(axis=0), scene.world_from_subject[:3, :3] @ scene.neck.mesh()[0].mean(axis=0)
+                           + scene.world_from_subject[:3, 3])  # fmt: skip
+    finally:
+        scene.close()

@@ -410,5 +410,37 @@ class Scene:
         return frame_truth(self.anatomy, self.motion, self.neck, self.probe_transform(), self.contact, self.time,
                            labels, self.config.ultrasound)  # fmt: skip
 
+    def body_meshes(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """The subject's torso, neck and head and the table as triangle meshes in world, as
+        simulated now: name → (vertices N × 3 (m), faces M × 3). What the 3D view draws."""
+        m, d = self.model, self.data
+        vertices, faces = self.neck.mesh()
+        T = self.world_from_subject
+        meshes = {"neck": ((T[:3, :3] @ vertices.T).T + T[:3, 3], faces)}
+        sphere, sphere_faces = _unit_mesh("sphere")
+        cube, cube_faces = _unit_mesh("cube")
+        for name in ("torso", "head", "table"):
+            g = m.geom(name).id
+            local = (sphere if name != "table" else cube) * m.geom_size[g]
+            R, p = d.geom_xmat[g].reshape(3, 3), d.geom_xpos[g]
+            meshes[name] = ((R @ local.T).T + p, sphere_faces if name != "table" else cube_faces)
+        return meshes
+
     def close(self) -> None:
         self.camera.close()
+
+
+def _unit_mesh(kind: str, n: int = 24) -> tuple[np.ndarray, np.ndarray]:
+    """A unit sphere (radius 1, ``n`` segments) or cube (half-size 1) as a triangle mesh."""
+    if kind == "cube":
+        corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=float)
+        quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+        return corners, np.array([t for a, b, c, e in quads for t in ((a, b, c), (a, c, e))])
+    theta, phi = np.meshgrid(np.linspace(0, np.pi, n // 2 + 1), np.linspace(0, 2 * np.pi, n, endpoint=False))
+    vertices = np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)], -1)
+    rows, cols = n, n // 2 + 1
+    index = np.arange(rows * cols).reshape(rows, cols)
+    a, b = index[:, :-1], index[:, 1:]
+    c, e = np.roll(a, -1, axis=0), np.roll(b, -1, axis=0)
+    faces = np.concatenate([np.stack([a, b, e], -1).reshape(-1, 3), np.stack([a, e, c], -1).reshape(-1, 3)])
+    return vertices.reshape(-1, 3), faces
