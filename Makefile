@@ -6,8 +6,9 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
-# EGL for MuJoCo's headless rendering; PostgreSQL for the console's persistence tests.
-DEB_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri postgresql
+# EGL for MuJoCo's headless rendering; PostgreSQL for the console's persistence tests; dicom3tools'
+# dciodvfy for the DICOM export's test.
+DEB_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri postgresql dicom3tools
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
 export MUJOCO_GL := egl

@@ -20,17 +20,17 @@ import shutil
 import sys
 from contextlib import asynccontextmanager
 from datetime import timedelta
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import httpx
 import websockets.asyncio.client
 from fastapi import Depends, FastAPI, Header, Path, Query, Request, Response, WebSocket, WebSocketDisconnect
-from fastapi.responses import JSONResponse
+from fastapi.responses import FileResponse, JSONResponse
 from sqlalchemy import delete, select
 from sqlalchemy.exc import IntegrityError
 from starlette.concurrency import run_in_threadpool
 
-from server import problems
+from server import dicom, problems, replays
 from server.auth import (
     COOKIE,
     ROLES,
@@ -44,7 +44,7 @@ from server.auth import (
     open_session,
 )
 from server.db import AuditRow, Database, IdempotencyRow, ScanRow, SubjectRow, migrate, utcnow
-from server.manager import ScanManager, current_limits
+from server.manager import NotFound, ScanManager, current_limits
 from server.problems import Problem
 from server.schemas import (
     POLICY_SPEC,
@@ -73,6 +73,9 @@ ALL = ROLES
 WATCHERS = ("clinician", "operator", "integration")
 STARTERS = ("clinician", "integration")
 SCAN_ID = r"^[A-Za-z0-9-]+$"  # a UUID; anything else of these characters is a 404
+# The replays' scan id is looked up, never validated into a 422 or used as a path: anything that
+# names no scan (a traversal, an absurd id) is a 404.
+LookedUpId = Annotated[str, Path(description="the scan's id")]
 PRINTABLE = r"^[\x21-\x7e]+$"  # visible ASCII: no NUL, no spaces
 STATES = ("queued", "running", "retracting", "succeeded", "aborted", "failed", "interrupted")
 
@@ -150,6 +153,7 @@ def create_app(settings: ServerSettings, manager: ScanManager | None = None) -> 
     _admin_routes(api)
     _telemetry_routes(api)
     _view_routes(api)
+    _replay_routes(api)
     _doc_routes(api, app)
     return app
 
@@ -537,6 +541,56 @@ async def _until_disconnect(websocket: WebSocket) -> None:
     """Return when the client disconnects (what it sends is ignored)."""
     while (await websocket.receive())["type"] != "websocket.disconnect":
         pass
+
+
+# ------------------------------------------------------------------------------------ replays
+def _replay_routes(api: FastAPI) -> None:
+    def recorded(request: Request, scan_id: str) -> tuple[ScanRow, Any]:
+        if len(scan_id) > 64:
+            raise NotFound(f"no scan {scan_id[:64]!r}…", "scan_id")
+        row = request.app.state.manager.scan_row(scan_id)
+        return row, replays.recording(row, request.app.state.settings.recordings_dir)
+
+    missing = {404: {"description": "no such scan, or no recording"}, 409: {"description": "the scan still runs"}}
+
+    @api.get(PREFIX + "/scans/{scan_id}/replay", tags=["replays"], **access(*WATCHERS), responses=missing)
+    def replay(request: Request, scan_id: LookedUpId) -> JSONResponse:
+        """The recorded scan: per observation (10 Hz) time, probe pose, wrench and executed action;
+        the controller traces (100 Hz); safety events, metrics, summary and the judge's verdict.
+        Images: ``/replay/frames/{index}``; the ultrasound cine: ``/video``."""
+        row, episode = recorded(request, scan_id)
+        return JSONResponse(replays.replay_document(row, episode))
+
+    @api.get(PREFIX + "/scans/{scan_id}/replay/frames/{index}", tags=["replays"], **access(*WATCHERS),
+             response_class=Response, responses={**missing, 200: {"content": {"image/jpeg": {}}}})  # fmt: skip
+    def replay_frame(
+        request: Request,
+        scan_id: LookedUpId,
+        index: int,
+        image: Annotated[Literal["ultrasound", "camera"], Query()] = "ultrasound",
+    ) -> Response:
+        """Observation ``index``'s ultrasound (or ``image=camera``: wrist camera) image as JPEG."""
+        _, episode = recorded(request, scan_id)
+        return Response(replays.frame_jpeg(episode, index, image), media_type="image/jpeg")
+
+    @api.get(PREFIX + "/scans/{scan_id}/dicom", tags=["replays"], **access(*WATCHERS), response_class=Response,
+             responses={**missing, 200: {"content": {"application/dicom": {}}}})  # fmt: skip
+    def dicom_export(request: Request, scan_id: LookedUpId) -> Response:
+        """The ultrasound cine as a DICOM Ultrasound Multi-frame Image (Part 10 file): frame time,
+        the probe's physical spacing (US Region Calibration), identifiers from the subject, UIDs
+        stable across re-export."""
+        row, episode = recorded(request, scan_id)
+        caller = caller_of(request)
+        request.app.state.db.audit("scan_export", caller.token_id, caller.role, row.id, format="dicom")
+        return Response(dicom.export(row, episode), media_type="application/dicom",
+                        headers={"Content-Disposition": f'attachment; filename="{row.id}.dcm"'})  # fmt: skip
+
+    @api.get(PREFIX + "/scans/{scan_id}/video", tags=["replays"], **access(*WATCHERS), response_class=FileResponse,
+             responses={**missing, 200: {"content": {"video/mp4": {}}}})  # fmt: skip
+    def video(request: Request, scan_id: LookedUpId) -> FileResponse:
+        """The ultrasound cine as H.264 MP4 (yuv420p) at 10 frames/s, one frame per observation."""
+        row, episode = recorded(request, scan_id)
+        return FileResponse(replays.cine_mp4(episode), media_type="video/mp4", filename=f"{row.id}.mp4")
 
 
 # ------------------------------------------------------------------------------------ 3D view

@@ -1,0 +1,134 @@
+"""Replays (issue 10): the recorded scan equals what the telemetry showed live, its cine is H.264
+at the scan's frame count and rate, frames come as JPEG, the DICOM export reads back and passes
+dicom3tools' dciodvfy, and no id reaches a file."""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import subprocess
+
+import av
+import cv2
+import numpy as np
+import pydicom
+import pytest
+from live_server import LiveServer, wait_terminal
+from websockets.sync.client import connect
+
+from ultradp.sim.env import EnvConfig
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    live = LiveServer(tmp_path_factory.mktemp("console"), "--unpaced").start()
+    yield live
+    live.kill()
+
+
+@pytest.fixture(scope="module")
+def watched(server):
+    """A scan watched live from start to end: its id and every telemetry frame received."""
+    headers = {"Authorization": f"Bearer {server.tokens['operator']}"}
+    with connect(f"{server.url.replace('http', 'ws')}/api/v1/telemetry", additional_headers=headers,
+                 open_timeout=10, max_size=2**22) as ws, server.client("clinician") as client:  # fmt: skip
+        body = {"subject": "default", "policy": "scripted", "options": {"max_duration_s": 6.0, "seed": 2}}
+        scan_id = client.post("/scans", json=body).json()["id"]
+        frames = []
+        while True:
+            message = json.loads(ws.recv(timeout=120))
+            if message["type"] == "frame" and message["scan_id"] == scan_id:
+                frames.append(message)
+            if message["type"] == "event" and message["scan_id"] == scan_id and message.get("end_reason"):
+                break
+        wait_terminal(client, scan_id)
+    return scan_id, frames
+
+
+def test_the_replay_equals_what_the_telemetry_showed_live(server, watched):
+    scan_id, frames = watched
+    with server.client("operator") as client:
+        replay = client.get(f"/scans/{scan_id}/replay").raise_for_status().json()
+        scan = client.get(f"/scans/{scan_id}").json()
+    obs = replay["observations"]
+    t = np.asarray(obs["t"])
+    assert replay["frames"] == len(t) >= 60 and len(frames) >= 5
+    for frame in frames:
+        (index,) = np.flatnonzero(np.isclose(t, frame["t"]))
+        assert obs["wrench"][index][2] == pytest.approx(frame["fz_n"], abs=1e-9)
+        assert obs["wrench"][index][3:] == pytest.approx(frame["torque_nm"], abs=1e-9)
+    traces = replay["traces"]
+    assert len(traces["t"]) == pytest.approx(10 * len(t), abs=20)  # 100 Hz beside 10 Hz
+    assert (replay["state"], replay["end_reason"]) == (scan["state"], scan["end_reason"])
+    for key in ("success", "failure"):
+        assert replay["verdict"][key] == scan["verdict"][key]
+    assert [e["kind"] for e in replay["safety_events"]] == [e["kind"] for e in scan["safety_events"]]
+
+
+def test_the_cine_is_h264_at_the_scans_frame_count_and_rate(server, watched):
+    scan_id, _ = watched
+    with server.client("clinician") as client:
+        replay = client.get(f"/scans/{scan_id}/replay").json()
+        response = client.get(f"/scans/{scan_id}/video")
+    assert response.status_code == 200 and response.headers["content-type"] == "video/mp4"
+    with av.open(io.BytesIO(response.content)) as container:
+        stream = container.streams.video[0]
+        assert stream.codec_context.name == "h264" and stream.average_rate == 10
+        decoded = [f.to_ndarray(format="gray") for f in container.decode(stream)]
+    assert len(decoded) == replay["frames"]
+
+
+def test_frames_come_as_jpeg_and_match_the_live_ones(server, watched):
+    scan_id, frames = watched
+    with server.client("operator") as client:
+        t = np.asarray(client.get(f"/scans/{scan_id}/replay").json()["observations"]["t"])
+        live = frames[len(frames) // 2]
+        (index,) = np.flatnonzero(np.isclose(t, live["t"]))
+        for image, key in (("ultrasound", "ultrasound_jpeg"), ("camera", "camera_jpeg")):
+            response = client.get(f"/scans/{scan_id}/replay/frames/{index}", params={"image": image})
+            assert response.headers["content-type"] == "image/jpeg"
+            replayed = cv2.imdecode(np.frombuffer(response.content, np.uint8), cv2.IMREAD_UNCHANGED)
+            shown = cv2.imdecode(np.frombuffer(base64.b64decode(live[key]), np.uint8), cv2.IMREAD_UNCHANGED)
+            assert replayed.shape[:2] == shown.shape[:2]
+            assert np.abs(replayed.astype(float) - shown.astype(float)).mean() < 4.0  # two JPEG encodings
+
+
+def test_no_id_reaches_a_file_and_raters_see_no_open_replay(server, watched):
+    scan_id, _ = watched
+    with server.client("operator") as client:
+        for path in ("/scans/no-such-scan/replay", "/scans/..%2F..%2F..%2Fetc%2Fpasswd/replay",
+                     "/scans/%2E%2E/video", f"/scans/{'x' * 5000}/replay", "/scans/tokens.txt/video",
+                     f"/scans/{scan_id}/replay/frames/99999", f"/scans/{scan_id}/replay/frames/-1"):  # fmt: skip
+            response = client.get(path)
+            assert response.status_code == 404, (path, response.status_code, response.text[:200])
+            assert response.headers["content-type"] == "application/problem+json"
+    with server.client("rater") as rater:
+        assert rater.get(f"/scans/{scan_id}/replay").status_code == 403
+
+
+def test_the_dicom_export_reads_back_and_passes_dciodvfy(server, watched, tmp_path):
+    scan_id, _ = watched
+    with server.client("operator") as client:
+        replay = client.get(f"/scans/{scan_id}/replay").json()
+        scan = client.get(f"/scans/{scan_id}").json()
+        first, again = (client.get(f"/scans/{scan_id}/dicom") for _ in range(2))
+    assert first.status_code == 200 and first.headers["content-type"] == "application/dicom"
+    ds = pydicom.dcmread(io.BytesIO(first.content))
+    assert ds.SOPClassUID == "1.2.840.10008.5.1.4.1.1.3.1" and ds.Modality == "US"
+    assert int(ds.NumberOfFrames) == replay["frames"] and ds.pixel_array.shape == (replay["frames"], 128, 128)
+    assert float(ds.FrameTime) == 100.0 and ds.TimezoneOffsetFromUTC == "+0000"
+    region = ds.SequenceOfUltrasoundRegions[0]
+    us = EnvConfig().scene.ultrasound
+    assert region.PhysicalUnitsXDirection == 3 and region.PhysicalDeltaX == pytest.approx(us.lateral_spacing_m * 100)
+    assert region.PhysicalDeltaY == pytest.approx(us.depth_m / us.height_px * 100)
+    assert ds.PatientID == scan["subject"]["id"] and ds.PatientSex == "F"
+    reread = pydicom.dcmread(io.BytesIO(again.content))  # a re-export: the same study, series and instance
+    for key in ("StudyInstanceUID", "SeriesInstanceUID", "SOPInstanceUID"):
+        assert reread[key].value == ds[key].value
+    assert np.array_equal(reread.pixel_array, ds.pixel_array)
+    path = tmp_path / "scan.dcm"
+    path.write_bytes(first.content)
+    checked = subprocess.run(["dciodvfy", str(path)], capture_output=True, text=True, timeout=60)
+    errors = [line for line in (checked.stdout + checked.stderr).splitlines() if line.startswith("Error")]
+    assert not errors, "\n".join(errors)
