@@ -192,7 +192,8 @@ class RobotProcess:
         # Not a daemon: its policies run in processes of their own. It stops with the manager, or
         # dies with the server's process.
         self._process = self._context.Process(target=robot_main, name="ultradp-robot", daemon=False,
-                                              args=(self._jobs, self._messages, self.shared, self.paced))  # fmt: skip
+                                              args=(self._jobs, self._messages, self.shared, self.paced,
+                                                    os.getpid()))  # fmt: skip
         self._process.start()
 
     @property
@@ -236,9 +237,9 @@ class RobotProcess:
 
 
 # ------------------------------------------------------------------------------- in the process
-def robot_main(jobs: Any, messages: Any, shared: Shared, paced: bool) -> None:
-    """The process: load, say ``ready``, then run each job until ``None``."""
-    die_with_parent()
+def robot_main(jobs: Any, messages: Any, shared: Shared, paced: bool, server_pid: int) -> None:
+    """The process: load, say ``ready``, then run each job until ``None`` (or the server is gone)."""
+    die_with_parent(server_pid)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     try:
@@ -256,7 +257,7 @@ def robot_main(jobs: Any, messages: Any, shared: Shared, paced: bool) -> None:
         warm_up(load_subject("default"))  # the compiled numerics load before the first scan's clock starts
     policies: dict[str, Policy] = {}
     messages.put(("ready", None))
-    while (job := jobs.get()) is not None:
+    while (job := _next_job(jobs, server_pid)) is not None:
         try:
             messages.put(("done", {"summary": _scan(job, shared, messages, pacer, policies)}))
         except Exception as error:  # the scan ends as a crash, its recording kept; the process goes on
@@ -264,6 +265,16 @@ def robot_main(jobs: Any, messages: Any, shared: Shared, paced: bool) -> None:
     for policy in policies.values():
         if hasattr(policy, "close"):
             policy.close()
+
+
+def _next_job(jobs: Any, server_pid: int) -> dict[str, Any] | None:
+    """The next job; None when told to stop or when the server's process is gone."""
+    while os.getppid() == server_pid:
+        try:
+            return jobs.get(timeout=1.0)
+        except queue.Empty:
+            continue
+    return None
 
 
 def _scan(job: dict[str, Any], shared: Shared, messages: Any, pacer: Any, policies: dict[str, Policy]) -> dict:

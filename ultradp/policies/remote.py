@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import ctypes
 import multiprocessing as mp
+import os
 import pickle
 import signal
 from collections.abc import Sequence
@@ -34,8 +35,8 @@ class RemotePolicy:
     def __init__(self, spec: str, threads: int = 1):
         context = mp.get_context("spawn")
         self._conn, theirs = context.Pipe()
-        self._process = context.Process(target=_serve, args=(theirs, spec, threads), name=f"policy {spec}",
-                                        daemon=True)  # fmt: skip
+        self._process = context.Process(target=_serve, args=(theirs, spec, threads, os.getpid()),
+                                        name=f"policy {spec}", daemon=True)  # fmt: skip
         self._process.start()
         theirs.close()
         info = self._receive()
@@ -79,17 +80,20 @@ class RemotePolicy:
         return value
 
 
-def die_with_parent() -> None:
-    """Linux: SIGKILL this process when its parent dies (SIGKILLed included)."""
+def die_with_parent(parent_pid: int) -> None:
+    """Linux: SIGKILL this process when its parent (``parent_pid``) dies, SIGKILLed included;
+    exit at once if it died already (while this process was starting)."""
     try:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
     except OSError:
         pass
+    if os.getppid() != parent_pid:
+        os._exit(0)
 
 
-def _serve(conn: Any, spec: str, threads: int) -> None:
+def _serve(conn: Any, spec: str, threads: int, parent_pid: int) -> None:
     """The policy process: make the policy, then answer ``reset``/``act``/``diagnostics``."""
-    die_with_parent()
+    die_with_parent(parent_pid)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # its caller ends it
     import torch
 
