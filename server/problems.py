@@ -44,6 +44,53 @@ def problem_response(status: int, detail: str, errors: list[dict], headers: dict
     return JSONResponse(body, status_code=status, media_type=MEDIA_TYPE, headers=headers)
 
 
+MAX_BODY_BYTES = 1 << 20  # the largest request body accepted (1 MiB: a subject document is ≈2 kB)
+
+
+class BodyLimit:
+    """ASGI middleware: a request body over ``limit`` bytes is refused with 413 — by its
+    Content-Length before the route runs, or, sent without one, once the bytes pass the limit:
+    the route then sees the body end there, and whatever it answers is replaced by the 413."""
+
+    def __init__(self, app, limit: int = MAX_BODY_BYTES):
+        self.app, self.limit = app, limit
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        declared = dict(scope["headers"]).get(b"content-length")
+        if declared is not None and (not declared.isdigit() or int(declared) > self.limit):
+            return await self._refuse(scope, receive, send)
+        received, exceeded = 0, False
+
+        async def limited():
+            nonlocal received, exceeded
+            if exceeded:
+                return {"type": "http.disconnect"}
+            message = await receive()
+            received += len(message.get("body", b""))
+            if received > self.limit:
+                exceeded = True
+                return {"type": "http.request", "body": b"", "more_body": False}
+            return message
+
+        async def unless_exceeded(message):
+            nonlocal started
+            if not exceeded or started:  # a response already begun is not cut off
+                started = started or message["type"] == "http.response.start"
+                await send(message)
+
+        started = False
+        await self.app(scope, limited, unless_exceeded)
+        if exceeded and not started:
+            await self._refuse(scope, receive, send)
+
+    async def _refuse(self, scope, receive, send):
+        detail = f"the request body is over {self.limit} bytes"
+        response = problem_response(413, detail, [{"field": "body", "message": detail}], instance=scope["path"])
+        await response(scope, receive, send)
+
+
 def _one(status: int, detail: str, field: str, request: Request, headers=None) -> JSONResponse:
     return problem_response(status, detail, [{"field": field, "message": detail}], headers, request.url.path)
 
@@ -56,7 +103,8 @@ def _validation_field(loc: tuple) -> str:
 
 
 def install(app: FastAPI) -> None:
-    """Register the handlers that turn every failure into a problem document."""
+    """Register the handlers that turn every failure into a problem document, and the body limit."""
+    app.add_middleware(BodyLimit)
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, error: RequestValidationError):

@@ -132,3 +132,16 @@ def test_the_dicom_export_reads_back_and_passes_dciodvfy(server, watched, tmp_pa
     checked = subprocess.run(["dciodvfy", str(path)], capture_output=True, text=True, timeout=60)
     errors = [line for line in (checked.stdout + checked.stderr).splitlines() if line.startswith("Error")]
     assert not errors, "\n".join(errors)
+
+
+def test_an_oversized_body_is_refused_before_the_route_runs(server):
+    with server.client("clinician") as client:
+        before = client.get("/subjects").json()
+        huge = {"id": "huge", "notes": "x" * (2 << 20)}
+        declared = client.post("/subjects", json=huge)  # with its Content-Length
+        streamed = client.post("/subjects", content=(b"x" * 65536 for _ in range(40)),  # chunked, no length
+                               headers={"Content-Type": "application/json"})  # fmt: skip
+        for response in (declared, streamed):
+            assert response.status_code == 413, response.text[:200]
+            assert response.json()["errors"][0]["field"] == "body"
+        assert client.get("/subjects").json() == before  # nothing changed
