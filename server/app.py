@@ -18,6 +18,7 @@ import os
 import pathlib
 import shutil
 import sys
+import uuid
 from contextlib import asynccontextmanager
 from datetime import timedelta
 from typing import Annotated, Any, Literal
@@ -30,7 +31,7 @@ from sqlalchemy import delete, select
 from sqlalchemy.exc import IntegrityError
 from starlette.concurrency import run_in_threadpool
 
-from server import dicom, problems, replays
+from server import dicom, fhir, problems, replays
 from server.auth import (
     COOKIE,
     ROLES,
@@ -43,8 +44,8 @@ from server.auth import (
     close_session,
     open_session,
 )
-from server.db import AuditRow, Database, IdempotencyRow, ScanRow, SubjectRow, migrate, utcnow
-from server.manager import NotFound, ScanManager, current_limits
+from server.db import AuditRow, Database, IdempotencyRow, QuestionnaireRow, ScanRow, SubjectRow, migrate, utcnow
+from server.manager import TERMINAL, NotFound, ScanManager, current_limits
 from server.problems import Problem
 from server.schemas import (
     POLICY_SPEC,
@@ -72,6 +73,7 @@ MIN_FREE_BYTES = 256 * 2**20  # a 90 s scan records ≈ 30 MB
 ALL = ROLES
 WATCHERS = ("clinician", "operator", "integration")
 STARTERS = ("clinician", "integration")
+QUESTIONNAIRE_ROLES = ("clinician", "integration")  # record, submit and read questionnaires (brief §10)
 SCAN_ID = r"^[A-Za-z0-9-]+$"  # a UUID; anything else of these characters is a 404
 # The replays' scan id is looked up, never validated into a 422 or used as a path: anything that
 # names no scan (a traversal, an absurd id) is a 404.
@@ -154,6 +156,7 @@ def create_app(settings: ServerSettings, manager: ScanManager | None = None) -> 
     _telemetry_routes(api)
     _view_routes(api)
     _replay_routes(api)
+    _questionnaire_routes(api)
     _doc_routes(api, app)
     return app
 
@@ -591,6 +594,88 @@ def _replay_routes(api: FastAPI) -> None:
         """The ultrasound cine as H.264 MP4 (yuv420p) at 10 frames/s, one frame per observation."""
         row, episode = recorded(request, scan_id)
         return FileResponse(replays.cine_mp4(episode), media_type="video/mp4", filename=f"{row.id}.mp4")
+
+
+# ----------------------------------------------------------------------------- questionnaires
+def _questionnaire_routes(api: FastAPI) -> None:
+    fhir_json = {"content": {fhir.MEDIA_TYPE: {}}}
+
+    def fhir_response(resource: dict[str, Any], status: int = 200, **headers: str) -> JSONResponse:
+        return JSONResponse(resource, status_code=status, media_type=fhir.MEDIA_TYPE, headers=headers or None)
+
+    @api.get(PREFIX + "/fhir/metadata", tags=["questionnaires"], **access(*QUESTIONNAIRE_ROLES),
+             responses={200: fhir_json})  # fmt: skip
+    def capability_statement() -> JSONResponse:
+        """The FHIR R4 CapabilityStatement of this small FHIR base."""
+        return fhir_response(fhir.CAPABILITY_STATEMENT)
+
+    @api.get(PREFIX + "/fhir/Questionnaire/{questionnaire_id}", tags=["questionnaires"],
+             **access(*QUESTIONNAIRE_ROLES), responses={200: fhir_json})  # fmt: skip
+    def questionnaire(questionnaire_id: str) -> JSONResponse:
+        """The comfort questionnaire (``ultradp-comfort``) as a FHIR R4 Questionnaire."""
+        if questionnaire_id != fhir.QUESTIONNAIRE["id"]:
+            return fhir_response(fhir.operation_outcome([fhir.issue("Questionnaire.id",
+                                 f"no Questionnaire {questionnaire_id[:64]!r}", "not-found")]), 404)  # fmt: skip
+        return fhir_response(fhir.QUESTIONNAIRE)
+
+    @api.post(PREFIX + "/fhir/QuestionnaireResponse", tags=["questionnaires"], status_code=201,
+              **access(*QUESTIONNAIRE_ROLES), responses={201: fhir_json, 400: fhir_json, 422: fhir_json})  # fmt: skip
+    async def create_response(request: Request) -> JSONResponse:
+        """Record a QuestionnaireResponse (``application/fhir+json``): validated against the
+        questionnaire, linked to its finished scan (``partOf: Procedure/<scan id>``) and subject
+        (``subject: Patient/<id>``). Faults come back as an OperationOutcome naming the element."""
+        try:
+            resource = json.loads(await request.body())
+        except (ValueError, UnicodeDecodeError):
+            return fhir_response(fhir.operation_outcome([fhir.issue("QuestionnaireResponse", "the body is not JSON",
+                                                                    "structure")]), 400)  # fmt: skip
+        return await run_in_threadpool(_record_response, request, resource)
+
+    def _record_response(request: Request, resource: Any) -> JSONResponse:
+        manager, caller = request.app.state.manager, caller_of(request)
+
+        def scan_subject(scan_id: str) -> str | None:
+            try:
+                row = manager.scan_row(scan_id)
+            except NotFound:
+                return None
+            return row.subject_id if row.state in TERMINAL else None
+
+        try:
+            scan_id, answers = fhir.validate_response(resource, scan_subject)
+        except fhir.FhirInvalid as invalid:
+            return fhir_response(fhir.operation_outcome(invalid.issues), invalid.status)
+        scan = manager.scan_row(scan_id)
+        response_id = str(uuid.uuid4())
+        stored = {**resource, "id": response_id, "meta": {"lastUpdated": utcnow().isoformat()}}
+        with request.app.state.db.session() as s:
+            s.add(QuestionnaireRow(id=response_id, scan_id=scan_id, subject_id=scan.subject_id, policy=scan.policy,
+                                   answers=answers, resource=stored, created_by=caller.token_id))  # fmt: skip
+        request.app.state.db.audit("questionnaire", caller.token_id, caller.role, scan_id, response=response_id)
+        return fhir_response(stored, 201, Location=f"{PREFIX}/fhir/QuestionnaireResponse/{response_id}")
+
+    @api.get(PREFIX + "/fhir/QuestionnaireResponse/{response_id}", tags=["questionnaires"],
+             **access(*QUESTIONNAIRE_ROLES), responses={200: fhir_json, 404: fhir_json})  # fmt: skip
+    def read_response(request: Request, response_id: str) -> JSONResponse:
+        """A recorded QuestionnaireResponse, as stored."""
+        with request.app.state.db.session() as s:
+            row = s.get(QuestionnaireRow, response_id[:36])
+        if row is None:
+            return fhir_response(fhir.operation_outcome([fhir.issue("QuestionnaireResponse.id",
+                                 f"no QuestionnaireResponse {response_id[:64]!r}", "not-found")]), 404)  # fmt: skip
+        return fhir_response(row.resource)
+
+    @api.get(PREFIX + "/questionnaires/summary", tags=["questionnaires"], **access(*QUESTIONNAIRE_ROLES),
+             responses={200: {"content": {"application/json": {}, "image/png": {}}}})  # fmt: skip
+    def questionnaire_summary(request: Request, format: Literal["json", "png"] = "json") -> Response:  # noqa: A002
+        """Per policy and scale: mean, spread (sample sd) and n of the recorded answers;
+        ``format=png``: the same as a bar chart (mean ± sd), as the paper's figure."""
+        with request.app.state.db.session() as s:
+            rows = [(r.policy, r.answers) for r in s.scalars(select(QuestionnaireRow))]
+        document = fhir.summary(rows)
+        if format == "png":
+            return Response(fhir.summary_png(document), media_type="image/png")
+        return JSONResponse(document)
 
 
 # ------------------------------------------------------------------------------------ 3D view

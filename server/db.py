@@ -1,5 +1,5 @@
-"""The console's database: scans, subjects, tokens, sessions, idempotency keys, the audit log
-and settings (SQLAlchemy 2; SQLite in WAL mode by default, PostgreSQL by ``DATABASE_URL``).
+"""The console's database: scans, subjects, tokens, sessions, idempotency keys, the audit log,
+questionnaire responses and settings (SQLAlchemy 2; SQLite in WAL mode by default, PostgreSQL by ``DATABASE_URL``).
 
 The schema is owned by the Alembic migrations in ``server/migrations``, applied at start
 (:func:`migrate`); the tables below mirror them and a test checks that the two agree. Times are
@@ -110,6 +110,20 @@ class AuditRow(Base):
     action: Mapped[str] = mapped_column(String(32), index=True)
     target: Mapped[str | None] = mapped_column(String(200))
     detail: Mapped[dict[str, Any]] = mapped_column(default=dict)
+
+
+class QuestionnaireRow(Base):
+    """A comfort questionnaire answered after a scan (a FHIR QuestionnaireResponse, validated)."""
+
+    __tablename__ = "questionnaire_responses"
+    id: Mapped[str] = mapped_column(String(36), primary_key=True)
+    scan_id: Mapped[str] = mapped_column(String(36), index=True)
+    subject_id: Mapped[str] = mapped_column(String(64), index=True)
+    policy: Mapped[str] = mapped_column(String(200), index=True)  # the scan's, for the summaries
+    answers: Mapped[dict[str, Any]] = mapped_column()  # linkId → value
+    resource: Mapped[dict[str, Any]] = mapped_column()  # the QuestionnaireResponse as stored (id, meta)
+    created_by: Mapped[str] = mapped_column(String(36))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
 class SettingRow(Base):

@@ -42,6 +42,7 @@ def snapshot(live: LiveServer) -> dict:
             "tokens": sorted(c.exec_driver_sql("SELECT id, revoked_at FROM tokens").fetchall()),
             "sessions": c.exec_driver_sql("SELECT count(*) FROM sessions").scalar(),
             "audit": c.exec_driver_sql("SELECT count(*) FROM audit_log").scalar(),
+            "questionnaires": c.exec_driver_sql("SELECT count(*) FROM questionnaire_responses").scalar(),
         }
     engine.dispose()
     return state
@@ -53,11 +54,16 @@ def check(case, live: LiveServer) -> None:
         response = case.call(base_url=live.url, headers={"Authorization": f"Bearer {live.tokens[role]}"})
         assert response.status_code < 500, (case.as_curl_command(), response.text)
         if 400 <= response.status_code < 500:
-            content_type = {k.lower(): v for k, v in response.headers.items()}["content-type"]
-            assert content_type[0].startswith("application/problem+json"), response.text
-            problem = response.json()
-            assert problem["status"] == response.status_code and problem["detail"]
-            assert problem["errors"] and all(e["field"] and e["message"] for e in problem["errors"]), problem
+            content_type = {k.lower(): v for k, v in response.headers.items()}["content-type"][0]
+            if content_type.startswith("application/fhir+json"):  # the FHIR routes answer in FHIR's terms
+                outcome = response.json()
+                assert outcome["resourceType"] == "OperationOutcome", response.text
+                assert outcome["issue"] and all(i["diagnostics"] and i["expression"] for i in outcome["issue"])
+            else:
+                assert content_type.startswith("application/problem+json"), response.text
+                problem = response.json()
+                assert problem["status"] == response.status_code and problem["detail"]
+                assert problem["errors"] and all(e["field"] and e["message"] for e in problem["errors"]), problem
             assert snapshot(live) == before, (case.as_curl_command(), response.status_code)
 
 
