@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import httpx
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 TERMINAL = ("succeeded", "aborted", "failed", "interrupted")
@@ -74,6 +75,18 @@ class LiveServer:
     def kill(self) -> None:
         self.process.kill()
         self.process.wait(10)
+
+
+def module_server(*args: str):
+    """A module-scoped ``server`` fixture: one live console started with ``args`` for the module."""
+
+    @pytest.fixture(scope="module")
+    def server(tmp_path_factory):
+        live = LiveServer(tmp_path_factory.mktemp("console"), *args).start()
+        yield live
+        live.kill()
+
+    return server
 
 
 def wait_for(client: httpx.Client, scan_id: str, predicate, timeout_s: float = 180.0, what: str = "") -> dict:

@@ -11,9 +11,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import httpx
-import pytest
 from fastapi.routing import APIRoute, APIWebSocketRoute
-from live_server import ROOT, LiveServer
+from live_server import ROOT, LiveServer, module_server
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
@@ -49,11 +48,7 @@ def app_routes(tmp_path: Path) -> dict[tuple[str, str], list[str]]:
     return routes
 
 
-@pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    live = LiveServer(tmp_path_factory.mktemp("console"), "--unpaced").start()
-    yield live
-    live.kill()
+server = module_server("--unpaced")
 
 
 @dataclass

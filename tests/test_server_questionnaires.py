@@ -6,18 +6,14 @@ from __future__ import annotations
 import statistics
 
 import pytest
-from live_server import LiveServer, wait_terminal
+from live_server import module_server, wait_terminal
 
 from server.fhir import CANONICAL, summary
 
 FHIR = {"Content-Type": "application/fhir+json"}
 
 
-@pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    live = LiveServer(tmp_path_factory.mktemp("console"), "--unpaced").start()
-    yield live
-    live.kill()
+server = module_server("--unpaced")
 
 
 @pytest.fixture(scope="module")

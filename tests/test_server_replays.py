@@ -14,17 +14,12 @@ import cv2
 import numpy as np
 import pydicom
 import pytest
-from live_server import LiveServer, wait_terminal
+from live_server import module_server, wait_terminal
 from websockets.sync.client import connect
 
 from ultradp.sim.env import EnvConfig
 
-
-@pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    live = LiveServer(tmp_path_factory.mktemp("console"), "--unpaced").start()
-    yield live
-    live.kill()
+server = module_server("--unpaced")
 
 
 @pytest.fixture(scope="module")
@@ -79,19 +74,30 @@ def test_the_cine_is_h264_at_the_scans_frame_count_and_rate(server, watched):
     assert len(decoded) == replay["frames"]
 
 
+def _decoded(data: bytes) -> np.ndarray:
+    return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED).astype(float)
+
+
+def _same_picture(a: np.ndarray, b: np.ndarray) -> bool:
+    """Two JPEG encodings of one image: the same picture, not the same pixels (speckle)."""
+    if a.shape != b.shape:
+        return False
+    if a.std() < 1.0 or b.std() < 1.0:  # a blank frame (no contact, a black camera)
+        return abs(a.mean() - b.mean()) < 2.0
+    return np.corrcoef(a.ravel(), b.ravel())[0, 1] > 0.9
+
+
 def test_frames_come_as_jpeg_and_match_the_live_ones(server, watched):
     scan_id, frames = watched
     with server.client("operator") as client:
         t = np.asarray(client.get(f"/scans/{scan_id}/replay").json()["observations"]["t"])
-        live = frames[len(frames) // 2]
-        (index,) = np.flatnonzero(np.isclose(t, live["t"]))
-        for image, key in (("ultrasound", "ultrasound_jpeg"), ("camera", "camera_jpeg")):
-            response = client.get(f"/scans/{scan_id}/replay/frames/{index}", params={"image": image})
-            assert response.headers["content-type"] == "image/jpeg"
-            replayed = cv2.imdecode(np.frombuffer(response.content, np.uint8), cv2.IMREAD_UNCHANGED)
-            shown = cv2.imdecode(np.frombuffer(base64.b64decode(live[key]), np.uint8), cv2.IMREAD_UNCHANGED)
-            assert replayed.shape[:2] == shown.shape[:2]
-            assert np.abs(replayed.astype(float) - shown.astype(float)).mean() < 4.0  # two JPEG encodings
+        for live in (frames[len(frames) // 2], max(frames, key=lambda f: _decoded(
+                base64.b64decode(f["ultrasound_jpeg"])).std())):  # fmt: skip
+            (index,) = np.flatnonzero(np.isclose(t, live["t"]))
+            for image, key in (("ultrasound", "ultrasound_jpeg"), ("camera", "camera_jpeg")):
+                response = client.get(f"/scans/{scan_id}/replay/frames/{index}", params={"image": image})
+                assert response.headers["content-type"] == "image/jpeg"
+                assert _same_picture(_decoded(response.content), _decoded(base64.b64decode(live[key]))), (image, index)
 
 
 def test_no_id_reaches_a_file_and_raters_see_no_open_replay(server, watched):

@@ -13,7 +13,7 @@ from datetime import datetime
 import numpy as np
 import pytest
 import sqlalchemy
-from live_server import LiveServer, wait_for, wait_terminal
+from live_server import LiveServer, module_server, wait_for, wait_terminal
 
 from server.schemas import ScanCreate
 from ultradp.control.safety import SafetyLimits
@@ -26,11 +26,7 @@ from ultradp.sim.subject import load_subject
 EXPERT = {"subject": "default", "policy": "expert"}
 
 
-@pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    live = LiveServer(tmp_path_factory.mktemp("console"), "--unpaced", "--fault-injection").start()
-    yield live
-    live.kill()
+server = module_server("--unpaced", "--fault-injection")
 
 
 @pytest.fixture

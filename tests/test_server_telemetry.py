@@ -12,7 +12,7 @@ import cv2
 import httpx
 import numpy as np
 import pytest
-from live_server import LiveServer, wait_for, wait_terminal
+from live_server import LiveServer, module_server, wait_for, wait_terminal
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
@@ -22,11 +22,7 @@ TERMINAL = ("succeeded", "aborted", "failed")
 SHORT = {"subject": "default", "policy": "scripted", "options": {"max_duration_s": 3.0}}
 
 
-@pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    live = LiveServer(tmp_path_factory.mktemp("console"), "--unpaced").start()
-    yield live
-    live.kill()
+server = module_server("--unpaced")
 
 
 def stream(server: LiveServer, role: str = "clinician", since: int | None = None, **headers):

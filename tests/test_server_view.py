@@ -12,7 +12,7 @@ import msgspec
 import numpy as np
 import pytest
 import viser
-from live_server import LiveServer, wait_terminal
+from live_server import module_server, wait_terminal
 from viser._messages import ViewerCameraMessage
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
@@ -22,12 +22,7 @@ from server.robot import artery_column
 from server.view import ClientScene, LiveView, ViewFrame, mark_column
 from ultradp.policies.visual_servo import VisualServoPolicy
 
-
-@pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    live = LiveServer(tmp_path_factory.mktemp("console"), "--unpaced").start()
-    yield live
-    live.kill()
+server = module_server("--unpaced")
 
 
 def listening_addresses(pid: int) -> list[tuple[str, int]]:
