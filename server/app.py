@@ -61,6 +61,7 @@ from server.schemas import (
     scan_summary,
 )
 from server.settings import ServerSettings
+from server.webhooks import Webhook, completed_event
 from ultradp import __version__
 from ultradp.policies.registry import LEARNED, POLICIES, checkpoint_path
 from ultradp.sim.subject import Subject, load_subject, subject_names
@@ -144,6 +145,9 @@ def create_app(settings: ServerSettings, manager: ScanManager | None = None) -> 
         return authenticate(db, request.method, request.headers.get("authorization"), request.cookies.get(COOKIE),
                             request.headers.get("origin"), own_origins(request))  # fmt: skip
 
+    if settings.webhook_url:
+        webhook = Webhook(settings.webhook_url)
+        app.state.manager.on_ended = lambda row: webhook.send(completed_event(row))
     app.state.authenticate = authenticate_request
     problems.install(app)
     api = app  # routes carry the full path: the route × role test enumerates app.routes

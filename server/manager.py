@@ -31,6 +31,7 @@ import threading
 import time
 import uuid
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -109,6 +110,7 @@ class ScanManager:
         self.db = db
         self.telemetry = telemetry or Telemetry()
         self.view = None  # a server.view.LiveView, set by the app when the 3D view runs
+        self.on_ended: Callable[[ScanRow], None] | None = None  # told of every scan that ends (webhooks)
         self.recordings = recordings
         self.robot_process = RobotProcess(paced)
         self.fault_injection = fault_injection
@@ -388,6 +390,7 @@ class ScanManager:
                     if summary is not None:
                         row.summary = jsonable(summary)
                         row.safety_events = jsonable(summary["safety_events"])
+                self._ended(scan_id)
                 return
             except Exception as error:
                 log.warning("scan %s: terminal state not written, attempt %d (%s)", scan_id, attempt + 1, error)
@@ -398,6 +401,14 @@ class ScanManager:
             row = s.scalars(select(ScanRow).where(ScanRow.id == scan_id)).one()
             row.state, row.end_reason, row.ended_at = state, end_reason, utcnow()
         self.telemetry.publish_event("state", scan_id, state=state, end_reason=end_reason)
+        self._ended(scan_id)
+
+    def _ended(self, scan_id: str) -> None:
+        if self.on_ended is not None:
+            try:
+                self.on_ended(self.scan_row(scan_id))
+            except Exception:  # a listener's fault never reaches the scan loop
+                log.exception("scan %s: the end listener failed", scan_id)
 
     def _cancel_queue(self, reason: str) -> None:
         """End every queued scan ``aborted`` with ``reason``; a job leaves the queue once its row says so."""

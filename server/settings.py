@@ -22,6 +22,7 @@ class ServerSettings(BaseModel):
     unpaced: bool = Field(False, description="run scans as fast as possible instead of in real time (tests)")
     fault_injection: bool = Field(False, description="accept options.faults (tests, the reliability campaign)")
     view: bool = Field(True, description="run the Viser 3D view (on 127.0.0.1, proxied at /api/v1/view/)")
+    webhook_url: str = Field("", description="POSTed a scan.completed event when a scan ends (ULTRADP_WEBHOOK_URL)")
     allowed_origins: list[str] = Field(
         default_factory=list,
         description="origins besides http(s)://127.0.0.1|localhost:<port> (a reverse proxy's; ULTRADP_ALLOWED_ORIGINS)",
@@ -41,12 +42,15 @@ class ServerSettings(BaseModel):
 
     @classmethod
     def from_env(cls, **overrides) -> ServerSettings:
-        """Settings from ``ULTRADP_DATA`` and ``DATABASE_URL``, then ``overrides`` (non-None flags)."""
+        """Settings from ``ULTRADP_DATA``, ``DATABASE_URL``, ``ULTRADP_WEBHOOK_URL`` and
+        ``ULTRADP_ALLOWED_ORIGINS``, then ``overrides`` (non-None flags)."""
         values: dict = {}
         if os.environ.get("ULTRADP_DATA"):
             values["data_dir"] = Path(os.environ["ULTRADP_DATA"])
         if os.environ.get("DATABASE_URL"):
             values["database_url"] = os.environ["DATABASE_URL"]
+        if os.environ.get("ULTRADP_WEBHOOK_URL"):
+            values["webhook_url"] = os.environ["ULTRADP_WEBHOOK_URL"]
         if os.environ.get("ULTRADP_ALLOWED_ORIGINS"):
             values["allowed_origins"] = [
                 o.strip() for o in os.environ["ULTRADP_ALLOWED_ORIGINS"].split(",") if o.strip()

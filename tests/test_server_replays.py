@@ -1,20 +1,23 @@
 """Replays (issue 10): the recorded scan equals what the telemetry showed live, its cine is H.264
 at the scan's frame count and rate, frames come as JPEG, the DICOM export reads back and passes
-dicom3tools' dciodvfy, and no id reaches a file."""
+dicom3tools' dciodvfy, no id reaches a file, and a finished scan is announced to the webhook."""
 
 from __future__ import annotations
 
 import base64
+import http.server
 import io
 import json
 import subprocess
+import threading
+import time
 
 import av
 import cv2
 import numpy as np
 import pydicom
 import pytest
-from live_server import module_server, wait_terminal
+from live_server import LiveServer, module_server, wait_terminal
 from websockets.sync.client import connect
 
 from ultradp.sim.env import EnvConfig
@@ -151,3 +154,36 @@ def test_an_oversized_body_is_refused_before_the_route_runs(server):
             assert response.status_code == 413, response.text[:200]
             assert response.json()["errors"][0]["field"] == "body"
         assert client.get("/subjects").json() == before  # nothing changed
+
+
+def test_a_finished_scan_is_announced_to_the_webhook(tmp_path):
+    received: list[dict] = []
+
+    class Receiver(http.server.BaseHTTPRequestHandler):
+        def do_POST(self):  # noqa: N802 (http.server's name)
+            received.append(json.loads(self.rfile.read(int(self.headers["Content-Length"]))))
+            self.send_response(204)
+            self.end_headers()
+
+        def log_message(self, *args):
+            pass
+
+    receiver = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Receiver)
+    threading.Thread(target=receiver.serve_forever, daemon=True).start()
+    url = f"http://127.0.0.1:{receiver.server_address[1]}/hooks/ultradp"
+    server = LiveServer(tmp_path / "console", "--unpaced", env={"ULTRADP_WEBHOOK_URL": url}).start()
+    try:
+        with server.client("integration") as client:
+            body = {"subject": "default", "policy": "scripted", "options": {"max_duration_s": 2.0}}
+            scan = wait_terminal(client, client.post("/scans", json=body).json()["id"])
+            deadline = time.monotonic() + 20
+            while not received and time.monotonic() < deadline:
+                time.sleep(0.05)
+            (event,) = received
+            assert event["event"] == "scan.completed" and event["scan_id"] == scan["id"]
+            assert (event["state"], event["end_reason"]) == (scan["state"], scan["end_reason"])
+            assert event["verdict"]["success"] == scan["verdict"]["success"]
+            assert client.get(event["links"]["replay"].removeprefix("/api/v1")).status_code == 200
+    finally:
+        server.kill()
+        receiver.shutdown()
