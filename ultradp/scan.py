@@ -229,8 +229,7 @@ class _Thinker:
         self.policy = policy
         self.lead = ahead or 0  # ask when this many actions of the chunk are left
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="policy") if ahead else None
-        self._answer: Future | None = None
-        self._outcome: PolicyOutput | Exception | None = None  # the lockstep answer
+        self._answer: Future | None = None  # in lockstep, one answered at once
         self._request: tuple[int, float, np.ndarray] | None = None  # obs index, sim time, pose
 
     @property
@@ -239,20 +238,21 @@ class _Thinker:
 
     @property
     def answered(self) -> bool:
-        return self._request is not None and (self._answer is None or self._answer.done())
+        return self._answer is not None and self._answer.done()
 
     def ask(self, env: ScanEnv, history: list) -> None:
         self._request = (len(history) - 1, env.time, env.chain_origin())
         if self._pool is None:
-            self._outcome = _think(self.policy, history)
+            self._answer = Future()
+            self._answer.set_result(_think(self.policy, history))
         else:
             self._answer = self._pool.submit(_think, self.policy, list(history))
 
     def apply(self, env: ScanEnv, writer: EpisodeWriter) -> None:
         """Submit the answer; a chunk chains from the pose measured when it was requested."""
         obs_index, asked_t, origin = self._request
-        outcome = self._answer.result() if self._answer is not None else self._outcome
-        self._request, self._answer, self._outcome = None, None, None
+        outcome = self._answer.result()
+        self._request, self._answer = None, None
         if isinstance(outcome, Exception):  # a policy fault is a safety event, never a crash of the loop
             env.monitor.report(env.time, "policy_output", "refuse", reason=f"{type(outcome).__name__}: {outcome}")
             return
@@ -261,11 +261,7 @@ class _Thinker:
             return
         # No chunk (a policy that refuses its own output) is submitted as a non-finite one: refused, held.
         actions = outcome.actions if outcome.actions is not None else np.full((env.config.horizon, 15), np.nan)
-        elapsed = int(round((env.time - asked_t) / OBSERVATION_DT_S))
-        if isinstance(actions, np.ndarray) and actions.ndim == 2 and elapsed >= len(actions):
-            accepted = False  # every action's time has passed: the stream stays dry, the watchdog holds
-        else:
-            accepted = env.submit(actions, origin, elapsed)
+        accepted = env.submit(actions, origin, int(round((env.time - asked_t) / OBSERVATION_DT_S)))
         writer.add_chunk(env.time, obs_index, actions, accepted)
 
     def close(self) -> None:

@@ -220,7 +220,8 @@ class ScanEnv:
         """Run this chunk next (H × 15), chained from ``origin`` (default: :meth:`chain_origin`
         now). A chunk requested ``elapsed`` observation steps ago (a policy that thought while
         the robot moved) skips the actions whose time has passed. The next ``n_exec`` actions
-        are executed. Returns False (and holds) if the monitor refuses it."""
+        are executed. Returns False (and holds) if the monitor refuses it; False without a hold
+        if none of its actions is left to run (the stream stays dry: the watchdog's)."""
         if self.state in (EnvState.RETRACTING, EnvState.RESTING):
             return False
         if self.state == EnvState.HOLDING and self._hold_kind in ("sensor_fault", "speed"):
@@ -228,8 +229,8 @@ class ScanEnv:
         t = self.time
         actions = np.asarray(actions, dtype=float) if isinstance(actions, np.ndarray | list) else actions
         chunk = isinstance(actions, np.ndarray) and actions.ndim == 2
-        if chunk and not 0 <= elapsed < len(actions):
-            raise ValueError(f"elapsed = {elapsed}: a chunk of {len(actions)} actions has none left to run")
+        if chunk and elapsed >= len(actions):
+            return False
         head = actions[: elapsed + self.config.n_exec] if chunk else actions  # the passed actions and the next
         origin = self.chain_origin() if origin is None else origin
         targets = chain_targets(origin, head) if self._well_formed(head) else []
