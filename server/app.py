@@ -31,7 +31,7 @@ from sqlalchemy import delete, select
 from sqlalchemy.exc import IntegrityError
 from starlette.concurrency import run_in_threadpool
 
-from server import dicom, fhir, problems, replays
+from server import dicom, fhir, problems, ratings, replays
 from server.auth import (
     COOKIE,
     ROLES,
@@ -50,6 +50,8 @@ from server.problems import Problem
 from server.schemas import (
     POLICY_SPEC,
     SUBJECT_ID,
+    RatingScore,
+    RatingSessionCreate,
     RobotStatus,
     ScanCreate,
     ScanDetail,
@@ -75,6 +77,7 @@ ALL = ROLES
 WATCHERS = ("clinician", "operator", "integration")
 STARTERS = ("clinician", "integration")
 QUESTIONNAIRE_ROLES = ("clinician", "integration")  # record, submit and read questionnaires (brief §10)
+RESULT_READERS = ("clinician", "operator", "integration", "admin", "rater")  # the blinded ratings' summary
 SCAN_ID = r"^[A-Za-z0-9-]+$"  # a UUID; anything else of these characters is a 404
 # The replays' scan id is looked up, never validated into a 422 or used as a path: anything that
 # names no scan (a traversal, an absurd id) is a 404.
@@ -161,6 +164,7 @@ def create_app(settings: ServerSettings, manager: ScanManager | None = None) -> 
     _view_routes(api)
     _replay_routes(api)
     _questionnaire_routes(api)
+    _rating_routes(api)
     _doc_routes(api, app)
     return app
 
@@ -680,6 +684,63 @@ def _questionnaire_routes(api: FastAPI) -> None:
         if format == "png":
             return Response(fhir.summary_png(document), media_type="image/png")
         return JSONResponse(document)
+
+
+# ------------------------------------------------------------------------------ blinded rating
+def _rating_routes(api: FastAPI) -> None:
+    """Blinded rating sessions (:mod:`server.ratings`): a rater sees only their own sessions, under
+    random ids, and learns the policies when the session closes."""
+    base = PREFIX + "/ratings/sessions"
+
+    @api.post(base, tags=["ratings"], status_code=201, **access("rater"))
+    def open_rating_session(request: Request, body: RatingSessionCreate) -> JSONResponse:
+        """A new session of ``size`` recorded scans drawn at random, balanced across policies."""
+        state, caller = request.app.state, caller_of(request)
+        session_id = ratings.open_session(state.db, state.settings.recordings_dir, caller.token_id, body.size)
+        state.db.audit("rating_session", caller.token_id, caller.role, session_id, opened=True)
+        return JSONResponse(ratings.document(state.db, session_id, caller.token_id), status_code=201,
+                            headers={"Location": f"{base}/{session_id}"})  # fmt: skip
+
+    @api.get(base, tags=["ratings"], **access("rater"))
+    def list_rating_sessions(request: Request) -> list[dict[str, Any]]:
+        """The caller's sessions, newest first."""
+        return ratings.sessions(request.app.state.db, caller_of(request).token_id)
+
+    @api.get(base + "/{session_id}", tags=["ratings"], **access("rater"))
+    def rating_session(request: Request, session_id: str) -> JSONResponse:
+        """The session: its replays (random ids, cine addresses, scores); once closed, the scan,
+        policy and checkpoint behind each."""
+        return JSONResponse(ratings.document(request.app.state.db, session_id, caller_of(request).token_id))
+
+    @api.get(base + "/{session_id}/items/{item_id}/video", tags=["ratings"], **access("rater"),
+             response_class=Response, responses={200: {"content": {"video/mp4": {}}}})  # fmt: skip
+    def rating_video(request: Request, session_id: str, item_id: str) -> Response:
+        """The replay's ultrasound cine (H.264 MP4), with nothing of the scan in its bytes or headers."""
+        state = request.app.state
+        data = ratings.blinded_video(state.db, state.settings.recordings_dir, session_id, item_id,
+                                     caller_of(request).token_id)  # fmt: skip
+        return Response(data, media_type="video/mp4", headers={"Cache-Control": "no-store"})
+
+    @api.put(base + "/{session_id}/items/{item_id}", tags=["ratings"], **access("rater"))
+    def rate(request: Request, session_id: str, item_id: str, body: RatingScore) -> JSONResponse:
+        """Score (or re-score) one replay while the session is open."""
+        db, rater = request.app.state.db, caller_of(request).token_id
+        ratings.score(db, session_id, item_id, rater, body.score, body.comment)
+        return JSONResponse(ratings.document(db, session_id, rater))
+
+    @api.post(base + "/{session_id}/close", tags=["ratings"], **access("rater"))
+    def close_rating_session(request: Request, session_id: str) -> JSONResponse:
+        """Close the session (every replay scored) and reveal the scan, policy and checkpoint of each."""
+        db, caller = request.app.state.db, caller_of(request)
+        ratings.close(db, session_id, caller.token_id)
+        db.audit("rating_session", caller.token_id, caller.role, session_id, closed=True)
+        return JSONResponse(ratings.document(db, session_id, caller.token_id))
+
+    @api.get(PREFIX + "/ratings/summary", tags=["ratings"], **access(*RESULT_READERS))
+    def rating_summary(request: Request) -> dict[str, Any]:
+        """Per policy: mean, spread (sample sd) and n of the blinded scores (closed sessions only),
+        kept apart from the automatic metrics."""
+        return ratings.summary(request.app.state.db)
 
 
 # ------------------------------------------------------------------------------------ 3D view

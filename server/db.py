@@ -126,6 +126,32 @@ class QuestionnaireRow(Base):
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
+class RatingSessionRow(Base):
+    """A rater's blinded rating session: replays under random ids, policies revealed at close."""
+
+    __tablename__ = "rating_sessions"
+    id: Mapped[str] = mapped_column(String(36), primary_key=True)  # random, unrelated to any scan
+    rater: Mapped[str] = mapped_column(String(36), index=True)  # token id
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    closed_at: Mapped[datetime | None] = mapped_column()
+
+
+class RatingItemRow(Base):
+    """One replay of a rating session: its random id, the scan behind it (hidden until the
+    session closes) and the rater's score (0–10)."""
+
+    __tablename__ = "rating_items"
+    id: Mapped[str] = mapped_column(String(36), primary_key=True)  # random, unrelated to the scan
+    session_id: Mapped[str] = mapped_column(String(36), index=True)
+    position: Mapped[int] = mapped_column(Integer)  # the shuffled order shown to the rater
+    scan_id: Mapped[str] = mapped_column(String(36))
+    policy: Mapped[str] = mapped_column(String(200), index=True)
+    checkpoint_hash: Mapped[str | None] = mapped_column(String(128))
+    score: Mapped[int | None] = mapped_column(Integer)
+    comment: Mapped[str | None] = mapped_column(Text)
+    scored_at: Mapped[datetime | None] = mapped_column()
+
+
 class SettingRow(Base):
     """Server state that must survive a restart: the safety limits in force, the robot's latch."""
 

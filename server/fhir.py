@@ -14,6 +14,8 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+from server.stats import describe
+
 CANONICAL = "https://ultradp.invalid/fhir/Questionnaire/ultradp-comfort"
 MEDIA_TYPE = "application/fhir+json"
 ACCEPTED_STATUSES = ("completed", "amended")
@@ -186,10 +188,7 @@ def summary(rows: list[tuple[str, dict[str, Any]]]) -> dict[str, Any]:
     for policy, scales in sorted(by_policy.items()):
         out[policy] = {}
         for link, values in scales.items():
-            n = len(values)
-            mean = sum(values) / n if n else None
-            sd = (sum((v - mean) ** 2 for v in values) / (n - 1)) ** 0.5 if n > 1 else (0.0 if n else None)
-            out[policy][link] = {"mean": mean, "sd": sd, "n": n}
+            out[policy][link] = describe(values)
     return {"scales": {link: {"low": low, "high": high} for link, (_, low, high) in SCALES.items()}, "policies": out}
 
 

@@ -121,3 +121,18 @@ def scan_detail(row: ScanRow, live: LiveScan | None) -> ScanDetail:
                       safety_events=live.events if live else row.safety_events, software_version=row.software_version,
                       checkpoint_hash=row.checkpoint_hash, subject=row.subject,
                       verdict=(row.summary or {}).get("verdict"))  # fmt: skip
+
+
+class RatingSessionCreate(BaseModel):
+    """``POST /ratings/sessions``: how many replays to rate."""
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"size": 10}]})
+    size: int = Field(10, ge=1, le=50, description="replays drawn at random, balanced across policies")
+
+
+class RatingScore(BaseModel):
+    """``PUT /ratings/sessions/{id}/items/{item}``: the rater's score of one blinded replay."""
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"score": 7, "comment": "clear CCA"}]})
+    score: int = Field(ge=0, le=10, description="image quality and scan conduct, 0 (worst) … 10 (best)")
+    comment: str | None = Field(None, max_length=2000)
