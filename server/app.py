@@ -59,6 +59,8 @@ from server.schemas import (
     ScanSummary,
     SessionCreate,
     SessionInfo,
+    ViewReplayCreate,
+    ViewReplayTime,
     scan_detail,
     scan_summary,
 )
@@ -494,18 +496,19 @@ def _admin_routes(api: FastAPI) -> None:
 
 
 # ---------------------------------------------------------------------------------- telemetry
-WEBSOCKET_ROLES = {PREFIX + "/telemetry": WATCHERS, PREFIX + "/view": WATCHERS}  # the table's WebSocket rows
+WEBSOCKET_ROLES = {PREFIX + "/telemetry": WATCHERS, PREFIX + "/view": WATCHERS,
+                   PREFIX + "/view/replay/{replay_id}": WATCHERS}  # the table's WebSocket rows
 
 
-async def _authorise_websocket(websocket: WebSocket) -> Caller | None:
-    """The caller of a WebSocket upgrade (bearer header or cookie; Origin rule), or None after
-    refusing the handshake (a 403)."""
+async def _authorise_websocket(websocket: WebSocket, route: str) -> Caller | None:
+    """The caller of a WebSocket upgrade of ``route`` (its path template; bearer header or
+    cookie; Origin rule), or None after refusing the handshake (a 403)."""
     state = websocket.app.state
     try:
         caller = await run_in_threadpool(
             authenticate, state.db, "GET", websocket.headers.get("authorization"), websocket.cookies.get(COOKIE),
             websocket.headers.get("origin"), own_origins(websocket))  # fmt: skip
-        if caller.role not in WEBSOCKET_ROLES[websocket.scope["path"]]:
+        if caller.role not in WEBSOCKET_ROLES[route]:
             raise AuthError(403, f"role {caller.role!r} may not watch scans", "Authorization")
     except AuthError as error:
         log.info("websocket %s refused: %s", websocket.scope["path"], error.detail)
@@ -519,7 +522,7 @@ def _telemetry_routes(api: FastAPI) -> None:
     async def telemetry(websocket: WebSocket, since: Annotated[int | None, Query(ge=0)] = None) -> None:
         """The stream (server.telemetry): a ``hello`` with the current and oldest kept ``seq``, then
         events (every one after ``since``, in order) and frames (newest wins), as JSON messages."""
-        caller = await _authorise_websocket(websocket)
+        caller = await _authorise_websocket(websocket, PREFIX + "/telemetry")
         if caller is None:
             return
         hub = websocket.app.state.manager.telemetry
@@ -745,30 +748,97 @@ def _rating_routes(api: FastAPI) -> None:
 
 # ------------------------------------------------------------------------------------ 3D view
 def _view_routes(api: FastAPI) -> None:
-    @api.get(PREFIX + "/view/{path:path}", tags=["view"], include_in_schema=False, **access(*WATCHERS))
-    async def view_page(request: Request, path: str) -> Response:
-        """The Viser client (one self-contained page), fetched from Viser on 127.0.0.1."""
-        view = request.app.state.view
-        if view is None:
-            raise Problem(404, "the 3D view is not running on this server", "path")
+    def running_view(state: Any, field: str):
+        if state.view is None:
+            raise Problem(404, "the 3D view is not running on this server", field)
+        return state.view
+
+    def owned_replay(request: Request, replay_id: str):
+        view = running_view(request.app.state, "replay_id")
+        if view.replay(replay_id[:64], caller_of(request).token_id) is None:
+            raise NotFound(f"no replay {replay_id[:64]!r} of yours in the 3D view", "replay_id")
+        return view
+
+    async def viser_page(view: Any, path: str) -> Response:
         async with httpx.AsyncClient(timeout=10) as client:
             upstream = await client.get(f"http://127.0.0.1:{view.port}/{path}")
         media = upstream.headers.get("content-type", "application/octet-stream")
         return Response(upstream.content, status_code=upstream.status_code, media_type=media,
                         headers={"Cache-Control": "no-store"})  # fmt: skip
 
+    @api.post(PREFIX + "/view/replays", tags=["view"], status_code=201, **access(*WATCHERS),
+              responses={404: {"description": "no such scan, or no recording"}, 409: {"description": "still runs"}})  # fmt: skip
+    def open_view_replay(request: Request, body: ViewReplayCreate) -> dict[str, Any]:
+        """Replay a recorded scan in a 3D-view scene of its own: the page to open (``page``) has
+        a timeline slider; ``PUT …/time`` moves it too, so a web page's timeline drives it."""
+        from server.view import ReplayTrack  # with Viser, loaded only where the view runs
+
+        view = running_view(request.app.state, "body.scan_id")
+        row = request.app.state.manager.scan_row(body.scan_id)
+        episode = replays.recording(row, request.app.state.settings.recordings_dir)
+        track = ReplayTrack.from_episode(row.id, episode)
+        replay_id = view.open_replay(caller_of(request).token_id, track)
+        return {"id": replay_id, "scan_id": row.id, "page": f"{PREFIX}/view/replay/{replay_id}/",
+                "frames": len(track.frames), "duration_s": track.duration_s}  # fmt: skip
+
+    @api.put(PREFIX + "/view/replays/{replay_id}/time", tags=["view"], **access(*WATCHERS))
+    def seek_view_replay(request: Request, replay_id: str, body: ViewReplayTime) -> dict[str, float]:
+        """Show the replay at ``t`` (s from the scan's start, clipped to the recording) in every
+        scene of it; returns the time shown."""
+        return {"t": owned_replay(request, replay_id).seek(replay_id, body.t)}
+
+    @api.get(PREFIX + "/view/replay/{replay_id}/{path:path}", tags=["view"], include_in_schema=False,
+             **access(*WATCHERS))  # fmt: skip
+    async def view_replay_page(request: Request, replay_id: str, path: str) -> Response:
+        """The Viser client for one replay (its websocket, below, tells the view which replay)."""
+        return await viser_page(owned_replay(request, replay_id), path)
+
+    @api.get(PREFIX + "/view/{path:path}", tags=["view"], include_in_schema=False, **access(*WATCHERS))
+    async def view_page(request: Request, path: str) -> Response:
+        """The Viser client (one self-contained page), fetched from Viser on 127.0.0.1."""
+        return await viser_page(running_view(request.app.state, "path"), path)
+
     @api.websocket(PREFIX + "/view")
     async def view_socket(websocket: WebSocket) -> None:
-        """The page's websocket, forwarded both ways to Viser's (same origin as the page)."""
-        if await _authorise_websocket(websocket) is None:
+        """The live page's websocket, forwarded both ways to Viser's (same origin as the page)."""
+        await forward_view(websocket, None)
+
+    @api.websocket(PREFIX + "/view/replay/{replay_id}")
+    async def view_replay_socket(websocket: WebSocket, replay_id: str) -> None:
+        """A replay page's websocket: its client gets a scene that replays ``replay_id``."""
+        await forward_view(websocket, replay_id)
+
+    connecting = asyncio.Lock()  # one Viser client connects at a time, so each gets its own scene
+
+    async def forward_view(websocket: WebSocket, replay_id: str | None) -> None:
+        caller = await _authorise_websocket(websocket, PREFIX + ("/view" if replay_id is None else
+                                                                 "/view/replay/{replay_id}"))  # fmt: skip
+        if caller is None:
             return
         view = websocket.app.state.view
-        if view is None:
-            await websocket.close(code=1011, reason="the 3D view is not running")
+        if view is None or (replay_id is not None and view.replay(replay_id[:64], caller.token_id) is None):
+            await websocket.close(code=1008 if view else 1011, reason="no such replay" if view else "no 3D view")
             return
         offered = [p.strip() for p in websocket.headers.get("sec-websocket-protocol", "").split(",") if p.strip()]
-        async with websockets.asyncio.client.connect(f"ws://127.0.0.1:{view.port}", subprotocols=offered or None,
-                                                     max_size=None, open_timeout=10) as upstream:  # fmt: skip
+        # Viser counts a client as connected at its first camera message, which the page sends
+        # once the pumps below run: the next client waits until then (at most 15 s).
+        await connecting.acquire()
+        try:
+            view.expect(replay_id)
+            upstream = await websockets.asyncio.client.connect(f"ws://127.0.0.1:{view.port}", max_size=None,
+                                                               subprotocols=offered or None, open_timeout=10)  # fmt: skip
+        except BaseException:
+            connecting.release()
+            raise
+
+        async def release_when_connected() -> None:
+            try:
+                await asyncio.to_thread(view.wait_connected, 15.0)
+            finally:
+                connecting.release()
+
+        releasing = asyncio.create_task(release_when_connected())
+        try:
             await websocket.accept(subprotocol=upstream.subprotocol)
 
             async def downstream() -> None:
@@ -789,6 +859,9 @@ def _view_routes(api: FastAPI) -> None:
             done, pending = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
             for task in pending:
                 task.cancel()
+        finally:
+            await upstream.close()
+            await releasing
         with contextlib.suppress(RuntimeError, WebSocketDisconnect):
             await websocket.close()
 

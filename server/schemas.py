@@ -136,3 +136,17 @@ class RatingScore(BaseModel):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"score": 7, "comment": "clear CCA"}]})
     score: int = Field(ge=0, le=10, description="image quality and scan conduct, 0 (worst) … 10 (best)")
     comment: str | None = Field(None, max_length=2000)
+
+
+class ViewReplayCreate(BaseModel):
+    """``POST /view/replays``: the recorded scan to replay in the 3D view."""
+
+    model_config = ConfigDict(extra="forbid")
+    scan_id: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9-]+$")
+
+
+class ViewReplayTime(BaseModel):
+    """``PUT /view/replays/{id}/time``: the time to show (s from the scan's start)."""
+
+    model_config = ConfigDict(extra="forbid")
+    t: float = Field(ge=0.0, le=86400.0, allow_inf_nan=False)

@@ -8,7 +8,11 @@ B-mode image drawn in its image plane; panels with the ultrasound and wrist-came
 rolling charts of F_z (measured and desired) and of the contact torques τ_x, τ_y (measured, and
 the policy's prediction, which is reported, never commanded), and the scan's state and safety
 events. Each client has a scene of its own (:class:`ClientScene`), which it may freeze while the
-others follow the scan. The view only shows: nothing in it reaches the scan manager. Updates
+others follow the scan, or which replays a recorded scan (:class:`ReplayTrack`) with a timeline
+slider that scrubs the robot, the image plane, the images and the charts together; the replay's
+page is the same Viser page, at ``/api/v1/view/replay/<id>/``, and its time can also be set over
+REST, so a web page's own timeline drives it. The view only shows: nothing in it reaches the
+scan manager. Updates
 come from the scan manager's thread at most every 0.1 s, and only while someone watches.
 """
 
@@ -17,7 +21,8 @@ from __future__ import annotations
 import socket
 import tempfile
 import threading
-from collections import deque
+import uuid
+from collections import OrderedDict, deque
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,6 +33,7 @@ from viser.extras import ViserUrdf
 
 from ultradp.geometry import transform_from_pose9
 from ultradp.robot_description import TOOL, scanning_robot_urdf
+from ultradp.sim.env import EnvState
 
 CHART_SECONDS = 10.0
 UPDATE_INTERVAL_S = 0.1  # the robot process sends an update at most this often
@@ -101,6 +107,8 @@ class ClientScene:
             aspect=2.0,
         )
         self.events = gui.add_markdown("")
+        self.track: ReplayTrack | None = None
+        self.replay_id: str | None = None
 
     def show_subject(self, scan_id: str, meshes: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
         """A new scan: the subject's body (torso, neck, head) and the table (world) and clean charts."""
@@ -113,11 +121,38 @@ class ClientScene:
         self.events.content = ""
 
     def update(self, frame: ViewFrame) -> None:
-        """The robot, the probe and its image plane, the panels. The artery column the policy
-        detected is marked in red."""
+        """The next live frame: appended to the charts, then drawn."""
+        self._trace.append(_chart_row(frame))
+        self._draw(frame)
+
+    def replay(self, replay_id: str, track: ReplayTrack) -> None:
+        """Replay mode: this client's scene shows ``track`` (and no longer follows the live
+        scan), with a timeline slider that scrubs the robot, the image plane, the images and the
+        charts together."""
+        self.track, self.replay_id = track, replay_id
+        self.show_subject(track.scan_id, track.meshes)
+        self.frozen.visible = False
+        self.timeline = self.target.gui.add_slider("Timeline (s)", min=0.0, max=max(track.duration_s, 0.1), step=0.1,
+                                                   initial_value=0.0, order=-1.0)  # fmt: skip
+        self.timeline.on_update(lambda _: self.seek(self.timeline.value))
+        self.seek(0.0)
+
+    def seek(self, t: float) -> None:
+        """Show the replayed scan at time ``t`` (s, clipped to the recording): the last
+        observation at or before it, and the charts' window ending there."""
+        frames = self.track.frames
+        index = max(int(np.searchsorted(self.track.t, t + 1e-9, side="right")) - 1, 0)
+        self._trace.clear()
+        self._trace.extend(_chart_row(f) for f in frames[max(index + 1 - self._trace.maxlen, 0) : index + 1])
+        self._draw(frames[index], replaying=True)
+
+    def _draw(self, frame: ViewFrame, replaying: bool = False) -> None:
+        """The robot, the probe and its image plane, the panels, the charts from ``_trace``. The
+        artery column the policy detected is marked in red."""
         us = mark_column(frame.us, frame.artery_column)
         fz = float(frame.wrench[2])
-        self.robot.update_cfg(np.asarray(frame.q[:7], dtype=float))
+        if np.all(np.isfinite(frame.q[:7])):  # recordings made before joint angles were traced have none
+            self.robot.update_cfg(np.asarray(frame.q[:7], dtype=float))
         pose = transform_from_pose9(frame.probe_pose9)
         self.probe.position, self.probe.wxyz = pose[:3, 3], _wxyz(pose[:3, :3])
         depth = TOOL.face_length_m  # the image plane hangs below the face, as wide as the array
@@ -125,22 +160,83 @@ class ClientScene:
                                     position=(0.0, 0.0, depth / 2), wxyz=_wxyz(_plane_rotation()))  # fmt: skip
         self.us_image.image = us
         self.camera_image.image = frame.rgb
-        tau, predicted = frame.wrench[3:5], frame.torque_predicted_nm[:2]
-        self._trace.append((frame.t, fz, frame.fz_desired_n, tau[0], predicted[0], tau[1], predicted[1]))
         columns = np.asarray(self._trace, dtype=float).T  # NaN leaves a gap in a chart
         self.force_chart.data = tuple(columns[:3])
         self.torque_chart.data = (columns[0], *columns[3:])
-        self.status.content = (f"**{frame.state}** — t = {frame.t:.1f} s, progress {frame.progress * 100:.0f} %, "
+        what = "Replay" if replaying else frame.state
+        self.status.content = (f"**{what}** — {frame.state}, t = {frame.t:.1f} s, progress {frame.progress * 100:.0f} %, "
                                f"F_z {fz:.2f} N")  # fmt: skip
-        if frame.events:
+        if frame.events or replaying:
             lines = [f"- {e['t']:.2f} s `{e['kind']}` → {e['response']}" for e in frame.events[-5:]]
-            self.events.content = "**Safety events**\n" + "\n".join(lines)
+            self.events.content = "**Safety events**\n" + "\n".join(lines) if lines else ""
+
+
+def _chart_row(frame: ViewFrame) -> tuple[float, ...]:
+    """t, F_z measured and desired, τ_x measured and predicted, τ_y measured and predicted."""
+    tau, predicted = frame.wrench[3:5], frame.torque_predicted_nm[:2]
+    return (frame.t, float(frame.wrench[2]), frame.fz_desired_n, tau[0], predicted[0], tau[1], predicted[1])
+
+
+@dataclass
+class ReplayTrack:
+    """A recorded scan as the view replays it: one :class:`ViewFrame` per observation."""
+
+    scan_id: str
+    t: np.ndarray  # observation times (s)
+    frames: list[ViewFrame]
+    meshes: dict[str, tuple[np.ndarray, np.ndarray]]
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.t[-1]) if len(self.t) else 0.0
+
+    @classmethod
+    def from_episode(cls, scan_id: str, episode) -> ReplayTrack:
+        """From a recorded :class:`ultradp.data.episode.Episode`: joint angles, desired force and
+        controller state taken from the 100 Hz traces at each observation's time."""
+        t = episode["obs/t"]
+        trace_t = episode["trace/t"]
+        at = np.clip(np.searchsorted(trace_t, t), 0, max(len(trace_t) - 1, 0))
+
+        def traced(name: str, shape: tuple[int, ...]) -> np.ndarray:
+            if episode.committed.get(name, 0) == 0 or len(trace_t) == 0:
+                return np.full((len(t), *shape), np.nan)
+            return episode[name][at]
+
+        q, fz_desired, states = traced("trace/q", (7,)), traced("trace/force_desired_n", ()), traced("trace/state", ())
+        us, rgb, pose, wrench = episode["obs/us"], episode["obs/rgb"], episode["obs/pose"], episode["obs/wrench"]
+        executed, events = episode["action/executed"], episode.events
+        duration = max(float(t[-1]), 1e-9) if len(t) else 1.0
+        frames = [ViewFrame(t=float(t[i]), q=q[i], probe_pose9=pose[i], us=us[i], rgb=rgb[i], wrench=wrench[i],
+                            fz_desired_n=float(fz_desired[i]),
+                            torque_predicted_nm=executed[i, 12:15] if i < len(executed) else np.full(3, np.nan),
+                            state=_state_name(states[i]), progress=float(t[i]) / duration,
+                            events=[e for e in events if e["t"] <= t[i]])
+                  for i in range(len(t))]  # fmt: skip
+        return cls(scan_id, t, frames, episode.meshes)
+
+
+def _state_name(code: float) -> str:
+    return EnvState(int(code)).name.lower() if np.isfinite(code) else "recorded"
+
+
+MAX_REPLAYS = 8  # replays kept open (each holds its recording's images); the oldest goes first
+
+
+@dataclass
+class Replay:
+    """A replay opened by ``owner`` (a token id): its track and the time its scenes show."""
+
+    owner: str
+    track: ReplayTrack
+    t: float = 0.0
 
 
 class LiveView:
     """See the module docstring; ``port`` is Viser's (loopback only). Every client that
     connects gets its own :class:`ClientScene` (``scenes``, by client id), which follows the
-    live scan unless frozen."""
+    live scan unless frozen, or replays a recorded scan when it connected through a replay's
+    page (:meth:`open_replay`, :meth:`expect`)."""
 
     def __init__(self):
         self.port = _free_port()
@@ -151,37 +247,83 @@ class LiveView:
             path.write_text(scanning_robot_urdf(TOOL))
             self._urdf = yourdfpy.URDF.load(str(path), load_meshes=True, build_scene_graph=True)
         self.scenes: dict[int, ClientScene] = {}
+        self.replays: OrderedDict[str, Replay] = OrderedDict()
         self._subject: tuple[str, dict] | None = None  # the running scan's id and body meshes (world)
+        self._expected: str | None = None  # the replay the next client to connect shows (None: live)
+        self._connected = threading.Event()
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
 
     def _connect(self, client: viser.ClientHandle) -> None:
         scene = ClientScene(client, self._urdf)
         with self._lock:
-            if self._subject is not None:
+            replay_id, self._expected = self._expected, None
+            replay = self.replays.get(replay_id) if replay_id else None
+            if replay is not None:
+                scene.replay(replay_id, replay.track)
+                scene.timeline.value = replay.t
+            elif self._subject is not None:
                 scene.show_subject(*self._subject)
             self.scenes[client.client_id] = scene
+        self._connected.set()
 
     def _disconnect(self, client: viser.ClientHandle) -> None:
         with self._lock:
             self.scenes.pop(client.client_id, None)
 
+    def expect(self, replay_id: str | None) -> None:
+        """The next client to connect is the live view (None) or replay ``replay_id``. The proxy
+        connects one client at a time: ``expect``, connect, :meth:`wait_connected`."""
+        self._connected.clear()
+        self._expected = replay_id
+
+    def wait_connected(self, timeout_s: float = 10.0) -> bool:
+        return self._connected.wait(timeout_s)
+
+    def open_replay(self, owner: str, track: ReplayTrack) -> str:
+        """Keep ``track`` for ``owner`` under a new random id; its page is ``/view/replay/<id>/``."""
+        replay_id = uuid.uuid4().hex
+        with self._lock:
+            self.replays[replay_id] = Replay(owner, track)
+            while len(self.replays) > MAX_REPLAYS:
+                self.replays.popitem(last=False)
+        return replay_id
+
+    def replay(self, replay_id: str, owner: str) -> Replay | None:
+        """The replay if it exists and ``owner`` opened it."""
+        with self._lock:
+            replay = self.replays.get(replay_id)
+        return replay if replay is not None and replay.owner == owner else None
+
+    def seek(self, replay_id: str, t: float) -> float:
+        """Every scene of the replay shows time ``t`` (clipped to the recording); returns it."""
+        with self._lock:
+            replay = self.replays[replay_id]
+            replay.t = float(np.clip(t, 0.0, replay.track.duration_s))
+            for scene in self.scenes.values():
+                if scene.replay_id == replay_id:
+                    scene.timeline.value = replay.t
+        return replay.t
+
     @property
     def watched(self) -> bool:
-        return bool(self.scenes)
+        """Whether anyone follows the live scan."""
+        return any(scene.track is None for scene in list(self.scenes.values()))
 
     def show_subject(self, scan_id: str, meshes: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
-        """A new scan: the subject's body and the table (``Scene.body_meshes``), for every client."""
+        """A new scan: the subject's body and the table (``Scene.body_meshes``), for every client
+        that follows the live scan."""
         with self._lock:
             self._subject = (scan_id, meshes)
             for scene in self.scenes.values():
-                scene.show_subject(*self._subject)
+                if scene.track is None:
+                    scene.show_subject(*self._subject)
 
     def update(self, frame: ViewFrame) -> None:
         """Every client's scene that follows the live scan; called from the scan manager's thread."""
         with self._lock:
             for scene in self.scenes.values():
-                if not scene.frozen.value:
+                if scene.track is None and not scene.frozen.value:
                     scene.update(frame)
 
     def close(self) -> None:

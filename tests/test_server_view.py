@@ -159,3 +159,89 @@ def test_each_client_has_its_own_scene_and_a_frozen_one_stops_following():
         _until(lambda: not view.watched)  # the scenes go with their clients
     finally:
         view.close()
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    """A short recorded scan (scripted policy) and its episode."""
+    from ultradp.data.episode import Episode
+    from ultradp.policies.registry import make_policy
+    from ultradp.scan import run_scan
+    from ultradp.sim.env import EnvConfig
+    from ultradp.sim.subject import load_subject
+
+    path = tmp_path_factory.mktemp("replay") / "scan.zarr"
+    run_scan(load_subject("default"), make_policy("scripted"), EnvConfig(max_duration_s=3.0), 4, path)
+    return Episode(path)
+
+
+def test_a_replay_scene_scrubs_robot_probe_images_and_charts_together(recorded):
+    from server.view import ReplayTrack
+
+    track = ReplayTrack.from_episode("scan-1", recorded)
+    t, wrench, pose = recorded["obs/t"], recorded["obs/wrench"], recorded["obs/pose"]
+    assert len(track.frames) == len(t) and set(track.meshes) == {"neck", "torso", "head", "table"}
+    view = LiveView()
+    try:
+        scene = ClientScene(view.server, view._urdf)
+        scene.replay("r1", track)
+        for k in (len(t) - 1, 5, 17):  # forwards and backwards
+            scene.timeline.value = float(t[k])  # as the slider (or PUT …/time) does
+            chart_t, fz, _ = scene.force_chart.data
+            assert chart_t[-1] == pytest.approx(t[k]) and fz[-1] == pytest.approx(wrench[k, 2])
+            assert len(chart_t) == min(k + 1, 100)  # the charts' 10 s window ends at the replayed time
+            assert np.allclose(scene.probe.position, pose[k, :3])
+            assert np.array_equal(scene.camera_image.image, recorded["obs/rgb"][k])
+            traced = min(int(np.searchsorted(recorded["trace/t"], t[k])), len(recorded["trace/t"]) - 1)
+            traced_q = recorded["trace/q"][traced]
+            assert np.allclose(scene.robot._urdf.cfg[:7], traced_q)
+        assert "Replay" in scene.status.content
+        view.update(_frame(0))  # a scene in replay mode does not follow the live scan
+        assert scene.force_chart.data[0][-1] == pytest.approx(t[17])
+    finally:
+        view.close()
+
+
+def test_a_replay_page_gets_its_own_scene_and_follows_the_rest_timeline(server):
+    with server.client("clinician") as client:
+        scan = client.post("/scans", json={"subject": "default", "policy": "scripted",
+                                           "options": {"max_duration_s": 3.0, "seed": 9}}).json()  # fmt: skip
+        wait_terminal(client, scan["id"])
+        opened = client.post("/view/replays", json={"scan_id": scan["id"]}).raise_for_status().json()
+        assert opened["frames"] >= 30 and opened["page"] == f"/api/v1/view/replay/{opened['id']}/"
+        page = client.get(opened["page"].removeprefix("/api/v1"))
+        assert page.status_code == 200 and "Viser" in page.text
+        with connect(f"{server.url.replace('http', 'ws')}{opened['page'].rstrip('/')}", open_timeout=10,
+                     additional_headers={"Authorization": f"Bearer {server.tokens['clinician']}"},
+                     subprotocols=[f"viser-v{viser.__version__}"], max_size=None) as ws:  # fmt: skip
+            ws.send(CAMERA)
+            messages = _viser_messages(ws.recv(timeout=20))
+            seek = client.put(f"/view/replays/{opened['id']}/time", json={"t": 1.5})
+            assert seek.status_code == 200 and seek.json() == {"t": 1.5}
+            deadline = time.monotonic() + 20
+            while not any(_slider_value(m) == 1.5 for m in messages):
+                assert time.monotonic() < deadline, "the slider never moved"
+                messages += _viser_messages(ws.recv(timeout=20))
+        assert client.put(f"/view/replays/{opened['id']}/time", json={"t": -1}).status_code == 422
+        assert client.post("/view/replays", json={"scan_id": "no-such-scan"}).status_code == 404
+    with server.client("operator") as other:  # a replay belongs to whoever opened it
+        assert other.put(f"/view/replays/{opened['id']}/time", json={"t": 1.0}).status_code == 404
+        assert other.get(opened["page"].removeprefix("/api/v1")).status_code == 404
+
+
+def _viser_messages(data: bytes) -> list[dict]:
+    """The messages of one Viser websocket window: [decompressed size, compressed size (both
+    8-byte little-endian)], zstd-compressed msgpack ``{"messages": […]}``, then raw buffers."""
+    import zstandard
+
+    compressed = int.from_bytes(data[8:16], "little")
+    inner = zstandard.ZstdDecompressor().decompress(data[16 : 16 + compressed],
+                                                    max_output_size=int.from_bytes(data[:8], "little"))  # fmt: skip
+    return list(msgspec.msgpack.decode(inner)["messages"])
+
+
+def _slider_value(message: dict) -> float | None:
+    """The value a Viser GUI update message sets (None for any other message)."""
+    if message.get("type") == "GuiUpdateMessage" and "value" in message.get("updates", {}):
+        return message["updates"]["value"]
+    return None

@@ -145,6 +145,7 @@ def run_scan(subject: Subject, policy: Policy, config: EnvConfig, seed: int | No
         "paced": pacer is not None,
     }
     writer = EpisodeWriter(episode_path, metadata, obs.us.shape, obs.rgbd.shape[:2], config.horizon)
+    writer.add_meshes(env.scene.body_meshes())
     history = [obs]
     truth = env.truth
     fz_trace: list[np.ndarray] = []

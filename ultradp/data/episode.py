@@ -14,7 +14,9 @@ An episode is a zarr (v3) group, written incrementally while the scan runs:
               observation (NaN while holding or retracting)
     chunks/   t, obs_index, accepted, actions (H × 15): every chunk the policy returned
     trace/    the controller at 100 Hz: t, pose_desired, pose_measured, force_desired_n,
-              wrench_measured, true_fz_n, mode, state, tau
+              wrench_measured, true_fz_n, mode, state, tau, q (measured joint angles, rad)
+    scene/    <name>/vertices (N × 3, m, world), <name>/faces: the subject's torso, neck and
+              head and the table as simulated (``Scene.body_meshes``), written once at the start
 
 Rows are buffered and flushed at least once per second of simulated time and once per
 second of wall time; every file write is atomic (zarr's local store writes a temporary file
@@ -85,6 +87,7 @@ def _streams(us_shape: tuple[int, int], camera_shape: tuple[int, int], horizon: 
         "trace/mode": ((), "i1", trace),
         "trace/state": ((), "i1", trace),
         "trace/tau": ((7,), "f8", trace),
+        "trace/q": ((7,), "f8", trace),
     }
 
 
@@ -143,6 +146,12 @@ class EpisodeWriter:
         self._push("chunks/obs_index", obs_index)
         self._push("chunks/accepted", accepted)
         self._push("chunks/actions", stored)
+
+    def add_meshes(self, meshes: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
+        """The scene's body meshes (name → (vertices N × 3 in world (m), faces M × 3)), once."""
+        for name, (vertices, faces) in meshes.items():
+            self.group.create_array(f"scene/{name}/vertices", data=np.asarray(vertices, np.float32))
+            self.group.create_array(f"scene/{name}/faces", data=np.asarray(faces, np.int32))
 
     def add_traces(self, traces: dict[str, np.ndarray]) -> None:
         """Controller traces as drained from the environment."""
@@ -231,6 +240,14 @@ class Episode:
         rgb = self["obs/rgb"].astype(np.float32) / 255.0
         depth = self["obs/depth"].astype(np.float32) * DEPTH_SCALE_M
         return np.concatenate([rgb, depth[..., None]], axis=-1)
+
+    @property
+    def meshes(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """The body meshes written at the start (``scene/``); empty for an episode without."""
+        if "scene" not in self.group:
+            return {}
+        scene = self.group["scene"]
+        return {name: (scene[name]["vertices"][:], scene[name]["faces"][:]) for name, _ in scene.groups()}
 
     @property
     def events(self) -> list[dict]:

@@ -112,6 +112,7 @@ TRACE_FIELDS = {  # name → shape of one sample
     "mode": (),
     "state": (),
     "tau": (7,),
+    "q": (7,),  # measured joint angles (rad)
 }
 
 
@@ -356,7 +357,7 @@ class ScanEnv:
         scene.step(tau)
         self._ticks += 1
         if self._ticks % cfg.trace_decimation == 0:
-            self._trace(t, target, force, wrench, tau)
+            self._trace(t, target, force, wrench, tau, state.q)
 
     def _reference(self, t: float, trusted: bool) -> tuple[np.ndarray, float]:
         if self.state == EnvState.RETRACTING:
@@ -422,7 +423,8 @@ class ScanEnv:
             self.state = EnvState.RESTING
         return target, 0.0
 
-    def _trace(self, t: float, target: np.ndarray, force: float, wrench: np.ndarray, tau: np.ndarray) -> None:
+    def _trace(self, t: float, target: np.ndarray, force: float, wrench: np.ndarray, tau: np.ndarray,
+               q: np.ndarray) -> None:  # fmt: skip
         tr = self._traces
         tr["t"].append(t)
         tr["pose_desired"].append(pose9_from_transform(target))
@@ -434,6 +436,7 @@ class ScanEnv:
         tr["mode"].append(int(self.controller.mode))
         tr["state"].append(int(self.state))
         tr["tau"].append(tau)
+        tr["q"].append(q.copy())
 
 
 def _blank_rgbd(config: EnvConfig) -> np.ndarray:
