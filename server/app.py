@@ -767,7 +767,8 @@ def _view_routes(api: FastAPI) -> None:
                         headers={"Cache-Control": "no-store"})  # fmt: skip
 
     @api.post(PREFIX + "/view/replays", tags=["view"], status_code=201, **access(*WATCHERS),
-              responses={404: {"description": "no such scan, or no recording"}, 409: {"description": "still runs"}})  # fmt: skip
+              responses={404: {"description": "no such scan, or no recording"},
+                         409: {"description": "the scan still runs"}})  # fmt: skip
     def open_view_replay(request: Request, body: ViewReplayCreate) -> dict[str, Any]:
         """Replay a recorded scan in a 3D-view scene of its own: the page to open (``page``) has
         a timeline slider; ``PUT …/time`` moves it too, so a web page's timeline drives it."""
@@ -825,8 +826,8 @@ def _view_routes(api: FastAPI) -> None:
         await connecting.acquire()
         try:
             view.expect(replay_id)
-            upstream = await websockets.asyncio.client.connect(f"ws://127.0.0.1:{view.port}", max_size=None,
-                                                               subprotocols=offered or None, open_timeout=10)  # fmt: skip
+            upstream = await websockets.asyncio.client.connect(
+                f"ws://127.0.0.1:{view.port}", max_size=None, subprotocols=offered or None, open_timeout=10)  # fmt: skip
         except BaseException:
             connecting.release()
             raise

@@ -105,7 +105,8 @@ def document(db: Database, session_id: str, rater: str) -> dict[str, Any]:
         entry = {"id": item.id, "position": item.position, "video": f"{PREFIX}/{session.id}/items/{item.id}/video",
                  "score": item.score, "comment": item.comment}  # fmt: skip
         if closed:
-            entry["revealed"] = {"scan_id": item.scan_id, "policy": item.policy, "checkpoint_hash": item.checkpoint_hash}
+            entry["revealed"] = {"scan_id": item.scan_id, "policy": item.policy,
+                                 "checkpoint_hash": item.checkpoint_hash}  # fmt: skip
         out_items.append(entry)
     return {"id": session.id, "state": "closed" if closed else "open", "created_at": session.created_at.isoformat(),
             "closed_at": session.closed_at.isoformat() if closed else None, "score_range": list(SCORE_RANGE),
@@ -121,7 +122,8 @@ def sessions(db: Database, rater: str) -> list[dict[str, Any]]:
         for row in rows:
             items = _items(s, row.id)
             out.append({"id": row.id, "state": "closed" if row.closed_at else "open", "items": len(items),
-                        "scored": sum(i.score is not None for i in items), "created_at": row.created_at.isoformat()})  # fmt: skip
+                        "scored": sum(i.score is not None for i in items),
+                        "created_at": row.created_at.isoformat()})  # fmt: skip
     return out
 
 
@@ -143,7 +145,8 @@ def close(db: Database, session_id: str, rater: str) -> None:
             raise Conflict("the session is already closed", "session_id")
         for item in _items(s, session.id):
             if item.score is None:
-                raise Conflict(f"replay {item.position + 1} ({item.id}) has no score yet", f"items[{item.position}].score")
+                raise Conflict(f"replay {item.position + 1} ({item.id}) has no score yet",
+                               f"items[{item.position}].score")  # fmt: skip
         session.closed_at = utcnow()
 
 
@@ -161,8 +164,9 @@ def blinded_video(db: Database, recordings: Path, session_id: str, item_id: str,
 def summary(db: Database) -> dict[str, Any]:
     """Per policy: mean, spread (sample sd) and n of the scores from closed sessions."""
     with db.session() as s:
-        query = (select(RatingItemRow.policy, RatingItemRow.score).join(RatingSessionRow,
-                 RatingSessionRow.id == RatingItemRow.session_id).where(RatingSessionRow.closed_at.is_not(None)))  # fmt: skip
+        query = (select(RatingItemRow.policy, RatingItemRow.score)
+                 .join(RatingSessionRow, RatingSessionRow.id == RatingItemRow.session_id)
+                 .where(RatingSessionRow.closed_at.is_not(None)))  # fmt: skip
         rows = s.execute(query).all()
     by_policy: dict[str, list[int]] = {}
     for policy, value in rows:

@@ -164,8 +164,8 @@ class ClientScene:
         self.force_chart.data = tuple(columns[:3])
         self.torque_chart.data = (columns[0], *columns[3:])
         what = "Replay" if replaying else frame.state
-        self.status.content = (f"**{what}** — {frame.state}, t = {frame.t:.1f} s, progress {frame.progress * 100:.0f} %, "
-                               f"F_z {fz:.2f} N")  # fmt: skip
+        self.status.content = (f"**{what}** — {frame.state}, t = {frame.t:.1f} s, "
+                               f"progress {frame.progress * 100:.0f} %, F_z {fz:.2f} N")  # fmt: skip
         if frame.events or replaying:
             lines = [f"- {e['t']:.2f} s `{e['kind']}` → {e['response']}" for e in frame.events[-5:]]
             self.events.content = "**Safety events**\n" + "\n".join(lines) if lines else ""
