@@ -826,8 +826,9 @@ def _view_routes(api: FastAPI) -> None:
         await connecting.acquire()
         try:
             view.expect(replay_id)
-            upstream = await websockets.asyncio.client.connect(
-                f"ws://127.0.0.1:{view.port}", max_size=None, subprotocols=offered or None, open_timeout=10)  # fmt: skip
+            upstream = await websockets.asyncio.client.connect(f"ws://127.0.0.1:{view.port}", max_size=None,
+                                                               subprotocols=offered or None,
+                                                               open_timeout=10)  # fmt: skip
         except BaseException:
             connecting.release()
             raise
