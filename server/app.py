@@ -496,8 +496,11 @@ def _admin_routes(api: FastAPI) -> None:
 
 
 # ---------------------------------------------------------------------------------- telemetry
-WEBSOCKET_ROLES = {PREFIX + "/telemetry": WATCHERS, PREFIX + "/view": WATCHERS,
-                   PREFIX + "/view/replay/{replay_id}": WATCHERS}  # the table's WebSocket rows
+WEBSOCKET_ROLES = {
+    PREFIX + "/telemetry": WATCHERS,
+    PREFIX + "/view": WATCHERS,
+    PREFIX + "/view/replay/{replay_id}": WATCHERS,
+}  # the table's WebSocket rows
 
 
 async def _authorise_websocket(websocket: WebSocket, route: str) -> Caller | None:

@@ -139,8 +139,10 @@ def test_sessions_are_private_to_their_rater_and_scores_final_once_closed(tmp_pa
     ratings.close(db, "s1", "rater-a")
     with pytest.raises(Conflict):
         ratings.score(db, "s1", "i0", "rater-a", 10, None)
-    assert ratings.summary(db)["policies"] == {"p": {"mean": 2.0, "sd": 0.0, "n": 1},
-                                               "q": {"mean": 9.0, "sd": 0.0, "n": 1}}
+    assert ratings.summary(db)["policies"] == {
+        "p": {"mean": 2.0, "sd": 0.0, "n": 1},
+        "q": {"mean": 9.0, "sd": 0.0, "n": 1},
+    }
 
 
 def test_describe_computes_mean_sample_spread_and_n():
