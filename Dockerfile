@@ -7,6 +7,7 @@ WORKDIR /opt/ultradp
 COPY pyproject.toml README.md ./
 COPY ultradp ultradp
 COPY server server
+COPY web web
 RUN pip install --no-cache-dir . && useradd --system --home-dir /var/lib/ultradp --create-home ultradp
 USER ultradp
 ENV MUJOCO_GL=egl PYOPENGL_PLATFORM=egl ULTRADP_DATA=/var/lib/ultradp

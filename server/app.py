@@ -31,7 +31,7 @@ from sqlalchemy import delete, select
 from sqlalchemy.exc import IntegrityError
 from starlette.concurrency import run_in_threadpool
 
-from server import dicom, fhir, problems, ratings, replays
+from server import dicom, fhir, problems, ratings, replays, results
 from server.auth import (
     COOKIE,
     ROLES,
@@ -44,7 +44,17 @@ from server.auth import (
     close_session,
     open_session,
 )
-from server.db import AuditRow, Database, IdempotencyRow, QuestionnaireRow, ScanRow, SubjectRow, migrate, utcnow
+from server.db import (
+    AuditRow,
+    Database,
+    IdempotencyRow,
+    QuestionnaireRow,
+    ScanRow,
+    SubjectRow,
+    TokenRow,
+    migrate,
+    utcnow,
+)
 from server.manager import TERMINAL, NotFound, ScanManager, current_limits
 from server.problems import Problem
 from server.schemas import (
@@ -168,6 +178,7 @@ def create_app(settings: ServerSettings, manager: ScanManager | None = None) -> 
     _questionnaire_routes(api)
     _rating_routes(api)
     _doc_routes(api, app)
+    _console_routes(app)
     return app
 
 
@@ -210,6 +221,13 @@ def _session_routes(api: FastAPI) -> None:
         response.set_cookie(COOKIE, cookie, max_age=max_age, httponly=True, samesite="strict", path="/",
                             secure=request.url.scheme == "https")  # fmt: skip
         db.audit("sign_in", token.id, token.role)
+        return SessionInfo(role=token.role, token_name=token.name, expires_at=aware_utc(token.expires_at))
+
+    @api.get(PREFIX + "/session", tags=["session"], response_model=SessionInfo, **access(*ALL))
+    def whoami(request: Request) -> SessionInfo:
+        """Who the caller is: the role and name of the token behind the cookie (or header)."""
+        with request.app.state.db.session() as s:
+            token = s.get(TokenRow, caller_of(request).token_id)
         return SessionInfo(role=token.role, token_name=token.name, expires_at=aware_utc(token.expires_at))
 
     @api.delete(PREFIX + "/session", tags=["session"], status_code=204, **access(*ALL))
@@ -742,6 +760,12 @@ def _rating_routes(api: FastAPI) -> None:
         db.audit("rating_session", caller.token_id, caller.role, session_id, closed=True)
         return JSONResponse(ratings.document(db, session_id, caller.token_id))
 
+    @api.get(PREFIX + "/results", tags=["results"], **access(*WATCHERS, "admin"))
+    def policy_results(request: Request) -> dict[str, Any]:
+        """Per policy: finished scans, the judge's successes and failures, the success rate, and
+        mean/sd/n of the clear-and-centred fraction, the maximum F_z and the duration."""
+        return results.policy_results(request.app.state.db)
+
     @api.get(PREFIX + "/ratings/summary", tags=["ratings"], **access(*RESULT_READERS))
     def rating_summary(request: Request) -> dict[str, Any]:
         """Per policy: mean, spread (sample sd) and n of the blinded scores (closed sessions only),
@@ -821,7 +845,9 @@ def _view_routes(api: FastAPI) -> None:
             return
         view = websocket.app.state.view
         if view is None or (replay_id is not None and view.replay(replay_id[:64], caller.token_id) is None):
-            await websocket.close(code=1008 if view else 1011, reason="no such replay" if view else "no 3D view")
+            detail = "the 3D view is not running" if view is None else f"no replay {replay_id[:64]!r} of yours"
+            await websocket.send_denial_response(problems.problem_response(404, detail, [
+                {"field": "path" if view is None else "replay_id", "message": detail}]))  # fmt: skip
             return
         offered = [p.strip() for p in websocket.headers.get("sec-websocket-protocol", "").split(",") if p.strip()]
         # Viser counts a client as connected at its first camera message, which the page sends
@@ -836,7 +862,7 @@ def _view_routes(api: FastAPI) -> None:
             connecting.release()
             raise
 
-        async def release_when_connected() -> None:
+        async def release_when_connected() -> None:  # or when this client goes first
             try:
                 await asyncio.to_thread(view.wait_connected, 15.0)
             finally:
@@ -865,8 +891,8 @@ def _view_routes(api: FastAPI) -> None:
             for task in pending:
                 task.cancel()
         finally:
+            releasing.cancel()
             await upstream.close()
-            await releasing
         with contextlib.suppress(RuntimeError, WebSocketDisconnect):
             await websocket.close()
 
@@ -876,3 +902,31 @@ def _doc_routes(api: FastAPI, app: FastAPI) -> None:
     def openapi() -> dict[str, Any]:
         """The OpenAPI document (each operation's admitted roles under ``x-roles``)."""
         return app.openapi()
+
+
+# ------------------------------------------------------------------------------ the web console
+WEB = pathlib.Path(__file__).resolve().parents[1] / "web"
+WEB_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8", ".css": "text/css",
+             ".json": "application/json", ".svg": "image/svg+xml", ".png": "image/png"}  # fmt: skip
+# The page loads only its own scripts, styles, images and media, talks only to this origin and
+# frames only the 3D view (same origin); nothing inline.
+CONSOLE_POLICY = ("default-src 'self'; img-src 'self' data: blob:; media-src 'self' blob:; frame-src 'self'; "
+                  "connect-src 'self'; object-src 'none'; base-uri 'none'; frame-ancestors 'none'")  # fmt: skip
+
+
+def _console_routes(app: FastAPI) -> None:
+    @app.get("/", include_in_schema=False, openapi_extra={"x-roles": ["public"]})
+    def root() -> Response:
+        """The web console."""
+        return Response(status_code=307, headers={"Location": "/console/"})
+
+    @app.get("/console/{path:path}", include_in_schema=False, openapi_extra={"x-roles": ["public"]})
+    def console_file(path: str) -> Response:
+        """The web console's static files (``web/``): public, as they hold no data; everything
+        they show comes from the authenticated API."""
+        file = (WEB / (path or "index.html")).resolve()
+        if not file.is_relative_to(WEB) or not file.is_file() or file.suffix not in WEB_TYPES:
+            raise Problem(404, f"no console file {path[:64]!r}", "path")
+        return Response(file.read_bytes(), media_type=WEB_TYPES[file.suffix],
+                        headers={"Cache-Control": "no-cache", "Content-Security-Policy": CONSOLE_POLICY,
+                                 "X-Content-Type-Options": "nosniff"})  # fmt: skip

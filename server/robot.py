@@ -349,7 +349,9 @@ def _scan(job: dict[str, Any], shared: Shared, messages: Any, pacer: Any, polici
                 "scan_id": live.id, "t": obs.t, "state": live.state, "progress": round(live.progress, 4),
                 "ultrasound_jpeg": jpeg_base64(obs.us), "camera_jpeg": jpeg_base64(rgb),
                 "fz_n": jsonable(float(obs.wrench[2])), "fz_desired_n": jsonable(float(env.reference.force_n)),
-                "torque_nm": jsonable([float(v) for v in obs.wrench[3:]]), "metrics": jsonable(live.metrics()),
+                "torque_nm": jsonable([float(v) for v in obs.wrench[3:]]),
+                "torque_predicted_nm": jsonable([float(v) for v in env.executed_action[12:15]]),
+                "metrics": jsonable(live.metrics()),
                 "artery_column": column}))  # fmt: skip
         if view:
             messages.put(("view", {
