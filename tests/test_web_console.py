@@ -1,0 +1,276 @@
+"""The clinician's web console (issue 11) end to end in headless Chromium (Debian's, by Playwright):
+sign in; a subject with an invalid field shows the server's message; a scan streams frames and
+is aborted from the keyboard with the focus inside the 3D view; the questionnaire is submitted;
+a replay is scrubbed (its 3D view follows); a blinded replay plays and is rated; results show;
+the page recovers when the stream drops; axe-core finds no serious violation; the project's own
+code raises no page or console error. Each screen's screenshot goes to docs/console/."""
+
+from __future__ import annotations
+
+import re
+import time
+
+import pytest
+from axe_playwright_python.sync_playwright import Axe
+from browser import Chromium, screenshot
+from live_server import module_server, wait_terminal
+from playwright.sync_api import Page, expect
+
+server = module_server()
+TIMEOUT_MS = 60_000
+
+
+@pytest.fixture(scope="module")
+def chromium():
+    browser = Chromium()
+    yield browser
+    browser.close()
+
+
+@pytest.fixture(scope="module")
+def recorded(server):
+    """Two finished scans (scripted policy, a few seconds each), for the replays and the rating."""
+    with server.client("clinician") as client:
+        ids = [client.post("/scans", json={"subject": "default", "policy": "scripted",
+                                           "options": {"max_duration_s": 3.0, "seed": k}}).json()["id"]
+               for k in range(2)]  # fmt: skip
+        return [wait_terminal(client, scan_id) for scan_id in ids]
+
+
+@pytest.fixture(autouse=True)
+def no_errors_of_our_own(chromium, server):
+    """After every test: no page error, no console error from the console's own files."""
+    yield
+    assert chromium.problems.own(server.url) == []
+
+
+def sign_in(page: Page, server, role: str) -> None:
+    page.goto(f"{server.url}/console/")
+    page.get_by_label("Access token").fill(server.tokens[role])
+    page.get_by_role("button", name="Sign in").click()
+    expect(page.locator("#who")).to_contain_text(role)
+
+
+def serious_violations(page: Page) -> list[str]:
+    """axe-core's serious and critical violations on the page as it is now."""
+    violations = Axe().run(page).response["violations"]
+    return [f"{v['id']}: {v['help']} ({len(v['nodes'])} nodes)" for v in violations
+            if v["impact"] in ("serious", "critical")]  # fmt: skip
+
+
+def test_sign_in_refuses_a_wrong_token_then_opens_the_scan_screen(chromium, server):
+    page = chromium.page()
+    page.goto(f"{server.url}/console/")
+    expect(page.get_by_role("heading", name="Sign in")).to_be_visible()
+    assert serious_violations(page) == []
+    screenshot(page, "signin")
+    page.get_by_label("Access token").fill("udp_not-a-token")
+    page.get_by_role("button", name="Sign in").click()
+    expect(page.locator("#token-error")).not_to_be_empty()
+    sign_in(page, server, "clinician")
+    expect(page.get_by_role("heading", name="Scan", exact=True)).to_be_visible()
+    expect(page.get_by_role("button", name="Abort scan")).to_be_visible()
+    page.close()
+
+
+def test_a_subject_with_an_invalid_field_shows_the_servers_message_inline(chromium, server):
+    page = chromium.page()
+    sign_in(page, server, "clinician")
+    page.get_by_role("button", name="New subject").click()
+    page.get_by_label("Subject id").fill("web-subject-1")
+    page.get_by_label("Body-mass index (kg/m²)").fill("99")
+    page.get_by_role("button", name="Create subject").click()
+    bmi = page.get_by_label("Body-mass index (kg/m²)")
+    expect(page.locator("#subject-bmi-error")).to_contain_text("bmi = 99 is out of range")
+    expect(bmi).to_have_attribute("aria-invalid", "true")
+    expect(bmi).to_be_focused()
+    assert serious_violations(page) == []
+    screenshot(page, "new-subject")
+    with server.client("clinician") as client:  # the refused document created nothing
+        assert client.get("/subjects/web-subject-1").status_code == 404
+    bmi.fill("25")
+    page.get_by_role("button", name="Create subject").click()
+    expect(page.locator("#toast")).to_contain_text("web-subject-1 created")
+    expect(page.locator("#subject")).to_have_value("web-subject-1")
+    page.close()
+
+
+def _frame_times(page: Page, count: int) -> list[str]:
+    """Wait for ``count`` different ultrasound frames to be shown; their times. (Polled from
+    here: the console's Content-Security-Policy rightly refuses Playwright's string functions.)"""
+    seen: list[str] = []
+    image = page.locator("#us-image")
+    deadline = time.monotonic() + TIMEOUT_MS / 1000
+    while len(seen) < count:
+        assert time.monotonic() < deadline, f"only {len(seen)} frames shown"
+        t = image.get_attribute("data-t")
+        if t and (not seen or t != seen[-1]):
+            seen.append(t)
+        page.wait_for_timeout(100)
+    return seen
+
+
+def test_a_scan_streams_is_aborted_from_inside_the_3d_view_and_gets_its_questionnaire(chromium, server):
+    page = chromium.page()
+    sign_in(page, server, "clinician")
+    page.locator("#policy").select_option("scripted")
+    page.get_by_role("button", name="Start scan").click()
+    times = _frame_times(page, 3)
+    assert len(set(times)) == 3  # the ultrasound frames change
+    expect(page.locator("#live-state")).to_have_attribute("data-state", "running")
+    assert serious_violations(page) == []
+    screenshot(page, "scan")
+    view = page.locator("#view3d")
+    page.frame_locator("#view3d").locator("body").wait_for(timeout=TIMEOUT_MS)
+    view.click()  # the focus goes into the 3D view's document
+    assert page.evaluate("document.activeElement.id") == "view3d"
+    page.keyboard.press("Escape")
+    expect(page.locator("#live-state")).to_have_attribute("data-state", "aborted", timeout=TIMEOUT_MS)
+    expect(page.locator("#live-state")).to_contain_text("abort_request")
+
+    page.locator("#after-link").click()
+    expect(page.get_by_role("heading", name="Comfort questionnaire")).to_be_visible()
+    expect(page.locator('dd[data-metric="state"]')).to_have_text("aborted")
+    page.get_by_role("button", name="Submit questionnaire").click()  # nothing answered: the server says what
+    expect(page.locator("#q-comfort-error")).not_to_be_empty()
+    for link, value in (("comfort", 4), ("perceived-safety", 5), ("efficiency", 3), ("pain", 1), ("acceptance", 5)):
+        page.locator(f'input[name="{link}"][value="{value}"]').check()
+    page.get_by_label("Anything else you would like to tell us?").fill("felt fine")
+    assert serious_violations(page) == []
+    screenshot(page, "after-scan")
+    page.get_by_role("button", name="Submit questionnaire").click()
+    expect(page.locator("#questionnaire-done")).to_contain_text("recorded")
+    with server.client("clinician") as client:
+        summary = client.get("/questionnaires/summary").json()["policies"]["scripted"]
+    assert summary["pain"] == {"mean": 1.0, "sd": 0.0, "n": 1}
+    page.close()
+
+
+def test_the_page_recovers_when_the_stream_drops(chromium, server):
+    page = chromium.page()
+    sockets = []
+
+    def route(socket) -> None:
+        socket.connect_to_server()  # forwarded both ways as it is
+        sockets.append(socket)
+
+    page.route_web_socket(re.compile(r".*/api/v1/telemetry.*"), route)
+    sign_in(page, server, "operator")
+    with server.client("clinician") as client:
+        scan = client.post("/scans", json={"subject": "default", "policy": "scripted",
+                                           "options": {"max_duration_s": 40.0}}).json()  # fmt: skip
+        _frame_times(page, 2)
+        sockets[-1].close()  # the stream drops
+        expect(page.locator("#stale")).to_be_visible()
+        expect(page.locator("#stale")).to_contain_text("Reconnecting")
+        before = page.locator("#us-image").get_attribute("data-t")
+        expect(page.locator("#us-image")).not_to_have_attribute("data-t", before, timeout=TIMEOUT_MS)
+        expect(page.locator("#stale")).to_be_hidden()
+        assert len(sockets) >= 2  # it reconnected by itself
+        client.post(f"/scans/{scan['id']}/abort")
+        wait_terminal(client, scan["id"])
+    expect(page.locator("#live-state")).to_have_attribute("data-state", "aborted", timeout=TIMEOUT_MS)
+    page.close()
+
+
+def test_a_replay_scrubs_images_traces_and_the_3d_view_together_and_its_cine_plays(chromium, server, recorded):
+    page = chromium.page()
+    sign_in(page, server, "operator")
+    page.get_by_role("link", name="Replays").click()
+    page.locator("#filter-policy").select_option("scripted")
+    page.get_by_role("button", name="Apply filters").click()
+    rows = page.locator("#replay-table tbody tr")
+    expect(rows.first).to_be_visible()
+    assert all(cells[2] == "scripted" for cells in
+               (row.locator("td").all_inner_texts() for row in rows.all()))  # fmt: skip
+    assert serious_violations(page) == []
+    screenshot(page, "replays")
+    scan = recorded[0]
+    page.goto(f"{server.url}/console/#/replays/{scan['id']}")
+    expect(page.get_by_role("heading", name=re.compile("Replay of scan"))).to_be_visible()
+    slider = page.get_by_label("Timeline")
+    frames = int(slider.get_attribute("max")) + 1
+    assert frames >= 30
+    view = page.locator("#replay-view3d")
+    expect(view).to_have_attribute("src", re.compile("/api/v1/view/replay/"))
+    slider.focus()
+    page.keyboard.press("End")
+    us = page.locator("#replay-us")
+    expect(us).to_have_attribute("data-index", str(frames - 1))
+    expect(us).to_have_attribute("src", re.compile(rf"/replay/frames/{frames - 1}\?image=ultrasound"))
+    expect(page.locator("#replay-camera")).to_have_attribute("src", re.compile(rf"frames/{frames - 1}\?image=camera"))
+    end_time = page.locator("#replay-time").inner_text()
+    expect(view).to_have_attribute("data-t", re.compile(r"^\d"))  # the 3D view was moved to that time
+    for _ in range(10):
+        page.keyboard.press("ArrowLeft")
+    expect(us).to_have_attribute("data-index", str(frames - 11))
+    assert page.locator("#replay-time").inner_text() != end_time
+    expect(page.locator("#replay-us")).to_have_js_property("complete", True)
+    assert page.evaluate("document.getElementById('replay-us').naturalWidth") == 128
+    assert serious_violations(page) == []
+    screenshot(page, "replay")
+    played = _play(page, f"/api/v1/scans/{scan['id']}/video")
+    assert played["width"] == 128 and played["time"] > 0.2
+    assert played["duration"] == pytest.approx(frames / 10, abs=0.15)
+    page.close()
+
+
+def _play(page: Page, src: str) -> dict:
+    """Play ``src`` in a <video> of the page for 0.8 s: its size, duration and the time reached."""
+    return page.evaluate("""async (src) => {
+        const video = Object.assign(document.createElement("video"), { muted: true, src });
+        document.body.append(video);
+        await video.play();
+        await new Promise((done) => setTimeout(done, 800));
+        const out = { width: video.videoWidth, height: video.videoHeight, duration: video.duration,
+                      time: video.currentTime, codec: video.canPlayType('video/mp4; codecs="avc1.42E01E"') };
+        video.remove();
+        return out;
+    }""", src)  # fmt: skip
+
+
+def test_a_rater_rates_blinded_replays_and_sees_the_policies_when_the_session_closes(chromium, server, recorded):
+    page = chromium.page()
+    sign_in(page, server, "rater")
+    expect(page.get_by_role("heading", name="Blinded rating")).to_be_visible()
+    page.get_by_label("Replays in the session").fill("2")
+    assert serious_violations(page) == []
+    screenshot(page, "ratings")
+    page.get_by_role("button", name="New session").click()
+    items = page.locator(".rating-item")
+    expect(items).to_have_count(2)
+    assert "scripted" not in page.content() and all(s["id"] not in page.content() for s in recorded)
+    for k, item in enumerate(items.all()):
+        video = item.locator("video")
+        played = _play(page, video.get_attribute("src"))
+        assert played["width"] == 128 and played["time"] > 0.2 and played["codec"] == "probably"
+        item.get_by_label("Score (0 worst … 10 best)").fill(str(6 + k))
+        item.get_by_role("button", name="Save score").click()
+        expect(page.locator("#rating-progress")).to_contain_text(f"{k + 1} of 2 scored")
+    assert serious_violations(page) == []
+    screenshot(page, "rating-session")
+    page.get_by_role("button", name="Close the session and reveal the policies").click()
+    expect(page.locator(".revealed")).to_have_count(2)
+    expect(page.locator(".revealed").first).to_contain_text("scripted")
+    page.close()
+
+
+def test_results_show_per_policy_summaries_with_plots_on_a_laptop_and_a_tablet(chromium, server, recorded):
+    for name, viewport in (("results", (1366, 900)), ("results-tablet", (820, 1180))):
+        page = chromium.page(viewport)
+        sign_in(page, server, "clinician")
+        page.get_by_role("link", name="Results").click()
+        row = page.locator("#results-table tbody tr", has_text="scripted")
+        expect(row).to_be_visible()
+        expect(page.locator("#questionnaire-plot")).to_have_js_property("complete", True)
+        assert page.evaluate("document.getElementById('questionnaire-plot').naturalWidth") > 100
+        assert page.evaluate("document.documentElement.scrollWidth <= window.innerWidth")  # no sideways scrolling
+        assert serious_violations(page) == []
+        screenshot(page, name)
+        page.close()
+    tablet = chromium.page((820, 1180))
+    sign_in(tablet, server, "clinician")
+    expect(tablet.get_by_role("button", name="Abort scan")).to_be_in_viewport()
+    assert tablet.evaluate("document.documentElement.scrollWidth <= window.innerWidth")
+    screenshot(tablet, "scan-tablet")
+    tablet.close()
