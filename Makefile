@@ -7,8 +7,8 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 # EGL for MuJoCo's headless rendering; PostgreSQL for the console's persistence tests; dicom3tools'
-# dciodvfy for the DICOM export's test.
-DEB_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri postgresql dicom3tools
+# dciodvfy for the DICOM export's test; Chromium (and its driver) for the web console's browser tests.
+DEB_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri postgresql dicom3tools chromium chromium-driver
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
 export MUJOCO_GL := egl
