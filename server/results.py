@@ -3,6 +3,7 @@ and the controller's figures), apart from the questionnaires and the blinded rat
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 from sqlalchemy import select
@@ -15,7 +16,8 @@ from server.stats import describe
 def policy_results(db: Database) -> dict[str, Any]:
     """Per policy, over its finished scans that have a verdict: how many, how many the judge
     called a success (brief §6) and a failure, the success rate, and mean/sd/n of the
-    clear-and-centred fraction, the maximum F_z (N) and the duration (s)."""
+    clear-and-centred fraction, the maximum F_z (N) and the duration (s), over the scans that
+    recorded each (n says how many)."""
     with db.session() as s:
         rows = s.execute(select(ScanRow.policy, ScanRow.summary).where(ScanRow.state.in_(TERMINAL))).all()
     by_policy: dict[str, list[dict[str, Any]]] = {}
@@ -31,8 +33,14 @@ def policy_results(db: Database) -> dict[str, Any]:
             "successes": successes,
             "failures": sum(bool(v["failure"]) for v in verdicts),
             "success_rate": successes / len(summaries),
-            "clear_and_centred_fraction": describe([v["clear_and_centred_fraction"] for v in verdicts]),
-            "max_fz_n": describe([s["max_fz_n"] for s in summaries]),
-            "duration_s": describe([s["duration_s"] for s in summaries]),
+            "clear_and_centred_fraction": describe(_numbers(v.get("clear_and_centred_fraction") for v in verdicts)),
+            "max_fz_n": describe(_numbers(s.get("max_fz_n") for s in summaries)),
+            "duration_s": describe(_numbers(s.get("duration_s") for s in summaries)),
         }
     return {"source": "the judge's verdicts of this console's finished scans (brief §6)", "policies": out}
+
+
+def _numbers(values) -> list[float]:
+    """The finite numbers among ``values``: a scan whose sensor read NaN records its maximum
+    force as null, and counts in the scans, not in the force's statistics."""
+    return [float(v) for v in values if isinstance(v, int | float) and math.isfinite(v)]

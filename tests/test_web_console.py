@@ -16,7 +16,7 @@ from browser import Chromium, screenshot
 from live_server import module_server, wait_terminal
 from playwright.sync_api import Page, expect
 
-server = module_server()
+server = module_server("--fault-injection")
 TIMEOUT_MS = 60_000
 
 
@@ -29,11 +29,11 @@ def chromium():
 
 @pytest.fixture(scope="module")
 def recorded(server):
-    """Two finished scans (scripted policy, a few seconds each), for the replays and the rating."""
+    """Four finished scans (scripted policy, a few seconds each), for the replays and the rating."""
     with server.client("clinician") as client:
         ids = [client.post("/scans", json={"subject": "default", "policy": "scripted",
                                            "options": {"max_duration_s": 3.0, "seed": k}}).json()["id"]
-               for k in range(2)]  # fmt: skip
+               for k in range(4)]  # fmt: skip
         return [wait_terminal(client, scan_id) for scan_id in ids]
 
 
@@ -70,6 +70,19 @@ def test_sign_in_refuses_a_wrong_token_then_opens_the_scan_screen(chromium, serv
     sign_in(page, server, "clinician")
     expect(page.get_by_role("heading", name="Scan", exact=True)).to_be_visible()
     expect(page.get_by_role("button", name="Abort scan")).to_be_visible()
+    expect(page.locator("#policy")).to_have_value("ultradp")  # the default policy
+    page.close()
+
+
+def test_the_page_signs_out_after_idle_time(chromium, server):
+    page = chromium.page()
+    page.goto(f"{server.url}/console/?idle_minutes=0.05")  # 3 s instead of 15 min
+    page.get_by_label("Access token").fill(server.tokens["operator"])
+    page.get_by_role("button", name="Sign in").click()
+    expect(page.locator("#who")).to_contain_text("operator")
+    expect(page.get_by_role("heading", name="Sign in")).to_be_visible(timeout=TIMEOUT_MS)
+    expect(page.locator("#signin-note")).to_contain_text("signed out after")
+    assert page.request.get(f"{server.url}/api/v1/session").status == 401  # the session itself is closed
     page.close()
 
 
@@ -173,6 +186,20 @@ def test_the_page_recovers_when_the_stream_drops(chromium, server):
     page.close()
 
 
+def test_safety_events_are_listed_and_announced_to_screen_readers(chromium, server):
+    page = chromium.page()
+    sign_in(page, server, "operator")
+    with server.client("clinician") as client:
+        scan = client.post("/scans", json={"subject": "default", "policy": "scripted", "options": {
+            "max_duration_s": 30.0, "faults": {"at_s": 2.0, "sensor": "wrench_nan"}}}).json()  # fmt: skip
+        announcer = page.locator("#safety-announcer")
+        expect(announcer).to_have_attribute("aria-live", "assertive")
+        expect(announcer).to_contain_text("sensor_fault", timeout=TIMEOUT_MS)
+        expect(page.locator("#events li", has_text="sensor_fault").first).to_be_visible()
+        wait_terminal(client, scan["id"])
+    page.close()
+
+
 def test_a_replay_scrubs_images_traces_and_the_3d_view_together_and_its_cine_plays(chromium, server, recorded):
     page = chromium.page()
     sign_in(page, server, "operator")
@@ -185,6 +212,16 @@ def test_a_replay_scrubs_images_traces_and_the_3d_view_together_and_its_cine_pla
                (row.locator("td").all_inner_texts() for row in rows.all()))  # fmt: skip
     assert serious_violations(page) == []
     screenshot(page, "replays")
+    page.locator("#filter-page-size").select_option("5")
+    page.get_by_role("button", name="Apply filters").click()
+    expect(rows).to_have_count(5)
+    first_page = [row.inner_text() for row in rows.all()]
+    page.get_by_role("button", name="Next page").click()
+    expect(page.locator("#replays-page")).to_have_text("Page 2")
+    assert rows.count() >= 1 and not {row.inner_text() for row in rows.all()} & set(first_page)
+    page.get_by_role("button", name="First page").click()
+    expect(page.locator("#replays-page")).to_have_text("Page 1")
+    assert rows.first.inner_text() == first_page[0]
     scan = recorded[0]
     page.goto(f"{server.url}/console/#/replays/{scan['id']}")
     expect(page.get_by_role("heading", name=re.compile("Replay of scan"))).to_be_visible()

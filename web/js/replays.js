@@ -7,8 +7,7 @@ import { listenForAbortKey, showScreen } from "./ui.js";
 
 const $ = (id) => document.getElementById(id);
 const STATES = ["succeeded", "aborted", "failed", "interrupted", "running", "queued", "retracting"];
-const PAGE = 10;
-const listing = { filters: {}, cursors: [null], page: 0, ready: false };
+const listing = { filters: {}, pageSize: 10, cursors: [null], page: 0, ready: false };
 let replay = null; // the open replay: {id, doc, rows, view, playing}
 
 function options(select, values, keep) {
@@ -29,7 +28,7 @@ export async function showReplays() {
       event.preventDefault();
       listing.filters = Object.fromEntries(["state", "policy", "subject"]
         .map((k) => [k, $(`filter-${k}`).value]).filter(([, v]) => v));
-      Object.assign(listing, { cursors: [null], page: 0 });
+      Object.assign(listing, { pageSize: Number($("filter-page-size").value), cursors: [null], page: 0 });
       loadPage();
     });
     $("replays-more").addEventListener("click", () => {
@@ -45,7 +44,7 @@ export async function showReplays() {
 }
 
 async function loadPage() {
-  const query = new URLSearchParams({ ...listing.filters, limit: String(PAGE) });
+  const query = new URLSearchParams({ ...listing.filters, limit: String(listing.pageSize) });
   const cursor = listing.cursors[listing.page];
   if (cursor) query.set("cursor", cursor);
   const { items, next_cursor: next } = await api("GET", `/scans?${query}`);
@@ -73,6 +72,7 @@ async function loadPage() {
   $("replays-empty").hidden = rows.length > 0;
   $("replays-more").disabled = !next;
   $("replays-first").disabled = listing.page === 0;
+  $("replays-page").textContent = t("replays.page", { n: listing.page + 1 });
 }
 
 export async function showReplay(scanId) {
