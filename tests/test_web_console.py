@@ -1,6 +1,7 @@
 """The clinician's web console (issue 11) end to end in headless Chromium (Debian's, by Playwright):
 sign in; a subject with an invalid field shows the server's message; a scan streams frames and
-is aborted from the keyboard with the focus inside the 3D view; the questionnaire is submitted;
+is aborted from the keyboard with the focus inside the 3D view; the detected artery column is
+marked; safety events are announced; the page signs out when idle; the questionnaire is submitted;
 a replay is scrubbed (its 3D view follows); a blinded replay plays and is rated; results show;
 the page recovers when the stream drops; axe-core finds no serious violation; the project's own
 code raises no page or console error. Each screen's screenshot goes to docs/console/."""
@@ -159,7 +160,16 @@ def test_a_scan_streams_is_aborted_from_inside_the_3d_view_and_gets_its_question
     page.close()
 
 
-def test_the_page_recovers_when_the_stream_drops(chromium, server):
+RED_MARKER_PIXELS = """() => {
+    const canvas = document.getElementById("us-marker");
+    const pixels = canvas.getContext("2d").getImageData(0, 0, canvas.width, canvas.height).data;
+    let red = 0;
+    for (let i = 0; i < pixels.length; i += 4) if (pixels[i] > 200 && pixels[i + 1] < 60 && pixels[i + 3] > 0) red++;
+    return red;
+}"""
+
+
+def test_the_page_marks_the_detected_column_and_recovers_when_the_stream_drops(chromium, server):
     page = chromium.page()
     sockets = []
 
@@ -169,10 +179,14 @@ def test_the_page_recovers_when_the_stream_drops(chromium, server):
 
     page.route_web_socket(re.compile(r".*/api/v1/telemetry.*"), route)
     sign_in(page, server, "operator")
-    with server.client("clinician") as client:
-        scan = client.post("/scans", json={"subject": "default", "policy": "scripted",
+    with server.client("clinician") as client:  # the VS baseline reports the artery column it detects
+        scan = client.post("/scans", json={"subject": "default", "policy": "vs",
                                            "options": {"max_duration_s": 40.0}}).json()  # fmt: skip
         _frame_times(page, 2)
+        deadline = time.monotonic() + TIMEOUT_MS / 1000
+        while page.evaluate(RED_MARKER_PIXELS) == 0:  # the detected column, drawn over the image
+            assert time.monotonic() < deadline, "no artery column marked"
+            page.wait_for_timeout(200)
         sockets[-1].close()  # the stream drops
         expect(page.locator("#stale")).to_be_visible()
         expect(page.locator("#stale")).to_contain_text("Reconnecting")
