@@ -14,7 +14,7 @@ SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 export MUJOCO_GL := egl
 export PYOPENGL_PLATFORM := egl
 
-.PHONY: run test test-slow bench reproduce reproduce-quick lint deb venv clean
+.PHONY: run test test-slow test-reliability bench reproduce reproduce-quick lint deb venv clean
 
 deb:
 	@missing=$$(for p in $(DEB_PACKAGES); do dpkg-query -W -f='$${Status}' $$p 2>/dev/null | grep -q 'install ok installed' || echo $$p; done); \
@@ -41,6 +41,11 @@ test: deb venv
 
 test-slow: deb venv
 	$(PY) -m pytest -q -m slow
+
+# The reliability campaign (docs/reliability-plan.md): every implemented scenario, 3 seeds, closed loop
+# with the default policy, into docs/reliability.md and docs/reliability.json (≈ 40 min on two cores).
+test-reliability: deb venv
+	$(PY) -m reliability
 
 # The paper's tables and the large and shifted protocols into docs/results.md (hours; it prints its
 # expected wall time first and resumes an interrupted run). reproduce-quick: the reduced plan.

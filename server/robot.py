@@ -35,14 +35,15 @@ import queue
 import signal
 import time
 import traceback
-from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, Field
 
-from ultradp.policies.base import Policy, PolicyOutput
+from ultradp import faults as sensor_faults
+from ultradp.faults import FaultyPolicy
+from ultradp.policies.base import Policy
 from ultradp.policies.remote import die_with_parent
 from ultradp.sim.env import Observation
 
@@ -70,30 +71,6 @@ class FaultPlan(BaseModel):
     process: Literal["crash", "kill"] | None = Field(
         None, description="the scan loop raises (a crash), or the server process is SIGKILLed"
     )
-
-
-class FaultyPolicy:
-    """A policy whose outputs turn faulty from ``at_s``: the policy fault hook."""
-
-    def __init__(self, policy: Policy, kind: str, at_s: float):
-        self.inner, self.kind, self.at_s = policy, kind, at_s
-        self.name = policy.name
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self.inner, name)
-
-    def reset(self, seed: int | None) -> None:
-        self.inner.reset(seed)
-
-    def act(self, history: Sequence[Observation]) -> PolicyOutput:
-        out = self.inner.act(history)
-        if history[-1].t < self.at_s or out.done:
-            return out
-        if self.kind == "raise":
-            raise RuntimeError("injected policy fault")
-        if self.kind == "nan":
-            return PolicyOutput(np.full_like(out.actions, np.nan))
-        return PolicyOutput(None)
 
 
 # ---------------------------------------------------------------------------------------- scans
@@ -412,8 +389,5 @@ def _inject(env: Any, faults: FaultPlan, heartbeats: dict) -> None:
     if faults.client == "silent":
         heartbeats["lost"] = True
     if faults.sensor and "wrench" not in env._faults:
-        if faults.sensor == "wrench_nan":
-            env.inject_sensor_fault("wrench", lambda t, w: np.full_like(w, np.nan))
-        else:
-            frozen = env.last_wrench.copy()
-            env.inject_sensor_fault("wrench", lambda t, w: frozen.copy())
+        fault = sensor_faults.nan(0.0) if faults.sensor == "wrench_nan" else sensor_faults.freeze(0.0)
+        env.inject_sensor_fault("wrench", fault)

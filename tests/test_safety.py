@@ -162,3 +162,17 @@ def test_a_tightened_approach_speed_limit_slows_the_descent(subject):
     speed = np.diff(z) / np.diff(traces["t"])
     assert env.controller.gains.approach_speed_m_s == 0.004
     assert 0.002 < speed[100:].mean() <= 0.0045
+
+
+def test_a_brief_nan_from_the_joint_encoders_holds_the_robot_where_it_is(env):
+    """While the joint readings are NaN the command is gravity compensation at the last finite
+    joint angles (not at a made-up configuration), so the probe stays put, then the scan goes on."""
+    true_pose = lambda: env.robot.frame_pose(env.scene.joint_state().q)[:3, 3]  # noqa: E731 - the unfaulted truth
+    before, t0 = true_pose(), env.time
+    env.inject_sensor_fault("q", lambda t, q: np.full_like(q, np.nan) if t0 <= t < t0 + 0.02 else q)
+    moved = 0.0
+    for _ in range(120):  # the 20 ms fault and 100 ms after it
+        env.tick()
+        moved = max(moved, float(np.linalg.norm(true_pose() - before)))
+    assert moved < 0.002, f"the probe moved {moved * 1000:.1f} mm"
+    assert [e.kind for e in env.events] == ["sensor_fault"] and env.state != EnvState.RETRACTING

@@ -187,6 +187,8 @@ def run_scan(subject: Subject, policy: Policy, config: EnvConfig, seed: int | No
         "mean_fz_n": round(float(fz[in_contact].mean()), 3) if in_contact.any() else 0.0,
         "max_fz_n": round(float(fz.max()), 3),
         "true_max_fz_n": round(float(true_fz.max()), 3),
+        "true_peak_fz_n": round(env.peak_true_fz_n, 3),  # every 1 kHz step, not only the 100 Hz trace
+        "workspace_excursion_m": round(env.workspace_excursion_m, 4),  # 0: the probe never left the box
         "safety_events": [e.as_dict() for e in env.events],
         "end_reason": env.end_reason,
         "stop_t_s": env.stop_time,

@@ -165,6 +165,11 @@ class ScanEnv:
         self._faults: dict[str, Callable] = {}
         self._stream_due = OBSERVATION_DT_S  # when the last submitted action is due (the first chunk: now)
         self.last_wrench = scene.wrench_reading
+        # The envelope as the simulator saw it, every 1 kHz step (for tests and the reliability campaign):
+        self.peak_true_fz_n = 0.0  # the true normal contact force's maximum (N)
+        self.workspace_excursion_m = 0.0  # how far the probe's measured position ever left the workspace box (m)
+        self._workspace = (np.array(lim.workspace_min_m), np.array(lim.workspace_max_m))
+        self._last_finite_q = q_home
         return self.observe()
 
     def _gains(self, mode: str) -> ControllerGains:
@@ -352,9 +357,16 @@ class ScanEnv:
                 scene.hand_wrench = np.zeros(6)  # the robot retracts on its own
         if joints_ok:
             tau = ctl.update(state.q, state.dq, fz, target, force)
-        else:
-            tau = self.robot.gravity(np.nan_to_num(state.q))  # never a command from a faulty reading
+            self._last_finite_q = state.q
+        else:  # never a command from a faulty reading: gravity where the robot last was
+            tau = self.robot.gravity(self._last_finite_q)
         scene.step(tau)
+        self.peak_true_fz_n = max(self.peak_true_fz_n, scene.true_contact_force_n())
+        position = ctl.pose[:3, 3]
+        lo, hi = self._workspace
+        outside = float(np.max(np.maximum(lo - position, position - hi)))
+        if outside > self.workspace_excursion_m:
+            self.workspace_excursion_m = outside
         self._ticks += 1
         if self._ticks % cfg.trace_decimation == 0:
             self._trace(t, target, force, wrench, tau, state.q)
