@@ -176,3 +176,15 @@ def test_a_brief_nan_from_the_joint_encoders_holds_the_robot_where_it_is(env):
         moved = max(moved, float(np.linalg.norm(true_pose() - before)))
     assert moved < 0.002, f"the probe moved {moved * 1000:.1f} mm"
     assert [e.kind for e in env.events] == ["sensor_fault"] and env.state != EnvState.RETRACTING
+
+
+def test_a_retract_ends_even_when_the_force_reading_never_shows_the_lift_off(env):
+    """A drifting F/T reading (here +5 N of bias) never falls below the contact threshold; the
+    retract still rests once it has risen its clearance beyond the deepest possible indentation."""
+    env.inject_sensor_fault("wrench", lambda t, w: w + np.array([0, 0, 5.0, 0, 0, 0]))
+    start = env.controller.pose.copy()
+    env.request_abort("abort_request")
+    run_for(env, 6.0)
+    assert env.done and env.state == EnvState.RESTING
+    risen = (start[:3, 3] - env.controller.pose[:3, 3]) @ start[:3, 2]
+    assert 0.02 <= risen <= 0.06, risen

@@ -100,6 +100,9 @@ class EnvState(IntEnum):
     RESTING = 3  # retracted; the scan is over
 
 
+# The deepest the probe can press into the skin: the hard force limit on the softest tissue the subject
+# document admits (15 N at 500 N/m = 30 mm). A retract is clear of the skin after this plus its clearance.
+MAX_INDENTATION_M = 0.03
 RESUMABLE_HOLDS = ("watchdog", "policy_output", "lag")  # holds that the next accepted chunk ends
 
 TRACE_FIELDS = {  # name → shape of one sample
@@ -419,7 +422,9 @@ class ScanEnv:
         self._pending = []
 
     def _retract_target(self, t: float) -> tuple[np.ndarray, float]:
-        """Along −z of the probe at the retract speed until ≥ clearance beyond lift-off."""
+        """Along −z of the probe at the retract speed until ≥ clearance beyond lift-off, and at
+        most ``clearance + MAX_INDENTATION_M`` from where it began: a F/T reading that never
+        shows the lift-off (a drifting or stuck sensor) must not keep the robot retracting."""
         r, lim = self._retract, self.config.safety
         start = r["start"]
         beam = start[:3, 2]
@@ -430,7 +435,8 @@ class ScanEnv:
         travelled = lim.retract_speed_m_s * (t - r["t0"])
         target = start.copy()
         target[:3, 3] = start[:3, 3] - beam * travelled
-        if r["liftoff"] is not None and (r["liftoff"] - measured) @ beam >= lim.retract_clearance_m:
+        cleared = r["liftoff"] is not None and (r["liftoff"] - measured) @ beam >= lim.retract_clearance_m
+        if cleared or (start[:3, 3] - measured) @ beam >= lim.retract_clearance_m + MAX_INDENTATION_M:
             r["rest"] = target
             self.state = EnvState.RESTING
         return target, 0.0
