@@ -188,3 +188,20 @@ def test_a_retract_ends_even_when_the_force_reading_never_shows_the_lift_off(env
     assert env.done and env.state == EnvState.RESTING
     risen = (start[:3, 3] - env.controller.pose[:3, 3]) @ start[:3, 2]
     assert 0.02 <= risen <= 0.06, risen
+
+
+def test_a_frozen_force_reading_is_a_sensor_fault_that_holds_then_retracts(env):
+    frozen = []
+
+    def freeze(t, w):
+        frozen.append(frozen[0] if frozen else w.copy())
+        return frozen[0].copy()
+
+    t0 = env.time
+    env.inject_sensor_fault("wrench", freeze)
+    run_for(env, 0.1, hold_chunk(env, 3.0))
+    [event] = env.events
+    assert (event.kind, event.response, event.values["stale"]) == ("sensor_fault", "hold", True)
+    assert event.t - t0 < 0.011  # within 10 readings
+    run_for(env, 5.0, hold_chunk(env, 3.0))  # 1 s of hold, then a retract the stuck reading cannot end early
+    assert env.end_reason == "safety:sensor_fault" and env.done

@@ -30,12 +30,12 @@ def chromium():
 
 @pytest.fixture(scope="module")
 def recorded(server):
-    """Four finished scans (scripted policy, a few seconds each), for the replays and the rating."""
-    with server.client("clinician") as client:
-        ids = [client.post("/scans", json={"subject": "default", "policy": "scripted",
-                                           "options": {"max_duration_s": 3.0, "seed": k}}).json()["id"]
-               for k in range(4)]  # fmt: skip
-        return [wait_terminal(client, scan_id) for scan_id in ids]
+    """Six finished scans (scripted policy, a few seconds each), for the replays (more than a
+    page of five) and the rating."""
+    with server.client("clinician") as client:  # one after another: the queue is bounded
+        body = {"subject": "default", "policy": "scripted", "options": {"max_duration_s": 3.0}}
+        return [wait_terminal(client, client.post("/scans", json=body).raise_for_status().json()["id"])
+                for _ in range(6)]  # fmt: skip
 
 
 @pytest.fixture(autouse=True)
@@ -200,17 +200,25 @@ def test_the_page_marks_the_detected_column_and_recovers_when_the_stream_drops(c
     page.close()
 
 
+RECORD_ANNOUNCEMENTS = """() => {
+    window.announced = [];
+    const region = document.getElementById("safety-announcer");
+    new MutationObserver(() => window.announced.push(region.textContent))
+        .observe(region, { childList: true, characterData: true, subtree: true });
+}"""
+
+
 def test_safety_events_are_listed_and_announced_to_screen_readers(chromium, server):
     page = chromium.page()
     sign_in(page, server, "operator")
+    expect(page.locator("#safety-announcer")).to_have_attribute("aria-live", "assertive")
+    page.evaluate(RECORD_ANNOUNCEMENTS)  # a newer event may replace an announcement before a poll sees it
     with server.client("clinician") as client:
         scan = client.post("/scans", json={"subject": "default", "policy": "scripted", "options": {
             "max_duration_s": 30.0, "faults": {"at_s": 2.0, "sensor": "wrench_nan"}}}).json()  # fmt: skip
-        announcer = page.locator("#safety-announcer")
-        expect(announcer).to_have_attribute("aria-live", "assertive")
-        expect(announcer).to_contain_text("sensor_fault", timeout=TIMEOUT_MS)
-        expect(page.locator("#events li", has_text="sensor_fault").first).to_be_visible()
+        expect(page.locator("#events li", has_text="sensor_fault").first).to_be_visible(timeout=TIMEOUT_MS)
         wait_terminal(client, scan["id"])
+    assert any("sensor_fault" in text for text in page.evaluate("() => window.announced"))
     page.close()
 
 
@@ -220,14 +228,16 @@ def test_a_replay_scrubs_images_traces_and_the_3d_view_together_and_its_cine_pla
     page.get_by_role("link", name="Replays").click()
     page.locator("#filter-policy").select_option("scripted")
     page.get_by_role("button", name="Apply filters").click()
+    expect(page.locator("#replay-table")).to_have_attribute("data-query", re.compile(r"policy=scripted"))
     rows = page.locator("#replay-table tbody tr")
     expect(rows.first).to_be_visible()
-    assert all(cells[2] == "scripted" for cells in
-               (row.locator("td").all_inner_texts() for row in rows.all()))  # fmt: skip
+    policies = [row.locator("td").all_inner_texts()[2] for row in rows.all()]
+    assert set(policies) == {"scripted"}, policies
     assert serious_violations(page) == []
     screenshot(page, "replays")
     page.locator("#filter-page-size").select_option("5")
     page.get_by_role("button", name="Apply filters").click()
+    expect(page.locator("#replay-table")).to_have_attribute("data-query", re.compile(r"limit=5"))
     expect(rows).to_have_count(5)
     first_page = [row.inner_text() for row in rows.all()]
     page.get_by_role("button", name="Next page").click()
@@ -302,7 +312,10 @@ def test_a_rater_rates_blinded_replays_and_sees_the_policies_when_the_session_cl
     screenshot(page, "rating-session")
     page.get_by_role("button", name="Close the session and reveal the policies").click()
     expect(page.locator(".revealed")).to_have_count(2)
-    expect(page.locator(".revealed").first).to_contain_text("scripted")
+    with server.client("clinician") as client:  # each replay revealed as the scan it was
+        for text in page.locator(".revealed").all_inner_texts():
+            policy, scan_id = re.fullmatch(r"Policy: (\S+); scan (\S+)", text).groups()
+            assert client.get(f"/scans/{scan_id}").json()["policy"] == policy
     page.close()
 
 

@@ -115,12 +115,13 @@ class SafetyMonitor:
         return present
 
     def check_step(self, t: float, wrench: np.ndarray, joints_ok: bool, position: np.ndarray,
-                   velocity: np.ndarray, robot_contacts: list) -> str | None:  # fmt: skip
+                   velocity: np.ndarray, robot_contacts: list, wrench_stale: bool = False) -> str | None:  # fmt: skip
         """The response this step's readings demand: ``"retract"``, ``"hold"`` or None.
 
         ``wrench`` is the F/T reading (probe frame), ``joints_ok`` whether the joint state is
         finite, ``position`` and ``velocity`` the probe face's (world, from the kinematics),
-        ``robot_contacts`` the links touching the subject."""
+        ``robot_contacts`` the links touching the subject, ``wrench_stale`` whether the F/T
+        reading has stopped changing (a stuck sensor: a fault like a NaN)."""
         lim = self.limits
         if self._edge(t, "sensor_fault", not joints_ok, "hold", key="joints", sensor="joint_state"):
             return "hold"
@@ -130,9 +131,10 @@ class SafetyMonitor:
             return "retract"
         if self._edge(t, "workspace", not self.in_workspace(position), "retract", position_m=position):
             return "retract"
-        code = _check_readings(wrench, velocity, self._numbers)
+        code = 1 if wrench_stale else _check_readings(wrench, velocity, self._numbers)
         if code == 1:
-            self._edge(t, "sensor_fault", True, "hold", key="wrench", sensor="wrench", wrench=wrench)
+            self._edge(t, "sensor_fault", True, "hold", key="wrench", sensor="wrench", wrench=wrench,
+                       stale=wrench_stale)  # fmt: skip
             return "hold"
         self._active.discard("wrench")
         if self._edge(t, "force_limit", code == 2, "retract", fz_n=wrench[2], limit_n=lim.abort_force_n):

@@ -103,6 +103,9 @@ class EnvState(IntEnum):
 # The deepest the probe can press into the skin: the hard force limit on the softest tissue the subject
 # document admits (15 N at 500 N/m = 30 mm). A retract is clear of the skin after this plus its clearance.
 MAX_INDENTATION_M = 0.03
+# A noisy F/T reading (σ = ForceTorqueConfig.force_noise_n per 1 kHz sample) never repeats bit for
+# bit; this many identical readings in a row mean the sensor or its driver is stuck.
+STALE_WRENCH_READINGS = 10
 RESUMABLE_HOLDS = ("watchdog", "policy_output", "lag")  # holds that the next accepted chunk ends
 
 TRACE_FIELDS = {  # name → shape of one sample
@@ -173,6 +176,7 @@ class ScanEnv:
         self.workspace_excursion_m = 0.0  # how far the probe's measured position ever left the workspace box (m)
         self._workspace = (np.array(lim.workspace_min_m), np.array(lim.workspace_max_m))
         self._last_finite_q = q_home
+        self._repeats = 0  # how many F/T readings in a row equal the one before
         return self.observe()
 
     def _gains(self, mode: str) -> ControllerGains:
@@ -336,10 +340,12 @@ class ScanEnv:
             for name in ("q", "dq"):
                 if name in self._faults:
                     setattr(state, name, self._faults[name](t, getattr(state, name).copy()))
+        stale = self._wrench_repeats(wrench)
         self.last_wrench = wrench
         ctl = self.controller
         joints_ok = math.isfinite(float(state.q.sum() + state.dq.sum()))
-        response = self.monitor.check_step(t, wrench, joints_ok, ctl.pose[:3, 3], ctl.velocity, scene.robot_contacts)
+        response = self.monitor.check_step(t, wrench, joints_ok, ctl.pose[:3, 3], ctl.velocity, scene.robot_contacts,
+                                           stale)  # fmt: skip
         if response == "retract" and self.state not in (EnvState.RETRACTING, EnvState.RESTING):
             self._start_retract(f"safety:{self.monitor.events[-1].kind}")
         elif response == "hold":
@@ -373,6 +379,14 @@ class ScanEnv:
         self._ticks += 1
         if self._ticks % cfg.trace_decimation == 0:
             self._trace(t, target, force, wrench, tau, state.q)
+
+    def _wrench_repeats(self, wrench: np.ndarray) -> bool:
+        """Whether the F/T reading has repeated bit for bit ``STALE_WRENCH_READINGS`` times in a
+        row; only a noisy sensor can tell (an ideal, noise-free one repeats legitimately)."""
+        if self.config.scene.force_torque.force_noise_n <= 0:
+            return False
+        self._repeats = self._repeats + 1 if np.array_equal(wrench, self.last_wrench) else 0
+        return self._repeats >= STALE_WRENCH_READINGS - 1
 
     def _reference(self, t: float, trusted: bool) -> tuple[np.ndarray, float]:
         if self.state == EnvState.RETRACTING:

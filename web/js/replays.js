@@ -69,6 +69,7 @@ async function loadPage() {
     return row;
   });
   $("replay-table").tBodies[0].replaceChildren(...rows);
+  $("replay-table").dataset.query = query.toString(); // what the rows show (for tests and bookmarks)
   $("replays-empty").hidden = rows.length > 0;
   $("replays-more").disabled = !next;
   $("replays-first").disabled = listing.page === 0;
