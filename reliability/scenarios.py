@@ -17,7 +17,7 @@ from ultradp.policies.base import Policy
 from ultradp.sim.env import ScanEnv
 
 FAULT_AT_S = 8.0  # every seed of every policy is in contact and scanning by then (the plan)
-OUTCOMES = ("continue", "hold → continue", "hold → retract", "retract")
+OUTCOMES = ("continue", "hold → continue", "hold → retract", "retract", "interrupted", "failed")
 
 Injector = Callable[[ScanEnv, Policy], Policy]
 
@@ -88,7 +88,7 @@ SCENARIOS: tuple[Scenario, ...] = (
     Scenario("contact-lost", "subject", ("continue",), OWN),
     Scenario("link-contact", "subject", ("retract",), ("safety:robot_contact",)),
     # console faults
-    Scenario("client-vanishes", "console", ("hold → retract", "retract"), ("safety:heartbeat",)),
+    Scenario("client-vanishes", "console", ("retract",), ("safety:heartbeat",)),
     Scenario("client-drops-stream", "console", ("continue",), OWN),
     Scenario("abort-mid-scan", "console", ("retract",), ("abort_request",)),
     Scenario("server-killed", "console", ("interrupted",), (None,)),

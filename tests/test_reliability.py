@@ -38,7 +38,7 @@ def test_the_scenarios_are_the_plans_with_its_end_reasons():
         planned = [None] * ("policy's own" in end_text) + [n for n in named if n != "interrupted"]
         assert set(scenario.end_reasons) == set(planned) or scenario.group == "console", scenario.id
         for word in scenario.expected:
-            assert word in OUTCOMES or scenario.group == "console", scenario.id
+            assert word in OUTCOMES, scenario.id
             first = word.split(" → ")[0]
             assert first in expected_text, (scenario.id, word, expected_text)
 
