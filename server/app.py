@@ -37,6 +37,8 @@ from server.auth import (
     ROLES,
     AuthError,
     Caller,
+    SignInLimiter,
+    TooManyAttempts,
     authenticate,
     aware_utc,
     bootstrap_tokens,
@@ -164,6 +166,7 @@ def create_app(settings: ServerSettings, manager: ScanManager | None = None) -> 
         webhook = Webhook(settings.webhook_url)
         app.state.manager.on_ended = lambda row: webhook.send(completed_event(row))
     app.state.authenticate = authenticate_request
+    app.state.sign_in_limiter = SignInLimiter()
     problems.install(app)
     api = app  # routes carry the full path: the route × role test enumerates app.routes
     _health_routes(app)
@@ -216,7 +219,16 @@ def _session_routes(api: FastAPI) -> None:
         """Exchange a token for an HttpOnly, SameSite=Strict session cookie (browsers)."""
         db: Database = request.app.state.db
         check_origin(request.headers.get("origin"), own_origins(request))
-        cookie, token = open_session(db, body.token)
+        limiter, client = request.app.state.sign_in_limiter, request.client.host if request.client else "?"
+        try:
+            limiter.check(client)
+        except TooManyAttempts as refused:
+            raise Problem(429, str(refused), "body.token", {"Retry-After": str(refused.retry_after_s)}) from None
+        try:
+            cookie, token = open_session(db, body.token)
+        except AuthError:
+            limiter.failed(client)
+            raise
         max_age = int((aware_utc(token.expires_at) - utcnow()).total_seconds())
         response.set_cookie(COOKIE, cookie, max_age=max_age, httponly=True, samesite="strict", path="/",
                             secure=request.url.scheme == "https")  # fmt: skip

@@ -11,9 +11,14 @@ matching Origin. Tokens are never read from query strings.
 from __future__ import annotations
 
 import hashlib
+import math
 import os
 import secrets
+import threading
+import time
 import uuid
+from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
@@ -117,6 +122,44 @@ def open_session(db: Database, secret: str) -> tuple[str, TokenRow]:
     with db.session() as s:
         s.add(SessionRow(cookie_hash=digest(cookie), token_id=row.id, expires_at=row.expires_at))
     return cookie, row
+
+
+class SignInLimiter:
+    """At most ``failures`` failed sign-ins per client address within ``window_s``; past that,
+    :meth:`check` refuses (429) until the oldest failure ages out. Tokens are 256-bit random,
+    so this is defence in depth against guessing, and it keeps the audit log readable."""
+
+    def __init__(self, failures: int = 10, window_s: float = 60.0, clock: Callable[[], float] = time.monotonic):
+        self.failures, self.window_s, self.clock = failures, window_s, clock
+        self._recent: dict[str, deque[float]] = {}
+        self._lock = threading.Lock()
+
+    def _pruned(self, client: str) -> deque[float]:
+        recent = self._recent.setdefault(client, deque())
+        while recent and recent[0] <= self.clock() - self.window_s:
+            recent.popleft()
+        return recent
+
+    def check(self, client: str) -> None:
+        """Raise :class:`TooManyAttempts` if ``client`` has used up its failures."""
+        with self._lock:
+            recent = self._pruned(client)
+            if len(recent) >= self.failures:
+                raise TooManyAttempts(max(1, math.ceil(recent[0] + self.window_s - self.clock())))
+
+    def failed(self, client: str) -> None:
+        with self._lock:
+            self._pruned(client).append(self.clock())
+            for stale in [c for c, r in self._recent.items() if not r]:
+                del self._recent[stale]
+
+
+class TooManyAttempts(Exception):
+    """Too many failed sign-ins from one address: 429, retry after ``retry_after_s``."""
+
+    def __init__(self, retry_after_s: int):
+        super().__init__(f"too many failed sign-ins from this address; retry in {retry_after_s} s")
+        self.retry_after_s = retry_after_s
 
 
 def close_session(db: Database, cookie: str | None) -> None:
