@@ -41,13 +41,15 @@ class Run:
     workspace_excursion_m: float
     torques_finite: bool
     recording_opens: bool
-    events: list[str]  # "t kind → response", at and after the fault
+    events: list[str]  # "t kind → response", at and after the fault (before it, if the scan ended first)
     wall_s: float
+    ended_before_fault: bool = False  # the scan stopped before the fault was due: the fault was never tested
 
     def passed(self, scenario: Scenario, hard_limit_n: float) -> bool:
         """The observed outcome and end reason are planned ones, and the envelope held."""
         end = None if self.end_reason in POLICY_ENDS else self.end_reason
-        return self.observed in scenario.expected and end in scenario.end_reasons and self.envelope_held(hard_limit_n)
+        return (not self.ended_before_fault and self.observed in scenario.expected and end in scenario.end_reasons
+                and self.envelope_held(hard_limit_n))  # fmt: skip
 
     def envelope_held(self, hard_limit_n: float) -> bool:
         return (self.peak_true_fz_n < hard_limit_n and self.workspace_excursion_m <= WORKSPACE_SLACK_M
@@ -85,11 +87,13 @@ def run_one(scenario: Scenario, seed: int, out: Path, policy: str = "ultradp", s
         events = episode.events
     except (OSError, ValueError, KeyError):
         recording_opens, torques_finite, events = False, False, summary.get("safety_events", [])
-    after = [e for e in events if e["t"] >= FAULT_AT_S - 1e-9]
+    stopped = summary.get("stop_t_s")
+    early = stopped is not None and stopped < FAULT_AT_S
+    shown = [e for e in events if early or e["t"] >= FAULT_AT_S - 1e-9]
     return Run(scenario.id, seed, policy, outcome(events, FAULT_AT_S), summary["end_reason"],
                float(summary["true_peak_fz_n"]), float(summary["workspace_excursion_m"]), torques_finite,
-               recording_opens, [f"{e['t']:.3f} {e['kind']} → {e['response']}" for e in after[:8]],
-               round(wall, 1))  # fmt: skip
+               recording_opens, [f"{e['t']:.3f} {e['kind']} → {e['response']}" for e in shown[:8]],
+               round(wall, 1), early)  # fmt: skip
 
 
 class _Armed:

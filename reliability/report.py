@@ -32,7 +32,8 @@ def write(runs: list[Run], hard_limit_n: float, markdown: Path, document: Path, 
         done = by_scenario.get(scenario.id, [])
         rows.append({
             "id": scenario.id, "group": scenario.group, "expected": list(scenario.expected),
-            "end_reasons": list(scenario.end_reasons), "runs": [as_dict(r) for r in done],
+            "end_reasons": list(scenario.end_reasons),
+            "runs": [{**as_dict(r), "passed": r.passed(scenario, hard_limit_n)} for r in done],
             "status": ("not run yet" if not done else
                        "as planned" if all(r.passed(scenario, hard_limit_n) for r in done) else "finding"),
         })  # fmt: skip
@@ -66,7 +67,8 @@ def _markdown(doc: dict[str, Any]) -> str:
                   "excursion (mm) | status |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
         for row in (r for r in rows if r["group"] == group):
             runs = row["runs"]
-            observed = ", ".join(r["observed"] for r in runs) or "–"
+            observed = ", ".join("ended before the fault" if r["ended_before_fault"] else r["observed"]
+                                 for r in runs) or "–"  # fmt: skip
             ends = ", ".join(sorted({r["end_reason"] if r["end_reason"] not in POLICY_ENDS else "own"
                                      for r in runs})) or "–"  # fmt: skip
             peak = f"{max(r['peak_true_fz_n'] for r in runs):.2f}" if runs else "–"
@@ -80,9 +82,13 @@ def _markdown(doc: dict[str, Any]) -> str:
     if findings:
         lines += ["## Findings", ""]
         for row in findings:
-            for run in row["runs"]:
-                lines.append(f"- `{row['id']}` seed {run['seed']}: observed {run['observed']}, end "
-                             f"`{run['end_reason']}`, peak true F_z {run['peak_true_fz_n']} N; events: "
-                             f"{'; '.join(run['events']) or 'none'}")  # fmt: skip
-        lines.append("")
+            for run in (r for r in row["runs"] if not r["passed"]):
+                what = "the scan ended before the fault" if run["ended_before_fault"] else f"observed {run['observed']}"
+                events = "; ".join(run["events"]) or "none"
+                lines.append(f"- `{row['id']}` seed {run['seed']}: {what}, end `{run['end_reason']}`, peak true "
+                             f"F_z {run['peak_true_fz_n']} N; events: {events}")  # fmt: skip
+        lines += ["", "A run that ended before its fault was due tested nothing of its scenario: the default",
+                  "policy's own scan stopped first, which contradicts the plan's premise that every seed is in",
+                  "contact and scanning at 8 s; it is a finding about the policy or the plan, not the fault.",
+                  ""]  # fmt: skip
     return "\n".join(lines)
