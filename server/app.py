@@ -862,8 +862,11 @@ def _view_routes(api: FastAPI) -> None:
                 {"field": "path" if view is None else "replay_id", "message": detail}]))  # fmt: skip
             return
         offered = [p.strip() for p in websocket.headers.get("sec-websocket-protocol", "").split(",") if p.strip()]
-        # Viser counts a client as connected at its first camera message, which the page sends
-        # once the pumps below run: the next client waits until then (at most 15 s).
+        # The page's socket opens at once (with Viser's protocol, the one it offers), so what the page
+        # sends first, its camera, waits here rather than being dropped by a page that is not yet
+        # connected. Viser counts a client as connected at that first camera message; the next client
+        # waits until then (at most 15 s), so each scene goes to the page it was meant for.
+        await websocket.accept(subprotocol=offered[0] if offered else None)
         await connecting.acquire()
         try:
             view.expect(replay_id)
@@ -872,6 +875,8 @@ def _view_routes(api: FastAPI) -> None:
                                                                open_timeout=10)  # fmt: skip
         except BaseException:
             connecting.release()
+            with contextlib.suppress(RuntimeError, WebSocketDisconnect):
+                await websocket.close(code=1011, reason="the 3D view did not answer")
             raise
 
         async def release_when_connected() -> None:  # or when this client goes first
@@ -880,30 +885,28 @@ def _view_routes(api: FastAPI) -> None:
             finally:
                 connecting.release()
 
+        async def downstream() -> None:
+            async for message in upstream:
+                if isinstance(message, bytes):
+                    await websocket.send_bytes(message)
+                else:
+                    await websocket.send_text(message)
+
+        async def upstream_pump() -> None:
+            while True:
+                message = await websocket.receive()
+                if message["type"] == "websocket.disconnect":
+                    return
+                await upstream.send(message["bytes"] if message.get("bytes") is not None else message["text"])
+
         releasing = asyncio.create_task(release_when_connected())
+        tasks = [asyncio.create_task(downstream()), asyncio.create_task(upstream_pump())]
         try:
-            await websocket.accept(subprotocol=upstream.subprotocol)
-
-            async def downstream() -> None:
-                async for message in upstream:
-                    if isinstance(message, bytes):
-                        await websocket.send_bytes(message)
-                    else:
-                        await websocket.send_text(message)
-
-            async def upstream_pump() -> None:
-                while True:
-                    message = await websocket.receive()
-                    if message["type"] == "websocket.disconnect":
-                        return
-                    await upstream.send(message["bytes"] if message.get("bytes") is not None else message["text"])
-
-            tasks = [asyncio.create_task(downstream()), asyncio.create_task(upstream_pump())]
-            done, pending = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
-            for task in pending:
-                task.cancel()
+            await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
         finally:
-            releasing.cancel()
+            for task in (*tasks, releasing):
+                task.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)  # a side that closed first is no error
             await upstream.close()
         with contextlib.suppress(RuntimeError, WebSocketDisconnect):
             await websocket.close()

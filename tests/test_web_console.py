@@ -262,6 +262,8 @@ def test_a_replay_scrubs_images_traces_and_the_3d_view_together_and_its_cine_pla
     expect(page.locator("#replay-camera")).to_have_attribute("src", re.compile(rf"frames/{frames - 1}\?image=camera"))
     end_time = page.locator("#replay-time").inner_text()
     expect(view).to_have_attribute("data-t", re.compile(r"^\d"))  # the 3D view was moved to that time
+    # the embedded view is a replay scene of its own: Viser shows its timeline slider
+    expect(page.frame_locator("#replay-view3d").get_by_text("Timeline (s)")).to_be_visible(timeout=TIMEOUT_MS)
     for _ in range(10):
         page.keyboard.press("ArrowLeft")
     expect(us).to_have_attribute("data-index", str(frames - 11))
