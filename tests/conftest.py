@@ -1,6 +1,12 @@
-"""Shared fixtures. ``ultradp`` is imported first: it selects MuJoCo's headless EGL backend."""
+"""Shared fixtures. ``ultradp`` is imported first: it selects MuJoCo's headless EGL backend.
+Then diffusers (and with it torch's compiler stack, triton included), before any test creates an
+EGL context: importing triton after one segfaults (decision 29), and tests that run commands in
+process (tests/test_cli.py) would otherwise import it late when run on their own."""
 
 import ultradp  # noqa: F401  (must precede mujoco)
+
+# isort: split
+import diffusers  # noqa: F401  (before any EGL context; see the docstring)
 
 # isort: split
 import numpy as np
