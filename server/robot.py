@@ -144,9 +144,13 @@ class Shared:
         self.watched = context.Array("b", 2, lock=False)
 
     def request_abort(self, reason: str) -> None:
+        """Set the abort slot. The sim time is read after the code is written, so it is never
+        earlier than the step in progress when the loop could first see the code (reading it
+        first let a step pass in between and measured a 2 ms delay for a 1 ms one)."""
         if self.abort[0] == 0:
-            self.abort[1], self.abort[2] = time.perf_counter(), self.sim_time.value
+            self.abort[1], self.abort[2] = time.perf_counter(), math.nan
             self.abort[0] = ABORT_REASONS.index(reason)
+            self.abort[2] = self.sim_time.value
 
     def pending_abort(self) -> tuple[str, float, float] | None:
         code = int(self.abort[0])
@@ -274,6 +278,7 @@ def _scan(job: dict[str, Any], shared: Shared, messages: Any, pacer: Any, polici
     start_offset = [math.nan]
     stream_due, view_due = _Due(FRAME_INTERVAL_S), _Due(FRAME_INTERVAL_S)
     started = [math.nan]
+    abort_step = [math.nan]  # the sim time of the step that commanded the retract of an abort
 
     def on_start(env: ScanEnv) -> None:
         env_ref.append(env)
@@ -294,7 +299,9 @@ def _scan(job: dict[str, Any], shared: Shared, messages: Any, pacer: Any, polici
             env.request_abort(abort[0])  # this step commands the retract
             live.abort_latency_ms = (time.perf_counter() - abort[1]) * 1e3
             live.abort_step_unix_s = time.time()
-            live.abort_sim_delay_ms = (t - abort[2]) * 1e3
+            abort_step[0] = t
+        if abort is not None and live.abort_sim_delay_ms is None and math.isfinite(abort_step[0] + abort[2]):
+            live.abort_sim_delay_ms = (abort_step[0] - abort[2]) * 1e3  # the stamp may land a step later
 
     def on_observation(env: ScanEnv, obs: Observation) -> None:
         truth = env.truth

@@ -128,19 +128,19 @@ def test_a_scan_streams_is_aborted_from_inside_the_3d_view_and_gets_its_question
     page = chromium.page()
     sign_in(page, server, "clinician")
     page.locator("#policy").select_option("scripted")
+    view = page.locator("#view3d")
+    page.frame_locator("#view3d").locator("canvas").first.wait_for(timeout=TIMEOUT_MS)  # loaded before the scan
     page.get_by_role("button", name="Start scan").click()
     times = _frame_times(page, 3)
     assert len(set(times)) == 3  # the ultrasound frames change
     expect(page.locator("#live-state")).to_have_attribute("data-state", "running")
-    assert serious_violations(page) == []
     screenshot(page, "scan")
-    view = page.locator("#view3d")
-    page.frame_locator("#view3d").locator("body").wait_for(timeout=TIMEOUT_MS)
     view.click()  # the focus goes into the 3D view's document
     assert page.evaluate("document.activeElement.id") == "view3d"
     page.keyboard.press("Escape")
     expect(page.locator("#live-state")).to_have_attribute("data-state", "aborted", timeout=TIMEOUT_MS)
     expect(page.locator("#live-state")).to_contain_text("abort_request")
+    assert serious_violations(page) == []  # the scan screen, checked once the scan has ended
 
     page.locator("#after-link").click()
     expect(page.get_by_role("heading", name="Comfort questionnaire")).to_be_visible()
