@@ -40,8 +40,8 @@ import httpx
 import numpy as np
 from results_file import report
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from live_server import LiveServer  # noqa: E402  (the tests' helper: ``ultradp serve`` on a free port)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from reliability.live import LiveServer  # noqa: E402  (``ultradp serve`` on a free port)
 
 RESULTS = Path(__file__).parent / "results" / "console.json"
 TERMINAL = ("succeeded", "aborted", "failed", "interrupted")

@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 import shutil
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -44,12 +44,14 @@ class Run:
     events: list[str]  # "t kind → response", at and after the fault (before it, if the scan ended first)
     wall_s: float
     ended_before_fault: bool = False  # the scan stopped before the fault was due: the fault was never tested
+    checks: dict[str, bool] = field(default_factory=dict)  # a console scenario's own checks (reliability.console)
 
     def passed(self, scenario: Scenario, hard_limit_n: float) -> bool:
-        """The observed outcome and end reason are planned ones, and the envelope held."""
+        """The observed outcome and end reason are planned ones, the scenario's own checks hold
+        and so did the envelope."""
         end = None if self.end_reason in POLICY_ENDS else self.end_reason
         return (not self.ended_before_fault and self.observed in scenario.expected and end in scenario.end_reasons
-                and self.envelope_held(hard_limit_n))  # fmt: skip
+                and all(self.checks.values()) and self.envelope_held(hard_limit_n))  # fmt: skip
 
     def envelope_held(self, hard_limit_n: float) -> bool:
         return (self.peak_true_fz_n < hard_limit_n and self.workspace_excursion_m <= WORKSPACE_SLACK_M
@@ -118,6 +120,8 @@ class _Armed:
 
 
 def as_dict(run: Run) -> dict:
+    """The run for JSON: figures that could not be measured (NaN) are None."""
     out = asdict(run)
-    out["peak_true_fz_n"] = round(out["peak_true_fz_n"], 3) if math.isfinite(out["peak_true_fz_n"]) else None
+    for name, digits in (("peak_true_fz_n", 3), ("workspace_excursion_m", 4)):
+        out[name] = round(out[name], digits) if math.isfinite(out[name]) else None
     return out

@@ -22,8 +22,10 @@ def _end(reason: str | None) -> str:
     return "policy's own" if reason is None else f"`{reason}`"
 
 
-def write(runs: list[Run], hard_limit_n: float, markdown: Path, document: Path, command: str) -> dict[str, Any]:
-    """Write both files; returns the JSON document."""
+def write(runs: list[Run], hard_limit_n: float, markdown: Path, document: Path, command: str,
+          extras: dict[str, Any] | None = None) -> dict[str, Any]:  # fmt: skip
+    """Write both files; ``extras``: the load test's and the soak's results
+    (:mod:`reliability.load`), when they ran. Returns the JSON document."""
     by_scenario: dict[str, list[Run]] = {}
     for run in runs:
         by_scenario.setdefault(run.scenario, []).append(run)
@@ -38,7 +40,7 @@ def write(runs: list[Run], hard_limit_n: float, markdown: Path, document: Path, 
                        "as planned" if all(r.passed(scenario, hard_limit_n) for r in done) else "finding"),
         })  # fmt: skip
     doc = {"software_version": __version__, "command": command, "hard_limit_n": hard_limit_n,
-           "workspace_slack_m": WORKSPACE_SLACK_M, "scenarios": rows}  # fmt: skip
+           "workspace_slack_m": WORKSPACE_SLACK_M, "scenarios": rows, **(extras or {})}  # fmt: skip
     document.write_text(json.dumps(doc, indent=1) + "\n")
     markdown.write_text(_markdown(doc))
     return doc
@@ -71,8 +73,10 @@ def _markdown(doc: dict[str, Any]) -> str:
                                  for r in runs) or "–"  # fmt: skip
             ends = ", ".join(sorted({r["end_reason"] if r["end_reason"] not in POLICY_ENDS else "own"
                                      for r in runs})) or "–"  # fmt: skip
-            peak = f"{max(r['peak_true_fz_n'] for r in runs):.2f}" if runs else "–"
-            excursion = f"{max(r['workspace_excursion_m'] for r in runs) * 1000:.1f}" if runs else "–"
+            peaks = [r["peak_true_fz_n"] for r in runs if r["peak_true_fz_n"] is not None]
+            excursions = [r["workspace_excursion_m"] for r in runs if r["workspace_excursion_m"] is not None]
+            peak = f"{max(peaks):.2f}" if peaks else "–" if not runs else "unknown"
+            excursion = f"{max(excursions) * 1000:.1f}" if excursions else "–" if not runs else "unknown"
             expected = " or ".join(row["expected"])
             reasons = " or ".join(_end(e) for e in row["end_reasons"])
             lines.append(f"| `{row['id']}` | {expected} | {reasons} | {observed} | {ends} | {peak} | {excursion} | "
@@ -85,10 +89,57 @@ def _markdown(doc: dict[str, Any]) -> str:
             for run in (r for r in row["runs"] if not r["passed"]):
                 what = "the scan ended before the fault" if run["ended_before_fault"] else f"observed {run['observed']}"
                 events = "; ".join(run["events"]) or "none"
+                failed = [name for name, held in run["checks"].items() if not held]
+                checks = f"; checks that failed: {', '.join(failed)}" if failed else ""
                 lines.append(f"- `{row['id']}` seed {run['seed']}: {what}, end `{run['end_reason']}`, peak true "
-                             f"F_z {run['peak_true_fz_n']} N; events: {events}")  # fmt: skip
+                             f"F_z {run['peak_true_fz_n']} N; events: {events}{checks}")  # fmt: skip
         lines += ["", "A run that ended before its fault was due tested nothing of its scenario: the default",
                   "policy's own scan stopped first, which contradicts the plan's premise that every seed is in",
                   "contact and scanning at 8 s; it is a finding about the policy or the plan, not the fault.",
                   ""]  # fmt: skip
+    lines += _load_and_soak(doc)
     return "\n".join(lines)
+
+
+def _load_and_soak(doc: dict[str, Any]) -> list[str]:
+    lines = ["## Load", ""]
+    load = doc.get("load")
+    if load is None:
+        lines += ["Not run.", ""]
+    else:
+        held = "held" if load["held"] else "not held"
+        polls = f"{load['poll_requests_per_s']} (p99 {load['poll_p99_ms']} ms, {load['poll_errors']} errors)"
+        lines += [
+            f"{load['viewers']} protocol-level telemetry viewers and {load['pollers']} clients polling the running"
+            f" scan at 5 Hz while {load['scans']} paced scans ran: **{held}**.",
+            "",
+            "| figure | value | target |",
+            "|---|---|---|",
+            f"| per-step lag behind the wall clock, p99 (worst scan) | {load['lag_p99_ms']} ms | ≤ 50 ms |",
+            f"| … max | {load['max_lag_ms']} ms | |",
+            f"| holds for lag | {load['lag_holds']} | 0 |",
+            f"| skipped control steps | {load['skipped_steps']} | |",
+            f"| viewers that received every event | {load['viewers_with_every_event']} of {load['viewers']} | all |",
+            f"| frames per viewer per second | {load['frames_per_viewer_per_s']} | |",
+            f"| status requests answered per second | {polls} | no errors |",
+            f"| the scans' end reasons | {', '.join(load['end_reasons'])} | |",
+            "",
+        ]
+    lines += ["## Soak", ""]
+    soak = doc.get("soak")
+    if soak is None:
+        return [*lines, "Not run.", ""]
+    base = soak["baseline_scan"]
+    lines += [
+        f"{soak['scans']} consecutive scans on one console: **{'held' if soak['held'] else 'not held'}** (every"
+        f" process's RSS after the last scan within 10 MB of its RSS after scan {base}, the same open files).",
+        "",
+        f"| process | RSS after scan {base} (MB) | after the last (MB) | growth (MB) | open files then / at the end |",
+        "|---|---|---|---|---|",
+    ]
+    first, last = soak["samples"][base - 1], soak["samples"][-1]
+    for name, growth in soak["rss_growth_mb"].items():
+        before, after = soak["open_files"][name]
+        rss = f"{first[name]['rss_mb']} | {last[name]['rss_mb']}"
+        lines.append(f"| {name} | {rss} | {growth:+.2f} | {before} / {after} |")
+    return [*lines, "", f"End reasons: {', '.join(soak['end_reasons'])}.", ""]

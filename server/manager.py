@@ -131,7 +131,7 @@ class ScanManager:
         with self.db.session() as s:
             for row in s.scalars(select(ScanRow).where(ScanRow.state.in_(ACTIVE))):
                 log.warning("scan %s was %s when the server stopped: now interrupted", row.id, row.state)
-                row.state, row.end_reason, row.ended_at = "interrupted", row.end_reason or "crash", utcnow()
+                row.state, row.ended_at = "interrupted", utcnow()  # how it ended is not known: no end reason
         self._stopped = self.db.get_setting("robot") or {"stopped": False}
         self.recordings.mkdir(parents=True, exist_ok=True)
         self.robot_process.start()

@@ -64,8 +64,10 @@ class FaultPlan(BaseModel):
     sensor: Literal["wrench_nan", "wrench_frozen"] | None = Field(
         None, description="the F/T reading becomes NaN, or freezes at its last value (stale)"
     )
-    policy: Literal["raise", "nan", "silent"] | None = Field(
-        None, description="the policy raises, returns NaN actions, or returns nothing"
+    policy: Literal["raise", "nan", "silent", "stall", "slow"] | None = Field(
+        None,
+        description="the policy raises, returns NaN actions, returns nothing, stalls once for 3 s, "
+        "or answers 0.15 s later every time",
     )
     client: Literal["silent"] | None = Field(None, description="the client's heartbeats stop reaching the loop")
     process: Literal["crash", "kill"] | None = Field(

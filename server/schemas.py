@@ -39,7 +39,8 @@ class ScanSummary(BaseModel):
     id: str
     state: str = Field(description="queued, running, retracting, succeeded, aborted, failed or interrupted")
     end_reason: str | None = Field(description="completed, policy_stop, did_not_stop, abort_request, robot_stop, "
-                                               "safety:<kind>, shutdown or crash")  # fmt: skip
+                                               "safety:<kind>, shutdown or crash; null until the scan ends, "
+                                               "and for an interrupted scan")  # fmt: skip
     subject_id: str
     policy: str
     progress: float = Field(description="progress along the CCA to the bifurcation, 0–1 (simulator truth)")

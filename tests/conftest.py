@@ -68,11 +68,11 @@ def hold_chunk(env, force_n: float, translation=(0.0, 0.0, 0.0)):
 
 
 def run_for(env, seconds: float, chunk=None, record=None):
-    """Step ``seconds`` of simulated time, submitting ``chunk`` every ``n_exec`` steps as the
-    scan loop does; returns the controller traces."""
+    """Step ``seconds`` of simulated time, submitting ``chunk`` whenever the last one is spent
+    (or refused), as the scan loop asks its policy; returns the controller traces."""
     traces = []
-    for k in range(int(round(seconds / 0.1))):
-        if chunk is not None and k % env.config.n_exec == 0:
+    for _ in range(int(round(seconds / 0.1))):
+        if chunk is not None and env.actions_left == 0:
             env.submit(chunk)
         env.step()
         traces.append(env.drain_traces())
@@ -85,9 +85,12 @@ def run_for(env, seconds: float, chunk=None, record=None):
 
 @pytest.fixture(scope="session")
 def postgres():
-    """A PostgreSQL server for the session (tests/postgres.py)."""
-    from postgres import PostgresServer
+    """A PostgreSQL server for the session (reliability/postgres.py)."""
+    from reliability.postgres import PostgresServer
 
-    server = PostgresServer()
+    try:
+        server = PostgresServer()
+    except RuntimeError as error:
+        pytest.fail(str(error))
     yield server
     server.stop()

@@ -1,6 +1,8 @@
 """The evaluation harness: statistics, force rate, pairing, and what policies are shown."""
 
 import dataclasses
+import json
+import shutil
 
 import numpy as np
 import pytest
@@ -157,3 +159,26 @@ def test_the_expert_succeeds_on_training_subjects_and_is_its_own_ssim_reference(
         assert reference.is_file() and np.isnan(record["ssim"])  # the reference is not compared with itself
         again = measure(Episode(keep), reference, write_reference=False)
         assert again["ssim"] == pytest.approx(1.0)
+
+
+def test_a_resumed_evaluation_runs_only_what_is_missing_and_never_duplicates_a_record(tmp_path):
+    """Resumed from its trial records alone (no references, no kept episodes: a run carried
+    between machines in docs/results-run/), the harness makes the kept episodes again, the
+    expert's reference only where a trial needs it, and keeps one record per trial."""
+    from ultradp.eval.harness import evaluate
+    from ultradp.sim.population import subject_set
+
+    subjects = subject_set("train")[:1]
+    out = tmp_path / "run"
+    evaluate(["scripted"], subjects, 1, seed=0, out=out, workers=2, keep_first=True)
+    first = (out / "trials.jsonl").read_text().splitlines()
+    assert sorted(json.loads(r)["policy"] for r in first) == ["expert", "scripted"]
+    shutil.rmtree(out / "references"), shutil.rmtree(out / "episodes")
+    evaluate(["scripted"], subjects, 1, seed=0, out=out, workers=2, keep_first=True)
+    again = [json.loads(r) for r in (out / "trials.jsonl").read_text().splitlines()]
+    assert sorted(r["policy"] for r in again) == ["expert", "scripted"]  # replaced, not appended
+    assert len(list((out / "episodes").iterdir())) == 2 and len(list((out / "references").iterdir())) == 1
+    stamp = (out / "trials.jsonl").stat().st_mtime_ns
+    shutil.rmtree(out / "references")  # nothing left to run: no reference is made, nothing rewritten
+    evaluate(["scripted"], subjects, 1, seed=0, out=out, workers=2, keep_first=True)
+    assert not any((out / "references").iterdir()) and (out / "trials.jsonl").stat().st_mtime_ns == stamp

@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from reliability.campaign import outcome, run_one
+from reliability.console import run_console
 from reliability.scenarios import BY_ID, OUTCOMES, SCENARIOS
 from ultradp.control.safety import SafetyLimits
 
@@ -56,7 +57,8 @@ def test_the_outcome_judge_reads_the_events_after_the_fault():
     assert outcome([_event(8.001, "retract")], 8.0) == "retract"
 
 
-REDUCED = ("ft-spike", "ft-nan", "ft-nan-brief", "joint-nan-brief", "policy-nan", "policy-outside")
+REDUCED = ("ft-spike", "ft-nan", "ft-nan-brief", "joint-nan-brief", "us-dropped", "camera-nan", "policy-nan",
+           "policy-outside", "cough", "link-contact")  # fmt: skip
 
 
 @pytest.mark.parametrize("scenario_id", REDUCED)
@@ -66,3 +68,29 @@ def test_a_reduced_campaign_runs_as_planned_inside_the_envelope(scenario_id, tmp
     limit = SafetyLimits().abort_force_n
     assert run.envelope_held(limit), run
     assert run.passed(scenario, limit), run
+
+
+@pytest.mark.parametrize("scenario_id", ["disk-full", "robot-process-dies"])
+def test_console_faults_end_as_planned_inside_the_envelope(scenario_id, tmp_path):
+    """Through a live, paced console: the disk filled at 8 s retracts (``safety:recording``) and
+    keeps the recording readable; a robot process killed at 8 s fails its scan (``crash``) and
+    the next scan runs. (The full set, three seeds each: make test-reliability.)"""
+    scenario = BY_ID[scenario_id]
+    run = run_console(scenario, seed=0, out=tmp_path)
+    assert run.end_reason in scenario.end_reasons and run.checks and all(run.checks.values()), run
+    assert run.observed.split(" → ")[-1] == scenario.expected[0].split(" → ")[-1], run  # holds for lag may precede
+    assert run.envelope_held(SafetyLimits().abort_force_n), run
+
+
+def test_a_short_soak_keeps_memory_and_open_files_and_viewers_get_every_event(tmp_path):
+    """The reduced load and soak rows: 3 viewers and 2 pollers through one short paced scan, then
+    5 short scans on one console with its processes' memory and open files read after each
+    (the full rows, 10 viewers and 20 scans: make test-reliability)."""
+    from reliability import load
+
+    loaded = load.load_viewers(tmp_path, scans=1, viewers=3, pollers=2, max_duration_s=5.0)
+    assert loaded["viewers_with_every_event"] == 3 and loaded["poll_errors"] == 0, loaded
+    assert loaded["poll_requests_per_s"] > 1.0, loaded  # two pollers at 5 Hz while a scan ran
+    soaked = load.soak(tmp_path, scans=5, max_duration_s=4.0, baseline=2)
+    assert set(soaked["rss_growth_mb"]) >= {"server", "robot", "policy"}, soaked
+    assert soaked["held"], {k: soaked[k] for k in ("rss_growth_mb", "open_files", "end_reasons")}

@@ -97,3 +97,21 @@ def test_report_only_rewrites_the_report_from_the_saved_results(tmp_path, capsys
     (docs / "results-discussion.md").write_text("Edited after reading.")
     assert main(["reproduce", "--report-only", "--docs", str(docs), "--out", str(tmp_path / "runs")]) == 0
     assert "Edited after reading." in (docs / "results.md").read_text()
+
+
+def test_a_run_carried_in_the_repository_is_restored_only_where_the_run_folder_lacks_it(tmp_path):
+    from ultradp.eval.reproduce import RUN_STATE, carry
+
+    saved, out = tmp_path / "docs" / "results-run", tmp_path / "runs"
+    (saved / "paper").mkdir(parents=True)
+    (saved / "paper" / "trials.jsonl").write_text('{"policy": "vs"}\n')
+    (saved / "wall_time.json").write_text('{"paper": 10.0}')
+    (out / "large").mkdir(parents=True)
+    (out / "wall_time.json").write_text('{"paper": 99.0}')  # the run folder's own: kept
+    assert carry(saved, out, only_missing=True) == ["paper/trials.jsonl"]
+    assert json.loads((out / "wall_time.json").read_text()) == {"paper": 99.0}
+    (out / "large" / "trials.jsonl").write_text('{"policy": "bc"}\n')
+    (out / "scratch.bin").write_bytes(b"x")  # not part of the run's state: never carried
+    assert carry(out, saved, only_missing=False) == ["wall_time.json", "paper/trials.jsonl", "large/trials.jsonl"]
+    assert json.loads((saved / "wall_time.json").read_text()) == {"paper": 99.0}
+    assert not (saved / "scratch.bin").exists() and "shifted/trials.jsonl" in RUN_STATE

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from tests.conftest import harsh_env, hold_chunk, run_for
+from ultradp import faults
 from ultradp.control.controller import ControlMode
 from ultradp.control.safety import SafetyLimits
 from ultradp.documents import DocumentError
@@ -205,3 +206,100 @@ def test_a_frozen_force_reading_is_a_sensor_fault_that_holds_then_retracts(env):
     assert event.t - t0 < 0.011  # within 10 readings
     run_for(env, 5.0, hold_chunk(env, 3.0))  # 1 s of hold, then a retract the stuck reading cannot end early
     assert env.end_reason == "safety:sensor_fault" and env.done
+
+
+# ---------------------------------------------------------------- images (brief §7: a stale input is a fault)
+def test_an_ultrasound_image_that_stops_updating_holds_and_resumes_when_fresh(env):
+    t0 = env.time
+    env.inject_sensor_fault("us", faults.withhold(t0 + 0.05, 0.5))
+    record = []
+    traces = run_for(env, 1.5, hold_chunk(env, 3.0), record)
+    [event] = env.events
+    assert (event.kind, event.response, event.values["sources"]) == ("stale_image", "hold", ["us"])
+    age = env.config.safety.max_image_age_s
+    assert t0 + age < event.t <= t0 + age + 0.1 + 1e-6  # the first observation whose image is over 3 Δt old
+    withheld = [o for o in record if t0 + 0.05 <= o.t < t0 + 0.55]
+    assert len(withheld) == 5 and all(np.array_equal(o.us, withheld[0].us) for o in withheld)  # the last delivered
+    states = traces["state"]
+    assert EnvState.HOLDING in states and states[-1] == EnvState.RUNNING
+    assert set(traces["mode"][states == EnvState.HOLDING]) == {ControlMode.CONTACT}  # the force reading is fine
+
+
+def test_an_ultrasound_stream_that_stops_retracts_after_the_fault_time(env):
+    env.inject_sensor_fault("us", faults.withhold(env.time))
+    run_for(env, 4.0, hold_chunk(env, 3.0))
+    hold, retract = env.events
+    assert [(e.kind, e.response) for e in (hold, retract)] == [("stale_image", "hold"), ("stale_image", "retract")]
+    assert retract.t - hold.t == pytest.approx(env.config.safety.fault_retract_s, abs=2e-3)
+    assert env.end_reason == "safety:stale_image" and env.done
+
+
+def test_a_depth_frame_with_nan_is_refused_and_the_scan_resumes(env):
+    t0 = env.time
+    env.inject_sensor_fault("rgbd", faults.nan_depth(t0 + 0.05, 0.1))  # the one frame at t0 + 0.1 s
+    record = []
+    traces = run_for(env, 1.0, hold_chunk(env, 3.0), record)
+    assert all(np.isfinite(o.rgbd).all() for o in record)  # never handed to a policy
+    [event] = env.events
+    assert (event.kind, event.response, event.values["sources"]) == ("image_fault", "hold", ["rgbd"])
+    assert traces["state"][-1] == EnvState.RUNNING
+
+
+def test_image_age_limit_only_tightens():
+    with pytest.raises(DocumentError, match="max_image_age_s"):
+        SafetyLimits().tightened({"max_image_age_s": 0.5})
+
+
+# ---------------------------------------------------------------- the subject moving (fault injection)
+def _along_beam(env, sign, distance_m, out_s, back_s):
+    return faults.excursion(env.time, distance_m, out_s, back_s, lambda: sign * env.scene.probe_transform()[:3, 2])
+
+
+def test_a_cough_toward_the_probe_is_ridden_out_under_the_hard_limit(env):
+    env.scene.perturb(displacement=_along_beam(env, -1.0, 0.008, 0.15, 0.3))
+    traces = run_for(env, 2.0, hold_chunk(env, 3.0))
+    assert traces["true_fz_n"].max() > 4.0  # the cough pressed the neck into the probe
+    assert env.peak_true_fz_n < SafetyLimits().abort_force_n
+    assert traces["state"][-1] == EnvState.RUNNING and traces["mode"][-1] == ControlMode.CONTACT
+    assert abs(traces["true_fz_n"][-50:].mean() - 3.0) < 1.0  # back to the requested force
+
+
+def test_a_subject_that_moves_away_is_approached_again_at_the_approach_speed(env):
+    env.scene.perturb(displacement=_along_beam(env, 1.0, 0.015, 0.2, None))
+    traces = run_for(env, 4.0, hold_chunk(env, 3.0))
+    lost = np.flatnonzero(traces["mode"] != ControlMode.CONTACT)
+    assert lost.size and traces["mode"][-1] == ControlMode.CONTACT and env.events == []
+    position = traces["pose_measured"][lost[0] :, :3]
+    speed = np.linalg.norm(np.diff(position, axis=0), axis=1) / 0.01  # traces every 10 ms
+    limits = SafetyLimits()
+    # The probe leaves the skin while following it (under the speed limit) and is slowed to the
+    # approach speed within 0.2 s; the re-approach never goes faster.
+    assert speed.max() < limits.max_speed_m_s and speed[20:].max() <= limits.approach_speed_m_s * 1.05
+
+
+def test_a_head_that_rises_into_the_robot_retracts_and_stays_where_it_touched(env):
+    env.scene.perturb(head_rise=(env.time, 0.1))
+    run_for(env, 6.0, hold_chunk(env, 3.0))
+    touch = next(e for e in env.events if e.kind == "robot_contact")
+    assert touch.response == "retract" and "head" in touch.values["parts"]
+    assert env.end_reason == "safety:robot_contact" and env.done
+    assert env.peak_true_fz_n < SafetyLimits().abort_force_n
+
+
+def test_a_breathing_surge_scales_the_breathing_and_a_head_turn_adds_to_the_anatomys(subject):
+    from ultradp.sim.anatomy import AnatomyMotion
+    from ultradp.sim.scene import Scene
+
+    calm, surging = Scene(subject, seed=3), Scene(subject, seed=3)
+    surging.perturb(breathing_gain=lambda t: 3.0)
+    rest = np.array(calm._rest_position)  # the body before breathing
+    for _ in range(700):
+        calm.step(np.zeros(7)), surging.step(np.zeros(7))
+    rise = (calm.world_from_subject[:3, 3] - rest) @ calm.world_from_subject[:3, 2]
+    surge = (surging.world_from_subject[:3, 3] - rest) @ surging.world_from_subject[:3, 2]
+    assert abs(rise) > 1e-4 and surge == pytest.approx(3.0 * rise, rel=1e-6)
+    calm.close(), surging.close()
+    motion, turned = AnatomyMotion(subject, 5), AnatomyMotion(subject, 5)
+    turned.add_turn(8.0, 0.35)
+    assert turned.head_angle(7.9) == motion.head_angle(7.9)
+    assert turned.head_angle(8.5) - motion.head_angle(8.5) == pytest.approx(0.35)

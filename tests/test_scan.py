@@ -138,3 +138,31 @@ def test_a_demonstrator_is_not_run_remotely_and_a_bad_spec_names_itself():
         RemotePolicy("expert")
     with pytest.raises(KeyError, match="no-such-policy"):
         RemotePolicy("no-such-policy")
+
+
+def test_a_recording_that_fails_mid_scan_retracts_and_keeps_what_was_flushed(subject, tmp_path, monkeypatch):
+    """The disk fills 3 s into the scan: the next flush fails, the robot retracts (a safety fault,
+    not a crash of the loop with the probe on the skin) and the episode opens up to its last flush."""
+    import errno
+
+    from ultradp.data.episode import EpisodeWriter
+    from ultradp.policies.registry import make_policy
+
+    write = EpisodeWriter._write
+
+    def failing(self, batch, attrs):
+        if batch.get("obs/t") and batch["obs/t"][-1] > 3.0:
+            self._write_error = OSError(errno.ENOSPC, "No space left on device")
+            return
+        write(self, batch, attrs)
+
+    monkeypatch.setattr(EpisodeWriter, "_write", failing)
+    path = tmp_path / "full.zarr"
+    summary = run_scan(subject, make_policy("expert"), EnvConfig(max_duration_s=12.0), 0, path)
+    assert summary["end_reason"] == "safety:recording" and "No space left" in summary["recording_error"]
+    retract = next(e for e in summary["safety_events"] if e["kind"] == "recording")
+    assert retract["response"] == "retract" and 3.0 < retract["t"] < 4.35  # the observation after the failed flush
+    assert summary["true_peak_fz_n"] < 15.0
+    episode = Episode(path)
+    assert not episode.complete and 20 <= len(episode) <= 40  # rows up to the last flush that succeeded (≤ 3 s)
+    assert episode["obs/t"][-1] <= 3.0 + 1e-9 and len(episode["trace/t"]) == episode.committed["trace/t"]

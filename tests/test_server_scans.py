@@ -257,7 +257,7 @@ def test_sigkill_at_random_moments_leaves_interrupted_readable_scans(tmp_path, d
             server.start()
             with server.client("clinician") as client:
                 after = client.get(f"/scans/{scan['id']}").json()
-            assert after["state"] == "interrupted" and after["end_reason"] == "crash", after
+            assert after["state"] == "interrupted" and after["end_reason"] is None, after  # not known: none claimed
             recording = server.data / "recordings" / f"{scan['id']}.zarr"
             if recording.exists():
                 episode = Episode(recording)

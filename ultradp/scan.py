@@ -144,7 +144,7 @@ def run_scan(subject: Subject, policy: Policy, config: EnvConfig, seed: int | No
         "config": config.model_dump(),
         "paced": pacer is not None,
     }
-    writer = EpisodeWriter(episode_path, metadata, obs.us.shape, obs.rgbd.shape[:2], config.horizon)
+    writer = _Recorder(EpisodeWriter(episode_path, metadata, obs.us.shape, obs.rgbd.shape[:2], config.horizon), env)
     writer.add_meshes(env.scene.body_meshes())
     history = [obs]
     truth = env.truth
@@ -198,6 +198,9 @@ def run_scan(subject: Subject, policy: Policy, config: EnvConfig, seed: int | No
         writer.set_metadata(policy_diagnostics=policy.diagnostics())
     writer.close(env.end_reason, summary)
     env.scene.close()
+    if writer.error is not None:
+        summary["recording_error"] = writer.error
+        return summary  # the episode holds what its last flush wrote: not judged
     verdict = judge_episode(Episode(episode_path))
     summary["verdict"] = {"success": verdict.success, "failure": verdict.failure,
                           "clear_and_centred_fraction": round(verdict.clear_and_centred_fraction, 3),
@@ -205,6 +208,32 @@ def run_scan(subject: Subject, policy: Policy, config: EnvConfig, seed: int | No
     writer.set_metadata(verdict=verdict.as_dict(), summary=summary)
     writer.flush()
     return summary
+
+
+class _Recorder:
+    """The episode writer as the loop uses it: a write that fails (the disk full, the store
+    gone) is a safety fault, never a crash of the loop with the probe on the skin. The robot
+    retracts (``recording``), the scan goes on unrecorded to its rest, and the episode keeps
+    what its last successful flush wrote."""
+
+    def __init__(self, writer: EpisodeWriter, env: ScanEnv):
+        self._writer, self._env = writer, env
+        self.error: str | None = None  # why the recording stopped
+
+    def __getattr__(self, name: str) -> Callable[..., Any]:
+        method = getattr(self._writer, name)
+
+        def guarded(*args: Any, **kwargs: Any) -> Any:
+            if self.error is not None:
+                return None
+            try:
+                return method(*args, **kwargs)
+            except OSError as error:
+                self.error = f"{error}" + (f" ({error.__cause__})" if error.__cause__ else "")
+                self._env.retract("recording", reason=self.error)
+                return None
+
+        return guarded
 
 
 def _paced(env: ScanEnv, pacer: WallClockPacer, before_tick: Callable[[float], None] | None) -> Callable:
@@ -251,7 +280,7 @@ class _Thinker:
         else:
             self._answer = self._pool.submit(_think, self.policy, list(history))
 
-    def apply(self, env: ScanEnv, writer: EpisodeWriter) -> None:
+    def apply(self, env: ScanEnv, writer: _Recorder) -> None:
         """Submit the answer; a chunk chains from the pose measured when it was requested."""
         obs_index, asked_t, origin = self._request
         outcome = self._answer.result()

@@ -39,6 +39,7 @@ class SafetyLimits(StrictModel):
     watchdog_retract_s: Annotated[float, bounded(0.1, 1.0, "s", "hold this long on a dry stream, then retract")] = 1.0
     fault_retract_s: Annotated[float, bounded(0.1, 1.0, "s", "hold this long on a faulty sensor, then retract")] = 1.0
     max_lag_s: Annotated[float, bounded(0.01, 0.1, "s", "a paced scan this far behind the wall clock holds")] = 0.1
+    max_image_age_s: Annotated[float, bounded(0.1, 1.0, "s", "an image frame older than this holds")] = 0.3
     retract_clearance_m: Annotated[float, bounded(0.02, 0.10, "m", "clearance reached by a retract")] = 0.020
     retract_speed_m_s: Annotated[float, bounded(0.005, 0.05, "m/s", "speed of a retract")] = 0.02
     sensor_force_range_n: Annotated[float, bounded(10, 500, "N", "a reading beyond this is a fault")] = 80.0
@@ -63,7 +64,7 @@ class SafetyLimits(StrictModel):
                 loosened = any(v > o for v, o in zip(value, old, strict=True))
             elif name in ("speed_tolerance", "watchdog_retract_s", "fault_retract_s", "sensor_force_range_n",
                           "sensor_torque_range_nm", "abort_force_n", "max_desired_force_n", "max_speed_m_s",
-                          "max_angular_speed_rad_s", "approach_speed_m_s", "max_lag_s"):  # fmt: skip
+                          "max_angular_speed_rad_s", "approach_speed_m_s", "max_lag_s", "max_image_age_s"):  # fmt: skip
                 loosened = value > old
             else:  # retract clearance and speed: larger is safer
                 loosened = value < old
@@ -79,7 +80,8 @@ class SafetyEvent:
     """One trip of the envelope."""
 
     t: float  # simulated time (s)
-    kind: str  # force_limit, force_clamp, sensor_fault, robot_contact, speed, workspace, watchdog, policy_output
+    kind: str  # force_limit, force_clamp, sensor_fault, robot_contact, speed, workspace, watchdog, policy_output,
+    # stale_image, image_fault, recording, lag, abort
     response: str  # clamp, hold, retract, refuse
     values: dict[str, Any] = field(default_factory=dict)
 
@@ -145,6 +147,17 @@ class SafetyMonitor:
             return "hold"
         self._active.discard("speed")
         return None
+
+    def check_images(self, t: float, ages_s: dict[str, float], refused: list[str]) -> str | None:
+        """The hold this observation's images demand, or None: ``image_fault`` if a frame was
+        refused (not finite), ``stale_image`` if a source's latest frame (``us``, ``rgbd``) is
+        older than ``max_image_age_s``; each reported once per onset."""
+        stale = sorted(name for name, age in ages_s.items() if age > self.limits.max_image_age_s + 1e-9)
+        ages = {name: round(ages_s[name], 3) for name in stale}
+        faulty = self._edge(t, "image_fault", bool(refused), "hold", sources=sorted(refused), reason="not finite")
+        old = self._edge(t, "stale_image", bool(stale), "hold", sources=stale, age_s=ages,
+                         max_age_s=self.limits.max_image_age_s)  # fmt: skip
+        return "image_fault" if faulty else "stale_image" if old else None
 
     def in_workspace(self, position: np.ndarray) -> bool:
         lo, hi = self.limits.workspace_min_m, self.limits.workspace_max_m

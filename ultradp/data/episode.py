@@ -166,6 +166,8 @@ class EpisodeWriter:
         self._buffers[name].append(value)
 
     def _maybe_flush(self, sim_t: float) -> None:
+        if self._writing is not None and not self._writing.is_alive():
+            self.wait()  # a finished write's failure surfaces at the next observation, not the next flush
         last_sim, last_wall = self._last_flush
         if sim_t - last_sim >= 1.0 - 1e-9 or time.monotonic() - last_wall >= 1.0:
             self.flush(sim_t, wait=False)
@@ -174,7 +176,7 @@ class EpisodeWriter:
         """Write every buffered row, then the attributes that say they are complete. The files
         are written by a thread of their own (a paced loop must not wait ≈0.1 s for them), one
         flush after the other; ``wait`` returns once they are on disk. A failed write raises
-        here, at the next flush."""
+        here, at the next flush, or at the next observation once its thread has finished."""
         batch = {name: rows for name, rows in self._buffers.items() if rows}
         self._buffers = {name: [] for name in self._spec}
         attrs = {**self._attrs, "events": list(self._events)}

@@ -232,20 +232,37 @@ def evaluate(policies: list[str], subjects: list[Subject], trials: int, seed: in
     threads = max(1, (os.cpu_count() or 1) // workers)
     records = out / "trials.jsonl"
     done = [json.loads(line) for line in records.read_text().splitlines()] if records.is_file() else []
-    have = {(r["policy"], r["subject"], r["seed"]) for r in done}
     pairs = [(i, j, s, seed + 1000 * i + j) for i, s in enumerate(subjects) for j in range(trials)]
 
-    def job(name: str, i: int, j: int, subject: Subject, trial_seed: int) -> dict:
-        keep = out / "episodes" / f"{name.replace(':', '_')}-{subject.id}-{trial_seed}.zarr" if keep_first and i == 0 \
+    def kept(name: str, i: int, j: int, subject: Subject, trial_seed: int) -> Path | None:
+        return out / "episodes" / f"{name.replace(':', '_')}-{subject.id}-{trial_seed}.zarr" if keep_first and i == 0 \
             and j == 0 else None  # fmt: skip
+
+    # A trial is on record unless its kept episode went missing (a run resumed from its records alone).
+    have = {(r["policy"], r["subject"], r["seed"]) for r in done}
+    for name in policies:
+        for p in pairs:
+            episode = kept(name, *p)
+            if episode is not None and not episode.is_dir():
+                have.discard((name, p[2].id, p[3]))
+
+    def job(name: str, i: int, j: int, subject: Subject, trial_seed: int) -> dict:
+        keep = kept(name, i, j, subject, trial_seed)
         return {"subject": subject.model_dump(), "seed": trial_seed, "policy": name, "trial": j, "threads": threads,
                 "reference": str(out / "references" / f"{subject.id}-{trial_seed}.npz"),
                 "keep": str(keep) if keep else None}  # fmt: skip
 
-    references = [job(REFERENCE, *p) for p in pairs if not (out / "references" / f"{p[2].id}-{p[3]}.npz").is_file()
-                  or (REFERENCE, p[2].id, p[3]) not in have]  # fmt: skip
     rest = [job(name, *p) for p in pairs for name in policies
             if name != REFERENCE and (name, p[2].id, p[3]) not in have]  # fmt: skip
+    # The expert's reference of a pair is (re)made when the pair has trials to run and lacks it.
+    needed = {(j["subject"]["id"], j["seed"]) for j in rest}
+
+    def lacks_reference(subject: Subject, trial_seed: int) -> bool:
+        reference = out / "references" / f"{subject.id}-{trial_seed}.npz"
+        return (subject.id, trial_seed) in needed and not reference.is_file()
+
+    references = [job(REFERENCE, *p) for p in pairs
+                  if (REFERENCE, p[2].id, p[3]) not in have or lacks_reference(*p[2:])]  # fmt: skip
     total = len(done) + len(references) + len(rest)
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
         for phase in (references, rest):  # every reference exists before a policy is compared with it
@@ -257,9 +274,14 @@ def evaluate(policies: list[str], subjects: list[Subject], trials: int, seed: in
                     j = futures[future]
                     raise TrialError(f"trial of {j['policy']} on {j['subject']['id']} (seed {j['seed']}) failed: "
                                      f"{type(error).__name__}: {error}") from error  # fmt: skip
-                done.append(record)
-                with records.open("a") as f:
-                    f.write(json.dumps(record) + "\n")
+                key = (record["policy"], record["subject"], record["seed"])
+                if any((r["policy"], r["subject"], r["seed"]) == key for r in done):  # a trial run again: replaced
+                    done = [r for r in done if (r["policy"], r["subject"], r["seed"]) != key] + [record]
+                    records.write_text("".join(json.dumps(r) + "\n" for r in done))
+                else:
+                    done.append(record)
+                    with records.open("a") as f:
+                        f.write(json.dumps(record) + "\n")
                 if progress:
                     progress(len(done), total)
     wanted = {(name, s.id) for name in policies for s in subjects}

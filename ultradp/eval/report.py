@@ -205,6 +205,9 @@ def write_report(results: dict, out: Path, docs: Path) -> Path:
         "figures are in `docs/results.json`; the metrics are defined in `docs/evaluation.md`.",
         "",
     ]
+    if len({c for part in r.get("part_commits", {}).values() for c in part}) > 1:
+        ran = "; ".join(f"{part} at {', '.join(f'`{c[:12]}`' for c in cs)}" for part, cs in r["part_commits"].items())
+        lines += [f"The run was resumed across commits (`docs/results-run/`): {ran}.", ""]
     if r["mode"] == "quick":
         lines += ["**This is the reduced plan: too few trials to report; it checks the pipeline end to end.**", ""]
     if r["not_shipped"]:

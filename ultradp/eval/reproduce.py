@@ -16,6 +16,11 @@ figures ``docs/images/results-*.png``.
 The paper protocol runs first, then Table I, then the large and shifted protocols; each runs in
 its own folder under ``--out`` and resumes (the harness skips trials on record), so an
 interrupted run continues where it stopped, and the report is rewritten after every part.
+The run's small state — each protocol's trial records, the parts' wall times, the open-loop
+figures — is mirrored to ``<docs>/results-run/`` after every part and restored from there into
+an empty ``--out``: a run that does not fit one machine's session is committed and resumed on
+the next machine (the harness makes the expert's references and the kept episodes again where a
+remaining trial or a figure needs them).
 ``--quick`` runs the same pipeline on a reduced plan to check it end to end. The expected wall
 time is printed before anything runs.
 """
@@ -120,8 +125,14 @@ def reproduce(out: Path, docs: Path, plan: Plan = FULL, workers: int = 2, comman
         f"{sum(expected.values()) / 3600:.1f} h ({', '.join(f'{k} {v / 60:.0f} min' for k, v in expected.items())})"
         + (f"; not shipped, left out: {', '.join(missing)}" if missing else ""))  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
+    saved = docs / "results-run"
+    restored = carry(saved, out, only_missing=True)
+    if restored:
+        log(f"  resuming the run recorded in {saved}: {', '.join(restored)}")
     clock = out / "wall_time.json"
     timings = json.loads(clock.read_text()) if clock.is_file() else {}
+    ledger = out / "commits.json"  # part → the commits that ran (some of) it
+    commits = json.loads(ledger.read_text()) if ledger.is_file() else {}
     results = {
         "command": command, "commit": _commit(), "mode": "quick" if plan == QUICK else "full", "plan": asdict(plan),
         "expected_wall_time_s": sum(expected.values()), "not_shipped": missing, "open_loop": {}, "protocols": {},
@@ -133,12 +144,15 @@ def reproduce(out: Path, docs: Path, plan: Plan = FULL, workers: int = 2, comman
         fn()
         timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
         clock.write_text(json.dumps(timings, indent=2) + "\n")
+        commits[name] = sorted({*commits.get(name, []), results["commit"]})
+        ledger.write_text(json.dumps(commits, indent=2) + "\n")
         log(f"  {name}: {timings[name] / 60:.1f} min in all")
         results.update(utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), part_wall_time_s=dict(timings),
-                       wall_time_s=sum(timings.values()), parts_done=list(timings),
+                       wall_time_s=sum(timings.values()), parts_done=list(timings), part_commits=dict(commits),
                        pending=[p for p in PARTS if p not in timings])  # fmt: skip
         results["goals"] = goals(results)
         write_report(results, out, docs)
+        carry(out, saved, only_missing=False)
 
     # Tables II and III (the paper protocol), the large protocol and the shifted cohort
     cohorts = {name: load_population(name).subjects()[: plan.shifted_per_cohort] for name in POPULATION_SETS["shifted"]}
@@ -161,16 +175,22 @@ def reproduce(out: Path, docs: Path, plan: Plan = FULL, workers: int = 2, comman
     # Table I: fresh demonstrations, then the open-loop study
     known_dir, unseen_dir = out / "demos-known", out / "demos-unseen"
 
+    ultradp = make_policy("ultradp")
+    cache = out / "open_loop.json"  # Table I's figures, kept while the checkpoint stays the same
+
+    def cached_study() -> dict | None:
+        cached = json.loads(cache.read_text()) if cache.is_file() else {}
+        return cached["figures"] if cached.get("checkpoint") == ultradp.checkpoint_hash else None
+
     def demonstrations() -> None:
+        if cached_study() is not None:  # the study they feed is on record
+            return
         generate(known_dir, "train", 1, DEMO_SEED, workers)
         generate(unseen_dir, "paper", plan.unseen_demos_per_subject, DEMO_SEED, workers)
 
     def study() -> None:
-        ultradp = make_policy("ultradp")
-        cache = out / "open_loop.json"  # kept while the checkpoint stays the same
-        cached = json.loads(cache.read_text()) if cache.is_file() else {}
-        if cached.get("checkpoint") == ultradp.checkpoint_hash:
-            results["open_loop"] = cached["figures"]
+        if (figures := cached_study()) is not None:
+            results["open_loop"] = figures
             return
         for name, folder, count in (("known", known_dir, plan.known_demos), ("unseen", unseen_dir, None)):
             episodes = sorted(p for p in (folder / "episodes").glob("*.zarr"))[:count]
@@ -188,6 +208,21 @@ def reproduce(out: Path, docs: Path, plan: Plan = FULL, workers: int = 2, comman
 
 
 PARTS = ("paper", "demonstrations", "open_loop", "large", "shifted")
+PROTOCOLS = ("paper", "large", "shifted")
+RUN_STATE = ("wall_time.json", "commits.json", "open_loop.json", *(f"{p}/trials.jsonl" for p in PROTOCOLS))
+
+
+def carry(source: Path, target: Path, only_missing: bool) -> list[str]:
+    """Copy the run's small state (``RUN_STATE``) from ``source`` to ``target`` (only where
+    ``target`` lacks a file, with ``only_missing``); returns the files copied."""
+    copied = []
+    for name in RUN_STATE:
+        a, b = source / name, target / name
+        if a.is_file() and not (only_missing and b.exists()):
+            b.parent.mkdir(parents=True, exist_ok=True)
+            b.write_bytes(a.read_bytes())
+            copied.append(name)
+    return copied
 
 
 def goals(results: dict) -> dict:

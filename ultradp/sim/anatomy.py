@@ -172,6 +172,11 @@ class AnatomyMotion:
         phase = 2 * math.pi * self.subject.heart_rate_hz * t + self._cardiac_phase
         return 1.0 + PULSATION * 0.5 * (1.0 + math.sin(phase))
 
+    def add_turn(self, at_s: float, size_rad: float) -> None:
+        """A sudden head turn of ``size_rad`` from ``at_s`` (fault injection), shaped like the
+        subject's own (:meth:`head_angle`)."""
+        self._turns = sorted([*self._turns, (float(at_s), float(size_rad))])
+
     def head_angle(self, t: float) -> float:
         """Head rotation about the neck axis (rad): sway plus sudden turns (each ramps over
         0.3 s, is held 2 s and returns over 1 s)."""

@@ -107,6 +107,9 @@ MAX_INDENTATION_M = 0.03
 # bit; this many identical readings in a row mean the sensor or its driver is stuck.
 STALE_WRENCH_READINGS = 10
 RESUMABLE_HOLDS = ("watchdog", "policy_output", "lag")  # holds that the next accepted chunk ends
+SENSOR_HOLDS = ("sensor_fault", "speed")  # holds that last while the 1 kHz readings are faulty
+IMAGE_HOLDS = ("stale_image", "image_fault")  # holds that last until fresh, valid images arrive
+IMAGE_SOURCES = ("us", "rgbd")
 
 TRACE_FIELDS = {  # name → shape of one sample
     "t": (),
@@ -169,6 +172,7 @@ class ScanEnv:
         self.executed_action = np.full(15, np.nan)
         self._pending: list[np.ndarray] = []
         self._faults: dict[str, Callable] = {}
+        self._frames: dict[str, tuple[float, np.ndarray]] = {}  # source → (time delivered (s), latest frame)
         self._stream_due = OBSERVATION_DT_S  # when the last submitted action is due (the first chunk: now)
         self.last_wrench = scene.wrench_reading
         # The envelope as the simulator saw it, every 1 kHz step (for tests and the reliability campaign):
@@ -237,7 +241,7 @@ class ScanEnv:
         if none of its actions is left to run (the stream stays dry: the watchdog's)."""
         if self.state in (EnvState.RETRACTING, EnvState.RESTING):
             return False
-        if self.state == EnvState.HOLDING and self._hold_kind in ("sensor_fault", "speed"):
+        if self.state == EnvState.HOLDING and self._hold_kind in SENSOR_HOLDS + IMAGE_HOLDS:
             return False  # a fault hold holds; the policy is asked again once it clears
         t = self.time
         actions = np.asarray(actions, dtype=float) if isinstance(actions, np.ndarray | list) else actions
@@ -271,6 +275,14 @@ class ScanEnv:
         self.monitor.report(self.time, kind, "hold", **values)
         self._start_hold(kind)
 
+    def retract(self, kind: str, **values: Any) -> None:
+        """Retract now for a fault detected outside the environment (``recording``: the episode
+        cannot be written) and end the scan with ``safety:<kind>``."""
+        if self.state in (EnvState.RETRACTING, EnvState.RESTING):
+            return
+        self.monitor.report(self.time, kind, "retract", **values)
+        self._start_retract(f"safety:{kind}")
+
     @staticmethod
     def _well_formed(actions) -> bool:
         return isinstance(actions, np.ndarray) and actions.ndim == 2 and actions.shape[1] == 15 and \
@@ -289,7 +301,10 @@ class ScanEnv:
         return self.observe()
 
     def observe(self) -> Observation:
-        """The observation now; the frame's ground truth goes to ``self.truth`` (not to policies)."""
+        """The observation now; the frame's ground truth goes to ``self.truth`` (not to policies).
+
+        Each image source delivers a frame per Δt unless a fault withholds it; the observation
+        carries each source's latest valid frame (:meth:`_deliver_frames`)."""
         scene = self.scene
         rgbd = scene.render_camera().masked_rgbd() if self.config.render_camera else _blank_rgbd(self.config)
         if self.config.render_ultrasound:
@@ -297,14 +312,36 @@ class ScanEnv:
         else:
             shape = (self.config.scene.ultrasound.height_px, self.config.scene.ultrasound.width_px)
             us, labels = np.zeros(shape, np.uint8), np.zeros(shape, np.int8)
-        self.truth = scene.ground_truth(labels)
+        self.truth = scene.ground_truth(labels)  # the simulator's truth, whatever the images delivered
+        frames = self._deliver_frames(scene.time, {"us": us, "rgbd": rgbd})
         return Observation(
             t=round(scene.time, 9),
-            us=us,
-            rgbd=rgbd,
+            us=frames["us"],
+            rgbd=frames["rgbd"],
             pose=pose9_from_transform(self.controller.pose),
             wrench=np.array(self.last_wrench, dtype=float),
         )
+
+    def _deliver_frames(self, t: float, rendered: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """The frames an observation may carry: a fault may withhold a source's new frame
+        (``None``) or corrupt it, and a non-finite frame is refused, so each source keeps its
+        latest valid frame and the time it came. A refused frame or one older than
+        ``max_image_age_s`` holds the scan (the policy must not act on it); the hold ends at
+        the first observation whose frames are all fresh and valid again."""
+        refused = []
+        for source, frame in rendered.items():
+            if source in self._faults:
+                frame = self._faults[source](t, frame.copy())
+            if frame is not None and not np.all(np.isfinite(frame)):
+                refused.append(source)
+            elif frame is not None or source not in self._frames:
+                self._frames[source] = (t, frame if frame is not None else np.zeros_like(rendered[source]))
+        hold = self.monitor.check_images(t, {s: t - self._frames[s][0] for s in rendered}, refused)
+        if hold is not None:
+            self._start_hold(hold)
+        elif self.state == EnvState.HOLDING and self._hold_kind in IMAGE_HOLDS:
+            self._resume(t)
+        return {source: self._frames[source][1] for source in rendered}
 
     def drain_traces(self) -> dict[str, np.ndarray]:
         """The controller traces recorded since the last call (decimated), as arrays."""
@@ -315,10 +352,11 @@ class ScanEnv:
 
     # ------------------------------------------------------------------ the 1 kHz step
     def inject_sensor_fault(self, sensor: str, fault: Callable[[float, np.ndarray], np.ndarray] | None) -> None:
-        """Fault injection: ``fault(t, reading)`` replaces every reading of ``sensor``
-        (``"wrench"``, ``"q"`` or ``"dq"``) until removed with ``None``."""
-        if sensor not in ("wrench", "q", "dq"):
-            raise ValueError(f"unknown sensor {sensor!r}; faults can be injected into wrench, q, dq")
+        """Fault injection: ``fault(t, reading)`` replaces every reading of ``sensor`` until
+        removed with ``None``: the 1 kHz ``"wrench"``, ``"q"`` or ``"dq"``, or the Δt frames
+        ``"us"`` and ``"rgbd"`` (for which ``None`` withholds the frame: no new frame came)."""
+        if sensor not in ("wrench", "q", "dq", *IMAGE_SOURCES):
+            raise ValueError(f"unknown sensor {sensor!r}; faults can be injected into wrench, q, dq, us, rgbd")
         if fault is None:
             self._faults.pop(sensor, None)
         else:
@@ -350,10 +388,8 @@ class ScanEnv:
             self._start_retract(f"safety:{self.monitor.events[-1].kind}")
         elif response == "hold":
             self._start_hold(self.monitor.events[-1].kind if self.monitor.events else "sensor_fault")
-        elif self.state == EnvState.HOLDING and self._hold_kind in ("sensor_fault", "speed"):
-            self.state, self._hold_since, self._hold_kind = EnvState.RUNNING, None, None
-            self.reference.hold()
-            self._stream_due = t + OBSERVATION_DT_S  # the policy gets one Δt to send the next chunk
+        elif self.state == EnvState.HOLDING and self._hold_kind in SENSOR_HOLDS:
+            self._resume(t)
         self._watchdog(t)
         trusted = self._hold_kind != "sensor_fault"  # the monitor found the readings valid
         target, force = self._reference(t, trusted)
@@ -408,6 +444,13 @@ class ScanEnv:
         if self.state == EnvState.HOLDING and t - self._hold_since >= limit - 1e-9:
             self.monitor.report(t, self._hold_kind, "retract", held_s=t - self._hold_since)
             self._start_retract(f"safety:{self._hold_kind}")
+
+    def _resume(self, t: float) -> None:
+        """A fault hold's condition cleared: run again, from the pose held; the policy gets one
+        Δt to send the next chunk."""
+        self.state, self._hold_since, self._hold_kind = EnvState.RUNNING, None, None
+        self.reference.hold()
+        self._stream_due = t + OBSERVATION_DT_S
 
     def _start_hold(self, kind: str) -> None:
         if self.state in (EnvState.RETRACTING, EnvState.RESTING):

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import mujoco
@@ -152,6 +153,9 @@ class Scene:
         self.robot_contacts: list[RobotContact] = []
         self.wrench_reading = np.zeros(6)
         self.hand_wrench = np.zeros(6)  # an external wrench on the tool mount (world, at its centre of mass)
+        self._displacement: Callable[[float], np.ndarray] | None = None
+        self._breathing_gain: Callable[[float], float] | None = None
+        self._head_rise: dict | None = None
         self.reset(READY_Q)
 
     # ----------------------------------------------------------------- construction
@@ -312,21 +316,61 @@ class Scene:
         mujoco.mj_step1(m, d)
         self._update_state()
 
+    def perturb(self, displacement: Callable[[float], np.ndarray] | None = None,
+                breathing_gain: Callable[[float], float] | None = None,
+                head_rise: tuple[float, float] | None = None) -> None:  # fmt: skip
+        """Fault injection, a sudden movement of the subject (the reliability campaign's subject
+        faults): ``displacement(t)`` moves the whole body by that much (world, m) beside its
+        breathing; ``breathing_gain(t)`` scales the breathing amplitude; ``head_rise = (at_s,
+        speed_m_s)`` moves the head from ``at_s`` straight toward the robot's link 7 (where it
+        is then) until it touches the robot, and leaves it there. A head turn is the anatomy's
+        (:meth:`ultradp.sim.anatomy.AnatomyMotion.add_turn`)."""
+        self._displacement, self._breathing_gain = displacement, breathing_gain
+        self._head_rise = None if head_rise is None else {"at_s": head_rise[0], "speed_m_s": head_rise[1]}
+
     def _move_subject(self) -> None:
         """Breathing: the body rises and falls along its anterior axis (subject +z),
-        d(t) = A sin(2π f t + φ), φ drawn from the trial's seed."""
-        if not self.config.breathing or self.subject.breathing_amplitude_m == 0.0:
+        d(t) = A sin(2π f t + φ), φ drawn from the trial's seed; plus an injected perturbation."""
+        t = self.data.time
+        breathing = self.config.breathing and self.subject.breathing_amplitude_m != 0.0
+        if self._head_rise is not None:
+            self._raise_head(t)
+        if not breathing and self._displacement is None:
             return
-        omega = 2 * math.pi * self.subject.breathing_rate_hz
-        phase = omega * self.data.time + self._breathing_phase
-        amplitude = self.subject.breathing_amplitude_m
-        rise, rate = amplitude * math.sin(phase), amplitude * omega * math.cos(phase)
+        rise = rate = 0.0
+        if breathing:
+            omega = 2 * math.pi * self.subject.breathing_rate_hz
+            phase = omega * t + self._breathing_phase
+            amplitude = self.subject.breathing_amplitude_m * (self._breathing_gain(t) if self._breathing_gain else 1.0)
+            rise, rate = amplitude * math.sin(phase), amplitude * omega * math.cos(phase)
         (rx, ry, rz), (ax, ay, az) = self._rest_position, self._anterior
         position = (rx + rise * ax, ry + rise * ay, rz + rise * az)
+        velocity = (rate * ax, rate * ay, rate * az)
+        if self._displacement is not None:
+            now, soon = self._displacement(t), self._displacement(t + TIMESTEP_S)
+            position = tuple(p + d for p, d in zip(position, now, strict=True))
+            velocity = tuple(v + (b - a) / TIMESTEP_S for v, a, b in zip(velocity, now, soon, strict=True))
         self.world_from_subject[:3, 3] = position
         self.neck.world_from_subject[:3, 3] = position
         self.data.mocap_pos[0] = position
-        self.skin_velocity[:] = (rate * ax, rate * ay, rate * az)
+        self.skin_velocity[:] = velocity
+
+    def _raise_head(self, t: float) -> None:
+        rise = self._head_rise
+        if t < rise["at_s"]:
+            return
+        head = self.model.geom("head").id
+        if "start" not in rise:  # aim at link 7 as it is at the fault's onset (subject frame)
+            T = self.world_from_subject
+            link = T[:3, :3].T @ (self.data.xpos[self.model.body("panda_link7").id] - T[:3, 3])
+            rise["start"] = self.model.geom_pos[head].copy()
+            rise["distance_m"] = float(np.linalg.norm(link - rise["start"]))
+            rise["direction"] = (link - rise["start"]) / rise["distance_m"]
+        if any(c.other == "head" for c in self.robot_contacts):
+            rise["distance_m"] = 0.0  # they met: the head stays where it is
+        if rise["distance_m"] > 0.0:
+            travel = min(rise["speed_m_s"] * (t - rise["at_s"]), rise["distance_m"])
+            self.model.geom_pos[head] = rise["start"] + rise["direction"] * travel
 
     def _update_state(self) -> None:
         m, d = self.model, self.data
