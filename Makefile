@@ -42,8 +42,10 @@ test: deb venv
 test-slow: deb venv
 	$(PY) -m pytest -q -m slow
 
-# The reliability campaign (docs/reliability-plan.md): every implemented scenario, 3 seeds, closed loop
-# with the default policy, into docs/reliability.md and docs/reliability.json (≈ 40 min on two cores).
+# The reliability campaign (docs/reliability-plan.md): every scenario, 3 seeds, closed loop with the default
+# policy (lockstep, or through a live paced console), the fuzzing and security rows, the load test and the
+# 20-scan soak, into docs/reliability.md and docs/reliability.json (≈ 1.5 h on two idle cores; as root, for
+# disk-full's tmpfs).
 test-reliability: deb venv
 	$(PY) -m reliability
 

@@ -1,5 +1,6 @@
 """``python -m reliability [--seeds N] [--scenario ID …]``: run the campaign (the plan's fault
-scenarios, lockstep and through a live console, then the load test and the soak), write the report."""
+scenarios, lockstep and through a live console, the fuzzing and security rows, then the load test
+and the soak), write the report."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from reliability import load, report
+from reliability import fuzz, load, report, security
 from reliability.campaign import run_one
 from reliability.console import run_console
 from reliability.scenarios import BY_ID, SCENARIOS
@@ -27,6 +28,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=ROOT / "docs", help="folder of reliability.md/.json")
     parser.add_argument("--soak-scans", type=int, default=20, help="consecutive scans of the soak (0: no soak)")
     parser.add_argument("--load-scans", type=int, default=3, help="scans run under load (0: no load test)")
+    parser.add_argument(
+        "--fuzz-examples",
+        type=int,
+        default=50,
+        help="schemathesis examples per operation and mode (50 ≈ 2 000 cases; the long run: 500)",
+    )
+    parser.add_argument("--fuzz-sequences", type=int, default=200, help="stateful random sequences (0: none)")
+    parser.add_argument("--no-security", action="store_true", help="leave out the security rows and the fuzzing")
     args = parser.parse_args(argv)
     chosen = [BY_ID[i] for i in args.scenario] if args.scenario else [s for s in SCENARIOS if s.runnable]
     hard_limit = SafetyLimits().abort_force_n
@@ -46,6 +55,11 @@ def main(argv: list[str] | None = None) -> int:
                       f"{run.peak_true_fz_n:.2f} N, {run.wall_s} s wall: {verdict}", flush=True)  # fmt: skip
                 runs.append(run)
         extras = {}
+        if not args.no_security:
+            extras["fuzz"] = fuzz.fuzz(Path(folder), examples=args.fuzz_examples, stateful_steps=args.fuzz_sequences)
+            extras["security"] = security.security_checks(Path(folder))
+            for row in extras["fuzz"]["rows"] + extras["security"]["rows"]:
+                print(f"{row['id']}: {row['cases']} cases, {'held' if row['held'] else 'NOT HELD'}", flush=True)
         if args.load_scans:
             extras["load"] = load.load_viewers(Path(folder), scans=args.load_scans)
             print(f"load: {json.dumps({k: v for k, v in extras['load'].items()})}", flush=True)

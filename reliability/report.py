@@ -24,8 +24,9 @@ def _end(reason: str | None) -> str:
 
 def write(runs: list[Run], hard_limit_n: float, markdown: Path, document: Path, command: str,
           extras: dict[str, Any] | None = None) -> dict[str, Any]:  # fmt: skip
-    """Write both files; ``extras``: the load test's and the soak's results
-    (:mod:`reliability.load`), when they ran. Returns the JSON document."""
+    """Write both files; ``extras``: the fuzzing's, the security rows', the load test's and the
+    soak's results (:mod:`reliability.fuzz`, :mod:`reliability.security`, :mod:`reliability.load`),
+    those that ran. Returns the JSON document."""
     by_scenario: dict[str, list[Run]] = {}
     for run in runs:
         by_scenario.setdefault(run.scenario, []).append(run)
@@ -97,8 +98,27 @@ def _markdown(doc: dict[str, Any]) -> str:
                   "policy's own scan stopped first, which contradicts the plan's premise that every seed is in",
                   "contact and scanning at 8 s; it is a finding about the policy or the plan, not the fault.",
                   ""]  # fmt: skip
+    lines += _fuzz_and_security(doc)
     lines += _load_and_soak(doc)
     return "\n".join(lines)
+
+
+def _fuzz_and_security(doc: dict[str, Any]) -> list[str]:
+    lines = ["## API fuzzing and security", ""]
+    if "fuzz" not in doc and "security" not in doc:
+        return [*lines, "Not run.", ""]
+    lines += ["| row | what | cases | held | failures (first) |", "|---|---|---|---|---|"]
+    for row in doc.get("fuzz", {}).get("rows", []):
+        what = (f"{row.get('sequences', '')} sequences; " if "sequences" in row else "") + (
+            f"{row['status_5xx']} answers 5xx, {row['problems_without_field']} refusals not naming a field, "
+            f"{row['state_changed_by_rejection']} rejections that changed state"
+        )
+        lines.append(f"| `{row['id']}` | {what} | {row['cases']} | {'yes' if row['held'] else '**no**'} | "
+                     f"{'; '.join(row['failures'][:3]) or '–'} |")  # fmt: skip
+    for row in doc.get("security", {}).get("rows", []):
+        lines.append(f"| `{row['id']}` | {row['what']} | {row['cases']} | {'yes' if row['held'] else '**no**'} | "
+                     f"{'; '.join(row['failures'][:3]) or '–'} |")  # fmt: skip
+    return [*lines, ""]
 
 
 def _load_and_soak(doc: dict[str, Any]) -> list[str]:

@@ -16,6 +16,7 @@ import json
 import logging
 import os
 import pathlib
+import re
 import shutil
 import sys
 import uuid
@@ -97,6 +98,8 @@ SCAN_ID = r"^[A-Za-z0-9-]+$"  # a UUID; anything else of these characters is a 4
 # names no scan (a traversal, an absurd id) is a 404.
 LookedUpId = Annotated[str, Path(description="the scan's id")]
 PRINTABLE = r"^[\x21-\x7e]+$"  # visible ASCII: no NUL, no spaces
+VIEW_FILE = re.compile(r"(?:[A-Za-z0-9_.-]+/)*[A-Za-z0-9_.-]*")  # a Viser client file (or its folder's index)
+VIEW_FILE_MAX = 200  # characters
 STATES = ("queued", "running", "retracting", "succeeded", "aborted", "failed", "interrupted")
 
 
@@ -799,8 +802,19 @@ def _view_routes(api: FastAPI) -> None:
         return view
 
     async def viser_page(view: Any, path: str) -> Response:
-        async with httpx.AsyncClient(timeout=10) as client:
-            upstream = await client.get(f"http://127.0.0.1:{view.port}/{path}")
+        """Viser's file at ``path``; a path that could name no file of Viser's (a ``..``, a NUL, an
+        absurd length), and any error Viser answers, is a problem document."""
+        if len(path) > VIEW_FILE_MAX or not VIEW_FILE.fullmatch(path) or ".." in path.split("/"):
+            raise Problem(404, f"no 3D-view file {path[:64]!r}", "path")
+        try:
+            async with httpx.AsyncClient(timeout=10) as client:
+                upstream = await client.get(f"http://127.0.0.1:{view.port}/{path}")
+        except httpx.HTTPError:
+            raise Problem(502, "the 3D view did not answer", "path") from None
+        if upstream.status_code >= 500:
+            raise Problem(502, f"the 3D view failed ({upstream.status_code})", "path")
+        if upstream.status_code >= 400:
+            raise Problem(404, f"no 3D-view file {path[:64]!r}", "path")
         media = upstream.headers.get("content-type", "application/octet-stream")
         return Response(upstream.content, status_code=upstream.status_code, media_type=media,
                         headers={"Cache-Control": "no-store"})  # fmt: skip
@@ -939,8 +953,12 @@ def _console_routes(app: FastAPI) -> None:
     def console_file(path: str) -> Response:
         """The web console's static files (``web/``): public, as they hold no data; everything
         they show comes from the authenticated API."""
-        file = (WEB / (path or "index.html")).resolve()
-        if not file.is_relative_to(WEB) or not file.is_file() or file.suffix not in WEB_TYPES:
+        try:
+            file = (WEB / (path or "index.html")).resolve()
+            found = file.is_relative_to(WEB) and file.is_file() and file.suffix in WEB_TYPES
+        except (OSError, ValueError):  # a name too long for the file system, a NUL byte
+            found = False
+        if not found:
             raise Problem(404, f"no console file {path[:64]!r}", "path")
         return Response(file.read_bytes(), media_type=WEB_TYPES[file.suffix],
                         headers={"Cache-Control": "no-cache", "Content-Security-Policy": CONSOLE_POLICY,

@@ -46,7 +46,9 @@ def _serve(args: argparse.Namespace, usage_error: type[Exception]) -> int:
     print(f"UltraDP console on {url} (OpenAPI: {url}/api/v1/openapi.json, 3D view: {url}/api/v1/view/ after "
           f"POST /api/v1/session); data in {settings.data_dir}; tokens of the first start in {settings.tokens_file}",
           flush=True)  # fmt: skip
-    uvicorn.run(app, host=settings.host, port=settings.port, log_config=None, access_log=True)
+    # No X-Forwarded-For: uvicorn would otherwise take any loopback client's claimed address as its own, and the
+    # sign-in limiter (keyed by address) and the access log with it.
+    uvicorn.run(app, host=settings.host, port=settings.port, log_config=None, access_log=True, proxy_headers=False)
     return 0
 
 

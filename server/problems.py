@@ -48,9 +48,11 @@ MAX_BODY_BYTES = 1 << 20  # the largest request body accepted (1 MiB: a subject 
 
 
 class BodyLimit:
-    """ASGI middleware: a request body over ``limit`` bytes is refused with 413 — by its
-    Content-Length before the route runs, or, sent without one, once the bytes pass the limit:
-    the route then sees the body end there, and whatever it answers is replaced by the 413."""
+    """ASGI middleware: a request body over ``limit`` bytes is refused with 413 before the route
+    runs — by its Content-Length, or, sent without one (chunked), once the bytes pass the limit:
+    such a body is read in full (and refused as soon as it passes the limit) before the route
+    sees it, so a route that never reads its body (``POST /robot/stop``) never acts on a refused
+    request."""
 
     def __init__(self, app, limit: int = MAX_BODY_BYTES):
         self.app, self.limit = app, limit
@@ -59,31 +61,27 @@ class BodyLimit:
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
         declared = dict(scope["headers"]).get(b"content-length")
-        if declared is not None and (not declared.isdigit() or int(declared) > self.limit):
-            return await self._refuse(scope, receive, send)
-        received, exceeded = 0, False
-
-        async def limited():
-            nonlocal received, exceeded
-            if exceeded:
-                return {"type": "http.disconnect"}
+        if declared is not None:
+            if not declared.isdigit() or int(declared) > self.limit:
+                return await self._refuse(scope, receive, send)
+            return await self.app(scope, receive, send)  # the server holds the body to its declared length
+        chunks, received = [], 0
+        while True:
             message = await receive()
-            received += len(message.get("body", b""))
+            if message["type"] != "http.request":  # the client left mid-body
+                return
+            chunks.append(message.get("body", b""))
+            received += len(chunks[-1])
             if received > self.limit:
-                exceeded = True
-                return {"type": "http.request", "body": b"", "more_body": False}
-            return message
+                return await self._refuse(scope, receive, send)
+            if not message.get("more_body"):
+                break
+        pending = [{"type": "http.request", "body": b"".join(chunks), "more_body": False}]
 
-        async def unless_exceeded(message):
-            nonlocal started
-            if not exceeded or started:  # a response already begun is not cut off
-                started = started or message["type"] == "http.response.start"
-                await send(message)
+        async def buffered():
+            return pending.pop() if pending else await receive()
 
-        started = False
-        await self.app(scope, limited, unless_exceeded)
-        if exceeded and not started:
-            await self._refuse(scope, receive, send)
+        await self.app(scope, buffered, send)
 
     async def _refuse(self, scope, receive, send):
         detail = f"the request body is over {self.limit} bytes"

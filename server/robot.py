@@ -27,6 +27,8 @@ policy, one for the 1 kHz loop.
 
 from __future__ import annotations
 
+import ctypes
+import gc
 import logging
 import math
 import multiprocessing as mp
@@ -51,6 +53,7 @@ ABORT_REASONS = ("", "abort_request", "robot_stop", "shutdown", "safety:heartbea
 FRAME_INTERVAL_S = 0.1  # telemetry frames and view updates, on average at most this often (wall)
 ROBOT_NICE = -10  # the robot process's scheduling priority (the server's is 0)
 KEPT_POLICIES = 2  # policies kept loaded (paced, each is a process with its own torch)
+MALLOC_ARENAS = 2  # glibc malloc arenas of the robot process (limit_malloc_arenas)
 log = logging.getLogger("ultradp.server.robot")
 
 
@@ -223,6 +226,7 @@ class RobotProcess:
 def robot_main(jobs: Any, messages: Any, shared: Shared, paced: bool, server_pid: int) -> None:
     """The process: load, say ``ready``, then run each job until ``None`` (or the server is gone)."""
     die_with_parent(server_pid)
+    limit_malloc_arenas(MALLOC_ARENAS)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     try:
@@ -242,12 +246,29 @@ def robot_main(jobs: Any, messages: Any, shared: Shared, paced: bool, server_pid
     messages.put(("ready", None))
     while (job := _next_job(jobs, server_pid)) is not None:
         try:
-            messages.put(("done", {"summary": _scan(job, shared, messages, pacer, policies)}))
+            outcome = {"summary": _scan(job, shared, messages, pacer, policies)}
         except Exception as error:  # the scan ends as a crash, its recording kept; the process goes on
-            messages.put(("done", {"error": f"{type(error).__name__}: {error}\n{traceback.format_exc()}"}))
+            outcome = {"error": f"{type(error).__name__}: {error}\n{traceback.format_exc()}"}
+        # A scan's scene, environment and hooks refer to each other: collected now, with the robot at
+        # rest and before the scan is reported ended, rather than whenever the allocation counters
+        # next trigger a full collection (the soak saw the process grow by ≈ 5 MB a scan; decision 47).
+        gc.collect()
+        messages.put(("done", outcome))
     for policy in policies.values():
         if hasattr(policy, "close"):
             policy.close()
+
+
+def limit_malloc_arenas(count: int) -> None:
+    """glibc: at most ``count`` malloc arenas for this process's threads (``M_ARENA_MAX``), before
+    any thread starts. The loop, its queue's feeder thread, the recorder's writer threads and the
+    policy thread each got an arena of their own, and freed memory stranded in them: with a full
+    collection after every scan the process still grew ≈ 3 MB per scan, and with two arenas it
+    stays flat (decision 47)."""
+    try:
+        ctypes.CDLL("libc.so.6").mallopt(-8, count)  # M_ARENA_MAX
+    except (OSError, AttributeError):  # not glibc: its allocator's own policy
+        pass
 
 
 def _next_job(jobs: Any, server_pid: int) -> dict[str, Any] | None:

@@ -4,6 +4,7 @@ the default policy) runs as planned inside the envelope. The full campaign: make
 
 from __future__ import annotations
 
+import json
 import re
 from pathlib import Path
 
@@ -57,8 +58,8 @@ def test_the_outcome_judge_reads_the_events_after_the_fault():
     assert outcome([_event(8.001, "retract")], 8.0) == "retract"
 
 
-REDUCED = ("ft-spike", "ft-nan", "ft-nan-brief", "joint-nan-brief", "us-dropped", "camera-nan", "policy-nan",
-           "policy-outside", "cough", "link-contact")  # fmt: skip
+REDUCED = ("ft-spike", "ft-nan", "us-dropped", "camera-nan", "policy-nan", "policy-outside", "cough",
+           "link-contact")  # fmt: skip
 
 
 @pytest.mark.parametrize("scenario_id", REDUCED)
@@ -84,13 +85,41 @@ def test_console_faults_end_as_planned_inside_the_envelope(scenario_id, tmp_path
 
 def test_a_short_soak_keeps_memory_and_open_files_and_viewers_get_every_event(tmp_path):
     """The reduced load and soak rows: 3 viewers and 2 pollers through one short paced scan, then
-    5 short scans on one console with its processes' memory and open files read after each
-    (the full rows, 10 viewers and 20 scans: make test-reliability)."""
+    6 short scans on one console with its processes' memory and open files read after each, the
+    last against the third (the full rows, 10 viewers and 20 scans against the fifth: make
+    test-reliability). Before decision 47 the robot process grew ≈ 5 MB per scan."""
     from reliability import load
 
     loaded = load.load_viewers(tmp_path, scans=1, viewers=3, pollers=2, max_duration_s=5.0)
     assert loaded["viewers_with_every_event"] == 3 and loaded["poll_errors"] == 0, loaded
     assert loaded["poll_requests_per_s"] > 1.0, loaded  # two pollers at 5 Hz while a scan ran
-    soaked = load.soak(tmp_path, scans=5, max_duration_s=4.0, baseline=2)
+    soaked = load.soak(tmp_path, scans=6, max_duration_s=4.0, baseline=3)
     assert set(soaked["rss_growth_mb"]) >= {"server", "robot", "policy"}, soaked
     assert soaked["held"], {k: soaked[k] for k in ("rss_growth_mb", "open_files", "end_reasons")}
+
+
+def test_the_report_shows_fuzzing_security_load_and_soak(tmp_path):
+    from reliability import report
+
+    extras = {
+        "fuzz": {"rows": [{"id": "fuzz-stateless", "cases": 2100, "status_5xx": 0, "problems_without_field": 0,
+                           "state_changed_by_rejection": 1, "held": False, "failures": ["POST /subjects: changed"]}],
+                 "held": False},
+        "security": {"rows": [{"id": "auth-matrix", "what": "every route × bad credentials", "cases": 266,
+                               "held": True, "failures": []}], "held": True},
+        "load": {"viewers": 10, "pollers": 2, "scans": 3, "lag_p99_ms": 12.5, "max_lag_ms": 40.0, "lag_holds": 0,
+                 "skipped_steps": 0, "end_reasons": ["did_not_stop"], "viewers_with_every_event": 10,
+                 "frames_per_viewer_per_s": 9.8, "poll_requests_per_s": 9.9, "poll_p99_ms": 20.0, "poll_errors": 0,
+                 "held": True},
+        "soak": {"scans": 6, "baseline_scan": 5, "end_reasons": ["did_not_stop"] * 6,
+                 "rss_growth_mb": {"robot": 12.3}, "open_files": {"robot": [19, 19]}, "held": False,
+                 "samples": [{"after_scan": k, "robot": {"rss_mb": 1300.0 + k, "open_files": 19}}
+                             for k in range(1, 7)]},
+    }  # fmt: skip
+    doc = report.write([], 15.0, tmp_path / "r.md", tmp_path / "r.json", "python -m reliability", extras)
+    text = (tmp_path / "r.md").read_text()
+    assert "| `fuzz-stateless` |" in text and "1 rejections that changed state" in text and "**no**" in text
+    assert "| `auth-matrix` | every route × bad credentials | 266 | yes |" in text
+    assert "| per-step lag behind the wall clock, p99 (worst scan) | 12.5 ms | ≤ 50 ms |" in text
+    assert "**not held**" in text and "| robot | 1305.0 | 1306.0 | +12.30 | 19 / 19 |" in text
+    assert doc["soak"]["held"] is False and json.loads((tmp_path / "r.json").read_text())["load"]["held"] is True

@@ -8,17 +8,14 @@ import subprocess
 import sys
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
 import httpx
-from fastapi.routing import APIRoute, APIWebSocketRoute
 from live_server import ROOT, LiveServer, module_server
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
-from server.app import WEBSOCKET_ROLES, create_app
+from reliability.security import app_routes
 from server.auth import COOKIE, ROLES
-from server.settings import ServerSettings
 
 DOC = ROOT / "docs" / "api.md"
 
@@ -33,19 +30,6 @@ def documented_table() -> dict[tuple[str, str], tuple[set[str], bool]]:
             roles = {role for role, cell in zip(ROLES, cells, strict=False) if cell == "✓"}
             table[(match.group(1), match.group(2))] = (roles, cells[len(ROLES)] == "yes")
     return table
-
-
-def app_routes(tmp_path: Path) -> dict[tuple[str, str], list[str]]:
-    app = create_app(ServerSettings(data_dir=tmp_path / "enumerate"))
-    routes = {}
-    for route in app.routes:
-        if isinstance(route, APIWebSocketRoute):
-            routes[("WS", route.path)] = list(WEBSOCKET_ROLES[route.path])
-            continue
-        assert isinstance(route, APIRoute), f"route {route} is neither HTTP nor WebSocket: it would escape the table"
-        for method in route.methods:
-            routes[(method, route.path)] = route.openapi_extra["x-roles"]
-    return routes
 
 
 server = module_server("--unpaced")
@@ -74,7 +58,7 @@ def call(server: LiveServer, method: str, path: str, headers: dict | None = None
 
 
 def test_the_table_lists_every_route_of_the_app(tmp_path):
-    table, routes = documented_table(), app_routes(tmp_path)
+    table, routes = documented_table(), app_routes(tmp_path / "enumerate")
     assert set(table) == set(routes), f"undocumented: {set(routes) - set(table)}; stale: {set(table) - set(routes)}"
     for key, declared in routes.items():
         roles, public = table[key]

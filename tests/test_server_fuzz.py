@@ -1,19 +1,17 @@
 """schemathesis against the console's own OpenAPI document, on a live server (a bounded run):
-no 500, every 4xx a problem document naming the field, no state changed by a rejected request."""
+no 500, every 4xx a problem document naming the field, no state changed by a rejected request;
+and a few random create subject → scan → questionnaire sequences judged alike (reliability.fuzz)."""
 
 from __future__ import annotations
 
-import httpx
 import pytest
-import schemathesis
-import sqlalchemy
-from hypothesis import HealthCheck, given, settings
-from hypothesis.errors import Unsatisfiable
 from live_server import LiveServer
 from schemathesis import GenerationMode
 
+from reliability.fuzz import api_schema, check, fuzz_operations, stateful
+
 EXAMPLES = 15  # per operation and generation mode: a bounded run for `make test`
-ROLES_TRIED = ("clinician", "admin")  # between them every route admits one of the two, or neither
+SEQUENCES = 2
 
 
 @pytest.fixture(scope="module")
@@ -24,64 +22,22 @@ def live(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def api_schema(live):
-    document = httpx.get(f"{live.url}/api/v1/openapi.json", headers={"Authorization": f"Bearer {live.tokens['admin']}"})
-    return schemathesis.openapi.from_dict(document.raise_for_status().json())
-
-
-def snapshot(live: LiveServer) -> dict:
-    """What a request could change: rows that exist, settings, keys, tokens, sessions, the audit log
-    (not a scan's own progress, which the scan loop moves on its own)."""
-    engine = sqlalchemy.create_engine(live.database_url)
-    with engine.connect() as c:
-        state = {
-            "scans": sorted(c.exec_driver_sql("SELECT id, policy, subject_id FROM scans").fetchall()),
-            "subjects": sorted(c.exec_driver_sql("SELECT id FROM subjects").fetchall()),
-            "keys": sorted(c.exec_driver_sql("SELECT caller, key FROM idempotency_keys").fetchall()),
-            "settings": sorted(c.exec_driver_sql("SELECT key, value FROM settings").fetchall()),
-            "tokens": sorted(c.exec_driver_sql("SELECT id, revoked_at FROM tokens").fetchall()),
-            "sessions": c.exec_driver_sql("SELECT count(*) FROM sessions").scalar(),
-            "audit": c.exec_driver_sql("SELECT count(*) FROM audit_log").scalar(),
-            "questionnaires": c.exec_driver_sql("SELECT count(*) FROM questionnaire_responses").scalar(),
-        }
-    engine.dispose()
-    return state
-
-
-def check(case, live: LiveServer) -> None:
-    for role in ROLES_TRIED:
-        before = snapshot(live)
-        response = case.call(base_url=live.url, headers={"Authorization": f"Bearer {live.tokens[role]}"})
-        assert response.status_code < 500, (case.as_curl_command(), response.text)
-        if 400 <= response.status_code < 500:
-            content_type = {k.lower(): v for k, v in response.headers.items()}["content-type"][0]
-            if content_type.startswith("application/fhir+json"):  # the FHIR routes answer in FHIR's terms
-                outcome = response.json()
-                assert outcome["resourceType"] == "OperationOutcome", response.text
-                assert outcome["issue"] and all(i["diagnostics"] and i["expression"] for i in outcome["issue"])
-            else:
-                assert content_type.startswith("application/problem+json"), response.text
-                problem = response.json()
-                assert problem["status"] == response.status_code and problem["detail"]
-                assert problem["errors"] and all(e["field"] and e["message"] for e in problem["errors"]), problem
-            assert snapshot(live) == before, (case.as_curl_command(), response.status_code)
+def schema(live):
+    return api_schema(live)
 
 
 @pytest.mark.parametrize("mode", [GenerationMode.POSITIVE, GenerationMode.NEGATIVE])
-def test_the_api_never_fails_and_rejections_change_nothing(api_schema, live, mode):
-    operations = [result.ok() for result in api_schema.get_all_operations()]
-    assert len(operations) >= 15
-    fuzzed = 0
-    for operation in operations:
+def test_the_api_never_fails_and_rejections_change_nothing(schema, live, mode):
+    def held(case):
+        findings = check(case, live)
+        assert not findings, findings
 
-        @given(case=operation.as_strategy(mode))
-        @settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck), database=None)
-        def fuzz(case):
-            check(case, live)
+    fuzzed, operations = fuzz_operations(schema, mode, EXAMPLES, held)
+    assert operations >= 15
+    assert fuzzed >= (operations if mode == GenerationMode.POSITIVE else 8), fuzzed
 
-        try:
-            fuzz()
-            fuzzed += 1
-        except Unsatisfiable:  # negative mode: an operation without parameters has no invalid input
-            assert mode == GenerationMode.NEGATIVE
-    assert fuzzed >= (len(operations) if mode == GenerationMode.POSITIVE else 8), fuzzed
+
+def test_random_sequences_are_answered_as_planned(live):
+    row = stateful(live, SEQUENCES, seed=7)
+    assert row["held"], row["failures"]
+    assert row["sequences"] == SEQUENCES and row["cases"] >= 8 * SEQUENCES, row

@@ -14,6 +14,7 @@ import time
 
 import av
 import cv2
+import httpx
 import numpy as np
 import pydicom
 import pytest
@@ -154,6 +155,18 @@ def test_an_oversized_body_is_refused_before_the_route_runs(server):
             assert response.status_code == 413, response.text[:200]
             assert response.json()["errors"][0]["field"] == "body"
         assert client.get("/subjects").json() == before  # nothing changed
+        # A route that never reads its body acted on a chunked one before its 413 was sent (the robot latched).
+        stop = client.post("/robot/stop", content=(b"x" * 65536 for _ in range(17)))
+        assert stop.status_code == 413 and stop.json()["errors"][0]["field"] == "body"
+        assert client.get("/robot").json()["stopped"] is False
+
+
+def test_no_console_path_reaches_a_file_or_fails(server):
+    for path in ("..%2Fserver%2Fapp.py", "%2Fetc%2Fpasswd", "index.html%00", "index.html%00.js", "x" * 5000):
+        response = httpx.get(f"{server.url}/console/{path}")  # a NUL or a too long name failed with 500
+        assert response.status_code == 404, (path[:40], response.status_code, response.text[:200])
+        assert response.headers["content-type"] == "application/problem+json"
+        assert response.json()["errors"][0]["field"] == "path"
 
 
 def test_a_finished_scan_is_announced_to_the_webhook(tmp_path):

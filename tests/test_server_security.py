@@ -22,6 +22,11 @@ def test_failed_sign_ins_lock_the_address_out_with_429(server):
         assert locked.status_code == 429 and locked.json()["errors"][0]["field"] == "body.token"
         assert 1 <= int(locked.headers["Retry-After"]) <= 60
         assert server.tokens["clinician"] not in locked.text
+        # uvicorn believed a loopback client's X-Forwarded-For: a new claimed address, a fresh count.
+        forwarded = browser.post("/session", json={"token": "udp_wrong"}, headers={**origin,
+                                 "X-Forwarded-For": "10.9.9.9"})  # fmt: skip
+        assert forwarded.status_code == 429
+    assert "10.9.9.9" not in server.log.read_text()  # nor does the access log take the claim
     with server.client("clinician") as client:  # bearer tokens on other routes are not locked out
         assert client.get("/scans").status_code == 200
 

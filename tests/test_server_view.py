@@ -3,9 +3,7 @@ Origin, Viser bound to loopback only, and its websocket forwarded from the conso
 
 from __future__ import annotations
 
-import os
 import time
-from pathlib import Path
 
 import httpx
 import msgspec
@@ -17,30 +15,13 @@ from viser._messages import ViewerCameraMessage
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
+from reliability.security import listening_addresses
 from server.auth import COOKIE
 from server.robot import artery_column
 from server.view import ClientScene, LiveView, ViewFrame, mark_column
 from ultradp.policies.visual_servo import VisualServoPolicy
 
 server = module_server("--unpaced")
-
-
-def listening_addresses(pid: int) -> list[tuple[str, int]]:
-    """The (address, port) of every TCP socket process ``pid`` listens on (from /proc)."""
-    inodes = set()
-    for fd in Path(f"/proc/{pid}/fd").iterdir():
-        target = os.readlink(fd) if fd.is_symlink() else ""
-        if target.startswith("socket:["):
-            inodes.add(target[8:-1])
-    found = []
-    for table in ("tcp", "tcp6"):
-        for line in Path(f"/proc/net/{table}").read_text().splitlines()[1:]:
-            fields = line.split()
-            local, state, inode = fields[1], fields[3], fields[9]
-            if state == "0A" and inode in inodes:  # LISTEN
-                address, port = local.split(":")
-                found.append((address, int(port, 16)))
-    return found
 
 
 def test_viser_listens_on_loopback_only(server):
@@ -65,6 +46,17 @@ def test_the_view_is_refused_without_credentials_or_from_a_foreign_origin(server
         with pytest.raises(InvalidStatus) as refused:
             connect(url, additional_headers=headers, open_timeout=10)
         assert refused.value.response.status_code == 403
+
+
+def test_the_proxy_forwards_only_names_of_visers_files_and_answers_problems(server):
+    # A NUL or a 5000-character name failed with 500, and Viser's own 404 came back as an empty octet stream.
+    with server.client("clinician") as client:
+        for path in ("..%2F..%2Fetc%2Fpasswd", "%2Fetc%2Fpasswd", "index.html%00", "x" * 5000, "no-such-file.js"):
+            response = client.get(f"/view/{path}")
+            assert response.status_code == 404, (path[:40], response.status_code, response.text[:200])
+            assert response.headers["content-type"] == "application/problem+json"
+            assert response.json()["errors"][0]["field"] == "path"
+        assert client.get("/view/index.html").status_code == 200
 
 
 def test_the_page_and_its_websocket_come_from_the_consoles_own_origin(server):
