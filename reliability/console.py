@@ -35,7 +35,7 @@ import httpx
 import numpy as np
 
 from reliability.campaign import Run, outcome
-from reliability.live import TERMINAL, LiveServer
+from reliability.live import TERMINAL, LiveServer, messages, telemetry
 from reliability.scenarios import FAULT_AT_S, NO_END_REASON, Scenario
 from ultradp.control.safety import SafetyLimits
 from ultradp.data.episode import Episode
@@ -125,21 +125,13 @@ def client_drops_stream(trial: Trial) -> None:
     """A steady viewer and one whose socket closes three times (2 s apart around the fault);
     each reconnect asks for the events ``since`` the last one it saw, and the flaky viewer must
     end up with every event of the scan that the steady one received."""
-    from websockets.sync.client import connect
 
     def stream(since: int | None = None):
-        query = f"?since={since}" if since is not None else ""
-        headers = {"Authorization": f"Bearer {trial.server.tokens['operator']}"}
-        return connect(f"{trial.server.url.replace('http', 'ws')}/api/v1/telemetry{query}",
-                       additional_headers=headers, open_timeout=10, max_size=2**22)  # fmt: skip
+        return telemetry(trial.server.url, trial.server.tokens["operator"], since)
 
     def follow(ws, events: list, stop: threading.Event) -> None:
         """Collect events until ``stop`` or the scan's terminal state."""
-        while not stop.is_set():
-            try:
-                message = json.loads(ws.recv(timeout=0.2))
-            except TimeoutError:
-                continue
+        for message in messages(ws, stop):
             if message["type"] == "event":
                 events.append(message)
                 if message["scan_id"] == trial.scan_id and message.get("state") in TERMINAL:

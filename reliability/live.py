@@ -7,12 +7,15 @@ PostgreSQL), so its callers can SIGTERM and SIGKILL it and restart it on the sam
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
@@ -91,3 +94,22 @@ def wait_for(client: httpx.Client, scan_id: str, predicate, timeout_s: float = 1
 
 def wait_terminal(client: httpx.Client, scan_id: str, timeout_s: float = 180.0) -> dict:
     return wait_for(client, scan_id, lambda s: s["state"] in TERMINAL, timeout_s, "ended")
+
+
+def telemetry(url: str, token: str, since: int | None = None):
+    """A telemetry stream (``/api/v1/telemetry``) of the console at ``url``, authorised by bearer
+    ``token``; ``since``: the events after that sequence number are replayed first."""
+    from websockets.sync.client import connect
+
+    query = f"?since={since}" if since is not None else ""
+    return connect(f"{url.replace('http', 'ws')}/api/v1/telemetry{query}", open_timeout=10, max_size=2**22,
+                   additional_headers={"Authorization": f"Bearer {token}"})  # fmt: skip
+
+
+def messages(ws, stop: threading.Event) -> Iterator[dict]:
+    """A telemetry stream's messages, parsed, until ``stop`` is set."""
+    while not stop.is_set():
+        try:
+            yield json.loads(ws.recv(timeout=0.2))
+        except TimeoutError:
+            continue

@@ -24,7 +24,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from reliability.live import TERMINAL, LiveServer
+from reliability.live import TERMINAL, LiveServer, messages, telemetry
 
 LAG_P99_MS = 50.0
 RSS_SLACK_MB = 10.0
@@ -56,17 +56,10 @@ def run_scans(server: LiveServer, count: int, max_duration_s: float, after_each=
 # ------------------------------------------------------------------------------------- load
 def _viewer(url: str, token: str, out: Path, stop) -> None:
     """Read every message until ``stop``; write the events' (seq, scan, kind) to ``out``."""
-    from websockets.sync.client import connect
-
     events, first_seq, frames = [], None, 0
-    with connect(f"{url.replace('http', 'ws')}/api/v1/telemetry", additional_headers={
-            "Authorization": f"Bearer {token}"}, open_timeout=10, max_size=2**22) as ws:  # fmt: skip
+    with telemetry(url, token) as ws:
         first_seq = json.loads(ws.recv(timeout=10))["seq"]
-        while not stop.is_set():
-            try:
-                message = json.loads(ws.recv(timeout=0.2))
-            except TimeoutError:
-                continue
+        for message in messages(ws, stop):
             if message["type"] == "event":
                 events.append([message["seq"], message["scan_id"], message["kind"]])
             else:
