@@ -69,6 +69,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"soak: growth {extras['soak']['rss_growth_mb']} MB, files {extras['soak']['open_files']}, "
                   f"held {extras['soak']['held']}", flush=True)  # fmt: skip
     command = "python -m reliability " + shlex.join(argv if argv is not None else sys.argv[1:])
+    args.out.mkdir(parents=True, exist_ok=True)
     report.write(runs, hard_limit, args.out / "reliability.md", args.out / "reliability.json", command.strip(),
                  extras)  # fmt: skip
     return 0
