@@ -233,12 +233,11 @@ def disk_full(trial: Trial) -> None:
     trial.start()
     trial.fault_t = trial.until_sim(FAULT_AT_S)
     filler = trial.server.data / "recordings" / "filler"
-    with open(filler, "wb") as out:  # fill the file system until it refuses
+    with open(filler, "wb", buffering=0) as out:  # fill the file system until it refuses
         block = b"\0" * 2**20
         try:
             while True:
                 out.write(block)
-                out.flush()
         except OSError:
             pass
     trial.finish()
@@ -261,9 +260,10 @@ def robot_process_dies(trial: Trial) -> None:
 
 def robot_pid(server_pid: int) -> int:
     """The robot process: the server's child that runs ``multiprocessing.spawn``."""
-    for child in Path(f"/proc/{server_pid}/task/{server_pid}/children").read_text().split():
-        if "spawn_main" in Path(f"/proc/{child}/cmdline").read_text():
-            return int(child)
+    for task in Path(f"/proc/{server_pid}/task").iterdir():  # started again, it is the scan loop thread's
+        for child in (task / "children").read_text().split():
+            if "spawn_main" in Path(f"/proc/{child}/cmdline").read_text():
+                return int(child)
     raise RuntimeError(f"server {server_pid} has no robot process")
 
 
@@ -310,7 +310,11 @@ def run_console(scenario: Scenario, seed: int, out: Path) -> Run:
         stack.callback(lambda: server.process and server.process.poll() is None and server.kill())
         server.start(timeout_s=180.0)
         trial = Trial(server, seed)
-        FAULTS[scenario.id](trial, *extra)
+        try:
+            FAULTS[scenario.id](trial, *extra)
+        except (RuntimeError, OSError, httpx.HTTPError) as error:  # a finding, not the campaign's end
+            trial.checks[f"ran to its end ({type(error).__name__}: {error})"[:200]] = False
+            trial.row = trial.row or {"state": "unknown", "end_reason": None, "safety_events": []}
         return _observed(scenario, trial, time.perf_counter() - started)  # before a tmpfs goes
 
 
@@ -355,11 +359,13 @@ def _observed(scenario: Scenario, trial: Trial, wall_s: float) -> Run:
     except (OSError, ValueError, KeyError):
         pass
     observed = row["state"] if scenario.expected[0] in STATE_OUTCOMES else outcome(events, trial.fault_t)
+    stop = (row.get("summary") or {}).get("stop_t_s")
+    early = stop is not None and stop < FAULT_AT_S  # (the faults applied from outside wait for 8 s)
     shown = [e for e in events if e["t"] >= trial.fault_t - 1e-9][:8]
     end = row.get("end_reason") or NO_END_REASON
     shown_events = [f"{e['t']:.3f} {e['kind']} → {e['response']}" for e in shown]
     return Run(scenario.id, trial.seed, "ultradp", observed, end, peak, excursion, finite, opens, shown_events,
-               round(wall_s, 1), checks=dict(trial.checks))  # fmt: skip
+               round(wall_s, 1), early, checks=dict(trial.checks))  # fmt: skip
 
 
 def _excursion(positions: np.ndarray) -> float:

@@ -245,6 +245,31 @@ def test_a_depth_frame_with_nan_is_refused_and_the_scan_resumes(env):
     assert traces["state"][-1] == EnvState.RUNNING
 
 
+def test_overlapping_faults_hold_for_the_most_serious_and_an_image_cannot_end_a_sensor_fault(env):
+    """A NaN wrench from t0 (the rest of the scan) and the ultrasound withheld for 0.5 s meanwhile:
+    the fresh image must not resume the scan, and the sensor fault retracts 1 s after it began."""
+    t0 = env.time
+    env.inject_sensor_fault("wrench", faults.nan(t0 + 0.01))
+    env.inject_sensor_fault("us", faults.withhold(t0 + 0.01, 0.5))
+    traces = run_for(env, 4.0, hold_chunk(env, 3.0))
+    assert env.end_reason == "safety:sensor_fault" and env.done
+    retract = next(e for e in env.events if e.response == "retract")
+    assert retract.kind == "sensor_fault" and retract.t - t0 == pytest.approx(1.01, abs=0.005)
+    assert "stale_image" in [e.kind for e in env.events]
+    held = traces["state"] == EnvState.HOLDING
+    assert set(traces["mode"][held]) == {ControlMode.FREE}  # never force control on the faulty reading
+
+
+def test_an_image_going_stale_after_the_sensor_fault_clears_keeps_holding_from_the_start(env):
+    t0 = env.time
+    env.inject_sensor_fault("wrench", faults.nan(t0 + 0.01, 0.5))
+    env.inject_sensor_fault("us", faults.withhold(t0 + 0.01))  # stale from t0 + 0.4 s, for good
+    run_for(env, 4.0, hold_chunk(env, 3.0))
+    retract = next(e for e in env.events if e.response == "retract")
+    assert retract.kind == "stale_image" and env.end_reason == "safety:stale_image"
+    assert retract.t - t0 == pytest.approx(1.01, abs=0.005)  # one hold, timed from the sensor fault
+
+
 def test_image_age_limit_only_tightens():
     with pytest.raises(DocumentError, match="max_image_age_s"):
         SafetyLimits().tightened({"max_image_age_s": 0.5})

@@ -125,7 +125,8 @@ def run_scan(subject: Subject, policy: Policy, config: EnvConfig, seed: int | No
              hooks: ScanHooks | None = None, pacer: WallClockPacer | None = None) -> dict[str, Any]:  # fmt: skip
     """Run one scan and record it at ``episode_path``; returns the summary. With a ``pacer`` the
     scan runs paced to the wall clock, and the policy thinks while the robot moves (module
-    docstring); without, in lockstep."""
+    docstring); without, in lockstep. A recording that failed (``_Recorder``) leaves
+    ``summary["recording_error"]`` and, unless it failed after the verdict, no verdict."""
     hooks = hooks or ScanHooks()
     env = ScanEnv(subject, config)
     env.before_tick = _paced(env, pacer, hooks.before_tick) if pacer is not None else hooks.before_tick
@@ -198,15 +199,19 @@ def run_scan(subject: Subject, policy: Policy, config: EnvConfig, seed: int | No
         writer.set_metadata(policy_diagnostics=policy.diagnostics())
     writer.close(env.end_reason, summary)
     env.scene.close()
-    if writer.error is not None:
+    if writer.error is not None:  # the episode holds what its last flush wrote: not judged
         summary["recording_error"] = writer.error
-        return summary  # the episode holds what its last flush wrote: not judged
+        if summary["end_reason"] in ("completed", "policy_stop", "did_not_stop"):  # it failed at the very end
+            summary["end_reason"] = "safety:recording"
+        return summary
     verdict = judge_episode(Episode(episode_path))
     summary["verdict"] = {"success": verdict.success, "failure": verdict.failure,
                           "clear_and_centred_fraction": round(verdict.clear_and_centred_fraction, 3),
                           "stop_offset_m": round(verdict.stop_offset_m, 4)}  # fmt: skip
     writer.set_metadata(verdict=verdict.as_dict(), summary=summary)
     writer.flush()
+    if writer.error is not None:
+        summary["recording_error"] = writer.error
     return summary
 
 

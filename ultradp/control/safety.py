@@ -159,6 +159,14 @@ class SafetyMonitor:
                          max_age_s=self.limits.max_image_age_s)  # fmt: skip
         return "image_fault" if faulty else "stale_image" if old else None
 
+    def active_fault(self) -> str | None:
+        """The most serious faulty-reading condition present now, each a hold that lasts while it
+        does: ``sensor_fault`` (wrench or joints), ``speed``, ``image_fault``, ``stale_image``; None."""
+        active = self._active
+        if "wrench" in active or "joints" in active:
+            return "sensor_fault"
+        return next((kind for kind in ("speed", "image_fault", "stale_image") if kind in active), None)
+
     def in_workspace(self, position: np.ndarray) -> bool:
         lo, hi = self.limits.workspace_min_m, self.limits.workspace_max_m
         x, y, z = float(position[0]), float(position[1]), float(position[2])

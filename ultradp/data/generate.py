@@ -55,7 +55,9 @@ def _record(job: Job) -> bool:
             pass
         shutil.rmtree(path)
     policy = make_policy(job.policy)
-    run_scan(Subject.from_dict(job.subject), policy, scan_config(policy), job.seed, path)
+    summary = run_scan(Subject.from_dict(job.subject), policy, scan_config(policy), job.seed, path)
+    if "recording_error" in summary:  # never a truncated demonstration in the dataset
+        raise OSError(f"demonstration {path.name}: the recording failed: {summary['recording_error']}")
     return True
 
 

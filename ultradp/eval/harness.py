@@ -121,6 +121,8 @@ def run_trial(job: dict) -> dict:
     with tempfile.TemporaryDirectory() as folder:
         path = Path(folder) / "e.zarr"
         summary = run_scan(subject, policy, config, job["seed"], path)
+        if "recording_error" in summary:
+            raise OSError(f"the trial's recording failed: {summary['recording_error']}")
         episode = Episode(path)
         measured = measure(episode, reference, write_reference=job["policy"] == REFERENCE)
         corrections = episode.attrs.get("policy_diagnostics", {}).get("corrections")
@@ -277,7 +279,9 @@ def evaluate(policies: list[str], subjects: list[Subject], trials: int, seed: in
                 key = (record["policy"], record["subject"], record["seed"])
                 if any((r["policy"], r["subject"], r["seed"]) == key for r in done):  # a trial run again: replaced
                     done = [r for r in done if (r["policy"], r["subject"], r["seed"]) != key] + [record]
-                    records.write_text("".join(json.dumps(r) + "\n" for r in done))
+                    rewritten = records.with_name(records.name + ".new")  # replaced whole: never half written
+                    rewritten.write_text("".join(json.dumps(r) + "\n" for r in done))
+                    rewritten.replace(records)
                 else:
                     done.append(record)
                     with records.open("a") as f:

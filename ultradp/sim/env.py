@@ -108,7 +108,10 @@ MAX_INDENTATION_M = 0.03
 STALE_WRENCH_READINGS = 10
 RESUMABLE_HOLDS = ("watchdog", "policy_output", "lag")  # holds that the next accepted chunk ends
 SENSOR_HOLDS = ("sensor_fault", "speed")  # holds that last while the 1 kHz readings are faulty
-IMAGE_HOLDS = ("stale_image", "image_fault")  # holds that last until fresh, valid images arrive
+IMAGE_HOLDS = ("image_fault", "stale_image")  # holds that last until fresh, valid images arrive
+# When faults overlap, the hold carries the most serious kind: it decides how the robot holds
+# (no force feedback for a sensor fault), what ends the hold and the retract's end reason.
+HOLD_PRIORITY = (*SENSOR_HOLDS, *IMAGE_HOLDS)
 IMAGE_SOURCES = ("us", "rgbd")
 
 TRACE_FIELDS = {  # name → shape of one sample
@@ -241,8 +244,8 @@ class ScanEnv:
         if none of its actions is left to run (the stream stays dry: the watchdog's)."""
         if self.state in (EnvState.RETRACTING, EnvState.RESTING):
             return False
-        if self.state == EnvState.HOLDING and self._hold_kind in SENSOR_HOLDS + IMAGE_HOLDS:
-            return False  # a fault hold holds; the policy is asked again once it clears
+        if self.monitor.active_fault() is not None:
+            return False  # a faulty reading holds; the policy is asked again once it clears
         t = self.time
         actions = np.asarray(actions, dtype=float) if isinstance(actions, np.ndarray | list) else actions
         chunk = isinstance(actions, np.ndarray) and actions.ndim == 2
@@ -340,7 +343,7 @@ class ScanEnv:
         if hold is not None:
             self._start_hold(hold)
         elif self.state == EnvState.HOLDING and self._hold_kind in IMAGE_HOLDS:
-            self._resume(t)
+            self._fault_cleared(t)
         return {source: self._frames[source][1] for source in rendered}
 
     def drain_traces(self) -> dict[str, np.ndarray]:
@@ -387,9 +390,9 @@ class ScanEnv:
         if response == "retract" and self.state not in (EnvState.RETRACTING, EnvState.RESTING):
             self._start_retract(f"safety:{self.monitor.events[-1].kind}")
         elif response == "hold":
-            self._start_hold(self.monitor.events[-1].kind if self.monitor.events else "sensor_fault")
+            self._start_hold(self.monitor.active_fault() or "sensor_fault")
         elif self.state == EnvState.HOLDING and self._hold_kind in SENSOR_HOLDS:
-            self._resume(t)
+            self._fault_cleared(t)
         self._watchdog(t)
         trusted = self._hold_kind != "sensor_fault"  # the monitor found the readings valid
         target, force = self._reference(t, trusted)
@@ -445,22 +448,29 @@ class ScanEnv:
             self.monitor.report(t, self._hold_kind, "retract", held_s=t - self._hold_since)
             self._start_retract(f"safety:{self._hold_kind}")
 
-    def _resume(self, t: float) -> None:
-        """A fault hold's condition cleared: run again, from the pose held; the policy gets one
-        Δt to send the next chunk."""
+    def _fault_cleared(self, t: float) -> None:
+        """The faulty reading a hold was for is valid again: the hold goes on for another fault
+        still present (its time counted from the hold's start), or the scan runs again from the
+        pose held, the policy given one Δt to send the next chunk."""
+        remaining = self.monitor.active_fault()
+        if remaining is not None:
+            self._hold_kind = remaining
+            return
         self.state, self._hold_since, self._hold_kind = EnvState.RUNNING, None, None
         self.reference.hold()
         self._stream_due = t + OBSERVATION_DT_S
 
     def _start_hold(self, kind: str) -> None:
+        """Hold for ``kind``; already holding, the hold keeps its start and the more serious kind."""
         if self.state in (EnvState.RETRACTING, EnvState.RESTING):
             return
-        if self.state != EnvState.HOLDING:
+        if self.state == EnvState.HOLDING:
+            kind = min(kind, self._hold_kind, key=lambda k: HOLD_PRIORITY.index(k) if k in HOLD_PRIORITY else 99)
+        else:
             self._hold_since = self.time
-            if kind == "sensor_fault":
-                self.reference.hold(self.controller.pose, 0.0)  # no trusted force: hold the measured pose
-            else:
-                self.reference.hold()  # keep the pose, keep force control
+            self.reference.hold()  # keep the pose, keep force control
+        if kind == "sensor_fault" and self._hold_kind != "sensor_fault":
+            self.reference.hold(self.controller.pose, 0.0)  # no trusted force: hold the measured pose
         self.state, self._hold_kind = EnvState.HOLDING, kind
         self._pending = []
 
