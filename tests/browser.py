@@ -37,9 +37,11 @@ class Chromium:
         self._playwright = sync_playwright().start()
         self.browser: Browser = self._playwright.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
         self.problems = Problems()
+        self._contexts: list = []  # the pages' contexts, open until close_pages()
 
     def page(self, viewport: tuple[int, int] = (1366, 900)) -> Page:
         context = self.browser.new_context(viewport={"width": viewport[0], "height": viewport[1]})
+        self._contexts.append(context)
         page = context.new_page()
         page.on("pageerror", lambda error: self.problems.page_errors.append(f"{page.url}: {error}"))
 
@@ -49,6 +51,13 @@ class Chromium:
 
         page.on("console", console)
         return page
+
+    def close_pages(self) -> None:
+        """Close every page opened so far, also those of a test that failed before closing its
+        own: a page left open goes on rendering its 3D view (in software, here)."""
+        for context in self._contexts:
+            context.close()
+        self._contexts.clear()
 
     def close(self) -> None:
         self.browser.close()

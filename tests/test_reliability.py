@@ -71,6 +71,7 @@ def test_a_reduced_campaign_runs_as_planned_inside_the_envelope(scenario_id, tmp
     assert run.passed(scenario, limit), run
 
 
+@pytest.mark.slow  # paced, ≈ 2 min: make test-slow
 @pytest.mark.parametrize("scenario_id", ["disk-full", "robot-process-dies"])
 def test_console_faults_end_as_planned_inside_the_envelope(scenario_id, tmp_path):
     """Through a live, paced console: the disk filled at 8 s retracts (``safety:recording``) and
@@ -83,6 +84,7 @@ def test_console_faults_end_as_planned_inside_the_envelope(scenario_id, tmp_path
     assert run.envelope_held(SafetyLimits().abort_force_n), run
 
 
+@pytest.mark.slow  # paced, ≈ 2 min: make test-slow
 def test_a_short_soak_keeps_memory_and_open_files_and_viewers_get_every_event(tmp_path):
     """The reduced load and soak rows: 3 viewers and 2 pollers through one short paced scan, then
     6 short scans on one console with its processes' memory and open files read after each, the

@@ -40,8 +40,9 @@ def recorded(server):
 
 @pytest.fixture(autouse=True)
 def no_errors_of_our_own(chromium, server):
-    """After every test: no page error, no console error from the console's own files."""
+    """After every test: no page error, no console error from the console's own files; its pages closed."""
     yield
+    chromium.close_pages()
     assert chromium.problems.own(server.url) == []
 
 

@@ -26,6 +26,7 @@ export class ScanScreen {
     this.lastFrameAt = 0;
     this.streamOpen = false;
     this.loaded = false;
+    this.subjectsCall = 0; // loadSubjects calls made; only the latest one's answer is shown
     this.timers = [setInterval(() => this.checkStale(), 500), setInterval(() => this.heartbeat(), HEARTBEAT_MS)];
     $("scan-form").addEventListener("submit", (event) => this.start(event));
     $("new-subject").addEventListener("click", () => this.toggleSubjectForm());
@@ -65,10 +66,13 @@ export class ScanScreen {
     }
   }
 
-  /** Fill the subject list, keeping the choice (``select``: a subject just created). */
+  /** Fill the subject list, keeping the choice (``select``: a subject just created). Only the
+   * latest call's answer is shown: an earlier one answered late would list the subjects of before. */
   async loadSubjects(select = null) {
     if (select) this.subjectChoice = select;
+    const call = ++this.subjectsCall;
     const { items } = await api("GET", "/subjects");
+    if (call !== this.subjectsCall) return;
     const el = $("subject");
     const ids = items.map((s) => s.id);
     const keep = [this.subjectChoice, el.value, "default"].find((id) => id && ids.includes(id));
