@@ -333,8 +333,8 @@ def test_live_pacing_follows_the_wall_clock(tmp_path):
             assert ended["metrics"]["sim_time_s"] >= 3.0
             assert ended["metrics"]["wall_time_s"] >= 0.95 * ended["metrics"]["sim_time_s"]
             # how late steps ran (and how many a loop that fell behind skipped) depends on the machine's
-            # load: benchmarks/console.py measures it; here only that the figures are kept
-            assert ended["metrics"]["lag_p99_ms"] >= 0.0 and ended["metrics"]["skipped_steps"] >= 0
+            # load: benchmarks/console.py measures it; here only that the scan reports them
+            assert {"lag_p99_ms", "max_lag_ms", "skipped_steps"} <= ended["metrics"].keys()
             episode = Episode(tmp_path / "console" / "recordings" / f"{ended['id']}.zarr")
             asked_ahead = np.round(episode["chunks/t"] / 0.1) - episode["chunks/obs_index"]
             assert episode.attrs["paced"] is True and asked_ahead[0] == 0  # the first chunk: before the clock

@@ -104,9 +104,9 @@ def test_frames_carry_decodable_images_and_forces(server):
 
 
 def test_a_viewer_that_stops_reading_does_not_slow_the_loop(tmp_path):
-    """Paced: a scan with three viewers that subscribe and never read takes no longer than the
-    same scan with nobody watching, run just before on the same console (the machine's load is
-    what it is: the comparison, not a wall-clock figure, is the test)."""
+    """Paced: a scan with three viewers that subscribe and never read takes not much longer than
+    the same scan with nobody watching, run just before on the same console (the machine's load
+    is what it is: the comparison, not a wall-clock figure, is the test)."""
     server = LiveServer(tmp_path / "console").start()
     body = {"subject": "default", "policy": "expert", "options": {"max_duration_s": 8.0}}
 
