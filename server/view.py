@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import trimesh
 import viser
 import yourdfpy
 from viser.extras import ViserUrdf
@@ -36,6 +37,7 @@ from ultradp.robot_description import TOOL, scanning_robot_urdf
 from ultradp.sim.env import EnvState
 
 CHART_SECONDS = 10.0
+MESH_MAX_FACES = 1500  # the Panda's visual meshes (127 k faces in all) are decimated to this many each
 UPDATE_INTERVAL_S = 0.1  # the robot process sends an update at most this often
 
 
@@ -241,11 +243,9 @@ class LiveView:
     def __init__(self):
         self.port = _free_port()
         self.server = viser.ViserServer(host="127.0.0.1", port=self.port, label="UltraDP scan", verbose=False)
+        self.server.scene.configure_default_lights(cast_shadow=False)  # see decision 49
         self._lock = threading.Lock()
-        with tempfile.TemporaryDirectory() as folder:
-            path = Path(folder) / "robot.urdf"
-            path.write_text(scanning_robot_urdf(TOOL))
-            self._urdf = yourdfpy.URDF.load(str(path), load_meshes=True, build_scene_graph=True)
+        self._urdf = self._load_urdf()
         self.scenes: dict[int, ClientScene] = {}
         self.replays: OrderedDict[str, Replay] = OrderedDict()
         self._subject: tuple[str, dict] | None = None  # the running scan's id and body meshes (world)
@@ -253,6 +253,17 @@ class LiveView:
         self._connected = threading.Event()
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
+
+    @staticmethod
+    def _load_urdf(light: bool = True) -> yourdfpy.URDF:
+        """The scanning robot with its visual meshes, decimated by :func:`light_meshes` (``light``)."""
+        with tempfile.TemporaryDirectory() as folder:
+            path = Path(folder) / "robot.urdf"
+            path.write_text(scanning_robot_urdf(TOOL))
+            urdf = yourdfpy.URDF.load(str(path), load_meshes=True, build_scene_graph=True)
+        if light:
+            light_meshes(urdf.scene)
+        return urdf
 
     def _connect(self, client: viser.ClientHandle) -> None:
         scene = ClientScene(client, self._urdf)
@@ -328,6 +339,20 @@ class LiveView:
 
     def close(self) -> None:
         self.server.stop()
+
+
+def light_meshes(scene: trimesh.Scene, max_faces: int = MESH_MAX_FACES) -> None:
+    """Decimate (quadric error, in place) each mesh of ``scene`` that has more than ``max_faces``
+    faces, keeping its material. A browser without a GPU draws WebGL in software on its page's
+    thread: the full Panda (127 k faces) took it 0.3 s a frame there, which froze the console's page
+    and its heartbeat; at 1500 faces a mesh it draws in a tenth of that and looks the same at the
+    view's distance (decision 49)."""
+    for name, mesh in list(scene.geometry.items()):
+        if len(mesh.faces) > max_faces:
+            light = mesh.simplify_quadric_decimation(face_count=max_faces)
+            if isinstance(mesh.visual, trimesh.visual.TextureVisuals):
+                light.visual = trimesh.visual.TextureVisuals(material=mesh.visual.material)
+            scene.geometry[name] = light
 
 
 def mark_column(us: np.ndarray, column: float | None) -> np.ndarray:

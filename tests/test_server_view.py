@@ -18,7 +18,7 @@ from websockets.sync.client import connect
 from reliability.security import listening_addresses
 from server.auth import COOKIE
 from server.robot import artery_column
-from server.view import ClientScene, LiveView, ViewFrame, mark_column
+from server.view import MESH_MAX_FACES, ClientScene, LiveView, ViewFrame, mark_column
 from ultradp.policies.visual_servo import VisualServoPolicy
 
 server = module_server("--unpaced")
@@ -90,6 +90,22 @@ def test_the_detected_artery_column_is_marked_in_red():
     assert artery_column(policy) is None
     policy.last_diagnostics = {"landmark_found": True, "landmark_column": 63.5}
     assert artery_column(policy) == 63.5
+
+
+def test_the_views_robot_is_decimated_keeping_its_shape_and_materials():
+    """The Panda's visual meshes as the view loads them: none over the face budget, each big one
+    still covering its original's extent (within 2 mm) and keeping its material; small ones as they were."""
+    full, light = LiveView._load_urdf(light=False).scene, LiveView._load_urdf().scene
+    assert sum(len(m.faces) for m in full.geometry.values()) > 100_000
+    assert max(len(m.faces) for m in light.geometry.values()) <= MESH_MAX_FACES
+    assert sum(len(m.faces) for m in light.geometry.values()) < 40_000
+    for name, mesh in full.geometry.items():
+        decimated = light.geometry[name]
+        if len(mesh.faces) > MESH_MAX_FACES:
+            assert np.allclose(decimated.bounds, mesh.bounds, atol=2e-3), name
+            assert decimated.visual.material.baseColorFactor.tolist() == mesh.visual.material.baseColorFactor.tolist()
+        else:
+            assert np.array_equal(decimated.faces, mesh.faces), name
 
 
 def _frame(k: int, predicted=(0.01, -0.02, 0.0)) -> ViewFrame:

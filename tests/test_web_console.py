@@ -192,7 +192,12 @@ def test_the_page_marks_the_detected_column_and_recovers_when_the_stream_drops(c
         expect(page.locator("#stale")).to_be_visible()
         expect(page.locator("#stale")).to_contain_text("Reconnecting")
         before = page.locator("#us-image").get_attribute("data-t")
-        expect(page.locator("#us-image")).not_to_have_attribute("data-t", before, timeout=TIMEOUT_MS)
+        deadline = time.monotonic() + TIMEOUT_MS / 1000
+        while page.locator("#us-image").get_attribute("data-t") == before:  # frames again, by themselves
+            status = client.get(f"/scans/{scan['id']}").json()
+            assert status["state"] == "running", f"the scan ended before the page reconnected: {status}"
+            assert time.monotonic() < deadline, f"no frame after t = {before} s; {len(sockets)} sockets"
+            page.wait_for_timeout(200)
         expect(page.locator("#stale")).to_be_hidden()
         assert len(sockets) >= 2  # it reconnected by itself
         client.post(f"/scans/{scan['id']}/abort")
