@@ -32,6 +32,7 @@ def test_scene_command_rejects_a_bad_subject_naming_the_field(tmp_path, capsys):
     assert "bmi = 80 is out of range; allowed 16 ≤ bmi ≤ 40" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # the benchmark's own start-up and rollout, ≈ 80 s: make test-slow
 def test_sim_speed_benchmark_writes_its_table_and_json(tmp_path):
     out = tmp_path / "sim_speed.json"
     result = subprocess.run(

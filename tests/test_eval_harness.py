@@ -161,6 +161,7 @@ def test_the_expert_succeeds_on_training_subjects_and_is_its_own_ssim_reference(
         assert again["ssim"] == pytest.approx(1.0)
 
 
+@pytest.mark.slow  # ≈ 2 min: make test-slow
 def test_a_resumed_evaluation_runs_only_what_is_missing_and_never_duplicates_a_record(tmp_path):
     """Resumed from its trial records alone (no references, no kept episodes: a run carried
     between machines in docs/results-run/), the harness makes the kept episodes again, the

@@ -89,6 +89,7 @@ def test_bad_stores_say_what_and_where(episodes, tmp_path):
     assert len(stats["action"]["min"]) == 15
 
 
+@pytest.mark.slow  # two datasets, ≈ 2 min; one episode's determinism is test_episode's: make test-slow
 def test_generating_twice_with_one_seed_gives_identical_data(tmp_path):
     a = generate(tmp_path / "a", "paper", 1, seed=3, workers=2)
     b = generate(tmp_path / "b", "paper", 1, seed=3, workers=2)
