@@ -244,6 +244,10 @@ class LiveView:
         self.port = _free_port()
         self.server = viser.ViserServer(host="127.0.0.1", port=self.port, label="UltraDP scan", verbose=False)
         self.server.scene.configure_default_lights(cast_shadow=False)  # see decision 49
+        # Framed on the robot and the neck (world, m; the table top at z = 0.30) from the subject's left.
+        self.server.initial_camera.look_at = (0.4, 0.0, 0.4)
+        self.server.initial_camera.position = (1.2, -1.1, 1.0)
+        self.server.initial_camera.up = (0.0, 0.0, 1.0)
         self._lock = threading.Lock()
         self._urdf = self._load_urdf()
         self.scenes: dict[int, ClientScene] = {}
@@ -343,13 +347,15 @@ class LiveView:
 
 def light_meshes(scene: trimesh.Scene, max_faces: int = MESH_MAX_FACES) -> None:
     """Decimate (quadric error, in place) each mesh of ``scene`` that has more than ``max_faces``
-    faces, keeping its material. A browser without a GPU draws WebGL in software on its page's
+    faces, keeping its surface and its material. A browser without a GPU draws WebGL in software on its page's
     thread: the full Panda (127 k faces) took it 0.3 s a frame there, which froze the console's page
     and its heartbeat; at 1500 faces a mesh it draws in a tenth of that and looks the same at the
     view's distance (decision 49)."""
     for name, mesh in list(scene.geometry.items()):
         if len(mesh.faces) > max_faces:
-            light = mesh.simplify_quadric_decimation(face_count=max_faces)
+            welded = mesh.copy()  # the COLLADA meshes come as loose triangles: decimated so, they fall apart
+            welded.merge_vertices(merge_tex=True, merge_norm=True)
+            light = welded.simplify_quadric_decimation(face_count=max_faces)
             if isinstance(mesh.visual, trimesh.visual.TextureVisuals):
                 light.visual = trimesh.visual.TextureVisuals(material=mesh.visual.material)
             scene.geometry[name] = light

@@ -94,7 +94,8 @@ def test_the_detected_artery_column_is_marked_in_red():
 
 def test_the_views_robot_is_decimated_keeping_its_shape_and_materials():
     """The Panda's visual meshes as the view loads them: none over the face budget, each big one
-    still covering its original's extent (within 2 mm) and keeping its material; small ones as they were."""
+    still covering its original's extent (within 1 cm) and area (within 5 %) and keeping its material;
+    small ones as they were."""
     full, light = LiveView._load_urdf(light=False).scene, LiveView._load_urdf().scene
     assert sum(len(m.faces) for m in full.geometry.values()) > 100_000
     assert max(len(m.faces) for m in light.geometry.values()) <= MESH_MAX_FACES
@@ -102,7 +103,8 @@ def test_the_views_robot_is_decimated_keeping_its_shape_and_materials():
     for name, mesh in full.geometry.items():
         decimated = light.geometry[name]
         if len(mesh.faces) > MESH_MAX_FACES:
-            assert np.allclose(decimated.bounds, mesh.bounds, atol=2e-3), name
+            assert np.allclose(decimated.bounds, mesh.bounds, atol=1e-2), name  # 6 mm at most (link 5)
+            assert decimated.area == pytest.approx(mesh.area, rel=0.05), name  # a surface, not scattered triangles
             assert decimated.visual.material.baseColorFactor.tolist() == mesh.visual.material.baseColorFactor.tolist()
         else:
             assert np.array_equal(decimated.faces, mesh.faces), name
