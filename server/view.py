@@ -347,10 +347,10 @@ class LiveView:
 
 def light_meshes(scene: trimesh.Scene, max_faces: int = MESH_MAX_FACES) -> None:
     """Decimate (quadric error, in place) each mesh of ``scene`` that has more than ``max_faces``
-    faces, keeping its surface and its material. A browser without a GPU draws WebGL in software on its page's
-    thread: the full Panda (127 k faces) took it 0.3 s a frame there, which froze the console's page
-    and its heartbeat; at 1500 faces a mesh it draws in a tenth of that and looks the same at the
-    view's distance (decision 49)."""
+    faces, keeping its surface and its material. A browser without a GPU draws WebGL in software
+    on the console page's own thread, which waits meanwhile: the full Panda (127 k faces) held it
+    for up to 1–2 s during a watched scan, long enough, under load, to miss the heartbeat
+    (decision 49)."""
     for name, mesh in list(scene.geometry.items()):
         if len(mesh.faces) > max_faces:
             welded = mesh.copy()  # the COLLADA meshes come as loose triangles: decimated so, they fall apart
