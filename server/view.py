@@ -244,9 +244,9 @@ class LiveView:
         self.port = _free_port()
         self.server = viser.ViserServer(host="127.0.0.1", port=self.port, label="UltraDP scan", verbose=False)
         self.server.scene.configure_default_lights(cast_shadow=False)  # see decision 49
-        # Framed on the robot and the neck (world, m; the table top at z = 0.30) from the subject's left.
-        self.server.initial_camera.look_at = (0.4, 0.0, 0.4)
-        self.server.initial_camera.position = (1.2, -1.1, 1.0)
+        # Framed on the robot and the neck (world, m; the table top at z = 0.30), from above the head end.
+        self.server.initial_camera.look_at = (0.5, 0.0, 0.4)
+        self.server.initial_camera.position = (1.1, 0.9, 1.2)
         self.server.initial_camera.up = (0.0, 0.0, 1.0)
         self._lock = threading.Lock()
         self._urdf = self._load_urdf()
