@@ -57,8 +57,10 @@ class EnvConfig(StrictModel):
     n_exec: Annotated[int, bounded(1, 16, "actions", "actions executed per chunk")] = 4
     horizon: Annotated[int, bounded(1, 64, "actions", "actions per chunk (H)")] = 16
     max_duration_s: Annotated[float, bounded(1.0, 300.0, "s", "a scan still running then ends as did_not_stop")] = 90.0
-    # Above the clavicle by more than the placement's spread along the neck, so that the probe
-    # lands on the neck for every trial.
+    # Above the nominal clavicle by as much as the placement's default spread along the table
+    # (jitter_y_m, uniform ±30 mm): a placement toward the head leaves the start close above the
+    # chest (13 mm for unseen-f1, seed 2), where the descending probe's housing can touch it
+    # (docs/results-discussion.md).
     start_height_m: Annotated[float, bounded(0.0, 0.06, "m", "nominal start point above the clavicle")] = 0.03
     start_gap_m: Annotated[float, bounded(0.005, 0.08, "m", "home pose above the skin at the start point")] = 0.03
     reference_lowpass_s: Annotated[float, bounded(0.005, 0.5, "s", "time constant of the reference filter")] = 0.05
