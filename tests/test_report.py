@@ -73,6 +73,7 @@ def test_an_incomplete_run_reports_what_it_finished_and_marks_the_rest_pending(t
     results["shifted_by_cohort"], results["pending"], results["open_loop"] = {}, ["large", "shifted"], {}
     results["goals"] = goals(results)
     assert results["goals"]["large_success_rate"]["met"] is None  # not measured, not failed
+    assert results["goals"]["ahead_of_vs_and_bc"]["met"] is None  # ahead on the paper protocol alone is not the goal
     write_report(results, tmp_path / "runs", tmp_path / "docs")
     text = (tmp_path / "docs" / "results.md").read_text()
     assert "**Incomplete run**: large, shifted not run yet" in text and text.count("(pending)") == 3

@@ -427,7 +427,7 @@ def _calibrate_vs(args: argparse.Namespace) -> int:
 
 
 def _reproduce(args: argparse.Namespace) -> int:
-    from ultradp.eval.reproduce import FULL, QUICK, reproduce
+    from ultradp.eval.reproduce import FULL, QUICK, goals, reproduce
 
     command = "ultradp reproduce" + (" --quick" if args.quick else "")
     out = Path(args.out) if args.out else Path("runs") / ("reproduce-quick" if args.quick else "reproduce")
@@ -437,7 +437,9 @@ def _reproduce(args: argparse.Namespace) -> int:
         saved = Path(args.docs) / "results.json"
         if not saved.is_file():
             raise UsageError(f"no results at {saved}: run ultradp reproduce first")
-        print(json.dumps({"results": str(write_report(json.loads(saved.read_text()), out, Path(args.docs)))}))
+        results = json.loads(saved.read_text())
+        results["goals"] = goals(results)  # judged again from the same figures
+        print(json.dumps({"results": str(write_report(results, out, Path(args.docs)))}))
         return 0
     results = reproduce(out, Path(args.docs), QUICK if args.quick else FULL, args.workers, command,
                         log=lambda line: print(line, file=sys.stderr, flush=True))  # fmt: skip

@@ -249,7 +249,7 @@ def goals(results: dict) -> dict:
                                             for p in ["ultradp", *rivals]},
                                "met": all(protocols[k].get("ultradp", {}).get("success_rate", 0)
                                           > protocols[k].get(p, {}).get("success_rate", 1)
-                                          for k in protocols for p in rivals) if protocols else None},
+                                          for k in protocols for p in rivals) if len(protocols) == 2 else None},
         "force_rate_n_per_s": {"target": f"<= {GOALS['force_rate_n_per_s']}",
                                "measured": mine.get("force_rate_n_per_s"),
                                "met": (mine.get("force_rate_n_per_s") or np.inf) <= GOALS["force_rate_n_per_s"]
