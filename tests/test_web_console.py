@@ -131,10 +131,16 @@ def test_a_scan_streams_is_aborted_from_inside_the_3d_view_and_gets_its_question
     page.locator("#policy").select_option("scripted")
     view = page.locator("#view3d")
     page.frame_locator("#view3d").locator("canvas").first.wait_for(timeout=TIMEOUT_MS)  # loaded before the scan
+    heartbeats = _record_heartbeats(page)
     page.get_by_role("button", name="Start scan").click()
     times = _frame_times(page, 3)
     assert len(set(times)) == 3  # the ultrasound frames change
-    expect(page.locator("#live-state")).to_have_attribute("data-state", "running")
+    try:
+        expect(page.locator("#live-state")).to_have_attribute("data-state", "running")
+    except AssertionError as error:  # say what the page sent and what the server saw
+        with server.client("clinician") as client:
+            scans = client.get("/scans", params={"limit": 1}).json()["items"]
+        raise AssertionError(f"{scans}; heartbeats (sent, answered: s from the click; status): {heartbeats}") from error
     screenshot(page, "scan")
     view.click()  # the focus goes into the 3D view's document
     assert page.evaluate("document.activeElement.id") == "view3d"
@@ -159,6 +165,22 @@ def test_a_scan_streams_is_aborted_from_inside_the_3d_view_and_gets_its_question
         summary = client.get("/questionnaires/summary").json()["policies"]["scripted"]
     assert summary["pain"] == {"mean": 1.0, "sd": 0.0, "n": 1}
     page.close()
+
+
+def _record_heartbeats(page: Page) -> list[tuple[float, float | None, int | None]]:
+    """The page's heartbeat requests from now on: (sent, answered (s from now), status)."""
+    start, sent, log = time.monotonic(), {}, []
+    page.on("request", lambda r: sent.setdefault(r, time.monotonic() - start) if r.url.endswith("/heartbeat") else None)
+
+    def answered(response) -> None:
+        if response.url.endswith("/heartbeat"):
+            at = round(time.monotonic() - start, 2)
+            log.append((round(sent.get(response.request, -1.0), 2), at, response.status))
+
+    page.on("response", answered)
+    page.on("requestfailed", lambda r: log.append((round(sent.get(r, -1.0), 2), None, None))
+            if r.url.endswith("/heartbeat") else None)  # fmt: skip
+    return log
 
 
 RED_MARKER_PIXELS = """() => {
