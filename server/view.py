@@ -37,7 +37,7 @@ from ultradp.robot_description import TOOL, scanning_robot_urdf
 from ultradp.sim.env import EnvState
 
 CHART_SECONDS = 10.0
-MESH_MAX_FACES = 1500  # the Panda's visual meshes (127 k faces in all) are decimated to this many each
+MESH_MAX_FACES = 1500  # the Panda's visual meshes (127 k faces in all) are decimated to at most this many each
 UPDATE_INTERVAL_S = 0.1  # the robot process sends an update at most this often
 
 
@@ -349,8 +349,7 @@ def light_meshes(scene: trimesh.Scene, max_faces: int = MESH_MAX_FACES) -> None:
     """Decimate (quadric error, in place) each mesh of ``scene`` that has more than ``max_faces``
     faces, keeping its surface and its material. A browser without a GPU draws WebGL in software
     on the console page's own thread, which waits meanwhile: the full Panda (127 k faces) held it
-    for up to 1–2 s during a watched scan, long enough, under load, to miss the heartbeat
-    (decision 49)."""
+    long enough, under load, to miss the heartbeat (decision 49; benchmarks/console_view.py)."""
     for name, mesh in list(scene.geometry.items()):
         if len(mesh.faces) > max_faces:
             welded = mesh.copy()  # the COLLADA meshes come as loose triangles: decimated so, they fall apart
