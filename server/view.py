@@ -79,6 +79,10 @@ class ClientScene:
         self.target = target
         self.robot = ViserUrdf(target, urdf, root_node_name="/robot")
         self.probe = target.scene.add_frame("/probe", axes_length=0.03, axes_radius=0.001)
+        depth = TOOL.face_length_m  # the image plane hangs below the face, as wide as the array
+        self.image_plane = target.scene.add_image("/probe/image", np.zeros((128, 128, 3), np.uint8),
+                                                  render_width=TOOL.face_length_m, render_height=depth,
+                                                  position=(0.0, 0.0, depth / 2), wxyz=_wxyz(_plane_rotation()))  # fmt: skip
         gui = target.gui
         self.frozen = gui.add_checkbox("Freeze this view", initial_value=False,
                                        hint="stop following the scan here; other viewers go on")  # fmt: skip
@@ -157,9 +161,7 @@ class ClientScene:
             self.robot.update_cfg(np.asarray(frame.q[:7], dtype=float))
         pose = transform_from_pose9(frame.probe_pose9)
         self.probe.position, self.probe.wxyz = pose[:3, 3], _wxyz(pose[:3, :3])
-        depth = TOOL.face_length_m  # the image plane hangs below the face, as wide as the array
-        self.target.scene.add_image("/probe/image", us, render_width=TOOL.face_length_m, render_height=depth,
-                                    position=(0.0, 0.0, depth / 2), wxyz=_wxyz(_plane_rotation()))  # fmt: skip
+        self.image_plane.image = us  # the same node: the browser swaps its texture
         self.us_image.image = us
         self.camera_image.image = frame.rgb
         columns = np.asarray(self._trace, dtype=float).T  # NaN leaves a gap in a chart
@@ -243,7 +245,12 @@ class LiveView:
     def __init__(self):
         self.port = _free_port()
         self.server = viser.ViserServer(host="127.0.0.1", port=self.port, label="UltraDP scan", verbose=False)
-        self.server.scene.configure_default_lights(cast_shadow=False)  # see decision 49
+        # Lit without shadows and without an environment map (its prefiltering, in software
+        # WebGL, held the page for seconds): the default lights and a sky/ground fill. Decision 49.
+        self.server.scene.configure_default_lights(cast_shadow=False)
+        self.server.scene.configure_environment_map(hdri=None)
+        self.server.scene.add_light_hemisphere("/fill", sky_color=(255, 255, 255), ground_color=(120, 110, 100),
+                                               intensity=1.5)  # fmt: skip
         # Framed on the robot and the neck (world, m; the table top at z = 0.30), from above the head end.
         self.server.initial_camera.look_at = (0.5, 0.0, 0.4)
         self.server.initial_camera.position = (1.1, 0.9, 1.2)

@@ -142,9 +142,11 @@ def test_idempotency_keys(server, clinician, tmp_path):
         wait_terminal(clinician, scan["id"])
 
 
-@pytest.fixture(params=["sqlite", "postgresql"])
+@pytest.fixture(params=["sqlite", pytest.param("postgresql", marks=pytest.mark.slow)])
 def database_url(request) -> str | None:
-    """The persistence tests run on both databases (PostgreSQL: a fresh database each)."""
+    """The persistence tests run on both databases (PostgreSQL: a fresh database each; ≈ 2 min
+    in all, so in `make test-slow`: the default suite keeps PostgreSQL in
+    test_a_sensor_fault_is_recorded_on_postgresql and tests/test_server_deploy.py)."""
     return request.getfixturevalue("postgres").new_database() if request.param == "postgresql" else None
 
 

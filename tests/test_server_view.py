@@ -202,6 +202,8 @@ def test_a_replay_scene_scrubs_robot_probe_images_and_charts_together(recorded):
             assert len(chart_t) == min(k + 1, 100)  # the charts' 10 s window ends at the replayed time
             assert np.allclose(scene.probe.position, pose[k, :3])
             assert np.array_equal(scene.camera_image.image, recorded["obs/rgb"][k])
+            us = np.repeat(recorded["obs/us"][k][..., None], 3, axis=2)  # no detection recorded: unmarked
+            assert np.array_equal(scene.image_plane.image, us) and np.array_equal(scene.us_image.image, us)
             traced = min(int(np.searchsorted(recorded["trace/t"], t[k])), len(recorded["trace/t"]) - 1)
             traced_q = recorded["trace/q"][traced]
             assert np.allclose(scene.robot._urdf.cfg[:7], traced_q)
