@@ -80,9 +80,10 @@ class ClientScene:
         self.robot = ViserUrdf(target, urdf, root_node_name="/robot")
         self.probe = target.scene.add_frame("/probe", axes_length=0.03, axes_radius=0.001)
         depth = TOOL.face_length_m  # the image plane hangs below the face, as wide as the array
-        self.image_plane = target.scene.add_image("/probe/image", np.zeros((128, 128, 3), np.uint8),
-                                                  render_width=TOOL.face_length_m, render_height=depth,
-                                                  position=(0.0, 0.0, depth / 2), wxyz=_wxyz(_plane_rotation()))  # fmt: skip
+        self.image_plane = target.scene.add_image(
+            "/probe/image", np.zeros((128, 128, 3), np.uint8), render_width=TOOL.face_length_m,
+            render_height=depth, position=(0.0, 0.0, depth / 2), wxyz=_wxyz(_plane_rotation()),
+        )  # fmt: skip
         gui = target.gui
         self.frozen = gui.add_checkbox("Freeze this view", initial_value=False,
                                        hint="stop following the scan here; other viewers go on")  # fmt: skip
