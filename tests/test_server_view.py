@@ -171,6 +171,30 @@ def test_each_client_has_its_own_scene_and_a_frozen_one_stops_following():
         view.close()
 
 
+def test_a_client_gets_a_scene_cheap_to_draw_in_software():
+    """Decision 49: no shadows, no environment map (its prefiltering held a software-WebGL page
+    for seconds), and the image plane one node whose image is replaced, not a node per frame."""
+    view = LiveView()
+    try:
+        messages: list[dict] = []
+        with _viser_client(view) as ws:
+            _until(lambda: len(view.scenes) == 1)
+            for k in range(1, 4):
+                frame = _frame(k)
+                frame.us = np.full((128, 128), 40 * k, np.uint8)
+                view.update(frame)
+            deadline = time.monotonic() + 10
+            while sum(m.get("name") == "/probe/image" and m["type"] == "SceneNodeUpdateMessage" for m in messages) < 3:
+                assert time.monotonic() < deadline, "the image plane was not updated 3 times"
+                messages += _viser_messages(ws.recv(timeout=10))
+        kinds = {m["type"]: m for m in messages}
+        assert kinds["EnableLightsMessage"]["cast_shadow"] is False
+        assert kinds["EnvironmentMapMessage"]["hdri_data"] is None  # sent, so the client's default map is off
+        assert sum(m["type"] == "ImageMessage" and m["name"] == "/probe/image" for m in messages) == 1
+    finally:
+        view.close()
+
+
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
     """A short recorded scan (scripted policy) and its episode."""
