@@ -179,14 +179,15 @@ def test_a_client_gets_a_scene_cheap_to_draw_in_software():
         messages: list[dict] = []
         with _viser_client(view) as ws:
             _until(lambda: len(view.scenes) == 1)
-            for k in range(1, 4):
+            for k in range(1, 4):  # one frame at a time: Viser coalesces updates of a node not yet sent
                 frame = _frame(k)
                 frame.us = np.full((128, 128), 40 * k, np.uint8)
                 view.update(frame)
-            deadline = time.monotonic() + 10
-            while sum(m.get("name") == "/probe/image" and m["type"] == "SceneNodeUpdateMessage" for m in messages) < 3:
-                assert time.monotonic() < deadline, "the image plane was not updated 3 times"
-                messages += _viser_messages(ws.recv(timeout=10))
+                deadline = time.monotonic() + 20
+                while sum(m.get("name") == "/probe/image" and m["type"] == "SceneNodeUpdateMessage"
+                          for m in messages) < k:  # fmt: skip
+                    assert time.monotonic() < deadline, f"frame {k} did not update the image plane"
+                    messages += _viser_messages(ws.recv(timeout=20))
         kinds = {m["type"]: m for m in messages}
         assert kinds["EnableLightsMessage"]["cast_shadow"] is False
         assert kinds["EnvironmentMapMessage"]["hdri_data"] is None  # sent, so the client's default map is off
