@@ -1,5 +1,9 @@
 """The F/T driver, the probe pose and the wrist RGB-D camera."""
 
+import subprocess
+import sys
+import textwrap
+
 import numpy as np
 import pytest
 
@@ -121,3 +125,19 @@ def test_camera_size_is_configurable(subject):
     assert frame.rgb.shape == (64, 96, 3) and frame.depth.shape == (64, 96)
     assert frame.rgb.std() > 5  # a real image, not a blank buffer
     scene.close()
+
+
+def test_a_process_that_has_rendered_can_still_load_a_learned_policy():
+    """Mesa's llvmpipe loads libLLVM with the first GL context; Triton (imported by torchvision)
+    loaded after it crashed the process (SIGSEGV) until the camera loads Triton first."""
+    code = textwrap.dedent("""
+        from ultradp.sim.env import EnvConfig, ScanEnv
+        from ultradp.sim.subject import load_subject
+        assert ScanEnv(load_subject("default"), EnvConfig()).reset(0).rgbd.any()  # a rendered frame
+        import torchvision  # noqa: F401
+        from ultradp.policies.registry import make_policy
+        make_policy("bc")
+        print("loaded")
+    """)  # fmt: skip
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0 and "loaded" in result.stdout, (result.returncode, result.stderr[-2000:])

@@ -12,6 +12,7 @@ keeps only pixels in the near range, removing the table and the background.
 
 from __future__ import annotations
 
+import importlib.util
 import math
 from dataclasses import dataclass
 from typing import Annotated
@@ -158,6 +159,16 @@ class CameraFrame:
         return out
 
 
+def _load_bundled_llvm_first() -> None:
+    """Import Triton, if installed, before the process's first GL context. Mesa's software
+    rasteriser (llvmpipe) loads the system's libLLVM with that context; Triton, which torch
+    imports with torchvision (``torch._dynamo`` probes for it), carries its own LLVM, and loaded
+    after Mesa's it binds to Mesa's symbols and crashes the process (SIGSEGV): a scan rendered
+    and then a learned policy loaded, in one process, died so. Loaded first, each keeps its own."""
+    if importlib.util.find_spec("triton") is not None:
+        import triton  # noqa: F401
+
+
 class WristCamera:
     """Offscreen renderer of the wrist camera (created on first use, EGL headless)."""
 
@@ -170,6 +181,7 @@ class WristCamera:
 
     def _ensure(self) -> mujoco.Renderer:
         if self._renderer is None:
+            _load_bundled_llvm_first()
             self._renderer = mujoco.Renderer(self._model, self.config.height, self.config.width)
             # Shadows and reflections cost ≈20 ms a frame in software GL and a D405 needs neither.
             self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
