@@ -379,6 +379,32 @@ def _open_loop(args: argparse.Namespace) -> int:
     return 0
 
 
+def _approach(args: argparse.Namespace) -> int:
+    from ultradp.eval.approach import approach_fit, approach_trials
+    from ultradp.policies.registry import make_policy
+
+    subject = _subject(args)
+    if args.seeds < 3:
+        raise UsageError(f"--seeds {args.seeds}: a line needs at least 3 trials")
+    try:
+        policies = {spec: make_policy(spec) for spec in args.policy}  # every spec checked before any scan
+    except (KeyError, ValueError) as error:
+        raise UsageError(str(error).strip("'\"")) from None
+    results = {}
+    for spec, policy in policies.items():
+        fit = approach_fit(approach_trials(policy, subject, list(range(args.seeds)), args.duration))
+        results[spec] = fit
+        aligned = f"{fit['aligns_to_mm']:.1f} mm" if fit["aligns_to_mm"] is not None else "–"
+        print(f"{spec}: motion along the neck in {args.duration:g} s = {fit['slope']:+.2f} × start height "
+              f"{fit['intercept_mm']:+.1f} mm (r = {fit['correlation']:+.2f}); aligns to {aligned}",
+              file=sys.stderr)  # fmt: skip
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(results, indent=2) + "\n")
+    print(json.dumps({spec: {k: v for k, v in fit.items() if k != "per_trial"} for spec, fit in results.items()}))
+    return 0
+
+
 def _tune(args: argparse.Namespace) -> int:
     from ultradp.eval.tune import tune_setting
 
@@ -511,6 +537,13 @@ def main(argv: list[str] | None = None) -> int:
     ol.add_argument("--count", type=int, help="the first N episodes")
     ol.add_argument("--out", help="JSON file for the per-episode figures")
     ol.set_defaults(run=_open_loop)
+    ap = commands.add_parser("approach", help="how far policies move along the neck in the air, against their start")
+    ap.add_argument("--policy", action="append", required=True, help="registered policy or spec (repeatable)")
+    ap.add_argument("--subject", default="unseen-f1", help="named subject or subject document")
+    ap.add_argument("--seeds", type=int, default=12, help="trial seeds 0 … N-1 (placements)")
+    ap.add_argument("--duration", type=float, default=3.0, help="sim seconds of each scan")
+    ap.add_argument("--out", help="JSON file with every trial")
+    ap.set_defaults(run=_approach)
     tu = commands.add_parser("tune", help="choose a policy setting (κ, VS gain, …) on the validation population")
     tu.add_argument("--policy", default="ultradp", help="learned policy (or vs) whose shipped settings get the choice")
     tu.add_argument("--setting", default="kappa", help="the setting to choose (kappa, stop_motion_m, servo_gain, …)")
