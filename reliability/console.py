@@ -76,7 +76,8 @@ class Trial:
         with self.client() as client:
             while time.monotonic() < deadline:
                 scan = client.get(f"/scans/{self.scan_id}").raise_for_status().json()
-                if scan["state"] in TERMINAL:
+                if scan["state"] in TERMINAL:  # reported as the scan it was: ended before the fault
+                    self.row = scan
                     raise RuntimeError(f"scan ended ({scan['end_reason']}) before {t_s} s of sim time")
                 seen = scan["metrics"].get("sim_time_s") or 0.0
                 if seen >= t_s:

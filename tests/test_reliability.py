@@ -125,3 +125,30 @@ def test_the_report_shows_fuzzing_security_load_and_soak(tmp_path):
     assert "| per-step lag behind the wall clock, p99 (worst scan) | 12.5 ms | ≤ 50 ms |" in text
     assert "**not held**" in text and "| robot | 1305.0 | 1306.0 | +12.30 | 19 / 19 |" in text
     assert doc["soak"]["held"] is False and json.loads((tmp_path / "r.json").read_text())["load"]["held"] is True
+
+
+def test_a_console_scan_that_ends_before_its_fault_is_reported_as_it_ended(tmp_path):
+    """The campaign's first full run reported such scans as ``continue`` with no end reason:
+    the row of the scan that ended while the runner waited for the fault's time was dropped."""
+    import httpx
+
+    from reliability.console import Trial, _observed
+
+    ended = {"id": "s1", "state": "failed", "end_reason": "safety:robot_contact", "metrics": {"sim_time_s": 4.4},
+             "summary": {"stop_t_s": 4.45}, "safety_events": [
+                 {"t": 4.45, "kind": "robot_contact", "response": "retract", "values": {}}]}  # fmt: skip
+
+    class Console:  # the API of a console whose scan has already ended
+        data = tmp_path
+
+        @staticmethod
+        def client(role: str) -> httpx.Client:
+            return httpx.Client(transport=httpx.MockTransport(lambda request: httpx.Response(200, json=ended)),
+                                base_url="http://console")  # fmt: skip
+
+    trial = Trial(Console(), seed=1, scan_id="s1")
+    with pytest.raises(RuntimeError, match="before 8"):
+        trial.until_sim(8.0)
+    run = _observed(BY_ID["abort-mid-scan"], trial, wall_s=1.0)
+    assert run.ended_before_fault and run.end_reason == "safety:robot_contact"
+    assert not run.passed(BY_ID["abort-mid-scan"], SafetyLimits().abort_force_n)
