@@ -395,7 +395,7 @@ def _approach(args: argparse.Namespace) -> int:
         fit = approach_fit(approach_trials(policy, subject, list(range(args.seeds)), args.duration))
         results[spec] = fit
         aligned = f"{fit['aligns_to_mm']:.1f} mm" if fit["aligns_to_mm"] is not None else "–"
-        print(f"{spec}: motion along the neck in {args.duration:g} s = {fit['slope']:+.2f} × start height "
+        print(f"{spec}: motion along the CCA in {args.duration:g} s = {fit['slope']:+.2f} × start height "
               f"{fit['intercept_mm']:+.1f} mm (r = {fit['correlation']:+.2f}); aligns to {aligned}",
               file=sys.stderr)  # fmt: skip
     if args.out:

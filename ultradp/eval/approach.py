@@ -10,8 +10,9 @@ camera moves the same whatever its start (slope ≈ 0). A start a few millimetre
 clavicle, kept, puts the probe's housing on the chest (the torso aborts of
 docs/results-discussion.md).
 
-Height is the probe face centre's x in the subject frame at rest (along the neck from the
-clavicle, mm), read at every observation of a lockstep scan cut at ``duration_s``.
+Height is the image plane's position along the CCA from the clavicle (the ground truth's
+``plane_s_m``, the height the expert aligns; mm), at the start and at ``duration_s``, when a
+lockstep scan is cut (its retract is not counted).
 """
 
 from __future__ import annotations
@@ -22,7 +23,6 @@ from pathlib import Path
 
 import numpy as np
 
-from ultradp.geometry import inverse, transform_from_pose9
 from ultradp.policies.base import Policy
 from ultradp.scan import ScanHooks, run_scan
 from ultradp.sim.env import EnvConfig, Observation, ScanEnv
@@ -32,8 +32,8 @@ from ultradp.sim.subject import Subject
 @dataclass(frozen=True)
 class ApproachTrial:
     seed: int
-    start_mm: float  # probe face height above the clavicle along the neck at t = 0
-    end_mm: float  # … at the last observation (``duration_s``)
+    start_mm: float  # image plane along the CCA from the clavicle at t = 0
+    end_mm: float  # … at duration_s
     end_reason: str | None
 
 
@@ -46,17 +46,13 @@ def approach_trials(policy: Policy, subject: Subject, seeds: list[int], duration
 
 def _approach(policy: Policy, subject: Subject, seed: int, duration_s: float, path: Path) -> ApproachTrial:
     heights: list[float] = []
-    subject_from_world: list[np.ndarray] = []
 
-    def start(env: ScanEnv) -> None:
-        subject_from_world.append(inverse(env.scene.world_from_subject))
+    def record(env: ScanEnv, _obs: Observation | None = None) -> None:
+        if env.time <= duration_s + 1e-9:  # not the retract that follows the cut
+            heights.append(env.truth.plane_s_m * 1000.0)
 
-    def observe(env: ScanEnv, obs: Observation) -> None:
-        position = transform_from_pose9(obs.pose)[:3, 3]
-        heights.append(float((subject_from_world[0] @ np.r_[position, 1.0])[0]) * 1000.0)
-
-    hooks = ScanHooks(on_start=start, on_observation=observe)
-    summary = run_scan(subject, policy, EnvConfig(max_duration_s=duration_s), seed, path, hooks)
+    summary = run_scan(subject, policy, EnvConfig(max_duration_s=duration_s), seed, path,
+                       ScanHooks(on_start=record, on_observation=record))  # fmt: skip
     return ApproachTrial(seed, heights[0], heights[-1], summary.get("end_reason"))
 
 
