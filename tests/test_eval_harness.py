@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from ultradp.eval.harness import summarise, wilson_interval
-from ultradp.policies.base import PolicyOutput, constant_chunk
+from ultradp.policies.base import HISTORY_LENGTH, PolicyOutput, constant_chunk
 from ultradp.scan import run_scan
 from ultradp.sim.env import EnvConfig, Observation
 
@@ -66,6 +66,11 @@ def test_policies_receive_only_observations(subject, tmp_path):
             assert type(obs) is Observation
             assert set(vars(obs)) == fields
     assert not hasattr(spy, "oracle")  # the loop binds an oracle only to a policy that asks for one
+    # The latest observations, oldest first, at most HISTORY_LENGTH: memory does not grow with the scan.
+    assert [len(h) for h in spy.seen] == [min(1 + 4 * k, HISTORY_LENGTH) for k in range(len(spy.seen))]
+    latest = spy.seen[-1]
+    assert len(spy.seen) == 7 and np.allclose(np.diff([obs.t for obs in latest]), 0.1)
+    assert np.isclose(latest[-1].t, 0.1 * 4 * 6)
 
 
 def test_policy_specs_carry_validated_inference_settings():
@@ -113,7 +118,7 @@ class ReplayPolicy:
         pass
 
     def act(self, history):
-        i = len(history) - 1
+        i = int(round(history[-1].t / 0.1))  # the index of the latest observation (Δt = 0.1 s)
         chunk = [self.actions[min(i + k, len(self.actions) - 1)] for k in range(16)]
         return PolicyOutput(np.stack(chunk))
 

@@ -1,6 +1,6 @@
 """The scan loop paced to the wall clock (brief §2, §7): the policy thinks while the robot moves,
-a chunk chains from the pose at its request and skips the action whose time has passed, a late
-chunk is the watchdog's, and a loop that falls too far behind holds instead of running late."""
+a chunk skips the actions whose time has passed and chains the rest from the pose where it takes
+over, a late chunk is the watchdog's, and a loop that falls too far behind holds instead of running late."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from ultradp.data.episode import Episode
+from ultradp.geometry import matrix_from_rot6d, rot6d_from_matrix, so3_exp, so3_log
 from ultradp.policies.base import PolicyOutput, constant_chunk
 from ultradp.scan import ScanHooks, WallClockPacer, run_scan, warm_up
 from ultradp.sim.env import EnvConfig
@@ -83,6 +84,55 @@ def test_a_chunk_later_than_its_lead_is_held_by_the_watchdog_and_skips_what_has_
     fz = Episode(tmp_path / "late.zarr")["action/executed"][:, 11]
     ran = set(np.round(fz[np.isfinite(fz)][4:], 3))
     assert ran and min(ran) >= 1.3  # a chunk that arrived three steps after its request starts at index 3
+
+
+class TiltOncePresser:
+    """Descends to the skin, then holds it at 3 N without moving, except for one chunk, 1 s after
+    touching, that tilts the probe by 0.5° per action. Each answer takes ``think_s``."""
+
+    name = "tilt-once"
+
+    def __init__(self, think_s: float):
+        self.think_s = think_s
+        self.touched_at: float | None = None
+        self.tilted = False
+
+    def reset(self, seed):
+        pass
+
+    def act(self, history):
+        time.sleep(self.think_s)
+        obs = history[-1]
+        touching = obs.wrench[2] > 0.5
+        chunk = constant_chunk(16, np.array([0.0, 0.0, 0.0 if touching else 0.002]), 3.0)
+        if touching and self.touched_at is None:
+            self.touched_at = obs.t
+        if touching and not self.tilted and obs.t > self.touched_at + 1.0:
+            self.tilted = True
+            chunk[:, 3:9] = rot6d_from_matrix(so3_exp(np.array([np.radians(0.5), 0.0, 0.0])))
+        return PolicyOutput(chunk)
+
+
+def test_a_paced_chunk_chained_from_where_it_takes_over_lets_a_tilt_settle(subject, tmp_path):
+    """Regression (docs/reliability.md, `speed → hold` on paced scans): chained from the pose
+    measured at the request, two Δt before it took over, each chunk pulled the reference back to
+    where the compliant probe lagged 0.2 s earlier, and a tilt grew into an oscillation of several
+    degrees at the angular-speed limit. Chained from the pose where it takes over, it settles."""
+    policy = TiltOncePresser(think_s=0.15)  # answers within its two Δt of lead
+    config = FAST.model_copy(update={"max_duration_s": 8.0})
+    summary = run_scan(subject, policy, config, 0, tmp_path / "tilt.zarr", pacer=WallClockPacer())
+    assert policy.tilted and summary["end_reason"] == "did_not_stop"
+    assert not [e for e in summary["safety_events"] if e["kind"] in ("speed", "watchdog")]
+    episode = Episode(tmp_path / "tilt.zarr")
+    t = episode["trace/t"]
+    rotations = [matrix_from_rot6d(p[3:9]) for p in episode["trace/pose_desired"]]
+    steps = zip(rotations[:-1], rotations[1:], np.diff(t), strict=True)
+    angular_speed = [np.linalg.norm(so3_log(a.T @ b)) / dt for a, b, dt in steps]
+    assert np.percentile(angular_speed, 99) < 0.2  # rad/s (0.5, the limit, when it oscillated)
+    measured = episode["trace/pose_measured"][t > t[-1] - 2.0]
+    late = [matrix_from_rot6d(p[3:9]) for p in measured]
+    wobble = max(np.degrees(np.linalg.norm(so3_log(late[-1].T @ R))) for R in late)
+    assert wobble < 1.0  # degrees over the last 2 s (3.6 when it oscillated)
 
 
 def test_a_loop_past_the_lag_bound_holds_and_skips_instead_of_running_late(subject, tmp_path):

@@ -5,9 +5,9 @@ policy: the loop asks it for a chunk once the last one's ``n_exec`` actions (0.1
 executed, with the latest observations. A paced run (the console, whose clock is the wall
 clock) lets the policy think in its own thread while the robot moves, as a real robot must: it
 is asked ``WallClockPacer.ask_ahead_steps`` Δt before the running chunk is spent, and its chunk
-takes over when it is, chained from the pose measured at the request, the actions whose time
-has passed skipped; a chunk later than that leaves the stream dry, and the watchdog holds
-(brief §7). The robot waits at its home pose for the first chunk before the clock starts.
+takes over when it is: the actions whose time has passed are skipped and the rest chained from
+the pose measured then (decision 50); a chunk later than that leaves the stream dry, and the
+watchdog holds (brief §7). The robot waits at its home pose for the first chunk before the clock starts.
 
 While the environment holds (a refused chunk, a dry stream, a faulty reading) the policy is
 asked every Δt; during a retract it is not asked at all. A policy that raises is a
@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import time
 from array import array
+from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -34,7 +35,7 @@ from ultradp.control.actions import OBSERVATION_DT_S
 from ultradp.control.controller import ControlMode
 from ultradp.data.episode import Episode, EpisodeWriter
 from ultradp.eval.judge import judge_episode
-from ultradp.policies.base import Policy, PolicyOutput
+from ultradp.policies.base import HISTORY_LENGTH, Policy, PolicyOutput, constant_chunk
 from ultradp.sim.env import EnvConfig, EnvState, Observation, ScanEnv
 from ultradp.sim.scene import TIMESTEP_S
 from ultradp.sim.subject import Subject
@@ -106,10 +107,12 @@ class WallClockPacer:
 
 
 def warm_up(subject: Subject) -> None:
-    """Take one control step of a throwaway trial, so that the compiled numerics are loaded
-    (≈0.1 s, once per process) before a paced scan's clock starts rather than in its first step."""
+    """Take one control step of a throwaway trial following a chunk, so that the compiled
+    numerics are loaded (≈0.1 s, once per process; seconds if they must be compiled) before a
+    paced scan's clock starts rather than in its first step."""
     env = ScanEnv(subject, EnvConfig(render_camera=False, render_ultrasound=False))
     env.reset(0)
+    env.submit(constant_chunk(env.config.horizon, np.zeros(3), 0.0))
     env.tick()
     env.scene.close()
 
@@ -147,7 +150,8 @@ def run_scan(subject: Subject, policy: Policy, config: EnvConfig, seed: int | No
     }
     writer = _Recorder(EpisodeWriter(episode_path, metadata, obs.us.shape, obs.rgbd.shape[:2], config.horizon), env)
     writer.add_meshes(env.scene.body_meshes())
-    history = [obs]
+    history = deque([obs], maxlen=HISTORY_LENGTH)  # what the policy is shown: the latest observations
+    observed = 1  # observations so far, the recording's index of the next one + 1
     truth = env.truth
     fz_trace: list[np.ndarray] = []
     mode_trace: list[np.ndarray] = []
@@ -155,17 +159,18 @@ def run_scan(subject: Subject, policy: Policy, config: EnvConfig, seed: int | No
     n_events = 0
     thinker = _Thinker(policy, ahead=pacer.ask_ahead_steps if pacer is not None else None)
     if pacer is not None:  # the robot waits at its home pose for the first chunk, then the clock starts
-        thinker.ask(env, history)
+        thinker.ask(env, history, 0)
         thinker.apply(env, writer)
         pacer.start()
     while not env.done:
         if thinker.idle and env.state in (EnvState.RUNNING, EnvState.HOLDING) and env.actions_left <= thinker.lead:
-            thinker.ask(env, history)
+            thinker.ask(env, history, observed - 1)
         if thinker.answered and env.actions_left == 0:  # a chunk takes over when the last one is spent
             thinker.apply(env, writer)
         obs = env.step()
         writer.add_observation(history[-1], env.executed_action, truth)
         history.append(obs)
+        observed += 1
         truth = env.truth
         traces = env.drain_traces()
         writer.add_traces(traces)
@@ -267,7 +272,7 @@ class _Thinker:
         self.lead = ahead or 0  # ask when this many actions of the chunk are left
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="policy") if ahead else None
         self._answer: Future | None = None  # in lockstep, one answered at once
-        self._request: tuple[int, float, np.ndarray] | None = None  # obs index, sim time, pose
+        self._request: tuple[int, float] | None = None  # obs index, sim time
 
     @property
     def idle(self) -> bool:
@@ -277,17 +282,18 @@ class _Thinker:
     def answered(self) -> bool:
         return self._answer is not None and self._answer.done()
 
-    def ask(self, env: ScanEnv, history: list) -> None:
-        self._request = (len(history) - 1, env.time, env.chain_origin())
+    def ask(self, env: ScanEnv, history: deque, obs_index: int) -> None:
+        """Ask for a chunk from ``history``, whose latest observation is the ``obs_index``-th."""
+        self._request = (obs_index, env.time)
         if self._pool is None:
             self._answer = Future()
-            self._answer.set_result(_think(self.policy, history))
+            self._answer.set_result(_think(self.policy, list(history)))
         else:
             self._answer = self._pool.submit(_think, self.policy, list(history))
 
     def apply(self, env: ScanEnv, writer: _Recorder) -> None:
-        """Submit the answer; a chunk chains from the pose measured when it was requested."""
-        obs_index, asked_t, origin = self._request
+        """Submit the answer, the actions whose time has passed since the request skipped."""
+        obs_index, asked_t = self._request
         outcome = self._answer.result()
         self._request, self._answer = None, None
         if isinstance(outcome, Exception):  # a policy fault is a safety event, never a crash of the loop
@@ -298,7 +304,7 @@ class _Thinker:
             return
         # No chunk (a policy that refuses its own output) is submitted as a non-finite one: refused, held.
         actions = outcome.actions if outcome.actions is not None else np.full((env.config.horizon, 15), np.nan)
-        accepted = env.submit(actions, origin, int(round((env.time - asked_t) / OBSERVATION_DT_S)))
+        accepted = env.submit(actions, int(round((env.time - asked_t) / OBSERVATION_DT_S)))
         writer.add_chunk(env.time, obs_index, actions, accepted)
 
     def close(self) -> None:

@@ -2,7 +2,8 @@
 
 An action is 15 numbers: the relative pose T_t⁻¹·T_{t+1} in the probe frame at t (position,
 m, and 6-D rotation) and the wrench recorded at t (N, N·m). A chunk's targets chain from the
-pose measured when it was requested, T_k = T_meas · A_0 ⋯ A_k, due Δt apart. Only F_z of an
+pose measured when it takes over (in lockstep, when it was requested; decision 50),
+T_k = T_meas · A_0 ⋯ A_k, due Δt apart. Only F_z of an
 action's wrench becomes the requested contact force.
 
 :class:`ReferenceGenerator` turns those 10 Hz keyframes into the 1 kHz reference: linear

@@ -30,7 +30,7 @@ import numpy as np
 
 from ultradp.data.episode import Episode
 from ultradp.geometry import transform_from_pose9
-from ultradp.policies.base import Policy
+from ultradp.policies.base import HISTORY_LENGTH, Policy
 from ultradp.sim.env import Observation
 
 
@@ -53,7 +53,7 @@ def open_loop(policy: Policy, episode: Episode, n_exec: int) -> dict:
     pos, rot, force, torque, fz_pred, fz_rec, torque_pred, end = [], [], [], [], [], [], [], []
     refused = 0
     for t in range(0, len(obs) - n_exec, n_exec):
-        out = policy.act(obs[: t + 1])
+        out = policy.act(obs[max(t + 1 - HISTORY_LENGTH, 0) : t + 1])
         if out.actions is None:
             refused += 1
             continue

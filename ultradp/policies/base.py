@@ -1,6 +1,7 @@
 """The one Policy protocol (brief §9).
 
-A policy sees the observation history (oldest first) and returns a chunk of H actions
+A policy sees the latest observations (oldest first; at most ``HISTORY_LENGTH``, so that a
+scan's memory does not grow with its length) and returns a chunk of H actions
 (H × 15: relative pose, 9, and wrench, 6; brief §2) or ``done``. The loop executes the first
 ``n_exec`` actions and asks again. Policies see only observations: never ground truth, never
 the subject document.
@@ -22,6 +23,7 @@ import numpy as np
 from ultradp.control.actions import ACTION_DIM
 from ultradp.sim.env import Observation
 
+HISTORY_LENGTH = 16  # the most observations a policy is shown: the latest 1.6 s
 IDENTITY_POSE = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0])  # no motion, 6-D rotation of I
 
 
@@ -41,7 +43,7 @@ class Policy(Protocol):
         """Start a new scan (the seed makes a stochastic policy repeatable)."""
 
     def act(self, history: Sequence[Observation]) -> PolicyOutput:
-        """The next chunk, or done."""
+        """The next chunk, or done, from the latest observations (at most ``HISTORY_LENGTH``)."""
 
 
 def constant_chunk(horizon: int, translation: np.ndarray, force_n: float) -> np.ndarray:

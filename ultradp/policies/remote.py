@@ -6,10 +6,10 @@ every MuJoCo call, the policy at every torch operation, and each waits for the o
 hand-over. Measured on two cores: UltraDP's 57 ms query took 300–530 ms beside the loop, so
 every chunk came 2–6 Δt late. :class:`RemotePolicy` keeps the policy in a process of its own
 with one torch thread; the loop's thread only waits on a pipe. It is a :class:`Policy` like any
-other: the observations it has not sent yet go with each query (the process keeps the history),
-and the answer comes back with the policy's ``last_diagnostics``. Everything that comes back is
-plain (numbers, arrays, dicts, built-in exceptions), so the caller never imports torch by
-unpickling it (decision 29: torch after MuJoCo's first EGL render crashes).
+other: the observations it has not sent yet go with each query (the process keeps the latest
+``HISTORY_LENGTH``), and the answer comes back with the policy's ``last_diagnostics``.
+Everything that comes back is plain (numbers, arrays, dicts, built-in exceptions), so the
+caller never imports torch by unpickling it (decision 29: torch after MuJoCo's first EGL render crashes).
 
 Demonstrators (``bind``) need the trial's ground truth, which lives in the loop's process: they
 are refused here (:class:`ValueError`) and run in the loop's process.
@@ -18,14 +18,16 @@ are refused here (:class:`ValueError`) and run in the loop's process.
 from __future__ import annotations
 
 import ctypes
+import math
 import multiprocessing as mp
 import os
 import pickle
 import signal
+from collections import deque
 from collections.abc import Sequence
 from typing import Any
 
-from ultradp.policies.base import PolicyOutput
+from ultradp.policies.base import HISTORY_LENGTH, PolicyOutput
 from ultradp.sim.env import Observation
 
 
@@ -43,15 +45,16 @@ class RemotePolicy:
         self.name, self.mode, self.config = info["name"], info["mode"], info["config"]
         self.checkpoint_hash = info["checkpoint_hash"]
         self.last_diagnostics: dict[str, Any] = {}
-        self._sent = 0
+        self._sent_t = -math.inf  # time of the latest observation sent (s)
 
     def reset(self, seed: int | None) -> None:
         self._call("reset", seed)
-        self._sent, self.last_diagnostics = 0, {}
+        self._sent_t, self.last_diagnostics = -math.inf, {}
 
     def act(self, history: Sequence[Observation]) -> PolicyOutput:
         """The next chunk for ``history`` (the observations not yet sent go with the query)."""
-        new, self._sent = list(history[self._sent :]), len(history)
+        new = [obs for obs in history if obs.t > self._sent_t]
+        self._sent_t = max(self._sent_t, history[-1].t)
         output, self.last_diagnostics = self._call("act", new)
         return output
 
@@ -111,7 +114,7 @@ def _serve(conn: Any, spec: str, threads: int, parent_pid: int) -> None:
     config = config.model_dump(mode="json") if hasattr(config, "model_dump") else None  # plain: no torch to unpickle
     conn.send(("ok", {"name": policy.name, "mode": getattr(policy, "mode", None), "checkpoint_hash":
                       getattr(policy, "checkpoint_hash", None), "config": config}))  # fmt: skip
-    history: list[Observation] = []
+    history: deque[Observation] = deque(maxlen=HISTORY_LENGTH)
     while True:
         try:
             method, argument = conn.recv()
@@ -125,7 +128,7 @@ def _serve(conn: Any, spec: str, threads: int, parent_pid: int) -> None:
                 answer = policy.reset(argument)
             elif method == "act":
                 history.extend(argument)
-                answer = (policy.act(history), getattr(policy, "last_diagnostics", None) or {})
+                answer = (policy.act(list(history)), getattr(policy, "last_diagnostics", None) or {})
             else:
                 answer = policy.diagnostics() if hasattr(policy, "diagnostics") else None
             conn.send(("ok", answer))

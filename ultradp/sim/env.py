@@ -233,17 +233,18 @@ class ScanEnv:
         return len(self._pending)
 
     def chain_origin(self) -> np.ndarray:
-        """The pose a chunk requested now chains from (world, 4×4): the measured pose (brief §2);
+        """The pose a chunk submitted now chains from (world, 4×4): the measured pose (brief §2);
         the hand of the data-collection mode is compliant by design, so a sonographer's chunk
         continues their own intent."""
         return (self.reference.intent if self.config.mode == "data_collection" else self.controller.pose).copy()
 
-    def submit(self, actions: np.ndarray, origin: np.ndarray | None = None, elapsed: int = 0) -> bool:
-        """Run this chunk next (H × 15), chained from ``origin`` (default: :meth:`chain_origin`
-        now). A chunk requested ``elapsed`` observation steps ago (a policy that thought while
-        the robot moved) skips the actions whose time has passed. The next ``n_exec`` actions
-        are executed. Returns False (and holds) if the monitor refuses it; False without a hold
-        if none of its actions is left to run (the stream stays dry: the watchdog's)."""
+    def submit(self, actions: np.ndarray, elapsed: int = 0) -> bool:
+        """Run this chunk next (H × 15), chained from :meth:`chain_origin` now. A chunk requested
+        ``elapsed`` observation steps ago (a policy that thought while the robot moved) skips the
+        actions whose time has passed and chains the rest from the pose measured now, where the
+        running chunk has brought the robot (decision 50). The next ``n_exec`` actions are
+        executed. Returns False (and holds) if the monitor refuses it; False without a hold if
+        none of its actions is left to run (the stream stays dry: the watchdog's)."""
         if self.state in (EnvState.RETRACTING, EnvState.RESTING):
             return False
         if self.monitor.active_fault() is not None:
@@ -254,12 +255,11 @@ class ScanEnv:
         if chunk and elapsed >= len(actions):
             return False
         head = actions[: elapsed + self.config.n_exec] if chunk else actions  # the passed actions and the next
-        origin = self.chain_origin() if origin is None else origin
-        targets = chain_targets(origin, head) if self._well_formed(head) else []
+        executed = head[elapsed:] if chunk else actions
+        targets = chain_targets(self.chain_origin(), executed) if self._well_formed(head) else []
         if not self.monitor.check_chunk(t, head, targets):
             self._start_hold("policy_output")
             return False
-        executed, targets = head[elapsed:], targets[elapsed:]
         keyframes = [
             Keyframe(t + (k + 1) * OBSERVATION_DT_S, T, self.monitor.clamp_force(t, float(a[FZ_INDEX])))
             for k, (T, a) in enumerate(zip(targets, executed, strict=True))
