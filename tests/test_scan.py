@@ -57,11 +57,11 @@ def test_a_paced_policy_thinks_while_the_robot_moves(subject, tmp_path):
     assert policy.threads == {"policy_0"}  # not the loop's thread
     assert summary["end_reason"] == "did_not_stop"
     assert not [e for e in summary["safety_events"] if e["kind"] in ("watchdog", "lag")]
-    # Asked two Δt before a chunk's 4 actions are spent; the next chunk runs from its index 2 on.
+    # Asked three Δt before a chunk's 4 actions are spent; the next chunk runs from its index 3 on.
     assert np.allclose(np.diff(policy.asked_at[1:]), 0.4)
     fz = episode["action/executed"][:, 11]
     ran = fz[np.isfinite(fz)]
-    assert len(ran) >= 15 and set(np.round(ran[4:], 3)) == {1.2, 1.3, 1.4, 1.5}
+    assert len(ran) >= 15 and set(np.round(ran[4:], 3)) == {1.3, 1.4, 1.5, 1.6}
     assert np.allclose(ran[:4], [1.0, 1.1, 1.2, 1.3])  # the first chunk, asked before the clock started
     assert episode.attrs["paced"] is True
     assert 2.0 <= wall_s < 6.0 and pacer.skipped_steps == 0  # the scan took about its sim time
@@ -77,13 +77,13 @@ def test_the_lockstep_loop_runs_every_chunk_from_its_first_action(subject, tmp_p
 
 
 def test_a_chunk_later_than_its_lead_is_held_by_the_watchdog_and_skips_what_has_passed(subject, tmp_path):
-    policy = IndexedPolicy(think_s=0.25)  # asked two Δt ahead, it takes three: the stream runs dry
+    policy = IndexedPolicy(think_s=0.35)  # asked three Δt ahead, it takes four: the stream runs dry
     summary = run_scan(subject, policy, FAST, 0, tmp_path / "late.zarr", pacer=WallClockPacer())
     kinds = [e["kind"] for e in summary["safety_events"]]
     assert "watchdog" in kinds
     fz = Episode(tmp_path / "late.zarr")["action/executed"][:, 11]
     ran = set(np.round(fz[np.isfinite(fz)][4:], 3))
-    assert ran and min(ran) >= 1.3  # a chunk that arrived three steps after its request starts at index 3
+    assert ran and min(ran) >= 1.4  # a chunk that arrived four steps after its request starts at index 4
 
 
 class TiltOncePresser:
@@ -115,10 +115,11 @@ class TiltOncePresser:
 
 def test_a_paced_chunk_chained_from_where_it_takes_over_lets_a_tilt_settle(subject, tmp_path):
     """Regression (docs/reliability.md, `speed → hold` on paced scans): chained from the pose
-    measured at the request, two Δt before it took over, each chunk pulled the reference back to
-    where the compliant probe lagged 0.2 s earlier, and a tilt grew into an oscillation of several
-    degrees at the angular-speed limit. Chained from the pose where it takes over, it settles."""
-    policy = TiltOncePresser(think_s=0.15)  # answers within its two Δt of lead
+    measured at its request, the lead's Δt before it took over, each chunk pulled the reference
+    back to where the compliant probe had lagged then, and a tilt grew into an oscillation of
+    several degrees at the angular-speed limit. Chained from the pose where it takes over, it
+    settles (decision 50)."""
+    policy = TiltOncePresser(think_s=0.15)  # answers within its lead
     config = FAST.model_copy(update={"max_duration_s": 8.0})
     summary = run_scan(subject, policy, config, 0, tmp_path / "tilt.zarr", pacer=WallClockPacer())
     assert policy.tilted and summary["end_reason"] == "did_not_stop"

@@ -64,11 +64,11 @@ class WallClockPacer:
     behind are skipped, never run late at the speed of a catch-up.
 
     ``ask_ahead_steps``: how many Δt before a chunk is needed the policy is asked. Brief §2 asks
-    for a chunk within one Δt; on two cores, beside the simulator, UltraDP's takes 80–180 ms
-    (its 57 ms alone), so the console asks two Δt ahead (decision 30).
+    for a chunk within one Δt; on two cores, beside the simulator and the console's server,
+    UltraDP's takes 80–300 ms (its 57 ms alone), so the console asks three Δt ahead (decision 30).
     """
 
-    def __init__(self, ask_ahead_steps: int = 2):
+    def __init__(self, ask_ahead_steps: int = 3):
         self.ask_ahead_steps = ask_ahead_steps  # the policy is asked this many Δt before it is needed
         self.start()
 
