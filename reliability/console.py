@@ -116,9 +116,11 @@ def client_vanishes(trial: Trial) -> None:
 
     thread = threading.Thread(target=beat, daemon=True)
     thread.start()
-    trial.fault_t = trial.until_sim(FAULT_AT_S)
-    beating.clear()  # the client is gone
-    thread.join()
+    try:
+        trial.fault_t = trial.until_sim(FAULT_AT_S)
+    finally:  # the client is gone (or the scan ended first: then it must not beat a stopped server)
+        beating.clear()
+        thread.join()
     trial.finish()
 
 

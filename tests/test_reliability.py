@@ -152,3 +152,39 @@ def test_a_console_scan_that_ends_before_its_fault_is_reported_as_it_ended(tmp_p
     run = _observed(BY_ID["abort-mid-scan"], trial, wall_s=1.0)
     assert run.ended_before_fault and run.end_reason == "safety:robot_contact"
     assert not run.passed(BY_ID["abort-mid-scan"], SafetyLimits().abort_force_n)
+
+
+def test_a_vanishing_client_whose_scan_ended_first_stops_beating(tmp_path):
+    """The second full run's log: the heartbeat thread of `client-vanishes` kept posting to a
+    console already stopped (connection refused) when its scan had ended before the fault."""
+    import threading
+    import time
+
+    import httpx
+
+    from reliability.console import Trial, client_vanishes
+
+    ended = {"id": "s1", "state": "failed", "end_reason": "safety:robot_contact", "metrics": {"sim_time_s": 4.4},
+             "summary": {}, "safety_events": []}  # fmt: skip
+    heartbeats = []
+
+    def answer(request: httpx.Request) -> httpx.Response:
+        if request.url.path.endswith("/heartbeat"):
+            heartbeats.append(time.monotonic())
+        return httpx.Response(200, json=ended)
+
+    class Console:
+        data = tmp_path
+
+        @staticmethod
+        def client(role: str) -> httpx.Client:
+            return httpx.Client(transport=httpx.MockTransport(answer), base_url="http://console")
+
+    trial = Trial(Console(), seed=2, scan_id="s1")
+    trial.start = lambda **options: None  # the scan is already running (and has ended)
+    with pytest.raises(RuntimeError, match="before 8"):
+        client_vanishes(trial)
+    assert not [t for t in threading.enumerate() if t.name.endswith("(beat)")]
+    count = len(heartbeats)
+    time.sleep(0.7)  # longer than a beat's period
+    assert len(heartbeats) == count
