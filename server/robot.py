@@ -253,6 +253,7 @@ def robot_main(jobs: Any, messages: Any, shared: Shared, paced: bool, server_pid
         # rest and before the scan is reported ended, rather than whenever the allocation counters
         # next trigger a full collection (the soak saw the process grow by ≈ 5 MB a scan; decision 47).
         gc.collect()
+        release_free_memory()
         messages.put(("done", outcome))
     for policy in policies.values():
         if hasattr(policy, "close"):
@@ -268,6 +269,16 @@ def limit_malloc_arenas(count: int) -> None:
     try:
         ctypes.CDLL("libc.so.6").mallopt(-8, count)  # M_ARENA_MAX
     except (OSError, AttributeError):  # not glibc: its allocator's own policy
+        pass
+
+
+def release_free_memory() -> None:
+    """glibc: hand the heap's free pages back to the kernel (``malloc_trim(0)``), so that the
+    process's RSS between scans is the memory it still uses, not where a scan's freed buffers
+    fell in the heap (the soak's robot process: one step of 9.4 MB at scan 19; decision 47)."""
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc
         pass
 
 
