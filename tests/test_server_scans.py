@@ -19,7 +19,7 @@ from server.schemas import ScanCreate
 from ultradp.control.safety import SafetyLimits
 from ultradp.data.episode import Episode
 from ultradp.policies.scripted import ScriptedPolicy
-from ultradp.scan import run_scan
+from ultradp.scan import WallClockPacer, run_scan
 from ultradp.sim.env import EnvConfig, EnvState
 from ultradp.sim.subject import load_subject
 
@@ -323,8 +323,8 @@ def test_fault_injection_is_refused_unless_enabled(tmp_path):
 
 def test_live_pacing_follows_the_wall_clock(tmp_path):
     """The one paced test: 3 s of scan take about 3 s of wall time, the policy (in a process of
-    its own) is asked two steps ahead, and an abort reaches the loop within a control step of
-    simulated time."""
+    its own) is asked ``WallClockPacer.ask_ahead_steps`` steps ahead, and an abort reaches the
+    loop within a control step of simulated time."""
     server = LiveServer(tmp_path / "console").start()
     try:
         with server.client("clinician") as client:
@@ -340,9 +340,10 @@ def test_live_pacing_follows_the_wall_clock(tmp_path):
             episode = Episode(tmp_path / "console" / "recordings" / f"{ended['id']}.zarr")
             asked_ahead = np.round(episode["chunks/t"] / 0.1) - episode["chunks/obs_index"]
             assert episode.attrs["paced"] is True and asked_ahead[0] == 0  # the first chunk: before the clock
-            # asked up to two Δt ahead, never after it was needed; how far ahead each request could be
+            # asked up to the lead ahead, never after it was needed; how far ahead each request could be
             # made depends on how long the policy's previous answer took (wall time, the machine's load)
-            assert asked_ahead.min() >= 0 and asked_ahead.max() <= 2 and (asked_ahead[1:] >= 1).any()
+            lead = WallClockPacer().ask_ahead_steps
+            assert asked_ahead.min() >= 0 and asked_ahead.max() <= lead and (asked_ahead[1:] >= 1).any()
             scan = start(client, EXPERT).json()
             wait_for(client, scan["id"], lambda s: s["metrics"].get("sim_time_s", 0) > 1.0, what="ran 1 s")
             client.post(f"/scans/{scan['id']}/abort")

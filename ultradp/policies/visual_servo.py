@@ -109,9 +109,9 @@ class VisualServoPolicy:
                 self.phase = "approach"
             else:
                 step_world = home_R @ np.array([*np.clip(error, -ALIGN_STEP_M, ALIGN_STEP_M), 0.0])
-                chunk = constant_chunk(cfg.horizon, np.zeros(3), 0.0)
-                chunk[0, :3] = self._in_probe(R, step_world)  # one step, then still: no overshoot
-                return PolicyOutput(chunk)
+                # The step spread over every action: whichever n_exec consecutive ones run (a paced
+                # loop skips those whose time has passed; decision 50), they move by it, then it asks again.
+                return PolicyOutput(constant_chunk(cfg.horizon, self._in_probe(R, step_world) / cfg.n_exec, 0.0))
         if self.phase == "approach":
             if obs.wrench[2] >= cfg.contact_fraction * cfg.force_n:
                 self.phase, self._since, self._contact = "settle", obs.t, position
