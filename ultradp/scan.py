@@ -151,7 +151,7 @@ def run_scan(subject: Subject, policy: Policy, config: EnvConfig, seed: int | No
     writer = _Recorder(EpisodeWriter(episode_path, metadata, obs.us.shape, obs.rgbd.shape[:2], config.horizon), env)
     writer.add_meshes(env.scene.body_meshes())
     history = deque([obs], maxlen=HISTORY_LENGTH)  # what the policy is shown: the latest observations
-    observed = 1  # observations so far, the recording's index of the next one + 1
+    observed = 1  # observations so far: the latest is the recording's (observed − 1)-th
     truth = env.truth
     fz_trace: list[np.ndarray] = []
     mode_trace: list[np.ndarray] = []
@@ -284,12 +284,12 @@ class _Thinker:
 
     def ask(self, env: ScanEnv, history: deque, obs_index: int) -> None:
         """Ask for a chunk from ``history``, whose latest observation is the ``obs_index``-th."""
-        self._request = (obs_index, env.time)
+        self._request, shown = (obs_index, env.time), list(history)
         if self._pool is None:
             self._answer = Future()
-            self._answer.set_result(_think(self.policy, list(history)))
+            self._answer.set_result(_think(self.policy, shown))
         else:
-            self._answer = self._pool.submit(_think, self.policy, list(history))
+            self._answer = self._pool.submit(_think, self.policy, shown)
 
     def apply(self, env: ScanEnv, writer: _Recorder) -> None:
         """Submit the answer, the actions whose time has passed since the request skipped."""
