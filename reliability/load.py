@@ -8,7 +8,7 @@ every message) and ``pollers`` clients that poll ``GET /scans/{id}`` of the runn
 numbers, contiguous from each viewer's first to the last scan's end).
 
 **Soak**: ``scans`` consecutive scans on one console; after each, the resident memory (VmRSS)
-and the open file descriptors of the server, its robot process and the policy's process, read
+and the open file descriptors of the server, its robot process, its episode writer and the policy's process, read
 from ``/proc``. Held when every process's RSS after the last scan is within 10 MB of its RSS
 after scan 5 (the first ones load code and warm caches) and it has as many open files.
 """
@@ -148,13 +148,20 @@ def process_figures(pid: int) -> dict:
 
 
 def console_processes(server_pid: int) -> dict[str, int]:
-    """The console's processes: the server, its robot process and the robot's policy processes."""
+    """The console's processes: the server, its robot process, the robot's episode writer and
+    its policy processes (``policy``, ``policy-1`` …)."""
     from reliability.console import robot_pid
+    from ultradp.data.episode import WriterProcess
 
     robot = robot_pid(server_pid)
     found = {"server": server_pid, "robot": robot}
-    for k, child in enumerate(Path(f"/proc/{robot}/task/{robot}/children").read_text().split()):
-        found[f"policy-{k}" if k else "policy"] = int(child)
+    policies = 0
+    for child in Path(f"/proc/{robot}/task/{robot}/children").read_text().split():
+        if Path(f"/proc/{child}/comm").read_text().strip() == WriterProcess.NAME:
+            found["writer"] = int(child)
+        else:
+            found[f"policy-{policies}" if policies else "policy"] = int(child)
+            policies += 1
     return found
 
 

@@ -7,9 +7,10 @@ status pollers: a 40 ms UltraDP query took 1.2 s and the scan held on a dry stre
 scan manager (``server.manager``) starts this process once and drives it:
 
 - jobs go in over a queue (a dict); each runs through the library's one scan path,
-  :func:`ultradp.scan.run_scan`, paced to the wall clock with its policy in a process of its
-  own (:class:`~ultradp.policies.remote.RemotePolicy`), or in lockstep under ``--unpaced``,
-  with the fault hooks of :class:`FaultPlan`;
+  :func:`ultradp.scan.run_scan`, paced to the wall clock with its policy and its recording's
+  writes in processes of their own (:class:`~ultradp.policies.remote.RemotePolicy`,
+  :class:`~ultradp.data.episode.WriterProcess`), or in lockstep under ``--unpaced``, with the
+  fault hooks of :class:`FaultPlan`;
 - what the server needs comes back over a queue: the live state after every observation,
   telemetry frames (JPEG-encoded here) and 3D-view updates while someone watches, the
   subject's surface at the start, the summary (or the crash) at the end;
@@ -46,7 +47,7 @@ from pydantic import BaseModel, Field
 from ultradp import faults as sensor_faults
 from ultradp.faults import FaultyPolicy
 from ultradp.policies.base import Policy
-from ultradp.policies.remote import die_with_parent
+from ultradp.processes import die_with_parent
 from ultradp.sim.env import Observation
 
 ABORT_REASONS = ("", "abort_request", "robot_stop", "shutdown", "safety:heartbeat")
@@ -235,18 +236,19 @@ def robot_main(jobs: Any, messages: Any, shared: Shared, paced: bool, server_pid
         log.warning("the robot process runs at the server's priority (%s): load on the server can delay it", error)
     # The learned policies' torch and torchvision load before MuJoCo's first EGL render (decision 29).
     import ultradp.policies.learned  # noqa: F401
+    from ultradp.data.episode import WriterProcess
     from ultradp.scan import WallClockPacer, warm_up
     from ultradp.sim.subject import load_subject
 
-    pacer = None
+    pacer = writer = None
     if paced:
-        pacer = WallClockPacer()
+        pacer, writer = WallClockPacer(), WriterProcess()
         warm_up(load_subject("default"))  # the compiled numerics load before the first scan's clock starts
     policies: dict[str, Policy] = {}
     messages.put(("ready", None))
     while (job := _next_job(jobs, server_pid)) is not None:
         try:
-            outcome = {"summary": _scan(job, shared, messages, pacer, policies)}
+            outcome = {"summary": _scan(job, shared, messages, pacer, writer, policies)}
         except Exception as error:  # the scan ends as a crash, its recording kept; the process goes on
             outcome = {"error": f"{type(error).__name__}: {error}\n{traceback.format_exc()}"}
         # A scan's scene, environment and hooks refer to each other: collected now, with the robot at
@@ -258,6 +260,8 @@ def robot_main(jobs: Any, messages: Any, shared: Shared, paced: bool, server_pid
     for policy in policies.values():
         if hasattr(policy, "close"):
             policy.close()
+    if writer is not None:
+        writer.close()
 
 
 def limit_malloc_arenas(count: int) -> None:
@@ -292,7 +296,8 @@ def _next_job(jobs: Any, server_pid: int) -> dict[str, Any] | None:
     return None
 
 
-def _scan(job: dict[str, Any], shared: Shared, messages: Any, pacer: Any, policies: dict[str, Policy]) -> dict:
+def _scan(job: dict[str, Any], shared: Shared, messages: Any, pacer: Any, writer: Any,
+          policies: dict[str, Policy]) -> dict:  # fmt: skip
     """Run one job — ``id``, ``subject`` (Subject), ``policy`` (a spec), ``options`` (ScanOptions),
     ``recording`` (the episode's path), ``limits`` (SafetyLimits) — and return its summary."""
     from server.telemetry import jpeg_base64
@@ -379,7 +384,7 @@ def _scan(job: dict[str, Any], shared: Shared, messages: Any, pacer: Any, polici
                 "progress": live.progress, "events": live.events, "artery_column": column}))  # fmt: skip
 
     summary = run_scan(job["subject"], policy, config, options.seed, job["recording"],
-                       ScanHooks(on_start, before_tick, on_observation), pacer)  # fmt: skip
+                       ScanHooks(on_start, before_tick, on_observation), pacer, writer)  # fmt: skip
     if pacer is not None:  # the whole scan's figures
         live.lag_p99_ms, live.max_lag_ms = pacer.lag_percentile_ms(99), pacer.lag_percentile_ms(100)
         live.skipped_steps = pacer.skipped_steps

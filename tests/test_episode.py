@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -12,7 +13,7 @@ import numpy as np
 import pytest
 import zarr
 
-from ultradp.data.episode import SCHEMA, Episode, EpisodeWriter
+from ultradp.data.episode import SCHEMA, Episode, EpisodeWriter, WriterProcess
 from ultradp.policies.scripted import ScriptedConfig, ScriptedPolicy
 from ultradp.scan import run_scan
 from ultradp.sim.env import EnvConfig, Observation
@@ -22,8 +23,15 @@ ROOT = Path(__file__).resolve().parents[1]
 SHORT = ScriptedConfig(sweep_length_m=0.01, settle_s=0.5)
 
 
-def _scan(subject, path, seed=7):
-    return run_scan(subject, ScriptedPolicy(SHORT), EnvConfig(), seed, path)
+def _scan(subject, path, seed=7, writer_process=None):
+    return run_scan(subject, ScriptedPolicy(SHORT), EnvConfig(), seed, path, writer_process=writer_process)
+
+
+@pytest.fixture
+def writer_process():
+    process = WriterProcess()
+    yield process
+    process.close()
 
 
 def test_a_scan_records_every_stream_with_its_metadata(subject, tmp_path):
@@ -52,9 +60,9 @@ def test_a_scan_records_every_stream_with_its_metadata(subject, tmp_path):
     assert len(episode["chunks/t"]) >= 3 and episode["chunks/accepted"].all()
 
 
-def test_two_runs_with_one_seed_give_identical_episodes(subject, tmp_path):
+def test_two_runs_with_one_seed_give_identical_episodes(subject, tmp_path, writer_process):
     _scan(subject, tmp_path / "a.zarr")
-    _scan(subject, tmp_path / "b.zarr")
+    _scan(subject, tmp_path / "b.zarr", writer_process=writer_process)  # written by the other process, identically
     a, b = Episode(tmp_path / "a.zarr"), Episode(tmp_path / "b.zarr")
     for name, values in a.arrays().items():
         np.testing.assert_array_equal(values, b[name], err_msg=name)
@@ -72,8 +80,10 @@ def _observation(t: float) -> Observation:
 TRUTH = FrameTruth(True, 63.5, 0.0, 0.015, 0.05, -0.02, False, 1.0)
 
 
-def test_rows_are_committed_every_simulated_second(tmp_path):
-    writer = EpisodeWriter(tmp_path / "w.zarr", {"seed": 1}, (8, 8), (4, 4), 16)
+@pytest.mark.parametrize("in_process", [False, True], ids=["thread", "writer-process"])
+def test_rows_are_committed_every_simulated_second(tmp_path, in_process, request):
+    process = request.getfixturevalue("writer_process") if in_process else None
+    writer = EpisodeWriter(tmp_path / "w.zarr", {"seed": 1}, (8, 8), (4, 4), 16, process)
     for k in range(25):
         writer.add_observation(_observation(round(0.1 * k, 9)), np.zeros(15), TRUTH)
         writer.wait()  # the files are written in the background
@@ -95,6 +105,35 @@ def test_a_failed_background_write_raises_in_the_scans_thread(tmp_path, monkeypa
         writer.wait()  # ... and is raised here
     assert "No space left" in str(raised.value.__cause__)
     assert Episode(tmp_path / "f.zarr").committed["obs/t"] == 0  # the episode still opens
+
+
+def test_a_failed_write_in_the_writer_process_raises_in_the_scans_thread(tmp_path, writer_process):
+    writer = EpisodeWriter(tmp_path / "g.zarr", {"seed": 1}, (8, 8), (4, 4), 16, writer_process)
+    writer.add_observation(_observation(0.5), np.zeros(15), TRUTH)  # not the fill value: its chunk is written
+    writer.flush()
+    assert Episode(tmp_path / "g.zarr").committed["obs/t"] == 1
+    chunks = tmp_path / "g.zarr" / "obs" / "t" / "c"
+    shutil.rmtree(chunks)
+    chunks.write_text("")  # the chunks' folder is a file now: the next write of obs/t fails
+    writer.add_observation(_observation(0.6), np.zeros(15), TRUTH)
+    writer.flush(wait=False)  # queued: the loop does not wait ...
+    with pytest.raises(OSError, match="a write failed") as raised:
+        writer.wait()  # ... and the failure is raised here
+    assert isinstance(raised.value.__cause__, OSError)  # as the process raised it
+    later = EpisodeWriter(tmp_path / "h.zarr", {"seed": 2}, (8, 8), (4, 4), 16, writer_process)
+    later.add_observation(_observation(0.0), np.zeros(15), TRUTH)
+    later.flush()  # the process goes on with the next episode
+    assert Episode(tmp_path / "h.zarr").committed["obs/t"] == 1
+
+
+def test_a_writer_process_that_died_is_a_failed_write(tmp_path, writer_process):
+    writer = EpisodeWriter(tmp_path / "k.zarr", {"seed": 1}, (8, 8), (4, 4), 16, writer_process)
+    os.kill(writer_process.pid, signal.SIGKILL)
+    writer.add_observation(_observation(0.0), np.zeros(15), TRUTH)
+    with pytest.raises(OSError, match="a write failed") as raised:
+        writer.flush()
+    assert "exited" in str(raised.value.__cause__)
+    assert Episode(tmp_path / "k.zarr").committed["obs/t"] == 0  # the episode still opens
 
 
 def test_an_existing_episode_is_never_overwritten(tmp_path):

@@ -96,7 +96,7 @@ def test_a_short_soak_keeps_memory_and_open_files_and_viewers_get_every_event(tm
     assert loaded["viewers_with_every_event"] == 3 and loaded["poll_errors"] == 0, loaded
     assert loaded["poll_requests_per_s"] > 1.0, loaded  # two pollers at 5 Hz while a scan ran
     soaked = load.soak(tmp_path, scans=6, max_duration_s=4.0, baseline=3)
-    assert set(soaked["rss_growth_mb"]) >= {"server", "robot", "policy"}, soaked
+    assert set(soaked["rss_growth_mb"]) >= {"server", "robot", "writer", "policy"}, soaked
     assert soaked["held"], {k: soaked[k] for k in ("rss_growth_mb", "open_files", "end_reasons")}
 
 

@@ -202,7 +202,7 @@ def test_a_recording_that_fails_mid_scan_retracts_and_keeps_what_was_flushed(sub
     write = EpisodeWriter._write
 
     def failing(self, batch, attrs):
-        if batch.get("obs/t") and batch["obs/t"][-1] > 3.0:
+        if len(batch.get("obs/t", ())) and batch["obs/t"][-1] > 3.0:
             self._write_error = OSError(errno.ENOSPC, "No space left on device")
             return
         write(self, batch, attrs)

@@ -8,6 +8,8 @@ is asked ``WallClockPacer.ask_ahead_steps`` Δt before the running chunk is spen
 takes over when it is: the actions whose time has passed are skipped and the rest chained from
 the pose measured then (decision 50); a chunk later than that leaves the stream dry, and the
 watchdog holds (brief §7). The robot waits at its home pose for the first chunk before the clock starts.
+Its recording is written by a process of its own (``writer_process``), away from the loop's
+interpreter lock (decision 51).
 
 While the environment holds (a refused chunk, a dry stream, a faulty reading) the policy is
 asked every Δt; during a retract it is not asked at all. A policy that raises is a
@@ -33,7 +35,7 @@ import numpy as np
 
 from ultradp.control.actions import OBSERVATION_DT_S
 from ultradp.control.controller import ControlMode
-from ultradp.data.episode import Episode, EpisodeWriter
+from ultradp.data.episode import Episode, EpisodeWriter, WriterProcess
 from ultradp.eval.judge import judge_episode
 from ultradp.policies.base import HISTORY_LENGTH, Policy, PolicyOutput, constant_chunk
 from ultradp.sim.env import EnvConfig, EnvState, Observation, ScanEnv
@@ -125,8 +127,10 @@ def scan_config(policy: Policy, config: EnvConfig | None = None) -> EnvConfig:
 
 
 def run_scan(subject: Subject, policy: Policy, config: EnvConfig, seed: int | None, episode_path: str | Path,
-             hooks: ScanHooks | None = None, pacer: WallClockPacer | None = None) -> dict[str, Any]:  # fmt: skip
-    """Run one scan and record it at ``episode_path``; returns the summary. With a ``pacer`` the
+             hooks: ScanHooks | None = None, pacer: WallClockPacer | None = None,
+             writer_process: WriterProcess | None = None) -> dict[str, Any]:  # fmt: skip
+    """Run one scan and record it at ``episode_path`` (its files written by ``writer_process``,
+    if given, as a paced loop's should be); returns the summary. With a ``pacer`` the
     scan runs paced to the wall clock, and the policy thinks while the robot moves (module
     docstring); without, in lockstep. A recording that failed (``_Recorder``) leaves
     ``summary["recording_error"]`` and, unless it failed after the verdict, no verdict."""
@@ -148,7 +152,8 @@ def run_scan(subject: Subject, policy: Policy, config: EnvConfig, seed: int | No
         "config": config.model_dump(),
         "paced": pacer is not None,
     }
-    writer = _Recorder(EpisodeWriter(episode_path, metadata, obs.us.shape, obs.rgbd.shape[:2], config.horizon), env)
+    writer = _Recorder(EpisodeWriter(episode_path, metadata, obs.us.shape, obs.rgbd.shape[:2], config.horizon,
+                                     writer_process), env)  # fmt: skip
     writer.add_meshes(env.scene.body_meshes())
     history = deque([obs], maxlen=HISTORY_LENGTH)  # what the policy is shown: the latest observations
     observed = 1  # observations so far: the latest is the recording's (observed − 1)-th

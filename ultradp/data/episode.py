@@ -21,14 +21,20 @@ An episode is a zarr (v3) group, written incrementally while the scan runs:
 Rows are buffered and flushed at least once per second of simulated time and once per
 second of wall time; every file write is atomic (zarr's local store writes a temporary file
 and renames it) and ``committed`` is updated after the data, so an episode whose writer was
-killed still opens, with every row up to its last flush.
+killed still opens, with every row up to its last flush. The files are written in the
+background: by a thread per flush, or, for a loop paced to the wall clock, by a
+:class:`WriterProcess` (zarr's writes are Python, and in the loop's process they take its
+interpreter lock from the 1 kHz steps; decision 51).
 """
 
 from __future__ import annotations
 
 import math
+import multiprocessing as mp
 import os
+import queue
 import shutil
+import signal
 import threading
 import time
 from datetime import UTC, datetime
@@ -39,6 +45,7 @@ import numpy as np
 import zarr
 
 import ultradp
+from ultradp.processes import die_with_parent, name_process, portable_error
 
 SCHEMA = "ultradp.episode/1"
 DEPTH_SCALE_M = 1e-4  # depth is stored in units of 0.1 mm
@@ -92,10 +99,11 @@ def _streams(us_shape: tuple[int, int], camera_shape: tuple[int, int], horizon: 
 
 
 class EpisodeWriter:
-    """Writes one episode. ``metadata`` goes into the group's attributes at once."""
+    """Writes one episode. ``metadata`` goes into the group's attributes at once. ``process``:
+    the flushes are written by that :class:`WriterProcess` rather than by a thread of this one."""
 
     def __init__(self, path: str | Path, metadata: dict[str, Any], us_shape: tuple[int, int],
-                 camera_shape: tuple[int, int], horizon: int):  # fmt: skip
+                 camera_shape: tuple[int, int], horizon: int, process: WriterProcess | None = None):  # fmt: skip
         self.path = Path(path)
         if self.path.exists():
             raise FileExistsError(f"episode {self.path} already exists")
@@ -117,6 +125,7 @@ class EpisodeWriter:
         self._arrays = {name: self.group[name] for name in self._spec}
         self._buffers: dict[str, list] = {name: [] for name in self._spec}
         self._last_flush = (0.0, time.monotonic())
+        self._process = process
         self._writing: threading.Thread | None = None
         self._write_error: BaseException | None = None
 
@@ -154,9 +163,9 @@ class EpisodeWriter:
             self.group.create_array(f"scene/{name}/faces", data=np.asarray(faces, np.int32))
 
     def add_traces(self, traces: dict[str, np.ndarray]) -> None:
-        """Controller traces as drained from the environment."""
+        """Controller traces as drained from the environment (blocks of rows)."""
         for name, values in traces.items():
-            self._buffers[f"trace/{name}"].extend(values)
+            self._buffers[f"trace/{name}"].append(np.asarray(values))
 
     def add_events(self, events: list[dict]) -> None:
         """Safety events (dicts) since the last call; written with the next flush."""
@@ -166,45 +175,50 @@ class EpisodeWriter:
         self._buffers[name].append(value)
 
     def _maybe_flush(self, sim_t: float) -> None:
-        if self._writing is not None and not self._writing.is_alive():
-            self.wait()  # a finished write's failure surfaces at the next observation, not the next flush
+        self._collect(None)  # a finished write's failure surfaces at the next observation
         last_sim, last_wall = self._last_flush
         if sim_t - last_sim >= 1.0 - 1e-9 or time.monotonic() - last_wall >= 1.0:
             self.flush(sim_t, wait=False)
 
     def flush(self, sim_t: float | None = None, wait: bool = True) -> None:
         """Write every buffered row, then the attributes that say they are complete. The files
-        are written by a thread of their own (a paced loop must not wait ≈0.1 s for them), one
-        flush after the other; ``wait`` returns once they are on disk. A failed write raises
-        here, at the next flush, or at the next observation once its thread has finished."""
-        batch = {name: rows for name, rows in self._buffers.items() if rows}
+        are written in the background (a paced loop must not wait ≈0.1 s for them), one flush
+        after the other; ``wait`` returns once they are on disk. A failed write raises here, at
+        the next flush, or at the next observation once it has been written."""
+        batch = {name: np.concatenate(rows) if name.startswith("trace/") else np.asarray(rows, self._spec[name][1])
+                 for name, rows in self._buffers.items() if rows}  # fmt: skip
         self._buffers = {name: [] for name in self._spec}
         attrs = {**self._attrs, "events": list(self._events)}
-        self.wait()
-        self._writing = threading.Thread(target=self._write, args=(batch, attrs), name="episode-writer")
-        self._writing.start()
+        if self._process is not None:
+            self._collect(WriterProcess.MAX_PENDING - 1)
+            self._process.submit(self.path, batch, attrs)
+        else:
+            self.wait()
+            self._writing = threading.Thread(target=self._write, args=(batch, attrs), name="episode-writer")
+            self._writing.start()
         self._last_flush = (sim_t if sim_t is not None else self._last_flush[0], time.monotonic())
         if wait:
             self.wait()
 
     def wait(self) -> None:
         """Return once every flush so far is on disk (raises if one failed)."""
-        if self._writing is not None:
+        self._collect(0)
+
+    def _collect(self, leave: int | None) -> None:
+        """Raise the failure of a flush written by now; with ``leave``, once at most that many
+        flushes are still being written (0: every one; a thread writes one at a time)."""
+        if self._process is not None:
+            self._write_error = self._process.collect(leave) or self._write_error
+        elif self._writing is not None and (leave == 0 or not self._writing.is_alive()):
             self._writing.join()
             self._writing = None
         if self._write_error is not None:
             error, self._write_error = self._write_error, None
             raise OSError(f"episode {self.path}: a write failed") from error
 
-    def _write(self, batch: dict[str, list], attrs: dict[str, Any]) -> None:
+    def _write(self, batch: dict[str, np.ndarray], attrs: dict[str, Any]) -> None:
         try:
-            for name, rows in batch.items():
-                array, start = self._arrays[name], self._committed[name]
-                data = np.asarray(rows, dtype=array.dtype)
-                array.resize((start + len(data), *array.shape[1:]))
-                array[start:] = data
-                self._committed[name] = start + len(data)
-            self.group.attrs.put({**attrs, "committed": dict(self._committed)})
+            write_flush(self.group, self._arrays, self._committed, batch, attrs)
         except BaseException as error:  # handed to the loop's thread at the next flush
             self._write_error = error
 
@@ -216,6 +230,98 @@ class EpisodeWriter:
         """Flush everything and mark the episode complete."""
         self._attrs.update(status="complete", end_reason=end_reason, ended_at=utc_now(), summary=jsonable(summary))
         self.flush()
+
+
+def write_flush(group: zarr.Group, arrays: dict[str, zarr.Array], committed: dict[str, int],
+                batch: dict[str, np.ndarray], attrs: dict[str, Any]) -> None:  # fmt: skip
+    """Append ``batch``'s rows to ``arrays`` after their ``committed`` rows (updated), then the
+    group's attributes ``attrs`` with the new counts."""
+    for name, rows in batch.items():
+        array, start = arrays[name], committed[name]
+        data = np.asarray(rows, dtype=array.dtype)
+        array.resize((start + len(data), *array.shape[1:]))
+        array[start:] = data
+        committed[name] = start + len(data)
+    group.attrs.put({**attrs, "committed": dict(committed)})
+
+
+class WriterProcess:
+    """Writes the flushes of successive episodes in a process of its own, for a loop paced to
+    the wall clock: a second of recording is ≈0.1–0.2 s of zarr's Python on two cores, which in
+    the loop's process took the interpreter lock from the 1 kHz steps at every flush (decision 51).
+    The loop's thread only queues each flush (the queue's thread pickles it); the process
+    answers each one, in order, with its failure or None. It runs at the priority the server
+    has (nice 0), below the loop's, and dies with the process that started it."""
+
+    NAME, NICE = "ultradp-writer", 0  # its process name (``/proc/<pid>/comm``) and priority
+    MAX_PENDING = 5  # flushes (seconds of recording) queued at most; the loop waits beyond
+
+    def __init__(self) -> None:
+        context = mp.get_context("spawn")
+        self._flushes, self._answers = context.Queue(), context.Queue()
+        self._process = context.Process(target=_write_flushes, args=(self._flushes, self._answers, os.getpid()),
+                                        name="episode-writer", daemon=True)  # fmt: skip
+        self._process.start()
+        self._pending = 0  # flushes queued and not answered yet
+
+    @property
+    def pid(self) -> int:
+        return self._process.pid
+
+    def submit(self, path: Path, batch: dict[str, np.ndarray], attrs: dict[str, Any]) -> None:
+        """Queue one flush of the episode at ``path`` (its writer made the group)."""
+        self._flushes.put((str(path), batch, attrs))
+        self._pending += 1
+
+    def collect(self, leave: int | None = None) -> BaseException | None:
+        """The first failure among the flushes answered by now; with ``leave``, once at most
+        that many are unanswered (0: every one). A process that died is a failure."""
+        failure = None
+        while self._pending:
+            must = leave is not None and self._pending > leave
+            try:
+                answer = self._answers.get(timeout=1.0) if must else self._answers.get_nowait()
+            except queue.Empty:
+                if not self._process.is_alive():
+                    self._pending = 0
+                    return failure or OSError(f"the episode writer's process exited ({self._process.exitcode})")
+                if not must:
+                    break
+                continue
+            self._pending -= 1
+            failure = failure or answer
+        return failure
+
+    def close(self) -> None:
+        if self._process.is_alive():
+            self._flushes.put(None)
+            self._process.join(10)
+        if self._process.is_alive():
+            self._process.kill()
+
+
+def _write_flushes(flushes: Any, answers: Any, parent_pid: int) -> None:
+    """The writer process: write each queued flush into its episode (the latest one held open)."""
+    die_with_parent(parent_pid)
+    name_process(WriterProcess.NAME)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # its caller ends it
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, WriterProcess.NICE)  # from the loop's priority down to the server's
+    except OSError:
+        pass
+    current: tuple[str, zarr.Group, dict, dict] | None = None
+    while (flush := flushes.get()) is not None:
+        path, batch, attrs = flush
+        try:
+            if current is None or current[0] != path:
+                group = zarr.open_group(path, mode="r+")
+                committed = dict(group.attrs["committed"])
+                current = (path, group, {name: group[name] for name in committed}, committed)
+            write_flush(current[1], current[2], current[3], batch, attrs)
+            answers.put(None)
+        except BaseException as error:
+            current = None  # opened afresh by a next flush
+            answers.put(portable_error(error))
 
 
 class Episode:

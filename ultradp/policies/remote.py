@@ -17,17 +17,16 @@ are refused here (:class:`ValueError`) and run in the loop's process.
 
 from __future__ import annotations
 
-import ctypes
 import math
 import multiprocessing as mp
 import os
-import pickle
 import signal
 from collections import deque
 from collections.abc import Sequence
 from typing import Any
 
 from ultradp.policies.base import HISTORY_LENGTH, PolicyOutput
+from ultradp.processes import die_with_parent, name_process, portable_error
 from ultradp.sim.env import Observation
 
 
@@ -83,20 +82,10 @@ class RemotePolicy:
         return value
 
 
-def die_with_parent(parent_pid: int) -> None:
-    """Linux: SIGKILL this process when its parent (``parent_pid``) dies, SIGKILLed included;
-    exit at once if it died already (while this process was starting)."""
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
-    if os.getppid() != parent_pid:
-        os._exit(0)
-
-
 def _serve(conn: Any, spec: str, threads: int, parent_pid: int) -> None:
     """The policy process: make the policy, then answer ``reset``/``act``/``diagnostics``."""
     die_with_parent(parent_pid)
+    name_process("ultradp-policy")
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # its caller ends it
     import torch
 
@@ -107,7 +96,7 @@ def _serve(conn: Any, spec: str, threads: int, parent_pid: int) -> None:
         if hasattr(policy, "bind"):
             raise ValueError(f"{spec!r} is a demonstrator: it needs the trial's ground truth, in the scan's process")
     except Exception as error:
-        conn.send(("error", _portable(error)))
+        conn.send(("error", portable_error(error)))
         return
     torch.set_num_threads(threads)  # after the policy is made: a learned policy sets its own default
     config = getattr(policy, "config", None)
@@ -133,15 +122,4 @@ def _serve(conn: Any, spec: str, threads: int, parent_pid: int) -> None:
                 answer = policy.diagnostics() if hasattr(policy, "diagnostics") else None
             conn.send(("ok", answer))
         except Exception as error:  # the caller raises it: a policy fault, as in its own process
-            conn.send(("error", _portable(error)))
-
-
-def _portable(error: Exception) -> Exception:
-    """``error`` if it is a built-in exception that survives pickling, else a RuntimeError that
-    says what it was (unpickling the policy's own classes could import torch in the caller)."""
-    if type(error).__module__ == "builtins":
-        try:
-            return pickle.loads(pickle.dumps(error))
-        except Exception:
-            pass
-    return RuntimeError(f"{type(error).__name__}: {error}")
+            conn.send(("error", portable_error(error)))
