@@ -73,7 +73,7 @@ def test_a_tiny_policy_overfits_a_tiny_dataset(tiny):
 
 
 def test_training_resumes_and_the_checkpoint_acts_identically_after_loading(tiny, tmp_path):
-    config = recipe(tiny, epochs=2)
+    config = recipe(tiny, epochs=2, approach_weight=3.0)  # the weighted draw: a resumed run draws the same
     first = train(config, tmp_path / "run", log=lambda line: None)
     assert len(first["history"]) == 2 and "val_loss" in first["history"][0]
     other = config.model_copy(update={"lr": 2e-3})

@@ -7,7 +7,7 @@ from synthetic import H, W, episode_rows, synthetic_store
 
 from ultradp.data.episode import DEPTH_SCALE_M
 from ultradp.data.store import ReplayBuffer, StoreError
-from ultradp.data.training import DemonstrationDataset, split_episodes, training_loader
+from ultradp.data.training import DemonstrationDataset, WeightedEpochSampler, split_episodes, training_loader
 from ultradp.geometry import relative_pose, transform_from_pose9
 
 
@@ -79,3 +79,35 @@ def test_bad_stores_and_shapes_are_named(store_path, tmp_path):
     (tmp_path / "other" / "zarr.json").write_text('{"zarr_format": 3, "node_type": "group", "attributes": {}}')
     with pytest.raises(StoreError, match="holds something else"):
         DemonstrationDataset(tmp_path / "other")
+
+
+def test_the_approach_is_the_rows_before_the_first_contact_and_is_drawn_as_weighted(tmp_path):
+    store = ReplayBuffer.create(tmp_path / "replay.zarr")
+    rng = np.random.default_rng(4)
+    for n, first_contact in ((40, 10), (30, 0), (20, None)):  # the last episode never touches
+        rows = episode_rows(rng, n)
+        rows["wrench"][:, 2] = 3.0
+        rows["wrench"][: first_contact if first_contact is not None else n, 2] = 0.2
+        store.append(rows, {"seed": 0})
+    store.write_normalization()
+    data = DemonstrationDataset(tmp_path / "replay.zarr")
+    expected = np.r_[np.arange(40) < 10, np.zeros(30, bool), np.ones(20, bool)]
+    np.testing.assert_array_equal(data.approach, expected)
+    assert data.approach.mean() == pytest.approx(30 / 90)
+
+    weights = np.where(data.approach, 4.0, 1.0)
+    draws = []
+    for epoch in range(40):
+        sampler = WeightedEpochSampler(weights, seed=1)
+        sampler.set_epoch(epoch)
+        draws.append(list(sampler))
+    assert all(len(d) == 90 for d in draws) and draws[0] != draws[1]
+    drawn = np.concatenate(draws)
+    assert data.approach[drawn].mean() == pytest.approx(4 * 30 / (4 * 30 + 60), abs=0.03)  # 2/3, not 1/3
+    again = WeightedEpochSampler(weights, seed=1)
+    again.set_epoch(1)
+    assert list(again) == draws[1]  # a resumed run draws the same
+    ranks = [list(WeightedEpochSampler(weights, rank, 2, seed=1)) for rank in (0, 1)]
+    assert len(ranks[0]) == len(ranks[1]) == 45 and ranks[0] != ranks[1]
+    with pytest.raises(ValueError, match="positive"):
+        WeightedEpochSampler(np.r_[weights[:-1], 0.0])

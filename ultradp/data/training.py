@@ -14,6 +14,8 @@ One sample (brief §2, the paper's eq. 2–3) at row t of an episode:
 Windows are padded at episode edges as :class:`~ultradp.data.sequences.SequenceSampler`
 documents. With ``augment``, every sample's pose window is moved by one random rigid transform
 (the paper's augmentation): absolute poses change, the relative actions stay consistent.
+``approach`` flags the samples of the in-air approach: the rows before the episode's recorded
+F_z first exceeds ``CONTACT_N`` (:class:`WeightedEpochSampler` can draw them more often).
 Image arrays are read from the zarr store on demand (small chunks make that one
 decompression per key); the low-dimensional keys are held in memory.
 """
@@ -26,13 +28,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, Sampler
 
 from ultradp.data.episode import DEPTH_SCALE_M
 from ultradp.data.sequences import ROTATION_DIMS, AffineNormalizer, SequenceSampler, augment_poses
 from ultradp.data.store import LOW_DIM_KEYS, ReplayBuffer, StoreError
 
 LOW_DIM_SHAPES = {"pose": [9], "wrench": [6], "action": [15]}
+CONTACT_N = 0.5  # recorded F_z (N) that counts as touching the skin (the learned policy's contact_n)
 
 
 def make_normalizers(stats: dict[str, dict[str, np.ndarray]]) -> dict[str, AffineNormalizer]:
@@ -83,6 +86,7 @@ class DemonstrationDataset(Dataset):
         self.rows = np.concatenate([np.arange(starts[e], ends[e]) for e in chosen]).astype(np.int64)
         n = self.buffer.n_rows
         self._low = {k: np.asarray(self.buffer.array(k)[:n], dtype=np.float64) for k in LOW_DIM_KEYS}
+        self.approach = np.concatenate([self._before_contact(starts[e], ends[e]) for e in chosen])
         if us_features is not None and len(us_features) != n:
             raise StoreError(f"{len(us_features)} cached ultrasound features for the {n} rows of {self.path}")
         self.us_features = us_features
@@ -91,6 +95,13 @@ class DemonstrationDataset(Dataset):
 
     def __len__(self) -> int:
         return len(self.rows)
+
+    def _before_contact(self, start: int, end: int) -> np.ndarray:
+        """Per row of the episode at rows [start, end): before its recorded F_z first exceeds
+        ``CONTACT_N`` (all of an episode that never touched)."""
+        touching = self._low["wrench"][start:end, 2] > CONTACT_N
+        first = int(np.argmax(touching)) if touching.any() else end - start
+        return np.arange(end - start) < first
 
     def __getstate__(self) -> dict:
         return {**self.__dict__, "buffer": None, "_images": None, "_images_pid": -1}
@@ -134,6 +145,29 @@ def split_episodes(n_episodes: int, validation_fraction: float, seed: int = 0) -
     order = np.random.default_rng(seed).permutation(n_episodes)
     n_val = int(round(n_episodes * validation_fraction))
     return sorted(order[n_val:].tolist()), sorted(order[:n_val].tolist())
+
+
+class WeightedEpochSampler(Sampler[int]):
+    """Each epoch, ``len(weights) // world`` sample indices drawn with replacement in proportion
+    to ``weights``; process ``rank`` of ``world`` makes its own draw, seeded by (``seed``, epoch,
+    rank), so the processes of a distributed run see different samples and a resumed run the
+    same ones. ``set_epoch`` moves to the next epoch's draw."""
+
+    def __init__(self, weights: np.ndarray, rank: int = 0, world: int = 1, seed: int = 0):
+        self.weights = torch.as_tensor(np.asarray(weights, dtype=np.float64))
+        if self.weights.ndim != 1 or len(self.weights) < world or not bool(torch.all(self.weights > 0)):
+            raise ValueError(f"sample weights must be positive, one per sample, at least {world}")
+        self.rank, self.world, self.seed, self.epoch = rank, world, seed, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return len(self.weights) // self.world
+
+    def __iter__(self):
+        generator = torch.Generator().manual_seed((self.seed * 100_003 + self.epoch) * 1_009 + self.rank)
+        return iter(torch.multinomial(self.weights, len(self), replacement=True, generator=generator).tolist())
 
 
 def training_loader(dataset: Dataset, batch_size: int = 64, workers: int = 2, seed: int = 0,

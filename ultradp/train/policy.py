@@ -10,7 +10,8 @@ weights in fp16, the recipe, the store's normalisation, the landmark weights' ha
 Training follows Diffusion Policy (brief §11) where it can on 2 CPU cores: AdamW (betas 0.95,
 0.999), linear warm-up then cosine decay, an EMA of the weights (power 0.75, at most 0.9999)
 that is what gets validated and exported, episodes split into training and validation (by
-episode, seeded), the paper's pose augmentation. The ultrasound trunk is the frozen landmark
+episode, seeded), the paper's pose augmentation; ``approach_weight`` draws the samples of the in-air
+approach that often (decision 51). The ultrasound trunk is the frozen landmark
 trunk, so its feature maps are computed once per stored frame and cached beside the store
 (``features/us-<weights hash>.npy``); the wrist RGB-D trunk is trained at ``rgbd_px``.
 
@@ -39,7 +40,7 @@ from torch.utils.data import DataLoader, DistributedSampler
 
 import ultradp
 from ultradp.data.store import ReplayBuffer
-from ultradp.data.training import DemonstrationDataset, split_episodes
+from ultradp.data.training import DemonstrationDataset, WeightedEpochSampler, split_episodes
 from ultradp.documents import StrictModel, bounded
 from ultradp.models.landmark import SHIPPED_WEIGHTS, frames_tensor, load_checkpoint
 from ultradp.models.policy_net import PolicyNet, PolicyNetConfig, ddpm_scheduler
@@ -67,6 +68,7 @@ class TrainConfig(StrictModel):
     validation_fraction: Annotated[float, bounded(0.0, 0.5, "", "episodes held out for the validation loss")] = 0.1
     validation_batches: Annotated[int, bounded(1, 10000, "batches", "validation batches per epoch")] = 20
     augment: bool = True
+    approach_weight: Annotated[float, bounded(1.0, 100.0, "", "draws of an approach sample per contact one")] = 1.0
     workers: Annotated[int, bounded(0, 64, "processes", "loader workers")] = 2
     seed: Annotated[int, Field(ge=0)] = 0
 
@@ -161,7 +163,10 @@ def export_policy(net: PolicyNet, config: TrainConfig, store: ReplayBuffer, path
 
 def _loader(data: DemonstrationDataset, config: TrainConfig, shuffle: bool, rank: int, world: int,
             seed: int) -> DataLoader:  # fmt: skip
-    sampler = DistributedSampler(data, world, rank, shuffle=shuffle, seed=seed) if world > 1 else None
+    if shuffle and config.approach_weight != 1.0:
+        sampler = WeightedEpochSampler(np.where(data.approach, config.approach_weight, 1.0), rank, world, seed)
+    else:
+        sampler = DistributedSampler(data, world, rank, shuffle=shuffle, seed=seed) if world > 1 else None
     generator = torch.Generator().manual_seed(seed)
     return DataLoader(data, batch_size=config.batch_size, shuffle=shuffle and sampler is None, sampler=sampler,
                       num_workers=config.workers, generator=generator, drop_last=shuffle,
@@ -219,7 +224,7 @@ def train(config: TrainConfig, run_dir: Path, resume: bool = False, log=print, p
     t0 = time.perf_counter()
     step = epoch * len(loader)
     while epoch < config.epochs and wall_before + time.perf_counter() - t0 < config.max_minutes * 60:
-        if world > 1:
+        if hasattr(loader.sampler, "set_epoch"):  # a distributed or weighted draw
             loader.sampler.set_epoch(epoch)
         net.train()
         losses = []
@@ -408,8 +413,8 @@ def write_policy_card(checkpoint: Path) -> Path:
             else f"an MLP (hidden width {net['bc_hidden']}) regressing the chunk, mean-squared error."
         ),
         f"- {c['epochs']} epochs planned (stop after {c['max_minutes']} min), batch {c['batch_size']}, AdamW lr "
-        f"{c['lr']}, warm-up {c['warmup_steps']}, EMA power {c['ema_power']}, augmentation {c['augment']}, seed "
-        f"{c['seed']}.",
+        f"{c['lr']}, warm-up {c['warmup_steps']}, EMA power {c['ema_power']}, augmentation {c['augment']}, approach "
+        f"samples drawn {c.get('approach_weight', 1.0)}× as often, seed {c['seed']}.",
         "",
         "## Data",
         f"- `{c['dataset']}`: {len(m.get('train_episodes', []))} training episodes ({m.get('train_rows')} samples), "
