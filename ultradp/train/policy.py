@@ -11,7 +11,7 @@ Training follows Diffusion Policy (brief §11) where it can on 2 CPU cores: Adam
 0.999), linear warm-up then cosine decay, an EMA of the weights (power 0.75, at most 0.9999)
 that is what gets validated and exported, episodes split into training and validation (by
 episode, seeded), the paper's pose augmentation; ``approach_weight`` draws the samples of the in-air
-approach that often (decision 51). The ultrasound trunk is the frozen landmark
+approach that often (decision 52). The ultrasound trunk is the frozen landmark
 trunk, so its feature maps are computed once per stored frame and cached beside the store
 (``features/us-<weights hash>.npy``); the wrist RGB-D trunk is trained at ``rgbd_px``.
 
