@@ -35,7 +35,7 @@ from ultradp.data.sequences import ROTATION_DIMS, AffineNormalizer, SequenceSamp
 from ultradp.data.store import LOW_DIM_KEYS, ReplayBuffer, StoreError
 
 LOW_DIM_SHAPES = {"pose": [9], "wrench": [6], "action": [15]}
-CONTACT_N = 0.5  # recorded F_z (N) that counts as touching the skin (the learned policy's contact_n)
+CONTACT_N = 0.5  # recorded F_z (N) that counts as touching the skin (also the learned policy's default contact_n)
 
 
 def make_normalizers(stats: dict[str, dict[str, np.ndarray]]) -> dict[str, AffineNormalizer]:

@@ -47,7 +47,7 @@ import numpy as np
 import torch
 
 from ultradp.data.sequences import AffineNormalizer
-from ultradp.data.training import make_normalizers
+from ultradp.data.training import CONTACT_N, make_normalizers
 from ultradp.documents import StrictModel, bounded
 from ultradp.models.checkpoints import read_checkpoint
 from ultradp.models.landmark import SHIPPED_WEIGHTS, frames_tensor, load_checkpoint
@@ -73,7 +73,7 @@ class InferenceConfig(StrictModel):
     stop_motion_m: Annotated[float, bounded(0.0, 0.05, "m", "chunk advance (x, z) counted as still")] = 0.002
     stop_patience: Annotated[int, bounded(1, 20, "queries", "consecutive still chunks that end the scan")] = 3
     min_scan_s: Annotated[float, bounded(0.0, 60.0, "s", "no stop before this long in contact")] = 8.0
-    contact_n: Annotated[float, bounded(0.0, 5.0, "N", "F_z that counts as touching the skin")] = 0.5
+    contact_n: Annotated[float, bounded(0.0, 5.0, "N", "F_z that counts as touching the skin")] = CONTACT_N
 
 
 def load_policy_checkpoint(path: str | Path) -> tuple[PolicyNet, dict, dict[str, AffineNormalizer]]:
