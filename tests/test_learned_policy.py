@@ -57,9 +57,10 @@ def test_a_tiny_policy_overfits_a_tiny_dataset(tiny):
     features = cache_us_features(tiny[1], tiny[2])
     data = DemonstrationDataset(tiny[1], 2, 8, us_features=features)
     batch = {k: torch.stack([data[i][k] for i in range(0, 64, 4)]) for k in data[0]}
-    for kind in ("bc", "diffusion"):
+    for kind, prediction in (("bc", "epsilon"), ("diffusion", "epsilon"), ("diffusion", "sample")):
         torch.manual_seed(0)
-        net = build_net(config.model_copy(update={"net": config.net.model_copy(update={"kind": kind})}))
+        net_config = config.net.model_copy(update={"kind": kind, "prediction": prediction})
+        net = build_net(config.model_copy(update={"net": net_config}))
         optimiser = torch.optim.AdamW([p for p in net.parameters() if p.requires_grad], lr=3e-3)
         scheduler, losses = ddpm_scheduler(net.config), []
         for _ in range(200):
@@ -69,7 +70,7 @@ def test_a_tiny_policy_overfits_a_tiny_dataset(tiny):
             optimiser.step()
             losses.append(loss.item())
         first, last = np.mean(losses[:5]), np.mean(losses[-20:])
-        assert last < first / 10, (kind, first, last)
+        assert last < first / 10, (kind, prediction, first, last)
 
 
 def test_training_resumes_and_the_checkpoint_acts_identically_after_loading(tiny, tmp_path):
@@ -160,11 +161,12 @@ def test_the_stopping_rule_counts_advance_not_lateral_centring(tiny, tmp_path):
     assert not any(policy._stop(obs(t), chunk(0.0002, 0.0)) for t in (0.0, 8.0, 8.4, 8.8, 9.2))
 
 
-def test_guidance_adds_kappa_of_the_centring_motion(tiny, tmp_path):
+@pytest.mark.parametrize("prediction", ["epsilon", "sample"])
+def test_guidance_adds_kappa_of_the_centring_motion(tiny, tmp_path, prediction):
     """Same noise with and without guidance, on observations other than those the checkpoint
     was calibrated on: the executed lateral motion grows by κ·Δy* (within ±20 %), the other
-    components' means move by less than 0.1 σ."""
-    config = recipe(tiny, epochs=10, validation_fraction=0.0)
+    components' means move by less than 0.1 σ, whichever the denoiser predicts."""
+    config = recipe(tiny, epochs=10, validation_fraction=0.0, net={"prediction": prediction})
     checkpoint = train(config, tmp_path / "run", log=lambda line: None)["checkpoint"]
     policy = LearnedPolicy(checkpoint, {"kappa": 0.5}, threads=None)
     rng = np.random.default_rng(1)

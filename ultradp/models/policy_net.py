@@ -1,9 +1,10 @@
 """The networks of UltraDP and of its behaviour-cloning baseline, from one typed configuration.
 
 Both encode the observation window with :class:`~ultradp.models.encoders.ObservationEncoder`.
-**UltraDP** (``kind = "diffusion"``) predicts the noise of a noisy normalised action chunk with
-the conditional 1-D U-Net (DDPM training, brief §11); **BC** (``kind = "bc"``) regresses the
-normalised chunk directly with an MLP and a mean-squared error.
+**UltraDP** (``kind = "diffusion"``) denoises a noisy normalised action chunk with the
+conditional 1-D U-Net (DDPM training, brief §11), predicting either its noise
+(``prediction = "epsilon"``) or the clean chunk itself (``"sample"``, decision 53); **BC**
+(``kind = "bc"``) regresses the normalised chunk directly with an MLP and a mean-squared error.
 """
 
 from __future__ import annotations
@@ -42,6 +43,8 @@ class PolicyNetConfig(StrictModel):
     down_dims: list[int] = [64, 128, 256]
     step_embed_dim: Annotated[int, bounded(16, 512, "", "diffusion-step embedding")] = 64
     kernel: Annotated[int, bounded(3, 9, "", "U-Net kernel")] = 5
+    # What the denoiser predicts: the noise (ε) or the clean chunk ("sample", decision 53).
+    prediction: Literal["epsilon", "sample"] = "epsilon"
     train_steps: Annotated[int, bounded(10, 1000, "steps", "DDPM training steps")] = 100
     inference_steps: Annotated[int, bounded(1, 100, "steps", "DDIM steps at inference")] = 8
     bc_hidden: Annotated[int, bounded(32, 4096, "", "BC head's hidden width")] = 512
@@ -55,15 +58,15 @@ CLIP = 12.0
 
 
 def ddpm_scheduler(config: PolicyNetConfig) -> DDPMScheduler:
-    """Training noise schedule: DDPM, squared-cosine betas, ε-prediction, clipped samples."""
+    """Training noise schedule: DDPM, squared-cosine betas, the configured prediction, clipped samples."""
     return DDPMScheduler(num_train_timesteps=config.train_steps, beta_schedule="squaredcos_cap_v2",
-                         clip_sample=True, clip_sample_range=CLIP, prediction_type="epsilon")  # fmt: skip
+                         clip_sample=True, clip_sample_range=CLIP, prediction_type=config.prediction)  # fmt: skip
 
 
 def ddim_scheduler(config: PolicyNetConfig) -> DDIMScheduler:
     """The inference sampler: DDIM (η = 0) over ``inference_steps`` of the same schedule."""
     scheduler = DDIMScheduler(num_train_timesteps=config.train_steps, beta_schedule="squaredcos_cap_v2",
-                              clip_sample=True, clip_sample_range=CLIP, prediction_type="epsilon",
+                              clip_sample=True, clip_sample_range=CLIP, prediction_type=config.prediction,
                               set_alpha_to_one=True)  # fmt: skip
     scheduler.set_timesteps(config.inference_steps)
     return scheduler
@@ -96,7 +99,7 @@ class PolicyNet(nn.Module):
         noise = torch.randn(target.shape, generator=generator)
         k = torch.randint(0, self.config.train_steps, (target.shape[0],), generator=generator)
         noisy = scheduler.add_noise(target, noise, k)
-        return F.mse_loss(self.denoiser(noisy, k, cond), noise)
+        return F.mse_loss(self.denoiser(noisy, k, cond), noise if self.config.prediction == "epsilon" else target)
 
     def regress(self, cond: Tensor) -> Tensor:
         return self.regressor(cond).view(-1, self.config.horizon, ACTION_DIM)

@@ -10,12 +10,15 @@ detector of the guidance, at no extra cost.
 
 **Guidance** (UltraDP only). With the artery detected at column u, centring needs the lateral
 motion Δy* = a·(u − u_c) (brief §2; a the lateral pixel spacing, u_c the centre column). Each
-DDIM step k applies eq. (5) as a^k ← a^k + ρ_k g before the network's noise prediction: g is
-the constant gradient on the lateral translation (action dimension 1) of every action in the
-chunk, pointing towards centring, in normalised units (metres × the normaliser's scale).
-ρ_k = √ᾱ_k · κ·Δy*·s_y / (n_exec · K): a shift added to a^k reaches the clean chunk divided by
-√ᾱ_k (DDIM, η = 0), so each of the K steps contributes an equal share, and the n_exec
-executed actions together gain κ·Δy* if the network let the shift through. It answers to the
+DDIM step k shifts the chunk along g, the constant gradient on the lateral translation (action
+dimension 1) of every action, pointing towards centring, in normalised units (metres × the
+normaliser's scale). A noise-predicting network gets eq. (5) as written, a^k ← a^k + ρ_k g
+before its prediction, with ρ_k = √ᾱ_k · κ·Δy*·s_y / (n_exec · K): a shift added to a^k
+reaches the clean chunk divided by √ᾱ_k (DDIM, η = 0), so each of the K steps contributes an
+equal share. A clean-chunk-predicting one (``sample``) would mostly ignore a shifted input, so
+the whole shift κ·Δy*·s_y / n_exec is added to the clean chunk it returns, at every step
+(decision 53). Either way the n_exec executed actions together gain κ·Δy* if the network let
+the shift through. It answers to the
 shifted samples (it denoises towards what demonstrations do, and DDIM clips the clean
 estimate), so the shift realised is a fraction of the one requested: training measures that
 fraction on validation observations (:meth:`LearnedPolicy.realized_guidance`) and stores its
@@ -223,13 +226,20 @@ class LearnedPolicy:
         c = self.config
         x = torch.randn((cond.shape[0], c.horizon, 15), generator=self.generator)
         steps = self.scheduler.timesteps
-        g = torch.zeros(15)
-        g[LATERAL] = lateral_per_action_m * float(self.normalizers["action"].scale[LATERAL]) / len(steps)
+        predicts_noise = c.prediction == "epsilon"
+        g = torch.zeros(15)  # per step: an equal share on the noisy chunk, the whole on the clean one
+        g[LATERAL] = (
+            lateral_per_action_m
+            * float(self.normalizers["action"].scale[LATERAL])
+            / (len(steps) if predicts_noise else 1)
+        )
         for k in steps:
-            if lateral_per_action_m:
+            if predicts_noise:  # eq. (5)
                 x = x + float(self.scheduler.alphas_cumprod[k]) ** 0.5 * g
-            eps = self.net.denoiser(x, k, cond)
-            x = self.scheduler.step(eps, k, x).prev_sample
+            prediction = self.net.denoiser(x, k, cond)
+            if not predicts_noise:  # on the clean chunk the network returns
+                prediction = prediction + g
+            x = self.scheduler.step(prediction, k, x).prev_sample
         return x
 
     @torch.inference_mode()

@@ -407,7 +407,8 @@ def write_policy_card(checkpoint: Path) -> Path:
         f"- n_obs {net['n_obs']}, horizon {net['horizon']}, n_exec {net['n_exec']}; ultrasound trunk: the landmark "
         f"network's (frozen: {net['freeze_us']}); wrist RGB-D at {net['rgbd_px']} px, trunk width {net['rgbd_width']}; "
         + (
-            f"U-Net down_dims {net['down_dims']}, kernel {net['kernel']}; DDPM {net['train_steps']} steps "
+            f"U-Net down_dims {net['down_dims']}, kernel {net['kernel']}, predicting the "
+            f"{'clean chunk' if net.get('prediction') == 'sample' else 'noise'}; DDPM {net['train_steps']} steps "
             f"(squared cosine), DDIM {net['inference_steps']} steps at inference."
             if net["kind"] == "diffusion"
             else f"an MLP (hidden width {net['bc_hidden']}) regressing the chunk, mean-squared error."
