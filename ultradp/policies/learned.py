@@ -18,10 +18,10 @@ reaches the clean chunk divided by √ᾱ_k (DDIM, η = 0), so each of the K ste
 equal share. A clean-chunk-predicting one (``sample``) would mostly ignore a shifted input, so
 the whole shift κ·Δy*·s_y / n_exec is added to the clean chunk it returns, at every step
 (decision 53). Either way the n_exec executed actions together gain κ·Δy* if the network let
-the shift through. It answers to the
-shifted samples (it denoises towards what demonstrations do, and DDIM clips the clean
-estimate), so the shift realised is a fraction of the one requested: training measures that
-fraction on validation observations (:meth:`LearnedPolicy.realized_guidance`) and stores its
+the shift through. It answers to the shifted samples (it denoises towards what
+demonstrations do, and DDIM clips the clean estimate; a clean-chunk predictor also carries part
+of a shifted input on), so the shift realised differs from the one requested: training
+measures it as a fraction on validation observations (:meth:`LearnedPolicy.realized_guidance`) and stores its
 inverse in the checkpoint (``guidance_gain``), by which every request is scaled. ``kappa`` is
 therefore the fraction of the centring motion that guidance adds to a chunk's executed
 lateral motion, whatever the sampler and its number of steps.
