@@ -126,7 +126,8 @@ SCENARIOS: tuple[Scenario, ...] = (
     Scenario("head-turn", "subject", ("continue",), OWN, _head_turn(0.35)),
     Scenario("cough", "subject", ("continue", "retract"), (None, "safety:force_limit"),
              _subject(displacement=_along_probe(2, -1.0, 0.008, 0.15, 0.3))),  # toward the probe
-    Scenario("swallow", "subject", ("continue",), OWN, _subject(displacement=_along_probe(0, 1.0, 0.015, 0.4, 0.4))),
+    Scenario("swallow", "subject", ("continue",), OWN,
+             _subject(displacement=_along_probe(0, 1.0, 0.015, 0.4, 0.4), neck_only=True)),  # torso and head stay
     Scenario("breathing-surge", "subject", ("continue",), OWN, _subject(breathing_gain=_surge(3.0, 6.0, 5.0))),
     Scenario("contact-lost", "subject", ("continue",), OWN,
              _subject(displacement=_along_probe(2, 1.0, 0.015, 0.2, None))),  # away from the probe, and stays

@@ -302,6 +302,27 @@ def test_a_subject_that_moves_away_is_approached_again_at_the_approach_speed(env
     assert speed.max() < limits.max_speed_m_s and speed[20:].max() <= limits.approach_speed_m_s * 1.05
 
 
+def test_a_swallow_slides_the_neck_under_the_probe_while_the_torso_and_head_stay(env):
+    scene = env.scene
+    cranial = scene.probe_transform()[:3, 0]
+    parts = {name: scene.model.geom(name).id for name in ("torso", "neck", "head")}
+    before = {name: scene.data.geom_xpos[g].copy() for name, g in parts.items()}
+    body, neck = scene.world_from_subject[:3, 3].copy(), scene.neck.world_from_subject[:3, 3].copy()
+    scene.perturb(displacement=faults.excursion(env.time, 0.015, 0.4, 0.4, lambda: cranial), neck_only=True)
+    run_for(env, 0.4, hold_chunk(env, 3.0))  # the neck is 15 mm cranial now
+    breathing = scene.world_from_subject[:3, 3] - body  # the whole body moves by its breathing alone
+    moved = {name: scene.data.geom_xpos[g] - before[name] for name, g in parts.items()}
+    np.testing.assert_allclose(moved["torso"], breathing, atol=1e-9)
+    np.testing.assert_allclose(moved["head"], breathing, atol=1e-9)
+    np.testing.assert_allclose(moved["neck"] - breathing, 0.015 * cranial, atol=1e-4)
+    np.testing.assert_allclose(scene.neck.world_from_subject[:3, 3] - neck - breathing, 0.015 * cranial, atol=1e-4)
+    traces = run_for(env, 1.0, hold_chunk(env, 3.0))  # and back: the scan rides it out
+    assert env.events == [] and traces["state"][-1] == EnvState.RUNNING and traces["mode"][-1] == ControlMode.CONTACT
+    assert env.peak_true_fz_n < SafetyLimits().abort_force_n
+    np.testing.assert_allclose(scene.neck.world_from_subject[:3, 3] - scene.world_from_subject[:3, 3], neck - body,
+                               atol=1e-9)  # fmt: skip
+
+
 def test_a_head_that_rises_into_the_robot_retracts_and_stays_where_it_touched(env):
     env.scene.perturb(head_rise=(env.time, 0.1))
     run_for(env, 6.0, hold_chunk(env, 3.0))

@@ -154,6 +154,7 @@ class Scene:
         self.wrench_reading = np.zeros(6)
         self.hand_wrench = np.zeros(6)  # an external wrench on the tool mount (world, at its centre of mass)
         self._displacement: Callable[[float], np.ndarray] | None = None
+        self._displace_neck_only = False
         self._breathing_gain: Callable[[float], float] | None = None
         self._head_rise: dict | None = None
         self.reset(READY_Q)
@@ -289,6 +290,8 @@ class Scene:
         self.torque_limit = m.actuator_ctrlrange[:, 1].copy()
         self._other_names = {m.geom(name).id: name for name in (*SUBJECT_PARTS, "table")}
         self._robot_geoms = {g for g in range(m.ngeom) if m.geom_contype[g] == ROBOT_GROUP}
+        self._neck_geom = m.geom("neck").id
+        self._neck_rest_offset = m.geom_pos[self._neck_geom].copy()  # the mesh's centre, subject frame
 
     # ----------------------------------------------------------------- stepping
     def reset(self, q: np.ndarray, dq: np.ndarray | None = None) -> None:
@@ -318,14 +321,17 @@ class Scene:
 
     def perturb(self, displacement: Callable[[float], np.ndarray] | None = None,
                 breathing_gain: Callable[[float], float] | None = None,
-                head_rise: tuple[float, float] | None = None) -> None:  # fmt: skip
+                head_rise: tuple[float, float] | None = None, neck_only: bool = False) -> None:  # fmt: skip
         """Fault injection, a sudden movement of the subject (the reliability campaign's subject
         faults): ``displacement(t)`` moves the whole body by that much (world, m) beside its
-        breathing; ``breathing_gain(t)`` scales the breathing amplitude; ``head_rise = (at_s,
-        speed_m_s)`` moves the head from ``at_s`` straight toward the robot's link 7 (where it
-        is then) until it touches the robot, and leaves it there. A head turn is the anatomy's
+        breathing, or with ``neck_only`` the neck alone (its surface, the anatomy under it and
+        its collision mesh) while the torso and head stay, as in a swallow; ``breathing_gain(t)``
+        scales the breathing amplitude; ``head_rise = (at_s, speed_m_s)`` moves the head from
+        ``at_s`` straight toward the robot's link 7 (where it is then) until it touches the
+        robot, and leaves it there. A head turn is the anatomy's
         (:meth:`ultradp.sim.anatomy.AnatomyMotion.add_turn`)."""
         self._displacement, self._breathing_gain = displacement, breathing_gain
+        self._displace_neck_only = neck_only
         self._head_rise = None if head_rise is None else {"at_s": head_rise[0], "speed_m_s": head_rise[1]}
 
     def _move_subject(self) -> None:
@@ -346,12 +352,17 @@ class Scene:
         (rx, ry, rz), (ax, ay, az) = self._rest_position, self._anterior
         position = (rx + rise * ax, ry + rise * ay, rz + rise * az)
         velocity = (rate * ax, rate * ay, rate * az)
+        neck_position = position
         if self._displacement is not None:
             now, soon = self._displacement(t), self._displacement(t + TIMESTEP_S)
-            position = tuple(p + d for p, d in zip(position, now, strict=True))
+            neck_position = tuple(p + d for p, d in zip(position, now, strict=True))
             velocity = tuple(v + (b - a) / TIMESTEP_S for v, a, b in zip(velocity, now, soon, strict=True))
+            if self._displace_neck_only:  # the neck's mesh slides on the subject's body, which stays
+                self.model.geom_pos[self._neck_geom] = self._neck_rest_offset + self._rest_pose[:3, :3].T @ now
+            else:
+                position = neck_position
         self.world_from_subject[:3, 3] = position
-        self.neck.world_from_subject[:3, 3] = position
+        self.neck.world_from_subject[:3, 3] = neck_position
         self.data.mocap_pos[0] = position
         self.skin_velocity[:] = velocity
 
@@ -459,7 +470,7 @@ class Scene:
         simulated now: name → (vertices N × 3 (m), faces M × 3). What the 3D view draws."""
         m, d = self.model, self.data
         vertices, faces = self.neck.mesh()
-        T = self.world_from_subject
+        T = self.neck.world_from_subject
         meshes = {"neck": ((T[:3, :3] @ vertices.T).T + T[:3, 3], faces)}
         sphere, sphere_faces = _unit_mesh("sphere")
         cube, cube_faces = _unit_mesh("cube")
