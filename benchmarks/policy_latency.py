@@ -1,9 +1,10 @@
 """Latency of one action chunk on 2 CPU threads: the shipped UltraDP beside the reference.
 
-UltraDP is timed through ``LearnedPolicy.act`` — everything a query costs: the new frame
-through the landmark trunk (the window's older frame is cached), the detector's heads, the
-wrist encoder, DDIM denoising with guidance, unnormalisation. Observations are a recorded
-scan's (``--episode``) or, by default, one rendered here.
+UltraDP is timed through ``LearnedPolicy.act`` as the scan loop queries it, every n_exec
+observations with the latest ``HISTORY_LENGTH`` shown — everything a query costs: the n_exec
+new frames through the landmark trunk and the bifurcation heads (the stop reads every frame),
+the artery heads, the wrist encoder, DDIM denoising with guidance, unnormalisation.
+Observations are rendered here, the probe in the air (no stop).
 
 The reference is Diffusion Policy's real-world configuration (brief §8/§11) built with the same
 libraries: two ResNet-18 (torchvision, BatchNorm replaced by GroupNorm) on 128×128 images of
@@ -32,6 +33,7 @@ from torch import nn
 
 from ultradp.models.policy_net import PolicyNetConfig, ddim_scheduler
 from ultradp.models.unet1d import ConditionalUnet1D
+from ultradp.policies.base import HISTORY_LENGTH
 from ultradp.policies.learned import LearnedPolicy
 from ultradp.policies.registry import CHECKPOINTS_DIR
 from ultradp.sim.env import EnvConfig, ScanEnv
@@ -77,19 +79,20 @@ def main() -> None:
     parser.add_argument("--results", type=Path, default=RESULTS)
     args = parser.parse_args()
     torch.set_num_threads(2)
+    policy = LearnedPolicy(args.checkpoint, threads=2)
     env = ScanEnv(load_subject("default"), EnvConfig())
     observations = [env.reset(0)]
-    for _ in range(args.queries + 2):
+    for _ in range((args.queries + 2) * policy.n_exec):
         observations.append(env.step())
     env.scene.close()
 
-    policy = LearnedPolicy(args.checkpoint, threads=2)
     policy.reset(0)
     times = []
-    for k in range(2, len(observations)):
+    for k in range(0, len(observations), policy.n_exec):
         t0 = time.perf_counter()
-        policy.act(observations[: k + 1])
+        out = policy.act(observations[max(0, k + 1 - HISTORY_LENGTH) : k + 1])
         times.append(time.perf_counter() - t0)
+        assert out.actions is not None, "the benchmark's probe is in the air: no query may stop"
     ultradp_p50, ultradp_p95 = percentiles(times[2:])
 
     reference = ReferencePolicy().eval()

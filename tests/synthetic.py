@@ -28,15 +28,21 @@ def episode_rows(rng: np.random.Generator, n: int) -> dict[str, np.ndarray]:
         "pose": poses[:n],
         "wrench": wrench[:n],
         "action": actions,
+        "commanded_fz": 2.5 + 0.2 * np.sin(np.arange(n) * 0.05),  # smooth, unlike the measured F_z
         "cca_in_image": np.ones(n, dtype=bool),
         "cca_column": np.full(n, 64.0),
     }
 
 
-def synthetic_store(path: Path, lengths=(30, 45, 25), seed: int = 0) -> Path:
+def synthetic_store(path: Path, lengths=(30, 45, 25), seed: int = 0, lapses: dict[int, list[float]] | None = None,
+                    failed: tuple[int, ...] = ()) -> Path:  # fmt: skip
+    """Episodes of these lengths; ``lapses``: per episode, the demonstrator's lapse times (s);
+    ``failed``: the episodes whose verdict is a failure (the others passed)."""
     store = ReplayBuffer.create(path)
     rng = np.random.default_rng(seed)
     for i, n in enumerate(lengths):
-        store.append(episode_rows(rng, n), {"subject": {"id": f"s{i}"}, "seed": i, "length": n})
+        store.append(episode_rows(rng, n), {"subject": {"id": f"s{i}"}, "seed": i, "length": n,
+                                            "verdict": {"success": i not in failed},
+                                            "lapses_t": (lapses or {}).get(i, [])})  # fmt: skip
     store.write_normalization()
     return path

@@ -112,7 +112,10 @@ def test_pretrain_command_trains_evaluates_and_refuses_to_overwrite(tmp_path, mo
         "train_frames": {"population": "train", "subjects": 2, "per_subject": 24, "seed": 9},
         "validation_frames": {"population": "validation", "subjects": 1, "per_subject": 12, "seed": 9},
         "eval_frames": {"population": "unseen", "subjects": 1, "per_subject": 12, "seed": 9},
-        "epochs": 1, "batch_size": 16, "warmup_steps": 1,
+        **{name: {"population": population, "subjects": 1, "per_subject": 8, "seed": 9, "mix": "bifurcation"}
+           for name, population in (("bifurcation_frames", "train"), ("validation_bifurcation_frames", "validation"),
+                                    ("eval_bifurcation_frames", "unseen"))},
+        "epochs": 1, "bifurcation_epochs": 1, "batch_size": 16, "warmup_steps": 1, "augment_copies": 2,
     }  # fmt: skip
     (tmp_path / "recipe.json").write_text(json.dumps(recipe))
     weights = tmp_path / "out" / "landmark.pt"
@@ -120,13 +123,80 @@ def test_pretrain_command_trains_evaluates_and_refuses_to_overwrite(tmp_path, mo
     assert main(args) == 0
     trained = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert weights.is_file() and weights.with_suffix(".md").is_file()
-    assert len(list(tmp_path.glob("data/landmark/*.zarr"))) == 3  # train, validation, unseen frames cached
+    assert len(list(tmp_path.glob("data/landmark/*.zarr"))) == 6  # train, validation, unseen frames, each twice
     assert main(["pretrain", "--evaluate", "--weights", str(weights), "--workers", "1"]) == 0
     measured = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert {"presence_accuracy", "roc_auc", "x_mae_px"} <= set(measured)
+    assert {"presence_accuracy", "roc_auc", "x_mae_px", "bifurcation_accuracy", "bifurcation_offset_mae_mm",
+            "near_bifurcation_accuracy", "near_bifurcation_offset_mae_mm"} <= set(measured)  # fmt: skip
     assert measured["presence_accuracy"] == trained["presence_accuracy"] and measured["frames"] == 12
+    assert (
+        measured["near_bifurcation_accuracy"] == trained["near_bifurcation_accuracy"] and measured["near_frames"] == 8
+    )
+    card = weights.with_suffix(".md").read_text()
+    assert f"{measured['near_bifurcation_accuracy']:.2%}" in card
     before = weights.read_bytes()
     assert main(args) == 2 and "already exists; pass --overwrite" in capsys.readouterr().err
     assert weights.read_bytes() == before
     assert main(["pretrain", "--evaluate", "--weights", "missing.pt"]) == 2
     assert "no landmark checkpoint at missing.pt" in capsys.readouterr().err
+
+
+def test_bifurcation_frames_cover_both_sides_and_label_two_lumens_only_at_the_bifurcation():
+    from ultradp.train.landmark_frames import NEAR_BIFURCATION_M, FrameMix
+
+    subject = load_population("train").sample(3)
+    near = subject_frames(subject, 60, seed=6, mix=FrameMix(on=0.0, beside=0.0, poor=0.0, near=1.0))
+    offset, in_view = near["offset"], near["bifurcation"]
+    assert (near["kind"] == 3).all()
+    assert offset.min() < -NEAR_BIFURCATION_M / 2 and offset.max() > 0.005  # below and past it
+    assert np.all(np.abs(offset) <= NEAR_BIFURCATION_M + 0.005)
+    assert 0.1 < in_view.mean() < 0.9
+    assert offset[in_view].min() > -0.005  # two lumens appear at the bifurcation, not far below it
+    assert in_view[offset > 0.008].mean() > 0.6
+    plain = subject_frames(subject, 40, seed=6)  # the scan mix draws exactly as before "near" existed
+    assert not (plain["kind"] == 3).any()
+
+
+def test_the_artery_detector_hash_ignores_the_bifurcation_heads(tmp_path):
+    from ultradp.models.landmark import artery_detector_sha256, load_artery_detector
+
+    net = LandmarkNet(LandmarkConfig(width=8))
+    path = save_checkpoint(net, tmp_path / "a.pt", {})
+    reloaded, _ = load_artery_detector(path)  # trunk and artery heads kept, bifurcation heads fresh
+    assert artery_detector_sha256(reloaded) == artery_detector_sha256(net)
+    with torch.no_grad():
+        reloaded.bifurcation_heads[-1].bias += 1.0
+        assert artery_detector_sha256(reloaded) == artery_detector_sha256(net)
+        reloaded.heads[-1].bias += 1.0
+    assert artery_detector_sha256(reloaded) != artery_detector_sha256(net)
+
+
+def test_pretraining_on_a_kept_artery_detector_trains_only_the_bifurcation_heads(tmp_path, monkeypatch, capsys):
+    import json
+
+    from ultradp.cli import main
+    from ultradp.train.pretrain import PretrainConfig
+
+    monkeypatch.chdir(tmp_path)
+    stage1 = {"config": PretrainConfig(net=LandmarkConfig(width=8)).model_dump(), "train_frames": 1,
+              "train_present_fraction": 0.5, "frame_generation_s": 0.0, "train_wall_s": 1.0,
+              "history": [{"epoch": 1, "loss": 1.0, "wall_s": 1.0}]}  # fmt: skip
+    source = save_checkpoint(LandmarkNet(LandmarkConfig(width=8)), tmp_path / "source.pt", stage1)
+    small = {"subjects": 1, "per_subject": 8, "seed": 9}
+    recipe = {"net": {"width": 8}, "bifurcation_epochs": 2, "batch_size": 8, "warmup_steps": 1, "augment_copies": 1,
+              **{name: {"population": population, **small, **({"mix": "bifurcation"} if "bifurcation" in name else {})}
+                 for name, population in (("train_frames", "train"), ("validation_frames", "validation"),
+                                          ("eval_frames", "unseen"), ("bifurcation_frames", "train"),
+                                          ("validation_bifurcation_frames", "validation"),
+                                          ("eval_bifurcation_frames", "unseen"))}}  # fmt: skip
+    (tmp_path / "recipe.json").write_text(json.dumps(recipe))
+    out = tmp_path / "out.pt"
+    assert main(["pretrain", "--config", "recipe.json", "--artery-detector-from", str(source), "--weights", str(out),
+                 "--workers", "1"]) == 0  # fmt: skip
+    capsys.readouterr()
+    before, after = (torch.load(p, weights_only=True)["state_dict"] for p in (source, out))
+    for key in before:
+        same = torch.equal(before[key], after[key])
+        assert same != key.startswith("bifurcation_heads."), key  # everything else bit for bit
+    _, metadata = load_checkpoint(out)
+    assert metadata["artery_detector"]["from"] == str(source) and metadata["train_wall_s"] == 1.0

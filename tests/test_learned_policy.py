@@ -143,22 +143,26 @@ def test_bad_checkpoints_and_observations_are_named(tiny, tmp_path):
     assert LearnedPolicy(checkpoint, {"kappa": 1.5}, threads=None).inference.kappa == 1.5
 
 
-def test_the_stopping_rule_counts_advance_not_lateral_centring(tiny, tmp_path):
+def test_act_reads_every_frame_shown_once_and_stops_on_the_detector(tiny, tmp_path):
+    """A detector that calls every frame the bifurcation (probability threshold 0): no stop before
+    2 s in contact, then ``done`` with no chunk; every frame of the history is read, once."""
     checkpoint = train(recipe(tiny, epochs=1), tmp_path / "run", log=lambda line: None)["checkpoint"]
-    policy = LearnedPolicy(checkpoint, threads=None)
+    policy = LearnedPolicy(checkpoint, {"stop_probability": 0.0, "stop_frames": 3, "min_scan_s": 2.0}, threads=None)
     touching = np.r_[0, 0, 2.0, 0, 0, 0]
-
-    def chunk(dx, dy):
-        return np.tile(np.r_[dx, dy, 0, 1, 0, 0, 0, 1, 0, touching], (16, 1))
-
-    def obs(t):
-        return Observation(t, np.zeros((H, W), np.uint8), np.zeros((H, W, 4), np.float32), np.zeros(9), touching)
-
+    history = [Observation(0.1 * k, np.zeros((H, W), np.uint8), np.zeros((H, W, 4), np.float32), np.zeros(9),
+                           touching) for k in range(40)]  # fmt: skip
     policy.reset(0)
-    assert not policy._stop(obs(0.0), chunk(0.0, 0.001))  # contact starts; too early to stop
-    assert [policy._stop(obs(t), chunk(0.0, 0.001)) for t in (8.0, 8.4, 8.8)] == [False, True, True]
-    policy.reset(0)  # 16 mm of lateral centring per chunk is still "still"; 3.2 mm of advance is not
-    assert not any(policy._stop(obs(t), chunk(0.0002, 0.0)) for t in (0.0, 8.0, 8.4, 8.8, 9.2))
+    out = policy.act(history[:16])
+    assert out.actions is not None and not out.done and policy.bifurcation_stop.read_until == pytest.approx(1.5)
+    assert policy.bifurcation_stop.run == 16  # all 16 frames read
+    out = policy.act(history[4:20])  # 4 new frames: the run grows by 4, contact for 1.9 s
+    assert not out.done and policy.bifurcation_stop.run == 20
+    out = policy.act(history[8:24])
+    assert out.done and out.actions is None and policy.last_diagnostics["stop"] == "bifurcation"
+    advance = LearnedPolicy(checkpoint, {"stop_rule": "advance", "stop_probability": 0.0, "min_scan_s": 0.0},
+                            threads=None)  # fmt: skip
+    advance.reset(0)
+    assert advance.act(history[:16]).actions is not None and advance.bifurcation_stop.read_until is None
 
 
 @pytest.mark.parametrize("prediction", ["epsilon", "sample"])
@@ -301,5 +305,35 @@ def test_the_shipped_checkpoints_load_with_their_cards_and_act(name):
     history = [Observation(0.1 * k, us, rgbd, pose, wrench) for k, (us, rgbd) in enumerate(images)]
     out = policy.act(history)
     assert out.actions.shape == (policy.config.horizon, 15) and np.all(np.isfinite(out.actions))
-    if name.startswith("ultradp"):  # the settings chosen on the validation population (ablations: UltraDP's)
-        assert policy.inference.kappa == 0.5 and policy.inference.stop_motion_m == 0.003
+    from ultradp.policies.learned import settings_origin, weights_sha256
+
+    document = torch.load(path, map_location="cpu", weights_only=True)
+    origin = settings_origin(document)
+    if name == "ultradp":  # every stored setting chosen on the validation population, for these very weights
+        assert origin and set(origin.values()) == {"tuned"}, origin
+        latest = {r["setting"]: r for r in document["metadata"]["tuning"]}
+        for setting, value in document["inference"].items():
+            record = latest[setting]
+            assert record["weights_sha256"] == weights_sha256(document) and record["chosen"] == value
+            assert record["set"] == "validation" and record["subjects"] >= 20, setting
+    elif name.startswith("ultradp"):  # the ablations run with UltraDP's settings, flagged as not their own
+        shipped = torch.load(checkpoint_path("ultradp"), map_location="cpu", weights_only=True)["inference"]
+        assert document["inference"] == shipped and set(origin.values()) == {"inherited"}
+        assert policy.inherited_settings == sorted(shipped) and "Not chosen for these weights" in card
+
+
+def test_settings_tuned_for_other_weights_are_flagged(tiny, tmp_path):
+    """A checkpoint's settings are its own only where a tuning record carries its weights' hash."""
+    from ultradp.policies.learned import settings_origin, weights_sha256
+
+    checkpoint = Path(train(recipe(tiny, epochs=1), tmp_path / "run", log=lambda line: None)["checkpoint"])
+    document = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    record = {"setting": "kappa", "set": "validation", "subjects": 20, "trials": 1, "seed": 0, "chosen": 1.0,
+              "candidates": []}  # fmt: skip
+    document["inference"] = {"kappa": 1.0}
+    document["metadata"]["tuning"] = [{**record, "weights_sha256": "0" * 64}]  # chosen for other weights
+    assert settings_origin(document) == {"kappa": "inherited"}
+    document["metadata"]["tuning"].append({**record, "weights_sha256": weights_sha256(document)})
+    assert settings_origin(document) == {"kappa": "tuned"}
+    document["state_dict"] = {k: v + 1 if v.is_floating_point() else v for k, v in document["state_dict"].items()}
+    assert settings_origin(document) == {"kappa": "inherited"}  # retrained weights: the choice is not theirs

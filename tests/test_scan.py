@@ -217,3 +217,27 @@ def test_a_recording_that_fails_mid_scan_retracts_and_keeps_what_was_flushed(sub
     episode = Episode(path)
     assert not episode.complete and 20 <= len(episode) <= 40  # rows up to the last flush that succeeded (≤ 3 s)
     assert episode["obs/t"][-1] <= 3.0 + 1e-9 and len(episode["trace/t"]) == episode.committed["trace/t"]
+
+
+def test_a_paced_console_scan_of_ultradp_stops_on_its_own_where_the_lockstep_one_does(tmp_path):
+    """The shipped UltraDP on one subject and seed, once in lockstep and once paced as the console
+    runs it (its policy in a process of its own, asked three Δt ahead): both stop on their own,
+    within a few millimetres of each other and of the bifurcation."""
+    from ultradp.policies.registry import make_policy
+    from ultradp.policies.remote import RemotePolicy
+    from ultradp.sim.subject import load_subject
+
+    subject = load_subject("unseen-f1")
+    config = EnvConfig(max_duration_s=60.0)
+    lockstep = run_scan(subject, make_policy("ultradp"), config, 3, tmp_path / "lockstep.zarr")
+    remote = RemotePolicy("ultradp")
+    try:
+        pacer = WallClockPacer()
+        paced = run_scan(subject, remote, config, 3, tmp_path / "paced.zarr", pacer=pacer)
+    finally:
+        remote.close()
+    assert lockstep["end_reason"] == paced["end_reason"] == "policy_stop", (lockstep["end_reason"],
+                                                                              paced["end_reason"])  # fmt: skip
+    offsets = [s["verdict"]["stop_offset_m"] for s in (lockstep, paced)]
+    assert abs(offsets[0] - offsets[1]) < 0.005 and max(map(abs, offsets)) < 0.010, offsets
+    assert not [e for e in paced["safety_events"] if e["response"] == "retract"]

@@ -37,6 +37,12 @@ def test_episode_ends_and_metadata_agree(episodes, tmp_path):
         rows = store.episode(i)
         assert len(rows["action"]) == lengths[i] and meta["seed"] == i and meta["policy"]["name"] == "expert"
         assert rows["us"].dtype == np.uint8 and rows["rgb"].shape[1:] == (128, 128, 3)
+        logged = Episode(episodes[i]).attrs["policy_diagnostics"]["lapses"]
+        assert meta["lapses_t"] == [lapse["t"] for lapse in logged]  # the lapses that began during the scan
+        assert all(0.0 < t < rows["t"][-1] + 5.0 for t in meta["lapses_t"])
+    commanded, measured = store.array("commanded_fz")[:], store.array("wrench")[:, 2]
+    assert np.isfinite(commanded).all() and 1.0 <= np.median(commanded[measured > 1.0]) <= 5.5  # the expert's request
+    assert np.std(np.diff(commanded[measured > 1.0])) < np.std(np.diff(measured[measured > 1.0]))  # no sensor noise
 
 
 def test_chaining_the_stored_actions_reconstructs_the_trajectory(episodes):

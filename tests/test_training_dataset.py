@@ -111,3 +111,47 @@ def test_the_approach_is_the_rows_before_the_first_contact_and_is_drawn_as_weigh
     assert len(ranks[0]) == len(ranks[1]) == 45 and ranks[0] != ranks[1]
     with pytest.raises(ValueError, match="positive"):
         WeightedEpochSampler(np.r_[weights[:-1], 0.0])
+
+
+def test_actions_after_a_logged_lapse_carry_no_loss_and_only_passed_demonstrations_are_chosen(tmp_path):
+    from ultradp.data.training import passed_episodes
+
+    path = synthetic_store(tmp_path / "lapses.zarr", lengths=(40, 40), lapses={0: [1.0, 3.05]}, failed=(1,))
+    data = DemonstrationDataset(path, horizon=16, lapse_mask_s=0.5)
+    t = ReplayBuffer.open(path).array("t")[:]
+    expected = ((t[:40] >= 1.0 - 1e-9) & (t[:40] < 1.5)) | (t[:40] >= 3.05 - 1e-9) & (t[:40] < 3.55)
+    np.testing.assert_array_equal(data.masked[:40], expected)  # 1.0–1.4 s and 3.1–3.5 s of episode 0
+    assert not data.masked[40:].any()  # the other episode logged none
+    weight = data[5]["action_weight"].numpy()  # actions at rows 5…20: t = 0.5 … 2.0 s
+    np.testing.assert_array_equal(weight, 1.0 - expected[5:21])
+    assert weight.sum() == 11 and (DemonstrationDataset(path, horizon=16)[5]["action_weight"] == 1).all()
+    assert passed_episodes(ReplayBuffer.open(path), [0, 1]) == [0]
+
+
+def test_the_commanded_force_label_replaces_the_measured_f_z_with_its_own_statistics(store_path):
+    from ultradp.control.actions import FZ_INDEX
+
+    measured = DemonstrationDataset(store_path, horizon=16)
+    commanded = DemonstrationDataset(store_path, horizon=16, force_label="commanded")
+    store = ReplayBuffer.open(store_path)
+    first = torch.stack([commanded[i]["action"][0] for i in range(len(commanded))]).double().numpy()
+    actions = commanded.normalizers["action"].unnormalize(first)
+    np.testing.assert_allclose(actions[:, FZ_INDEX], store.array("commanded_fz")[:], atol=1e-6)
+    np.testing.assert_allclose(actions[:, :FZ_INDEX], store.array("action")[:, :FZ_INDEX], atol=1e-6)
+    np.testing.assert_allclose(first[:, FZ_INDEX].std(), 1.0, atol=1e-3)  # standardised by its own statistics
+    assert commanded.statistics["action"]["std"][FZ_INDEX] != measured.statistics["action"]["std"][FZ_INDEX]
+    with pytest.raises(ValueError, match="force_label"):
+        DemonstrationDataset(store_path, force_label="wished")
+
+
+def test_the_loss_counts_only_the_weighted_actions():
+    from ultradp.models.policy_net import weighted_mse
+
+    target = torch.zeros(2, 4, 15)
+    prediction = target.clone()
+    prediction[0, 3] = 10.0  # a large error on one action only
+    weight = torch.ones(2, 4)
+    assert weighted_mse(prediction, target, weight) > 10.0
+    weight[0, 3] = 0.0
+    assert weighted_mse(prediction, target, weight) == 0.0
+    assert weighted_mse(prediction, target, None) == torch.nn.functional.mse_loss(prediction, target)

@@ -91,7 +91,7 @@ class StubDetector:
         self.column = column
 
     def detect(self, frame):
-        return Landmark(self.column is not None, self.column, 1.0 if self.column is not None else 0.0)
+        return Landmark(self.column is not None, self.column, 1.0 if self.column is not None else 0.0, 0.0, -0.015)
 
 
 def _obs(t, position, fz=0.0):

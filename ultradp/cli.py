@@ -178,6 +178,8 @@ def _scan(args: argparse.Namespace) -> int:
         raise UsageError(str(error).strip("'\"")) from None
     if not (args.config and "mode" in json.loads(Path(args.config).read_text())):
         config = scan_config(policy, config)
+    if args.start:
+        config = config.model_copy(update={"start": config.start.model_copy(update={"mode": args.start})})
     out = Path(args.out)
     episode = out / f"{subject.id}-{policy.name}-seed{args.seed}.zarr"
     if episode.exists():
@@ -299,6 +301,8 @@ def _pretrain(args: argparse.Namespace) -> int:
             config = config or PretrainConfig()
             if args.epochs is not None:
                 config = config.model_copy(update={"epochs": args.epochs})
+            if args.artery_detector_from:
+                config = config.model_copy(update={"artery_detector_from": args.artery_detector_from})
             out = (
                 Path(args.weights)
                 if args.weights
@@ -346,9 +350,11 @@ def _eval(args: argparse.Namespace) -> int:
             subjects = [population.sample(i) for i in range(min(args.count or population.size, population.size))]
         else:
             subjects = subject_set(args.subjects)[: args.count]
-        out = Path(args.out) if args.out else Path("runs") / f"eval-{args.subjects if not args.population else 'pop'}"
+        name = args.subjects if not args.population else "pop"
+        out = Path(args.out) if args.out else Path("runs") / f"eval-{name}{'-blind' if args.start == 'blind' else ''}"
         bar, progress = _count_bar("trial")
-        summary = evaluate(args.policy or ["ultradp"], subjects, args.trials, args.seed, out, args.workers, progress)
+        summary = evaluate(args.policy or ["ultradp"], subjects, args.trials, args.seed, out, args.workers, progress,
+                           start=args.start)  # fmt: skip
         if bar:
             bar.close()
     except (KeyError, ValueError) as error:  # raised before any rollout (a failed trial is a TrialError)
@@ -455,7 +461,9 @@ def _calibrate_vs(args: argparse.Namespace) -> int:
 def _reproduce(args: argparse.Namespace) -> int:
     from ultradp.eval.reproduce import FULL, QUICK, goals, reproduce
 
-    command = "ultradp reproduce" + (" --quick" if args.quick else "")
+    command = (
+        "ultradp reproduce" + (" --quick" if args.quick else "") + (" --start blind" if args.start == "blind" else "")
+    )
     out = Path(args.out) if args.out else Path("runs") / ("reproduce-quick" if args.quick else "reproduce")
     if args.report_only:  # the discussion was edited: the same results, written again
         from ultradp.eval.report import write_report
@@ -468,7 +476,7 @@ def _reproduce(args: argparse.Namespace) -> int:
         print(json.dumps({"results": str(write_report(results, out, Path(args.docs)))}))
         return 0
     results = reproduce(out, Path(args.docs), QUICK if args.quick else FULL, args.workers, command,
-                        log=lambda line: print(line, file=sys.stderr, flush=True))  # fmt: skip
+                        log=lambda line: print(line, file=sys.stderr, flush=True), start=args.start)  # fmt: skip
     print(json.dumps({"results": str(Path(args.docs) / "results.md"), "wall_time_s": results["wall_time_s"],
                       "goals": {k: g["met"] for k, g in results["goals"].items()}}))  # fmt: skip
     return 0
@@ -509,6 +517,11 @@ def main(argv: list[str] | None = None) -> int:
                                        "or to measure (--evaluate; default the shipped one)")  # fmt: skip
     pre.add_argument("--config", help="JSON PretrainConfig (network, frame sets, schedule)")
     pre.add_argument("--epochs", type=int, help="override the recipe's epochs")
+    pre.add_argument(
+        "--artery-detector-from",
+        help="a landmark checkpoint whose trunk and artery heads are kept bit "
+        "for bit (only the bifurcation heads are trained; the policies on that trunk stay valid)",
+    )
     pre.add_argument("--workers", type=int, default=2, help="processes generating frames")
     pre.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     pre.add_argument("--overwrite", action="store_true", help="replace an existing checkpoint at --weights")
@@ -528,7 +541,14 @@ def main(argv: list[str] | None = None) -> int:
     ev.add_argument("--population", help="a population document instead of a named set")
     ev.add_argument("--count", type=int, help="the first N subjects of the set or population")
     _trial_arguments(ev, trials=5)
-    ev.add_argument("--out", help="folder for trials.jsonl and summary.json (default runs/eval-<set>)")
+    ev.add_argument("--out", help="folder for trials.jsonl and summary.json (default runs/eval-<set>[-blind])")
+    ev.add_argument(
+        "--start",
+        choices=("placed", "blind"),
+        default="placed",
+        help="where the probe starts (docs/control.md): placed on the subject with an operator's "
+        "error, or blind on its nominal placement",
+    )
     ev.set_defaults(run=_eval)
     ol = commands.add_parser("open-loop", help="recorded demonstrations fed to a policy (paper Table I)")
     ol.add_argument("--policy", default="ultradp", help="registered policy (or spec)")
@@ -568,6 +588,13 @@ def main(argv: list[str] | None = None) -> int:
     rp.add_argument("--docs", default="docs", help="folder for results.md, results.json and images/")
     rp.add_argument("--workers", type=int, default=2, help="worker processes")
     rp.add_argument("--report-only", action="store_true", help="rewrite results.md from results.json (no runs)")
+    rp.add_argument(
+        "--start",
+        choices=("placed", "blind"),
+        default="placed",
+        help="where the probe starts (docs/control.md): placed on the subject with an operator's "
+        "error, or blind on its nominal placement",
+    )
     rp.set_defaults(run=_reproduce)
 
     tissue = commands.add_parser("tissue", help="tabulate a subject's tissue response: F/δ and contact vs force")
@@ -580,6 +607,13 @@ def main(argv: list[str] | None = None) -> int:
     scan.add_argument("--out", required=True, help="folder to write the episode into")
     scan.add_argument("--seed", type=int, default=0, help="trial seed (placement, sensor noise, policy)")
     scan.add_argument("--config", help="JSON configuration (EnvConfig: controller, safety, scene, ...)")
+    scan.add_argument(
+        "--start",
+        choices=("placed", "blind"),
+        help="where the probe starts (docs/control.md): placed on the subject with an operator's "
+        "error, or blind on its nominal placement; default: the "
+        "configuration's, placed",
+    )
     scan.set_defaults(run=_scan)
     sweep = commands.add_parser("us-sweep", help="ultrasound frames along the neck: a montage PNG and an H.264 MP4")
     sweep.add_argument("--subject", default="default", help="subject name or path to a subject document")

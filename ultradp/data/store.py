@@ -5,16 +5,18 @@ Policy's layout, for training.
     <store>/meta/episode_ends   (n_episodes,) int64: end row (exclusive) of each episode
     <store> attrs               schema, keys and shapes, one metadata record per episode
                                 (subject snapshot, seed, placement, policy, end reason,
-                                verdict, source episode), ``committed`` episode count
+                                verdict, source episode, the demonstrator's lapse times
+                                ``lapses_t``), ``committed`` episode count
     <store>/normalization.json  per-dimension min, max, mean, std of actions and low-dimensional
                                 observations (written by :meth:`ReplayBuffer.write_normalization`)
 
 Keys: ``us`` (H×W uint8), ``rgb`` (H×W×3 uint8), ``depth`` (H×W uint16, 0.1 mm), ``pose`` (9),
 ``wrench`` (6), ``action`` (15: brief §2's A_t = (T_t⁻¹·T_{t+1} as position and 6-D rotation,
-w_t)), ``t`` (s), and the frame truth ``cca_in_image``, ``cca_column`` (for the landmark
-network's labels). An episode contributes its frames from the start to the stop (the policy's
-``done``; the retract that follows is not a demonstration); its last frame, which has no next
-pose, is dropped.
+w_t), w_t the measured wrench), ``commanded_fz`` (the F_z the demonstrator requested for that
+step, N; the measured one where no request ran), ``t`` (s), and the frame truth
+``cca_in_image``, ``cca_column`` (for the landmark network's labels). An episode contributes
+its frames from the start to the stop (the policy's ``done``; the retract that follows is not a
+demonstration); its last frame, which has no next pose, is dropped.
 
 Images are stored in chunks of a few rows (≈128 KiB, one decompression per training read)
 gathered into shards (≈4 MiB files); low-dimensional keys in 1024-row chunks.
@@ -37,7 +39,7 @@ from ultradp.data.episode import Episode, jsonable
 from ultradp.geometry import pose9_from_transform, relative_pose, transform_from_pose9
 
 SCHEMA = "ultradp.replay/1"
-LOW_DIM_KEYS = ("pose", "wrench", "action")
+LOW_DIM_KEYS = ("pose", "wrench", "action", "commanded_fz")
 NORMALIZATION_STATS = ("min", "max", "mean", "std")
 
 
@@ -69,6 +71,9 @@ def episode_pairs(episode: Episode) -> tuple[dict[str, np.ndarray], dict[str, An
         "pose": poses[:n],
         "wrench": wrench[:n],
         "action": actions,
+        "commanded_fz": np.where(
+            np.isfinite(commanded := episode["action/executed"][:n, 11]), commanded, wrench[:n, 2]
+        ),
         "cca_in_image": episode["gt/cca_in_image"][:n],
         "cca_column": episode["gt/cca_column"][:n],
     }
@@ -82,6 +87,7 @@ def episode_pairs(episode: Episode) -> tuple[dict[str, np.ndarray], dict[str, An
         "end_reason": a.get("end_reason"),
         "verdict": a.get("verdict"),
         "length": n,
+        "lapses_t": [lapse["t"] for lapse in a.get("policy_diagnostics", {}).get("lapses", [])],
     }
     return rows, meta
 

@@ -9,7 +9,14 @@ One sample (brief §2, the paper's eq. 2–3) at row t of an episode:
     pose    (n_obs, 9)        the probe pose in world, min-max normalised (6-D rotation kept)
     wrench  (n_obs, 6)        the recorded contact wrench, min-max normalised
     action  (horizon, 15)     A_t … A_{t+H−1}: relative pose (probe frame at each step) and
-                              wrench, standardised in every dimension (:func:`make_normalizers`)
+                              wrench, standardised in every dimension (:func:`make_normalizers`);
+                              with ``force_label = "commanded"`` its F_z is the force the
+                              demonstrator requested (``commanded_fz``), not the measured one,
+                              whose breathing and sensor noise a policy would otherwise learn to
+                              request (normalised with that label's own statistics)
+    action_weight (horizon,)  1, or 0 for an action within ``lapse_mask_s`` after one of the
+                              demonstrator's logged lapses (a slip or a roll it makes on
+                              purpose, docs/expert.md): the loss learns the recovery, not the slip
 
 Windows are padded at episode edges as :class:`~ultradp.data.sequences.SequenceSampler`
 documents. With ``augment``, every sample's pose window is moved by one random rigid transform
@@ -17,7 +24,8 @@ documents. With ``augment``, every sample's pose window is moved by one random r
 ``approach`` flags the samples of the in-air approach: the rows before the episode's recorded
 F_z first exceeds ``CONTACT_N`` (:class:`WeightedEpochSampler` can draw them more often).
 Image arrays are read from the zarr store on demand (small chunks make that one
-decompression per key); the low-dimensional keys are held in memory.
+decompression per key); the low-dimensional keys are held in memory. :func:`passed_episodes`
+chooses the demonstrations the judge passed.
 """
 
 from __future__ import annotations
@@ -30,6 +38,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
+from ultradp.control.actions import FZ_INDEX
 from ultradp.data.episode import DEPTH_SCALE_M
 from ultradp.data.sequences import ROTATION_DIMS, AffineNormalizer, SequenceSampler, augment_poses
 from ultradp.data.store import LOW_DIM_KEYS, ReplayBuffer, StoreError
@@ -56,6 +65,16 @@ def normalizers(store: ReplayBuffer) -> dict[str, AffineNormalizer]:
     return make_normalizers(store.normalization())
 
 
+def label_statistics(stats: dict[str, dict[str, np.ndarray]], force_label: str) -> dict[str, dict[str, np.ndarray]]:
+    """The store's statistics with the action's F_z statistics those of the chosen force label."""
+    if force_label == "measured":
+        return stats
+    action = {name: np.array(v, dtype=np.float64) for name, v in stats["action"].items()}
+    for name in action:
+        action[name][FZ_INDEX] = float(np.asarray(stats["commanded_fz"][name]))
+    return {**stats, "action": action}
+
+
 class DemonstrationDataset(Dataset):
     """Every row of the chosen episodes of a store as one training sample.
 
@@ -65,7 +84,8 @@ class DemonstrationDataset(Dataset):
 
     def __init__(self, store: str | Path, n_obs: int = 2, horizon: int = 16, episodes: Sequence[int] | None = None,
                  augment: bool = False, image_shapes: dict[str, tuple[int, ...]] | None = None,
-                 us_features: np.ndarray | None = None):  # fmt: skip
+                 us_features: np.ndarray | None = None, lapse_mask_s: float = 0.0,
+                 force_label: str = "measured"):  # fmt: skip
         self.buffer = ReplayBuffer.open(store)
         self.path = self.buffer.path
         if self.buffer.n_episodes == 0:
@@ -77,7 +97,11 @@ class DemonstrationDataset(Dataset):
             if keys[key]["shape"] != list(shape):
                 raise StoreError(f"observation '{key}' in the store at {self.path} has shape {keys[key]['shape']}, "
                                  f"expected {list(shape)}")  # fmt: skip
-        self.normalizers = normalizers(self.buffer)
+        if force_label not in ("measured", "commanded"):
+            raise ValueError(f"force_label must be 'measured' or 'commanded', got {force_label!r}")
+        self.force_label = force_label
+        self.statistics = label_statistics(self.buffer.normalization(), force_label)  # what the loss sees
+        self.normalizers = make_normalizers(self.statistics)
         self.n_obs, self.horizon, self.augment = n_obs, horizon, augment
         ends = self.buffer.episode_ends
         self.sampler = SequenceSampler(ends, n_obs, horizon)
@@ -87,6 +111,12 @@ class DemonstrationDataset(Dataset):
         n = self.buffer.n_rows
         self._low = {k: np.asarray(self.buffer.array(k)[:n], dtype=np.float64) for k in LOW_DIM_KEYS}
         self.approach = np.concatenate([self._before_contact(starts[e], ends[e]) for e in chosen])
+        self.masked = np.zeros(n, dtype=bool)  # per store row: an action inside a lapse's window
+        t = np.asarray(self.buffer.array("t")[:n])
+        for e, meta in enumerate(self.buffer.episodes):
+            rows = slice(int(starts[e]), int(ends[e]))
+            for lapse_t in meta.get("lapses_t", []):
+                self.masked[rows] |= (t[rows] >= lapse_t - 1e-9) & (t[rows] < lapse_t + lapse_mask_s)
         if us_features is not None and len(us_features) != n:
             raise StoreError(f"{len(us_features)} cached ultrasound features for the {n} rows of {self.path}")
         self.us_features = us_features
@@ -119,6 +149,8 @@ class DemonstrationDataset(Dataset):
         row = int(self.rows[index])
         window = self.sampler.window(row)
         sample = self.sampler.sample(row, self._low, ("pose", "wrench"))
+        if self.force_label == "commanded":
+            sample["action"][:, FZ_INDEX] = self._low["commanded_fz"][window.action_rows]
         pose = sample["pose"]
         if self.augment:
             pose = augment_poses(pose, np.random.default_rng(int(torch.randint(2**62, ()).item())))
@@ -137,7 +169,14 @@ class DemonstrationDataset(Dataset):
             "pose": torch.from_numpy(n["pose"].normalize(pose).astype(np.float32)),
             "wrench": torch.from_numpy(n["wrench"].normalize(sample["wrench"]).astype(np.float32)),
             "action": torch.from_numpy(n["action"].normalize(sample["action"]).astype(np.float32)),
+            "action_weight": torch.from_numpy((~self.masked[window.action_rows]).astype(np.float32)),
         }
+
+
+def passed_episodes(store: ReplayBuffer, episodes: Sequence[int]) -> list[int]:
+    """Those of ``episodes`` whose demonstration the judge passed (verdict ``success``)."""
+    records = store.episodes
+    return [e for e in episodes if (records[e].get("verdict") or {}).get("success")]
 
 
 def split_episodes(n_episodes: int, validation_fraction: float, seed: int = 0) -> tuple[list[int], list[int]]:

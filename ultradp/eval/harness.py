@@ -11,13 +11,19 @@ appended to ``<out>/trials.jsonl`` as soon as it ends; a rerun skips the trials 
 (resumable). The summary per policy: success rate with a 95 % Wilson interval, failure types,
 landmark distance to the image centre (by the landmark network and by ground truth), SSIM with
 the expert's video, the expert-score proxy, mean and max F_z (and the max over successful
-trials), the mean contact-force rate, duration and safety events; between two policies, the
+trials), the mean contact-force rate, duration and safety events, the mean and standard
+deviation of the stop offset over the trials the policy ended itself (``policy_stop``), the
+trials where a robot link touched the torso, and the settings not chosen for the policy's own
+weights; with the ``scripted`` sweep in the run, its force rate is the simulator's floor
+(``force_rate_floor_n_per_s``: a constant 2.5 N held by the controller); between two policies, the
 paired difference in success with McNemar's exact test and in the proxy score and landmark
 distance with the Wilcoxon signed-rank test.
 
     ultradp eval --policy ultradp --policy vs --policy bc --subjects paper [--trials 5] [--out runs/eval]
     ultradp eval --policy ultradp --population ultradp/sim/populations/unseen.json --count 100
     ultradp eval --policy scripted --subjects unseen --trials 1    # how hard the task is untrained
+    ultradp eval --policy ultradp --policy vs --policy expert --policy scripted   # force rates and their floor
+    ultradp eval --policy ultradp --subjects paper --start blind    # the harder protocol
 """
 
 from __future__ import annotations
@@ -44,11 +50,15 @@ from ultradp.models.landmark import LandmarkDetector
 from ultradp.policies.registry import make_policy
 from ultradp.robot_description import TOOL
 from ultradp.scan import run_scan, scan_config
+from ultradp.sim.env import EnvConfig, StartPlacement
 from ultradp.sim.subject import Subject
 
 # The landmark network's import above loads torch when a worker starts, before any EGL context
 # exists: torchvision imported after MuJoCo has rendered segfaults.
 REFERENCE = "expert"
+# The simulator's force-rate floor: the scripted sweep holds a constant 2.5 N request through the
+# controller over the same subjects and seeds (docs/evaluation.md).
+FORCE_FLOOR_POLICY = "scripted"
 
 
 class TrialError(RuntimeError):
@@ -110,13 +120,13 @@ def measure(episode: Episode, reference: Path | None, write_reference: bool) -> 
 
 def run_trial(job: dict) -> dict:
     """One judged, measured trial; ``job``: subject (document), seed, policy (name), trial
-    (index), threads, reference (the expert's reference file), keep (a folder to keep the
-    episode in, or None)."""
+    (index), start (``placed`` or ``blind``: docs/control.md, "The start"), threads, reference
+    (the expert's reference file), keep (a folder to keep the episode in, or None)."""
     subject = Subject.from_dict(job["subject"])
     policy = make_policy(job["policy"])
     if "torch" in sys.modules:  # a learned policy or the landmark network: the workers share the cores
         sys.modules["torch"].set_num_threads(job.get("threads", 1))
-    config = scan_config(policy)
+    config = scan_config(policy, EnvConfig(start=StartPlacement(mode=job["start"])))
     reference = Path(job["reference"]) if job.get("reference") else None
     with tempfile.TemporaryDirectory() as folder:
         path = Path(folder) / "e.zarr"
@@ -136,6 +146,7 @@ def run_trial(job: dict) -> dict:
         "subject": subject.id,
         "trial": job["trial"],
         "seed": job["seed"],
+        "start": job["start"],
         **summary["verdict"],
         "end_reason": summary["end_reason"],
         "duration_s": summary["duration_s"],
@@ -145,6 +156,7 @@ def run_trial(job: dict) -> dict:
         **measured,
         "safety_events": sum(e["response"] in ("hold", "retract") for e in summary["safety_events"]),
         "touched": sorted(touched),  # body parts a robot link touched (robot_contact events)
+        "inherited_settings": getattr(policy, "inherited_settings", []),  # not chosen for its weights
         **({"corrections": len(corrections)} if corrections is not None else {}),  # the expert's (docs/expert.md)
     }
 
@@ -177,6 +189,7 @@ def summarise(trials: list[dict]) -> dict:
         for r in rows:
             outcomes[r["failure"] or "success"] = outcomes.get(r["failure"] or "success", 0) + 1
         successes = [r["max_fz_n"] for r in rows if r["success"]]
+        own_stops = np.array([r["stop_offset_m"] for r in rows if r["end_reason"] == "policy_stop"]) * 1e3
         summary[name] = {
             "n_trials": len(rows),
             "success_rate": wins / len(rows),
@@ -195,6 +208,11 @@ def summarise(trials: list[dict]) -> dict:
             "force_rate_n_per_s": _mean(rows, "force_rate_n_per_s"),
             "duration_s": _mean(rows, "duration_s"),
             "safety_events": int(sum(r["safety_events"] for r in rows)),
+            "own_stops": len(own_stops),  # trials it ended itself (policy_stop), wherever
+            "stop_offset_mean_mm": float(own_stops.mean()) if len(own_stops) else None,
+            "stop_offset_sd_mm": float(own_stops.std(ddof=1)) if len(own_stops) > 1 else None,
+            "torso_contacts": sum("torso" in r.get("touched", []) for r in rows),
+            "inherited_settings": sorted({k for r in rows for k in r.get("inherited_settings", [])}),
         }
     paired = {}
     for a, b in itertools.combinations(sorted(by_policy), 2):
@@ -207,7 +225,8 @@ def summarise(trials: list[dict]) -> dict:
                                  "mcnemar_p": float(p),
                                  **{key: paired_difference(ra, rb, key)
                                     for key in ("expert_score_proxy", "landmark_distance_px")}}  # fmt: skip
-    return {"policies": summary, "paired": paired}
+    floor = summary.get(FORCE_FLOOR_POLICY, {}).get("force_rate_n_per_s")
+    return {"policies": summary, "paired": paired, **({"force_rate_floor_n_per_s": floor} if floor else {})}
 
 
 def paired_difference(first: list[dict], second: list[dict], key: str) -> dict:
@@ -223,10 +242,13 @@ def paired_difference(first: list[dict], second: list[dict], key: str) -> dict:
 
 
 def evaluate(policies: list[str], subjects: list[Subject], trials: int, seed: int, out: Path, workers: int = 2,
-             progress=None, keep_first: bool = False) -> dict:  # fmt: skip
-    """Run (or resume) every trial, the expert's references first; writes ``trials.jsonl`` and
-    ``summary.json`` under ``out``. ``keep_first`` keeps each policy's episode of the first
-    subject's first trial under ``<out>/episodes/`` (for figures)."""
+             progress=None, keep_first: bool = False, start: str = "placed") -> dict:  # fmt: skip
+    """Run (or resume) every trial, the expert's references first, every one from the same
+    ``start`` (docs/control.md, "The start"); writes ``trials.jsonl`` and ``summary.json`` under
+    ``out``. ``keep_first`` keeps each policy's episode of the first subject's first trial under
+    ``<out>/episodes/`` (for figures). A folder holds the trials of one start: records of the
+    other (those without a start were blind) are refused, not mixed."""
+    StartPlacement(mode=start)  # a valid start before any work
     for name in policies:  # fail before any work on an unknown name or a missing checkpoint
         make_policy(name)
     out.mkdir(parents=True, exist_ok=True)
@@ -234,6 +256,10 @@ def evaluate(policies: list[str], subjects: list[Subject], trials: int, seed: in
     threads = max(1, (os.cpu_count() or 1) // workers)
     records = out / "trials.jsonl"
     done = [json.loads(line) for line in records.read_text().splitlines()] if records.is_file() else []
+    other = {r.get("start", "blind") for r in done} - {start}
+    if other:
+        raise ValueError(f"{records} holds trials from the {', '.join(sorted(other))} start; these are from the "
+                         f"{start} start: choose another --out")  # fmt: skip
     pairs = [(i, j, s, seed + 1000 * i + j) for i, s in enumerate(subjects) for j in range(trials)]
 
     def kept(name: str, i: int, j: int, subject: Subject, trial_seed: int) -> Path | None:
@@ -250,7 +276,8 @@ def evaluate(policies: list[str], subjects: list[Subject], trials: int, seed: in
 
     def job(name: str, i: int, j: int, subject: Subject, trial_seed: int) -> dict:
         keep = kept(name, i, j, subject, trial_seed)
-        return {"subject": subject.model_dump(), "seed": trial_seed, "policy": name, "trial": j, "threads": threads,
+        return {"subject": subject.model_dump(), "seed": trial_seed, "policy": name, "trial": j, "start": start,
+                "threads": threads,
                 "reference": str(out / "references" / f"{subject.id}-{trial_seed}.npz"),
                 "keep": str(keep) if keep else None}  # fmt: skip
 

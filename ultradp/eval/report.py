@@ -18,6 +18,7 @@ import numpy as np  # noqa: E402
 
 from ultradp.data.episode import Episode  # noqa: E402
 from ultradp.eval.harness import REFERENCE, network_columns  # noqa: E402
+from ultradp.eval.reproduce import run_state_folder  # noqa: E402
 
 TABLE_ORDER = ["ultradp", "vs", "bc", "ultradp-no-wrench", "ultradp-no-pose", "ultradp-no-wrench-pose",
                "ultradp-no-guidance", REFERENCE]  # fmt: skip
@@ -207,7 +208,8 @@ def write_report(results: dict, out: Path, docs: Path) -> Path:
     ]
     if len({c for part in r.get("part_commits", {}).values() for c in part}) > 1:
         ran = "; ".join(f"{part} at {', '.join(f'`{c[:12]}`' for c in cs)}" for part, cs in r["part_commits"].items())
-        lines += [f"The run was resumed across commits (`docs/results-run/`): {ran}.", ""]
+        saved = run_state_folder(Path("docs"), r.get("start", "blind")).as_posix()
+        lines += [f"The run was resumed across commits (`{saved}/`): {ran}.", ""]
     if r["mode"] == "quick":
         lines += ["**This is the reduced plan: too few trials to report; it checks the pipeline end to end.**", ""]
     if r["not_shipped"]:

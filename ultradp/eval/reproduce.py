@@ -17,10 +17,10 @@ The paper protocol runs first, then Table I, then the large and shifted protocol
 its own folder under ``--out`` and resumes (the harness skips trials on record), so an
 interrupted run continues where it stopped, and the report is rewritten after every part.
 The run's small state — each protocol's trial records, the parts' wall times, the open-loop
-figures — is mirrored to ``<docs>/results-run/`` after every part and restored from there into
-an empty ``--out``: a run that does not fit one machine's session is committed and resumed on
-the next machine (the harness makes the expert's references and the kept episodes again where a
-remaining trial or a figure needs them).
+figures — is mirrored to ``<docs>/results-run/`` (``results-run-blind/`` for ``--start blind``)
+after every part and restored from there into an empty ``--out``: a run that does not fit one
+machine's session is committed and resumed on the next machine (the harness makes the expert's
+references and the kept episodes again where a remaining trial or a figure needs them).
 ``--quick`` runs the same pipeline on a reduced plan to check it end to end. The expected wall
 time is printed before anything runs.
 """
@@ -107,8 +107,13 @@ def _trials(folder: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines()] if path.is_file() else []
 
 
+def run_state_folder(docs: Path, start: str) -> Path:
+    """Where a run from this start (docs/control.md, "The start") keeps its small state."""
+    return docs / ("results-run" if start == "placed" else f"results-run-{start}")
+
+
 def reproduce(out: Path, docs: Path, plan: Plan = FULL, workers: int = 2, command: str = "ultradp reproduce",
-              log=print) -> dict:  # fmt: skip
+              log=print, start: str = "placed") -> dict:  # fmt: skip
     """Run every part in order (resuming what ``out`` holds), rewriting the report after each
     one, so that an interrupted run leaves the parts it finished reported (the others marked
     pending); returns the results. Wall times add up over resumed runs (``out/wall_time.json``)."""
@@ -125,7 +130,7 @@ def reproduce(out: Path, docs: Path, plan: Plan = FULL, workers: int = 2, comman
         f"{sum(expected.values()) / 3600:.1f} h ({', '.join(f'{k} {v / 60:.0f} min' for k, v in expected.items())})"
         + (f"; not shipped, left out: {', '.join(missing)}" if missing else ""))  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
-    saved = docs / "results-run"
+    saved = run_state_folder(docs, start)
     restored = carry(saved, out, only_missing=True)
     if restored:
         log(f"  resuming the run recorded in {saved}: {', '.join(restored)}")
@@ -135,6 +140,7 @@ def reproduce(out: Path, docs: Path, plan: Plan = FULL, workers: int = 2, comman
     commits = json.loads(ledger.read_text()) if ledger.is_file() else {}
     results = {
         "command": command, "commit": _commit(), "mode": "quick" if plan == QUICK else "full", "plan": asdict(plan),
+        "start": start,
         "expected_wall_time_s": sum(expected.values()), "not_shipped": missing, "open_loop": {}, "protocols": {},
         "paired": {}, "shifted_by_cohort": {}, "paper_reported": PAPER,
     }  # fmt: skip
@@ -163,7 +169,7 @@ def reproduce(out: Path, docs: Path, plan: Plan = FULL, workers: int = 2, comman
     def closed_loop(name: str) -> None:
         subjects, trials = runs[name]
         summary = evaluate(policies[name], subjects, trials, seed=0, out=out / name, workers=workers,
-                           keep_first=name == "paper")  # fmt: skip
+                           keep_first=name == "paper", start=start)  # fmt: skip
         results["protocols"][name], results["paired"][name] = summary["policies"], summary["paired"]
         if name == "shifted":
             rows = _trials(out / "shifted")

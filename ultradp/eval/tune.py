@@ -13,7 +13,7 @@ model card), the baseline's ``vs.json`` (``parameters.<setting>``, the record ap
 used: the set is fixed here, so test subjects can never choose a setting.
 
     ultradp tune --policy ultradp --setting kappa --values 0 0.25 0.5 1.0 --count 8
-    ultradp tune --policy ultradp --setting stop_motion_m --values 0.002 0.003 0.004 --count 8
+    ultradp tune --policy ultradp --setting stop_frames --values 2 4 8 --count 20
     ultradp tune --policy vs --setting servo_gain --values 0.25 0.5 1.0 1.5 --count 8
 """
 
@@ -26,15 +26,17 @@ from pathlib import Path
 import torch
 
 from ultradp.eval.harness import evaluate
+from ultradp.models.checkpoints import write_checkpoint
 from ultradp.policies import visual_servo
-from ultradp.policies.learned import InferenceConfig
+from ultradp.policies.learned import InferenceConfig, weights_sha256
 from ultradp.policies.registry import LEARNED, checkpoint_path, parse_spec
 from ultradp.sim.population import subject_set
 
 TUNING_SET = "validation"
 TUNABLE = {  # per kind of policy: setting → type
-    "learned": {"kappa": float, "stop_motion_m": float, "stop_patience": int, "min_scan_s": float,
-                "inference_steps": int, "n_exec": int},
+    "learned": {"kappa": float, "stop_probability": float, "stop_offset_m": float, "stop_frames": int,
+                "stop_motion_m": float, "stop_patience": int, "min_scan_s": float, "inference_steps": int,
+                "n_exec": int},
     "vs": {"servo_gain": float, "neck_length_m": float, "speed_m_s": float, "force_n": float, "settle_s": float},
 }  # fmt: skip
 
@@ -82,9 +84,10 @@ def tune_setting(policy: str, setting: str, values: list[float], count: int, tri
         stored.write_text(json.dumps(document, indent=2) + "\n")
     else:
         document = torch.load(stored, map_location="cpu", weights_only=True)
+        record["weights_sha256"] = weights_sha256(document)  # the weights it was chosen for
         document["inference"] = {**document.get("inference", {}), setting: best}
         document["metadata"]["tuning"] = [*document["metadata"].get("tuning", []), record]  # in the order chosen
-        torch.save(document, stored)
+        write_checkpoint(stored, document)
         from ultradp.train.policy import write_policy_card
 
         write_policy_card(stored)

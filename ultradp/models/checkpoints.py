@@ -1,8 +1,9 @@
-"""Reading the project's checkpoint files: one place that turns a missing, corrupt or foreign
-file into an error that names it."""
+"""Reading and writing the project's checkpoint files: one place that turns a missing, corrupt
+or foreign file into an error that names it, and one that replaces a file only whole."""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any
 
@@ -21,3 +22,13 @@ def read_checkpoint(path: Path, expected_format: str, kind: str, error: type[Exc
     if not isinstance(document, dict) or document.get("format") != expected_format:
         raise error(f"{path} is not a {kind} checkpoint (format {expected_format!r})")
     return document
+
+
+def write_checkpoint(path: Path, document: dict[str, Any]) -> Path:
+    """Write ``document`` to ``path`` through a temporary file beside it: a reader (or a crash)
+    sees the old file or the new one, never half of either."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_name(f".{path.name}.partial")
+    torch.save(document, partial)
+    os.replace(partial, path)
+    return path

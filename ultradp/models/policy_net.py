@@ -72,6 +72,14 @@ def ddim_scheduler(config: PolicyNetConfig) -> DDIMScheduler:
     return scheduler
 
 
+def weighted_mse(prediction: Tensor, target: Tensor, weight: Tensor | None) -> Tensor:
+    """Mean squared error of (B, horizon, D) tensors, each action counted by its weight (B, horizon)."""
+    if weight is None:
+        return F.mse_loss(prediction, target)
+    squared = ((prediction - target) ** 2).mean(dim=-1)
+    return (squared * weight).sum() / weight.sum().clamp_min(1.0)
+
+
 class PolicyNet(nn.Module):
     def __init__(self, config: PolicyNetConfig):
         super().__init__()
@@ -91,15 +99,18 @@ class PolicyNet(nn.Module):
             )  # fmt: skip
 
     def forward(self, batch: dict[str, Tensor], scheduler: DDPMScheduler | None, generator: torch.Generator) -> Tensor:
-        """The training loss of one batch (``action`` normalised, B × horizon × 15)."""
+        """The training loss of one batch (``action`` normalised, B × horizon × 15): the mean
+        squared error over the actions that ``action_weight`` (B × horizon, if given) keeps."""
         cond = self.encoder(batch)
         target = batch["action"]
+        weight = batch.get("action_weight")
         if self.config.kind == "bc":
-            return F.mse_loss(self.regress(cond), target)
+            return weighted_mse(self.regress(cond), target, weight)
         noise = torch.randn(target.shape, generator=generator)
         k = torch.randint(0, self.config.train_steps, (target.shape[0],), generator=generator)
         noisy = scheduler.add_noise(target, noise, k)
-        return F.mse_loss(self.denoiser(noisy, k, cond), noise if self.config.prediction == "epsilon" else target)
+        goal = noise if self.config.prediction == "epsilon" else target
+        return weighted_mse(self.denoiser(noisy, k, cond), goal, weight)
 
     def regress(self, cond: Tensor) -> Tensor:
         return self.regressor(cond).view(-1, self.config.horizon, ACTION_DIM)

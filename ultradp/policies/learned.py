@@ -27,13 +27,10 @@ therefore the fraction of the centring motion that guidance adds to a chunk's ex
 lateral motion, whatever the sampler and its number of steps.
 Guidance is off when the detector finds no artery, and for ``guidance = False`` (the ablation).
 
-**Stopping** (brief §2, from the policy's own outputs): demonstrations end at the
-bifurcation, and the training windows past an episode's end hold still, so a policy that has
-reached the end predicts no advance. ``done`` when the predicted chunk's total translation
-along the neck and the probe axis (x and z of the probe frame; the lateral y is left out, as
-it carries the centring guidance adds) stays below ``stop_motion_m`` for ``stop_patience``
-consecutive queries, once ``min_scan_s`` of simulated time have passed since the probe
-touched the skin (F_z above ``contact_n``).
+**Stopping** (:mod:`ultradp.policies.stopping`): with ``stop_rule = "detector"`` (the default)
+the landmark network's bifurcation heads read every frame the policy is shown, once, from the
+same feature maps; the scan is done once enough consecutive frames show the bifurcation.
+``stop_rule = "advance"`` is the earlier rule on the predicted chunk's advance.
 
 A chunk that comes out non-finite is never handed on: the policy returns no actions, which
 the loop treats as a refused chunk (a hold).
@@ -44,7 +41,7 @@ from __future__ import annotations
 import hashlib
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import numpy as np
 import torch
@@ -52,10 +49,17 @@ import torch
 from ultradp.data.sequences import AffineNormalizer
 from ultradp.data.training import CONTACT_N, make_normalizers
 from ultradp.documents import StrictModel, bounded
-from ultradp.models.checkpoints import read_checkpoint
-from ultradp.models.landmark import SHIPPED_WEIGHTS, frames_tensor, load_checkpoint
+from ultradp.models.checkpoints import read_checkpoint, write_checkpoint
+from ultradp.models.landmark import (
+    SHIPPED_WEIGHTS,
+    LandmarkNet,
+    artery_detector_sha256,
+    frames_tensor,
+    load_checkpoint,
+)
 from ultradp.models.policy_net import PolicyNet, ddim_scheduler
 from ultradp.policies.base import PolicyOutput
+from ultradp.policies.stopping import AdvanceStop, BifurcationStop
 from ultradp.robot_description import TOOL
 from ultradp.sim.env import Observation
 
@@ -73,24 +77,54 @@ class InferenceConfig(StrictModel):
     kappa: Annotated[float, bounded(0.0, 2.0, "", "fraction of Δy* guidance adds per executed chunk")] = 0.5
     inference_steps: Annotated[int, bounded(1, 100, "steps", "DDIM steps (None: the recipe's)")] | None = None
     n_exec: Annotated[int, bounded(1, 16, "steps", "actions executed per chunk (None: the recipe's)")] | None = None
-    stop_motion_m: Annotated[float, bounded(0.0, 0.05, "m", "chunk advance (x, z) counted as still")] = 0.002
-    stop_patience: Annotated[int, bounded(1, 20, "queries", "consecutive still chunks that end the scan")] = 3
-    min_scan_s: Annotated[float, bounded(0.0, 60.0, "s", "no stop before this long in contact")] = 8.0
+    stop_rule: Literal["detector", "advance"] = "detector"  # ultradp.policies.stopping
+    stop_probability: Annotated[float, bounded(0.0, 1.0, "", "bifurcation-in-view probability that counts")] = 0.5
+    stop_offset_m: Annotated[float, bounded(-0.015, 0.015, "m", "regressed offset that counts (0.015: never)")] = 0.015
+    stop_frames: Annotated[int, bounded(1, 50, "frames", "consecutive frames at the bifurcation that end the scan")] = 3
+    stop_motion_m: Annotated[float, bounded(0.0, 0.05, "m", "chunk advance (x, z) counted as still (advance)")] = 0.002
+    stop_patience: Annotated[int, bounded(1, 20, "queries", "consecutive still chunks that end it (advance)")] = 3
+    min_scan_s: Annotated[float, bounded(0.0, 60.0, "s", "no stop before this long in contact")] = 2.0
     contact_n: Annotated[float, bounded(0.0, 5.0, "N", "F_z that counts as touching the skin")] = CONTACT_N
 
 
-def load_policy_checkpoint(path: str | Path) -> tuple[PolicyNet, dict, dict[str, AffineNormalizer]]:
-    """The network (fp32, eval), the checkpoint document and the normalisers; every mismatch
-    is a :class:`CheckpointError` that says what."""
+def weights_sha256(document: dict) -> str:
+    """The sha256 of a policy checkpoint's weights (its ``state_dict``, as stored): unchanged by
+    the inference settings, the tuning records or the model card written into the same file."""
+    digest = hashlib.sha256()
+    for key, value in sorted(document["state_dict"].items()):
+        digest.update(key.encode())
+        digest.update(value.contiguous().numpy().tobytes())
+    return digest.hexdigest()
+
+
+def settings_origin(document: dict) -> dict[str, str]:
+    """Per stored inference setting: ``tuned`` when the latest ``ultradp tune`` record for it was
+    made with these very weights (``weights_sha256``), else ``inherited`` (taken over from
+    another checkpoint, or tuned on other weights)."""
+    own = weights_sha256(document)
+    latest = {r["setting"]: r for r in document["metadata"].get("tuning", [])}
+    return {setting: "tuned" if latest.get(setting, {}).get("weights_sha256") == own else "inherited"
+            for setting in document.get("inference", {})}  # fmt: skip
+
+
+def load_policy_checkpoint(path: str | Path) -> tuple[PolicyNet, dict, dict[str, AffineNormalizer], LandmarkNet]:
+    """The network (fp32, eval), the checkpoint document, the normalisers and the landmark
+    network it reads; every mismatch is a :class:`CheckpointError` that says what."""
     from ultradp.train.policy import POLICY_FORMAT, TrainConfig, build_net
 
     path = Path(path)
     document = read_checkpoint(path, POLICY_FORMAT, "policy", CheckpointError)
     config = TrainConfig.from_dict(document["config"], source=f"the recipe in {path.name}")
-    landmark = Path(config.landmark_weights) if config.landmark_weights else SHIPPED_WEIGHTS
-    if config.net.use_us and hashlib.sha256(landmark.read_bytes()).hexdigest() != document["landmark_sha256"]:
-        raise CheckpointError(f"{path} was trained on other landmark weights than {landmark}")
-    net = build_net(config)
+    landmark_file = Path(config.landmark_weights) if config.landmark_weights else SHIPPED_WEIGHTS
+    landmark, _ = load_checkpoint(landmark_file)
+    if config.net.use_us:  # its frozen trunk, and guidance's artery heads, are the landmark network's
+        expected = document.get("landmark_artery_sha256")
+        if expected is None:
+            raise CheckpointError(f"{path} does not name the landmark trunk it was trained on "
+                                  "(landmark_artery_sha256); retrain it")  # fmt: skip
+        if artery_detector_sha256(landmark) != expected:
+            raise CheckpointError(f"{path} was trained on another landmark trunk than the one in {landmark_file}")
+    net = build_net(config, landmark)
     state = {k: v.float() if v.is_floating_point() else v for k, v in document["state_dict"].items()}
     try:
         missing, unexpected = net.load_state_dict(state, strict=False)
@@ -105,7 +139,7 @@ def load_policy_checkpoint(path: str | Path) -> tuple[PolicyNet, dict, dict[str,
         normalizers = make_normalizers(document["normalization"])
     except KeyError as error:  # a checkpoint from before actions were standardised (decision 26)
         raise CheckpointError(f"{path} lacks the normalisation statistic {error}; retrain it") from None
-    return net.eval(), document, normalizers
+    return net.eval(), document, normalizers, landmark
 
 
 def calibrate_guidance(checkpoint: Path, samples: list[dict[str, torch.Tensor]]) -> float:
@@ -121,7 +155,7 @@ def calibrate_guidance(checkpoint: Path, samples: list[dict[str, torch.Tensor]])
     document = torch.load(checkpoint, map_location="cpu", weights_only=True)
     document["guidance_gain"] = 1.0 / fraction if fraction > 0.05 else 1.0
     document["metadata"]["guidance_realized_fraction"] = fraction
-    torch.save(document, checkpoint)
+    write_checkpoint(checkpoint, document)
     return fraction
 
 
@@ -136,7 +170,7 @@ class LearnedPolicy:
         on the validation population by ``ultradp tune``, else the defaults)."""
         if threads:
             torch.set_num_threads(threads)
-        self.net, document, self.normalizers = load_policy_checkpoint(checkpoint)
+        self.net, document, self.normalizers, self.landmark = load_policy_checkpoint(checkpoint)
         self.checkpoint = Path(checkpoint)
         self.checkpoint_hash = hashlib.sha256(self.checkpoint.read_bytes()).hexdigest()
         self.recipe = document["config"]
@@ -144,9 +178,9 @@ class LearnedPolicy:
         self.inference = InferenceConfig.from_dict({**document.get("inference", {}), **(overrides or {})},
                                                    source=f"inference settings of {self.checkpoint.name}")  # fmt: skip
         self.name = name or self.recipe["name"]
+        # Settings chosen on validation for other weights are flagged, with every scan's record (docs/policy.md).
+        self.inherited_settings = sorted(k for k, v in settings_origin(document).items() if v != "tuned")
         self.n_exec = self.inference.n_exec or self.config.n_exec
-        landmark_path = self.recipe.get("landmark_weights") or SHIPPED_WEIGHTS
-        self.landmark, _ = load_checkpoint(landmark_path)
         self.scheduler = ddim_scheduler(self.config.model_copy(
             update={"inference_steps": self.inference.inference_steps or self.config.inference_steps}))  # fmt: skip
         self.guidance_gain = float(document.get("guidance_gain", 1.0))
@@ -157,7 +191,10 @@ class LearnedPolicy:
     def reset(self, seed: int | None) -> None:
         self.generator = torch.Generator().manual_seed(0 if seed is None else int(seed))
         self._features: dict[float, torch.Tensor] = {}
-        self._still, self._contact_t = 0, None
+        i = self.inference
+        self.bifurcation_stop = BifurcationStop(i.stop_probability, i.stop_offset_m, i.stop_frames, i.min_scan_s,
+                                                i.contact_n)  # fmt: skip
+        self.advance_stop = AdvanceStop(i.stop_motion_m, i.stop_patience, i.min_scan_s, i.contact_n)
         self.last_diagnostics: dict = {}
 
     # ------------------------------------------------------------------ observations
@@ -171,14 +208,24 @@ class LearnedPolicy:
             raise ValueError(f"observation field 'rgbd' has shape {np.asarray(obs.rgbd).shape}, expected H × W × 4")
 
     @torch.inference_mode()
-    def _us_maps(self, window: list[Observation]) -> torch.Tensor:
-        fresh = [o for o in window if o.t not in self._features]
+    def _feature_maps(self, observations: list[Observation]) -> torch.Tensor:
+        """The landmark trunk's maps of these frames, each computed once while it is needed."""
+        fresh = {o.t: o for o in observations if o.t not in self._features}
         if fresh:
-            maps = self.landmark.features(frames_tensor(np.stack([o.us for o in fresh])))
-            for o, m in zip(fresh, maps, strict=True):
-                self._features[o.t] = m
-        self._features = {o.t: self._features[o.t] for o in window}
-        return torch.stack([self._features[o.t] for o in window])
+            maps = self.landmark.features(frames_tensor(np.stack([o.us for o in fresh.values()])))
+            self._features.update(zip(fresh, maps, strict=True))
+        return torch.stack([self._features[o.t] for o in observations])
+
+    def _read_bifurcation(self, history: Sequence[Observation]) -> bool:
+        """Feed the stop every frame shown since the last query; whether the scan is over."""
+        unread = [history[i] for i in self.bifurcation_stop.unread([o.t for o in history])]
+        if not unread:
+            return self.bifurcation_stop.done
+        logit, offset = self.landmark.read_bifurcation(self._feature_maps(unread))
+        for o, p, d in zip(unread, torch.sigmoid(logit).tolist(), offset.tolist(), strict=True):
+            self.bifurcation_stop.update(o.t, float(o.wrench[2]), p, d)
+        self.last_diagnostics |= {"bifurcation_probability": p, "bifurcation_offset_m": d}
+        return self.bifurcation_stop.done
 
     def _batch(self, window: list[Observation]) -> dict[str, torch.Tensor]:
         n = self.normalizers
@@ -188,7 +235,7 @@ class LearnedPolicy:
             "rgbd": torch.from_numpy(np.stack([o.rgbd for o in window]).transpose(0, 3, 1, 2).astype(np.float32)),
         }
         if self.config.use_us:
-            batch["us_features"] = self._us_maps(window)
+            batch["us_features"] = self._feature_maps(window)
         return {k: v[None] for k, v in batch.items()}
 
     # ------------------------------------------------------------------ acting
@@ -198,10 +245,14 @@ class LearnedPolicy:
         self._check(latest)
         window = list(history[-self.config.n_obs :])
         window = [window[0]] * (self.config.n_obs - len(window)) + window
+        self.last_diagnostics = {}
+        detected_stop = self.inference.stop_rule == "detector" and self._read_bifurcation(history)
+        self._features = {o.t: self._features[o.t] for o in window if o.t in self._features}
+        if detected_stop:
+            self.last_diagnostics["stop"] = "bifurcation"
+            return PolicyOutput(None, done=True)
         batch = self._batch(window)
-        maps = batch["us_features"][0, -1:] if "us_features" in batch else \
-            self.landmark.features(frames_tensor(latest.us))  # fmt: skip
-        logit, fraction = self.landmark.read_heads(maps)
+        logit, fraction = self.landmark.read_heads(self._feature_maps([latest]))
         found = bool(torch.sigmoid(logit)[0] >= 0.5)
         column = float(fraction[0]) * (self.width - 1) if found else None
         cond = self.net.encoder(batch)
@@ -214,11 +265,13 @@ class LearnedPolicy:
                 shift_m = self.inference.kappa * self.spacing_m * (column - (self.width - 1) / 2)
             chunk = self.denoise(cond, self.guidance_gain * shift_m / self.n_exec if guide else 0.0)[0]
         actions = self.normalizers["action"].unnormalize(chunk.double().numpy())
-        self.last_diagnostics = {"landmark_found": found, "landmark_column": column, "guidance_shift_m": shift_m}
+        self.last_diagnostics |= {"landmark_found": found, "landmark_column": column, "guidance_shift_m": shift_m}
         if not np.all(np.isfinite(actions)):
             self.last_diagnostics["refused"] = "non-finite chunk"
             return PolicyOutput(None)
-        return PolicyOutput(actions, done=self._stop(latest, actions))
+        advance_stop = self.inference.stop_rule == "advance" and \
+            self.advance_stop.update(latest.t, float(latest.wrench[2]), actions)  # fmt: skip
+        return PolicyOutput(actions, done=advance_stop)
 
     def denoise(self, cond: torch.Tensor, lateral_per_action_m: float = 0.0) -> torch.Tensor:
         """DDIM from noise to a normalised chunk (1 × H × 15), each action's lateral
@@ -255,11 +308,3 @@ class LearnedPolicy:
                 pair.append(chunk[:, : self.n_exec, LATERAL].sum(axis=1))
             added.append(pair[1] - pair[0])
         return float(np.mean(added) / lateral_m)
-
-    def _stop(self, latest: Observation, actions: np.ndarray) -> bool:
-        if self._contact_t is None and latest.wrench[2] > self.inference.contact_n:
-            self._contact_t = latest.t
-        motion = float(np.linalg.norm(actions[:, [0, 2]].sum(axis=0)))  # advance: probe x and z, not lateral y
-        self._still = self._still + 1 if motion < self.inference.stop_motion_m else 0
-        in_contact_s = latest.t - self._contact_t if self._contact_t is not None else 0.0
-        return in_contact_s >= self.inference.min_scan_s and self._still >= self.inference.stop_patience

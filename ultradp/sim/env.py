@@ -1,8 +1,9 @@
 """The scan environment: scene, controller, safety monitor and action execution in one loop.
 
 ``ScanEnv(subject, config)``; ``reset(seed)`` builds the trial's scene, puts the probe at its
-home pose (``start_gap_m`` above the skin of the subject's *nominal* start point, so the true
-gap varies with the trial's placement) and returns the first :class:`Observation`.
+home pose (``start_gap_m`` above the skin of the start point: on the subject as it lies, with an
+operator's bounded positioning error, or blind, on its nominal placement; :class:`StartPlacement`)
+and returns the first :class:`Observation`.
 ``submit(actions)`` hands it a policy's chunk (chained from the pose measured now);
 ``step()`` runs 100 physics and control steps (Δt = 0.1 s) and returns the next observation.
 ``finish(reason)`` ends the scan with a retract, and so does every safety trip that demands
@@ -29,7 +30,7 @@ from ultradp.control.controller import ControllerGains, ControlMode, HybridForce
 from ultradp.control.robot_model import RobotModel
 from ultradp.control.safety import SafetyEvent, SafetyLimits, SafetyMonitor
 from ultradp.documents import DocumentError, StrictModel, bounded
-from ultradp.geometry import pose9_from_transform
+from ultradp.geometry import pose9_from_transform, rot_z
 from ultradp.robot_description import TOOL, scanning_robot_urdf
 from ultradp.sim.body import NeckSurface
 from ultradp.sim.hand import HandConfig, hand_wrench
@@ -41,6 +42,31 @@ STEPS_PER_OBSERVATION = int(round(OBSERVATION_DT_S / TIMESTEP_S))
 
 class ConfigError(DocumentError):
     """A configuration document failed validation."""
+
+
+class StartPlacement(StrictModel):
+    """Where the probe waits before a scan (docs/control.md, "The start").
+
+    ``placed`` (the default, every policy alike): as an operator places it, above the start
+    point of the subject as it lies on the table, off by a positioning error drawn uniformly
+    per trial within ± ``along_error_m`` along the neck, ± ``across_error_m`` across it (the
+    probe's +y) and ± ``yaw_error_rad`` about the probe axis. ``blind``: above the start point of
+    the subject's *nominal* placement, so the trial's placement (±30 mm along the table by
+    default) is unknown to the start: the harder protocol."""
+
+    mode: Literal["placed", "blind"] = "placed"
+    along_error_m: Annotated[float, bounded(0.0, 0.02, "m", "positioning error along the neck (uniform ±)")] = 0.005
+    across_error_m: Annotated[float, bounded(0.0, 0.02, "m", "positioning error across the neck (uniform ±)")] = 0.003
+    yaw_error_rad: Annotated[float, bounded(0.0, 0.35, "rad", "positioning error about the probe axis (uniform ±)")] = (
+        0.087
+    )
+
+    def error(self, seed: int | None) -> tuple[float, float, float]:
+        """The trial's positioning error (along m, across m, yaw rad); none for ``seed=None``."""
+        if seed is None:
+            return 0.0, 0.0, 0.0
+        u = np.random.default_rng(np.random.SeedSequence([0x57A7, seed])).uniform(-1.0, 1.0, size=3)
+        return float(u[0] * self.along_error_m), float(u[1] * self.across_error_m), float(u[2] * self.yaw_error_rad)
 
 
 class EnvConfig(StrictModel):
@@ -57,11 +83,11 @@ class EnvConfig(StrictModel):
     n_exec: Annotated[int, bounded(1, 16, "actions", "actions executed per chunk")] = 4
     horizon: Annotated[int, bounded(1, 64, "actions", "actions per chunk (H)")] = 16
     max_duration_s: Annotated[float, bounded(1.0, 300.0, "s", "a scan still running then ends as did_not_stop")] = 90.0
-    # Above the nominal clavicle by as much as the placement's default spread along the table
-    # (jitter_y_m, uniform ±30 mm): a placement toward the head leaves the start close above the
-    # chest (13 mm for unseen-f1, seed 2), where the descending probe's housing can touch it
-    # (docs/results-discussion.md).
-    start_height_m: Annotated[float, bounded(0.0, 0.06, "m", "nominal start point above the clavicle")] = 0.03
+    start: StartPlacement = StartPlacement()
+    # A blind start lies above the nominal clavicle by as much as the placement's default spread
+    # along the table (jitter_y_m, uniform ±30 mm): a placement toward the head leaves it close above
+    # the chest (13 mm for unseen-f1, seed 2), where the descending probe's housing can touch it.
+    start_height_m: Annotated[float, bounded(0.0, 0.06, "m", "start point above the clavicle")] = 0.03
     start_gap_m: Annotated[float, bounded(0.005, 0.08, "m", "home pose above the skin at the start point")] = 0.03
     reference_lowpass_s: Annotated[float, bounded(0.005, 0.5, "s", "time constant of the reference filter")] = 0.05
     trace_decimation: Annotated[int, bounded(1, 100, "steps", "controller trace every N ms")] = 10
@@ -143,11 +169,18 @@ class ScanEnv:
 
     # ------------------------------------------------------------------ lifecycle
     def home_pose(self) -> np.ndarray:
-        """The probe's home pose: above the nominal start point of the nominal placement."""
-        scene = self.scene
-        nominal = NeckSurface(scene.body, subject_pose_in_world(self.subject.placement.sample(None), scene.body))
-        start = nominal.probe_pose(self.config.start_height_m, scene.scan_line_angle_rad, -self.config.start_gap_m)
-        return start
+        """The probe's home pose (4×4, world): ``start_gap_m`` above the start point of the
+        subject as it lies, with the trial's positioning error, or of its nominal placement
+        (:class:`StartPlacement`)."""
+        scene, cfg = self.scene, self.config
+        if cfg.start.mode == "blind":
+            nominal = NeckSurface(scene.body, subject_pose_in_world(self.subject.placement.sample(None), scene.body))
+            return nominal.probe_pose(cfg.start_height_m, scene.scan_line_angle_rad, -cfg.start_gap_m)
+        along, across, yaw = cfg.start.error(self.seed)
+        pose = scene.neck.probe_pose(cfg.start_height_m + along, scene.scan_line_angle_rad, -cfg.start_gap_m)
+        pose[:3, 3] += pose[:3, 1] * across
+        pose[:3, :3] = pose[:3, :3] @ rot_z(yaw)
+        return pose
 
     def reset(self, seed: int | None) -> Observation:
         """A new trial: the scene of ``seed``, the probe at its home pose, time 0."""

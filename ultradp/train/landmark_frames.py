@@ -8,7 +8,9 @@ show (the fractions are the defaults of :class:`FrameMix`):
 - **beside it** (30 %): 16–40 mm across the CCA to either side, so the image shows the IJV,
   the thyroid, the trachea or muscle, and the CCA at most at an edge or not at all;
 - **poor contact** (15 %): placed as "on the artery" but lifted off the skin, touching lightly
-  (0.05–0.4 N) or rolled 8–20°, so part or all of the array is out of contact.
+  (0.05–0.4 N) or rolled 8–20°, so part or all of the array is out of contact;
+- **near the bifurcation** (0 % by default; the bifurcation heads' extra frames): as "on the
+  artery" but within ``NEAR_BIFURCATION_M`` of the bifurcation along the CCA, both sides.
 
 A frame's time is random in [0, 30] s, so pulsation, breathing and head motion vary.
 
@@ -16,18 +18,22 @@ Labels (``ultradp.sim.truth``): ``present`` when the CCA's centre is in the imag
 (``FrameTruth.cca_in_image``: in the image's width and depth, at most 10 mm past the
 bifurcation) **and** the array couples sound at its column (coupling ≥ 0.5, as
 ``ultrasound.column_coupling``): an artery under a lifted element is not visible. ``column``
-is the centre's image column (NaN when absent).
+is the centre's image column (NaN when absent). ``bifurcation`` when the tissue map shows two
+separate arterial lumens (``FrameTruth.bifurcation_in_view``) and the array couples sound over
+the arterial columns (mean coupling ≥ 0.5); ``offset`` is the plane's signed distance along the
+CCA to the bifurcation (m; ``FrameTruth.bifurcation_offset_m``), whatever the image shows.
 
-Frames are written to a zarr group (``ultradp.landmark-frames/1``): ``image`` (N × H × W
-uint8), ``present``, ``column``, ``coupling``, ``force_n``, ``contact_fraction``, ``kind``
-(0 on, 1 beside, 2 poor) and ``subject`` (index into the ``subjects`` attribute).
+Frames are written to a zarr group (``ultradp.landmark-frames/2``): ``image`` (N × H × W
+uint8), ``present``, ``column``, ``bifurcation``, ``offset``, ``coupling``, ``force_n``,
+``contact_fraction``, ``kind`` (0 on, 1 beside, 2 poor, 3 near the bifurcation) and ``subject``
+(index into the ``subjects`` attribute).
 """
 
 from __future__ import annotations
 
 import multiprocessing
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -38,11 +44,12 @@ from ultradp.sim.population import load_population
 from ultradp.sim.scene import Scene, SceneConfig
 from ultradp.sim.subject import Subject
 from ultradp.sim.truth import frame_truth
-from ultradp.sim.ultrasound import UltrasoundConfig, column_coupling
+from ultradp.sim.ultrasound import ARTERY, UltrasoundConfig, column_coupling
 
-SCHEMA = "ultradp.landmark-frames/1"
-KINDS = ("on", "beside", "poor")
+SCHEMA = "ultradp.landmark-frames/2"  # /1 had no bifurcation labels
+KINDS = ("on", "beside", "poor", "near")
 VISIBLE_COUPLING = 0.5
+NEAR_BIFURCATION_M = 0.025  # "near the bifurcation" frames lie this far below to this far past it
 
 
 @dataclass(frozen=True)
@@ -50,6 +57,11 @@ class FrameMix:
     on: float = 0.55
     beside: float = 0.30
     poor: float = 0.15
+    near: float = 0.0
+
+    def probabilities(self) -> list[float]:
+        """The kinds' probabilities (a mix without "near" frames draws exactly as before it existed)."""
+        return [self.on, self.beside, self.poor] + ([self.near] if self.near else [])
 
 
 @dataclass(frozen=True)
@@ -62,6 +74,7 @@ class FrameSet:
     per_subject: int
     seed: int
     size_px: int = 128
+    mix: FrameMix = FrameMix()
 
 
 def _force_pose(scene: Scene, base: np.ndarray, force_n: float) -> np.ndarray:
@@ -85,6 +98,10 @@ def _placement(scene: Scene, rng: np.random.Generator, kind: int) -> tuple[np.nd
     if kind == 1:
         along = rng.uniform(0.0, s.neck_length_m - 0.01)
         lateral = rng.choice([-1.0, 1.0]) * rng.uniform(0.016, 0.040)
+    elif kind == 3:
+        bifurcation = scene.anatomy.bifurcation_s_m
+        along = rng.uniform(bifurcation - NEAR_BIFURCATION_M, min(bifurcation + NEAR_BIFURCATION_M, top))
+        lateral = rng.uniform(-0.012, 0.012)
     else:
         along = rng.uniform(-0.005, top)
         lateral = rng.uniform(-0.012, 0.012)
@@ -110,8 +127,10 @@ def subject_frames(subject: Subject, n: int, seed: int, size_px: int = 128, mix:
     rng = np.random.default_rng(np.random.SeedSequence([0x1A4D, seed]))
     cfg = config.ultrasound
     zero = np.zeros(3)
-    out = {k: [] for k in ("image", "present", "column", "coupling", "force_n", "contact_fraction", "kind")}
-    kinds = rng.choice(3, size=n, p=[mix.on, mix.beside, mix.poor])
+    out = {k: [] for k in ("image", "present", "column", "bifurcation", "offset", "coupling", "force_n",
+                           "contact_fraction", "kind")}  # fmt: skip
+    p = mix.probabilities()
+    kinds = rng.choice(len(p), size=n, p=p)
     for kind in kinds:
         base, force = _placement(scene, rng, int(kind))
         if force > 0:
@@ -127,21 +146,25 @@ def subject_frames(subject: Subject, n: int, seed: int, size_px: int = 128, mix:
         coupling = column_coupling(contact, cfg.width_px)
         at = float(coupling[int(round(truth.cca_column))]) if truth.cca_in_image else 0.0
         present = truth.cca_in_image and at >= VISIBLE_COUPLING
+        arterial = np.any(labels == ARTERY, axis=0)
+        bifurcation = truth.bifurcation_in_view and float(coupling[arterial].mean()) >= VISIBLE_COUPLING
         out["image"].append(image)
         out["present"].append(present)
         out["column"].append(truth.cca_column if present else np.nan)
+        out["bifurcation"].append(bifurcation)
+        out["offset"].append(truth.bifurcation_offset_m)
         out["coupling"].append(at)
         out["force_n"].append(float(contact.wrench_probe[2]))
         out["contact_fraction"].append(contact.contact_fraction)
         out["kind"].append(int(kind))
     scene.close()
-    dtypes = {"image": np.uint8, "present": bool, "kind": np.int8}
+    dtypes = {"image": np.uint8, "present": bool, "bifurcation": bool, "kind": np.int8}
     return {k: np.asarray(v, dtype=dtypes.get(k, np.float32)) for k, v in out.items()}
 
 
-def _job(args: tuple[dict, int, int, int]) -> dict:
-    document, n, seed, size_px = args
-    return subject_frames(Subject.from_dict(document), n, seed, size_px)
+def _job(args: tuple[dict, int, int, int, FrameMix]) -> dict:
+    document, n, seed, size_px, mix = args
+    return subject_frames(Subject.from_dict(document), n, seed, size_px, mix)
 
 
 def generate_frames(frame_set: FrameSet, out: Path, workers: int = 2, overwrite: bool = False) -> zarr.Group:
@@ -151,10 +174,10 @@ def generate_frames(frame_set: FrameSet, out: Path, workers: int = 2, overwrite:
     population = load_population(frame_set.population)
     population = population.model_copy(update={"size": max(population.size, frame_set.first + frame_set.subjects)})
     subjects = [population.sample(frame_set.first + i) for i in range(frame_set.subjects)]
-    jobs = [(s.model_dump(), frame_set.per_subject, frame_set.seed * 100_000 + i, frame_set.size_px)
+    jobs = [(s.model_dump(), frame_set.per_subject, frame_set.seed * 100_000 + i, frame_set.size_px, frame_set.mix)
             for i, s in enumerate(subjects)]  # fmt: skip
     group = zarr.open_group(str(out), mode="w")
-    group.attrs.put({"schema": SCHEMA, "frame_set": frame_set.__dict__, "subjects": [s.id for s in subjects],
+    group.attrs.put({"schema": SCHEMA, "frame_set": frame_set_key(frame_set), "subjects": [s.id for s in subjects],
                      "complete": False})  # fmt: skip
     arrays = None
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
@@ -178,4 +201,10 @@ def open_frames(path: Path) -> dict[str, np.ndarray]:
         raise ValueError(f"{path} holds something else (schema {group.attrs.get('schema')!r}, expected {SCHEMA!r})")
     if not group.attrs.get("complete"):
         raise ValueError(f"the frame set at {path} is incomplete (its writer stopped); generate it again")
-    return {k: group[k][:] for k in ("image", "present", "column", "subject", "kind", "force_n")}
+    return {k: group[k][:] for k in ("image", "present", "column", "bifurcation", "offset", "subject", "kind",
+                                     "force_n")}  # fmt: skip
+
+
+def frame_set_key(frame_set: FrameSet) -> dict:
+    """The frame set as a JSON-able document (its cache key)."""
+    return {**frame_set.__dict__, "mix": asdict(frame_set.mix)}

@@ -28,7 +28,7 @@ import os
 import platform
 import time
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import numpy as np
 import torch
@@ -40,9 +40,16 @@ from torch.utils.data import DataLoader, DistributedSampler
 
 import ultradp
 from ultradp.data.store import ReplayBuffer
-from ultradp.data.training import DemonstrationDataset, WeightedEpochSampler, split_episodes
+from ultradp.data.training import DemonstrationDataset, WeightedEpochSampler, passed_episodes, split_episodes
 from ultradp.documents import StrictModel, bounded
-from ultradp.models.landmark import SHIPPED_WEIGHTS, frames_tensor, load_checkpoint
+from ultradp.models.checkpoints import write_checkpoint
+from ultradp.models.landmark import (
+    SHIPPED_WEIGHTS,
+    LandmarkNet,
+    artery_detector_sha256,
+    frames_tensor,
+    load_checkpoint,
+)
 from ultradp.models.policy_net import PolicyNet, PolicyNetConfig, ddpm_scheduler
 from ultradp.train.pretrain import git_commit
 
@@ -69,6 +76,11 @@ class TrainConfig(StrictModel):
     validation_batches: Annotated[int, bounded(1, 10000, "batches", "validation batches per epoch")] = 20
     augment: bool = True
     approach_weight: Annotated[float, bounded(1.0, 100.0, "", "draws of an approach sample per contact one")] = 1.0
+    # What the loss learns from (docs/policy.md); the defaults are what the checkpoints made before
+    # these fields were trained with, the shipped recipes set the current choices.
+    force_label: Literal["measured", "commanded"] = "measured"  # the action's F_z
+    demonstrations: Literal["passed", "all"] = "all"  # every episode, or those the judge passed
+    lapse_mask_s: Annotated[float, bounded(0.0, 5.0, "s", "no loss on actions this long after a logged lapse")] = 0.0
     workers: Annotated[int, bounded(0, 64, "processes", "loader workers")] = 2
     seed: Annotated[int, Field(ge=0)] = 0
 
@@ -93,11 +105,11 @@ def cache_us_features(store_path: Path, landmark_weights: Path, batch: int = 256
     """The frozen trunk's feature maps of every stored B-mode frame (fp16, memory-mapped),
     computed once and kept in ``<dataset>/features/``."""
     store = ReplayBuffer.open(store_path)
-    digest = file_sha256(landmark_weights)[:12]
+    net, _ = load_checkpoint(landmark_weights)
+    digest = artery_detector_sha256(net)[:12]  # the trunk's: the bifurcation heads change no feature
     path = store_path.parent / "features" / f"us-{digest}-{store.n_rows}.npy"
     if path.is_file():
         return np.load(path, mmap_mode="r")
-    net, _ = load_checkpoint(landmark_weights)
     cfg = net.config
     shape = (store.n_rows, net.trunk.out_channels, cfg.image_height_px // 32, cfg.image_width_px // 32)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -121,11 +133,12 @@ def _distributed() -> tuple[int, int]:
     return (dist.get_rank(), world) if world > 1 else (0, 1)
 
 
-def build_net(config: TrainConfig) -> PolicyNet:
-    """The recipe's network with the landmark trunk loaded into its ultrasound encoder."""
+def build_net(config: TrainConfig, landmark: LandmarkNet | None = None) -> PolicyNet:
+    """The recipe's network with the landmark trunk (``landmark``, else the recipe's landmark
+    network) loaded into its ultrasound encoder."""
     net = PolicyNet(config.net)
     if config.net.use_us:
-        landmark, _ = load_checkpoint(landmark_path(config))
+        landmark = landmark or load_checkpoint(landmark_path(config))[0]
         if landmark.config.width != config.net.us_width:
             raise ValueError(f"net.us_width = {config.net.us_width}, the landmark network's is {landmark.config.width}")
         net.encoder.us_trunk.load_state_dict(landmark.trunk.state_dict())
@@ -136,29 +149,25 @@ def landmark_path(config: TrainConfig) -> Path:
     return Path(config.landmark_weights) if config.landmark_weights else SHIPPED_WEIGHTS
 
 
-def export_policy(net: PolicyNet, config: TrainConfig, store: ReplayBuffer, path: Path, metadata: dict) -> Path:
+def export_policy(net: PolicyNet, config: TrainConfig, stats: dict, path: Path, metadata: dict) -> Path:
     """The deployable checkpoint: fp16 weights (without the frozen ultrasound trunk, which is
-    the landmark network's and is loaded from it), recipe, normalisation, landmark hash."""
+    the landmark network's and is loaded from it), recipe, the normalisation it was trained
+    with (``stats``: :attr:`DemonstrationDataset.statistics`), landmark hash."""
     frozen = config.net.use_us and config.net.freeze_us
     state = {
         k: v.detach().to(torch.float16) if v.is_floating_point() else v
         for k, v in net.state_dict().items()
         if not (frozen and k.startswith("encoder.us_trunk."))
     }
-    stats = store.normalization()
     document = {
         "format": POLICY_FORMAT,
         "config": config.model_dump(mode="json"),
         "state_dict": state,
         "normalization": {k: {s: v.tolist() for s, v in d.items()} for k, d in stats.items()},
-        "landmark_sha256": file_sha256(landmark_path(config)),
+        "landmark_artery_sha256": artery_detector_sha256(load_checkpoint(landmark_path(config))[0]),
         "metadata": metadata,
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    torch.save(document, tmp)
-    tmp.rename(path)
-    return path
+    return write_checkpoint(path, document)
 
 
 def _loader(data: DemonstrationDataset, config: TrainConfig, shuffle: bool, rank: int, world: int,
@@ -187,11 +196,20 @@ def train(config: TrainConfig, run_dir: Path, resume: bool = False, log=print, p
             dist.barrier()
             features = features if features is not None else cache_us_features(store_path, landmark_path(config))
     train_eps, val_eps = split_episodes(store.n_episodes, config.validation_fraction, config.seed)
+    if config.demonstrations == "passed":
+        train_eps, val_eps = passed_episodes(store, train_eps), passed_episodes(store, val_eps)
+        if not train_eps:
+            raise ValueError(f"no demonstration in {store_path} passed the judge; train with demonstrations='all'")
     n = config.net
     shapes = {"us": (128, 128)} if n.use_us and not n.freeze_us else {}
-    train_data = DemonstrationDataset(store_path, n.n_obs, n.horizon, train_eps, config.augment, shapes, features)
+    train_data = DemonstrationDataset(store_path, n.n_obs, n.horizon, train_eps, config.augment, shapes, features,
+                                      config.lapse_mask_s, config.force_label)  # fmt: skip
     val_data = (
-        DemonstrationDataset(store_path, n.n_obs, n.horizon, val_eps, False, shapes, features) if val_eps else None
+        DemonstrationDataset(
+            store_path, n.n_obs, n.horizon, val_eps, False, shapes, features, config.lapse_mask_s, config.force_label
+        )  # fmt: skip
+        if val_eps
+        else None
     )
     net = build_net(config)
     model = torch.nn.parallel.DistributedDataParallel(net) if world > 1 else net
@@ -275,7 +293,7 @@ def train(config: TrainConfig, run_dir: Path, resume: bool = False, log=print, p
                 "validation_episodes": val_eps, "train_rows": len(train_data), "history": history,
                 "parameters": sum(p.numel() for p in net.parameters()),
             }  # fmt: skip
-            export_policy(net, config, store, run_dir / "policy.pt", metadata)
+            export_policy(net, config, train_data.statistics, run_dir / "policy.pt", metadata)
         from ultradp.policies.learned import calibrate_guidance
 
         calibration = val_data if val_data is not None else train_data
@@ -301,37 +319,50 @@ def _guidance_lines(document: dict) -> list[str]:
     return lines
 
 
+def inherit_inference(document: dict, source: Path) -> dict:
+    """Give a checkpoint document the inference settings of the shipped checkpoint ``source``,
+    with where they came from (``metadata.inference_from``: its name, file hash and tuning
+    record); the settings count as inherited (``settings_origin``)."""
+    theirs = torch.load(source, map_location="cpu", weights_only=True)
+    document["inference"] = dict(theirs.get("inference", {}))
+    document["metadata"]["inference_from"] = {"checkpoint": source.name, "sha256": file_sha256(source),
+                                              "tuning": theirs["metadata"].get("tuning", [])}  # fmt: skip
+    return document
+
+
 def ship_checkpoint(run_checkpoint: Path, weights_dir: Path, inference_from: Path | None = None) -> Path:
     """Copy a run's exported checkpoint to ``weights_dir/<recipe name>.pt`` with its model card.
     ``inference_from``: a shipped checkpoint whose validated inference settings (and their
     tuning record) it takes over — an ablation runs as the model it ablates, nothing else changed."""
     document = torch.load(run_checkpoint, map_location="cpu", weights_only=True)
     if inference_from is not None:
-        source = torch.load(inference_from, map_location="cpu", weights_only=True)
-        document["inference"] = dict(source.get("inference", {}))
-        document["metadata"]["inference_from"] = {"checkpoint": inference_from.name,
-                                                  "sha256": file_sha256(inference_from),
-                                                  "tuning": source["metadata"].get("tuning", [])}  # fmt: skip
-    target = weights_dir / f"{document['config']['name']}.pt"
-    torch.save(document, target)
+        inherit_inference(document, inference_from)
+    target = write_checkpoint(weights_dir / f"{document['config']['name']}.pt", document)
     write_policy_card(target)
     return target
 
 
-def _tuning_lines(tuning: list[dict], inherited: dict | None = None) -> list[str]:
-    """The model card's account of ``ultradp tune`` (closed loop on the validation population)."""
+def _tuning_lines(document: dict) -> list[str]:
+    """The model card's account of ``ultradp tune`` (closed loop on the validation population)
+    and of the settings it did not choose for these weights."""
+    from ultradp.policies.learned import settings_origin, weights_sha256
+
+    m = document["metadata"]
+    own = weights_sha256(document)
+    tuning = [r for r in m.get("tuning", []) if r.get("weights_sha256") == own]
+    lines = ["## Validation (closed loop): inference settings", ""]
+    inherited = {k: document["inference"][k] for k, v in settings_origin(document).items() if v != "tuned"}
     if inherited:
-        return ["## Validation (closed loop)",
-                f"- Inference settings taken over from `{inherited['checkpoint']}` (sha256 "
-                f"{inherited['sha256'][:12]}…), chosen there by `ultradp tune` in "
-                f"{len(inherited['tuning'])} round(s); not tuned again for this checkpoint.", ""]  # fmt: skip
+        source = m.get("inference_from")
+        where = f"`{source['checkpoint']}` (sha256 {source['sha256'][:12]}…)" if source else "other weights"
+        lines += [f"- **Not chosen for these weights**: {', '.join(f'`{k}` = {v}' for k, v in inherited.items())}, "
+                  f"taken over from {where}.", ""]  # fmt: skip
     if not tuning:
-        return ["## Validation (closed loop)", "- Not tuned: the inference settings are the defaults.", ""]
-    lines = ["## Validation (closed loop): inference settings chosen by `ultradp tune`", ""]
+        return lines + ["- Not tuned for these weights: every other setting is the default.", ""]
     for record in tuning:
         setting = record["setting"]
         lines += [
-            f"### `{setting}` = {record['chosen']}",
+            f"### `{setting}` = {record['chosen']} (`ultradp tune`)",
             f"- {record['subjects']} subjects of the `{record['set']}` population × {record['trials']} trial(s), "
             f"paired seeds from {record['seed']}; the settings chosen above it in place.",
             "",
@@ -434,7 +465,7 @@ def write_policy_card(checkpoint: Path) -> Path:
         "",
         *([f"- Stopped {m['stopped']}.", ""] if m.get("stopped") else []),
         *(_guidance_lines(document) if net["kind"] == "diffusion" else []),
-        *_tuning_lines(m.get("tuning", []), m.get("inference_from")),
+        *_tuning_lines(document),
     ]
     path = checkpoint.with_suffix(".md")
     path.write_text("\n".join(lines))

@@ -4,13 +4,29 @@ Training frames come from subjects of the training population (indices from 0; t
 training subjects are its first 21), validation frames from the validation population (the
 only frames a recipe may be chosen on), evaluation frames from the unseen population, so no
 evaluated subject was seen. The schedule is fixed in :class:`PretrainConfig` (no checkpoint is
-chosen on evaluation frames): AdamW, linear warm-up then cosine decay, random horizontal flips
-(the column mirrored) and gain/contrast jitter. Loss: binary cross-entropy on presence plus a
-Huber loss (δ = 1 px) on the column of frames that show the CCA, in pixels / 8.
+chosen on evaluation frames).
+
+One run has two stages:
+
+1. **The artery detector** (:func:`train`): the trunk and the artery heads, end to end. AdamW,
+   linear warm-up then cosine decay, random horizontal flips (the column mirrored) and
+   gain/contrast jitter. Loss: binary cross-entropy on presence plus a Huber loss (δ = 1 px)
+   on the column of frames that show the CCA, in pixels / 8. ``artery_detector_from`` takes
+   this stage from an existing checkpoint instead, bit for bit, so the policies trained on
+   its trunk stay valid.
+2. **The bifurcation heads** (:func:`train_bifurcation`) on the frozen trunk: its feature maps
+   of the scan-mix frames and of frames near the bifurcation (both sides, ±25 mm) are
+   computed once, for ``augment_copies`` copies of each frame (the first as it is, the others
+   flipped and jittered as in stage 1). Loss: binary cross-entropy on "in view" plus a Huber
+   loss (δ = 1 mm) on the offset clipped to ±15 mm, in mm / 5, over frames that show the
+   artery or the bifurcation (where the image can tell).
 
 Metrics (:func:`evaluate`): presence accuracy at probability 0.5, ROC AUC of the presence
 probability, and the mean absolute column error (px at the frame's width) over frames that show
-the CCA, whatever the presence head says.
+the CCA, whatever the presence head says; bifurcation accuracy at probability 0.5 (and its
+balanced form, the mean of the two classes' recalls), and the offset's mean absolute error (mm,
+against the clipped truth) over frames that show the artery or the bifurcation. Each on the
+scan-mix frames and, prefixed ``near_``, on the frames near the bifurcation.
 """
 
 from __future__ import annotations
@@ -22,7 +38,7 @@ import platform
 import subprocess
 import time
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import numpy as np
 import torch
@@ -33,17 +49,23 @@ from torch import Tensor, nn
 import ultradp
 from ultradp.documents import StrictModel, bounded
 from ultradp.models.landmark import (
+    BIFURCATION_WINDOW_M,
     LandmarkConfig,
     LandmarkNet,
+    artery_detector_sha256,
     frames_tensor,
+    load_artery_detector,
     load_checkpoint,
     save_checkpoint,
     stored_precision,
 )
 from ultradp.robot_description import TOOL
-from ultradp.train.landmark_frames import FrameSet, generate_frames, open_frames
+from ultradp.train.landmark_frames import FrameMix, FrameSet, frame_set_key, generate_frames, open_frames
 
 FRAMES_DIR = Path("data/landmark")
+
+
+MIXES = {"scan": FrameMix(), "bifurcation": FrameMix(on=0.0, beside=0.0, poor=0.0, near=1.0)}
 
 
 class FrameSetConfig(StrictModel):
@@ -52,9 +74,11 @@ class FrameSetConfig(StrictModel):
     subjects: Annotated[int, bounded(1, 10000, "subjects", "how many subjects")]
     per_subject: Annotated[int, bounded(1, 10000, "frames", "frames per subject")]
     seed: Annotated[int, Field(ge=0)]
+    mix: Literal["scan", "bifurcation"] = "scan"  # what a scan shows, or only frames near the bifurcation
 
     def frame_set(self, size_px: int) -> FrameSet:
-        return FrameSet(self.population, self.first, self.subjects, self.per_subject, self.seed, size_px)
+        return FrameSet(self.population, self.first, self.subjects, self.per_subject, self.seed, size_px,
+                        MIXES[self.mix])  # fmt: skip
 
 
 class PretrainConfig(StrictModel):
@@ -71,10 +95,24 @@ class PretrainConfig(StrictModel):
     warmup_steps: Annotated[int, bounded(0, 100000, "steps", "linear warm-up")] = 100
     column_weight: Annotated[float, bounded(0.0, 100.0, "", "weight of the column loss (px / 8)")] = 1.0
     seed: Annotated[int, Field(ge=0)] = 0
+    # Stage 2: the bifurcation heads on the frozen trunk.
+    artery_detector_from: str | None = None  # a landmark checkpoint whose trunk and artery heads stage 1 takes
+    bifurcation_frames: FrameSetConfig = FrameSetConfig(population="train", subjects=100, per_subject=30, seed=4,
+                                                        mix="bifurcation")  # fmt: skip
+    validation_bifurcation_frames: FrameSetConfig = FrameSetConfig(
+        population="validation", subjects=20, per_subject=25, seed=5, mix="bifurcation"
+    )
+    eval_bifurcation_frames: FrameSetConfig = FrameSetConfig(
+        population="unseen", subjects=40, per_subject=25, seed=6, mix="bifurcation"
+    )
+    bifurcation_epochs: Annotated[int, bounded(1, 1000, "epochs", "passes over the cached feature maps")] = 60
+    bifurcation_lr: Annotated[float, bounded(1e-6, 1.0, "", "peak learning rate of the bifurcation heads")] = 1e-3
+    offset_weight: Annotated[float, bounded(0.0, 100.0, "", "weight of the offset loss (mm / 5)")] = 1.0
+    augment_copies: Annotated[int, bounded(1, 16, "copies", "feature maps cached per frame (1: no augmentation)")] = 3
 
 
 def frames_path(frame_set: FrameSet) -> Path:
-    key = json.dumps(frame_set.__dict__, sort_keys=True)
+    key = json.dumps(frame_set_key(frame_set), sort_keys=True)
     return FRAMES_DIR / f"{frame_set.population}-{hashlib.sha1(key.encode()).hexdigest()[:10]}.zarr"
 
 
@@ -106,6 +144,31 @@ def _lr_factor(step: int, warmup: int, total: int) -> float:
     return 0.5 * (1.0 + math.cos(math.pi * (step - warmup) / max(1, total - warmup)))
 
 
+def _fit(parameters, batch_loss, n_samples: int, epochs: int, lr: float, config: PretrainConfig,
+         generator: torch.Generator, log, stage: str | None = None) -> list[dict]:  # fmt: skip
+    """AdamW with linear warm-up and cosine decay over ``epochs`` of shuffled batches of sample
+    indices, each batch's loss from ``batch_loss``; one JSON line logged per epoch (under
+    ``stage``, if given), the history returned."""
+    optimiser = torch.optim.AdamW(parameters, lr=lr, weight_decay=config.weight_decay)
+    steps_per_epoch = n_samples // config.batch_size
+    total = steps_per_epoch * epochs
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimiser, lambda s: _lr_factor(s, config.warmup_steps, total))
+    history, t0 = [], time.perf_counter()
+    for epoch in range(epochs):
+        order = torch.randperm(n_samples, generator=generator)
+        losses = []
+        for k in range(steps_per_epoch):
+            loss = batch_loss(order[k * config.batch_size : (k + 1) * config.batch_size])
+            optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            optimiser.step()
+            scheduler.step()
+            losses.append(loss.item())
+        history.append({"epoch": epoch + 1, "loss": float(np.mean(losses)), "wall_s": time.perf_counter() - t0})
+        log(json.dumps({stage: history[-1]} if stage else history[-1]))
+    return history
+
+
 def train(config: PretrainConfig, workers: int = 2, log=print) -> tuple[LandmarkNet, dict]:
     """Train the landmark network; returns it with the run's record (data, losses, wall time)."""
     torch.manual_seed(config.seed)
@@ -117,34 +180,22 @@ def train(config: PretrainConfig, workers: int = 2, log=print) -> tuple[Landmark
     present = torch.from_numpy(data["present"])
     columns = torch.from_numpy(np.nan_to_num(data["column"], nan=0.0))
     net = LandmarkNet(config.net)
-    optimiser = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    steps_per_epoch = len(images) // config.batch_size
-    total = steps_per_epoch * config.epochs
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimiser, lambda s: _lr_factor(s, config.warmup_steps, total))
     generator = torch.Generator().manual_seed(config.seed)
     bce, huber = nn.BCEWithLogitsLoss(), nn.HuberLoss(delta=1.0, reduction="sum")
-    history = []
+
+    def batch_loss(batch: Tensor) -> Tensor:
+        x, col = _augment(images[batch], columns[batch], generator)
+        logit, fraction = net(x)
+        target = present[batch]
+        loss = bce(logit, target.float())
+        if target.any():
+            pixels = fraction[target] * (size - 1)
+            loss = loss + config.column_weight * huber(pixels, col[target]) / 8.0 / target.sum()
+        return loss
+
     t1 = time.perf_counter()
     net.train()
-    for epoch in range(config.epochs):
-        order = torch.randperm(len(images), generator=generator)
-        losses = []
-        for k in range(steps_per_epoch):
-            batch = order[k * config.batch_size : (k + 1) * config.batch_size]
-            x, col = _augment(images[batch], columns[batch], generator)
-            logit, fraction = net(x)
-            target = present[batch]
-            loss = bce(logit, target.float())
-            if target.any():
-                pixels = fraction[target] * (size - 1)
-                loss = loss + config.column_weight * huber(pixels, col[target]) / 8.0 / target.sum()
-            optimiser.zero_grad(set_to_none=True)
-            loss.backward()
-            optimiser.step()
-            scheduler.step()
-            losses.append(loss.item())
-        history.append({"epoch": epoch + 1, "loss": float(np.mean(losses)), "wall_s": time.perf_counter() - t1})
-        log(json.dumps(history[-1]))
+    history = _fit(net.parameters(), batch_loss, len(images), config.epochs, config.lr, config, generator, log)
     net.eval()
     record = {
         "train_frames": len(images),
@@ -154,6 +205,77 @@ def train(config: PretrainConfig, workers: int = 2, log=print) -> tuple[Landmark
         "history": history,
     }
     return net, record
+
+
+def bifurcation_targets(data: dict[str, np.ndarray]) -> tuple[Tensor, Tensor, Tensor]:
+    """(in view, offset clipped to the window (m), whether the image can tell the offset: it
+    shows the artery or the bifurcation) of a frame set."""
+    in_view = torch.from_numpy(data["bifurcation"])
+    offset = torch.from_numpy(np.clip(data["offset"], -BIFURCATION_WINDOW_M, BIFURCATION_WINDOW_M).astype(np.float32))
+    return in_view, offset, torch.from_numpy(data["present"]) | in_view
+
+
+@torch.inference_mode()
+def _cached_features(net: LandmarkNet, images: Tensor, copies: int, generator: torch.Generator,
+                     batch: int = 256) -> Tensor:  # fmt: skip
+    """The frozen trunk's feature maps (copies × N, C, h, w) of the frames: the first copy as
+    they are, the others flipped and jittered (``_augment``)."""
+    out = []
+    for copy in range(copies):
+        for k in range(0, len(images), batch):
+            x = images[k : k + batch]
+            if copy:
+                x, _ = _augment(x, torch.zeros(len(x)), generator)
+            out.append(net.features(x))
+    return torch.cat(out)
+
+
+def train_bifurcation(net: LandmarkNet, config: PretrainConfig, workers: int = 2, log=print) -> dict:
+    """Stage 2: fit the bifurcation heads on the frozen trunk (module docstring); returns the
+    stage's record."""
+    torch.manual_seed(config.seed + 1)
+    size = config.net.image_width_px
+    t0 = time.perf_counter()
+    sets = [load_frames(c, size, workers) for c in (config.train_frames, config.bifurcation_frames)]
+    data = {k: np.concatenate([d[k] for d in sets]) for k in ("image", "present", "bifurcation", "offset")}
+    frames_s = time.perf_counter() - t0
+    generator = torch.Generator().manual_seed(config.seed + 1)
+    net.eval()
+    t1 = time.perf_counter()
+    features = _cached_features(net, frames_tensor(data["image"]), config.augment_copies, generator)
+    cache_s = time.perf_counter() - t1
+    in_view, offset, tells = (t.repeat(config.augment_copies) for t in bifurcation_targets(data))
+    for p in net.parameters():
+        p.requires_grad_(False)
+    heads = net.bifurcation_heads
+    for p in heads.parameters():
+        p.requires_grad_(True)
+    bce, huber = nn.BCEWithLogitsLoss(), nn.HuberLoss(delta=1.0, reduction="sum")
+
+    def batch_loss(batch: Tensor) -> Tensor:
+        logit, predicted = net.read_bifurcation(features[batch])
+        loss = bce(logit, in_view[batch].float())
+        told = tells[batch]
+        if told.any():
+            error_mm = (predicted[told] - offset[batch][told]) * 1000
+            loss = loss + config.offset_weight * huber(error_mm, torch.zeros_like(error_mm)) / 5.0 / told.sum()
+        return loss
+
+    t2 = time.perf_counter()
+    heads.train()
+    history = _fit(heads.parameters(), batch_loss, len(features), config.bifurcation_epochs, config.bifurcation_lr,
+                   config, generator, log, stage="bifurcation")  # fmt: skip
+    net.eval()
+    for p in net.parameters():
+        p.requires_grad_(True)
+    return {
+        "frames": len(data["image"]),
+        "bifurcation_fraction": float(data["bifurcation"].mean()),
+        "frame_generation_s": frames_s,
+        "feature_cache_s": cache_s,
+        "train_wall_s": time.perf_counter() - t2,
+        "history": history,
+    }
 
 
 def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
@@ -167,19 +289,41 @@ def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
 
 
 @torch.inference_mode()
-def predict(net: LandmarkNet, images: np.ndarray, batch: int = 256) -> tuple[np.ndarray, np.ndarray]:
-    """Presence probabilities and columns (px) of uint8 frames."""
-    probabilities, columns = [], []
+def predict(net: LandmarkNet, images: np.ndarray, batch: int = 256) -> dict[str, np.ndarray]:
+    """Per uint8 frame: presence probability, column (px), bifurcation probability, offset (m)."""
+    out = {k: [] for k in ("probability", "column", "bifurcation_probability", "offset")}
     for k in range(0, len(images), batch):
-        logit, fraction = net(frames_tensor(images[k : k + batch]))
-        probabilities.append(torch.sigmoid(logit).numpy())
-        columns.append(fraction.numpy() * (images.shape[-1] - 1))
-    return np.concatenate(probabilities), np.concatenate(columns)
+        features = net.features(frames_tensor(images[k : k + batch]))
+        logit, fraction = net.read_heads(features)
+        bifurcation_logit, offset = net.read_bifurcation(features)
+        out["probability"].append(torch.sigmoid(logit).numpy())
+        out["column"].append(fraction.numpy() * (images.shape[-1] - 1))
+        out["bifurcation_probability"].append(torch.sigmoid(bifurcation_logit).numpy())
+        out["offset"].append(offset.numpy())
+    return {k: np.concatenate(v) for k, v in out.items()}
 
 
-def evaluate(net: LandmarkNet, data: dict[str, np.ndarray]) -> dict:
-    """The metrics of the module docstring, overall and per kind of frame."""
-    probability, column = predict(net, data["image"])
+def evaluate_bifurcation(predicted: dict[str, np.ndarray], data: dict[str, np.ndarray]) -> dict:
+    """The bifurcation heads' metrics (module docstring) of one frame set."""
+    in_view, offset, tells = (t.numpy() for t in bifurcation_targets(data))
+    called = predicted["bifurcation_probability"] >= 0.5
+    recalls = [np.mean(called[in_view] == 1) if in_view.any() else np.nan,
+               np.mean(called[~in_view] == 0) if (~in_view).any() else np.nan]  # fmt: skip
+    error_mm = np.abs(predicted["offset"] - offset)[tells] * 1000
+    return {
+        "bifurcation_fraction": float(in_view.mean()),
+        "bifurcation_accuracy": float(np.mean(called == in_view)),
+        "bifurcation_balanced_accuracy": float(np.nanmean(recalls)),
+        "bifurcation_roc_auc": roc_auc(predicted["bifurcation_probability"], in_view),
+        "bifurcation_offset_mae_mm": float(error_mm.mean()) if len(error_mm) else float("nan"),
+    }
+
+
+def evaluate(net: LandmarkNet, data: dict[str, np.ndarray], near: dict[str, np.ndarray] | None = None) -> dict:
+    """The metrics of the module docstring, overall and per kind of frame; with ``near`` (frames
+    near the bifurcation), its bifurcation metrics too, prefixed ``near_``."""
+    predicted = predict(net, data["image"])
+    probability, column = predicted["probability"], predicted["column"]
     present = data["present"].astype(bool)
     error = np.abs(column - data["column"])[present]
     width = data["image"].shape[-1]
@@ -197,6 +341,10 @@ def evaluate(net: LandmarkNet, data: dict[str, np.ndarray]) -> dict:
     for k, name in enumerate(("on", "beside", "poor")):
         chosen = data["kind"] == k
         metrics[f"accuracy_{name}"] = float(np.mean((probability[chosen] >= 0.5) == present[chosen]))
+    metrics |= evaluate_bifurcation(predicted, data)
+    if near is not None:
+        metrics["near_frames"] = len(near["image"])
+        metrics |= {f"near_{k}": v for k, v in evaluate_bifurcation(predict(net, near["image"]), near).items()}
     return metrics
 
 
@@ -212,15 +360,37 @@ def git_commit() -> str | None:
 
 
 def pretrain(config: PretrainConfig, weights: Path, workers: int = 2, overwrite: bool = False, log=print) -> dict:
-    """Train, save the checkpoint (fp16) and its model card, evaluate on unseen frames."""
+    """Both stages, the checkpoint (fp16) and its model card, the evaluation on unseen frames."""
     if weights.exists() and not overwrite:
         raise FileExistsError(f"{weights} already exists; pass --overwrite to replace it")
-    net, record = train(config, workers, log)
+    if config.artery_detector_from:
+        source = Path(config.artery_detector_from)
+        net, source_metadata = load_artery_detector(source)
+        if net.config != config.net:
+            raise ValueError(f"artery_detector_from: {source} has the network {net.config.model_dump()}, the recipe "
+                             f"{config.net.model_dump()}")  # fmt: skip
+        record = {key: source_metadata[key] for key in ("train_frames", "train_present_fraction", "frame_generation_s",
+                                                        "train_wall_s", "history")}  # fmt: skip
+        record["artery_detector"] = {
+            "from": str(source),
+            "file_sha256": hashlib.sha256(source.read_bytes()).hexdigest(),
+            **{key: source_metadata.get(key) for key in ("commit", "trained_at", "config")},
+        }
+    else:
+        net, record = train(config, workers, log)
+    net.load_state_dict(stored_precision(net.state_dict()))
+    record["bifurcation"] = train_bifurcation(net, config, workers, log)
     net.load_state_dict(stored_precision(net.state_dict()))  # measure the network as it ships
+    record["artery_detector_sha256"] = artery_detector_sha256(net)
     size = config.net.image_width_px
-    record["validation_metrics"] = evaluate(net, load_frames(config.validation_frames, size, workers))
+    record["validation_metrics"] = evaluate(
+        net,
+        load_frames(config.validation_frames, size, workers),
+        load_frames(config.validation_bifurcation_frames, size, workers),
+    )
     log(json.dumps({"validation": record["validation_metrics"]}))
-    metrics = evaluate(net, load_frames(config.eval_frames, size, workers))
+    metrics = evaluate(net, load_frames(config.eval_frames, size, workers),
+                       load_frames(config.eval_bifurcation_frames, size, workers))  # fmt: skip
     metadata = {
         "config": config.model_dump(),
         "commit": git_commit(),
@@ -242,61 +412,105 @@ def evaluate_checkpoint(weights: Path, config: PretrainConfig | None = None, wor
     """Metrics of a checkpoint on the unseen frames of its own recipe (or of ``config``)."""
     net, metadata = load_checkpoint(weights)
     config = config or PretrainConfig.from_dict(metadata["config"])
-    return evaluate(net, load_frames(config.eval_frames, net.config.image_width_px, workers))
+    size = net.config.image_width_px
+    return evaluate(net, load_frames(config.eval_frames, size, workers),
+                    load_frames(config.eval_bifurcation_frames, size, workers))  # fmt: skip
 
 
 def write_model_card(weights: Path, m: dict) -> Path:
     """``<weights>.md``: what the network is, what it was trained on, how, and how well it does."""
-    c, e = m["config"], m["unseen_metrics"]
-    tf, ef = c["train_frames"], c["eval_frames"]
+    c, e, v, b = m["config"], m["unseen_metrics"], m["validation_metrics"], m["bifurcation"]
+    tf, ef, bf = c["train_frames"], c["eval_frames"], c["bifurcation_frames"]
+    kept = m.get("artery_detector")
+    stage1 = (
+        f"- Stage 1, the trunk and the artery heads: taken bit for bit from {kept['from']} (sha256 "
+        f"{kept['file_sha256'][:12]}…, trained {kept['trained_at']} at commit `{kept['commit']}`), so the policies "
+        "trained on that trunk stay valid. Its training:"
+        if kept
+        else "- Stage 1, the trunk and the artery heads, end to end:"
+    )
+    s1 = kept["config"] if kept else c
     lines = [
         "# Landmark network — model card",
         "",
         "Detects the common carotid artery (CCA) in a transverse B-mode frame and regresses the image column of "
-        "its centre (`ultradp.models.landmark`). Used by UltraDP's guidance, by the evaluation's landmark distance "
-        "to centre, and as the initial weights of UltraDP's ultrasound encoder. Simulated frames only: it has never "
-        "seen a real ultrasound image.",
+        "its centre; says whether the frame shows the carotid bifurcation (two separate arterial lumens) and "
+        "regresses the image plane's signed distance to it along the CCA (`ultradp.models.landmark`). Used by "
+        "UltraDP's guidance and stop, BC's stop, the evaluation's landmark distance to centre, and as UltraDP's "
+        "frozen ultrasound encoder. Simulated frames only: it has never seen a real ultrasound image.",
         "",
         "## Network",
-        f"- ResNet-18 topology, base width {c['net']['width']} (ResNet-18 proper: 64), GroupNorm; presence and "
-        f"column heads on the flattened 1×1-reduced feature map; {m['parameters']:,} parameters, stored in fp16.",
+        f"- ResNet-18 topology, base width {c['net']['width']} (ResNet-18 proper: 64), GroupNorm; two pairs of heads "
+        "on the flattened 1×1-reduced feature map: artery (presence, column) and bifurcation (in view, offset "
+        f"within ±15 mm); {m['parameters']:,} parameters, stored in fp16.",
         f"- Input: {c['net']['image_height_px']}×{c['net']['image_width_px']} uint8 frames scaled to [0, 1].",
+        f"- Artery detector sha256 (trunk and artery heads, what a policy reads): `{m['artery_detector_sha256']}`.",
         "",
         "## Data (the simulator's ground truth; `ultradp.train.landmark_frames`)",
         f"- Training: {m['train_frames']} frames, {tf['subjects']} subjects of the `{tf['population']}` population "
         f"× {tf['per_subject']} (seed {tf['seed']}); CCA visible in {m['train_present_fraction']:.1%}.",
+        f"- The bifurcation heads' extra frames: {bf['subjects']} subjects of `{bf['population']}` × "
+        f"{bf['per_subject']} (seed {bf['seed']}) within ±25 mm of the bifurcation along the CCA, both sides; over "
+        f"these and the training frames, the bifurcation in view in {b['bifurcation_fraction']:.1%}.",
         f"- Evaluation: {e['frames']} frames, {e['subjects']} subjects of the `{ef['population']}` population "
-        f"× {ef['per_subject']} (seed {ef['seed']}), never trained on; CCA visible in {e['present_fraction']:.1%}.",
-        f"- Validation (the recipe is chosen here only): {m['validation_metrics']['frames']} frames of the "
-        f"`{c['validation_frames']['population']}` population; presence accuracy "
-        f"{m['validation_metrics']['presence_accuracy']:.2%}, column MAE {m['validation_metrics']['x_mae_px']:.2f} px.",
+        f"× {ef['per_subject']} (seed {ef['seed']}), never trained on; CCA visible in {e['present_fraction']:.1%}; "
+        f"and {e['near_frames']} frames of the same population near the bifurcation (seed "
+        f"{c['eval_bifurcation_frames']['seed']}), the bifurcation in view in {e['near_bifurcation_fraction']:.1%}.",
+        f"- Validation (the recipe is chosen here only): {v['frames']} frames of the "
+        f"`{c['validation_frames']['population']}` population; presence accuracy {v['presence_accuracy']:.2%}, "
+        f"column MAE {v['x_mae_px']:.2f} px; near the bifurcation ({v['near_frames']} frames) bifurcation accuracy "
+        f"{v['near_bifurcation_accuracy']:.2%}, offset MAE {v['near_bifurcation_offset_mae_mm']:.2f} mm.",
         "- Mix: 55 % on the artery, 30 % beside it (IJV, thyroid, trachea, muscle), 15 % poor contact (lifted, "
         "light touch, rolled).",
         "",
         "## Training",
-        f"- {c['epochs']} epochs, batch {c['batch_size']}, AdamW lr {c['lr']} (warm-up {c['warmup_steps']} steps, "
-        f"cosine), weight decay {c['weight_decay']}, flips and gain jitter, seed {c['seed']}.",
-        f"- Wall time {m['train_wall_s'] / 60:.1f} min on {m['threads']} CPU threads (torch {m['torch']}), frame "
-        f"generation {m['frame_generation_s'] / 60:.1f} min; trained {m['trained_at']} at commit `{m['commit']}`.",
-        "- Training loss by epoch: " + ", ".join(f"{h['loss']:.3f}" for h in m["history"]) + ".",
-        "- Reproduce: `ultradp pretrain --weights ultradp/models/weights/landmark.pt --overwrite`.",
+        stage1,
+        f"  {s1['epochs']} epochs, batch {s1['batch_size']}, AdamW lr {s1['lr']} (warm-up {s1['warmup_steps']} "
+        f"steps, cosine), weight decay {s1['weight_decay']}, flips and gain jitter, seed {s1['seed']}; "
+        f"{m['train_wall_s'] / 60:.1f} min. Loss by epoch: "
+        + ", ".join(f"{h['loss']:.3f}" for h in m["history"])
+        + ".",
+        f"- Stage 2, the bifurcation heads on the frozen trunk: feature maps of {b['frames']} frames × "
+        f"{c['augment_copies']} copies (the first as it is, the others flipped and jittered) cached in "
+        f"{b['feature_cache_s'] / 60:.1f} min; {c['bifurcation_epochs']} epochs, AdamW lr {c['bifurcation_lr']}, "
+        f"{b['train_wall_s'] / 60:.1f} min. Loss by epoch: "
+        + ", ".join(f"{h['loss']:.3f}" for h in b["history"][:: max(1, len(b["history"]) // 12)])
+        + f" … {b['history'][-1]['loss']:.3f}.",
+        f"- {m['threads']} CPU threads (torch {m['torch']}); trained {m['trained_at']} at commit `{m['commit']}`.",
+        "- Reproduce, both stages: `ultradp pretrain --weights ultradp/models/weights/landmark.pt --overwrite`"
+        + (
+            "; stage 2 alone, on the artery detector kept here: `ultradp pretrain --artery-detector-from FILE "
+            f"--weights ultradp/models/weights/landmark.pt --overwrite`, FILE being {kept['from']}."
+            if kept
+            else "."
+        ),
         "",
         "## Metrics on unseen subjects (`ultradp pretrain --evaluate`)",
         "",
-        "| metric | value | goal |",
-        "|---|---|---|",
-        f"| presence accuracy | {e['presence_accuracy']:.2%} | ≥ 97 % |",
-        f"| ROC AUC | {e['roc_auc']:.4f} | |",
-        f"| column MAE | {e['x_mae_px']:.2f} px ({e['x_mae_mm']:.2f} mm) | ≤ 3 px |",
-        f"| column error p95 | {e['x_p95_px']:.2f} px | |",
+        "| metric | scan-mix frames | frames near the bifurcation | goal |",
+        "|---|---|---|---|",
+        f"| presence accuracy | {e['presence_accuracy']:.2%} | | ≥ 97 % |",
+        f"| ROC AUC | {e['roc_auc']:.4f} | | |",
+        f"| column MAE | {e['x_mae_px']:.2f} px ({e['x_mae_mm']:.2f} mm) | | ≤ 3 px |",
+        f"| column error p95 | {e['x_p95_px']:.2f} px | | |",
         f"| accuracy on / beside / poor-contact frames | {e['accuracy_on']:.2%} / {e['accuracy_beside']:.2%} / "
-        f"{e['accuracy_poor']:.2%} | |",
+        f"{e['accuracy_poor']:.2%} | | |",
+        f"| bifurcation accuracy | {e['bifurcation_accuracy']:.2%} | {e['near_bifurcation_accuracy']:.2%} | ≥ 97 % |",
+        f"| bifurcation balanced accuracy | {e['bifurcation_balanced_accuracy']:.2%} | "
+        f"{e['near_bifurcation_balanced_accuracy']:.2%} | |",
+        f"| bifurcation ROC AUC | {e['bifurcation_roc_auc']:.4f} | {e['near_bifurcation_roc_auc']:.4f} | |",
+        f"| offset MAE (clipped to ±15 mm) | {e['bifurcation_offset_mae_mm']:.2f} mm | "
+        f"{e['near_bifurcation_offset_mae_mm']:.2f} mm | |",
         "",
         "## Limits",
         '- "Present" has sharp edges by definition: the CCA centre inside the image, at most 10 mm past the '
         "bifurcation, its element coupling ≥ 0.5. The errors seen on validation frames sit at those edges: one "
         "branch alone above the bifurcation region (an ICA looks like a small CCA) called present, a CCA centred "
         "just inside or outside the image's edge, an artery under partly coupled elements.",
+        '- "Bifurcation in view" is two separate arterial lumens in the tissue map under coupled elements; the '
+        "lumens part gradually, so frames within a few millimetres of the parting are the ambiguous ones. The "
+        "offset is regressed from one frame: below the bulb the CCA looks alike at −15 mm and at −40 mm, so the "
+        'head reads "well below" there, not a distance.',
         "- Simulated anatomy and speckle only; no real probe, no pathology (plaque, stenosis).",
         "",
     ]
