@@ -156,7 +156,8 @@ def test_the_expert_succeeds_on_training_subjects_and_is_its_own_ssim_reference(
     for i, subject in enumerate(subject_set("train")[:2]):
         reference, keep = tmp_path / f"{subject.id}.npz", tmp_path / f"{subject.id}.zarr"
         record = run_trial({"subject": subject.model_dump(), "seed": 1000 * i, "policy": "expert", "trial": 0,
-                            "threads": 1, "reference": str(reference), "keep": str(keep)})  # fmt: skip
+                            "start": "placed", "threads": 1, "reference": str(reference),
+                            "keep": str(keep)})  # fmt: skip
         assert record["success"], record
         assert record["expert_score_proxy"] > 7.0 and record["proxy_parts"]["stopping"] == 1.0
         assert record["landmark_distance_gt_px"] < 12.8  # centred: within 10 % of the width on average
@@ -188,3 +189,17 @@ def test_a_resumed_evaluation_runs_only_what_is_missing_and_never_duplicates_a_r
     shutil.rmtree(out / "references")  # nothing left to run: no reference is made, nothing rewritten
     evaluate(["scripted"], subjects, 1, seed=0, out=out, workers=2, keep_first=True)
     assert not any((out / "references").iterdir()) and (out / "trials.jsonl").stat().st_mtime_ns == stamp
+
+
+def test_a_run_folder_holds_the_trials_of_one_start(tmp_path):
+    """Records without a start were blind: a placed run into their folder is refused, unchanged."""
+    from ultradp.eval.harness import evaluate
+
+    records = tmp_path / "trials.jsonl"
+    records.write_text(json.dumps({"policy": "expert", "subject": "unseen-f1", "seed": 0}) + "\n")
+    before = records.read_text()
+    with pytest.raises(ValueError, match="from the blind start; these are from the placed start"):
+        evaluate(["expert"], [], 1, 0, tmp_path, workers=1, start="placed")
+    assert records.read_text() == before
+    with pytest.raises(ValueError, match="start:\n  - mode"):
+        evaluate(["expert"], [], 1, 0, tmp_path / "other", workers=1, start="somewhere")

@@ -112,8 +112,8 @@ def test_shipping_an_ablation_takes_over_the_validated_inference_settings(tiny, 
     target = ship_checkpoint(Path(run), tmp_path / "weights", inference_from=checkpoint_path("ultradp"))
     assert target.name == f"{recipe(tiny).name}.pt" and target.with_suffix(".md").is_file()
     policy = LearnedPolicy(target, threads=None)
-    assert policy.inference.kappa == shipped["inference"]["kappa"]
-    assert policy.inference.stop_motion_m == shipped["inference"]["stop_motion_m"]
+    assert shipped["inference"] and all(getattr(policy.inference, k) == v for k, v in shipped["inference"].items())
+    assert policy.inherited_settings == sorted(shipped["inference"])  # flagged: chosen for other weights
     assert "taken over from `ultradp.pt`" in target.with_suffix(".md").read_text()
 
 

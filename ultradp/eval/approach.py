@@ -1,10 +1,10 @@
 """The in-air approach: how far a policy moves along the neck in its first seconds, against
 where it started (``ultradp approach``).
 
-The home pose is above the *nominal* placement's start point, so the probe starts anywhere
-from about 0 to 60 mm above the trial's clavicle (the placement's ±30 mm along the table;
-decision 9). The demonstrator first moves in the air to 20–30 mm up the neck (docs/expert.md),
-so a policy that reads the wrist camera moves by an amount that falls as its start height
+The scans start blind (docs/control.md, "The start"): above the *nominal* placement's start
+point, so the probe starts anywhere from about 0 to 60 mm above the trial's clavicle (the
+placement's ±30 mm along the table; decision 9). The demonstrator first moves in the air to
+20–30 mm up the neck (docs/expert.md), so a policy that reads the wrist camera moves by an amount that falls as its start height
 rises (a slope near −1 once aligned, about −0.5 after 3 s for BC), and one that ignores the
 camera moves the same whatever its start (slope ≈ 0). A start a few millimetres above the
 clavicle, kept, puts the probe's housing on the chest (the torso aborts of
@@ -25,7 +25,7 @@ import numpy as np
 
 from ultradp.policies.base import Policy
 from ultradp.scan import ScanHooks, run_scan
-from ultradp.sim.env import EnvConfig, Observation, ScanEnv
+from ultradp.sim.env import EnvConfig, Observation, ScanEnv, StartPlacement
 from ultradp.sim.subject import Subject
 
 
@@ -51,7 +51,8 @@ def _approach(policy: Policy, subject: Subject, seed: int, duration_s: float, pa
         if env.time <= duration_s + 1e-9:  # not the retract that follows the cut
             heights.append(env.truth.plane_s_m * 1000.0)
 
-    summary = run_scan(subject, policy, EnvConfig(max_duration_s=duration_s), seed, path,
+    config = EnvConfig(max_duration_s=duration_s, start=StartPlacement(mode="blind"))  # starts spread by placement
+    summary = run_scan(subject, policy, config, seed, path,
                        ScanHooks(on_start=record, on_observation=record))  # fmt: skip
     return ApproachTrial(seed, heights[0], heights[-1], summary.get("end_reason"))
 

@@ -189,7 +189,7 @@ def summarise(trials: list[dict]) -> dict:
         for r in rows:
             outcomes[r["failure"] or "success"] = outcomes.get(r["failure"] or "success", 0) + 1
         successes = [r["max_fz_n"] for r in rows if r["success"]]
-        own_stops = np.array([r["stop_offset_m"] for r in rows if r["end_reason"] == "policy_stop"]) * 1e3
+        own_stops = np.array([r["stop_offset_m"] for r in rows if r.get("end_reason") == "policy_stop"]) * 1e3
         summary[name] = {
             "n_trials": len(rows),
             "success_rate": wins / len(rows),
@@ -248,7 +248,7 @@ def evaluate(policies: list[str], subjects: list[Subject], trials: int, seed: in
     ``out``. ``keep_first`` keeps each policy's episode of the first subject's first trial under
     ``<out>/episodes/`` (for figures). A folder holds the trials of one start: records of the
     other (those without a start were blind) are refused, not mixed."""
-    StartPlacement(mode=start)  # a valid start before any work
+    StartPlacement.from_dict({"mode": start}, source="the evaluation's start")  # a valid start before any work
     for name in policies:  # fail before any work on an unknown name or a missing checkpoint
         make_policy(name)
     out.mkdir(parents=True, exist_ok=True)
