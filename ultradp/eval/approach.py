@@ -4,16 +4,15 @@ where it started (``ultradp approach``).
 The scans start blind (docs/control.md, "The start"): above the *nominal* placement's start
 point, so the probe starts anywhere from about 0 to 60 mm above the trial's clavicle (the
 placement's ±30 mm along the table; decision 9). The demonstrator first moves in the air to
-20–30 mm up the neck (docs/expert.md), so a policy that reads the wrist camera moves by an amount that falls as its start height
-rises (a slope near −1 once aligned, about −0.5 after 3 s for BC), and one that ignores the
-camera moves the same whatever its start (slope ≈ 0). A start a few millimetres above the
-clavicle, kept, puts the probe's housing on the chest (the torso aborts of
-docs/results-discussion.md).
+20–30 mm up the neck (docs/expert.md), so a policy that reads the wrist camera moves by an
+amount that falls as its start height rises (a slope near −1 once aligned, about −0.5 after 3 s
+for BC), and one that ignores the camera moves the same whatever its start (slope ≈ 0). A start
+a few millimetres above the clavicle, kept, puts the probe's housing on the chest (the torso
+aborts of docs/results-discussion.md).
 
 Height is the image plane's position along the CCA from the clavicle (the ground truth's
 ``plane_s_m``, the height the expert aligns; mm), at the start and at ``duration_s``, when a
-lockstep scan is cut (its retract is not counted).
-"""
+lockstep scan is cut (its retract is not counted)."""
 
 from __future__ import annotations
 
