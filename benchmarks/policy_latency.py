@@ -6,7 +6,7 @@ new frames through the landmark trunk and the bifurcation heads (the stop reads 
 the artery heads, the wrist encoder, DDIM denoising with guidance, unnormalisation.
 Observations are rendered here, the probe in the air (no stop).
 
-The reference is Diffusion Policy's real-world configuration (brief §8/§11) built with the same
+The reference is Diffusion Policy's real-world configuration (docs/policy.md) built with the same
 libraries: two ResNet-18 (torchvision, BatchNorm replaced by GroupNorm) on 128×128 images of
 two observation steps, global pooling, a conditional 1-D U-Net with down_dims (256, 512,
 1024), kernel 5, horizon 16, DDIM 16 steps — both images of both steps encoded every query,
@@ -43,7 +43,7 @@ RESULTS = Path(__file__).parent / "results" / "policy_latency.json"
 
 
 class ReferencePolicy(nn.Module):
-    """Diffusion Policy's real-world image configuration (brief §8)."""
+    """Diffusion Policy's real-world image configuration (docs/policy.md)."""
 
     def __init__(self):
         super().__init__()

@@ -1,4 +1,4 @@
-"""The console's HTTP API, ``/api/v1`` (brief §10; the route × role table is docs/api.md).
+"""The console's HTTP API, ``/api/v1`` (docs/api.md; the route × role table is docs/api.md).
 
 Every route declares the roles it admits (:func:`access`); the declaration is both the check
 and the ``x-roles`` entry of the OpenAPI document, from which docs/api.md's table is tested.
@@ -91,7 +91,7 @@ MIN_FREE_BYTES = 256 * 2**20  # a 90 s scan records ≈ 30 MB
 ALL = ROLES
 WATCHERS = ("clinician", "operator", "integration")
 STARTERS = ("clinician", "integration")
-QUESTIONNAIRE_ROLES = ("clinician", "integration")  # record, submit and read questionnaires (brief §10)
+QUESTIONNAIRE_ROLES = ("clinician", "integration")  # record, submit and read questionnaires (docs/api.md)
 RESULT_READERS = ("clinician", "operator", "integration", "admin", "rater")  # the blinded ratings' summary
 SCAN_ID = r"^[A-Za-z0-9-]+$"  # a UUID; anything else of these characters is a 404
 # The replays' scan id is looked up, never validated into a 422 or used as a path: anything that
@@ -498,7 +498,7 @@ def _catalogue_routes(api: FastAPI) -> None:
 def _admin_routes(api: FastAPI) -> None:
     @api.get(PREFIX + "/safety", tags=["safety"], **access("admin"))
     def get_safety(request: Request) -> dict[str, Any]:
-        """The safety limits in force (brief §7's defaults, possibly tightened)."""
+        """The safety limits in force (docs/control.md's defaults, possibly tightened)."""
         return current_limits(request.app.state.db).model_dump(mode="json")
 
     @api.put(PREFIX + "/safety", tags=["safety"], **access("admin"),

@@ -1,4 +1,4 @@
-"""Roles, bearer tokens, browser sessions and the Origin rule (brief §10).
+"""Roles, bearer tokens, browser sessions and the Origin rule (docs/api.md).
 
 Tokens are random (256 bits), shown once, and stored only as their SHA-256 with a role and an
 expiry. A browser exchanges a token at ``POST /api/v1/session`` for a session cookie (HttpOnly,

@@ -30,7 +30,7 @@ class Base(DeclarativeBase):
 
 
 class ScanRow(Base):
-    """One scan request and its outcome (brief §10's states and end reasons)."""
+    """One scan request and its outcome (docs/api.md's states and end reasons)."""
 
     __tablename__ = "scans"
     seq: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)  # the listing's cursor

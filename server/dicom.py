@@ -2,7 +2,7 @@
 
 SOP class 1.2.840.10008.5.1.4.1.1.3.1; 8-bit MONOCHROME2 frames, one per observation, with
 the frame time (Cine module) and the probe's physical pixel spacing in the US Region
-Calibration module (cm, as DICOM has it: brief §2's lateral spacing a across, the imaging depth
+Calibration module (cm, as DICOM has it: docs/control.md's lateral spacing a across, the imaging depth
 over the rows down). Patient and study identifiers come from the subject snapshot (synthetic
 subjects: the name is the subject id); dates are UTC, with TimezoneOffsetFromUTC "+0000". The
 UIDs derive from the scan id, so that a re-export is the same study, series and instance.
@@ -24,7 +24,7 @@ from ultradp.data.episode import Episode
 from ultradp.robot_description import TOOL
 
 US_MULTIFRAME = "1.2.840.10008.5.1.4.1.1.3.1"
-FRAME_TIME_MS = 100.0  # Δt = 0.1 s (brief §2)
+FRAME_TIME_MS = 100.0  # Δt = 0.1 s (docs/control.md)
 
 
 def uid(scan_id: str, what: str) -> str:

@@ -1,4 +1,4 @@
-"""The scan manager: one robot, one scan at a time (brief §10).
+"""The scan manager: one robot, one scan at a time (docs/api.md).
 
 A thread of the server takes scans from a bounded queue and hands each to the robot process
 (:mod:`server.robot`), which runs it through the library's one scan path,
@@ -69,7 +69,7 @@ def terminal_state(end_reason: str) -> str:
 
 
 def current_limits(db: Database) -> SafetyLimits:
-    """The safety limits in force: brief §7's defaults, tightened by ``PUT /safety``."""
+    """The safety limits in force: docs/control.md's defaults, tightened by ``PUT /safety``."""
     return SafetyLimits.from_json(json.dumps(db.get_setting("safety") or {}), source="safety settings")
 
 

@@ -20,7 +20,7 @@ from ultradp.data.video import write_mp4
 
 OBSERVATION_STREAMS = ("obs/t", "obs/pose", "obs/wrench", "action/executed")
 IMAGES = ("ultrasound", "camera")
-FRAME_RATE_HZ = 10.0  # observations are Δt = 0.1 s apart (brief §2)
+FRAME_RATE_HZ = 10.0  # observations are Δt = 0.1 s apart (docs/control.md)
 
 
 def recording(row: ScanRow, recordings: Path) -> Episode:

@@ -15,7 +15,7 @@ from server.stats import describe
 
 def policy_results(db: Database) -> dict[str, Any]:
     """Per policy, over its finished scans that have a verdict: how many, how many the judge
-    called a success (brief §6) and a failure, the success rate, and mean/sd/n of the
+    called a success (docs/evaluation.md) and a failure, the success rate, and mean/sd/n of the
     clear-and-centred fraction, the maximum F_z (N) and the duration (s), over the scans that
     recorded each (n says how many)."""
     with db.session() as s:
@@ -37,7 +37,7 @@ def policy_results(db: Database) -> dict[str, Any]:
             "max_fz_n": describe(_numbers(s.get("max_fz_n") for s in summaries)),
             "duration_s": describe(_numbers(s.get("duration_s") for s in summaries)),
         }
-    return {"source": "the judge's verdicts of this console's finished scans (brief §6)", "policies": out}
+    return {"source": "the judge's verdicts of this console's finished scans (docs/evaluation.md)", "policies": out}
 
 
 def _numbers(values) -> list[float]:

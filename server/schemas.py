@@ -66,7 +66,7 @@ class ScanDetail(ScanSummary):
     software_version: str
     checkpoint_hash: str | None
     subject: dict[str, Any] = Field(description="the snapshot of the subject document scanned")
-    verdict: dict[str, Any] | None = Field(description="the judge's verdict once the scan ended (brief §6)")
+    verdict: dict[str, Any] | None = Field(description="the judge's verdict once the scan ended (docs/evaluation.md)")
 
 
 class ScanList(BaseModel):

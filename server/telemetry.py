@@ -1,4 +1,4 @@
-"""The console's telemetry: what a watcher of a scan receives (brief §10).
+"""The console's telemetry: what a watcher of a scan receives (docs/api.md).
 
 Two kinds of message reach a subscriber:
 

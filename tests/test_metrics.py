@@ -1,4 +1,4 @@
-"""The metrics of brief §6 on constructed traces whose answers are known."""
+"""The metrics of docs/evaluation.md on constructed traces whose answers are known."""
 
 import math
 

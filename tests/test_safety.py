@@ -208,7 +208,7 @@ def test_a_frozen_force_reading_is_a_sensor_fault_that_holds_then_retracts(env):
     assert env.end_reason == "safety:sensor_fault" and env.done
 
 
-# ---------------------------------------------------------------- images (brief §7: a stale input is a fault)
+# ---------------------------------------------------------------- images (docs/control.md: a stale input is a fault)
 def test_an_ultrasound_image_that_stops_updating_holds_and_resumes_when_fresh(env):
     t0 = env.time
     env.inject_sensor_fault("us", faults.withhold(t0 + 0.05, 0.5))

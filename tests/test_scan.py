@@ -1,4 +1,4 @@
-"""The scan loop paced to the wall clock (brief §2, §7): the policy thinks while the robot moves,
+"""The scan loop paced to the wall clock (docs/control.md, §7): the policy thinks while the robot moves,
 a chunk skips the actions whose time has passed and chains the rest from the pose where it takes
 over, a late chunk is the watchdog's, and a loop that falls too far behind holds instead of running late."""
 

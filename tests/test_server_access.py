@@ -1,4 +1,4 @@
-"""Roles, tokens, sessions and origins (brief §10): every route of the app against docs/api.md's
+"""Roles, tokens, sessions and origins (docs/api.md): every route of the app against docs/api.md's
 table, on a live server, with every role and with bad credentials; no token in any log line."""
 
 from __future__ import annotations

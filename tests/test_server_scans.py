@@ -1,4 +1,4 @@
-"""The console's scan lifecycle against a live uvicorn (brief §10): start, follow, abort, robot
+"""The console's scan lifecycle against a live uvicorn (docs/api.md): start, follow, abort, robot
 stop, idempotency, SIGTERM and SIGKILL, safety settings, bad input."""
 
 from __future__ import annotations

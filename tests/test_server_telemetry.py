@@ -1,4 +1,4 @@
-"""The telemetry stream (brief §10): authorised like the rest, events never lost and replayed on
+"""The telemetry stream (docs/api.md): authorised like the rest, events never lost and replayed on
 reconnect in order, frames that decode, and a viewer that stops reading does not slow the scan."""
 
 from __future__ import annotations

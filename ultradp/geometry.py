@@ -1,4 +1,4 @@
-"""Rigid-body helpers: rotations, the 9-D pose vector of the brief (§2), relative poses.
+"""Rigid-body helpers: rotations, the 9-D pose vector (docs/control.md), relative poses.
 
 ``so3_log`` and ``so3_exp`` are compiled (numba) so the 1 kHz kernels can call them.
 Poses are 4×4 homogeneous matrices ``T`` (m) mapping child-frame points into the parent

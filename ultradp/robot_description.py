@@ -9,7 +9,7 @@ the tool-side face) → ``probe`` (a linear ultrasound probe in its holder) → 
 The wrist camera (a RealSense D405-like unit) hangs on the bracket: ``wrist_camera_optical``
 uses the ROS optical convention (+z forward, +x right, +y down in the image).
 
-``probe_face`` is the ``probe`` frame of the brief (§2): origin at the centre of the
+``probe_face`` is the ``probe`` frame (docs/control.md): origin at the centre of the
 transducer face, +z along the beam into tissue, +y along the array, +x the elevation
 direction. It is defined here once; both models read it from the URDF.
 """

@@ -1,4 +1,4 @@
-"""One scan, start to end: environment, policy and recorder (brief §2 and §9).
+"""One scan, start to end: environment, policy and recorder (docs/control.md and §9).
 
 In lockstep (evaluation, data generation, ``ultradp scan``) the simulated clock waits for the
 policy: the loop asks it for a chunk once the last one's ``n_exec`` actions (0.1 s each) are
@@ -7,7 +7,7 @@ clock) lets the policy think in its own thread while the robot moves, as a real 
 is asked ``WallClockPacer.ask_ahead_steps`` Δt before the running chunk is spent, and its chunk
 takes over when it is: the actions whose time has passed are skipped and the rest chained from
 the pose measured then (decision 50); a chunk later than that leaves the stream dry, and the
-watchdog holds (brief §7). The robot waits at its home pose for the first chunk before the clock starts.
+watchdog holds (docs/control.md). The robot waits at its home pose for the first chunk before the clock starts.
 Its recording is written by a process of its own (``writer_process``), away from the loop's
 interpreter lock (decision 51).
 

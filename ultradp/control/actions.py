@@ -1,4 +1,4 @@
-"""From a policy's action chunk to the controller's 1 kHz reference (brief §2).
+"""From a policy's action chunk to the controller's 1 kHz reference (docs/control.md).
 
 An action is 15 numbers: the relative pose T_t⁻¹·T_{t+1} in the probe frame at t (position,
 m, and 6-D rotation) and the wrench recorded at t (N, N·m). A chunk's targets chain from the

@@ -15,13 +15,13 @@ What the paper leaves implicit, each part of this implementation (``docs/control
 - **Force-axis damping**: −D_f ż along the beam in contact, so the force loop settles.
 - **Modes.** FREE (no force requested: impedance on all six axes), APPROACH (a force is
   requested but there is no contact yet: the beam axis is velocity-regulated,
-  F_z = D_a (v_a − ż), descending at v_a ≤ 10 mm/s, brief §7), CONTACT (the measured force
+  F_z = D_a (v_a − ż), descending at v_a ≤ 10 mm/s, docs/control.md), CONTACT (the measured force
   exceeded the contact threshold for 3 ms: force control, F_d ramped from the force measured at
   contact toward the request at a bounded rate). Contact lost for 100 ms returns to APPROACH.
 - **Limits**: the torque is rate-limited (Franka's 1000 N·m/s) and clipped to the joints'
   effort limits.
 - **Data-collection mode**: every stiffness and damping zero except the force control (the
-  brief's demonstration mode); something else (a sonographer's hand) moves the probe.
+  paper's demonstration mode); something else (a sonographer's hand) moves the probe.
 """
 
 from __future__ import annotations

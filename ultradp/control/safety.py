@@ -1,4 +1,4 @@
-"""The safety envelope of brief §7, checked inside the 1 kHz loop.
+"""The safety envelope of docs/control.md, checked inside the 1 kHz loop.
 
 The monitor sees only what the robot sees: the F/T reading, the joint state, the probe pose
 and velocity from the robot's kinematics, the robot–subject contact detector, and the
@@ -26,7 +26,7 @@ from ultradp.documents import DocumentError, StrictModel, bounded
 
 
 class SafetyLimits(StrictModel):
-    """The envelope (defaults from brief §7)."""
+    """The envelope (defaults from docs/control.md)."""
 
     max_desired_force_n: Annotated[float, bounded(0.0, 8.0, "N", "F_d clamp")] = 8.0
     abort_force_n: Annotated[float, bounded(1.0, 15.0, "N", "measured F_z that aborts and retracts")] = 15.0

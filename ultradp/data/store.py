@@ -11,7 +11,7 @@ Policy's layout, for training.
                                 observations (written by :meth:`ReplayBuffer.write_normalization`)
 
 Keys: ``us`` (H×W uint8), ``rgb`` (H×W×3 uint8), ``depth`` (H×W uint16, 0.1 mm), ``pose`` (9),
-``wrench`` (6), ``action`` (15: brief §2's A_t = (T_t⁻¹·T_{t+1} as position and 6-D rotation,
+``wrench`` (6), ``action`` (15: docs/control.md's A_t = (T_t⁻¹·T_{t+1} as position and 6-D rotation,
 w_t), w_t the measured wrench), ``commanded_fz`` (the F_z the demonstrator requested for that
 step, N; the measured one where no request ran), ``t`` (s), and the frame truth
 ``cca_in_image``, ``cca_column`` (for the landmark network's labels). An episode contributes
@@ -48,7 +48,7 @@ class StoreError(ValueError):
 
 
 def episode_pairs(episode: Episode) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """An episode's observation–action rows (brief §2) and its metadata record."""
+    """An episode's observation–action rows (docs/control.md) and its metadata record."""
     t = episode["obs/t"]
     stop_t = episode.attrs.get("summary", {}).get("stop_t_s")
     stop = int(np.searchsorted(t, stop_t + 1e-9)) if stop_t is not None else len(t)

@@ -1,6 +1,6 @@
 """The training dataset: a replay buffer's observation–action windows as torch tensors.
 
-One sample (brief §2, the paper's eq. 2–3) at row t of an episode:
+One sample (docs/control.md, the paper's eq. 2–3) at row t of an episode:
 
     us      (n_obs, 1, H, W)  float32 in [0, 1]: the B-mode images (or, given cached trunk
                               features, ``us_features`` (n_obs, C, h, w) instead)

@@ -79,7 +79,7 @@ def network_columns(frames: np.ndarray, batch: int = 64) -> np.ndarray:
 
 
 def measure(episode: Episode, reference: Path | None, write_reference: bool) -> dict:
-    """Every metric of brief §6 for one judged episode. ``reference``: the expert's reference
+    """Every metric of docs/evaluation.md for one judged episode. ``reference``: the expert's reference
     of the same subject and seed, written there when ``write_reference`` (the expert's own
     trial), else compared with (SSIM; NaN without one)."""
     verdict = Verdict(**episode.attrs["verdict"])

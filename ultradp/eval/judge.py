@@ -1,4 +1,4 @@
-"""The scan judge (brief §6): one verdict per trial, used by the expert, the evaluation and the
+"""The scan judge (docs/evaluation.md): one verdict per trial, used by the expert, the evaluation and the
 console alike.
 
 - **Scan period**: from the first frame with ≥ 80 % of the array in contact to the stop (the

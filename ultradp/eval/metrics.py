@@ -1,4 +1,4 @@
-"""The metrics of brief §6, each a function of recorded arrays (the judge, :mod:`.judge`, gives
+"""The metrics of docs/evaluation.md, each a function of recorded arrays (the judge, :mod:`.judge`, gives
 success, the failure type and the scan period they are taken over).
 
 - :func:`force_rate_n_per_s`: mean |dF_z/dt| of the measured force, zero-phase 2nd-order

@@ -3,13 +3,13 @@ compared with what the demonstrator did next.
 
 At every ``n_exec``-th observation of a recorded episode the policy gets the recorded history
 (exactly what it would have seen closed loop) and returns a chunk; its first ``n_exec``
-actions are chained from the measured pose (brief §2: T_target,k = T_meas · A_0 ⋯ A_k) and
+actions are chained from the measured pose (docs/control.md: T_target,k = T_meas · A_0 ⋯ A_k) and
 compared with the recorded poses that followed, and its wrench with the recorded wrench:
 
 - ``position_error_mm`` / ``rotation_error_deg``: mean over executed steps of the distance
   between chained target and recorded pose (translation; geodesic angle of the rotation);
   ``position_error_end_mm``: the mean at each chunk's last executed step; ``…_max_mm``: the
-  largest over the scan (brief §6: mean over the chunk and at its end, mean/max over the scan);
+  largest over the scan (docs/evaluation.md: mean over the chunk and at its end, mean/max over the scan);
 - ``force_error_n``: mean |F_z predicted − F_z recorded|; ``torque_error_nm``: the mean norm
   of the torque difference;
 - ``predicted_fz_mean_n`` / ``predicted_fz_max_n``, ``predicted_torque_mean_nm`` /

@@ -42,7 +42,7 @@ def _ordered(policies: dict) -> list[str]:
 
 
 def closed_loop_table(policies: dict, names: list[str] | None = None) -> list[str]:
-    """One row per policy: success with its interval, then every metric of brief §6."""
+    """One row per policy: success with its interval, then every metric of docs/evaluation.md."""
     lines = [
         "| policy | success | 95 % CI | n | landmark dist. px (mm), network | … ground truth px | SSIM | proxy score "
         "| force rate N/s | mean F_z N | max F_z N | max F_z in successes N | time s | failure types |",

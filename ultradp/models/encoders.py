@@ -1,4 +1,4 @@
-"""Observation encoders of UltraDP and its BC baseline (brief §2: O_t = (U_t, I_t, x_t, w_t)).
+"""Observation encoders of UltraDP and its BC baseline (docs/control.md: O_t = (U_t, I_t, x_t, w_t)).
 
 - **Ultrasound**: the landmark network's trunk (:mod:`ultradp.models.landmark`, heads removed)
   on the 128×128 B-mode frame, then a 1×1 reduction, flattening (position matters) and a

@@ -2,7 +2,7 @@
 
 Both encode the observation window with :class:`~ultradp.models.encoders.ObservationEncoder`.
 **UltraDP** (``kind = "diffusion"``) denoises a noisy normalised action chunk with the
-conditional 1-D U-Net (DDPM training, brief §11), predicting either its noise
+conditional 1-D U-Net (DDPM training, docs/policy.md), predicting either its noise
 (``prediction = "epsilon"``) or the clean chunk itself (``"sample"``, decision 53); **BC**
 (``kind = "bc"``) regresses the normalised chunk directly with an MLP and a mean-squared error.
 """

@@ -1,8 +1,8 @@
-"""The one Policy protocol (brief §9).
+"""The one Policy protocol (docs/architecture.md).
 
 A policy sees the latest observations (oldest first; at most ``HISTORY_LENGTH``, so that a
 scan's memory does not grow with its length) and returns a chunk of H actions
-(H × 15: relative pose, 9, and wrench, 6; brief §2) or ``done``. The loop executes the first
+(H × 15: relative pose, 9, and wrench, 6; docs/control.md) or ``done``. The loop executes the first
 ``n_exec`` actions and asks again. Policies see only observations: never ground truth, never
 the subject document.
 

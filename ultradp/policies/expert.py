@@ -121,7 +121,7 @@ class ExpertPolicy:
             raise RuntimeError("the expert needs its oracle: call bind(oracle) after reset")
         obs, truth, st = history[-1], self.oracle.truth, self.style
         t = obs.t
-        error = truth.cca_lateral_m - st.lateral_bias_m  # Δy that centres the artery (brief §2)
+        error = truth.cca_lateral_m - st.lateral_bias_m  # Δy that centres the artery (docs/control.md)
         if self.phase == "align":  # in the air: over the artery, at the start height
             along = st.start_s_m - truth.plane_s_m
             if abs(error) <= 0.001 and abs(along) <= 0.002:

@@ -9,7 +9,7 @@ store's statistics. The landmark heads read the newest frame's feature map: that
 detector of the guidance, at no extra cost.
 
 **Guidance** (UltraDP only). With the artery detected at column u, centring needs the lateral
-motion Δy* = a·(u − u_c) (brief §2; a the lateral pixel spacing, u_c the centre column). Each
+motion Δy* = a·(u − u_c) (docs/control.md; a the lateral pixel spacing, u_c the centre column). Each
 DDIM step k shifts the chunk along g, the constant gradient on the lateral translation (action
 dimension 1) of every action, pointing towards centring, in normalised units (metres × the
 normaliser's scale). A noise-predicting network gets eq. (5) as written, a^k ← a^k + ρ_k g

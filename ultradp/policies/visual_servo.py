@@ -4,13 +4,13 @@ A finite-state scan driven by a model of the neck, plus image-space servoing:
 
 - **align** (in the air): move by the model's target offset, from the start pose to above
   the artery's usual contact point (home probe frame, x cranial, y lateral);
-- **approach**: request the contact force; the controller descends (brief §7) until F_z
+- **approach**: request the contact force; the controller descends (docs/control.md) until F_z
   reaches ``contact_fraction`` of it; descending more than the model's ``z_offset_m`` plus
   ``z_margin_m`` without contact ends the scan (the model has lost the neck);
 - **settle**, then **ascend** along the model's artery angle (in the home probe frame's x–y
   plane) at ``speed_m_s``, adding, when the landmark network finds the artery at column u, the
   lateral motion ``servo_gain · a·(u − u_c)`` per chunk (a the lateral pixel spacing: the Δy*
-  of brief §2 that centres it);
+  of docs/control.md that centres it);
 - **stop** after ``neck_length_m`` of ascent from the contact point.
 
 The model's parameters — artery angle, target offsets, neck length, z offset — are calibrated
@@ -131,7 +131,7 @@ class VisualServoPolicy:
         self.last_diagnostics = {"landmark_found": landmark.found,
                                  "landmark_column": landmark.column if landmark.found else None}  # fmt: skip
         if landmark.found:  # image-space servoing: centre the artery over the executed actions
-            centring_m = self.spacing_m * (landmark.column - (self.width - 1) / 2)  # Δy* (brief §2)
+            centring_m = self.spacing_m * (landmark.column - (self.width - 1) / 2)  # Δy* (docs/control.md)
             chunk[: cfg.n_exec, 1] += cfg.servo_gain * centring_m / cfg.n_exec
         return PolicyOutput(chunk)
 

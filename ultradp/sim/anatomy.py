@@ -1,7 +1,7 @@
 """The neck's internal anatomy in 3-D, built from the subject document on the neck surface.
 
 All geometry is in the subject frame (``ultradp.sim.body``): +x cranial, +y the subject's
-right, +z anterior. Facts from brief §4:
+right, +z anterior. Facts from docs/ultrasound.md:
 
 - **CCA**: a straight tube starting under the nominal scan line at the clavicle
   (``cca_depth_m`` below the skin along the inward normal, ``lateral_offset_m`` along the

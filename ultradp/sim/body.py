@@ -7,7 +7,7 @@ occupies 0 ≤ x ≤ ``neck_length_m``.
 The neck's cross-section is an ellipse whose two anterolateral regions (where the carotid is
 scanned) are flattened by the arcs of larger circles: the anterolateral surface is flatter
 than a cylinder (radius of curvature ≈ 3× the neck's), so that at 2–3 N a 38 mm probe rests
-on it fully while a light touch or a tilt loses the edges (brief §3). The cross-section is
+on it fully while a light touch or a tilt loses the edges (docs/simulation.md). The cross-section is
 stored as a polar radius table r(θ), θ = atan2(y, z) (0 anterior, +π/2 the subject's right),
 scaled so that its perimeter equals the documented circumference, and tapers slightly
 toward the head.

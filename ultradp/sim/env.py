@@ -100,7 +100,7 @@ class EnvConfig(StrictModel):
 
 @dataclass(frozen=True)
 class Observation:
-    """What a policy sees at time ``t`` (brief §2): nothing else."""
+    """What a policy sees at time ``t`` (docs/control.md): nothing else."""
 
     t: float  # s
     us: np.ndarray  # B-mode image, rows (depth) × columns (array, column 0 at −y), uint8
@@ -266,7 +266,7 @@ class ScanEnv:
         return len(self._pending)
 
     def chain_origin(self) -> np.ndarray:
-        """The pose a chunk submitted now chains from (world, 4×4): the measured pose (brief §2);
+        """The pose a chunk submitted now chains from (world, 4×4): the measured pose (docs/control.md);
         the hand of the data-collection mode is compliant by design, so a sonographer's chunk
         continues their own intent."""
         return (self.reference.intent if self.config.mode == "data_collection" else self.controller.pose).copy()

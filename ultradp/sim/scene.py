@@ -427,7 +427,7 @@ class Scene:
         return d.xipos[self.mount_body].copy(), d.xmat[self.mount_body].reshape(3, 3).copy(), np.r_[vel[3:], vel[:3]]
 
     def probe_pose(self) -> np.ndarray:
-        """The 9-D probe pose of the brief (§2): position (m) and 6-D rotation, world."""
+        """The 9-D probe pose (docs/control.md): position (m) and 6-D rotation, world."""
         return pose9_from_transform(self.probe_transform())
 
     def render_camera(self) -> CameraFrame:
@@ -460,7 +460,7 @@ class Scene:
         return image, labels
 
     def ground_truth(self, labels: np.ndarray) -> FrameTruth:
-        """What a judge knows about the current frame (brief §6); ``labels`` from
+        """What a judge knows about the current frame (docs/evaluation.md); ``labels`` from
         :meth:`render_ultrasound`."""
         return frame_truth(self.anatomy, self.motion, self.neck, self.probe_transform(), self.contact, self.time,
                            labels, self.config.ultrasound)  # fmt: skip

@@ -2,7 +2,7 @@
 
 The F/T sensor sits between the tool mount and the probe. Its driver removes the probe's
 gravity and inertia (known mass, centre of mass and inertia; the probe's acceleration from
-the robot's kinematics) and reports the contact wrench ``w`` of the brief (§2): the wrench
+the robot's kinematics) and reports the contact wrench ``w`` (docs/control.md): the wrench
 the probe exerts on the subject, in the probe frame, at the face centre (N, N·m). The
 reading carries Gaussian noise, a residual bias drawn per scene and a random-walk drift.
 

@@ -1,4 +1,4 @@
-"""The subject document (brief §5): one validated model of the person being scanned.
+"""The subject document (docs/subject.md): one validated model of the person being scanned.
 
 A subject is a JSON document. It is validated strictly on load: unknown keys, wrong types,
 out-of-range values and impossible combinations raise :class:`SubjectDocumentError`, whose
@@ -119,7 +119,7 @@ class SubjectDocumentError(DocumentError):
 
 
 class Subject(StrictModel):
-    """A synthetic person to be scanned (brief §5). SI units."""
+    """A synthetic person to be scanned (docs/subject.md). SI units."""
 
     document_error: ClassVar[type[DocumentError]] = SubjectDocumentError
     document_kind: ClassVar[str] = "subject document"

@@ -1,4 +1,4 @@
-"""The probe–skin contact: an explicit elastic bed over the probe face (brief §3).
+"""The probe–skin contact: an explicit elastic bed over the probe face (docs/simulation.md).
 
 The face (38 mm along the array × 10 mm in elevation) is divided into ``n_array`` ×
 ``n_elevation`` elements. Each element's indentation δ is its penetration into the neck

@@ -1,4 +1,4 @@
-"""Ground truth per frame (brief §6): what the judge knows and no policy sees.
+"""Ground truth per frame (docs/evaluation.md): what the judge knows and no policy sees.
 
 For the image plane (the probe's x = 0 plane) at one instant: whether the CCA is in the image
 and where its centre is (column, and metres across and deep), the plane's position along the

@@ -7,7 +7,7 @@ learning-rate schedule, epoch, random states; a resumed run may change only ``ep
 weights in fp16, the recipe, the store's normalisation, the landmark weights' hash),
 ``log.jsonl`` (one line per epoch) and TensorBoard logs under ``tb/``.
 
-Training follows Diffusion Policy (brief §11) where it can on 2 CPU cores: AdamW (betas 0.95,
+Training follows Diffusion Policy (docs/policy.md) where it can on 2 CPU cores: AdamW (betas 0.95,
 0.999), linear warm-up then cosine decay, an EMA of the weights (power 0.75, at most 0.9999)
 that is what gets validated and exported, episodes split into training and validation (by
 episode, seeded), the paper's pose augmentation; ``approach_weight`` draws the samples of the in-air
