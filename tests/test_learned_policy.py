@@ -337,3 +337,74 @@ def test_settings_tuned_for_other_weights_are_flagged(tiny, tmp_path):
     assert settings_origin(document) == {"kappa": "tuned"}
     document["state_dict"] = {k: v + 1 if v.is_floating_point() else v for k, v in document["state_dict"].items()}
     assert settings_origin(document) == {"kappa": "inherited"}  # retrained weights: the choice is not theirs
+
+
+def test_a_frozen_wrist_trunk_is_cached_per_crop_and_inference_sees_the_centred_one(tiny, tmp_path):
+    """A wrist trunk taken from an end-to-end run, frozen: training leaves it bit for bit, the
+    checkpoint names it; the cache holds the centred crop (what the loaded policy computes from the
+    same frame) and random crops that differ from it; a snapshot is exported at its epoch."""
+    from ultradp.data.store import ReplayBuffer
+    from ultradp.data.training import masked_rgbd
+    from ultradp.models.wrist import PREFIX, extract_wrist_trunk, load_wrist_trunk, trunk_sha256
+
+    end_to_end = train(recipe(tiny, epochs=1), tmp_path / "e2e", log=lambda line: None)["checkpoint"]
+    wrist = extract_wrist_trunk(Path(end_to_end), tmp_path / "wrist.pt")
+    trunk, document = load_wrist_trunk(wrist)
+    config = recipe(tiny, epochs=2, rgbd_trunk=str(wrist), rgbd_crops=2, snapshot_epochs=[1],
+                    net={"freeze_rgbd": True, "rgbd_crop": 0.75})  # fmt: skip
+    result = train(config, tmp_path / "run", log=lambda line: None)
+    assert (tmp_path / "run" / "policy-e001.pt").is_file()
+    saved = torch.load(result["checkpoint"], map_location="cpu", weights_only=True)
+    state = {k[len(PREFIX) :]: v for k, v in saved["state_dict"].items() if k.startswith(PREFIX)}
+    assert trunk_sha256(state) == document["sha256"] == saved["metadata"]["rgbd_trunk_sha256"]
+    caches = list((tiny[1].parent / "features").glob("rgbd-*-x2-*.npy"))
+    assert len(caches) == 1
+    cache = np.load(caches[0])
+    store = ReplayBuffer.open(tiny[1])
+    assert cache.shape[:2] == (store.n_rows, 3)
+    policy = LearnedPolicy(result["checkpoint"], threads=None)
+    rows = [0, 30, store.n_rows - 1]
+    frames = torch.from_numpy(masked_rgbd(store.array("rgb")[:][rows], store.array("depth")[:][rows]))
+    with torch.inference_mode():
+        live = policy.net.encoder.rgbd_features(frames).numpy()
+    np.testing.assert_allclose(cache[rows, 0], live, atol=2e-2 * np.abs(live).max())
+    assert np.abs(cache[rows, 1].astype(np.float32) - cache[rows, 0]).max() > 0.1 * np.abs(live).max()
+    tampered = torch.load(wrist, weights_only=True)
+    first = next(iter(tampered["state_dict"]))
+    tampered["state_dict"][first] = tampered["state_dict"][first] + 1
+    torch.save(tampered, tmp_path / "tampered.pt")
+    with pytest.raises(ValueError, match="do not match its sha256"):
+        load_wrist_trunk(tmp_path / "tampered.pt")
+
+
+def test_a_checkpoint_path_is_a_policy_spec_and_its_trials_tabulate_along_training(tiny, tmp_path):
+    """``make_policy`` takes a checkpoint's path (with settings); the trials that name a run's
+    checkpoints by hash become the model card's table along training, by epoch."""
+    from ultradp.policies.registry import make_policy
+    from ultradp.train.policy import along_training, file_sha256, ship_checkpoint
+
+    train(recipe(tiny, epochs=2, snapshot_epochs=[1]), tmp_path / "run", log=lambda line: None)
+    snapshot = tmp_path / "run" / "policy-e001.pt"
+    policy = make_policy(f"{snapshot}:kappa=1.0")
+    assert policy.inference.kappa == 1.0 and policy.name == f"{snapshot}:kappa=1.0"
+    with pytest.raises(KeyError, match="no policy checkpoint at"):
+        make_policy(str(tmp_path / "missing.pt"))
+    evaluation = tmp_path / "eval"
+    evaluation.mkdir()
+    trials = []
+    for name, wins in (("policy-e001.pt", 1), ("policy.pt", 2)):
+        for k in range(3):
+            trials.append({"policy": str(tmp_path / "run" / name), "subject": f"validation-{k:04d}", "seed": k,
+                           "start": "placed", "success": k < wins, "failure": None if k < wins else "did_not_stop",
+                           "max_fz_n": 3.0, "stop_offset_m": 0.001 * k, "end_reason": "policy_stop",
+                           "safety_events": 0, "checkpoint_sha256": file_sha256(tmp_path / "run" / name)})  # fmt: skip
+    trials.append({**trials[0], "checkpoint_sha256": "0" * 64})  # another checkpoint's: not counted
+    (evaluation / "trials.jsonl").write_text("".join(json.dumps(t) + "\n" for t in trials))
+    rows = along_training(tmp_path / "run", evaluation)
+    assert [(r["epoch"], r["n_trials"], r["success_rate"]) for r in rows] == [(1, 3, 1 / 3), (2, 3, 2 / 3)]
+    (tmp_path / "weights").mkdir()
+    target = ship_checkpoint(tmp_path / "run" / "policy.pt", tmp_path / "weights", evaluation=evaluation)
+    card = target.with_suffix(".md").read_text()
+    assert "## Validation along training (closed loop)" in card and "| 2 |" in card and "67% (" in card
+    with pytest.raises(ValueError, match="no trial in"):
+        along_training(tmp_path / "e2e-missing", evaluation)

@@ -426,6 +426,20 @@ def _tune(args: argparse.Namespace) -> int:
     return 0
 
 
+def _wrist_trunk(args: argparse.Namespace) -> int:
+    from ultradp.models.wrist import WRIST_WEIGHTS, extract_wrist_trunk, load_wrist_trunk, write_wrist_card
+
+    source = Path(args.source)
+    if not source.is_file():
+        raise UsageError(f"--from: no checkpoint at {source}")
+    out = extract_wrist_trunk(source, Path(args.out) if args.out else WRIST_WEIGHTS)
+    _, document = load_wrist_trunk(out)
+    card = write_wrist_card(out)
+    print(json.dumps({"wrist_trunk": str(out), "card": str(card), "sha256": document["sha256"],
+                      "source": document["source"]}))  # fmt: skip
+    return 0
+
+
 def _ship(args: argparse.Namespace) -> int:
     from ultradp.policies.registry import CHECKPOINTS_DIR
     from ultradp.train.policy import ship_checkpoint
@@ -435,7 +449,10 @@ def _ship(args: argparse.Namespace) -> int:
     for path in filter(None, (run, source)):
         if not path.is_file():
             raise UsageError(f"no checkpoint at {path}")
-    target = ship_checkpoint(run, CHECKPOINTS_DIR, source)
+    evaluation = Path(args.along_training) if args.along_training else None
+    if evaluation is not None and not (evaluation / "trials.jsonl").is_file():
+        raise UsageError(f"--along-training: no trials.jsonl in {evaluation}")
+    target = ship_checkpoint(run, CHECKPOINTS_DIR, source, evaluation)
     print(json.dumps({"shipped": str(target), "card": str(target.with_suffix(".md"))}))
     return 0
 
@@ -526,6 +543,11 @@ def main(argv: list[str] | None = None) -> int:
     pre.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     pre.add_argument("--overwrite", action="store_true", help="replace an existing checkpoint at --weights")
     pre.set_defaults(run=_pretrain)
+    wt = commands.add_parser("wrist-trunk", help="a policy's wrist RGB-D trunk, as the frozen one of recipes")
+    wt.add_argument("--from", dest="source", required=True, metavar="CHECKPOINT",
+                    help="a policy checkpoint that trained its wrist encoder end to end")  # fmt: skip
+    wt.add_argument("--out", help="wrist-trunk file to write (default the shipped ultradp/models/weights/wrist.pt)")
+    wt.set_defaults(run=_wrist_trunk)
     tr = commands.add_parser("train", help="train UltraDP, an ablation or BC on the demonstration store")
     tr.add_argument(
         "--config", default="ultradp", help="recipe name (ultradp, bc, ultradp-no-wrench, ...) or JSON file"
@@ -575,6 +597,9 @@ def main(argv: list[str] | None = None) -> int:
     sh = commands.add_parser("ship", help="a training run's checkpoint into ultradp/models/weights, with its card")
     sh.add_argument("run_dir", metavar="RUN", help="the run folder (runs/train-<name>), holding policy.pt")
     sh.add_argument("--inference-from", help="shipped policy whose validated inference settings it takes over")
+    sh.add_argument("--along-training", metavar="EVAL_DIR",
+                    help="an evaluation folder of the run's checkpoints (policy-e*.pt, policy.pt): the model "
+                    "card's closed-loop validation along training")  # fmt: skip
     sh.set_defaults(run=_ship)
 
     cv = commands.add_parser("calibrate-vs", help="the visual-servoing baseline's model from training demonstrations")

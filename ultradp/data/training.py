@@ -5,7 +5,10 @@ One sample (docs/control.md, the paper's eq. 2–3) at row t of an episode:
     us      (n_obs, 1, H, W)  float32 in [0, 1]: the B-mode images (or, given cached trunk
                               features, ``us_features`` (n_obs, C, h, w) instead)
     rgbd    (n_obs, 4, h, w)  float32: the depth-masked wrist image, RGB in [0, 1] and depth
-                              in m, both 0 outside the mask (as ``Observation.rgbd``)
+                              in m, both 0 outside the mask (as ``Observation.rgbd``; or, given
+                              a frozen wrist trunk's cached maps, ``rgbd_features`` (n_obs, C, h,
+                              w) of one crop: a random one of the cached crops with ``augment``,
+                              else the centred one)
     pose    (n_obs, 9)        the probe pose in world, min-max normalised (6-D rotation kept)
     wrench  (n_obs, 6)        the recorded contact wrench, min-max normalised
     action  (horizon, 15)     A_t … A_{t+H−1}: relative pose (probe frame at each step) and
@@ -75,6 +78,15 @@ def label_statistics(stats: dict[str, dict[str, np.ndarray]], force_label: str) 
     return {**stats, "action": action}
 
 
+def masked_rgbd(rgb: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """Stored wrist frames (N, h, w, 3) uint8 and (N, h, w) uint16 → (N, 4, h, w) float32 as
+    ``Observation.rgbd`` carries them (RGB in [0, 1], depth in m, both 0 outside the mask)."""
+    rgb = rgb.astype(np.float32) / 255.0
+    depth = depth.astype(np.float32) * np.float32(DEPTH_SCALE_M)
+    rgb[depth == 0] = 0.0
+    return np.ascontiguousarray(np.concatenate([rgb, depth[..., None]], axis=-1).transpose(0, 3, 1, 2))
+
+
 class DemonstrationDataset(Dataset):
     """Every row of the chosen episodes of a store as one training sample.
 
@@ -85,7 +97,7 @@ class DemonstrationDataset(Dataset):
     def __init__(self, store: str | Path, n_obs: int = 2, horizon: int = 16, episodes: Sequence[int] | None = None,
                  augment: bool = False, image_shapes: dict[str, tuple[int, ...]] | None = None,
                  us_features: np.ndarray | None = None, lapse_mask_s: float = 0.0,
-                 force_label: str = "measured"):  # fmt: skip
+                 force_label: str = "measured", rgbd_features: np.ndarray | None = None):  # fmt: skip
         self.buffer = ReplayBuffer.open(store)
         self.path = self.buffer.path
         if self.buffer.n_episodes == 0:
@@ -120,6 +132,9 @@ class DemonstrationDataset(Dataset):
         if us_features is not None and len(us_features) != n:
             raise StoreError(f"{len(us_features)} cached ultrasound features for the {n} rows of {self.path}")
         self.us_features = us_features
+        if rgbd_features is not None and len(rgbd_features) != n:
+            raise StoreError(f"{len(rgbd_features)} cached wrist features for the {n} rows of {self.path}")
+        self.rgbd_features = rgbd_features  # (rows, 1 + crops, C, h, w): the centred crop first
         self._images: dict | None = None  # opened in the process that reads (zarr's I/O thread does not survive a fork)
         self._images_pid = -1
 
@@ -154,10 +169,13 @@ class DemonstrationDataset(Dataset):
         pose = sample["pose"]
         if self.augment:
             pose = augment_poses(pose, np.random.default_rng(int(torch.randint(2**62, ()).item())))
-        rgb = self._read("rgb", window.obs_rows).astype(np.float32) / 255.0
-        depth = self._read("depth", window.obs_rows).astype(np.float32) * np.float32(DEPTH_SCALE_M)
-        rgb[depth == 0] = 0.0
-        rgbd = np.concatenate([rgb, depth[..., None]], axis=-1).transpose(0, 3, 1, 2)
+        if self.rgbd_features is not None:
+            crops = self.rgbd_features.shape[1] - 1
+            crop = int(torch.randint(1, crops + 1, ()).item()) if self.augment and crops else 0
+            wrist = {"rgbd_features": torch.from_numpy(np.ascontiguousarray(self.rgbd_features[window.obs_rows, crop]))}
+        else:
+            rgbd = masked_rgbd(self._read("rgb", window.obs_rows), self._read("depth", window.obs_rows))
+            wrist = {"rgbd": torch.from_numpy(rgbd)}
         n = self.normalizers
         if self.us_features is not None:
             us = {"us_features": torch.from_numpy(np.ascontiguousarray(self.us_features[window.obs_rows]))}
@@ -165,7 +183,7 @@ class DemonstrationDataset(Dataset):
             us = {"us": torch.from_numpy(self._read("us", window.obs_rows)[:, None].astype(np.float32) / 255.0)}
         return {
             **us,
-            "rgbd": torch.from_numpy(np.ascontiguousarray(rgbd)),
+            **wrist,
             "pose": torch.from_numpy(n["pose"].normalize(pose).astype(np.float32)),
             "wrench": torch.from_numpy(n["wrench"].normalize(sample["wrench"]).astype(np.float32)),
             "action": torch.from_numpy(n["action"].normalize(sample["action"]).astype(np.float32)),

@@ -33,6 +33,7 @@ import json
 import math
 import multiprocessing
 import os
+import re
 import shutil
 import sys
 import tempfile
@@ -157,6 +158,7 @@ def run_trial(job: dict) -> dict:
         "safety_events": sum(e["response"] in ("hold", "retract") for e in summary["safety_events"]),
         "touched": sorted(touched),  # body parts a robot link touched (robot_contact events)
         "inherited_settings": getattr(policy, "inherited_settings", []),  # not chosen for its weights
+        **({"checkpoint_sha256": policy.checkpoint_hash} if hasattr(policy, "checkpoint_hash") else {}),
         **({"corrections": len(corrections)} if corrections is not None else {}),  # the expert's (docs/expert.md)
     }
 
@@ -263,7 +265,8 @@ def evaluate(policies: list[str], subjects: list[Subject], trials: int, seed: in
     pairs = [(i, j, s, seed + 1000 * i + j) for i, s in enumerate(subjects) for j in range(trials)]
 
     def kept(name: str, i: int, j: int, subject: Subject, trial_seed: int) -> Path | None:
-        return out / "episodes" / f"{name.replace(':', '_')}-{subject.id}-{trial_seed}.zarr" if keep_first and i == 0 \
+        safe = re.sub(r"[^A-Za-z0-9_.=-]", "_", name)  # a spec may carry settings or be a checkpoint's path
+        return out / "episodes" / f"{safe}-{subject.id}-{trial_seed}.zarr" if keep_first and i == 0 \
             and j == 0 else None  # fmt: skip
 
     # A trial is on record unless its kept episode went missing (a run resumed from its records alone).

@@ -9,6 +9,8 @@ from typing import Any
 
 import torch
 
+POLICY_FORMAT = "ultradp.policy/1"  # a policy checkpoint (ultradp.train.policy.export_policy)
+
 
 def read_checkpoint(path: Path, expected_format: str, kind: str, error: type[Exception] = ValueError) -> dict[str, Any]:
     """The document of a ``kind`` checkpoint (tensors on the CPU, no code run from the file);

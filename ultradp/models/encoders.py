@@ -5,8 +5,11 @@
   linear layer. With ``freeze_us`` the trunk keeps its pretrained weights, so its feature maps
   can be computed once per frame and cached (training) or reused across the observation window
   (inference); the landmark heads read the same map, so the detector costs nothing extra.
-- **Wrist RGB-D**: a ResNet-18-topology trunk on the 4-channel depth-masked image, resized to
-  ``rgbd_px`` (RGB in [0, 1], depth in m divided by the mask's far limit), trained end to end.
+- **Wrist RGB-D**: a ResNet-18-topology trunk on the 4-channel depth-masked image (RGB in
+  [0, 1], depth in m divided by the mask's far limit), cropped to ``rgbd_crop`` of its side and
+  resized to ``rgbd_px``. Trained end to end, or (``freeze_rgbd``) a pretrained trunk kept as it
+  is, whose maps training caches for a few random crops per frame (Diffusion Policy's crop
+  augmentation) while inference takes the centred crop.
 - **Pose** and **wrench**: small MLPs on the normalised 9-D pose and 6-D wrench.
 
 Ablations drop inputs by configuration: a dropped input has no encoder and adds nothing to the
@@ -23,6 +26,11 @@ from ultradp.models.landmark import standardise
 from ultradp.models.resnet import ResNet18Trunk, group_norm
 
 DEPTH_FAR_M = 0.18  # the wrist camera's depth mask keeps 0.07–0.18 m
+
+
+def crop_side(width_px: int, crop: float) -> int:
+    """The side (px) of the square crop that keeps ``crop`` of a ``width_px`` image's side."""
+    return max(1, round(crop * width_px))
 
 
 class MapProjection(nn.Sequential):
@@ -46,10 +54,11 @@ class ObservationEncoder(nn.Module):
     """A window of observations → one condition vector (B, cond_dim)."""
 
     def __init__(self, n_obs: int, use_us: bool, use_rgbd: bool, use_pose: bool, use_wrench: bool, us_width: int,
-                 us_px: int, rgbd_px: int, rgbd_width: int, image_dim: int, low_dim: int):  # fmt: skip
+                 us_px: int, rgbd_px: int, rgbd_width: int, image_dim: int, low_dim: int,
+                 rgbd_crop: float = 1.0):  # fmt: skip
         super().__init__()
         self.use = {"us": use_us, "rgbd": use_rgbd, "pose": use_pose, "wrench": use_wrench}
-        self.rgbd_px = rgbd_px
+        self.rgbd_px, self.rgbd_crop = rgbd_px, rgbd_crop
         per_step = 0
         if use_us:
             self.us_trunk = ResNet18Trunk(1, us_width)
@@ -74,16 +83,26 @@ class ObservationEncoder(nn.Module):
         """B-mode frames (N, 1, H, W) in [0, 1] → trunk feature maps (the cacheable part)."""
         return self.us_trunk(standardise(us))
 
-    def rgbd_input(self, rgbd: Tensor) -> Tensor:
-        """(N, 4, h, w) RGB in [0, 1] and depth in m → the trunk's input at ``rgbd_px``."""
+    def rgbd_input(self, rgbd: Tensor, corner: tuple[int, int] | None = None) -> Tensor:
+        """(N, 4, h, w) RGB in [0, 1] and depth in m → the trunk's input at ``rgbd_px``: the
+        crop of side ``crop_side(w)`` at pixel ``corner`` (row, column; None: centred)."""
         x = torch.cat([rgbd[:, :3], rgbd[:, 3:] / DEPTH_FAR_M], dim=1)
+        side = crop_side(x.shape[-1], self.rgbd_crop)
+        if side != x.shape[-1]:
+            top, left = corner if corner is not None else ((x.shape[-2] - side) // 2, (x.shape[-1] - side) // 2)
+            x = x[..., top : top + side, left : left + side]
         if x.shape[-1] != self.rgbd_px:
             x = F.interpolate(x, size=(self.rgbd_px, self.rgbd_px), mode="area")
         return x
 
+    def rgbd_features(self, rgbd: Tensor, corner: tuple[int, int] | None = None) -> Tensor:
+        """Wrist images (N, 4, h, w) → trunk feature maps (the cacheable part of a frozen trunk)."""
+        return self.rgbd_trunk(self.rgbd_input(rgbd, corner))
+
     def forward(self, batch: dict[str, Tensor]) -> Tensor:
-        """``batch``: ``us_features`` (B, n_obs, C, h, w) or ``us`` (B, n_obs, 1, H, W); ``rgbd``
-        (B, n_obs, 4, h, w); ``pose`` (B, n_obs, 9); ``wrench`` (B, n_obs, 6) — only the used ones."""
+        """``batch``: ``us_features`` (B, n_obs, C, h, w) or ``us`` (B, n_obs, 1, H, W);
+        ``rgbd_features`` (B, n_obs, C', h', w') or ``rgbd`` (B, n_obs, 4, h, w); ``pose``
+        (B, n_obs, 9); ``wrench`` (B, n_obs, 6) — only the used ones."""
         parts = []
         if self.use["us"]:
             if "us_features" in batch:
@@ -94,9 +113,13 @@ class ObservationEncoder(nn.Module):
             b, n = maps.shape[:2]
             parts.append(self.us_head(maps.flatten(0, 1).float()).unflatten(0, (b, n)))
         if self.use["rgbd"]:
-            b, n = batch["rgbd"].shape[:2]
-            x = self.rgbd_input(batch["rgbd"].flatten(0, 1))
-            parts.append(self.rgbd_head(self.rgbd_trunk(x)).unflatten(0, (b, n)))
+            if "rgbd_features" in batch:
+                maps = batch["rgbd_features"]
+            else:
+                b, n = batch["rgbd"].shape[:2]
+                maps = self.rgbd_features(batch["rgbd"].flatten(0, 1)).unflatten(0, (b, n))
+            b, n = maps.shape[:2]
+            parts.append(self.rgbd_head(maps.flatten(0, 1).float()).unflatten(0, (b, n)))
         if self.use["pose"]:
             parts.append(self.pose_mlp(batch["pose"]))
         if self.use["wrench"]:

@@ -38,6 +38,9 @@ class PolicyNetConfig(StrictModel):
     freeze_us: bool = True  # the pretrained trunk stays as it is (features cached in training)
     rgbd_px: Annotated[int, bounded(32, 256, "px", "wrist image side after resizing")] = 64
     rgbd_width: Annotated[int, bounded(8, 64, "channels", "wrist trunk width")] = 16
+    # A pretrained wrist trunk kept as it is (TrainConfig.rgbd_trunk; its maps cached in training).
+    freeze_rgbd: bool = False
+    rgbd_crop: Annotated[float, bounded(0.5, 1.0, "", "wrist image's side kept (random crops or centred)")] = 1.0
     image_dim: Annotated[int, bounded(8, 512, "", "features per image per step")] = 64
     low_dim: Annotated[int, bounded(8, 256, "", "features of pose and of wrench per step")] = 32
     down_dims: list[int] = [64, 128, 256]
@@ -85,9 +88,12 @@ class PolicyNet(nn.Module):
         super().__init__()
         self.config = c = config
         self.encoder = ObservationEncoder(c.n_obs, c.use_us, c.use_rgbd, c.use_pose, c.use_wrench, c.us_width,
-                                          c.us_px, c.rgbd_px, c.rgbd_width, c.image_dim, c.low_dim)  # fmt: skip
+                                          c.us_px, c.rgbd_px, c.rgbd_width, c.image_dim, c.low_dim,
+                                          c.rgbd_crop)  # fmt: skip
         if c.use_us and c.freeze_us:
             self.encoder.us_trunk.requires_grad_(False)
+        if c.use_rgbd and c.freeze_rgbd:
+            self.encoder.rgbd_trunk.requires_grad_(False)
         if c.kind == "diffusion":
             self.denoiser = ConditionalUnet1D(ACTION_DIM, self.encoder.cond_dim, tuple(c.down_dims), c.step_embed_dim,
                                               c.kernel)  # fmt: skip

@@ -49,7 +49,7 @@ import torch
 from ultradp.data.sequences import AffineNormalizer
 from ultradp.data.training import CONTACT_N, make_normalizers
 from ultradp.documents import StrictModel, bounded
-from ultradp.models.checkpoints import read_checkpoint, write_checkpoint
+from ultradp.models.checkpoints import POLICY_FORMAT, read_checkpoint, write_checkpoint
 from ultradp.models.landmark import (
     SHIPPED_WEIGHTS,
     LandmarkNet,
@@ -110,7 +110,7 @@ def settings_origin(document: dict) -> dict[str, str]:
 def load_policy_checkpoint(path: str | Path) -> tuple[PolicyNet, dict, dict[str, AffineNormalizer], LandmarkNet]:
     """The network (fp32, eval), the checkpoint document, the normalisers and the landmark
     network it reads; every mismatch is a :class:`CheckpointError` that says what."""
-    from ultradp.train.policy import POLICY_FORMAT, TrainConfig, build_net
+    from ultradp.train.policy import TrainConfig, build_net
 
     path = Path(path)
     document = read_checkpoint(path, POLICY_FORMAT, "policy", CheckpointError)

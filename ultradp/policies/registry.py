@@ -7,7 +7,9 @@ learned policy's or ``vs``'s name may carry settings (fields of
 :class:`~ultradp.policies.learned.InferenceConfig`, of
 :class:`~ultradp.policies.visual_servo.VSConfig`) after a colon,
 ``ultradp:kappa=1.0,inference_steps=4``; the whole spec is the policy's name, so trials of
-two settings stay apart in an evaluation.
+two settings stay apart in an evaluation. A path to a policy checkpoint (``….pt``, e.g. a
+training run's snapshot ``runs/train-ultradp/policy-e050.pt``) names that checkpoint, settings
+allowed the same way.
 """
 
 from __future__ import annotations
@@ -39,7 +41,10 @@ POLICIES = sorted([*SCRIPTED, *CONFIGURED, *LEARNED])
 def parse_spec(spec: str) -> tuple[str, dict]:
     """``name[:key=value,…]`` → the registered name and its settings (values as JSON, else text)."""
     name, _, settings = spec.partition(":")
-    if name not in POLICIES:
+    if name.endswith(".pt"):
+        if not Path(name).is_file():
+            raise KeyError(f"no policy checkpoint at {name!r}")
+    elif name not in POLICIES:
         raise KeyError(f"unknown policy {name!r}; registered: {', '.join(POLICIES)}")
     if settings and name in SCRIPTED:
         raise ValueError(f"policy {name!r} takes no settings (got {settings!r})")
@@ -67,6 +72,8 @@ def make_policy(spec: str) -> Policy:
         return VisualServoPolicy.from_file(overrides=overrides, name=spec)
     from ultradp.policies.learned import LearnedPolicy
 
+    if name.endswith(".pt"):
+        return LearnedPolicy(Path(name), overrides, name=spec)
     return LearnedPolicy(checkpoint_path(name), {**LEARNED[name][1], **overrides}, name=spec)
 
 

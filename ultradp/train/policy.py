@@ -13,7 +13,12 @@ that is what gets validated and exported, episodes split into training and valid
 episode, seeded), the paper's pose augmentation; ``approach_weight`` draws the samples of the in-air
 approach that often (decision 52). The ultrasound trunk is the frozen landmark
 trunk, so its feature maps are computed once per stored frame and cached beside the store
-(``features/us-<weights hash>.npy``); the wrist RGB-D trunk is trained at ``rgbd_px``.
+(``features/us-<weights hash>-<rows>.npy``). The wrist RGB-D trunk is trained at ``rgbd_px``, or
+(``net.freeze_rgbd``, decision 59) is the pretrained one of ``rgbd_trunk`` kept frozen, its maps
+cached for the centred crop and ``rgbd_crops`` random ones per frame (``features/rgbd-….npy``):
+with every encoder cached an epoch costs the U-Net and the heads alone. ``snapshot_epochs``
+export the EMA weights at those epochs too (``policy-e<epoch>.pt``), for the closed-loop
+validation along training (``ultradp ship --along-training``).
 
 Under ``torchrun`` (``WORLD_SIZE`` > 1) the same loop trains with DistributedDataParallel
 (gloo on CPUs, NCCL on GPUs): each process takes its share of every epoch's batches and the
@@ -40,9 +45,15 @@ from torch.utils.data import DataLoader, DistributedSampler
 
 import ultradp
 from ultradp.data.store import ReplayBuffer
-from ultradp.data.training import DemonstrationDataset, WeightedEpochSampler, passed_episodes, split_episodes
+from ultradp.data.training import (
+    DemonstrationDataset,
+    WeightedEpochSampler,
+    masked_rgbd,
+    passed_episodes,
+    split_episodes,
+)
 from ultradp.documents import StrictModel, bounded
-from ultradp.models.checkpoints import write_checkpoint
+from ultradp.models.checkpoints import POLICY_FORMAT, write_checkpoint
 from ultradp.models.landmark import (
     SHIPPED_WEIGHTS,
     LandmarkNet,
@@ -51,10 +62,10 @@ from ultradp.models.landmark import (
     load_checkpoint,
 )
 from ultradp.models.policy_net import PolicyNet, PolicyNetConfig, ddpm_scheduler
+from ultradp.models.wrist import WRIST_WEIGHTS, load_wrist_trunk
 from ultradp.train.pretrain import git_commit
 
 CONFIGS_DIR = Path(__file__).parent / "configs"
-POLICY_FORMAT = "ultradp.policy/1"
 
 
 class TrainConfig(StrictModel):
@@ -81,6 +92,9 @@ class TrainConfig(StrictModel):
     force_label: Literal["measured", "commanded"] = "measured"  # the action's F_z
     demonstrations: Literal["passed", "all"] = "all"  # every episode, or those the judge passed
     lapse_mask_s: Annotated[float, bounded(0.0, 5.0, "s", "no loss on actions this long after a logged lapse")] = 0.0
+    rgbd_trunk: str | None = None  # with net.freeze_rgbd; None: the shipped wrist trunk (weights/wrist.pt)
+    rgbd_crops: Annotated[int, bounded(0, 16, "crops", "random wrist crops cached per frame (frozen trunk)")] = 4
+    snapshot_epochs: list[Annotated[int, Field(ge=1)]] = []  # also export the EMA weights after these epochs
     workers: Annotated[int, bounded(0, 64, "processes", "loader workers")] = 2
     seed: Annotated[int, Field(ge=0)] = 0
 
@@ -123,6 +137,54 @@ def cache_us_features(store_path: Path, landmark_weights: Path, batch: int = 256
     del out
     partial.rename(path)
     return np.load(path, mmap_mode="r")
+
+
+CROP_SEED = 0xC209  # the cached random crops' corners: the same for every run on a store
+
+
+@torch.inference_mode()
+def cache_rgbd_features(store_path: Path, net: PolicyNet, crops: int, trunk_digest: str,
+                        batch: int = 256) -> np.ndarray:  # fmt: skip
+    """The frozen wrist trunk's maps of every stored frame, (rows, 1 + ``crops``, C, h, w) fp16:
+    the centred crop first (what inference sees), then ``crops`` crops at seeded random corners;
+    computed once and kept in ``<dataset>/features/``."""
+    store = ReplayBuffer.open(store_path)
+    encoder, c = net.encoder, net.config
+    side_px = store.attrs["keys"]["rgb"]["shape"][0]
+    name = f"rgbd-{trunk_digest[:12]}-{c.rgbd_px}px-crop{c.rgbd_crop:g}-x{crops}-{store.n_rows}.npy"
+    path = store_path.parent / "features" / name
+    if path.is_file():
+        return np.load(path, mmap_mode="r")
+    probe = encoder.rgbd_features(torch.zeros(1, 4, side_px, side_px))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_suffix(".partial.npy")
+    out = np.lib.format.open_memmap(partial, mode="w+", dtype=np.float16,
+                                    shape=(store.n_rows, 1 + crops, *probe.shape[1:]))  # fmt: skip
+    from ultradp.models.encoders import crop_side
+
+    room = side_px - crop_side(side_px, c.rgbd_crop)
+    corners = np.random.default_rng(CROP_SEED).integers(0, room + 1, size=(store.n_rows, crops, 2))
+    rgb, depth = store.array("rgb"), store.array("depth")
+    for start in range(0, store.n_rows, batch):
+        images = torch.from_numpy(masked_rgbd(rgb[start : start + batch], depth[start : start + batch]))
+        out[start : start + len(images), 0] = encoder.rgbd_features(images).numpy()
+        for k in range(crops):
+            inputs = torch.cat([encoder.rgbd_input(images[i : i + 1], tuple(corners[start + i, k]))
+                                for i in range(len(images))])  # fmt: skip
+            out[start : start + len(images), 1 + k] = encoder.rgbd_trunk(inputs).numpy()
+    out.flush()
+    del out
+    partial.rename(path)
+    return np.load(path, mmap_mode="r")
+
+
+def load_rgbd_trunk(net: PolicyNet, config: TrainConfig) -> str:
+    """Put the recipe's pretrained wrist trunk into ``net`` (``net.freeze_rgbd``); its sha256."""
+    trunk, document = load_wrist_trunk(Path(config.rgbd_trunk) if config.rgbd_trunk else WRIST_WEIGHTS)
+    if document["width"] != config.net.rgbd_width:
+        raise ValueError(f"net.rgbd_width = {config.net.rgbd_width}, the wrist trunk's is {document['width']}")
+    net.encoder.rgbd_trunk.load_state_dict(trunk.state_dict())
+    return document["sha256"]
 
 
 def _distributed() -> tuple[int, int]:
@@ -195,6 +257,16 @@ def train(config: TrainConfig, run_dir: Path, resume: bool = False, log=print, p
         if world > 1:
             dist.barrier()
             features = features if features is not None else cache_us_features(store_path, landmark_path(config))
+    net = build_net(config)
+    rgbd_features, rgbd_digest = None, None
+    if config.net.use_rgbd and config.net.freeze_rgbd:
+        rgbd_digest = load_rgbd_trunk(net, config)
+        if rank == 0:
+            rgbd_features = cache_rgbd_features(store_path, net, config.rgbd_crops, rgbd_digest)
+        if world > 1:
+            dist.barrier()
+            if rgbd_features is None:
+                rgbd_features = cache_rgbd_features(store_path, net, config.rgbd_crops, rgbd_digest)
     train_eps, val_eps = split_episodes(store.n_episodes, config.validation_fraction, config.seed)
     if config.demonstrations == "passed":
         train_eps, val_eps = passed_episodes(store, train_eps), passed_episodes(store, val_eps)
@@ -203,15 +275,11 @@ def train(config: TrainConfig, run_dir: Path, resume: bool = False, log=print, p
     n = config.net
     shapes = {"us": (128, 128)} if n.use_us and not n.freeze_us else {}
     train_data = DemonstrationDataset(store_path, n.n_obs, n.horizon, train_eps, config.augment, shapes, features,
-                                      config.lapse_mask_s, config.force_label)  # fmt: skip
-    val_data = (
-        DemonstrationDataset(
-            store_path, n.n_obs, n.horizon, val_eps, False, shapes, features, config.lapse_mask_s, config.force_label
-        )  # fmt: skip
-        if val_eps
-        else None
-    )
-    net = build_net(config)
+                                      config.lapse_mask_s, config.force_label, rgbd_features)  # fmt: skip
+    val_data = None
+    if val_eps:
+        val_data = DemonstrationDataset(store_path, n.n_obs, n.horizon, val_eps, False, shapes, features,
+                                        config.lapse_mask_s, config.force_label, rgbd_features)  # fmt: skip
     model = torch.nn.parallel.DistributedDataParallel(net) if world > 1 else net
     trainable = [p for p in net.parameters() if p.requires_grad]
     optimiser = torch.optim.AdamW(trainable, lr=config.lr, betas=(0.95, 0.999), weight_decay=config.weight_decay)
@@ -283,28 +351,41 @@ def train(config: TrainConfig, run_dir: Path, resume: bool = False, log=print, p
                 "torch_rng": torch.get_rng_state(), "epoch": epoch, "history": history, "wall_s": record["wall_s"],
             }, state_path.with_suffix(".tmp"))  # fmt: skip
             state_path.with_suffix(".tmp").rename(state_path)
+            if epoch in config.snapshot_epochs and epoch < config.epochs:
+                _export(net, ema, trainable, config, train_data, val_data, run_dir / f"policy-e{epoch:03d}.pt",
+                        {"history": history, "train_episodes": train_eps, "validation_episodes": val_eps,
+                         "world_size": world, "rgbd_trunk_sha256": rgbd_digest})  # fmt: skip
     result = {"epochs": epoch, "history": history, "net": net}
     if rank == 0:
-        with ema_weights(ema, trainable):
-            metadata = {
-                "commit": git_commit(), "ultradp": ultradp.__version__, "torch": str(torch.__version__),
-                "python": platform.python_version(), "threads": torch.get_num_threads(), "world_size": world,
-                "trained_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "train_episodes": train_eps,
-                "validation_episodes": val_eps, "train_rows": len(train_data), "history": history,
-                "parameters": sum(p.numel() for p in net.parameters()),
-            }  # fmt: skip
-            export_policy(net, config, train_data.statistics, run_dir / "policy.pt", metadata)
-        from ultradp.policies.learned import calibrate_guidance
-
-        calibration = val_data if val_data is not None else train_data
-        picks = np.linspace(0, len(calibration) - 1, min(8, len(calibration))).astype(int)
-        calibrate_guidance(run_dir / "policy.pt", [calibration[int(i)] for i in picks])
-        write_policy_card(run_dir / "policy.pt")
+        _export(net, ema, trainable, config, train_data, val_data, run_dir / "policy.pt",
+                {"history": history, "train_episodes": train_eps, "validation_episodes": val_eps,
+                 "world_size": world, "rgbd_trunk_sha256": rgbd_digest})  # fmt: skip
         writer.close()
         result["checkpoint"] = str(run_dir / "policy.pt")
     if world > 1:
         dist.barrier()
     return result
+
+
+def _export(net: PolicyNet, ema: EMAModel, trainable, config: TrainConfig, train_data: DemonstrationDataset,
+            val_data: DemonstrationDataset | None, path: Path, run: dict) -> Path:  # fmt: skip
+    """The EMA weights as a calibrated checkpoint with its model card (``run``: the history so
+    far, the episode split, the world size, the wrist trunk's hash)."""
+    with ema_weights(ema, trainable):
+        metadata = {
+            "commit": git_commit(), "ultradp": ultradp.__version__, "torch": str(torch.__version__),
+            "python": platform.python_version(), "threads": torch.get_num_threads(),
+            "trained_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "train_rows": len(train_data),
+            "parameters": sum(p.numel() for p in net.parameters()), **run,
+        }  # fmt: skip
+        export_policy(net, config, train_data.statistics, path, metadata)
+    from ultradp.policies.learned import calibrate_guidance
+
+    calibration = val_data if val_data is not None else train_data
+    picks = np.linspace(0, len(calibration) - 1, min(8, len(calibration))).astype(int)
+    calibrate_guidance(path, [calibration[int(i)] for i in picks])
+    write_policy_card(path)
+    return path
 
 
 def _guidance_lines(document: dict) -> list[str]:
@@ -330,16 +411,72 @@ def inherit_inference(document: dict, source: Path) -> dict:
     return document
 
 
-def ship_checkpoint(run_checkpoint: Path, weights_dir: Path, inference_from: Path | None = None) -> Path:
+def along_training(run_dir: Path, evaluation: Path) -> list[dict]:
+    """The closed-loop figures of a run's checkpoints (``policy-e<epoch>.pt`` and ``policy.pt``)
+    in an evaluation folder (``ultradp eval --policy runs/…/policy-e025.pt …``), by epoch; a
+    trial counts for a checkpoint when it names the checkpoint's sha256."""
+    trials = [json.loads(line) for line in (evaluation / "trials.jsonl").read_text().splitlines() if line]
+    rows = []
+    for checkpoint in sorted(run_dir.glob("policy*.pt")):
+        digest = file_sha256(checkpoint)
+        mine = [t for t in trials if t.get("checkpoint_sha256") == digest]
+        if not mine:
+            continue
+        from ultradp.eval.harness import summarise
+
+        figures = next(iter(summarise(mine)["policies"].values()))
+        last = torch.load(checkpoint, map_location="cpu", weights_only=True)["metadata"]["history"][-1]
+        rows.append({"checkpoint": checkpoint.name, "epoch": last["epoch"], "step": last["step"],
+                     "val_loss": last.get("val_loss"), "policy": mine[0]["policy"],
+                     "subjects": sorted({t["subject"] for t in mine}), "start": mine[0].get("start", "blind"),
+                     **{k: figures[k] for k in ("n_trials", "success_rate", "ci95", "outcomes", "clear_and_centred",
+                                                "stop_offset_sd_mm")}})  # fmt: skip
+    if not rows:
+        raise ValueError(f"no trial in {evaluation} ran a checkpoint of {run_dir}")
+    return sorted(rows, key=lambda r: r["epoch"])
+
+
+def ship_checkpoint(run_checkpoint: Path, weights_dir: Path, inference_from: Path | None = None,
+                    evaluation: Path | None = None) -> Path:  # fmt: skip
     """Copy a run's exported checkpoint to ``weights_dir/<recipe name>.pt`` with its model card.
     ``inference_from``: a shipped checkpoint whose validated inference settings (and their
-    tuning record) it takes over — an ablation runs as the model it ablates, nothing else changed."""
+    tuning record) it takes over — an ablation runs as the model it ablates, nothing else changed.
+    ``evaluation``: a folder of closed-loop trials of the run's checkpoints, kept as the
+    validation along training (:func:`along_training`)."""
     document = torch.load(run_checkpoint, map_location="cpu", weights_only=True)
+    if evaluation is not None:
+        document["metadata"]["along_training"] = along_training(run_checkpoint.parent, evaluation)
     if inference_from is not None:
         inherit_inference(document, inference_from)
     target = write_checkpoint(weights_dir / f"{document['config']['name']}.pt", document)
     write_policy_card(target)
     return target
+
+
+def _along_training_lines(metadata: dict) -> list[str]:
+    """The model card's closed-loop validation of the run's snapshots."""
+    rows = metadata.get("along_training")
+    if not rows:
+        return []
+    first = rows[0]
+    return [
+        "## Validation along training (closed loop)",
+        f"- {len(first['subjects'])} subjects ({first['subjects'][0]} …), {first['start']} start, each checkpoint "
+        f"run as `{first['policy'].split(':', 1)[1] if ':' in first['policy'] else 'its own settings'}`.",
+        "",
+        "| epoch | step | validation loss | trials | success (95 % CI) | stop-offset SD (mm) | outcomes |",
+        "|---|---|---|---|---|---|---|",
+        *[
+            f"| {r['epoch']} | {r['step']:,} | {r['val_loss']:.4f} | {r['n_trials']} | {r['success_rate']:.0%} "
+            f"({r['ci95'][0]:.0%}–{r['ci95'][1]:.0%}) | "
+            + (f"{r['stop_offset_sd_mm']:.1f}" if r["stop_offset_sd_mm"] is not None else "–")
+            + " | "
+            + ", ".join(f"{k} {v}" for k, v in sorted(r["outcomes"].items()))
+            + " |"
+            for r in rows
+        ],
+        "",
+    ]
 
 
 def _tuning_lines(document: dict) -> list[str]:
@@ -464,6 +601,7 @@ def write_policy_card(checkpoint: Path) -> Path:
         ],
         "",
         *([f"- Stopped {m['stopped']}.", ""] if m.get("stopped") else []),
+        *_along_training_lines(m),
         *(_guidance_lines(document) if net["kind"] == "diffusion" else []),
         *_tuning_lines(document),
     ]
