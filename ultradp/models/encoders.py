@@ -99,27 +99,26 @@ class ObservationEncoder(nn.Module):
         """Wrist images (N, 4, h, w) → trunk feature maps (the cacheable part of a frozen trunk)."""
         return self.rgbd_trunk(self.rgbd_input(rgbd, corner))
 
+    @staticmethod
+    def _image_part(batch: dict[str, Tensor], name: str, trunk, head: nn.Module) -> Tensor:
+        """One image input's features (B, n_obs, image_dim): from its cached maps
+        (``<name>_features``) or from its images through ``trunk``."""
+        if f"{name}_features" in batch:
+            maps = batch[f"{name}_features"]
+        else:
+            b, n = batch[name].shape[:2]
+            maps = trunk(batch[name].flatten(0, 1)).unflatten(0, (b, n))
+        b, n = maps.shape[:2]
+        return head(maps.flatten(0, 1).float()).unflatten(0, (b, n))
+
     def forward(self, batch: dict[str, Tensor]) -> Tensor:
         """``batch``: ``us_features`` (B, n_obs, C, h, w) or ``us`` (B, n_obs, 1, H, W);
         ``rgbd_features`` (B, n_obs, C', h', w') or ``rgbd`` (B, n_obs, 4, h, w); ``pose``
         (B, n_obs, 9); ``wrench`` (B, n_obs, 6) — only the used ones."""
         parts = []
-        if self.use["us"]:
-            if "us_features" in batch:
-                maps = batch["us_features"]
-            else:
-                b, n = batch["us"].shape[:2]
-                maps = self.us_features(batch["us"].flatten(0, 1)).unflatten(0, (b, n))
-            b, n = maps.shape[:2]
-            parts.append(self.us_head(maps.flatten(0, 1).float()).unflatten(0, (b, n)))
-        if self.use["rgbd"]:
-            if "rgbd_features" in batch:
-                maps = batch["rgbd_features"]
-            else:
-                b, n = batch["rgbd"].shape[:2]
-                maps = self.rgbd_features(batch["rgbd"].flatten(0, 1)).unflatten(0, (b, n))
-            b, n = maps.shape[:2]
-            parts.append(self.rgbd_head(maps.flatten(0, 1).float()).unflatten(0, (b, n)))
+        for name, trunk, head in (("us", self.us_features, "us_head"), ("rgbd", self.rgbd_features, "rgbd_head")):
+            if self.use[name]:
+                parts.append(self._image_part(batch, name, trunk, getattr(self, head)))
         if self.use["pose"]:
             parts.append(self.pose_mlp(batch["pose"]))
         if self.use["wrench"]:
