@@ -54,6 +54,7 @@ from ultradp.data.training import (
 )
 from ultradp.documents import StrictModel, bounded
 from ultradp.models.checkpoints import POLICY_FORMAT, write_checkpoint
+from ultradp.models.encoders import crop_side
 from ultradp.models.landmark import (
     SHIPPED_WEIGHTS,
     LandmarkNet,
@@ -160,8 +161,6 @@ def cache_rgbd_features(store_path: Path, net: PolicyNet, crops: int, trunk_dige
     partial = path.with_suffix(".partial.npy")
     out = np.lib.format.open_memmap(partial, mode="w+", dtype=np.float16,
                                     shape=(store.n_rows, 1 + crops, *probe.shape[1:]))  # fmt: skip
-    from ultradp.models.encoders import crop_side
-
     room = side_px - crop_side(side_px, c.rgbd_crop)
     corners = np.random.default_rng(CROP_SEED).integers(0, room + 1, size=(store.n_rows, crops, 2))
     rgb, depth = store.array("rgb"), store.array("depth")
@@ -415,6 +414,8 @@ def along_training(run_dir: Path, evaluation: Path) -> list[dict]:
     """The closed-loop figures of a run's checkpoints (``policy-e<epoch>.pt`` and ``policy.pt``)
     in an evaluation folder (``ultradp eval --policy runs/…/policy-e025.pt …``), by epoch; a
     trial counts for a checkpoint when it names the checkpoint's sha256."""
+    from ultradp.eval.harness import summarise
+
     trials = [json.loads(line) for line in (evaluation / "trials.jsonl").read_text().splitlines() if line]
     rows = []
     for checkpoint in sorted(run_dir.glob("policy*.pt")):
@@ -422,8 +423,6 @@ def along_training(run_dir: Path, evaluation: Path) -> list[dict]:
         mine = [t for t in trials if t.get("checkpoint_sha256") == digest]
         if not mine:
             continue
-        from ultradp.eval.harness import summarise
-
         figures = next(iter(summarise(mine)["policies"].values()))
         last = torch.load(checkpoint, map_location="cpu", weights_only=True)["metadata"]["history"][-1]
         rows.append({"checkpoint": checkpoint.name, "epoch": last["epoch"], "step": last["step"],
