@@ -21,8 +21,8 @@ from pathlib import Path
 
 from results_file import report
 
-from ultradp.data.generate import generate
 from ultradp.data.training import DemonstrationDataset, training_loader
+from ultradp.generate import generate
 
 RESULTS = Path(__file__).parent / "results" / "dataset.json"
 

@@ -19,6 +19,7 @@ import numpy as np
 
 from reliability.scenarios import FAULT_AT_S, Scenario
 from ultradp.data.episode import Episode
+from ultradp.policies.base import Policy, PolicyWrapper
 from ultradp.policies.registry import make_policy
 from ultradp.scan import ScanHooks, run_scan
 from ultradp.sim.env import EnvConfig
@@ -98,25 +99,16 @@ def run_one(scenario: Scenario, seed: int, out: Path, policy: str = "ultradp", s
                round(wall, 1), early)  # fmt: skip
 
 
-class _Armed:
+class _Armed(PolicyWrapper):
     """The policy as the scenario leaves it: the scenario's injector runs on the environment at
     the scan's start (``arm``) and may wrap the policy; every call then goes to the result."""
 
-    def __init__(self, scenario: Scenario, policy):
-        self.scenario, self.policy = scenario, policy
-        self.name = policy.name
+    def __init__(self, scenario: Scenario, policy: Policy):
+        super().__init__(policy)
+        self.scenario = scenario
 
     def arm(self, env) -> None:
-        self.policy = self.scenario.inject(env, self.policy)
-
-    def __getattr__(self, name: str):
-        return getattr(self.policy, name)
-
-    def reset(self, seed):
-        self.policy.reset(seed)
-
-    def act(self, history):
-        return self.policy.act(history)
+        self.inner = self.scenario.inject(env, self.inner)
 
 
 def as_dict(run: Run) -> dict:

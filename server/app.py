@@ -80,7 +80,7 @@ from server.schemas import (
 from server.settings import ServerSettings
 from server.webhooks import Webhook, completed_event
 from ultradp import __version__
-from ultradp.policies.registry import LEARNED, POLICIES, checkpoint_path
+from ultradp.policies.registry import LEARNED, POLICIES, checkpoint_path, describe
 from ultradp.sim.subject import Subject, load_subject, subject_names
 
 log = logging.getLogger("ultradp.server")
@@ -285,12 +285,12 @@ def _scan_routes(api: FastAPI) -> None:
             subject = _resolve_subject(db, body.subject)
             _require_disk(state.settings.recordings_dir)
             try:
-                state.manager.policy(body.policy)
+                policy = describe(body.policy)
             except (KeyError, ValueError) as error:
                 raise Problem(422, str(error).strip("'\""), "body.policy") from None
             audit = AuditRow(action="scan_start", actor=caller.token_id, role=caller.role,
                              detail={"subject": subject.id, "policy": body.policy})  # fmt: skip
-            row = state.manager.submit(subject, body.policy, body.options, caller.token_id, idempotency_key, audit)
+            row = state.manager.submit(subject, policy, body.options, caller.token_id, idempotency_key, audit)
         except BaseException:
             if idempotency_key is not None:  # a rejected request leaves no key behind
                 with db.session() as s:

@@ -45,8 +45,7 @@ from server.view import ViewFrame
 from ultradp import __version__
 from ultradp.control.safety import SafetyLimits
 from ultradp.data.episode import jsonable
-from ultradp.policies.base import Policy
-from ultradp.policies.registry import make_policy
+from ultradp.policies.registry import PolicyDescription
 from ultradp.sim.subject import Subject
 
 log = logging.getLogger("ultradp.server.manager")
@@ -123,7 +122,6 @@ class ScanManager:
         self._abort: str | None = None  # the end reason of the abort requested for the running scan
         self._closing = threading.Event()
         self._thread: threading.Thread | None = None
-        self._policies: dict[str, Policy] = {}
 
     # -------------------------------------------------------------------- lifecycle
     def start(self) -> None:
@@ -155,19 +153,6 @@ class ScanManager:
         return self._thread is not None and self._thread.is_alive()
 
     # -------------------------------------------------------------------- requests
-    def policy(self, spec: str) -> Policy:
-        """The policy of ``spec``, made once and kept (``KeyError``/``ValueError`` name the fault).
-        It is made outside the lock: loading a checkpoint must not delay an abort."""
-        with self._lock:
-            policy = self._policies.get(spec)
-        if policy is None:
-            policy = make_policy(spec)
-            with self._lock:
-                if spec not in self._policies and len(self._policies) >= 8:
-                    self._policies.pop(next(iter(self._policies)))
-                policy = self._policies.setdefault(spec, policy)
-        return policy
-
     def robot(self) -> dict[str, Any]:
         latch, live = self._stopped, self._live
         return {"stopped": bool(latch.get("stopped")), "stopped_at": latch.get("at"), "stopped_by": latch.get("by"),
@@ -176,14 +161,14 @@ class ScanManager:
                 **{k: round(getattr(live, k), 3) if live else 0.0 for k in ("lag_ms", "max_lag_ms", "lag_p99_ms")},
                 "skipped_steps": live.skipped_steps if live else 0}  # fmt: skip
 
-    def submit(self, subject: Subject, policy_spec: str, options: ScanOptions, caller: str,
+    def submit(self, subject: Subject, policy: PolicyDescription, options: ScanOptions, caller: str,
                idempotency_key: str | None = None, audit: AuditRow | None = None) -> ScanRow:  # fmt: skip
-        """Queue a scan (state ``queued``); in the same transaction its row, the caller's claimed
+        """Queue a scan of ``policy`` (a spec validated by :func:`~ultradp.policies.registry.describe`;
+        state ``queued``); in the same transaction its row, the caller's claimed
         ``idempotency_key`` and the ``audit`` entry are written. :class:`Conflict` if the robot
         is stopped or the queue full, :class:`Unavailable` if the scan loop is not running."""
         if options.faults is not None and not self.fault_injection:
             raise FaultInjectionDisabled()
-        policy = self.policy(policy_spec)
         with self._lock:
             if not self.alive:
                 raise Unavailable("the scan loop is not running; see the server log")
@@ -195,8 +180,8 @@ class ScanManager:
                 raise Conflict(f"the scan queue is full ({self.queue_size} waiting)", "queue")
             scan_id = str(uuid.uuid4())
             row = ScanRow(id=scan_id, state="queued", subject_id=subject.id, subject=subject.model_dump(mode="json"),
-                          policy=policy_spec, options=options.model_dump(mode="json"), created_by=caller,
-                          software_version=__version__, checkpoint_hash=getattr(policy, "checkpoint_hash", None),
+                          policy=policy.spec, options=options.model_dump(mode="json"), created_by=caller,
+                          software_version=__version__, checkpoint_hash=policy.checkpoint_hash,
                           recording=str(self.recordings / f"{scan_id}.zarr"), progress=0.0, metrics={},
                           safety_events=[])  # fmt: skip
             with self.db.session() as s:
@@ -207,7 +192,7 @@ class ScanManager:
                 if audit is not None:
                     audit.target = scan_id
                     s.add(audit)
-            self._pending.append(ScanJob(scan_id, subject, policy_spec, options, caller, Path(row.recording)))
+            self._pending.append(ScanJob(scan_id, subject, policy.spec, options, caller, Path(row.recording)))
             self._wake.notify_all()
         self.telemetry.publish_event("state", scan_id, state="queued", end_reason=None)
         return row

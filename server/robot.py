@@ -46,7 +46,7 @@ from pydantic import BaseModel, Field
 
 from ultradp import faults as sensor_faults
 from ultradp.faults import FaultyPolicy
-from ultradp.policies.base import Policy
+from ultradp.policies.base import Demonstrator, Policy
 from ultradp.processes import die_with_parent
 from ultradp.sim.env import Observation
 
@@ -128,7 +128,7 @@ def _rounded(value: Any) -> Any:
 def artery_column(policy: Policy) -> float | None:
     """The image column where the policy's landmark network last found the artery (learned
     policies report it in ``last_diagnostics``); None without a detection or a detector."""
-    column = (getattr(policy, "last_diagnostics", None) or {}).get("landmark_column")
+    column = policy.last_diagnostics.get("landmark_column")
     return float(column) if column is not None and math.isfinite(column) else None
 
 
@@ -258,8 +258,7 @@ def robot_main(jobs: Any, messages: Any, shared: Shared, paced: bool, server_pid
         release_free_memory()
         messages.put(("done", outcome))
     for policy in policies.values():
-        if hasattr(policy, "close"):
-            policy.close()
+        policy.close()
     if writer is not None:
         writer.close()
 
@@ -403,10 +402,9 @@ def _policy(spec: str, policies: dict[str, Policy], paced: bool) -> Policy:
         return policies[spec]
     if len(policies) >= KEPT_POLICIES:
         evicted = policies.pop(next(iter(policies)))
-        if hasattr(evicted, "close"):
-            evicted.close()
+        evicted.close()
     name = parse_spec(spec)[0]
-    demonstrator = name in SCRIPTED and hasattr(SCRIPTED[name], "bind")
+    demonstrator = name in SCRIPTED and issubclass(SCRIPTED[name], Demonstrator)
     policies[spec] = policy = RemotePolicy(spec) if paced and not demonstrator else make_policy(spec)
     return policy
 

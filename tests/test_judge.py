@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from ultradp.eval.judge import judge
+from ultradp.task import judge
 
 N, WIDTH = 300, 128
 

@@ -12,9 +12,11 @@ from synthetic import H, W, synthetic_store
 from ultradp.documents import DocumentError
 from ultradp.models.landmark import LandmarkConfig, LandmarkNet, save_checkpoint
 from ultradp.models.policy_net import PolicyNet, PolicyNetConfig
-from ultradp.policies.learned import CheckpointError, LearnedPolicy
+from ultradp.models.recipe import TrainConfig
+from ultradp.policies.checkpoint import CheckpointError, build_net
+from ultradp.policies.learned import LearnedPolicy
 from ultradp.sim.env import Observation
-from ultradp.train.policy import TrainConfig, train
+from ultradp.train.policy import train
 
 TINY_NET = {"us_width": 8, "us_px": H, "rgbd_px": 32, "rgbd_width": 8, "image_dim": 16, "low_dim": 8,
             "down_dims": [16, 32], "step_embed_dim": 16, "horizon": 8, "n_exec": 4, "inference_steps": 4,
@@ -51,7 +53,7 @@ def test_a_tiny_policy_overfits_a_tiny_dataset(tiny):
     steps too), 200 optimiser steps: the loss falls tenfold."""
     from ultradp.data.training import DemonstrationDataset
     from ultradp.models.policy_net import ddpm_scheduler
-    from ultradp.train.policy import build_net, cache_us_features
+    from ultradp.train.policy import cache_us_features
 
     config = recipe(tiny)
     features = cache_us_features(tiny[1], tiny[2])
@@ -305,7 +307,7 @@ def test_the_shipped_checkpoints_load_with_their_cards_and_act(name):
     history = [Observation(0.1 * k, us, rgbd, pose, wrench) for k, (us, rgbd) in enumerate(images)]
     out = policy.act(history)
     assert out.actions.shape == (policy.config.horizon, 15) and np.all(np.isfinite(out.actions))
-    from ultradp.policies.learned import settings_origin, weights_sha256
+    from ultradp.policies.checkpoint import settings_origin, weights_sha256
 
     document = torch.load(path, map_location="cpu", weights_only=True)
     origin = settings_origin(document)
@@ -324,7 +326,7 @@ def test_the_shipped_checkpoints_load_with_their_cards_and_act(name):
 
 def test_settings_tuned_for_other_weights_are_flagged(tiny, tmp_path):
     """A checkpoint's settings are its own only where a tuning record carries its weights' hash."""
-    from ultradp.policies.learned import settings_origin, weights_sha256
+    from ultradp.policies.checkpoint import settings_origin, weights_sha256
 
     checkpoint = Path(train(recipe(tiny, epochs=1), tmp_path / "run", log=lambda line: None)["checkpoint"])
     document = torch.load(checkpoint, map_location="cpu", weights_only=True)
@@ -380,8 +382,9 @@ def test_a_frozen_wrist_trunk_is_cached_per_crop_and_inference_sees_the_centred_
 def test_a_checkpoint_path_is_a_policy_spec_and_its_trials_tabulate_along_training(tiny, tmp_path):
     """``make_policy`` takes a checkpoint's path (with settings); the trials that name a run's
     checkpoints by hash become the model card's table along training, by epoch."""
+    from ultradp.documents import file_sha256
     from ultradp.policies.registry import make_policy
-    from ultradp.train.policy import along_training, file_sha256, ship_checkpoint
+    from ultradp.train.policy import along_training, ship_checkpoint
 
     train(recipe(tiny, epochs=2, snapshot_epochs=[1]), tmp_path / "run", log=lambda line: None)
     snapshot = tmp_path / "run" / "policy-e001.pt"

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from ultradp.eval import metrics
-from ultradp.eval.judge import judge
+from ultradp.task import judge
 
 WIDTH = 128
 

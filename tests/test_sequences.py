@@ -2,9 +2,9 @@
 
 import numpy as np
 
+from ultradp.control.actions import IDENTITY_POSE
 from ultradp.data.sequences import AffineNormalizer, SequenceSampler, augment_poses
 from ultradp.geometry import pose9_from_transform, relative_pose, rot_x, transform, transform_from_pose9
-from ultradp.policies.base import IDENTITY_POSE
 
 
 def _episode_data(lengths):

@@ -9,6 +9,7 @@ import random
 import signal
 import time
 from datetime import datetime
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,6 +19,8 @@ from live_server import LiveServer, module_server, wait_for, wait_terminal
 from server.schemas import ScanCreate
 from ultradp.control.safety import SafetyLimits
 from ultradp.data.episode import Episode
+from ultradp.documents import file_sha256
+from ultradp.policies.registry import checkpoint_path
 from ultradp.policies.scripted import ScriptedPolicy
 from ultradp.scan import WallClockPacer, run_scan
 from ultradp.sim.env import EnvConfig, EnvState
@@ -413,3 +416,15 @@ def test_a_sensor_fault_is_recorded_on_postgresql(tmp_path, postgres):
         assert "sensor_fault" in [e["kind"] for e in ended["safety_events"]]
     finally:
         server.kill()
+
+
+def test_the_web_process_validates_a_learned_policy_without_loading_torch(server, clinician):
+    """A scan of UltraDP: the web process validates the spec and reads the checkpoint's hash
+    from its file (``describe``); only the robot process builds the policy and loads torch."""
+    refused = clinician.post("/scans", json={"subject": "default", "policy": "ultradp:kappa=9"})
+    assert refused.status_code == 422 and "kappa" in refused.text, refused.text
+    scan = start(clinician, {"subject": "default", "policy": "ultradp", "options": {"max_duration_s": 1.0}}).json()
+    assert scan["checkpoint_hash"] == file_sha256(checkpoint_path("ultradp"))
+    web_process_maps = Path(f"/proc/{server.process.pid}/maps").read_text()
+    assert "libtorch" not in web_process_maps
+    assert wait_terminal(clinician, scan["id"])["state"] in ("succeeded", "failed")

@@ -82,7 +82,7 @@ def _start_height_m(subject, seed: int, mode: str) -> float:
 def test_the_demonstrations_began_from_starts_that_contain_the_placed_one():
     """The paper-scale dataset (`ultradp dataset generate`: 10 scans of each training subject)
     was recorded from the blind start; the placed start lies inside the heights it began from."""
-    from ultradp.data.generate import plan
+    from ultradp.generate import plan
     from ultradp.sim.population import subject_set
     from ultradp.sim.subject import Subject
 

@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 
 from ultradp.data.episode import Episode
-from ultradp.eval.judge import STOP_TOLERANCE_M
 from ultradp.models.landmark import LandmarkDetector
 from ultradp.policies.expert import ExpertPolicy
-from ultradp.policies.learned import InferenceConfig
+from ultradp.policies.settings import InferenceConfig
 from ultradp.policies.stopping import AdvanceStop, BifurcationStop
 from ultradp.scan import run_scan
 from ultradp.sim.env import EnvConfig
 from ultradp.sim.population import load_population
+from ultradp.task import STOP_TOLERANCE_M
 
 
 def _stop(**settings) -> BifurcationStop:

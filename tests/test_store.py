@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from ultradp.data.episode import Episode
-from ultradp.data.generate import generate
 from ultradp.data.store import ReplayBuffer, StoreError, episode_pairs
+from ultradp.generate import generate
 from ultradp.geometry import matrix_from_rot6d, rot6d_from_matrix, transform_from_pose9
 from ultradp.policies.expert import ExpertPolicy
 from ultradp.scan import run_scan

@@ -10,11 +10,11 @@ import pytest
 from ultradp.geometry import pose9_from_transform, rot_x, rot_z, transform
 from ultradp.models.landmark import Landmark
 from ultradp.policies.registry import make_policy
+from ultradp.policies.settings import VSConfig
 from ultradp.policies.visual_servo import (
     CALIBRATED,
     PARAMETERS_PATH,
     VisualServoPolicy,
-    VSConfig,
     calibrate,
     episode_model,
     read_parameters,

@@ -269,8 +269,8 @@ def _count_bar(unit: str):
 
 
 def _dataset_generate(args: argparse.Namespace) -> int:
-    from ultradp.data.generate import generate
     from ultradp.data.store import StoreError
+    from ultradp.generate import generate
 
     bar, progress = _count_bar("scan")
     try:
@@ -377,7 +377,7 @@ def _open_loop(args: argparse.Namespace) -> int:
         policy = make_policy(args.policy)
     except (KeyError, ValueError) as error:
         raise UsageError(str(error).strip("'\"")) from None
-    study = open_loop_study(policy, episodes, getattr(policy, "n_exec", 4))
+    study = open_loop_study(policy, episodes, policy.n_exec)
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(study, indent=2) + "\n")
@@ -444,7 +444,7 @@ def _ship(args: argparse.Namespace) -> int:
     from ultradp.policies.registry import CHECKPOINTS_DIR
     from ultradp.train.policy import ship_checkpoint
 
-    run = Path(args.run_dir) / "policy.pt"
+    run = Path(args.run_dir) / args.checkpoint
     source = CHECKPOINTS_DIR / f"{args.inference_from}.pt" if args.inference_from else None
     for path in filter(None, (run, source)):
         if not path.is_file():
@@ -596,6 +596,8 @@ def main(argv: list[str] | None = None) -> int:
     tu.set_defaults(run=_tune)
     sh = commands.add_parser("ship", help="a training run's checkpoint into ultradp/models/weights, with its card")
     sh.add_argument("run_dir", metavar="RUN", help="the run folder (runs/train-<name>), holding policy.pt")
+    sh.add_argument("--checkpoint", default="policy.pt",
+                    help="the run's last checkpoint (policy.pt) or a snapshot (policy-e025.pt)")  # fmt: skip
     sh.add_argument("--inference-from", help="shipped policy whose validated inference settings it takes over")
     sh.add_argument("--along-training", metavar="EVAL_DIR",
                     help="an evaluation folder of the run's checkpoints (policy-e*.pt, policy.pt): the model "

@@ -8,12 +8,18 @@ path (``placement.x_m``) and, for ranges, the allowed range with its unit.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 from typing import Any, ClassVar, Self
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from pydantic.fields import FieldInfo
+
+
+def file_sha256(path: Path) -> str:
+    """The sha256 of a file's bytes (hex): how trials, model cards and scans name the file they used."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def bounded(lo: float, hi: float, unit: str, description: str, **kwargs: Any) -> Any:

@@ -13,11 +13,10 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from typing import Any
 
 import numpy as np
 
-from ultradp.policies.base import Policy, PolicyOutput
+from ultradp.policies.base import Policy, PolicyOutput, PolicyWrapper
 from ultradp.sim.env import Observation
 
 SensorFault = Callable[[float, np.ndarray], np.ndarray]
@@ -25,7 +24,7 @@ POLICY_FAULTS = ("raise", "nan", "silent", "stall", "slow", "outside")
 DELAY_S = {"stall": 3.0, "slow": 0.15}  # the reliability plan's sizes: one 3 s stall, 0.15 s more per chunk
 
 
-class FaultyPolicy:
+class FaultyPolicy(PolicyWrapper):
     """A policy whose answers turn faulty from ``at_s``: it raises, returns NaN actions,
     returns nothing, stalls once for ``seconds`` (wall; default 3 s), is ``seconds`` slower on
     every call (default 0.15 s), or returns a chunk whose targets lie ``metres`` beyond its own
@@ -36,12 +35,9 @@ class FaultyPolicy:
         if kind not in POLICY_FAULTS:
             raise ValueError(f"policy fault {kind!r} is not one of {', '.join(POLICY_FAULTS)}")
         seconds = DELAY_S.get(kind, 0.0) if seconds is None else seconds
-        self.inner, self.kind, self.at_s, self.seconds, self.metres = policy, kind, at_s, seconds, metres
-        self.name = policy.name
+        super().__init__(policy)
+        self.kind, self.at_s, self.seconds, self.metres = kind, at_s, seconds, metres
         self._stalled = False
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self.inner, name)
 
     def reset(self, seed: int | None) -> None:
         self.inner.reset(seed)

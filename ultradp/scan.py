@@ -36,11 +36,11 @@ import numpy as np
 from ultradp.control.actions import OBSERVATION_DT_S
 from ultradp.control.controller import ControlMode
 from ultradp.data.episode import Episode, EpisodeWriter, WriterProcess
-from ultradp.eval.judge import judge_episode
-from ultradp.policies.base import HISTORY_LENGTH, Policy, PolicyOutput, constant_chunk
+from ultradp.policies.base import HISTORY_LENGTH, Demonstrator, Policy, PolicyOutput, constant_chunk
 from ultradp.sim.env import EnvConfig, EnvState, Observation, ScanEnv
 from ultradp.sim.scene import TIMESTEP_S
 from ultradp.sim.subject import Subject
+from ultradp.task import judge_episode
 
 
 @dataclass
@@ -122,8 +122,7 @@ def warm_up(subject: Subject) -> None:
 def scan_config(policy: Policy, config: EnvConfig | None = None) -> EnvConfig:
     """The environment configuration a policy scans with: a demonstrator records in its own mode."""
     config = config or EnvConfig()
-    mode = getattr(policy, "mode", None)
-    return config.model_copy(update={"mode": mode}) if mode else config
+    return config.model_copy(update={"mode": policy.mode}) if policy.mode else config
 
 
 def run_scan(subject: Subject, policy: Policy, config: EnvConfig, seed: int | None, episode_path: str | Path,
@@ -139,7 +138,7 @@ def run_scan(subject: Subject, policy: Policy, config: EnvConfig, seed: int | No
     env.before_tick = _paced(env, pacer, hooks.before_tick) if pacer is not None else hooks.before_tick
     obs = env.reset(seed)
     policy.reset(seed)
-    if hasattr(policy, "bind"):  # a demonstrator: it receives the ground truth (docs/expert.md)
+    if isinstance(policy, Demonstrator):  # it receives the ground truth (docs/expert.md)
         policy.bind(env.oracle)
     if hooks.on_start:
         hooks.on_start(env)
@@ -147,8 +146,8 @@ def run_scan(subject: Subject, policy: Policy, config: EnvConfig, seed: int | No
         "subject": subject.model_dump(),
         "seed": seed,
         "placement": vars(env.scene.placement),
-        "policy": {"name": policy.name, "config": _config_of(policy)},
-        "checkpoint": getattr(policy, "checkpoint_hash", None),
+        "policy": {"name": policy.name, "config": policy.recorded_config()},
+        "checkpoint": policy.checkpoint_hash,
         "config": config.model_dump(),
         "paced": pacer is not None,
     }
@@ -205,8 +204,9 @@ def run_scan(subject: Subject, policy: Policy, config: EnvConfig, seed: int | No
         "stop_t_s": env.stop_time,
         "episode": str(episode_path),
     }
-    if hasattr(policy, "diagnostics"):
-        writer.set_metadata(policy_diagnostics=policy.diagnostics())
+    diagnostics = policy.diagnostics()
+    if diagnostics is not None:
+        writer.set_metadata(policy_diagnostics=diagnostics)
     writer.close(env.end_reason, summary)
     env.scene.close()
     if writer.error is not None:  # the episode holds what its last flush wrote: not judged
@@ -323,8 +323,3 @@ def _think(policy: Policy, history: list) -> PolicyOutput | Exception:
         return policy.act(history)
     except Exception as error:
         return error
-
-
-def _config_of(policy: Policy) -> Any:
-    config = getattr(policy, "config", None)
-    return config.model_dump() if hasattr(config, "model_dump") else config if isinstance(config, dict) else None

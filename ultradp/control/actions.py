@@ -25,6 +25,7 @@ ACTION_DIM = 15
 POSE_DIM = 9
 FZ_INDEX = POSE_DIM + 2
 OBSERVATION_DT_S = 0.1
+IDENTITY_POSE = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0])  # no motion: no translation, 6-D rotation of I
 
 
 def relative_transform(action: np.ndarray) -> np.ndarray:

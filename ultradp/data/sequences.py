@@ -19,8 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ultradp.control.actions import IDENTITY_POSE
 from ultradp.geometry import pose9_from_transform, rot_z, transform, transform_from_pose9
-from ultradp.policies.base import IDENTITY_POSE
 
 ROTATION_DIMS = slice(3, 9)  # of a 9-D pose or of an action's relative pose
 

@@ -45,9 +45,9 @@ from ultradp.control.actions import FZ_INDEX
 from ultradp.data.episode import DEPTH_SCALE_M
 from ultradp.data.sequences import ROTATION_DIMS, AffineNormalizer, SequenceSampler, augment_poses
 from ultradp.data.store import LOW_DIM_KEYS, ReplayBuffer, StoreError
+from ultradp.task import CONTACT_N
 
 LOW_DIM_SHAPES = {"pose": [9], "wrench": [6], "action": [15]}
-CONTACT_N = 0.5  # recorded F_z (N) that counts as touching the skin (also the learned policy's default contact_n)
 
 
 def make_normalizers(stats: dict[str, dict[str, np.ndarray]]) -> dict[str, AffineNormalizer]:

@@ -6,7 +6,7 @@ sensor noise. The scripted expert scans every (subject, seed) first: its scan is
 reference video of the SSIM metric (kept as ``<out>/references/<subject>-<seed>.npz``, the
 scan period's frames and their progress) and its trial is recorded as the ``expert``'s. Each
 trial runs in lockstep in a spawned worker process, is judged
-(:func:`ultradp.eval.judge.judge_episode`), measured (:mod:`ultradp.eval.metrics`) and
+(:func:`ultradp.task.judge_episode`), measured (:mod:`ultradp.eval.metrics`) and
 appended to ``<out>/trials.jsonl`` as soon as it ends; a rerun skips the trials already there
 (resumable). The summary per policy: success rate with a 95 % Wilson interval, failure types,
 landmark distance to the image centre (by the landmark network and by ground truth), SSIM with
@@ -46,13 +46,13 @@ from scipy.stats import binomtest, wilcoxon
 
 from ultradp.data.episode import Episode
 from ultradp.eval import metrics
-from ultradp.eval.judge import Verdict, episode_truth
 from ultradp.models.landmark import LandmarkDetector
 from ultradp.policies.registry import make_policy
 from ultradp.robot_description import TOOL
 from ultradp.scan import run_scan, scan_config
 from ultradp.sim.env import EnvConfig, StartPlacement
 from ultradp.sim.subject import Subject
+from ultradp.task import Verdict, episode_truth
 
 # The landmark network's import above loads torch when a worker starts, before any EGL context
 # exists: torchvision imported after MuJoCo has rendered segfaults.
@@ -157,8 +157,8 @@ def run_trial(job: dict) -> dict:
         **measured,
         "safety_events": sum(e["response"] in ("hold", "retract") for e in summary["safety_events"]),
         "touched": sorted(touched),  # body parts a robot link touched (robot_contact events)
-        "inherited_settings": getattr(policy, "inherited_settings", []),  # not chosen for its weights
-        **({"checkpoint_sha256": policy.checkpoint_hash} if hasattr(policy, "checkpoint_hash") else {}),
+        "inherited_settings": list(policy.inherited_settings),  # not chosen for its weights
+        **({"checkpoint_sha256": policy.checkpoint_hash} if policy.checkpoint_hash else {}),
         **({"corrections": len(corrections)} if corrections is not None else {}),  # the expert's (docs/expert.md)
     }
 

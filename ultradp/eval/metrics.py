@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 from scipy.signal import butter, filtfilt
 
-from ultradp.eval.judge import CONTACT_CLEAR, STOP_TOLERANCE_M, Verdict
+from ultradp.task import CONTACT_CLEAR, STOP_TOLERANCE_M, Verdict
 
 FORCE_LOWPASS_HZ = 2.0
 FORCE_SAMPLE_DT_S = 0.1

@@ -18,7 +18,12 @@ import numpy as np  # noqa: E402
 
 from ultradp.data.episode import Episode  # noqa: E402
 from ultradp.eval.harness import REFERENCE, network_columns  # noqa: E402
-from ultradp.eval.reproduce import run_state_folder  # noqa: E402
+
+
+def run_state_folder(docs: Path, start: str) -> Path:
+    """Where a run from this start (docs/control.md, "The start") keeps its small state."""
+    return docs / ("results-run" if start == "placed" else f"results-run-{start}")
+
 
 TABLE_ORDER = ["ultradp", "vs", "bc", "ultradp-no-wrench", "ultradp-no-pose", "ultradp-no-wrench-pose",
                "ultradp-no-guidance", REFERENCE]  # fmt: skip

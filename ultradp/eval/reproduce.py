@@ -3,7 +3,7 @@ shipped checkpoints in one command; writes ``docs/results.md``, ``docs/results.j
 figures ``docs/images/results-*.png``.
 
 - **Table I, open loop**: demonstrations recorded now by the expert with seeds never used for
-  training (:func:`ultradp.data.generate.generate`, seed ``DEMO_SEED``) — one per training
+  training (:func:`ultradp.generate.generate`, seed ``DEMO_SEED``) — one per training
   subject (known) and five per paper subject (unseen) — fed to UltraDP
   (:mod:`ultradp.eval.open_loop`).
 - **Table II, the paper protocol**: the 4 unseen paper subjects × 5 trials, UltraDP, VS and BC
@@ -107,19 +107,14 @@ def _trials(folder: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines()] if path.is_file() else []
 
 
-def run_state_folder(docs: Path, start: str) -> Path:
-    """Where a run from this start (docs/control.md, "The start") keeps its small state."""
-    return docs / ("results-run" if start == "placed" else f"results-run-{start}")
-
-
 def reproduce(out: Path, docs: Path, plan: Plan = FULL, workers: int = 2, command: str = "ultradp reproduce",
               log=print, start: str = "placed") -> dict:  # fmt: skip
     """Run every part in order (resuming what ``out`` holds), rewriting the report after each
     one, so that an interrupted run leaves the parts it finished reported (the others marked
     pending); returns the results. Wall times add up over resumed runs (``out/wall_time.json``)."""
-    from ultradp.data.generate import generate
     from ultradp.eval.open_loop import open_loop_study
-    from ultradp.eval.report import write_report
+    from ultradp.eval.report import run_state_folder, write_report
+    from ultradp.generate import generate
     from ultradp.policies.registry import make_policy
 
     paper_policies, missing = shipped(list(dict.fromkeys([*TABLE_II, *TABLE_III, REFERENCE])))

@@ -19,17 +19,15 @@ used: the set is fixed here, so test subjects can never choose a setting.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 
-import torch
-
+from ultradp.documents import file_sha256
 from ultradp.eval.harness import evaluate
-from ultradp.models.checkpoints import write_checkpoint
 from ultradp.policies import visual_servo
-from ultradp.policies.learned import InferenceConfig, weights_sha256
+from ultradp.policies.checkpoint import amend_policy_checkpoint, weights_sha256
 from ultradp.policies.registry import LEARNED, checkpoint_path, parse_spec
+from ultradp.policies.settings import InferenceConfig, VSConfig
 from ultradp.sim.population import subject_set
 
 TUNING_SET = "validation"
@@ -54,7 +52,7 @@ def tune_setting(policy: str, setting: str, values: list[float], count: int, tri
     name, overrides = parse_spec(policy)
     if (name not in LEARNED and name != "vs") or overrides:
         raise ValueError(f"--policy must name a learned policy or vs, without settings, got {policy!r}")
-    kind, settings = ("vs", visual_servo.VSConfig) if name == "vs" else ("learned", InferenceConfig)
+    kind, settings = ("vs", VSConfig) if name == "vs" else ("learned", InferenceConfig)
     if setting not in TUNABLE[kind]:
         raise ValueError(f"--setting {setting!r} cannot be tuned for {name}; one of: {', '.join(TUNABLE[kind])}")
     if not values:
@@ -64,7 +62,7 @@ def tune_setting(policy: str, setting: str, values: list[float], count: int, tri
         settings.from_dict({setting: v}, source=f"--values of {setting}")
     stored = visual_servo.PARAMETERS_PATH if kind == "vs" else checkpoint_path(name)
     if out is None:
-        digest = hashlib.sha256(stored.read_bytes()).hexdigest()[:10]
+        digest = file_sha256(stored)[:10]
         out = Path("runs") / f"tune-{name}-{setting}-{digest}"
     subjects = subject_set(TUNING_SET)[:count]
     specs = {v: f"{name}:{setting}={v}" for v in values}
@@ -83,13 +81,12 @@ def tune_setting(policy: str, setting: str, values: list[float], count: int, tri
         document["tuning"].append(record)  # in the order chosen
         stored.write_text(json.dumps(document, indent=2) + "\n")
     else:
-        document = torch.load(stored, map_location="cpu", weights_only=True)
-        record["weights_sha256"] = weights_sha256(document)  # the weights it was chosen for
-        document["inference"] = {**document.get("inference", {}), setting: best}
-        document["metadata"]["tuning"] = [*document["metadata"].get("tuning", []), record]  # in the order chosen
-        write_checkpoint(stored, document)
-        from ultradp.train.policy import write_policy_card
 
-        write_policy_card(stored)
+        def store(document: dict) -> None:
+            record["weights_sha256"] = weights_sha256(document)  # the weights it was chosen for
+            document["inference"] = {**document.get("inference", {}), setting: best}
+            document["metadata"]["tuning"] = [*document["metadata"].get("tuning", []), record]  # in the order chosen
+
+        amend_policy_checkpoint(stored, store)
     (out / f"tuning-{setting}.json").write_text(json.dumps(record, indent=2) + "\n")
     return record

@@ -9,7 +9,7 @@ from typing import Any
 
 import torch
 
-POLICY_FORMAT = "ultradp.policy/1"  # a policy checkpoint (ultradp.train.policy.export_policy)
+POLICY_FORMAT = "ultradp.policy/1"  # a policy checkpoint (ultradp.policies.checkpoint)
 
 
 def read_checkpoint(path: Path, expected_format: str, kind: str, error: type[Exception] = ValueError) -> dict[str, Any]:

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import torch
 
+from ultradp.documents import file_sha256
 from ultradp.models.checkpoints import POLICY_FORMAT, read_checkpoint, write_checkpoint
 from ultradp.models.resnet import ResNet18Trunk
 
@@ -41,7 +42,7 @@ def extract_wrist_trunk(policy_checkpoint: Path, out: Path = WRIST_WEIGHTS) -> P
     if not net.get("use_rgbd", True):
         raise ValueError(f"{policy_checkpoint} has no wrist RGB-D encoder")
     state = {k[len(PREFIX) :]: v for k, v in document["state_dict"].items() if k.startswith(PREFIX)}
-    source = hashlib.sha256(policy_checkpoint.read_bytes()).hexdigest()
+    source = file_sha256(policy_checkpoint)
     m = document["metadata"]
     return write_checkpoint(out, {
         "format": WRIST_FORMAT, "state_dict": state, "width": net["rgbd_width"], "rgbd_px": net["rgbd_px"],

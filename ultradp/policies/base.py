@@ -1,4 +1,5 @@
-"""The one Policy protocol (docs/architecture.md).
+"""The one Policy interface (docs/architecture.md): everything a policy's author implements or
+may override, with its defaults, in this file.
 
 A policy sees the latest observations (oldest first; at most ``HISTORY_LENGTH``, so that a
 scan's memory does not grow with its length) and returns a chunk of H actions
@@ -6,25 +7,30 @@ scan's memory does not grow with its length) and returns a chunk of H actions
 ``n_exec`` actions and asks again. Policies see only observations: never ground truth, never
 the subject document.
 
-Demonstrators are the one exception, by design: the scripted sonographer (``expert``) also
-has ``bind(oracle)``, which the loop calls after ``reset`` to hand it the trial's ground truth,
-and a ``mode`` (``"data_collection"``) in which its scans are recorded. A policy that learns
-has neither.
+A :class:`Policy` implements ``reset`` and ``act``; the scan loop (``ultradp.scan``), the
+evaluation harness, the policy process (``ultradp.policies.remote``) and the console read the
+other members, whose defaults below suit a policy without a checkpoint, configuration or
+diagnostics. :class:`Demonstrator` is the one exception to "observations only", by design: the
+scripted sonographer (``expert``) is handed the trial's ground truth by ``bind(oracle)``, which
+the loop calls after ``reset``, and its scans are recorded in the ``data_collection`` mode. A
+policy that learns is never a demonstrator. :class:`PolicyWrapper` is the base of a policy that
+changes another's answers (the injected faults) and forwards everything else.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from abc import ABC, abstractmethod
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from types import MappingProxyType
+from typing import Any
 
 import numpy as np
 
-from ultradp.control.actions import ACTION_DIM
-from ultradp.sim.env import Observation
+from ultradp.control.actions import ACTION_DIM, IDENTITY_POSE
+from ultradp.sim.env import EnvConfig, Observation, Oracle
 
 HISTORY_LENGTH = 16  # the most observations a policy is shown: the latest 1.6 s
-IDENTITY_POSE = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0])  # no motion, 6-D rotation of I
 
 
 @dataclass(frozen=True)
@@ -35,15 +41,79 @@ class PolicyOutput:
     done: bool = False
 
 
-@runtime_checkable
-class Policy(Protocol):
-    name: str
+class Policy(ABC):
+    """Base of every policy. ``name`` is the spec it was made from (``ultradp:kappa=1.0``), so that
+    trials of two settings stay apart."""
 
+    name: str
+    mode: str | None = None  # the EnvConfig.mode its scans run in; None: the configuration's
+    checkpoint_hash: str | None = None  # sha256 of the checkpoint file its weights came from
+    inherited_settings: tuple[str, ...] = ()  # inference settings not chosen on validation for its weights
+    n_exec: int = EnvConfig.model_fields["n_exec"].default  # actions it expects executed per chunk
+    last_diagnostics: Mapping[str, Any] = MappingProxyType({})  # of the latest act (e.g. landmark_column)
+
+    @abstractmethod
     def reset(self, seed: int | None) -> None:
         """Start a new scan (the seed makes a stochastic policy repeatable)."""
 
+    @abstractmethod
     def act(self, history: Sequence[Observation]) -> PolicyOutput:
         """The next chunk, or done, from the latest observations (at most ``HISTORY_LENGTH``)."""
+
+    def recorded_config(self) -> dict[str, Any] | None:
+        """Its configuration as plain JSON, kept with every scan's recording; None: it has none."""
+        return None
+
+    def diagnostics(self) -> dict[str, Any] | None:
+        """What it reports of a finished scan, kept with the recording; None: nothing."""
+        return None
+
+    def close(self) -> None:
+        """Release what it holds (a process, a file); the default holds nothing."""
+        return None
+
+
+class Demonstrator(Policy):
+    """A policy that is handed the trial's ground truth: it runs in the scan's own process
+    (never :class:`~ultradp.policies.remote.RemotePolicy`), and its scans are recorded."""
+
+    mode = "data_collection"
+
+    @abstractmethod
+    def bind(self, oracle: Oracle) -> None:
+        """Take the trial's ground truth (called by the loop after ``reset``)."""
+
+
+class PolicyWrapper(Policy):
+    """A policy that answers through ``inner``: every member forwards to it, ``act`` and ``reset``
+    included; a subclass overrides what it changes. A demonstrator is never wrapped."""
+
+    def __init__(self, inner: Policy):
+        if isinstance(inner, Demonstrator):
+            raise ValueError(f"{inner.name!r} is a demonstrator: its ground truth cannot pass through a wrapper")
+        self.inner = inner
+        self.name = inner.name
+
+    mode = property(lambda self: self.inner.mode)
+    checkpoint_hash = property(lambda self: self.inner.checkpoint_hash)
+    inherited_settings = property(lambda self: self.inner.inherited_settings)
+    n_exec = property(lambda self: self.inner.n_exec)
+    last_diagnostics = property(lambda self: self.inner.last_diagnostics)
+
+    def reset(self, seed: int | None) -> None:
+        self.inner.reset(seed)
+
+    def act(self, history: Sequence[Observation]) -> PolicyOutput:
+        return self.inner.act(history)
+
+    def recorded_config(self) -> dict[str, Any] | None:
+        return self.inner.recorded_config()
+
+    def diagnostics(self) -> dict[str, Any] | None:
+        return self.inner.diagnostics()
+
+    def close(self) -> None:
+        self.inner.close()
 
 
 def constant_chunk(horizon: int, translation: np.ndarray, force_n: float) -> np.ndarray:

@@ -13,12 +13,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ultradp.control.actions import ACTION_DIM, OBSERVATION_DT_S
-from ultradp.eval.judge import CENTRED_FRACTION_OF_WIDTH, CONTACT_CLEAR
+from ultradp.control.actions import ACTION_DIM, IDENTITY_POSE, OBSERVATION_DT_S
 from ultradp.geometry import rot_x
-from ultradp.policies.base import IDENTITY_POSE, PolicyOutput
+from ultradp.policies.base import Demonstrator, PolicyOutput
 from ultradp.robot_description import TOOL
 from ultradp.sim.env import Observation, Oracle
+from ultradp.task import CENTRED_FRACTION_OF_WIDTH, CONTACT_CLEAR
 
 STRATEGIES = ("press harder", "tilt", "slide back")
 STRATEGY_SHARES = (0.4, 0.3, 0.3)
@@ -72,9 +72,8 @@ def _action(dx: float = 0.0, dy: float = 0.0, roll: float = 0.0, force: float = 
     return action
 
 
-class ExpertPolicy:
-    name = "expert"
-    mode = "data_collection"  # how its scans are recorded (docs/expert.md)
+class ExpertPolicy(Demonstrator):
+    name = "expert"  # its scans are recorded in the data-collection mode (docs/expert.md)
 
     def __init__(self, horizon: int = 16, n_exec: int = 4):
         self.horizon = horizon
@@ -83,7 +82,6 @@ class ExpertPolicy:
         self.reset(None)
 
     def bind(self, oracle: Oracle) -> None:
-        """Give the demonstrator its ground truth (called by the loop after ``reset``)."""
         self.oracle = oracle
 
     def reset(self, seed: int | None) -> None:

@@ -38,108 +38,24 @@ the loop treats as a refused chunk (a hold).
 
 from __future__ import annotations
 
-import hashlib
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Any
 
 import numpy as np
 import torch
 
-from ultradp.data.sequences import AffineNormalizer
-from ultradp.data.training import CONTACT_N, make_normalizers
-from ultradp.documents import StrictModel, bounded
-from ultradp.models.checkpoints import POLICY_FORMAT, read_checkpoint, write_checkpoint
-from ultradp.models.landmark import (
-    SHIPPED_WEIGHTS,
-    LandmarkNet,
-    artery_detector_sha256,
-    frames_tensor,
-    load_checkpoint,
-)
-from ultradp.models.policy_net import PolicyNet, ddim_scheduler
-from ultradp.policies.base import PolicyOutput
+from ultradp.documents import file_sha256
+from ultradp.models.landmark import frames_tensor
+from ultradp.models.policy_net import ddim_scheduler
+from ultradp.policies.base import Policy, PolicyOutput
+from ultradp.policies.checkpoint import amend_policy_checkpoint, load_policy_checkpoint, settings_origin
+from ultradp.policies.settings import InferenceConfig
 from ultradp.policies.stopping import AdvanceStop, BifurcationStop
 from ultradp.robot_description import TOOL
 from ultradp.sim.env import Observation
 
 LATERAL = 1  # action dimension of the lateral (probe +y) translation
-
-
-class CheckpointError(ValueError):
-    """A policy checkpoint that is missing, corrupt, or made for something else."""
-
-
-class InferenceConfig(StrictModel):
-    """How a trained policy runs (nothing here changes its weights)."""
-
-    guidance: bool = True
-    kappa: Annotated[float, bounded(0.0, 2.0, "", "fraction of Δy* guidance adds per executed chunk")] = 0.5
-    inference_steps: Annotated[int, bounded(1, 100, "steps", "DDIM steps (None: the recipe's)")] | None = None
-    n_exec: Annotated[int, bounded(1, 16, "steps", "actions executed per chunk (None: the recipe's)")] | None = None
-    stop_rule: Literal["detector", "advance"] = "detector"  # ultradp.policies.stopping
-    stop_probability: Annotated[float, bounded(0.0, 1.0, "", "bifurcation-in-view probability that counts")] = 0.5
-    stop_offset_m: Annotated[float, bounded(-0.015, 0.015, "m", "regressed offset that counts (0.015: never)")] = 0.015
-    stop_frames: Annotated[int, bounded(1, 50, "frames", "consecutive frames at the bifurcation that end the scan")] = 3
-    stop_motion_m: Annotated[float, bounded(0.0, 0.05, "m", "chunk advance (x, z) counted as still (advance)")] = 0.002
-    stop_patience: Annotated[int, bounded(1, 20, "queries", "consecutive still chunks that end it (advance)")] = 3
-    min_scan_s: Annotated[float, bounded(0.0, 60.0, "s", "no stop before this long in contact")] = 2.0
-    contact_n: Annotated[float, bounded(0.0, 5.0, "N", "F_z that counts as touching the skin")] = CONTACT_N
-
-
-def weights_sha256(document: dict) -> str:
-    """The sha256 of a policy checkpoint's weights (its ``state_dict``, as stored): unchanged by
-    the inference settings, the tuning records or the model card written into the same file."""
-    digest = hashlib.sha256()
-    for key, value in sorted(document["state_dict"].items()):
-        digest.update(key.encode())
-        digest.update(value.contiguous().numpy().tobytes())
-    return digest.hexdigest()
-
-
-def settings_origin(document: dict) -> dict[str, str]:
-    """Per stored inference setting: ``tuned`` when the latest ``ultradp tune`` record for it was
-    made with these very weights (``weights_sha256``), else ``inherited`` (taken over from
-    another checkpoint, or tuned on other weights)."""
-    own = weights_sha256(document)
-    latest = {r["setting"]: r for r in document["metadata"].get("tuning", [])}
-    return {setting: "tuned" if latest.get(setting, {}).get("weights_sha256") == own else "inherited"
-            for setting in document.get("inference", {})}  # fmt: skip
-
-
-def load_policy_checkpoint(path: str | Path) -> tuple[PolicyNet, dict, dict[str, AffineNormalizer], LandmarkNet]:
-    """The network (fp32, eval), the checkpoint document, the normalisers and the landmark
-    network it reads; every mismatch is a :class:`CheckpointError` that says what."""
-    from ultradp.train.policy import TrainConfig, build_net
-
-    path = Path(path)
-    document = read_checkpoint(path, POLICY_FORMAT, "policy", CheckpointError)
-    config = TrainConfig.from_dict(document["config"], source=f"the recipe in {path.name}")
-    landmark_file = Path(config.landmark_weights) if config.landmark_weights else SHIPPED_WEIGHTS
-    landmark, _ = load_checkpoint(landmark_file)
-    if config.net.use_us:  # its frozen trunk, and guidance's artery heads, are the landmark network's
-        expected = document.get("landmark_artery_sha256")
-        if expected is None:
-            raise CheckpointError(f"{path} does not name the landmark trunk it was trained on "
-                                  "(landmark_artery_sha256); retrain it")  # fmt: skip
-        if artery_detector_sha256(landmark) != expected:
-            raise CheckpointError(f"{path} was trained on another landmark trunk than the one in {landmark_file}")
-    net = build_net(config, landmark)
-    state = {k: v.float() if v.is_floating_point() else v for k, v in document["state_dict"].items()}
-    try:
-        missing, unexpected = net.load_state_dict(state, strict=False)
-    except RuntimeError as error:  # tensor shapes of another configuration
-        first = str(error).split("\n\t")[1] if "\n\t" in str(error) else str(error)
-        raise CheckpointError(f"{path} does not fit its recipe '{config.name}': {first.strip()}") from None
-    missing = [k for k in missing if not (config.net.freeze_us and k.startswith("encoder.us_trunk."))]
-    if missing or unexpected:
-        raise CheckpointError(f"{path} does not fit its recipe '{config.name}': missing {missing[:3]}, "
-                              f"unexpected {unexpected[:3]}")  # fmt: skip
-    try:
-        normalizers = make_normalizers(document["normalization"])
-    except KeyError as error:  # a checkpoint from before actions were standardised (decision 26)
-        raise CheckpointError(f"{path} lacks the normalisation statistic {error}; retrain it") from None
-    return net.eval(), document, normalizers, landmark
 
 
 def calibrate_guidance(checkpoint: Path, samples: list[dict[str, torch.Tensor]]) -> float:
@@ -152,14 +68,16 @@ def calibrate_guidance(checkpoint: Path, samples: list[dict[str, torch.Tensor]])
         batch = {k: torch.stack([s[k] for s in samples]) for k in samples[0] if k != "action"}
         conds = policy.net.encoder(batch)
     fraction = float(np.mean([policy.realized_guidance(c[None]) for c in conds]))
-    document = torch.load(checkpoint, map_location="cpu", weights_only=True)
-    document["guidance_gain"] = 1.0 / fraction if fraction > 0.05 else 1.0
-    document["metadata"]["guidance_realized_fraction"] = fraction
-    write_checkpoint(checkpoint, document)
+
+    def store(document: dict) -> None:
+        document["guidance_gain"] = 1.0 / fraction if fraction > 0.05 else 1.0
+        document["metadata"]["guidance_realized_fraction"] = fraction
+
+    amend_policy_checkpoint(checkpoint, store)
     return fraction
 
 
-class LearnedPolicy:
+class LearnedPolicy(Policy):
     """UltraDP (diffusion) or BC, from a checkpoint."""
 
     mode = "autonomous"
@@ -172,14 +90,14 @@ class LearnedPolicy:
             torch.set_num_threads(threads)
         self.net, document, self.normalizers, self.landmark = load_policy_checkpoint(checkpoint)
         self.checkpoint = Path(checkpoint)
-        self.checkpoint_hash = hashlib.sha256(self.checkpoint.read_bytes()).hexdigest()
+        self.checkpoint_hash = file_sha256(self.checkpoint)
         self.recipe = document["config"]
         self.config = self.net.config
         self.inference = InferenceConfig.from_dict({**document.get("inference", {}), **(overrides or {})},
                                                    source=f"inference settings of {self.checkpoint.name}")  # fmt: skip
         self.name = name or self.recipe["name"]
         # Settings chosen on validation for other weights are flagged, with every scan's record (docs/policy.md).
-        self.inherited_settings = sorted(k for k, v in settings_origin(document).items() if v != "tuned")
+        self.inherited_settings = tuple(sorted(k for k, v in settings_origin(document).items() if v != "tuned"))
         self.n_exec = self.inference.n_exec or self.config.n_exec
         self.scheduler = ddim_scheduler(self.config.model_copy(
             update={"inference_steps": self.inference.inference_steps or self.config.inference_steps}))  # fmt: skip
@@ -187,6 +105,9 @@ class LearnedPolicy:
         self.width = self.landmark.config.image_width_px
         self.spacing_m = TOOL.face_length_m / self.width
         self.reset(0)
+
+    def recorded_config(self) -> dict[str, Any]:
+        return self.config.model_dump(mode="json")
 
     def reset(self, seed: int | None) -> None:
         self.generator = torch.Generator().manual_seed(0 if seed is None else int(seed))

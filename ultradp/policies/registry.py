@@ -4,23 +4,31 @@ Learned policies load their shipped checkpoint (``ultradp/models/weights/<recipe
 made; variants that differ only in how they run (guidance off) share a checkpoint. The
 visual-servoing baseline loads its calibrated and tuned parameters (``weights/vs.json``). A
 learned policy's or ``vs``'s name may carry settings (fields of
-:class:`~ultradp.policies.learned.InferenceConfig`, of
-:class:`~ultradp.policies.visual_servo.VSConfig`) after a colon,
+:class:`~ultradp.policies.settings.InferenceConfig`, of
+:class:`~ultradp.policies.settings.VSConfig`) after a colon,
 ``ultradp:kappa=1.0,inference_steps=4``; the whole spec is the policy's name, so trials of
 two settings stay apart in an evaluation. A path to a policy checkpoint (``….pt``, e.g. a
 training run's snapshot ``runs/train-ultradp/policy-e050.pt``) names that checkpoint, settings
 allowed the same way.
+
+:func:`make_policy` builds a policy; :func:`describe` validates a spec as it would and says
+what the spec names (its kind and checkpoint file's hash) without building anything or
+importing torch: the console's web process describes, only its robot and policy processes build.
 """
 
 from __future__ import annotations
 
 import json
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
-from ultradp.policies.base import Policy
+from ultradp.documents import file_sha256
+from ultradp.policies.base import Demonstrator, Policy
 from ultradp.policies.expert import ExpertPolicy
 from ultradp.policies.scripted import ScriptedPolicy
+from ultradp.policies.settings import InferenceConfig, VSConfig
 
 CHECKPOINTS_DIR = Path(__file__).resolve().parents[1] / "models" / "weights"
 
@@ -80,3 +88,33 @@ def make_policy(spec: str) -> Policy:
 def checkpoint_path(name: str) -> Path:
     """The shipped checkpoint a learned policy loads."""
     return CHECKPOINTS_DIR / f"{LEARNED[name][0]}.pt"
+
+
+@dataclass(frozen=True)
+class PolicyDescription:
+    """What a valid spec names: its registered name (or checkpoint path), its kind, and for a
+    learned policy the checkpoint file and that file's sha256 (as the built policy's
+    ``checkpoint_hash``)."""
+
+    spec: str
+    name: str
+    kind: Literal["scripted", "demonstrator", "vs", "learned"]
+    checkpoint: Path | None = None
+    checkpoint_hash: str | None = None
+
+
+def describe(spec: str) -> PolicyDescription:
+    """The spec checked as :func:`make_policy` checks it — ``KeyError`` for an unknown name or a
+    missing checkpoint, ``ValueError`` for a malformed or invalid setting — without building it."""
+    name, overrides = parse_spec(spec)
+    if name in SCRIPTED:
+        kind = "demonstrator" if issubclass(SCRIPTED[name], Demonstrator) else "scripted"
+        return PolicyDescription(spec, name, kind)
+    if name == "vs":
+        VSConfig.from_dict(overrides, source=f"settings of policy {spec!r}")
+        return PolicyDescription(spec, name, "vs")
+    path = Path(name) if name.endswith(".pt") else checkpoint_path(name)
+    if not path.is_file():
+        raise KeyError(f"no policy checkpoint at {path}")
+    InferenceConfig.from_dict({**LEARNED.get(name, ("", {}))[1], **overrides}, source=f"settings of policy {spec!r}")
+    return PolicyDescription(spec, name, "learned", path, file_sha256(path))

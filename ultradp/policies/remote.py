@@ -25,12 +25,12 @@ from collections import deque
 from collections.abc import Sequence
 from typing import Any
 
-from ultradp.policies.base import HISTORY_LENGTH, PolicyOutput
+from ultradp.policies.base import HISTORY_LENGTH, Demonstrator, Policy, PolicyOutput
 from ultradp.processes import die_with_parent, name_process, portable_error
 from ultradp.sim.env import Observation
 
 
-class RemotePolicy:
+class RemotePolicy(Policy):
     """The registry's policy of ``spec`` in a process of its own (``threads`` torch threads)."""
 
     def __init__(self, spec: str, threads: int = 1):
@@ -41,8 +41,9 @@ class RemotePolicy:
         self._process.start()
         theirs.close()
         info = self._receive()
-        self.name, self.mode, self.config = info["name"], info["mode"], info["config"]
-        self.checkpoint_hash = info["checkpoint_hash"]
+        self.name, self.mode, self._config = info["name"], info["mode"], info["config"]
+        self.checkpoint_hash, self.inherited_settings = info["checkpoint_hash"], tuple(info["inherited_settings"])
+        self.n_exec = info["n_exec"]
         self.last_diagnostics: dict[str, Any] = {}
         self._sent_t = -math.inf  # time of the latest observation sent (s)
 
@@ -57,8 +58,10 @@ class RemotePolicy:
         output, self.last_diagnostics = self._call("act", new)
         return output
 
+    def recorded_config(self) -> dict[str, Any] | None:
+        return self._config
+
     def diagnostics(self) -> dict[str, Any] | None:
-        """The policy's own diagnostics (``diagnostics()``), None if it has none."""
         return self._call("diagnostics", None)
 
     def close(self) -> None:
@@ -93,16 +96,15 @@ def _serve(conn: Any, spec: str, threads: int, parent_pid: int) -> None:
 
     try:
         policy = make_policy(spec)
-        if hasattr(policy, "bind"):
+        if isinstance(policy, Demonstrator):
             raise ValueError(f"{spec!r} is a demonstrator: it needs the trial's ground truth, in the scan's process")
     except Exception as error:
         conn.send(("error", portable_error(error)))
         return
     torch.set_num_threads(threads)  # after the policy is made: a learned policy sets its own default
-    config = getattr(policy, "config", None)
-    config = config.model_dump(mode="json") if hasattr(config, "model_dump") else None  # plain: no torch to unpickle
-    conn.send(("ok", {"name": policy.name, "mode": getattr(policy, "mode", None), "checkpoint_hash":
-                      getattr(policy, "checkpoint_hash", None), "config": config}))  # fmt: skip
+    conn.send(("ok", {"name": policy.name, "mode": policy.mode, "checkpoint_hash": policy.checkpoint_hash,
+                      "inherited_settings": list(policy.inherited_settings), "n_exec": policy.n_exec,
+                      "config": policy.recorded_config()}))  # fmt: skip
     history: deque[Observation] = deque(maxlen=HISTORY_LENGTH)
     while True:
         try:
@@ -117,9 +119,9 @@ def _serve(conn: Any, spec: str, threads: int, parent_pid: int) -> None:
                 answer = policy.reset(argument)
             elif method == "act":
                 history.extend(argument)
-                answer = (policy.act(list(history)), getattr(policy, "last_diagnostics", None) or {})
+                answer = (policy.act(list(history)), dict(policy.last_diagnostics))
             else:
-                answer = policy.diagnostics() if hasattr(policy, "diagnostics") else None
+                answer = policy.diagnostics()
             conn.send(("ok", answer))
         except Exception as error:  # the caller raises it: a policy fault, as in its own process
             conn.send(("error", portable_error(error)))

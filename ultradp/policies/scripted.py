@@ -8,13 +8,13 @@ speed for a fixed length, and stops. It reads only its observations (pose and wr
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Annotated
+from typing import Annotated, Any
 
 import numpy as np
 
 from ultradp.control.actions import OBSERVATION_DT_S
 from ultradp.documents import StrictModel, bounded
-from ultradp.policies.base import PolicyOutput, constant_chunk
+from ultradp.policies.base import Policy, PolicyOutput, constant_chunk
 from ultradp.sim.env import Observation
 
 
@@ -27,12 +27,15 @@ class ScriptedConfig(StrictModel):
     horizon: Annotated[int, bounded(1, 64, "actions", "chunk length")] = 16
 
 
-class ScriptedPolicy:
+class ScriptedPolicy(Policy):
     name = "scripted"
 
     def __init__(self, config: ScriptedConfig = ScriptedConfig()):
         self.config = config
         self.reset(None)
+
+    def recorded_config(self) -> dict[str, Any]:
+        return self.config.model_dump(mode="json")
 
     def reset(self, seed: int | None) -> None:
         self._contact_since: float | None = None

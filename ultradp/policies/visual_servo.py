@@ -26,18 +26,18 @@ import json
 import math
 from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Annotated
+from typing import Any
 
 import numpy as np
 
 from ultradp.control.actions import OBSERVATION_DT_S
-from ultradp.documents import StrictModel, bounded
-from ultradp.eval.judge import CONTACT_CLEAR
 from ultradp.geometry import matrix_from_rot6d
 from ultradp.models.landmark import LandmarkDetector
-from ultradp.policies.base import PolicyOutput, constant_chunk
+from ultradp.policies.base import Policy, PolicyOutput, constant_chunk
+from ultradp.policies.settings import VSConfig
 from ultradp.robot_description import TOOL
 from ultradp.sim.env import Observation
+from ultradp.task import CONTACT_CLEAR
 
 PARAMETERS_PATH = Path(__file__).resolve().parents[1] / "models" / "weights" / "vs.json"
 FORMAT = "ultradp.vs/1"
@@ -45,30 +45,12 @@ CALIBRATED = ("artery_angle_rad", "target_offset_x_m", "target_offset_y_m", "nec
 ALIGN_STEP_M = 0.003  # per Δt while aligning in the air
 
 
-class VSConfig(StrictModel):
-    """The model (calibrated) and the scan's gains (tuned)."""
-
-    artery_angle_rad: Annotated[float, bounded(-0.6, 0.6, "rad", "ascent heading from the home probe +x")] = 0.0
-    target_offset_x_m: Annotated[float, bounded(-0.05, 0.05, "m", "contact point from home, probe +x")] = 0.0
-    target_offset_y_m: Annotated[float, bounded(-0.05, 0.05, "m", "contact point from home, probe +y")] = 0.0
-    neck_length_m: Annotated[float, bounded(0.01, 0.15, "m", "ascent from contact to the stop")] = 0.05
-    z_offset_m: Annotated[float, bounded(0.0, 0.1, "m", "descent from home to the skin")] = 0.03
-    z_margin_m: Annotated[float, bounded(0.0, 0.1, "m", "extra descent allowed before giving up")] = 0.02
-    force_n: Annotated[float, bounded(0.5, 8.0, "N", "contact force")] = 2.5
-    contact_fraction: Annotated[float, bounded(0.3, 1.0, "", "measured F_z / force_n that counts as contact")] = 0.8
-    settle_s: Annotated[float, bounded(0.0, 5.0, "s", "wait in contact before ascending")] = 1.0
-    speed_m_s: Annotated[float, bounded(0.0005, 0.02, "m/s", "ascent speed")] = 0.003
-    servo_gain: Annotated[float, bounded(0.0, 2.0, "", "fraction of Δy* added per chunk")] = 0.5
-    horizon: Annotated[int, bounded(1, 64, "actions", "chunk length")] = 16
-    n_exec: Annotated[int, bounded(1, 16, "actions", "actions the loop executes per chunk")] = 4
-
-
 def _frame(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Position and rotation (world) of a 9-D pose."""
     return np.asarray(pose[:3], float), matrix_from_rot6d(np.asarray(pose[3:9], float))
 
 
-class VisualServoPolicy:
+class VisualServoPolicy(Policy):
     """The FSM of the module docstring."""
 
     mode = "autonomous"
@@ -76,6 +58,7 @@ class VisualServoPolicy:
     def __init__(self, config: VSConfig = VSConfig(), name: str = "vs", landmark: LandmarkDetector | None = None):
         self.config = config
         self.name = name
+        self.n_exec = config.n_exec
         self.detector = landmark or LandmarkDetector()
         self.width = self.detector.shape[1]
         self.spacing_m = TOOL.face_length_m / self.width
@@ -88,6 +71,9 @@ class VisualServoPolicy:
         config = VSConfig.from_dict({**document["parameters"], **(overrides or {})},
                                     source=f"visual-servoing parameters of {path.name}")  # fmt: skip
         return cls(config, name=name)
+
+    def recorded_config(self) -> dict[str, Any]:
+        return self.config.model_dump(mode="json")
 
     def reset(self, seed: int | None) -> None:
         self.phase = "align"

@@ -27,20 +27,17 @@ gradients are averaged, so every process holds the same weights.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import platform
 import time
 from pathlib import Path
-from typing import Annotated, Literal
 
 import numpy as np
 import torch
 import torch.distributed as dist
 from diffusers.optimization import get_cosine_schedule_with_warmup
 from diffusers.training_utils import EMAModel
-from pydantic import Field
 from torch.utils.data import DataLoader, DistributedSampler
 
 import ultradp
@@ -52,52 +49,25 @@ from ultradp.data.training import (
     passed_episodes,
     split_episodes,
 )
-from ultradp.documents import StrictModel, bounded
-from ultradp.models.checkpoints import POLICY_FORMAT, write_checkpoint
+from ultradp.documents import file_sha256
+from ultradp.models.checkpoints import write_checkpoint
 from ultradp.models.encoders import crop_side
-from ultradp.models.landmark import (
-    SHIPPED_WEIGHTS,
-    LandmarkNet,
-    artery_detector_sha256,
-    frames_tensor,
-    load_checkpoint,
-)
-from ultradp.models.policy_net import PolicyNet, PolicyNetConfig, ddpm_scheduler
+from ultradp.models.landmark import artery_detector_sha256, frames_tensor, load_checkpoint
+from ultradp.models.policy_net import PolicyNet, ddpm_scheduler
+from ultradp.models.recipe import TrainConfig
 from ultradp.models.wrist import WRIST_WEIGHTS, load_wrist_trunk
+from ultradp.policies.checkpoint import (
+    build_net,
+    export_policy,
+    inherit_inference,
+    landmark_path,
+    read_policy_checkpoint,
+    write_policy_card,
+)
+from ultradp.policies.learned import calibrate_guidance
 from ultradp.train.pretrain import git_commit
 
 CONFIGS_DIR = Path(__file__).parent / "configs"
-
-
-class TrainConfig(StrictModel):
-    """A training recipe."""
-
-    name: Annotated[str, Field(pattern=r"^[a-z0-9][a-z0-9-]*$")]
-    net: PolicyNetConfig = PolicyNetConfig()
-    dataset: str = "data/paper/replay.zarr"
-    landmark_weights: str | None = None  # None: the shipped landmark network
-    epochs: Annotated[int, bounded(1, 10000, "epochs", "passes over the training rows")] = 20
-    max_minutes: Annotated[float, bounded(0.1, 10000.0, "min", "stop and export after this wall time")] = 170.0
-    batch_size: Annotated[int, bounded(1, 4096, "samples", "batch size per process")] = 64
-    lr: Annotated[float, bounded(1e-7, 1.0, "", "peak learning rate")] = 5e-4
-    weight_decay: Annotated[float, bounded(0.0, 1.0, "", "AdamW weight decay")] = 1e-6
-    warmup_steps: Annotated[int, bounded(0, 100000, "steps", "linear warm-up")] = 500
-    ema_power: Annotated[float, bounded(0.0, 1.0, "", "EMA warm-up power")] = 0.75
-    ema_max: Annotated[float, bounded(0.0, 1.0, "", "EMA decay ceiling")] = 0.9999
-    validation_fraction: Annotated[float, bounded(0.0, 0.5, "", "episodes held out for the validation loss")] = 0.1
-    validation_batches: Annotated[int, bounded(1, 10000, "batches", "validation batches per epoch")] = 20
-    augment: bool = True
-    approach_weight: Annotated[float, bounded(1.0, 100.0, "", "draws of an approach sample per contact one")] = 1.0
-    # What the loss learns from (docs/policy.md); the defaults are what the checkpoints made before
-    # these fields were trained with, the shipped recipes set the current choices.
-    force_label: Literal["measured", "commanded"] = "measured"  # the action's F_z
-    demonstrations: Literal["passed", "all"] = "all"  # every episode, or those the judge passed
-    lapse_mask_s: Annotated[float, bounded(0.0, 5.0, "s", "no loss on actions this long after a logged lapse")] = 0.0
-    rgbd_trunk: str | None = None  # with net.freeze_rgbd; None: the shipped wrist trunk (weights/wrist.pt)
-    rgbd_crops: Annotated[int, bounded(0, 16, "crops", "random wrist crops cached per frame (frozen trunk)")] = 4
-    snapshot_epochs: list[Annotated[int, Field(ge=1)]] = []  # also export the EMA weights after these epochs
-    workers: Annotated[int, bounded(0, 64, "processes", "loader workers")] = 2
-    seed: Annotated[int, Field(ge=0)] = 0
 
 
 def load_train_config(name_or_path: str) -> TrainConfig:
@@ -109,10 +79,6 @@ def load_train_config(name_or_path: str) -> TrainConfig:
             names = ", ".join(sorted(p.stem for p in CONFIGS_DIR.glob("*.json")))
             raise KeyError(f"unknown training config {name_or_path!r}; shipped: {names}")
     return TrainConfig.from_file(path)
-
-
-def file_sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 @torch.inference_mode()
@@ -192,43 +158,6 @@ def _distributed() -> tuple[int, int]:
     if world > 1 and not dist.is_initialized():
         dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
     return (dist.get_rank(), world) if world > 1 else (0, 1)
-
-
-def build_net(config: TrainConfig, landmark: LandmarkNet | None = None) -> PolicyNet:
-    """The recipe's network with the landmark trunk (``landmark``, else the recipe's landmark
-    network) loaded into its ultrasound encoder."""
-    net = PolicyNet(config.net)
-    if config.net.use_us:
-        landmark = landmark or load_checkpoint(landmark_path(config))[0]
-        if landmark.config.width != config.net.us_width:
-            raise ValueError(f"net.us_width = {config.net.us_width}, the landmark network's is {landmark.config.width}")
-        net.encoder.us_trunk.load_state_dict(landmark.trunk.state_dict())
-    return net
-
-
-def landmark_path(config: TrainConfig) -> Path:
-    return Path(config.landmark_weights) if config.landmark_weights else SHIPPED_WEIGHTS
-
-
-def export_policy(net: PolicyNet, config: TrainConfig, stats: dict, path: Path, metadata: dict) -> Path:
-    """The deployable checkpoint: fp16 weights (without the frozen ultrasound trunk, which is
-    the landmark network's and is loaded from it), recipe, the normalisation it was trained
-    with (``stats``: :attr:`DemonstrationDataset.statistics`), landmark hash."""
-    frozen = config.net.use_us and config.net.freeze_us
-    state = {
-        k: v.detach().to(torch.float16) if v.is_floating_point() else v
-        for k, v in net.state_dict().items()
-        if not (frozen and k.startswith("encoder.us_trunk."))
-    }
-    document = {
-        "format": POLICY_FORMAT,
-        "config": config.model_dump(mode="json"),
-        "state_dict": state,
-        "normalization": {k: {s: v.tolist() for s, v in d.items()} for k, d in stats.items()},
-        "landmark_artery_sha256": artery_detector_sha256(load_checkpoint(landmark_path(config))[0]),
-        "metadata": metadata,
-    }
-    return write_checkpoint(path, document)
 
 
 def _loader(data: DemonstrationDataset, config: TrainConfig, shuffle: bool, rank: int, world: int,
@@ -378,36 +307,11 @@ def _export(net: PolicyNet, ema: EMAModel, trainable, config: TrainConfig, train
             "parameters": sum(p.numel() for p in net.parameters()), **run,
         }  # fmt: skip
         export_policy(net, config, train_data.statistics, path, metadata)
-    from ultradp.policies.learned import calibrate_guidance
-
     calibration = val_data if val_data is not None else train_data
     picks = np.linspace(0, len(calibration) - 1, min(8, len(calibration))).astype(int)
     calibrate_guidance(path, [calibration[int(i)] for i in picks])
     write_policy_card(path)
     return path
-
-
-def _guidance_lines(document: dict) -> list[str]:
-    """The model card's guidance calibration."""
-    m = document["metadata"]
-    lines = [
-        "## Guidance calibration",
-        f"- Realised fraction of a requested lateral shift: {m.get('guidance_realized_fraction', float('nan')):.3f}; "
-        f"guidance_gain {document.get('guidance_gain', 1.0):.3f} (see `ultradp.policies.learned`).",
-        "",
-    ]
-    return lines
-
-
-def inherit_inference(document: dict, source: Path) -> dict:
-    """Give a checkpoint document the inference settings of the shipped checkpoint ``source``,
-    with where they came from (``metadata.inference_from``: its name, file hash and tuning
-    record); the settings count as inherited (``settings_origin``)."""
-    theirs = torch.load(source, map_location="cpu", weights_only=True)
-    document["inference"] = dict(theirs.get("inference", {}))
-    document["metadata"]["inference_from"] = {"checkpoint": source.name, "sha256": file_sha256(source),
-                                              "tuning": theirs["metadata"].get("tuning", [])}  # fmt: skip
-    return document
 
 
 def along_training(run_dir: Path, evaluation: Path) -> list[dict]:
@@ -424,7 +328,7 @@ def along_training(run_dir: Path, evaluation: Path) -> list[dict]:
         if not mine:
             continue
         figures = next(iter(summarise(mine)["policies"].values()))
-        last = torch.load(checkpoint, map_location="cpu", weights_only=True)["metadata"]["history"][-1]
+        last = read_policy_checkpoint(checkpoint)["metadata"]["history"][-1]
         rows.append({"checkpoint": checkpoint.name, "epoch": last["epoch"], "step": last["step"],
                      "val_loss": last.get("val_loss"), "policy": mine[0]["policy"],
                      "subjects": sorted({t["subject"] for t in mine}), "start": mine[0].get("start", "blind"),
@@ -437,12 +341,16 @@ def along_training(run_dir: Path, evaluation: Path) -> list[dict]:
 
 def ship_checkpoint(run_checkpoint: Path, weights_dir: Path, inference_from: Path | None = None,
                     evaluation: Path | None = None) -> Path:  # fmt: skip
-    """Copy a run's exported checkpoint to ``weights_dir/<recipe name>.pt`` with its model card.
+    """Copy a run's exported checkpoint to ``weights_dir/<recipe name>.pt`` with its model card;
+    a snapshot (``policy-e025.pt``) takes the whole run's history along (``metadata.run_history``).
     ``inference_from``: a shipped checkpoint whose validated inference settings (and their
     tuning record) it takes over — an ablation runs as the model it ablates, nothing else changed.
     ``evaluation``: a folder of closed-loop trials of the run's checkpoints, kept as the
     validation along training (:func:`along_training`)."""
-    document = torch.load(run_checkpoint, map_location="cpu", weights_only=True)
+    document = read_policy_checkpoint(run_checkpoint)
+    last = run_checkpoint.with_name("policy.pt")
+    if run_checkpoint.name != last.name and last.is_file():  # a snapshot: the card shows the whole run beside it
+        document["metadata"]["run_history"] = read_policy_checkpoint(last)["metadata"]["history"]
     if evaluation is not None:
         document["metadata"]["along_training"] = along_training(run_checkpoint.parent, evaluation)
     if inference_from is not None:
@@ -450,69 +358,6 @@ def ship_checkpoint(run_checkpoint: Path, weights_dir: Path, inference_from: Pat
     target = write_checkpoint(weights_dir / f"{document['config']['name']}.pt", document)
     write_policy_card(target)
     return target
-
-
-def _along_training_lines(metadata: dict) -> list[str]:
-    """The model card's closed-loop validation of the run's snapshots."""
-    rows = metadata.get("along_training")
-    if not rows:
-        return []
-    first = rows[0]
-    return [
-        "## Validation along training (closed loop)",
-        f"- {len(first['subjects'])} subjects ({first['subjects'][0]} …), {first['start']} start, each checkpoint "
-        f"run as `{first['policy'].split(':', 1)[1] if ':' in first['policy'] else 'its own settings'}`.",
-        "",
-        "| epoch | step | validation loss | trials | success (95 % CI) | stop-offset SD (mm) | outcomes |",
-        "|---|---|---|---|---|---|---|",
-        *[
-            f"| {r['epoch']} | {r['step']:,} | {r['val_loss']:.4f} | {r['n_trials']} | {r['success_rate']:.0%} "
-            f"({r['ci95'][0]:.0%}–{r['ci95'][1]:.0%}) | "
-            + (f"{r['stop_offset_sd_mm']:.1f}" if r["stop_offset_sd_mm"] is not None else "–")
-            + " | "
-            + ", ".join(f"{k} {v}" for k, v in sorted(r["outcomes"].items()))
-            + " |"
-            for r in rows
-        ],
-        "",
-    ]
-
-
-def _tuning_lines(document: dict) -> list[str]:
-    """The model card's account of ``ultradp tune`` (closed loop on the validation population)
-    and of the settings it did not choose for these weights."""
-    from ultradp.policies.learned import settings_origin, weights_sha256
-
-    m = document["metadata"]
-    own = weights_sha256(document)
-    tuning = [r for r in m.get("tuning", []) if r.get("weights_sha256") == own]
-    lines = ["## Validation (closed loop): inference settings", ""]
-    inherited = {k: document["inference"][k] for k, v in settings_origin(document).items() if v != "tuned"}
-    if inherited:
-        source = m.get("inference_from")
-        where = f"`{source['checkpoint']}` (sha256 {source['sha256'][:12]}…)" if source else "other weights"
-        lines += [f"- **Not chosen for these weights**: {', '.join(f'`{k}` = {v}' for k, v in inherited.items())}, "
-                  f"taken over from {where}.", ""]  # fmt: skip
-    if not tuning:
-        return lines + ["- Not tuned for these weights: every other setting is the default.", ""]
-    for record in tuning:
-        setting = record["setting"]
-        lines += [
-            f"### `{setting}` = {record['chosen']} (`ultradp tune`)",
-            f"- {record['subjects']} subjects of the `{record['set']}` population × {record['trials']} trial(s), "
-            f"paired seeds from {record['seed']}; the settings chosen above it in place.",
-            "",
-            f"| {setting} | trials | success | clear & centred | outcomes |",
-            "|---|---|---|---|---|",
-            *[
-                f"| {c['value']} | {c['trials']} | {c['success_rate']:.1%} | {c['clear_and_centred']:.2f} | "
-                + ", ".join(f"{k} {v}" for k, v in sorted(c["outcomes"].items()))
-                + " |"
-                for c in record["candidates"]
-            ],
-            "",
-        ]
-    return lines
 
 
 RUN_LENGTH_FIELDS = ("epochs", "max_minutes")  # a resumed run may be extended; the cosine schedule follows
@@ -553,57 +398,3 @@ def validation_loss(net: PolicyNet, ema: EMAModel, trainable, data: Demonstratio
             losses.append(net(batch, scheduler, generator).item())
     net.train()
     return float(np.mean(losses))
-
-
-def write_policy_card(checkpoint: Path) -> Path:
-    """``<checkpoint>.md``: the recipe, data, training curve, wall time and guidance calibration."""
-    document = torch.load(checkpoint, map_location="cpu", weights_only=True)
-    c, m = document["config"], document["metadata"]
-    net = c["net"]
-    history = m.get("history", [])
-    inputs = [name for name in ("us", "rgbd", "pose", "wrench") if net[f"use_{name}"]]
-    lines = [
-        f"# {c['name']} — model card",
-        "",
-        f"{'UltraDP: a diffusion policy' if net['kind'] == 'diffusion' else 'BC: behaviour cloning'} over "
-        f"{', '.join(inputs)} (`ultradp.models.policy_net`, `ultradp.policies.learned`). Simulated data only.",
-        "",
-        "## Recipe",
-        f"- `ultradp train --config {c['name']}` ({CONFIGS_DIR.name}/{c['name']}.json); the full recipe is stored in "
-        "the checkpoint.",
-        f"- n_obs {net['n_obs']}, horizon {net['horizon']}, n_exec {net['n_exec']}; ultrasound trunk: the landmark "
-        f"network's (frozen: {net['freeze_us']}); wrist RGB-D at {net['rgbd_px']} px, trunk width {net['rgbd_width']}; "
-        + (
-            f"U-Net down_dims {net['down_dims']}, kernel {net['kernel']}, predicting the "
-            f"{'clean chunk' if net.get('prediction') == 'sample' else 'noise'}; DDPM {net['train_steps']} steps "
-            f"(squared cosine), DDIM {net['inference_steps']} steps at inference."
-            if net["kind"] == "diffusion"
-            else f"an MLP (hidden width {net['bc_hidden']}) regressing the chunk, mean-squared error."
-        ),
-        f"- {c['epochs']} epochs planned (stop after {c['max_minutes']} min), batch {c['batch_size']}, AdamW lr "
-        f"{c['lr']}, warm-up {c['warmup_steps']}, EMA power {c['ema_power']}, augmentation {c['augment']}, approach "
-        f"samples drawn {c.get('approach_weight', 1.0)}× as often, seed {c['seed']}.",
-        "",
-        "## Data",
-        f"- `{c['dataset']}`: {len(m.get('train_episodes', []))} training episodes ({m.get('train_rows')} samples), "
-        f"{len(m.get('validation_episodes', []))} validation episodes (held out by episode).",
-        "",
-        "## Training",
-        f"- Trained {m.get('trained_at')} at commit `{m.get('commit')}`, torch {m.get('torch')}, "
-        f"{m.get('threads')} CPU threads, world size {m.get('world_size')}; {m.get('parameters', 0):,} parameters.",
-        "",
-        "| epoch | train loss | validation loss | wall (min) |",
-        "|---|---|---|---|",
-        *[
-            f"| {h['epoch']} | {h['train_loss']:.4f} | {h.get('val_loss', float('nan')):.4f} | {h['wall_s'] / 60:.1f} |"
-            for h in history
-        ],
-        "",
-        *([f"- Stopped {m['stopped']}.", ""] if m.get("stopped") else []),
-        *_along_training_lines(m),
-        *(_guidance_lines(document) if net["kind"] == "diffusion" else []),
-        *_tuning_lines(document),
-    ]
-    path = checkpoint.with_suffix(".md")
-    path.write_text("\n".join(lines))
-    return path

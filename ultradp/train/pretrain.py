@@ -47,7 +47,7 @@ from scipy.stats import rankdata
 from torch import Tensor, nn
 
 import ultradp
-from ultradp.documents import StrictModel, bounded
+from ultradp.documents import StrictModel, bounded, file_sha256
 from ultradp.models.landmark import (
     BIFURCATION_WINDOW_M,
     LandmarkConfig,
@@ -373,7 +373,7 @@ def pretrain(config: PretrainConfig, weights: Path, workers: int = 2, overwrite:
                                                         "train_wall_s", "history")}  # fmt: skip
         record["artery_detector"] = {
             "from": str(source),
-            "file_sha256": hashlib.sha256(source.read_bytes()).hexdigest(),
+            "file_sha256": file_sha256(source),
             **{key: source_metadata.get(key) for key in ("commit", "trained_at", "config")},
         }
     else:

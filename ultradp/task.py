@@ -1,5 +1,7 @@
-"""The scan judge (docs/evaluation.md): one verdict per trial, used by the expert, the evaluation and the
-console alike.
+"""The task: what a carotid scan must do, and the judge that says whether one did it
+(docs/evaluation.md). It sits at the bottom of the package (numpy only), so that the
+demonstrator, the baselines, the dataset, the evaluation and the console all read the same
+thresholds and one verdict per trial.
 
 - **Scan period**: from the first frame with ≥ 80 % of the array in contact to the stop (the
   last frame before the retract began).
@@ -21,7 +23,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-CONTACT_CLEAR = 0.8
+CONTACT_N = 0.5  # F_z (N) that counts as touching the skin (the dataset's approach split, the learned stop's default)
+CONTACT_CLEAR = 0.8  # fraction of the array in contact for a clear image
 CENTRED_FRACTION_OF_WIDTH = 0.10
 SUCCESS_FRACTION = 0.6
 STOP_TOLERANCE_M = 0.010
