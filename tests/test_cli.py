@@ -152,3 +152,16 @@ def test_ship_and_calibrate_vs_refuse_missing_inputs_and_write_nothing(tmp_path,
     out = tmp_path / "vs.json"
     assert main(["calibrate-vs", "--episodes", str(tmp_path), "--out", str(out)]) == 2
     assert "no recorded episodes" in capsys.readouterr().err and not out.exists()
+    assert main(["ship", str(tmp_path / "no-run"), "--checkpoint", "best"]) == 2  # best needs its evaluation
+    assert "give --along-training" in capsys.readouterr().err
+
+
+def test_inherit_refuses_what_is_not_a_shipped_learned_policy_and_changes_nothing(capsys):
+    from ultradp.policies.registry import checkpoint_path
+
+    before = checkpoint_path("ultradp-no-wrench").read_bytes()
+    assert main(["inherit", "ultradp-no-wrench", "vs"]) == 2
+    assert "'vs' is not a shipped learned policy" in capsys.readouterr().err
+    assert main(["inherit", "ultradp"]) == 2
+    assert "cannot take over its own settings" in capsys.readouterr().err
+    assert checkpoint_path("ultradp-no-wrench").read_bytes() == before

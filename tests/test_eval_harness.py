@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from ultradp.eval.harness import summarise, wilson_interval
-from ultradp.policies.base import HISTORY_LENGTH, PolicyOutput, constant_chunk
+from ultradp.policies.base import HISTORY_LENGTH, Policy, PolicyOutput, constant_chunk
 from ultradp.scan import run_scan
 from ultradp.sim.env import EnvConfig, Observation
 
@@ -38,7 +38,7 @@ def test_paired_comparison_counts_discordant_pairs_only():
     assert summary["policies"]["b"]["outcomes"] == {"success": 3, "overshot": 7}
 
 
-class SpyPolicy:
+class SpyPolicy(Policy):
     """Records what the loop hands a policy; approaches and stops."""
 
     name = "spy"
@@ -99,7 +99,7 @@ def test_tuning_prefers_success_then_centring_then_the_smaller_kappa():
     assert choose_kappa(figures) == 0.5
 
 
-class ReplayPolicy:
+class ReplayPolicy(Policy):
     """Returns, at observation i, what the recording did next: the exact relative poses and wrenches."""
 
     name = "replay"

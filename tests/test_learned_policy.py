@@ -115,7 +115,7 @@ def test_shipping_an_ablation_takes_over_the_validated_inference_settings(tiny, 
     assert target.name == f"{recipe(tiny).name}.pt" and target.with_suffix(".md").is_file()
     policy = LearnedPolicy(target, threads=None)
     assert shipped["inference"] and all(getattr(policy.inference, k) == v for k, v in shipped["inference"].items())
-    assert policy.inherited_settings == sorted(shipped["inference"])  # flagged: chosen for other weights
+    assert policy.inherited_settings == tuple(sorted(shipped["inference"]))  # flagged: chosen for other weights
     assert "taken over from `ultradp.pt`" in target.with_suffix(".md").read_text()
 
 
@@ -297,7 +297,7 @@ def test_the_shipped_checkpoints_load_with_their_cards_and_act(name):
     path = checkpoint_path(name)
     assert path.stat().st_size <= 25 * 2**20
     card = path.with_suffix(".md").read_text()
-    assert f"`ultradp train --config {name}`" in card and "| epoch | train loss | validation loss |" in card
+    assert f"`ultradp train --config {name}`" in card and "| epoch | step | train loss | validation loss |" in card
     policy = make_policy(name)
     h, w = policy.landmark.config.image_height_px, policy.landmark.config.image_width_px
     rng = np.random.default_rng(0)
@@ -321,7 +321,7 @@ def test_the_shipped_checkpoints_load_with_their_cards_and_act(name):
     elif name.startswith("ultradp"):  # the ablations run with UltraDP's settings, flagged as not their own
         shipped = torch.load(checkpoint_path("ultradp"), map_location="cpu", weights_only=True)["inference"]
         assert document["inference"] == shipped and set(origin.values()) == {"inherited"}
-        assert policy.inherited_settings == sorted(shipped) and "Not chosen for these weights" in card
+        assert policy.inherited_settings == tuple(sorted(shipped)) and "Not chosen for these weights" in card
 
 
 def test_settings_tuned_for_other_weights_are_flagged(tiny, tmp_path):
@@ -383,6 +383,7 @@ def test_a_checkpoint_path_is_a_policy_spec_and_its_trials_tabulate_along_traini
     """``make_policy`` takes a checkpoint's path (with settings); the trials that name a run's
     checkpoints by hash become the model card's table along training, by epoch."""
     from ultradp.documents import file_sha256
+    from ultradp.policies.checkpoint import best_along_training
     from ultradp.policies.registry import make_policy
     from ultradp.train.policy import along_training, ship_checkpoint
 
@@ -405,9 +406,66 @@ def test_a_checkpoint_path_is_a_policy_spec_and_its_trials_tabulate_along_traini
     (evaluation / "trials.jsonl").write_text("".join(json.dumps(t) + "\n" for t in trials))
     rows = along_training(tmp_path / "run", evaluation)
     assert [(r["epoch"], r["n_trials"], r["success_rate"]) for r in rows] == [(1, 3, 1 / 3), (2, 3, 2 / 3)]
+    assert best_along_training(rows)["checkpoint"] == "policy.pt"  # 2 of 3 beat 1 of 3
+    tied = [{**rows[0], "success_rate": 2 / 3, "clear_and_centred": 0.99}, rows[1]]
+    assert best_along_training(tied)["checkpoint"] == "policy-e001.pt"  # a tie goes to the cleaner scans
     (tmp_path / "weights").mkdir()
     target = ship_checkpoint(tmp_path / "run" / "policy.pt", tmp_path / "weights", evaluation=evaluation)
     card = target.with_suffix(".md").read_text()
-    assert "## Validation along training (closed loop)" in card and "| 2 |" in card and "67% (" in card
+    assert "## Validation along training (closed loop)" in card and "| 2 ← shipped |" in card and "67% (" in card
+    snapshot_target = ship_checkpoint(snapshot, tmp_path / "weights", evaluation=evaluation)  # a snapshot ships
+    document = torch.load(snapshot_target, weights_only=True)
+    assert [h["epoch"] for h in document["metadata"]["history"]] == [1]
+    assert [h["epoch"] for h in document["metadata"]["run_history"]] == [1, 2]  # the whole run, beside it
+    card = snapshot_target.with_suffix(".md").read_text()
+    assert "A snapshot of the run at epoch 1 of 2" in card and "| 1 ← shipped |" in card
     with pytest.raises(ValueError, match="no trial in"):
         along_training(tmp_path / "e2e-missing", evaluation)
+
+
+def test_a_checkpoint_write_killed_midway_leaves_the_old_file_loadable(tiny, tmp_path, monkeypatch):
+    """Every change to a checkpoint (calibration, tuning, shipping) is written whole: a save that
+    dies halfway through leaves the previous file as it was."""
+    from ultradp.policies.checkpoint import amend_policy_checkpoint, read_policy_checkpoint
+
+    checkpoint = Path(train(recipe(tiny, epochs=1), tmp_path / "run", log=lambda line: None)["checkpoint"])
+    before = checkpoint.read_bytes()
+
+    def dies_halfway(document, path):
+        Path(path).write_bytes(before[: len(before) // 2])  # half a file on disk, then the process is gone
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(torch, "save", dies_halfway)
+    with pytest.raises(KeyboardInterrupt):
+        amend_policy_checkpoint(checkpoint, lambda document: document.update(inference={"kappa": 1.0}))
+    monkeypatch.undo()
+    assert checkpoint.read_bytes() == before
+    assert "inference" not in read_policy_checkpoint(checkpoint)
+    LearnedPolicy(checkpoint, threads=None)  # still loads
+
+
+@pytest.mark.parametrize("offset_px", [12.0, -12.0])
+def test_act_shifts_the_executed_chunk_towards_a_detected_off_centre_artery(tiny, tmp_path, offset_px):
+    """Through ``act`` itself: with the detector reporting the artery ``offset_px`` columns off
+    centre, the executed lateral motion (the first n_exec actions, probe +y) differs from that of
+    a centred detection, same noise, by κ·Δy* = κ·a·(u − u_c) in sign and (±35 %) size."""
+    checkpoint = train(recipe(tiny, epochs=6, validation_fraction=0.0), tmp_path / "run", log=lambda line: None)
+    policy = LearnedPolicy(checkpoint["checkpoint"], {"kappa": 1.0}, threads=None)
+    rng = np.random.default_rng(3)
+    history = [observation(0.1 * k, rng) for k in range(2)]
+    centre = (policy.width - 1) / 2
+    executed = {}
+    for column in (centre, centre + offset_px):
+        found = (torch.tensor([8.0]), torch.tensor([column / (policy.width - 1)]))  # logit, column fraction
+        policy.landmark.read_heads = lambda maps, found=found: found
+        motions = []
+        for seed in range(24):
+            policy.reset(seed)
+            out = policy.act(history)
+            assert out.actions is not None and not out.done
+            motions.append(out.actions[: policy.n_exec, 1].sum())
+        executed[column] = np.mean(motions)
+    wanted = 1.0 * policy.spacing_m * offset_px  # κ·Δy*
+    added = executed[centre + offset_px] - executed[centre]
+    assert np.sign(added) == np.sign(offset_px)
+    assert added == pytest.approx(wanted, rel=0.35)

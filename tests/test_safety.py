@@ -10,6 +10,7 @@ from ultradp import faults
 from ultradp.control.controller import ControlMode
 from ultradp.control.safety import SafetyLimits
 from ultradp.documents import DocumentError
+from ultradp.policies.base import Policy
 from ultradp.sim.env import EnvState
 
 
@@ -132,7 +133,7 @@ def test_limits_only_tighten():
         limits.tightened({"workspace_min_m": (0.3, -0.15, 0.33)})
 
 
-class _Failing:
+class _Failing(Policy):
     name = "failing"
 
     def reset(self, seed):
@@ -349,3 +350,20 @@ def test_a_breathing_surge_scales_the_breathing_and_a_head_turn_adds_to_the_anat
     turned.add_turn(8.0, 0.35)
     assert turned.head_angle(7.9) == motion.head_angle(7.9)
     assert turned.head_angle(8.5) - motion.head_angle(8.5) == pytest.approx(0.35)
+
+
+def test_every_safety_limit_declares_which_way_is_safer():
+    """Tightening reads each limit's direction from its own field metadata (a field without one
+    is refused): every limit moves the safer way and never back."""
+    from ultradp.control.safety import safer_direction
+
+    defaults = SafetyLimits()
+    for name in SafetyLimits.model_fields:
+        value, sign = getattr(defaults, name), (-1.0 if safer_direction(name) == "lower" else 1.0)
+        if isinstance(value, tuple):  # a corner of the workspace box, moved 1 mm inwards per axis
+            tighter = tuple(v + sign * 0.001 for v in value)
+        else:
+            tighter = value * (1.0 + sign * 0.05)
+        tightened = defaults.tightened({name: tighter})
+        with pytest.raises(DocumentError, match=f"{name} = .* would loosen"):
+            tightened.tightened({name: value})

@@ -12,7 +12,7 @@ import pytest
 
 from ultradp.data.episode import Episode
 from ultradp.geometry import matrix_from_rot6d, rot6d_from_matrix, so3_exp, so3_log
-from ultradp.policies.base import PolicyOutput, constant_chunk
+from ultradp.policies.base import Policy, PolicyOutput, constant_chunk
 from ultradp.scan import ScanHooks, WallClockPacer, run_scan, warm_up
 from ultradp.sim.env import EnvConfig
 
@@ -24,7 +24,7 @@ def warm(subject):
     warm_up(subject)  # as the console does before its first scan
 
 
-class IndexedPolicy:
+class IndexedPolicy(Policy):
     """Descends slowly; action k of every chunk asks for F_z = 1 + 0.1·k, so the executed actions
     show which index of their chunk ran. Each answer takes ``think_s`` of wall time."""
 
@@ -86,7 +86,7 @@ def test_a_chunk_later_than_its_lead_is_held_by_the_watchdog_and_skips_what_has_
     assert ran and min(ran) >= 1.4  # a chunk that arrived four steps after its request starts at index 4
 
 
-class TiltOncePresser:
+class TiltOncePresser(Policy):
     """Descends to the skin, then holds it at 3 N without moving, except for one chunk, 1 s after
     touching, that tilts the probe by 0.5° per action. Each answer takes ``think_s``."""
 
@@ -176,7 +176,8 @@ def test_a_remote_policy_answers_as_the_policy_itself(subject):
             if not a.done:
                 env.submit(a.actions)
             history.append(env.step())
-        assert remote.name == local.name and remote.config == local.config.model_dump(mode="json")
+        assert remote.name == local.name and remote.recorded_config() == local.recorded_config()
+        assert (remote.n_exec, remote.mode, remote.checkpoint_hash) == (local.n_exec, local.mode, None)
     finally:
         remote.close()
         env.scene.close()

@@ -25,7 +25,8 @@ resumable; prints the summary as JSON last. A learned policy may carry inference
 followed (tracking, force and torque errors, force rate); prints JSON last.
 
 ``ultradp ship RUN``: a training run's checkpoint into the shipped weights with its model card
-(``--inference-from ultradp``: an ablation takes over UltraDP's validated inference settings).
+(``--inference-from ultradp``: an ablation takes over UltraDP's validated inference settings);
+``ultradp inherit NAME …``: shipped policies take over those settings again once they change.
 
 ``ultradp reproduce``: the paper's Tables I–III, the large protocol and the shifted cohort from
 the shipped checkpoints, into ``docs/results.md`` and ``docs/results.json`` (``--quick``: a
@@ -426,6 +427,22 @@ def _tune(args: argparse.Namespace) -> int:
     return 0
 
 
+def _inherit(args: argparse.Namespace) -> int:
+    from ultradp.policies.checkpoint import amend_policy_checkpoint, inherit_inference
+    from ultradp.policies.registry import LEARNED, checkpoint_path
+
+    for name in [*args.names, args.source]:
+        if name not in LEARNED or not checkpoint_path(name).is_file():
+            raise UsageError(f"{name!r} is not a shipped learned policy; shipped: {', '.join(sorted(LEARNED))}")
+    if args.source in args.names:
+        raise UsageError(f"{args.source!r} cannot take over its own settings")
+    source = checkpoint_path(args.source)
+    for name in args.names:
+        document = amend_policy_checkpoint(checkpoint_path(name), lambda d: inherit_inference(d, source))
+        print(json.dumps({"policy": name, "inference": document["inference"], "from": source.name}))
+    return 0
+
+
 def _wrist_trunk(args: argparse.Namespace) -> int:
     from ultradp.models.wrist import WRIST_WEIGHTS, extract_wrist_trunk, load_wrist_trunk, write_wrist_card
 
@@ -441,19 +458,27 @@ def _wrist_trunk(args: argparse.Namespace) -> int:
 
 
 def _ship(args: argparse.Namespace) -> int:
+    from ultradp.policies.checkpoint import best_along_training
     from ultradp.policies.registry import CHECKPOINTS_DIR
-    from ultradp.train.policy import ship_checkpoint
+    from ultradp.train.policy import along_training, ship_checkpoint
 
-    run = Path(args.run_dir) / args.checkpoint
     source = CHECKPOINTS_DIR / f"{args.inference_from}.pt" if args.inference_from else None
-    for path in filter(None, (run, source)):
-        if not path.is_file():
-            raise UsageError(f"no checkpoint at {path}")
     evaluation = Path(args.along_training) if args.along_training else None
     if evaluation is not None and not (evaluation / "trials.jsonl").is_file():
         raise UsageError(f"--along-training: no trials.jsonl in {evaluation}")
+    if args.checkpoint == "best":
+        if evaluation is None:
+            raise UsageError("--checkpoint best chooses on the validation along training: give --along-training")
+        try:
+            args.checkpoint = best_along_training(along_training(Path(args.run_dir), evaluation))["checkpoint"]
+        except ValueError as error:
+            raise UsageError(str(error)) from None
+    run = Path(args.run_dir) / args.checkpoint
+    for path in filter(None, (run, source)):
+        if not path.is_file():
+            raise UsageError(f"no checkpoint at {path}")
     target = ship_checkpoint(run, CHECKPOINTS_DIR, source, evaluation)
-    print(json.dumps({"shipped": str(target), "card": str(target.with_suffix(".md"))}))
+    print(json.dumps({"shipped": str(target), "from": str(run), "card": str(target.with_suffix(".md"))}))
     return 0
 
 
@@ -543,6 +568,11 @@ def main(argv: list[str] | None = None) -> int:
     pre.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     pre.add_argument("--overwrite", action="store_true", help="replace an existing checkpoint at --weights")
     pre.set_defaults(run=_pretrain)
+    ih = commands.add_parser("inherit", help="shipped policies take over another's validated inference settings")
+    ih.add_argument("names", nargs="+", metavar="NAME", help="shipped learned policies (the ablations, bc)")
+    ih.add_argument("--from", dest="source", default="ultradp", help="the policy whose settings they take over")
+    ih.set_defaults(run=_inherit)
+
     wt = commands.add_parser("wrist-trunk", help="a policy's wrist RGB-D trunk, as the frozen one of recipes")
     wt.add_argument("--from", dest="source", required=True, metavar="CHECKPOINT",
                     help="a policy checkpoint that trained its wrist encoder end to end")  # fmt: skip
@@ -597,7 +627,8 @@ def main(argv: list[str] | None = None) -> int:
     sh = commands.add_parser("ship", help="a training run's checkpoint into ultradp/models/weights, with its card")
     sh.add_argument("run_dir", metavar="RUN", help="the run folder (runs/train-<name>), holding policy.pt")
     sh.add_argument("--checkpoint", default="policy.pt",
-                    help="the run's last checkpoint (policy.pt) or a snapshot (policy-e025.pt)")  # fmt: skip
+                    help="the run's last checkpoint (policy.pt), a snapshot (policy-e025.pt), or best: the one "
+                    "the validation along training chooses (docs/policy.md)")  # fmt: skip
     sh.add_argument("--inference-from", help="shipped policy whose validated inference settings it takes over")
     sh.add_argument("--along-training", metavar="EVAL_DIR",
                     help="an evaluation folder of the run's checkpoints (policy-e*.pt, policy.pt): the model "

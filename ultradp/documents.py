@@ -22,9 +22,12 @@ def file_sha256(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def bounded(lo: float, hi: float, unit: str, description: str, **kwargs: Any) -> Any:
-    """A field constrained to ``lo ≤ value ≤ hi`` (``unit`` is shown in error messages)."""
-    return Field(ge=lo, le=hi, description=f"{description} [{unit}]", json_schema_extra={"unit": unit}, **kwargs)
+def bounded(lo: float, hi: float, unit: str, description: str, safer: str | None = None, **kwargs: Any) -> Any:
+    """A field constrained to ``lo ≤ value ≤ hi`` (``unit`` is shown in error messages). A safety
+    limit says which way is safer (``safer``: ``"lower"`` or ``"higher"``), so that a change can
+    only ever tighten it."""
+    extra = {"unit": unit, **({"safer": safer} if safer else {})}
+    return Field(ge=lo, le=hi, description=f"{description} [{unit}]", json_schema_extra=extra, **kwargs)
 
 
 class DocumentError(ValueError):

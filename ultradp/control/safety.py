@@ -20,30 +20,46 @@ from typing import Annotated, Any
 
 import numba
 import numpy as np
-from pydantic import model_validator
+from pydantic import Field, model_validator
 
 from ultradp.documents import DocumentError, StrictModel, bounded
 
 
-class SafetyLimits(StrictModel):
-    """The envelope (defaults from docs/control.md)."""
+def ceiling(lo: float, hi: float, unit: str, description: str) -> Any:
+    """A limit that tightens downwards (a maximum force, speed or delay)."""
+    return bounded(lo, hi, unit, description, safer="lower")
 
-    max_desired_force_n: Annotated[float, bounded(0.0, 8.0, "N", "F_d clamp")] = 8.0
-    abort_force_n: Annotated[float, bounded(1.0, 15.0, "N", "measured F_z that aborts and retracts")] = 15.0
-    approach_speed_m_s: Annotated[float, bounded(0.0005, 0.010, "m/s", "descent speed until contact")] = 0.010
-    max_speed_m_s: Annotated[float, bounded(0.001, 0.05, "m/s", "probe speed")] = 0.05
-    max_angular_speed_rad_s: Annotated[float, bounded(0.01, 0.5, "rad/s", "probe angular speed")] = 0.5
-    speed_tolerance: Annotated[float, bounded(1.0, 3.0, "", "measured speed over limit × this holds")] = 1.5
-    workspace_min_m: tuple[float, float, float] = (0.45, -0.15, 0.33)
-    workspace_max_m: tuple[float, float, float] = (0.85, 0.35, 0.70)
-    watchdog_retract_s: Annotated[float, bounded(0.1, 1.0, "s", "hold this long on a dry stream, then retract")] = 1.0
-    fault_retract_s: Annotated[float, bounded(0.1, 1.0, "s", "hold this long on a faulty sensor, then retract")] = 1.0
-    max_lag_s: Annotated[float, bounded(0.01, 0.1, "s", "a paced scan this far behind the wall clock holds")] = 0.1
-    max_image_age_s: Annotated[float, bounded(0.1, 1.0, "s", "an image frame older than this holds")] = 0.3
-    retract_clearance_m: Annotated[float, bounded(0.02, 0.10, "m", "clearance reached by a retract")] = 0.020
-    retract_speed_m_s: Annotated[float, bounded(0.005, 0.05, "m/s", "speed of a retract")] = 0.02
-    sensor_force_range_n: Annotated[float, bounded(10, 500, "N", "a reading beyond this is a fault")] = 80.0
-    sensor_torque_range_nm: Annotated[float, bounded(0.5, 20, "N·m", "a reading beyond this is a fault")] = 4.0
+
+def floor(lo: float, hi: float, unit: str, description: str) -> Any:
+    """A limit that tightens upwards (a minimum clearance or retract speed)."""
+    return bounded(lo, hi, unit, description, safer="higher")
+
+
+INWARDS_FROM_BELOW = Field(json_schema_extra={"safer": "higher"})  # the workspace box's corners: it only shrinks
+INWARDS_FROM_ABOVE = Field(json_schema_extra={"safer": "lower"})
+
+
+class SafetyLimits(StrictModel):
+    """The envelope (defaults from docs/control.md). Every field declares which way is safer
+    (``safer`` in its schema: :func:`ceiling`, :func:`floor`, the workspace box inwards), the
+    only way :meth:`tightened` lets it move."""
+
+    max_desired_force_n: Annotated[float, ceiling(0.0, 8.0, "N", "F_d clamp")] = 8.0
+    abort_force_n: Annotated[float, ceiling(1.0, 15.0, "N", "measured F_z that aborts and retracts")] = 15.0
+    approach_speed_m_s: Annotated[float, ceiling(0.0005, 0.010, "m/s", "descent speed until contact")] = 0.010
+    max_speed_m_s: Annotated[float, ceiling(0.001, 0.05, "m/s", "probe speed")] = 0.05
+    max_angular_speed_rad_s: Annotated[float, ceiling(0.01, 0.5, "rad/s", "probe angular speed")] = 0.5
+    speed_tolerance: Annotated[float, ceiling(1.0, 3.0, "", "measured speed over limit × this holds")] = 1.5
+    workspace_min_m: Annotated[tuple[float, float, float], INWARDS_FROM_BELOW] = (0.45, -0.15, 0.33)
+    workspace_max_m: Annotated[tuple[float, float, float], INWARDS_FROM_ABOVE] = (0.85, 0.35, 0.70)
+    watchdog_retract_s: Annotated[float, ceiling(0.1, 1.0, "s", "hold this long on a dry stream, then retract")] = 1.0
+    fault_retract_s: Annotated[float, ceiling(0.1, 1.0, "s", "hold this long on a faulty sensor, then retract")] = 1.0
+    max_lag_s: Annotated[float, ceiling(0.01, 0.1, "s", "a paced scan this far behind the wall clock holds")] = 0.1
+    max_image_age_s: Annotated[float, ceiling(0.1, 1.0, "s", "an image frame older than this holds")] = 0.3
+    retract_clearance_m: Annotated[float, floor(0.02, 0.10, "m", "clearance reached by a retract")] = 0.020
+    retract_speed_m_s: Annotated[float, floor(0.005, 0.05, "m/s", "speed of a retract")] = 0.02
+    sensor_force_range_n: Annotated[float, ceiling(10, 500, "N", "a reading beyond this is a fault")] = 80.0
+    sensor_torque_range_nm: Annotated[float, ceiling(0.5, 20, "N·m", "a reading beyond this is a fault")] = 4.0
 
     @model_validator(mode="after")
     def _box(self) -> SafetyLimits:
@@ -58,21 +74,22 @@ class SafetyLimits(StrictModel):
         looser = []
         for name in changes:
             old, value = getattr(self, name), getattr(new, name)
-            if name == "workspace_min_m":
-                loosened = any(v < o for v, o in zip(value, old, strict=True))
-            elif name == "workspace_max_m":
-                loosened = any(v > o for v, o in zip(value, old, strict=True))
-            elif name in ("speed_tolerance", "watchdog_retract_s", "fault_retract_s", "sensor_force_range_n",
-                          "sensor_torque_range_nm", "abort_force_n", "max_desired_force_n", "max_speed_m_s",
-                          "max_angular_speed_rad_s", "approach_speed_m_s", "max_lag_s", "max_image_age_s"):  # fmt: skip
-                loosened = value > old
-            else:  # retract clearance and speed: larger is safer
-                loosened = value < old
+            safer = safer_direction(name)
+            pairs = zip(value, old, strict=True) if isinstance(old, tuple) else [(value, old)]
+            loosened = any(v > o if safer == "lower" else v < o for v, o in pairs)
             if loosened:
                 looser.append((name, f"{name} = {value!r} would loosen the current limit {old!r}; limits only tighten"))
         if looser:
             raise DocumentError("safety limits", looser)
         return new
+
+
+def safer_direction(name: str) -> str:
+    """``"lower"`` or ``"higher"``: which way the safety limit ``name`` tightens."""
+    extra = SafetyLimits.model_fields[name].json_schema_extra or {}
+    if extra.get("safer") not in ("lower", "higher"):
+        raise ValueError(f"safety limit {name!r} does not declare which way is safer")
+    return extra["safer"]
 
 
 @dataclass(frozen=True)

@@ -165,22 +165,34 @@ def _guidance_lines(document: dict) -> list[str]:
     return lines
 
 
+def best_along_training(rows: list[dict]) -> dict:
+    """The checkpoint to ship from the validation along training: the highest success rate, ties
+    broken by the mean clear-and-centred fraction (as ``ultradp tune`` breaks them), then by the
+    later epoch."""
+    return max(rows, key=lambda r: (r["success_rate"], r["clear_and_centred"] or 0.0, r["epoch"]))
+
+
 def _along_training_lines(metadata: dict) -> list[str]:
-    """The model card's closed-loop validation of the run's snapshots."""
+    """The model card's closed-loop validation of the run's snapshots, the shipped one marked."""
     rows = metadata.get("along_training")
     if not rows:
         return []
-    first = rows[0]
+    first, shipped = rows[0], metadata["history"][-1]["epoch"]
     return [
         "## Validation along training (closed loop)",
         f"- {len(first['subjects'])} subjects ({first['subjects'][0]} …), {first['start']} start, each checkpoint "
         f"run as `{first['policy'].split(':', 1)[1] if ':' in first['policy'] else 'its own settings'}`.",
+        f"- Shipped: epoch {shipped}; the rule (`ultradp ship --checkpoint best`) takes the highest success, then the "
+        "highest mean clear-and-centred fraction, then the later epoch.",
         "",
-        "| epoch | step | validation loss | trials | success (95 % CI) | stop-offset SD (mm) | outcomes |",
-        "|---|---|---|---|---|---|---|",
+        "| epoch | step | validation loss | trials | success (95 % CI) | clear & centred | stop-offset SD (mm) "
+        "| outcomes |",
+        "|---|---|---|---|---|---|---|---|",
         *[
-            f"| {r['epoch']} | {r['step']:,} | {r['val_loss']:.4f} | {r['n_trials']} | {r['success_rate']:.0%} "
-            f"({r['ci95'][0]:.0%}–{r['ci95'][1]:.0%}) | "
+            f"| {r['epoch']}{' ← shipped' if r['epoch'] == shipped else ''} | {r['step']:,} | {r['val_loss']:.4f} | "
+            f"{r['n_trials']} | {r['success_rate']:.0%} ({r['ci95'][0]:.0%}–{r['ci95'][1]:.0%}) | "
+            + (f"{r['clear_and_centred']:.3f}" if r["clear_and_centred"] is not None else "–")
+            + " | "
             + (f"{r['stop_offset_sd_mm']:.1f}" if r["stop_offset_sd_mm"] is not None else "–")
             + " | "
             + ", ".join(f"{k} {v}" for k, v in sorted(r["outcomes"].items()))
@@ -216,7 +228,7 @@ def _tuning_lines(document: dict) -> list[str]:
             f"| {setting} | trials | success | clear & centred | outcomes |",
             "|---|---|---|---|---|",
             *[
-                f"| {c['value']} | {c['trials']} | {c['success_rate']:.1%} | {c['clear_and_centred']:.2f} | "
+                f"| {c['value']} | {c['trials']} | {c['success_rate']:.1%} | {c['clear_and_centred']:.4f} | "
                 + ", ".join(f"{k} {v}" for k, v in sorted(c["outcomes"].items()))
                 + " |"
                 for c in record["candidates"]
@@ -226,21 +238,32 @@ def _tuning_lines(document: dict) -> list[str]:
     return lines
 
 
+CURVE_ROWS = 20  # about this many epochs of a long run in the card's table
+
+
 def _run_lines(history: list[dict], run_history: list[dict] | None) -> list[str]:
-    """The training curve; for a snapshot, the whole run's, the snapshot's epoch marked."""
-    shipped = history[-1]["epoch"] if history else None
-    rows = run_history or history
-    lines = [f"- A snapshot of the run at epoch {shipped} of {rows[-1]['epoch']} (marked).", ""] if run_history else []
-    return lines + [
+    """The training curve; for a snapshot, the whole run's, the snapshot's epoch marked. A long
+    run shows every k-th epoch, with the first, the last, the shipped one and the one of the
+    lowest validation loss."""
+    if not history:
+        return []
+    shipped, rows = history[-1]["epoch"], run_history or history
+    stride = -(-len(rows) // CURVE_ROWS)
+    lowest = min(rows, key=lambda h: h.get("val_loss", float("inf")))["epoch"]
+    shown = [h for h in rows if h["epoch"] % stride == 0 or h["epoch"] in (1, rows[-1]["epoch"], shipped, lowest)]
+    notes = [f"- A snapshot of the run at epoch {shipped} of {rows[-1]['epoch']} (marked)."] if run_history else []
+    if stride > 1:
+        notes.append(f"- Every {stride}th of {len(rows)} epochs, with the lowest validation loss (epoch {lowest}).")
+    return [*notes, *([""] if notes else []),
         "| epoch | step | train loss | validation loss | wall (min) |",
         "|---|---|---|---|---|",
         *[
             f"| {h['epoch']}{' ← shipped' if run_history and h['epoch'] == shipped else ''} | {h.get('step', 0):,} | "
             f"{h['train_loss']:.4f} | {h.get('val_loss', float('nan')):.4f} | {h['wall_s'] / 60:.1f} |"
-            for h in rows
+            for h in shown
         ],
         "",
-    ]
+    ]  # fmt: skip
 
 
 def write_policy_card(checkpoint: Path) -> Path:
