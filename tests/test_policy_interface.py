@@ -9,7 +9,7 @@ import json
 import pytest
 
 from ultradp.faults import FaultyPolicy
-from ultradp.policies.base import Demonstrator, Policy, PolicyWrapper
+from ultradp.policies.base import Demonstrator, Policy, PolicyWrapper, demonstrator
 from ultradp.policies.registry import POLICIES, SCRIPTED, describe, make_policy
 
 
@@ -22,7 +22,7 @@ def test_the_policies_without_weights_are_policies_with_plain_configs(spec):
     assert policy.checkpoint_hash is None and policy.inherited_settings == () and policy.n_exec == 4
 
 
-def test_a_wrapper_forwards_every_member_and_refuses_a_demonstrator():
+def test_a_wrapper_forwards_every_member_and_a_wrapped_demonstrator_is_still_bound():
     inner = make_policy("vs:servo_gain=0.25")
     wrapped = FaultyPolicy(inner, "nan", at_s=100.0)
     assert isinstance(wrapped, PolicyWrapper) and wrapped.name == "vs:servo_gain=0.25"
@@ -30,8 +30,10 @@ def test_a_wrapper_forwards_every_member_and_refuses_a_demonstrator():
     assert wrapped.recorded_config() == inner.recorded_config() and wrapped.recorded_config()["servo_gain"] == 0.25
     inner.last_diagnostics = {"landmark_column": 7.0}
     assert wrapped.last_diagnostics == {"landmark_column": 7.0}
-    with pytest.raises(ValueError, match="demonstrator"):
-        FaultyPolicy(make_policy("expert"), "nan", at_s=0.0)
+    assert demonstrator(wrapped) is None
+    expert = make_policy("expert")
+    faulty = FaultyPolicy(expert, "nan", at_s=0.0)
+    assert demonstrator(faulty) is expert and faulty.mode == "data_collection"  # recorded as the expert's
 
 
 def test_the_default_diagnostics_cannot_be_mutated_through_one_policy():

@@ -36,7 +36,7 @@ import numpy as np
 from ultradp.control.actions import OBSERVATION_DT_S
 from ultradp.control.controller import ControlMode
 from ultradp.data.episode import Episode, EpisodeWriter, WriterProcess
-from ultradp.policies.base import HISTORY_LENGTH, Demonstrator, Policy, PolicyOutput, constant_chunk
+from ultradp.policies.base import HISTORY_LENGTH, Policy, PolicyOutput, constant_chunk, demonstrator
 from ultradp.sim.env import EnvConfig, EnvState, Observation, ScanEnv
 from ultradp.sim.scene import TIMESTEP_S
 from ultradp.sim.subject import Subject
@@ -138,8 +138,8 @@ def run_scan(subject: Subject, policy: Policy, config: EnvConfig, seed: int | No
     env.before_tick = _paced(env, pacer, hooks.before_tick) if pacer is not None else hooks.before_tick
     obs = env.reset(seed)
     policy.reset(seed)
-    if isinstance(policy, Demonstrator):  # it receives the ground truth (docs/expert.md)
-        policy.bind(env.oracle)
+    if (demonstrating := demonstrator(policy)) is not None:  # it receives the ground truth (docs/expert.md)
+        demonstrating.bind(env.oracle)
     if hooks.on_start:
         hooks.on_start(env)
     metadata = {

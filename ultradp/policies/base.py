@@ -14,7 +14,8 @@ diagnostics. :class:`Demonstrator` is the one exception to "observations only", 
 scripted sonographer (``expert``) is handed the trial's ground truth by ``bind(oracle)``, which
 the loop calls after ``reset``, and its scans are recorded in the ``data_collection`` mode. A
 policy that learns is never a demonstrator. :class:`PolicyWrapper` is the base of a policy that
-changes another's answers (the injected faults) and forwards everything else.
+changes another's answers (the injected faults) and forwards everything else; the loop finds
+a demonstrator through its wrappers (:func:`demonstrator`).
 """
 
 from __future__ import annotations
@@ -86,11 +87,10 @@ class Demonstrator(Policy):
 
 class PolicyWrapper(Policy):
     """A policy that answers through ``inner``: every member forwards to it, ``act`` and ``reset``
-    included; a subclass overrides what it changes. A demonstrator is never wrapped."""
+    included; a subclass overrides what it changes. A wrapped demonstrator still gets its ground
+    truth (:func:`demonstrator`)."""
 
     def __init__(self, inner: Policy):
-        if isinstance(inner, Demonstrator):
-            raise ValueError(f"{inner.name!r} is a demonstrator: its ground truth cannot pass through a wrapper")
         self.inner = inner
         self.name = inner.name
 
@@ -114,6 +114,14 @@ class PolicyWrapper(Policy):
 
     def close(self) -> None:
         self.inner.close()
+
+
+def demonstrator(policy: Policy) -> Demonstrator | None:
+    """The demonstrator that ``policy`` is or wraps (the loop binds it to the trial's ground
+    truth); None for every other policy."""
+    while isinstance(policy, PolicyWrapper):
+        policy = policy.inner
+    return policy if isinstance(policy, Demonstrator) else None
 
 
 def constant_chunk(horizon: int, translation: np.ndarray, force_n: float) -> np.ndarray:

@@ -25,7 +25,7 @@ from collections import deque
 from collections.abc import Sequence
 from typing import Any
 
-from ultradp.policies.base import HISTORY_LENGTH, Demonstrator, Policy, PolicyOutput
+from ultradp.policies.base import HISTORY_LENGTH, Policy, PolicyOutput, demonstrator
 from ultradp.processes import die_with_parent, name_process, portable_error
 from ultradp.sim.env import Observation
 
@@ -96,7 +96,7 @@ def _serve(conn: Any, spec: str, threads: int, parent_pid: int) -> None:
 
     try:
         policy = make_policy(spec)
-        if isinstance(policy, Demonstrator):
+        if demonstrator(policy) is not None:
             raise ValueError(f"{spec!r} is a demonstrator: it needs the trial's ground truth, in the scan's process")
     except Exception as error:
         conn.send(("error", portable_error(error)))
