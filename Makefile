@@ -14,7 +14,7 @@ SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 export MUJOCO_GL := egl
 export PYOPENGL_PLATFORM := egl
 
-.PHONY: run test test-slow test-reliability bench reproduce reproduce-quick lint deb venv clean
+.PHONY: run test test-slow screenshots test-reliability bench reproduce reproduce-quick lint deb venv clean
 
 deb:
 	@missing=$$(for p in $(DEB_PACKAGES); do dpkg-query -W -f='$${Status}' $$p 2>/dev/null | grep -q 'install ok installed' || echo $$p; done); \
@@ -41,6 +41,10 @@ test: deb venv
 
 test-slow: deb venv
 	$(PY) -m pytest -q -m slow
+
+# The console's screenshots for docs/console.md, from its browser tests (a plain `make test` leaves them alone).
+screenshots: deb venv
+	ULTRADP_SCREENSHOTS=docs/console $(PY) -m pytest -q tests/test_web_console.py
 
 # The reliability campaign (docs/reliability-plan.md): every scenario, 3 seeds, closed loop with the default
 # policy (lockstep, or through a live paced console), the fuzzing and security rows, the load test and the

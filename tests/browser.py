@@ -6,6 +6,7 @@ code raised none."""
 from __future__ import annotations
 
 import os
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -18,7 +19,8 @@ FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-
 # check behaviour, not speed, on two shared cores where the server, the simulation and software
 # WebGL compete.
 expect.set_options(timeout=20_000)
-SCREENSHOTS = Path(os.environ.get("ULTRADP_SCREENSHOTS", Path(__file__).resolve().parents[1] / "docs" / "console"))
+# A test run leaves the tracked docs/console/*.png alone; `make screenshots` writes them there.
+SCREENSHOTS = Path(os.environ.get("ULTRADP_SCREENSHOTS", Path(tempfile.gettempdir()) / "ultradp-screenshots"))
 
 
 @dataclass
@@ -69,7 +71,7 @@ class Chromium:
 
 
 def screenshot(page: Page, name: str) -> Path:
-    """A full-page screenshot for docs/console.md (``ULTRADP_SCREENSHOTS`` moves them)."""
+    """A full-page screenshot (docs/console.md shows them: ``ULTRADP_SCREENSHOTS=docs/console``)."""
     SCREENSHOTS.mkdir(parents=True, exist_ok=True)
     path = SCREENSHOTS / f"{name}.png"
     page.screenshot(path=str(path), full_page=True)

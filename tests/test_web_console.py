@@ -4,7 +4,7 @@ is aborted from the keyboard with the focus inside the 3D view; the detected art
 marked; safety events are announced; the page signs out when idle; the questionnaire is submitted;
 a replay is scrubbed (its 3D view follows); a blinded replay plays and is rated; results show;
 the page recovers when the stream drops; axe-core finds no serious violation; the project's own
-code raises no page or console error. Each screen's screenshot goes to docs/console/."""
+code raises no page or console error. Each screen is photographed (`make screenshots`: docs/console/)."""
 
 from __future__ import annotations
 
