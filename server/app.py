@@ -171,6 +171,16 @@ def create_app(settings: ServerSettings, manager: ScanManager | None = None) -> 
     app.state.authenticate = authenticate_request
     app.state.sign_in_limiter = SignInLimiter()
     problems.install(app)
+
+    @app.middleware("http")
+    async def no_store(request: Request, call_next):
+        """Every answer of the API (scans, subjects, recordings, questionnaires) may carry a
+        patient's data: no cache, shared or private, keeps it, unless a route says otherwise."""
+        response = await call_next(request)
+        if request.url.path.startswith(PREFIX + "/"):
+            response.headers.setdefault("Cache-Control", "no-store")
+        return response
+
     api = app  # routes carry the full path: the route × role test enumerates app.routes
     _health_routes(app)
     _session_routes(api)

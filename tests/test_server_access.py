@@ -152,3 +152,13 @@ def test_no_token_in_any_log_line(server):
     for secret in secrets:
         assert secret not in log
     assert "udp_" not in log and "access_token=" not in log
+
+
+def test_answers_that_may_carry_patient_data_are_never_cached(server):
+    """Every API answer, refused ones included, says ``no-store``; the public health check and the
+    console's own files do not need to."""
+    clinician = {"Authorization": f"Bearer {server.tokens['clinician']}"}
+    for path, headers in (("/api/v1/scans", clinician), ("/api/v1/subjects", clinician), ("/api/v1/scans", {})):
+        response = call(server, "GET", path, headers)
+        assert response.headers.get("cache-control") == "no-store", (path, response.status_code)
+    assert "no-store" not in call(server, "GET", "/healthz", {}).headers.get("cache-control", "")
