@@ -41,7 +41,6 @@ from server.auth import (
     SignInLimiter,
     TooManyAttempts,
     authenticate,
-    aware_utc,
     bootstrap_tokens,
     check_origin,
     close_session,
@@ -55,7 +54,9 @@ from server.db import (
     ScanRow,
     SubjectRow,
     TokenRow,
+    aware_utc,
     migrate,
+    utc_text,
     utcnow,
 )
 from server.manager import TERMINAL, NotFound, ScanManager, current_limits
@@ -457,7 +458,7 @@ def _catalogue_routes(api: FastAPI) -> None:
     def subjects(request: Request) -> dict[str, list[dict]]:
         """The shipped subjects and those created here."""
         with request.app.state.db.session() as s:
-            created = [{"id": r.id, "source": "created", "created_at": r.created_at.isoformat()}
+            created = [{"id": r.id, "source": "created", "created_at": utc_text(r.created_at)}
                        for r in s.scalars(select(SubjectRow).order_by(SubjectRow.id))]  # fmt: skip
         return {"items": [{"id": name, "source": "shipped"} for name in subject_names()] + created}
 
@@ -534,7 +535,7 @@ def _admin_routes(api: FastAPI) -> None:
         """The newest audit entries."""
         with request.app.state.db.session() as s:
             rows = list(s.scalars(select(AuditRow).order_by(AuditRow.id.desc()).limit(limit)))
-        return {"items": [{"at": r.at.isoformat(), "actor": r.actor, "role": r.role, "action": r.action,
+        return {"items": [{"at": utc_text(r.at), "actor": r.actor, "role": r.role, "action": r.action,
                            "target": r.target, "detail": r.detail} for r in rows]}  # fmt: skip
 
 

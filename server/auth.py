@@ -20,12 +20,12 @@ import uuid
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from datetime import UTC, datetime, timedelta
+from datetime import timedelta
 from pathlib import Path
 
 from sqlalchemy import select
 
-from server.db import Database, SessionRow, TokenRow, utcnow
+from server.db import Database, SessionRow, TokenRow, aware_utc, utcnow
 
 ROLES = ("clinician", "operator", "rater", "integration", "admin")
 TOKEN_PREFIX = "udp_"
@@ -200,8 +200,3 @@ def authenticate(db: Database, method: str, authorization: str | None, cookie: s
             raise AuthError(401, "the session is unknown or expired; sign in again", COOKIE)
         return Caller(token.id, token.role, by_cookie=True)
     raise AuthError(401, "authentication required: a bearer token or a session cookie", "Authorization")
-
-
-def aware_utc(t: datetime) -> datetime:
-    """SQLite returns naive datetimes for timezone-aware columns; they are UTC."""
-    return t if t.tzinfo else t.replace(tzinfo=UTC)

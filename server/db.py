@@ -25,6 +25,16 @@ def utcnow() -> datetime:
     return datetime.now(UTC)
 
 
+def aware_utc(t: datetime) -> datetime:
+    """SQLite returns naive datetimes for timezone-aware columns; they are UTC."""
+    return t if t.tzinfo else t.replace(tzinfo=UTC)
+
+
+def utc_text(t: datetime | None) -> str | None:
+    """A stored time as ISO 8601 with its zone (``…+00:00``); None stays None."""
+    return aware_utc(t).isoformat() if t is not None else None
+
+
 class Base(DeclarativeBase):
     type_annotation_map = {dict[str, Any]: JSON, list[Any]: JSON, datetime: DateTime(timezone=True)}
 

@@ -18,8 +18,7 @@ import pydicom
 from pydicom.dataset import Dataset, FileMetaDataset
 from pydicom.uid import ExplicitVRLittleEndian
 
-from server.auth import aware_utc
-from server.db import ScanRow
+from server.db import ScanRow, aware_utc
 from ultradp.data.episode import Episode
 from ultradp.robot_description import TOOL
 

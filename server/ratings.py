@@ -19,7 +19,7 @@ from typing import Any
 
 from sqlalchemy import select
 
-from server.db import Database, RatingItemRow, RatingSessionRow, ScanRow, utcnow
+from server.db import Database, RatingItemRow, RatingSessionRow, ScanRow, utc_text, utcnow
 from server.manager import TERMINAL, Conflict, NotFound
 from server.replays import FRAME_RATE_HZ, cine_mp4, recording
 from server.stats import describe
@@ -108,8 +108,8 @@ def document(db: Database, session_id: str, rater: str) -> dict[str, Any]:
             entry["revealed"] = {"scan_id": item.scan_id, "policy": item.policy,
                                  "checkpoint_hash": item.checkpoint_hash}  # fmt: skip
         out_items.append(entry)
-    return {"id": session.id, "state": "closed" if closed else "open", "created_at": session.created_at.isoformat(),
-            "closed_at": session.closed_at.isoformat() if closed else None, "score_range": list(SCORE_RANGE),
+    return {"id": session.id, "state": "closed" if closed else "open", "created_at": utc_text(session.created_at),
+            "closed_at": utc_text(session.closed_at) if closed else None, "score_range": list(SCORE_RANGE),
             "frame_rate_hz": FRAME_RATE_HZ, "items": out_items}  # fmt: skip
 
 
@@ -123,7 +123,7 @@ def sessions(db: Database, rater: str) -> list[dict[str, Any]]:
             items = _items(s, row.id)
             out.append({"id": row.id, "state": "closed" if row.closed_at else "open", "items": len(items),
                         "scored": sum(i.score is not None for i in items),
-                        "created_at": row.created_at.isoformat()})  # fmt: skip
+                        "created_at": utc_text(row.created_at)})  # fmt: skip
     return out
 
 

@@ -7,8 +7,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from server.auth import aware_utc
-from server.db import ScanRow
+from server.db import ScanRow, aware_utc
 from server.robot import LiveScan, ScanOptions
 
 SUBJECT_ID = r"^[A-Za-z0-9][A-Za-z0-9_.-]*$"  # as the subject document's id

@@ -17,7 +17,7 @@ from typing import Any
 
 import httpx
 
-from server.db import ScanRow
+from server.db import ScanRow, utc_text
 
 log = logging.getLogger("ultradp.server.webhooks")
 PREFIX = "/api/v1"
@@ -30,7 +30,7 @@ def completed_event(row: ScanRow) -> dict[str, Any]:
     summary = row.summary or {}
     return {"event": "scan.completed", "scan_id": row.id, "state": row.state, "end_reason": row.end_reason,
             "subject_id": row.subject_id, "policy": row.policy, "verdict": summary.get("verdict"),
-            "ended_at": row.ended_at.isoformat() if row.ended_at else None,
+            "ended_at": utc_text(row.ended_at),
             "links": {"scan": base, **{name: f"{base}/{name}" for name in ("replay", "video", "dicom")}}}  # fmt: skip
 
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 import io
 import json
 import re
+from datetime import datetime
 
 import av
 import pytest
@@ -59,6 +60,7 @@ def test_nothing_the_rater_receives_names_the_scan_policy_or_checkpoint(server, 
 
         session = get("POST", "/ratings/sessions", json={"size": 4}).json()
         assert len(session["items"]) == 4 and session["state"] == "open"
+        assert datetime.fromisoformat(session["created_at"]).tzinfo is not None  # the time carries its zone
         get("GET", session_url := f"/ratings/sessions/{session['id']}")
         get("GET", "/ratings/sessions")
         for item in session["items"]:

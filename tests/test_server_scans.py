@@ -71,8 +71,9 @@ def test_full_lifecycle_with_the_expert(server, clinician):
     episode = Episode(server.data / "recordings" / f"{scan['id']}.zarr")
     assert episode.complete and len(episode) > 100
     with server.client("admin") as admin:
-        actions = [(e["action"], e["target"]) for e in admin.get("/audit").json()["items"]]
-    assert ("scan_start", scan["id"]) in actions
+        audit = admin.get("/audit").json()["items"]
+    assert ("scan_start", scan["id"]) in [(e["action"], e["target"]) for e in audit]
+    assert all(datetime.fromisoformat(e["at"]).tzinfo is not None for e in audit)  # every time carries its zone
 
 
 def test_abort_mid_scan_retracts_at_the_next_control_step(server, clinician):
