@@ -71,7 +71,7 @@ def add_tokens(commands, usage_error: type[Exception]) -> None:
 
 def _tokens(args: argparse.Namespace, usage_error: type[Exception]) -> int:
     from server.auth import create_token, list_tokens, revoke_token
-    from server.db import Database, migrate
+    from server.db import Database, aware_utc, migrate, utcnow
 
     settings = _settings(args)
     settings.data_dir.mkdir(parents=True, exist_ok=True)
@@ -92,7 +92,7 @@ def _tokens(args: argparse.Namespace, usage_error: type[Exception]) -> int:
         print(f"revoked {args.token_id}")
     else:
         for row in list_tokens(db):
-            state = "revoked" if row.revoked_at else "live"
+            state = "revoked" if row.revoked_at else "expired" if aware_utc(row.expires_at) <= utcnow() else "live"
             print(f"{row.id}  {row.role:<11}  {state:<7}  expires {row.expires_at.isoformat()}  {row.name}")
     logging.shutdown()
     return 0

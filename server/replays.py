@@ -37,14 +37,16 @@ def recording(row: ScanRow, recordings: Path) -> Episode:
 def replay_document(row: ScanRow, episode: Episode) -> dict[str, Any]:
     """The replay: per observation (10 Hz) time, probe pose, wrench and the executed action;
     the controller traces (100 Hz); safety events, live metrics, summary and the judge's
-    verdict. Images are fetched by index (``frames``: how many)."""
+    verdict. Images are fetched by index (``frames``: how many). Where the server keeps the
+    recording stays on the server: the summary goes without its ``episode`` path."""
     attrs = episode.attrs
+    summary = {k: v for k, v in (attrs.get("summary") or {}).items() if k != "episode"} or None
     return jsonable({
         "scan_id": row.id, "subject_id": row.subject_id, "policy": row.policy, "state": row.state,
         "end_reason": row.end_reason, "frames": len(episode), "frame_rate_hz": FRAME_RATE_HZ,
         "observations": {name.split("/")[1]: episode[name] for name in OBSERVATION_STREAMS},
         "traces": {name.split("/")[1]: episode[name] for name in episode.committed if name.startswith("trace/")},
-        "safety_events": episode.events, "metrics": row.metrics, "summary": attrs.get("summary"),
+        "safety_events": episode.events, "metrics": row.metrics, "summary": summary,
         "verdict": attrs.get("verdict"), "paced": attrs.get("paced"),
     })  # fmt: skip
 

@@ -97,13 +97,16 @@ def tokens_cli(server: LiveServer, *args: str) -> subprocess.CompletedProcess:
 
 
 def test_bad_credentials_are_refused(server):
-    expired = tokens_cli(server, "create", "--role", "clinician", "--days", "0.00001").stdout.strip()
+    created = tokens_cli(server, "create", "--role", "clinician", "--days", "0.00001")
+    expired, expired_id = created.stdout.strip(), created.stderr.split()[1]
     time.sleep(1.0)
     revocable = tokens_cli(server, "create", "--role", "operator")
     token_id = revocable.stderr.split()[1]
     tokens_cli(server, "revoke", token_id)
     listing = tokens_cli(server, "list").stdout
     assert token_id in listing and "revoked" in listing and "udp_" not in listing
+    expired_line = next(line for line in listing.splitlines() if line.startswith(expired_id))
+    assert "  expired  " in expired_line  # not called live
     cases = {
         "expired": {"Authorization": f"Bearer {expired}"},
         "revoked": {"Authorization": f"Bearer {revocable.stdout.strip()}"},

@@ -63,6 +63,7 @@ def test_the_replay_equals_what_the_telemetry_showed_live(server, watched):
     for key in ("success", "failure"):
         assert replay["verdict"][key] == scan["verdict"][key]
     assert [e["kind"] for e in replay["safety_events"]] == [e["kind"] for e in scan["safety_events"]]
+    assert replay["summary"]["duration_s"] > 0 and str(server.data) not in json.dumps(replay)  # no server path
 
 
 def test_the_cine_is_h264_at_the_scans_frame_count_and_rate(server, watched):
