@@ -357,6 +357,8 @@ def test_every_safety_limit_declares_which_way_is_safer():
     is refused): every limit moves the safer way and never back."""
     from ultradp.control.safety import safer_direction
 
+    assert [safer_direction(n) for n in ("abort_force_n", "max_speed_m_s", "retract_clearance_m", "workspace_min_m",
+            "workspace_max_m")] == ["lower", "lower", "higher", "higher", "lower"]  # fmt: skip
     defaults = SafetyLimits()
     for name in SafetyLimits.model_fields:
         value, sign = getattr(defaults, name), (-1.0 if safer_direction(name) == "lower" else 1.0)

@@ -59,11 +59,12 @@ LATERAL = 1  # action dimension of the lateral (probe +y) translation
 
 
 def calibrate_guidance(checkpoint: Path, samples: list[dict[str, torch.Tensor]]) -> float:
-    """Measure the realised guidance fraction on ``samples`` (training-dataset items) and store
-    its inverse as the checkpoint's ``guidance_gain``; returns the fraction."""
+    """Measure a diffusion policy's realised guidance fraction on ``samples`` (training-dataset
+    items) and store its inverse as the checkpoint's ``guidance_gain`` (the card rewritten);
+    returns the fraction."""
     policy = LearnedPolicy(checkpoint, threads=None)
     if policy.config.kind != "diffusion":
-        return 1.0
+        raise ValueError(f"{checkpoint} is a {policy.config.kind} policy: it has no guidance to calibrate")
     with torch.inference_mode():
         batch = {k: torch.stack([s[k] for s in samples]) for k in samples[0] if k != "action"}
         conds = policy.net.encoder(batch)

@@ -307,10 +307,12 @@ def _export(net: PolicyNet, ema: EMAModel, trainable, config: TrainConfig, train
             "parameters": sum(p.numel() for p in net.parameters()), **run,
         }  # fmt: skip
         export_policy(net, config, train_data.statistics, path, metadata)
-    calibration = val_data if val_data is not None else train_data
-    picks = np.linspace(0, len(calibration) - 1, min(8, len(calibration))).astype(int)
-    calibrate_guidance(path, [calibration[int(i)] for i in picks])
-    write_policy_card(path)
+    if config.net.kind == "diffusion":  # the calibration amends the checkpoint and writes its card
+        calibration = val_data if val_data is not None else train_data
+        picks = np.linspace(0, len(calibration) - 1, min(8, len(calibration))).astype(int)
+        calibrate_guidance(path, [calibration[int(i)] for i in picks])
+    else:
+        write_policy_card(path)
     return path
 
 
