@@ -66,6 +66,7 @@ from server.schemas import (
     SUBJECT_ID,
     RatingScore,
     RatingSessionCreate,
+    RobotAbort,
     RobotStatus,
     ScanCreate,
     ScanDetail,
@@ -433,6 +434,16 @@ def _robot_routes(api: FastAPI) -> None:
     def robot(request: Request) -> RobotStatus:
         """The robot: latched stop, the scan it runs, the queue."""
         return RobotStatus(**request.app.state.manager.robot())
+
+    @api.post(PREFIX + "/robot/abort", tags=["robot"], status_code=202, response_model=RobotAbort, **access(*ALL))
+    def abort_robot(request: Request) -> JSONResponse:
+        """Abort whatever the robot does: the running scan retracts (``abort_request``), every queued
+        scan is cancelled; no latch. The console's Abort button and Esc call this."""
+        caller = caller_of(request)
+        status = request.app.state.manager.abort_all()
+        request.app.state.db.audit("robot_abort", caller.token_id, caller.role, status["aborted"],
+                                   cancelled=status["cancelled"])  # fmt: skip
+        return JSONResponse(RobotAbort(**status).model_dump(mode="json"), status_code=202)
 
     @api.post(PREFIX + "/robot/stop", tags=["robot"], status_code=202, response_model=RobotStatus, **access(*ALL))
     def stop(request: Request) -> JSONResponse:

@@ -211,6 +211,22 @@ class ScanManager:
             self._pending = deque(job for job in self._pending if job.id != scan_id)
             return "aborted"
 
+    def abort_all(self, reason: str = "abort_request") -> dict[str, Any]:
+        """Abort whatever the robot does, whatever a client believes it does: the running scan
+        retracts, every queued scan ends ``aborted``; no latch, so the next scan may be started at
+        once. All under the lock, so the loop cannot start a queued scan in between. The robot's
+        status, with ``aborted`` (the running scan's id or None) and ``cancelled`` (queued ids)."""
+        with self._lock:
+            live = self._live
+            if live is not None:
+                self._request_abort(reason)
+            cancelled = []
+            for job in list(self._pending):
+                self._end(job.id, "aborted", reason)  # the database first, as in abort()
+                self._pending = deque(j for j in self._pending if j.id != job.id)
+                cancelled.append(job.id)
+            return {**self.robot(), "aborted": live.id if live else None, "cancelled": cancelled}
+
     def stop_robot(self, caller: str) -> dict[str, Any]:
         """Latch the robot stopped: retract the running scan (``robot_stop``), cancel the queue.
         The latch and the retract take effect in memory before anything is written."""

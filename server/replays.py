@@ -13,7 +13,7 @@ from typing import Any
 
 import cv2
 
-from server.db import ScanRow
+from server.db import ScanRow, utc_text
 from server.manager import TERMINAL, Conflict, NotFound
 from ultradp.data.episode import Episode, jsonable
 from ultradp.data.video import write_mp4
@@ -43,7 +43,8 @@ def replay_document(row: ScanRow, episode: Episode) -> dict[str, Any]:
     summary = {k: v for k, v in (attrs.get("summary") or {}).items() if k != "episode"} or None
     return jsonable({
         "scan_id": row.id, "subject_id": row.subject_id, "policy": row.policy, "state": row.state,
-        "end_reason": row.end_reason, "frames": len(episode), "frame_rate_hz": FRAME_RATE_HZ,
+        "started_at": utc_text(row.started_at), "end_reason": row.end_reason, "frames": len(episode),
+        "frame_rate_hz": FRAME_RATE_HZ,
         "observations": {name.split("/")[1]: episode[name] for name in OBSERVATION_STREAMS},
         "traces": {name.split("/")[1]: episode[name] for name in episode.committed if name.startswith("trace/")},
         "safety_events": episode.events, "metrics": row.metrics, "summary": summary,

@@ -92,6 +92,13 @@ class RobotStatus(BaseModel):
     paced: bool = Field(description="scans run paced to the wall clock (false: as fast as possible, in lockstep)")
 
 
+class RobotAbort(RobotStatus):
+    """``POST /robot/abort``: the robot's status after the abort, and what it ended."""
+
+    aborted: str | None = Field(description="the scan that was running and now retracts; null if none ran")
+    cancelled: list[str] = Field(description="the queued scans that were cancelled (now aborted)")
+
+
 class SessionCreate(BaseModel):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"token": "udp_…"}]})
     token: str = Field(min_length=1, max_length=200, pattern=r"^[\x21-\x7e]+$", description="a bearer token")

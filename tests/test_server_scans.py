@@ -406,6 +406,33 @@ def test_the_queue_is_bounded_and_a_cancelled_scan_frees_its_place(server, clini
     assert clinician.post("/robot/reset").status_code == 200
 
 
+def test_the_robot_abort_ends_the_running_scan_and_the_queue_without_a_latch(server, clinician):
+    """POST /robot/abort (the console's Abort): whatever a client follows, the running scan
+    retracts and every queued one is cancelled, in one call, audited; the robot is not latched."""
+    running = start(clinician).json()
+    wait_for(clinician, running["id"], lambda s: s["state"] == "running", what="ran")
+    queued = [start(clinician).json() for _ in range(2)]
+    with server.client("operator") as operator:  # a watcher that started none of them
+        answer = operator.post("/robot/abort")
+    assert answer.status_code == 202, answer.text
+    result = answer.json()
+    assert result["aborted"] == running["id"] and sorted(result["cancelled"]) == sorted(q["id"] for q in queued)
+    assert result["stopped"] is False and result["queued"] == 0
+    for scan in [running, *queued]:
+        ended = wait_terminal(clinician, scan["id"])
+        assert ended["state"] == "aborted" and ended["end_reason"] == "abort_request", ended
+    idle = clinician.post("/robot/abort").json()  # nothing to abort: said so, not refused
+    assert idle["aborted"] is None and idle["cancelled"] == [] and idle["current_scan"] is None
+    with server.client("admin") as admin:
+        audit = [a for a in admin.get("/audit").json()["items"] if a["action"] == "robot_abort"]
+    assert audit[0]["target"] is None and audit[1]["target"] == running["id"]  # newest first
+    assert sorted(audit[1]["detail"]["cancelled"]) == sorted(q["id"] for q in queued)
+    again = start(clinician).json()  # no latch: the next scan runs
+    wait_for(clinician, again["id"], lambda s: s["state"] == "running", what="ran")
+    clinician.post(f"/scans/{again['id']}/abort")
+    wait_terminal(clinician, again["id"])
+
+
 def test_a_sensor_fault_is_recorded_on_postgresql(tmp_path, postgres):
     server = LiveServer(tmp_path / "console", "--unpaced", "--fault-injection",
                         database_url=postgres.new_database()).start()  # fmt: skip

@@ -167,6 +167,44 @@ def test_a_scan_streams_is_aborted_from_inside_the_3d_view_and_gets_its_question
     page.close()
 
 
+def test_double_start_then_abort_retracts_the_running_scan_and_the_patient_is_named(chromium, server):
+    """The double Start of issue 29: while the robot scans, Start and the form are locked (a
+    second click starts nothing) and another client's scan queues; Esc aborts what the robot
+    does (the running scan retracts, the queued one is cancelled), and the subject is named on
+    the live, after-scan and replay screens."""
+    page = chromium.page()
+    sign_in(page, server, "clinician")
+    page.locator("#policy").select_option("scripted")
+    page.get_by_role("button", name="Start scan").click()
+    expect(page.locator("#live-state")).to_have_attribute("data-state", "running", timeout=TIMEOUT_MS)
+    for control in ("#start", "#subject", "#policy"):
+        expect(page.locator(control)).to_be_disabled()
+    page.locator("#start").click(force=True)  # the second Start: a locked button submits nothing
+    expect(page.locator("#live-identity")).to_contain_text("Subject default")
+    expect(page.locator("#live-identity")).to_contain_text("scripted")
+    with server.client("clinician") as client:
+        running = client.get("/robot").json()["current_scan"]
+        assert [s["id"] for s in client.get("/scans", params={"state": "queued"}).json()["items"]] == []
+        body = {"subject": "default", "policy": "scripted", "options": {"max_duration_s": 3.0}}
+        queued = client.post("/scans", json=body).raise_for_status().json()  # another client's, queued
+        assert queued["state"] == "queued"
+        expect(page.locator("#robot-state")).to_contain_text("1 scan(s) queued")
+        page.keyboard.press("Escape")
+        ended = wait_terminal(client, running)
+        assert ended["state"] == "aborted" and ended["end_reason"] == "abort_request", ended
+        assert ended["metrics"]["abort_latency_ms"] is not None  # the loop commanded the retract
+        assert wait_terminal(client, queued["id"])["state"] == "aborted"
+    expect(page.locator("#toast")).to_contain_text(f"Scan {running} aborted")
+    expect(page.locator("#live-state")).to_have_attribute("data-state", "aborted", timeout=TIMEOUT_MS)
+    expect(page.locator("#start")).to_be_enabled(timeout=TIMEOUT_MS)  # the robot is free again
+    page.locator("#after-link").click()
+    expect(page.locator("#after-identity")).to_contain_text("Subject default")
+    page.goto(f"{server.url}/console/#/replays/{running}")
+    expect(page.locator("#replay-identity")).to_contain_text("Subject default")
+    expect(page.locator("#replay-identity")).to_contain_text("scripted")
+    page.close()
+
+
 def _record_heartbeats(page: Page) -> list[tuple[float, float | None, int | None]]:
     """The page's heartbeat requests from now on: (sent, answered (s from now), status)."""
     start, sent, log = time.monotonic(), {}, []

@@ -2,7 +2,7 @@
 // server's FHIR Questionnaire, answered as a QuestionnaireResponse).
 import { api, ApiError } from "./api.js";
 import { t } from "./i18n.js";
-import { showScreen } from "./ui.js";
+import { scanIdentity, showScreen } from "./ui.js";
 
 const $ = (id) => document.getElementById(id);
 const FHIR = "application/fhir+json";
@@ -18,6 +18,7 @@ export async function showAfter(scanId) {
     api("GET", "/fhir/Questionnaire/ultradp-comfort"),
   ]);
   current = { scan, questionnaire };
+  $("after-identity").textContent = scanIdentity(scan);
   showSummary(scan);
   $("questions").replaceChildren(...questionnaire.item.map(question));
   const form = $("questionnaire");

@@ -62,6 +62,7 @@ function signedIn(info) {
     scanScreen.findActive();
   }
   $("abort").hidden = !WATCHERS.includes(info.role); // the roles that follow scans live
+  $("abort").disabled = !WATCHERS.includes(info.role); // always armed: it aborts whatever the robot does
   resetIdle();
 }
 
@@ -79,7 +80,7 @@ async function signOut(note = "") {
   session.role = null;
   delete document.body.dataset.role;
   $("who").textContent = "";
-  $("nav").hidden = $("sign-out").hidden = $("abort").hidden = true;
+  $("nav").hidden = $("sign-out").hidden = $("abort").hidden = $("abort").disabled = true;
   $("signin-note").textContent = note;
   location.hash = "";
   route();

@@ -3,7 +3,7 @@
 import { api } from "./api.js";
 import { t } from "./i18n.js";
 import { drawTraces } from "./scan.js";
-import { listenForAbortKey, showScreen } from "./ui.js";
+import { listenForAbortKey, scanIdentity, showScreen } from "./ui.js";
 
 const $ = (id) => document.getElementById(id);
 const STATES = ["succeeded", "aborted", "failed", "interrupted", "running", "queued", "retracting"];
@@ -92,6 +92,7 @@ export async function showReplay(scanId) {
   });
   replay = { id: scanId, path, doc, rows, view: null, pending: null, inFlight: false, playing: null };
   $("replay-title").textContent = t("replay.title", { id: scanId });
+  $("replay-identity").textContent = scanIdentity(doc);
   const slider = $("replay-slider");
   slider.max = String(doc.frames - 1);
   slider.value = "0";

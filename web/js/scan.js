@@ -2,13 +2,14 @@
 import { api, ApiError } from "./api.js";
 import { drawChart } from "./chart.js";
 import { t } from "./i18n.js";
-import { listenForAbortKey, showScreen, toast } from "./ui.js";
+import { listenForAbortKey, scanIdentity, showScreen, toast } from "./ui.js";
 
 const $ = (id) => document.getElementById(id);
 const ACTIVE = ["queued", "running", "retracting"];
 const CHART_SECONDS = 10;
 const STALE_AFTER_MS = 1500;
 const HEARTBEAT_MS = 2000;
+const ROBOT_POLL_MS = 1000; // how often the page asks what the robot does (GET /robot)
 const HEARTBEAT_TIMEOUT_S = 10; // the server aborts a scan whose page stops sending heartbeats
 const SUBJECT_FIELDS = [
   ["id", "text"], ["sex", "select"], ["age_years", "number"], ["bmi", "number"], ["neck_length_m", "number"],
@@ -26,8 +27,11 @@ export class ScanScreen {
     this.lastFrameAt = 0;
     this.streamOpen = false;
     this.loaded = false;
+    this.robot = null; // the latest GET /robot answer; null while unknown
+    this.starting = false;
     this.subjectsCall = 0; // loadSubjects calls made; only the latest one's answer is shown
-    this.timers = [setInterval(() => this.checkStale(), 500), setInterval(() => this.heartbeat(), HEARTBEAT_MS)];
+    this.timers = [setInterval(() => this.checkStale(), 500), setInterval(() => this.heartbeat(), HEARTBEAT_MS),
+                   setInterval(() => this.pollRobot(), ROBOT_POLL_MS)];
     $("scan-form").addEventListener("submit", (event) => this.start(event));
     $("new-subject").addEventListener("click", () => this.toggleSubjectForm());
     $("subject-cancel").addEventListener("click", () => this.toggleSubjectForm(false));
@@ -49,7 +53,8 @@ export class ScanScreen {
   async show() {
     showScreen("scan");
     $("watch-only").hidden = this.canStart;
-    for (const el of $("scan-form").querySelectorAll("select, button")) el.disabled = !this.canStart;
+    this.updateForm();
+    this.pollRobot();
     $("new-subject").hidden = this.role !== "clinician";
     if (!this.loaded) {
       this.loaded = true;
@@ -91,7 +96,8 @@ export class ScanScreen {
     event.preventDefault();
     $("start-error").textContent = "";
     const button = $("start");
-    button.disabled = true;
+    this.starting = true;
+    this.updateForm();
     button.textContent = t("scan.starting");
     try {
       const body = { subject: $("subject").value, policy: $("policy").value,
@@ -102,9 +108,40 @@ export class ScanScreen {
     } catch (error) {
       $("start-error").textContent = error.message;
     } finally {
-      button.disabled = !this.canStart;
       button.textContent = t("scan.start");
+      await this.pollRobot(); // Start stays disabled until the robot is known to be free again
+      this.starting = false;
+      this.updateForm();
     }
+  }
+
+  /** Ask the server what the robot does; the form follows. */
+  async pollRobot() {
+    try {
+      this.robot = await api("GET", "/robot");
+      this.robotError = null;
+    } catch (error) {
+      this.robot = null;
+      this.robotError = error.message;
+    }
+    this.updateForm();
+  }
+
+  /** The robot is busy while it runs or has queued a scan, is latched stopped, or its state is
+   * unknown: the setup form (subject, policy, Start) is locked then, so the screen never shows one
+   * subject chosen while another is scanned. */
+  updateForm() {
+    const robot = this.robot;
+    const busy = this.starting || !robot || robot.stopped || robot.current_scan !== null || robot.queued > 0;
+    for (const el of $("scan-form").querySelectorAll("select, button")) el.disabled = !this.canStart || busy;
+    let text;
+    if (!robot) text = t("robot.unknown", { detail: this.robotError || "…" });
+    else if (robot.stopped) text = t("robot.stopped");
+    else if (robot.current_scan) text = t("robot.busy", { scan: robot.current_scan });
+    else text = t("robot.idle");
+    if (robot && robot.queued > 0) text += ` ${t("robot.queued", { count: robot.queued })}`;
+    const el = $("robot-state");
+    if (el.textContent !== text) el.textContent = text;
   }
 
   /** Follow the newest scan that is still queued, running or retracting (after a reload). */
@@ -121,9 +158,21 @@ export class ScanScreen {
       $("us-image").removeAttribute("src");
       $("camera-image").removeAttribute("src");
     }
+    if (this.active?.id !== id) $("live-identity").textContent = "";
     this.active = { id, state };
     this.lastFrameAt = performance.now();
     this.showState(state);
+    this.showIdentity(id);
+  }
+
+  /** Subject, policy and start time of the followed scan, above its live images. */
+  async showIdentity(id) {
+    try {
+      const scan = await api("GET", `/scans/${encodeURIComponent(id)}`);
+      if (this.active?.id === id) $("live-identity").textContent = scanIdentity(scan);
+    } catch (error) {
+      console.warn("scan identity", error.message);
+    }
   }
 
   showState(state, reason = null) {
@@ -131,7 +180,6 @@ export class ScanScreen {
     live.removeAttribute("data-text");
     live.textContent = reason ? t("scan.ended", { state, reason }) : state;
     live.dataset.state = state;
-    $("abort").disabled = !ACTIVE.includes(state);
     if (!ACTIVE.includes(state) && this.active && this.startedHere.has(this.active.id) && this.role !== "operator") {
       const link = document.createElement("a");
       link.href = `#/after/${encodeURIComponent(this.active.id)}`;
@@ -141,17 +189,26 @@ export class ScanScreen {
     }
   }
 
+  /** Abort whatever the robot does (``POST /robot/abort``), not what this page believes it does:
+   * the running scan retracts and every queued scan is cancelled. Should that call fail, the robot
+   * is stopped (latched) instead. */
   async abort() {
-    if (!this.active || !ACTIVE.includes(this.active.state)) {
-      toast(t("abort.none"));
-      return;
-    }
     try {
-      await api("POST", `/scans/${encodeURIComponent(this.active.id)}/abort`);
-      toast(t("abort.sent"));
+      const result = await api("POST", "/robot/abort");
+      const said = [];
+      if (result.aborted) said.push(t("abort.sent", { id: result.aborted }));
+      if (result.cancelled.length) said.push(t("abort.cancelled", { count: result.cancelled.length }));
+      toast(said.length ? said.join(" · ") : t("abort.none"));
+      this.robot = result;
     } catch (error) {
-      toast(t("error.generic", { detail: error.message }));
+      try {
+        this.robot = await api("POST", "/robot/stop");
+        toast(t("abort.latched", { detail: error.message }));
+      } catch (stopError) {
+        toast(t("error.generic", { detail: stopError.message }));
+      }
     }
+    this.updateForm();
   }
 
   async heartbeat() {
@@ -168,6 +225,7 @@ export class ScanScreen {
     if (event.kind === "state") {
       if (!this.active || this.active.id === event.scan_id || (event.state === "running" && !ACTIVE.includes(this.active.state))) {
         if (this.active?.id !== event.scan_id) this.setActive(event.scan_id, event.state);
+        else if (event.state === "running") this.showIdentity(event.scan_id); // its start time is known now
         this.active.state = event.state;
         this.showState(event.state, event.end_reason);
       }

@@ -1,4 +1,7 @@
-// Pieces of the page every screen uses: switching screens, the status toast, the abort key.
+// Pieces of the page every screen uses: switching screens, the status toast, the abort key, who
+// a scan is of.
+import { t } from "./i18n.js";
+
 const $ = (id) => document.getElementById(id);
 const NAV_OF = { after: "scan", replay: "replays", rating: "ratings" }; // a sub-screen's menu entry
 
@@ -29,4 +32,11 @@ export function listenForAbortKey(win, abort) {
       abort();
     }
   }, true);
+}
+
+/** Who is scanned, with what, since when: shown on the live, after-scan and replay screens. ``scan``
+ * has ``subject_id``, ``policy`` and ``started_at`` (ISO 8601 or null while queued). */
+export function scanIdentity(scan) {
+  const started = scan.started_at ? new Date(scan.started_at).toLocaleString() : t("scan.notStarted");
+  return t("scan.identity", { subject: scan.subject_id, policy: scan.policy, started });
 }
