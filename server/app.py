@@ -19,6 +19,7 @@ import pathlib
 import re
 import shutil
 import sys
+import threading
 import uuid
 from contextlib import asynccontextmanager
 from datetime import timedelta
@@ -103,6 +104,9 @@ PRINTABLE = r"^[\x21-\x7e]+$"  # visible ASCII: no NUL, no spaces
 VIEW_FILE = re.compile(r"(?:[A-Za-z0-9_.-]+/)*[A-Za-z0-9_.-]*")  # a Viser client file (or its folder's index)
 VIEW_FILE_MAX = 200  # characters
 STATES = ("queued", "running", "retracting", "succeeded", "aborted", "failed", "interrupted")
+
+
+_QUESTIONNAIRE_WRITES = threading.Lock()  # the one-response-a-scan check and its write, together
 
 
 def access(*roles: str) -> dict[str, Any]:
@@ -688,16 +692,18 @@ def _questionnaire_routes(api: FastAPI) -> None:
         return fhir_response(fhir.QUESTIONNAIRE)
 
     @api.post(PREFIX + "/fhir/QuestionnaireResponse", tags=["questionnaires"], status_code=201,
-              **access(*QUESTIONNAIRE_ROLES), responses={201: fhir_json, 400: fhir_json, 422: fhir_json})  # fmt: skip
+              **access(*QUESTIONNAIRE_ROLES),
+              responses={code: fhir_json for code in (200, 201, 400, 409, 422)})  # fmt: skip
     async def create_response(request: Request) -> JSONResponse:
-        """Record a QuestionnaireResponse (``application/fhir+json``): validated against the
-        questionnaire, linked to its finished scan (``partOf: Procedure/<scan id>``) and subject
-        (``subject: Patient/<id>``). Faults come back as an OperationOutcome naming the element."""
+        """Record a QuestionnaireResponse (``application/fhir+json``): strict JSON, valid FHIR R4,
+        valid for the questionnaire, linked to its finished scan (``partOf: Procedure/<scan id>``)
+        and subject (``subject: Patient/<id>``); faults come back as an OperationOutcome naming
+        the element. One response per scan: a second is 409, unless its status is ``amended``,
+        which replaces the first (200, same id)."""
         try:
-            resource = json.loads(await request.body())
-        except (ValueError, UnicodeDecodeError):
-            return fhir_response(fhir.operation_outcome([fhir.issue("QuestionnaireResponse", "the body is not JSON",
-                                                                    "structure")]), 400)  # fmt: skip
+            resource = fhir.parse_response(await request.body())
+        except fhir.FhirInvalid as invalid:
+            return fhir_response(fhir.operation_outcome(invalid.issues), invalid.status)
         return await run_in_threadpool(_record_response, request, resource)
 
     def _record_response(request: Request, resource: Any) -> JSONResponse:
@@ -715,13 +721,28 @@ def _questionnaire_routes(api: FastAPI) -> None:
         except fhir.FhirInvalid as invalid:
             return fhir_response(fhir.operation_outcome(invalid.issues), invalid.status)
         scan = manager.scan_row(scan_id)
-        response_id = str(uuid.uuid4())
-        stored = {**resource, "id": response_id, "meta": {"lastUpdated": utcnow().isoformat()}}
-        with request.app.state.db.session() as s:
-            s.add(QuestionnaireRow(id=response_id, scan_id=scan_id, subject_id=scan.subject_id, policy=scan.policy,
-                                   answers=answers, resource=stored, created_by=caller.token_id))  # fmt: skip
-        request.app.state.db.audit("questionnaire", caller.token_id, caller.role, scan_id, response=response_id)
-        return fhir_response(stored, 201, Location=f"{PREFIX}/fhir/QuestionnaireResponse/{response_id}")
+        with _QUESTIONNAIRE_WRITES, request.app.state.db.session() as s:  # one check-then-write at a time
+            existing = s.scalars(select(QuestionnaireRow).where(QuestionnaireRow.scan_id == scan_id)
+                                 .order_by(QuestionnaireRow.created_at.desc())).first()  # fmt: skip
+            if existing is not None and resource["status"] != "amended":
+                return fhir_response(fhir.operation_outcome([fhir.issue(
+                    "QuestionnaireResponse.partOf[0].reference", f"scan {scan_id} already has a response "
+                    f"({existing.id}); post one with status amended to replace it", "duplicate")]), 409)  # fmt: skip
+            response_id = existing.id if existing is not None else str(uuid.uuid4())
+            version = int(existing.resource.get("meta", {}).get("versionId", "1")) + 1 if existing is not None else 1
+            stored = {**resource, "id": response_id,
+                      "meta": {"versionId": str(version), "lastUpdated": utcnow().isoformat()}}  # fmt: skip
+            if existing is None:
+                s.add(QuestionnaireRow(id=response_id, scan_id=scan_id, subject_id=scan.subject_id,
+                                       policy=scan.policy, answers=answers, resource=stored,
+                                       created_by=caller.token_id))  # fmt: skip
+            else:
+                existing.answers, existing.resource = answers, stored
+        request.app.state.db.audit("questionnaire" if existing is None else "questionnaire_amended", caller.token_id,
+                                   caller.role, scan_id, response=response_id)  # fmt: skip
+        return fhir_response(
+            stored, 201 if existing is None else 200, Location=f"{PREFIX}/fhir/QuestionnaireResponse/{response_id}"
+        )
 
     @api.get(PREFIX + "/fhir/QuestionnaireResponse/{response_id}", tags=["questionnaires"],
              **access(*QUESTIONNAIRE_ROLES), responses={200: fhir_json, 404: fhir_json})  # fmt: skip
@@ -739,9 +760,10 @@ def _questionnaire_routes(api: FastAPI) -> None:
     def questionnaire_summary(request: Request, format: Literal["json", "png"] = "json") -> Response:  # noqa: A002
         """Per policy and scale: mean, spread (sample sd) and n of the recorded answers;
         ``format=png``: the same as a bar chart (mean ± sd), as the paper's figure."""
-        with request.app.state.db.session() as s:
-            rows = [(r.policy, r.answers) for r in s.scalars(select(QuestionnaireRow))]
-        document = fhir.summary(rows)
+        with request.app.state.db.session() as s:  # one response a scan: its latest
+            latest = {r.scan_id: (r.policy, r.answers)
+                      for r in s.scalars(select(QuestionnaireRow).order_by(QuestionnaireRow.created_at))}  # fmt: skip
+        document = fhir.summary(list(latest.values()))
         if format == "png":
             return Response(fhir.summary_png(document), media_type="image/png")
         return JSONResponse(document)

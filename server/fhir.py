@@ -6,13 +6,21 @@ and overall acceptance. Here the questionnaire is one FHIR ``Questionnaire``
 (:data:`QUESTIONNAIRE`); an answer is a ``QuestionnaireResponse`` whose ``partOf`` names the
 scan (``Procedure/<scan id>``) and whose ``subject`` names its subject (``Patient/<id>``).
 Every fault becomes an ``OperationOutcome`` issue whose ``expression`` is the FHIRPath of the
-element (``QuestionnaireResponse.item[2].answer[0].valueInteger``).
+element (``QuestionnaireResponse.item[2].answer[0].valueInteger``). A response is first parsed
+as strict JSON (no NaN or Infinity, which are neither JSON nor FHIR decimals), then validated
+whole against the FHIR models of ``fhir.resources`` (R4B: its QuestionnaireResponse is R4's,
+unchanged; unknown elements, a malformed ``authored``, two ``value[x]`` are refused), then
+against this questionnaire.
 """
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
 from typing import Any
+
+from fhir.resources.R4B.questionnaireresponse import QuestionnaireResponse
+from pydantic import ValidationError
 
 from server.stats import describe
 
@@ -90,6 +98,51 @@ def operation_outcome(issues: list[dict[str, Any]]) -> dict[str, Any]:
     return {"resourceType": "OperationOutcome", "issue": issues}
 
 
+class _NotANumber:
+    """Where the JSON parser met NaN, Infinity or -Infinity (so the fault can be located)."""
+
+    def __init__(self, text: str):
+        self.text = text
+
+
+def parse_response(body: bytes) -> Any:
+    """The request body as strict JSON; :class:`FhirInvalid` (400 for text that is not JSON, 422
+    naming the element for a NaN or an infinity anywhere in it)."""
+    try:
+        resource = json.loads(body, parse_constant=_NotANumber)
+    except (ValueError, UnicodeDecodeError):
+        raise FhirInvalid([issue("QuestionnaireResponse", "the body is not JSON", "structure")], 400) from None
+    faults = list(_not_numbers(resource, "QuestionnaireResponse"))
+    if faults:
+        raise FhirInvalid([issue(where, f"{text} is not a number in JSON or FHIR (decimals are finite)", "value")
+                           for where, text in faults])  # fmt: skip
+    return resource
+
+
+def _not_numbers(value: Any, where: str):
+    if isinstance(value, _NotANumber):
+        yield where, value.text
+    elif isinstance(value, dict):
+        for key, item in value.items():
+            yield from _not_numbers(item, f"{where}.{key}")
+    elif isinstance(value, list):
+        for i, item in enumerate(value):
+            yield from _not_numbers(item, f"{where}[{i}]")
+
+
+def _fhir_path(location: tuple) -> str:
+    """A pydantic error location in the FHIR model as FHIRPath (``item[0].answer[0]``)."""
+    path = "QuestionnaireResponse"
+    for part in location:
+        if isinstance(part, int):
+            path += f"[{part}]"
+        elif part != "resource_type":
+            path += f".{part}"
+        else:
+            path += ".resourceType"
+    return path
+
+
 def validate_response(resource: Any, scan_subject: Callable[[str], str | None]) -> tuple[str, dict[str, Any]]:
     """The scan id and the answers of a QuestionnaireResponse (``{linkId: value}``), or
     :class:`FhirInvalid` with one issue per fault. ``scan_subject(scan_id)`` is the subject id
@@ -102,6 +155,11 @@ def validate_response(resource: Any, scan_subject: Callable[[str], str | None]) 
                             f"resourceType must be QuestionnaireResponse, not {resource.get('resourceType')!r}",
                             "invalid"))  # fmt: skip
         raise FhirInvalid(issues)
+    try:
+        QuestionnaireResponse.model_validate(resource)
+    except ValidationError as error:
+        raise FhirInvalid([issue(_fhir_path(e["loc"]), f"not valid FHIR R4: {e['msg']}", "structure")
+                           for e in error.errors()]) from None  # fmt: skip
     if resource.get("status") not in ACCEPTED_STATUSES:
         detail = f"status must be one of {', '.join(ACCEPTED_STATUSES)}, not {resource.get('status')!r}"
         issues.append(issue("QuestionnaireResponse.status", detail))
@@ -177,7 +235,7 @@ def _answers(items: Any, issues: list) -> dict[str, Any]:
 
 def summary(rows: list[tuple[str, dict[str, Any]]]) -> dict[str, Any]:
     """Per policy and scale: mean, spread (sample standard deviation; 0 for one answer) and n,
-    from ``(policy, answers)`` pairs."""
+    from ``(policy, answers)`` pairs, one per scan."""
     by_policy: dict[str, dict[str, list[int]]] = {}
     for policy, answers in rows:
         scales = by_policy.setdefault(policy, {link: [] for link in SCALES})

@@ -1,8 +1,11 @@
-"""The comfort questionnaire in FHIR R4 (issue 10): a QuestionnaireResponse round-trips, invalid
-ones get an OperationOutcome naming the element, and the summaries are right on known inputs."""
+"""The comfort questionnaire in FHIR R4 (issues 10 and 29): a QuestionnaireResponse round-trips,
+invalid ones (for the questionnaire, for FHIR R4, or not JSON at all: a NaN) get an
+OperationOutcome naming the element and store nothing, a scan keeps one response (a repeat is
+409, an amended one replaces it), and the summaries are right on known inputs."""
 
 from __future__ import annotations
 
+import json
 import statistics
 
 import pytest
@@ -18,14 +21,14 @@ server = module_server("--unpaced")
 
 @pytest.fixture(scope="module")
 def scans(server):
-    """Two finished scans, by two policies."""
-    ids = {}
+    """Finished scans by two policies: five scripted, two expert (one response each at most)."""
+    ids = {"scripted": [], "expert": []}
     with server.client("clinician") as client:
-        for policy in ("scripted", "expert"):
-            body = {"subject": "default", "policy": policy, "options": {"max_duration_s": 2.0}}
-            ids[policy] = client.post("/scans", json=body).json()["id"]
-        for scan_id in ids.values():
-            wait_terminal(client, scan_id)
+        for policy, count in (("scripted", 5), ("expert", 2)):
+            for _ in range(count):
+                body = {"subject": "default", "policy": policy, "options": {"max_duration_s": 2.0}}
+                ids[policy].append(client.post("/scans", json=body).raise_for_status().json()["id"])
+                wait_terminal(client, ids[policy][-1])  # one after another: the queue is bounded
     return ids
 
 
@@ -43,7 +46,7 @@ def test_a_questionnaire_response_round_trips(server, scans):
         questionnaire = client.get("/fhir/Questionnaire/ultradp-comfort").json()
         assert questionnaire["url"] == CANONICAL and questionnaire["resourceType"] == "Questionnaire"
         assert client.get("/fhir/metadata").json()["fhirVersion"] == "4.0.1"
-        sent = response(scans["scripted"])
+        sent = response(scans["scripted"][0])
         created = client.post("/fhir/QuestionnaireResponse", json=sent, headers=FHIR)
         assert created.status_code == 201 and created.headers["content-type"].startswith("application/fhir+json")
         read = client.get(created.headers["location"].removeprefix("/api/v1")).json()
@@ -60,12 +63,19 @@ def test_a_questionnaire_response_round_trips(server, scans):
         ({"item": [{"linkId": "mood", "answer": [{"valueInteger": 3}]}]}, "QuestionnaireResponse.item[0].linkId"),
         ({"partOf": [{"reference": "Procedure/no-such-scan"}]}, "QuestionnaireResponse.partOf[0].reference"),
         ({"subject": {"reference": "Patient/someone-else"}}, "QuestionnaireResponse.subject.reference"),
+        # valid for no FHIR R4 server: an unknown element, a date that is not one, two value[x]
+        ({"mood": "good"}, "QuestionnaireResponse.mood"),
+        ({"authored": "yesterday"}, "QuestionnaireResponse.authored"),
+        ({"item": [{"linkId": "pain", "answer": [{"valueInteger": 1, "valueString": "1"}]}]},
+         "QuestionnaireResponse.item[0].answer[0]"),
+        ({"extension": [{"valueDecimal": 1.5}]}, "QuestionnaireResponse.extension[0].url"),
     ],
 )  # fmt: skip
 def test_an_invalid_response_gets_an_operation_outcome_naming_the_element(server, scans, change, expression):
     with server.client("clinician") as client:
         before = client.get("/questionnaires/summary").json()
-        refused = client.post("/fhir/QuestionnaireResponse", json={**response(scans["expert"]), **change}, headers=FHIR)
+        sent = {**response(scans["expert"][0]), **change}
+        refused = client.post("/fhir/QuestionnaireResponse", json=sent, headers=FHIR)
         assert refused.status_code == 422 and refused.headers["content-type"].startswith("application/fhir+json")
         outcome = refused.json()
         assert outcome["resourceType"] == "OperationOutcome"
@@ -74,17 +84,52 @@ def test_an_invalid_response_gets_an_operation_outcome_naming_the_element(server
         assert client.post("/fhir/QuestionnaireResponse", content=b"{not json", headers=FHIR).status_code == 400
 
 
-def test_the_summary_is_right_on_known_inputs(server, scans):
-    known = {"scripted": [3, 4, 5], "expert": [2]}
+def test_a_nan_anywhere_is_refused_naming_its_element_and_nothing_is_stored(server, scans):
+    sent = {**response(scans["expert"][0]), "extension": [{"url": "https://ultradp.invalid/x", "valueDecimal": 0.0}]}
+    text = json.dumps(sent).replace('"valueDecimal": 0.0', '"valueDecimal": NaN')
     with server.client("clinician") as client:
-        for policy, comforts in known.items():
-            for comfort in comforts:
-                sent = response(scans[policy], comfort=comfort)
-                assert client.post("/fhir/QuestionnaireResponse", json=sent, headers=FHIR).status_code == 201
+        before = client.get("/questionnaires/summary").json()
+        refused = client.post("/fhir/QuestionnaireResponse", content=text.encode(), headers=FHIR)
+        assert refused.status_code == 422, refused.text
+        issue = refused.json()["issue"][0]
+        assert (
+            issue["expression"] == ["QuestionnaireResponse.extension[0].valueDecimal"] and "NaN" in issue["diagnostics"]
+        )
+        infinite = text.replace("NaN", "-Infinity").encode()
+        assert client.post("/fhir/QuestionnaireResponse", content=infinite, headers=FHIR).status_code == 422
+        assert client.get("/questionnaires/summary").json() == before  # nothing recorded, every read still works
+
+
+def test_a_scan_keeps_one_response_and_an_amended_one_replaces_it(server, scans):
+    scan_id = scans["scripted"][4]
+    with server.client("clinician") as client:
+        first = client.post("/fhir/QuestionnaireResponse", json=response(scan_id, pain=2), headers=FHIR)
+        assert first.status_code == 201
+        summary_once = client.get("/questionnaires/summary").json()
+        again = client.post("/fhir/QuestionnaireResponse", json=response(scan_id, pain=2), headers=FHIR)
+        assert again.status_code == 409, again.text
+        assert again.json()["issue"][0]["expression"] == ["QuestionnaireResponse.partOf[0].reference"]
+        assert client.get("/questionnaires/summary").json() == summary_once  # counted once
+        amended = client.post("/fhir/QuestionnaireResponse", json={**response(scan_id, pain=7), "status": "amended"},
+                              headers=FHIR)  # fmt: skip
+        assert amended.status_code == 200, amended.text
+        assert amended.json()["id"] == first.json()["id"] and amended.json()["meta"]["versionId"] == "2"
+        read = client.get(first.headers["location"].removeprefix("/api/v1")).json()
+        pains = client.get("/questionnaires/summary").json()["policies"]["scripted"]["pain"]
+    assert read["status"] == "amended" and read["item"][3]["answer"][0]["valueInteger"] == 7
+    assert pains["n"] == summary_once["policies"]["scripted"]["pain"]["n"]  # replaced, not added
+
+
+def test_the_summary_is_right_on_known_inputs(server, scans):
+    known = [("scripted", 1, 3), ("scripted", 2, 4), ("scripted", 3, 5), ("expert", 0, 2)]  # policy, scan, comfort
+    with server.client("clinician") as client:
+        for policy, k, comfort in known:
+            sent = response(scans[policy][k], comfort=comfort)
+            assert client.post("/fhir/QuestionnaireResponse", json=sent, headers=FHIR).status_code == 201
         document = client.get("/questionnaires/summary").json()["policies"]
         png = client.get("/questionnaires/summary", params={"format": "png"})
-    # the round-trip test recorded one scripted response with comfort 4 before these
-    scripted = [4, *known["scripted"]]
+    # before these: the round trip's scripted response and the amended one, comfort 4 each
+    scripted = [4, 4, 3, 4, 5]
     assert document["scripted"]["comfort"] == pytest.approx(
         {"mean": statistics.mean(scripted), "sd": statistics.stdev(scripted), "n": len(scripted)})  # fmt: skip
     assert document["expert"]["comfort"] == {"mean": 2.0, "sd": 0.0, "n": 1}
