@@ -83,6 +83,7 @@ from server.schemas import (
 from server.settings import ServerSettings
 from server.webhooks import Webhook, completed_event
 from ultradp import __version__
+from ultradp.control.safety import SafetyLimits
 from ultradp.policies.registry import LEARNED, POLICIES, checkpoint_path, describe
 from ultradp.sim.subject import Subject, load_subject, subject_names
 
@@ -532,18 +533,28 @@ def _admin_routes(api: FastAPI) -> None:
     def put_safety(request: Request, changes: dict[str, Any]) -> dict[str, Any]:
         """Tighten limits (only tightening; only while no scan is queued or running)."""
         caller, db, manager = caller_of(request), request.app.state.db, request.app.state.manager
-        robot = manager.robot()
-        if robot["current_scan"] or robot["queued"]:
-            raise Problem(409, "safety settings change only between scans", "robot")
-        current = current_limits(db)
-        try:
-            new = current.tightened(changes)
-        except Exception as error:
-            error.field_prefix = "body"
-            raise
-        db.put_setting("safety", new.model_dump(mode="json"))
+        with manager.between_scans():
+            current = current_limits(db)
+            try:
+                new = current.tightened(changes)
+            except Exception as error:
+                error.field_prefix = "body"
+                raise
+            db.put_setting("safety", new.model_dump(mode="json"))
         db.audit("safety_change", caller.token_id, caller.role, detail_changes=changes)
         return new.model_dump(mode="json")
+
+    @api.post(PREFIX + "/safety/defaults", tags=["safety"], **access("admin"),
+              responses={409: {"description": "a scan is queued or running"}})  # fmt: skip
+    def restore_safety_defaults(request: Request) -> dict[str, Any]:
+        """Restore docs/control.md's default limits (only while no scan is queued or running);
+        the limits it replaces go into the audit entry."""
+        caller, db, manager = caller_of(request), request.app.state.db, request.app.state.manager
+        with manager.between_scans():
+            replaced = db.get_setting("safety")  # as stored: it may no longer validate
+            db.put_setting("safety", {})
+        db.audit("safety_defaults", caller.token_id, caller.role, replaced=replaced)
+        return SafetyLimits().model_dump(mode="json")
 
     @api.get(PREFIX + "/audit", tags=["audit"], **access("admin"))
     def audit(request: Request, limit: Annotated[int, Query(ge=1, le=500)] = 100) -> dict[str, list[dict]]:

@@ -25,13 +25,14 @@ it only when started with fault injection enabled. A robot process that dies end
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import threading
 import time
 import uuid
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -45,6 +46,7 @@ from server.view import ViewFrame
 from ultradp import __version__
 from ultradp.control.safety import SafetyLimits
 from ultradp.data.episode import jsonable
+from ultradp.documents import DocumentError
 from ultradp.policies.registry import PolicyDescription
 from ultradp.sim.subject import Subject
 
@@ -68,8 +70,14 @@ def terminal_state(end_reason: str) -> str:
 
 
 def current_limits(db: Database) -> SafetyLimits:
-    """The safety limits in force: docs/control.md's defaults, tightened by ``PUT /safety``."""
-    return SafetyLimits.from_json(json.dumps(db.get_setting("safety") or {}), source="safety settings")
+    """The safety limits in force: docs/control.md's defaults, tightened by ``PUT /safety``.
+    Stored limits that no longer validate (set before a bound rose) are a :class:`Conflict`: no
+    scan runs on them until an administrator restores the defaults (``POST /safety/defaults``)."""
+    try:
+        return SafetyLimits.from_json(json.dumps(db.get_setting("safety") or {}), source="safety settings")
+    except DocumentError as error:
+        raise Conflict(f"the stored safety limits are no longer valid ({'; '.join(m for _, m in error.problems)}); "
+                       "POST /api/v1/safety/defaults restores the defaults", "safety") from None  # fmt: skip
 
 
 class Conflict(Exception):
@@ -178,6 +186,7 @@ class ScanManager:
                 raise Conflict("the server is shutting down", "robot")
             if len(self._pending) >= self.queue_size:
                 raise Conflict(f"the scan queue is full ({self.queue_size} waiting)", "queue")
+            current_limits(self.db)  # a scan never queues on limits it could not run with
             scan_id = str(uuid.uuid4())
             row = ScanRow(id=scan_id, state="queued", subject_id=subject.id, subject=subject.model_dump(mode="json"),
                           policy=policy.spec, options=options.model_dump(mode="json"), created_by=caller,
@@ -226,6 +235,15 @@ class ScanManager:
                 self._pending = deque(j for j in self._pending if j.id != job.id)
                 cancelled.append(job.id)
             return {**self.robot(), "aborted": live.id if live else None, "cancelled": cancelled}
+
+    @contextlib.contextmanager
+    def between_scans(self) -> Iterator[None]:
+        """Hold the robot idle for a settings change: :class:`Conflict` if a scan runs or waits;
+        none can be queued or started until the block ends."""
+        with self._lock:
+            if self._live is not None or self._pending:
+                raise Conflict("safety settings change only between scans", "robot")
+            yield
 
     def stop_robot(self, caller: str) -> dict[str, Any]:
         """Latch the robot stopped: retract the running scan (``robot_stop``), cancel the queue.

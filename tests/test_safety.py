@@ -369,3 +369,20 @@ def test_every_safety_limit_declares_which_way_is_safer():
         tightened = defaults.tightened({name: tighter})
         with pytest.raises(DocumentError, match=f"{name} = .* would loosen"):
             tightened.tightened({name: value})
+
+
+@pytest.mark.parametrize(
+    ("changes", "field"),
+    [
+        ({"max_desired_force_n": 0.0}, "max_desired_force_n"),  # below the contact a scan requests
+        ({"abort_force_n": 9.0}, "abort_force_n"),  # the 8 N request and breathing would reach it
+        ({"sensor_force_range_n": 14.0}, "sensor_force_range_n"),  # the abort force would read as a fault
+        ({"max_speed_m_s": 0.02, "retract_speed_m_s": 0.03}, "retract_speed_m_s"),  # a retract would hold itself
+        ({"workspace_max_m": (0.85, 0.35, 0.50)}, "workspace_max_m[2]"),  # the box would cut the scan region
+        ({"max_image_age_s": 0.1}, "max_image_age_s"),  # one frame period: every observation would hold
+    ],
+)  # fmt: skip
+def test_a_limit_cannot_tighten_past_where_a_scan_still_runs(changes, field):
+    with pytest.raises(DocumentError) as refused:
+        SafetyLimits().tightened(changes)
+    assert [f for f, _ in refused.value.problems] == [field], refused.value.problems

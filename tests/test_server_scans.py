@@ -232,6 +232,48 @@ def test_safety_settings_only_tighten(server):
         assert unknown.status_code == 422 and "bravery" in unknown.text
 
 
+def test_a_limit_stops_tightening_where_no_scan_could_run_and_the_defaults_come_back(server, clinician):
+    """Issue 29, item 5: a 0 N force limit (or an abort force that breathing reaches) is refused,
+    so no change leads into a dead end; restoring the defaults is audited and waits for the robot."""
+    with server.client("admin") as admin:
+        before = admin.get("/safety").json()
+        zero = admin.put("/safety", json={"max_desired_force_n": 0.0})
+        assert zero.status_code == 422 and zero.json()["errors"][0]["field"] == "body.max_desired_force_n", zero.text
+        squeezed = admin.put("/safety", json={"abort_force_n": 9.0})  # an 8 N request and breathing reach 9 N
+        assert squeezed.status_code == 422 and squeezed.json()["errors"][0]["field"] == "body.abort_force_n"
+        assert admin.get("/safety").json() == before  # a refused change changes nothing
+        both = admin.put("/safety", json={"max_desired_force_n": 5.0, "abort_force_n": 9.0})
+        assert both.status_code == 200, both.text
+        running = start(clinician).json()
+        wait_for(clinician, running["id"], lambda s: s["state"] == "running", what="ran")
+        busy = admin.post("/safety/defaults")
+        assert busy.status_code == 409 and busy.json()["errors"][0]["field"] == "robot"
+        clinician.post(f"/scans/{running['id']}/abort")
+        wait_terminal(clinician, running["id"])
+        restored = admin.post("/safety/defaults")
+        assert restored.status_code == 200 and restored.json() == SafetyLimits().model_dump(mode="json")
+        assert admin.get("/safety").json() == restored.json()
+        entry = next(a for a in admin.get("/audit").json()["items"] if a["action"] == "safety_defaults")
+    assert entry["detail"]["replaced"]["abort_force_n"] == 9.0 and entry["actor"]
+
+
+def test_limits_stored_before_a_bound_rose_hold_every_scan_until_the_defaults_are_restored(tmp_path):
+    """A database that kept a 0 N limit from before the bounds: no scan queues on it (409 naming
+    ``safety``), and the defaults come back without editing the database."""
+    from server.db import Database, migrate
+    from server.manager import Conflict, current_limits
+
+    url = f"sqlite:///{tmp_path / 'old.db'}"
+    migrate(url)
+    db = Database(url)
+    db.put_setting("safety", {**SafetyLimits().model_dump(mode="json"), "max_desired_force_n": 0.0})
+    with pytest.raises(Conflict, match="max_desired_force_n") as refused:
+        current_limits(db)
+    assert refused.value.field == "safety" and "safety/defaults" in str(refused.value)
+    db.put_setting("safety", {})  # what POST /safety/defaults writes
+    assert current_limits(db) == SafetyLimits()
+
+
 def test_sigterm_retracts_and_ends_with_shutdown(tmp_path, database_url):
     server = LiveServer(tmp_path / "console", "--unpaced", database_url=database_url).start()
     try:

@@ -10,7 +10,8 @@ commands (a chunk with NaN or a target outside the workspace) are ``refuse`` eve
 loop holds. A fault never becomes a command.
 
 Limits are configuration (:class:`SafetyLimits`) and may only be tightened at run time
-(:meth:`SafetyLimits.tightened`).
+(:meth:`SafetyLimits.tightened`), down to a bound below which no scan could run (docs/control.md,
+"How far a limit may tighten").
 """
 
 from __future__ import annotations
@@ -39,33 +40,61 @@ INWARDS_FROM_BELOW = Field(json_schema_extra={"safer": "higher"})  # the workspa
 INWARDS_FROM_ABOVE = Field(json_schema_extra={"safer": "lower"})
 
 
+# The probe's scan region (world frame, m): where the demonstrations' probe poses lie (x 0.553-0.646,
+# y -0.010-0.113, z 0.398-0.483), widened by how much farther the table lets a neck lie than their
+# placements did (x ±0.04, y ±0.07) and by the thickest neck's higher skin (z +0.016), rounded out.
+# A workspace box must hold it, or no scan could run.
+SCAN_REGION_MIN_M = (0.50, -0.08, 0.37)
+SCAN_REGION_MAX_M = (0.70, 0.20, 0.55)
+ABORT_MARGIN_N = 2.0  # the abort force above the highest force a scan may request: breathing's swing
+
+
 class SafetyLimits(StrictModel):
     """The envelope (defaults from docs/control.md). Every field declares which way is safer
     (``safer`` in its schema: :func:`ceiling`, :func:`floor`, the workspace box inwards), the
     only way :meth:`tightened` lets it move."""
 
-    max_desired_force_n: Annotated[float, ceiling(0.0, 8.0, "N", "F_d clamp")] = 8.0
-    abort_force_n: Annotated[float, ceiling(1.0, 15.0, "N", "measured F_z that aborts and retracts")] = 15.0
-    approach_speed_m_s: Annotated[float, ceiling(0.0005, 0.010, "m/s", "descent speed until contact")] = 0.010
-    max_speed_m_s: Annotated[float, ceiling(0.001, 0.05, "m/s", "probe speed")] = 0.05
-    max_angular_speed_rad_s: Annotated[float, ceiling(0.01, 0.5, "rad/s", "probe angular speed")] = 0.5
+    # Each range's low end is the tightest a limit may go and still scan (docs/control.md).
+    max_desired_force_n: Annotated[float, ceiling(2.5, 8.0, "N", "F_d clamp")] = 8.0
+    abort_force_n: Annotated[float, ceiling(8.0, 15.0, "N", "measured F_z that aborts and retracts")] = 15.0
+    approach_speed_m_s: Annotated[float, ceiling(0.002, 0.010, "m/s", "descent speed until contact")] = 0.010
+    max_speed_m_s: Annotated[float, ceiling(0.02, 0.05, "m/s", "probe speed")] = 0.05
+    max_angular_speed_rad_s: Annotated[float, ceiling(0.1, 0.5, "rad/s", "probe angular speed")] = 0.5
     speed_tolerance: Annotated[float, ceiling(1.0, 3.0, "", "measured speed over limit × this holds")] = 1.5
     workspace_min_m: Annotated[tuple[float, float, float], INWARDS_FROM_BELOW] = (0.45, -0.15, 0.33)
     workspace_max_m: Annotated[tuple[float, float, float], INWARDS_FROM_ABOVE] = (0.85, 0.35, 0.70)
     watchdog_retract_s: Annotated[float, ceiling(0.1, 1.0, "s", "hold this long on a dry stream, then retract")] = 1.0
     fault_retract_s: Annotated[float, ceiling(0.1, 1.0, "s", "hold this long on a faulty sensor, then retract")] = 1.0
     max_lag_s: Annotated[float, ceiling(0.01, 0.1, "s", "a paced scan this far behind the wall clock holds")] = 0.1
-    max_image_age_s: Annotated[float, ceiling(0.1, 1.0, "s", "an image frame older than this holds")] = 0.3
+    max_image_age_s: Annotated[float, ceiling(0.2, 1.0, "s", "an image frame older than this holds")] = 0.3
     retract_clearance_m: Annotated[float, floor(0.02, 0.10, "m", "clearance reached by a retract")] = 0.020
     retract_speed_m_s: Annotated[float, floor(0.005, 0.05, "m/s", "speed of a retract")] = 0.02
     sensor_force_range_n: Annotated[float, ceiling(10, 500, "N", "a reading beyond this is a fault")] = 80.0
     sensor_torque_range_nm: Annotated[float, ceiling(0.5, 20, "N·m", "a reading beyond this is a fault")] = 4.0
 
     @model_validator(mode="after")
-    def _box(self) -> SafetyLimits:
-        for axis, (lo, hi) in enumerate(zip(self.workspace_min_m, self.workspace_max_m, strict=True)):
-            if not lo < hi:
-                raise ValueError(f"workspace_min_m[{axis}] = {lo} must be below workspace_max_m[{axis}] = {hi}")
+    def _coherent(self) -> SafetyLimits:
+        """Limits that would stop every scan together: a box without the scan region, an abort
+        force the requested force and breathing reach, a sensor range below the abort force (a
+        high force would read as a fault, a hold, not a retract), a retract faster than the
+        speed limit (it would hold itself)."""
+        for axis in range(3):
+            lo, hi = self.workspace_min_m[axis], self.workspace_max_m[axis]
+            if lo > SCAN_REGION_MIN_M[axis]:
+                raise ValueError(f"workspace_min_m[{axis}] = {lo} cuts into the scan region, which starts at "
+                                 f"{SCAN_REGION_MIN_M[axis]} m; need ≤ {SCAN_REGION_MIN_M[axis]}")  # fmt: skip
+            if hi < SCAN_REGION_MAX_M[axis]:
+                raise ValueError(f"workspace_max_m[{axis}] = {hi} cuts into the scan region, which ends at "
+                                 f"{SCAN_REGION_MAX_M[axis]} m; need ≥ {SCAN_REGION_MAX_M[axis]}")  # fmt: skip
+        if self.abort_force_n < self.max_desired_force_n + ABORT_MARGIN_N:
+            raise ValueError(f"abort_force_n = {self.abort_force_n} must be ≥ max_desired_force_n + {ABORT_MARGIN_N} "
+                             f"= {self.max_desired_force_n + ABORT_MARGIN_N} N, or breathing aborts scans")  # fmt: skip
+        if self.sensor_force_range_n <= self.abort_force_n:
+            raise ValueError(f"sensor_force_range_n = {self.sensor_force_range_n} must exceed abort_force_n = "
+                             f"{self.abort_force_n} N, or the abort force reads as a sensor fault")  # fmt: skip
+        if self.retract_speed_m_s > self.max_speed_m_s:
+            raise ValueError(f"retract_speed_m_s = {self.retract_speed_m_s} must not exceed max_speed_m_s = "
+                             f"{self.max_speed_m_s}, or a retract trips the speed hold")  # fmt: skip
         return self
 
     def tightened(self, changes: dict[str, Any]) -> SafetyLimits:
