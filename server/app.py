@@ -39,6 +39,7 @@ from server.auth import (
     ROLES,
     AuthError,
     Caller,
+    SessionPolicy,
     SignInLimiter,
     TooManyAttempts,
     authenticate,
@@ -168,9 +169,12 @@ def create_app(settings: ServerSettings, manager: ScanManager | None = None) -> 
                                                queue_size=settings.queue_size,
                                                fault_injection=settings.fault_injection)  # fmt: skip
 
+    app.state.session_policy = SessionPolicy(idle=timedelta(minutes=settings.session_idle_minutes),
+                                             lifetime=timedelta(hours=settings.session_hours))  # fmt: skip
+
     def authenticate_request(request: Request) -> Caller:
         return authenticate(db, request.method, request.headers.get("authorization"), request.cookies.get(COOKIE),
-                            request.headers.get("origin"), own_origins(request))  # fmt: skip
+                            request.headers.get("origin"), own_origins(request), app.state.session_policy)  # fmt: skip
 
     if settings.webhook_url:
         webhook = Webhook(settings.webhook_url)
@@ -236,7 +240,8 @@ def _health_routes(app: FastAPI) -> None:
 def _session_routes(api: FastAPI) -> None:
     @api.post(PREFIX + "/session", tags=["session"], response_model=SessionInfo, openapi_extra={"x-roles": ["public"]})
     def sign_in(body: SessionCreate, request: Request, response: Response) -> SessionInfo:
-        """Exchange a token for an HttpOnly, SameSite=Strict session cookie (browsers)."""
+        """Exchange a token for an HttpOnly, SameSite=Strict browser-session cookie; the server ends
+        the session after ``session_idle_minutes`` without a request or ``session_hours`` at most."""
         db: Database = request.app.state.db
         check_origin(request.headers.get("origin"), own_origins(request))
         limiter, client = request.app.state.sign_in_limiter, request.client.host if request.client else "?"
@@ -245,22 +250,25 @@ def _session_routes(api: FastAPI) -> None:
         except TooManyAttempts as refused:
             raise Problem(429, str(refused), "body.token", {"Retry-After": str(refused.retry_after_s)}) from None
         try:
-            cookie, token = open_session(db, body.token)
+            cookie, token = open_session(db, body.token, request.app.state.session_policy)
         except AuthError:
             limiter.failed(client)
             raise
-        max_age = int((aware_utc(token.expires_at) - utcnow()).total_seconds())
-        response.set_cookie(COOKIE, cookie, max_age=max_age, httponly=True, samesite="strict", path="/",
-                            secure=request.url.scheme == "https")  # fmt: skip
+        response.set_cookie(COOKIE, cookie, httponly=True, samesite="strict", path="/",
+                            secure=request.url.scheme == "https")  # fmt: skip  # no max_age: gone with the browser
         db.audit("sign_in", token.id, token.role)
-        return SessionInfo(role=token.role, token_name=token.name, expires_at=aware_utc(token.expires_at))
+        return _session_info(request, token)
 
     @api.get(PREFIX + "/session", tags=["session"], response_model=SessionInfo, **access(*ALL))
     def whoami(request: Request) -> SessionInfo:
         """Who the caller is: the role and name of the token behind the cookie (or header)."""
         with request.app.state.db.session() as s:
             token = s.get(TokenRow, caller_of(request).token_id)
-        return SessionInfo(role=token.role, token_name=token.name, expires_at=aware_utc(token.expires_at))
+        return _session_info(request, token)
+
+    def _session_info(request: Request, token: TokenRow) -> SessionInfo:
+        return SessionInfo(role=token.role, token_name=token.name, expires_at=aware_utc(token.expires_at),
+                           idle_minutes=request.app.state.settings.session_idle_minutes)  # fmt: skip
 
     @api.delete(PREFIX + "/session", tags=["session"], status_code=204, **access(*ALL))
     def sign_out(request: Request) -> Response:
@@ -580,7 +588,7 @@ async def _authorise_websocket(websocket: WebSocket, route: str) -> Caller | Non
     try:
         caller = await run_in_threadpool(
             authenticate, state.db, "GET", websocket.headers.get("authorization"), websocket.cookies.get(COOKIE),
-            websocket.headers.get("origin"), own_origins(websocket))  # fmt: skip
+            websocket.headers.get("origin"), own_origins(websocket), state.session_policy)  # fmt: skip
         if caller.role not in WEBSOCKET_ROLES[route]:
             raise AuthError(403, f"role {caller.role!r} may not watch scans", "Authorization")
     except AuthError as error:

@@ -2,7 +2,9 @@
 
 Tokens are random (256 bits), shown once, and stored only as their SHA-256 with a role and an
 expiry. A browser exchanges a token at ``POST /api/v1/session`` for a session cookie (HttpOnly,
-SameSite=Strict) that carries the token's role until the token's expiry. A request is
+SameSite=Strict, a browser-session cookie: gone when the browser closes) that carries the token's
+role. The server ends a session itself (:class:`SessionPolicy`): after an idle time without a
+request, after an absolute lifetime, when its token expires or is revoked, and at sign-out. A request is
 authorised by ``Authorization: Bearer`` or by the cookie; a request whose ``Origin`` is not
 the server's own is refused, and a cookie-authorised request that changes state must carry a
 matching Origin. Tokens are never read from query strings.
@@ -32,6 +34,20 @@ TOKEN_PREFIX = "udp_"
 COOKIE = "ultradp_session"
 SAFE_METHODS = ("GET", "HEAD", "OPTIONS")
 DEFAULT_TOKEN_DAYS = 90
+
+
+@dataclass(frozen=True)
+class SessionPolicy:
+    """How long a browser session lives on the server: ``idle`` without any request, and
+    ``lifetime`` from sign-in at most (never past its token's expiry)."""
+
+    idle: timedelta = timedelta(minutes=15)
+    lifetime: timedelta = timedelta(hours=12)
+
+    @property
+    def touch_every(self) -> timedelta:
+        """How stale ``last_seen_at`` may get before a request rewrites it (not a write per request)."""
+        return min(timedelta(seconds=30), self.idle / 4)
 
 
 @dataclass(frozen=True)
@@ -113,14 +129,16 @@ def _live_token(db: Database, secret: str) -> TokenRow | None:
     return row
 
 
-def open_session(db: Database, secret: str) -> tuple[str, TokenRow]:
-    """A session cookie value for a live token, valid until the token expires."""
+def open_session(db: Database, secret: str, policy: SessionPolicy) -> tuple[str, TokenRow]:
+    """A session cookie value for a live token, valid for the policy's lifetime (at most until
+    the token expires) while it is used at least every ``policy.idle``."""
     row = _live_token(db, secret)
     if row is None:
         raise AuthError(401, "the token is unknown, revoked or expired", "token")
-    cookie = secrets.token_urlsafe(32)
+    cookie, now = secrets.token_urlsafe(32), utcnow()
     with db.session() as s:
-        s.add(SessionRow(cookie_hash=digest(cookie), token_id=row.id, expires_at=row.expires_at))
+        s.add(SessionRow(cookie_hash=digest(cookie), token_id=row.id, created_at=now, last_seen_at=now,
+                         expires_at=min(aware_utc(row.expires_at), now + policy.lifetime)))  # fmt: skip
     return cookie, row
 
 
@@ -178,8 +196,9 @@ def check_origin(origin: str | None, own_origins: set[str]) -> None:
 
 
 def authenticate(db: Database, method: str, authorization: str | None, cookie: str | None, origin: str | None,
-                 own_origins: set[str]) -> Caller:  # fmt: skip
-    """The caller of a request, or :class:`AuthError`."""
+                 own_origins: set[str], policy: SessionPolicy) -> Caller:  # fmt: skip
+    """The caller of a request, or :class:`AuthError`. A session idle for longer than
+    ``policy.idle`` or past its lifetime is deleted and refused."""
     check_origin(origin, own_origins)
     if authorization:
         scheme, _, secret = authorization.partition(" ")
@@ -192,11 +211,22 @@ def authenticate(db: Database, method: str, authorization: str | None, cookie: s
     if cookie:
         if method not in SAFE_METHODS and origin is None:
             raise AuthError(403, "a cookie-authorised request that changes state must carry its Origin", "Origin")
-        with db.session() as s:
+        now, refusal = utcnow(), None
+        with db.session() as s:  # committed before any refusal is raised: an ended session stays deleted
             session = s.get(SessionRow, digest(cookie))
             token = s.get(TokenRow, session.token_id) if session else None
-        expired = session is None or aware_utc(session.expires_at) <= utcnow()
-        if expired or token is None or token.revoked_at is not None:
-            raise AuthError(401, "the session is unknown or expired; sign in again", COOKIE)
+            last_seen = aware_utc(session.last_seen_at or session.created_at) if session else now
+            if session is None:
+                refusal = "the session is unknown or has ended"
+            elif aware_utc(session.expires_at) <= now or now - last_seen > policy.idle:
+                s.delete(session)  # ended on the server: the cookie opens nothing any more
+                refusal = "the session reached its lifetime" if aware_utc(session.expires_at) <= now else \
+                    "the session was idle too long"  # fmt: skip
+            elif token is None or token.revoked_at is not None or aware_utc(token.expires_at) <= now:
+                refusal = "the session's token is revoked or expired"
+            elif now - last_seen > policy.touch_every:
+                session.last_seen_at = now
+        if refusal is not None:
+            raise AuthError(401, f"{refusal}; sign in again", COOKIE)
         return Caller(token.id, token.role, by_cookie=True)
     raise AuthError(401, "authentication required: a bearer token or a session cookie", "Authorization")

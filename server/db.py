@@ -88,12 +88,14 @@ class TokenRow(Base):
 
 
 class SessionRow(Base):
-    """A browser session opened with a token: the cookie's SHA-256, the token's role and expiry."""
+    """A browser session opened with a token: the cookie's SHA-256, its token, when it was last
+    used (for the idle timeout) and when it ends at the latest."""
 
     __tablename__ = "sessions"
     cookie_hash: Mapped[str] = mapped_column(String(64), primary_key=True)
     token_id: Mapped[str] = mapped_column(String(36), index=True)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    last_seen_at: Mapped[datetime | None] = mapped_column(default=utcnow)  # None: a session from before 0004
     expires_at: Mapped[datetime] = mapped_column()
 
 

@@ -107,7 +107,8 @@ class SessionCreate(BaseModel):
 class SessionInfo(BaseModel):
     role: str
     token_name: str
-    expires_at: datetime
+    expires_at: datetime = Field(description="when the token expires")
+    idle_minutes: float = Field(description="a browser session ends on the server after this long without a request")
 
 
 def _times(row: ScanRow) -> dict[str, Any]:

@@ -23,6 +23,19 @@ class ServerSettings(BaseModel):
     fault_injection: bool = Field(False, description="accept options.faults (tests, the reliability campaign)")
     view: bool = Field(True, description="run the Viser 3D view (on 127.0.0.1, proxied at /api/v1/view/)")
     webhook_url: str = Field("", description="POSTed a scan.completed event when a scan ends (ULTRADP_WEBHOOK_URL)")
+    session_idle_minutes: float = Field(
+        15.0,
+        gt=0,
+        le=1440,
+        description="a browser session ends on the server "
+        "after this long without a request (ULTRADP_SESSION_IDLE_MINUTES)",
+    )
+    session_hours: float = Field(
+        12.0,
+        gt=0,
+        le=720,
+        description="a browser session ends this long after sign-in at the latest (ULTRADP_SESSION_HOURS)",
+    )
     allowed_origins: list[str] = Field(
         default_factory=list,
         description="origins besides http(s)://127.0.0.1|localhost:<port> (a reverse proxy's; ULTRADP_ALLOWED_ORIGINS)",
@@ -42,8 +55,9 @@ class ServerSettings(BaseModel):
 
     @classmethod
     def from_env(cls, **overrides) -> ServerSettings:
-        """Settings from ``ULTRADP_DATA``, ``DATABASE_URL``, ``ULTRADP_WEBHOOK_URL`` and
-        ``ULTRADP_ALLOWED_ORIGINS``, then ``overrides`` (non-None flags)."""
+        """Settings from ``ULTRADP_DATA``, ``DATABASE_URL``, ``ULTRADP_WEBHOOK_URL``,
+        ``ULTRADP_SESSION_IDLE_MINUTES``, ``ULTRADP_SESSION_HOURS`` and ``ULTRADP_ALLOWED_ORIGINS``,
+        then ``overrides`` (non-None flags)."""
         values: dict = {}
         if os.environ.get("ULTRADP_DATA"):
             values["data_dir"] = Path(os.environ["ULTRADP_DATA"])
@@ -51,6 +65,9 @@ class ServerSettings(BaseModel):
             values["database_url"] = os.environ["DATABASE_URL"]
         if os.environ.get("ULTRADP_WEBHOOK_URL"):
             values["webhook_url"] = os.environ["ULTRADP_WEBHOOK_URL"]
+        for name in ("session_idle_minutes", "session_hours"):
+            if os.environ.get(f"ULTRADP_{name.upper()}"):
+                values[name] = float(os.environ[f"ULTRADP_{name.upper()}"])
         if os.environ.get("ULTRADP_ALLOWED_ORIGINS"):
             values["allowed_origins"] = [
                 o.strip() for o in os.environ["ULTRADP_ALLOWED_ORIGINS"].split(",") if o.strip()

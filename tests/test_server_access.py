@@ -10,12 +10,13 @@ import time
 from dataclasses import dataclass
 
 import httpx
+import sqlalchemy
 from live_server import ROOT, LiveServer, module_server
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
 from reliability.security import app_routes
-from server.auth import COOKIE, ROLES
+from server.auth import COOKIE, ROLES, digest
 
 DOC = ROOT / "docs" / "api.md"
 
@@ -144,6 +145,38 @@ def test_sessions_and_origins(server):
     assert bearer_foreign.status_code == 403
     bad_sign_in = httpx.post(f"{own}/api/v1/session", json={"token": "udp_nope"})
     assert bad_sign_in.status_code == 401 and bad_sign_in.json()["errors"][0]["field"] == "token"
+
+
+def test_a_browser_session_ends_on_the_server_when_idle_and_at_its_lifetime(tmp_path):
+    """Issue 29, item 6: the cookie is a browser-session cookie; the server ends a session after
+    its idle time without a request (here 6 s) and at its absolute lifetime (here 18 s),
+    whatever the page does; a request in time keeps an idle session alive."""
+    env = {"ULTRADP_SESSION_IDLE_MINUTES": "0.1", "ULTRADP_SESSION_HOURS": "0.005"}
+    live = LiveServer(tmp_path / "console", "--unpaced", env=env).start()
+    try:
+        own, sign_in = live.url, {"json": {"token": live.tokens["operator"]}, "headers": {"Origin": live.url}}
+        with httpx.Client(base_url=own) as browser:
+            signed_at = time.monotonic()
+            signed_in = browser.post("/api/v1/session", **sign_in)
+            assert signed_in.status_code == 200 and signed_in.json()["idle_minutes"] == 0.1
+            set_cookie = signed_in.headers["set-cookie"].lower()
+            assert "max-age" not in set_cookie and "expires" not in set_cookie  # gone when the browser closes
+            while time.monotonic() - signed_at < 13.0:  # used every 1.5 s: alive well past the 6 s idle time
+                time.sleep(1.5)
+                assert browser.get("/api/v1/session").status_code == 200
+            time.sleep(max(0.0, signed_at + 19.0 - time.monotonic()))
+            ended = browser.get("/api/v1/session")
+            assert ended.status_code == 401 and "lifetime" in ended.text, ended.text
+            assert browser.post("/api/v1/session", **sign_in).status_code == 200
+            cookie = browser.cookies[COOKIE]
+            time.sleep(7.0)  # idle past 6 s
+            idle = browser.get("/api/v1/session")
+            assert idle.status_code == 401 and "idle" in idle.text, idle.text
+        with sqlalchemy.create_engine(f"sqlite:///{live.data / 'console.db'}").connect() as db:
+            hashes = {row[0] for row in db.execute(sqlalchemy.text("SELECT cookie_hash FROM sessions"))}
+        assert digest(cookie) not in hashes  # deleted on the server, not just refused
+    finally:
+        live.kill()
 
 
 def test_no_token_in_any_log_line(server):

@@ -10,9 +10,11 @@ import { ScanScreen } from "./scan.js";
 import { Telemetry } from "./telemetry.js";
 import { listenForAbortKey, showScreen, toast } from "./ui.js";
 
-const IDLE_MINUTES = Number(new URLSearchParams(location.search).get("idle_minutes")) || 15;
+// The page signs out after the server's idle time without input (GET /session says it); the server ends the
+// session itself after that long without a request. ?idle_minutes= may only shorten it (tests).
+const SHORTER_IDLE = Number(new URLSearchParams(location.search).get("idle_minutes")) || Infinity;
 const $ = (id) => document.getElementById(id);
-const session = { role: null };
+const session = { role: null, idleMinutes: 15 };
 let scanScreen = null;
 let telemetry = null;
 let idleTimer = null;
@@ -52,6 +54,7 @@ async function route() {
 
 function signedIn(info) {
   session.role = info.role;
+  session.idleMinutes = Math.min(info.idle_minutes, SHORTER_IDLE);
   document.body.dataset.role = info.role;
   $("who").textContent = t("who", { role: info.role });
   $("nav").hidden = $("sign-out").hidden = false;
@@ -88,7 +91,8 @@ async function signOut(note = "") {
 
 function resetIdle() {
   clearTimeout(idleTimer);
-  if (session.role) idleTimer = setTimeout(() => signOut(t("signin.idle", { minutes: IDLE_MINUTES })), IDLE_MINUTES * 60000);
+  const minutes = session.idleMinutes;
+  if (session.role) idleTimer = setTimeout(() => signOut(t("signin.idle", { minutes })), minutes * 60000);
 }
 
 async function start() {
