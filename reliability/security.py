@@ -45,7 +45,7 @@ MAX_FAILURES = 20  # failure descriptions kept per row
 SUBJECT = "security-subject"
 PERSONAL = {"sex": "male", "age_years": 61.73, "bmi": 27.31}  # distinctive: searched for in the log
 STATE_CHANGING = ("POST", "PUT", "PATCH", "DELETE")
-SIGN_INS, SIGN_IN_WINDOW_S, ALLOWED_FAILURES = 50, 10.0, 10
+SIGN_INS, SIGN_IN_WINDOW_S, ALLOWED_FAILURES = 50, 10.0, 30  # the failures an address may make (docs/api.md)
 ATTACKER, OTHER_CLIENT = "127.0.0.1", "127.0.0.4"  # loopback source addresses: two clients of one machine
 ID_PAYLOADS = ("..", "%2e%2e", "../../../../etc/passwd", "%2E%2E%2F%2E%2E%2Ftokens.txt",
                "..%2f..%2f..%2f..%2fetc%2fpasswd", "%2Fetc%2Fpasswd", "%252e%252e%252fetc%252fpasswd",

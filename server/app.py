@@ -45,6 +45,7 @@ from server.auth import (
     authenticate,
     bootstrap_tokens,
     check_origin,
+    client_address,
     close_session,
     open_session,
 )
@@ -244,15 +245,18 @@ def _session_routes(api: FastAPI) -> None:
         the session after ``session_idle_minutes`` without a request or ``session_hours`` at most."""
         db: Database = request.app.state.db
         check_origin(request.headers.get("origin"), own_origins(request))
-        limiter, client = request.app.state.sign_in_limiter, request.client.host if request.client else "?"
+        limiter, peer = request.app.state.sign_in_limiter, request.client.host if request.client else None
+        client = client_address(
+            peer, request.headers.get("x-forwarded-for"), request.app.state.settings.trusted_proxies
+        )
         try:
-            limiter.check(client)
+            limiter.check(client, body.token)
         except TooManyAttempts as refused:
             raise Problem(429, str(refused), "body.token", {"Retry-After": str(refused.retry_after_s)}) from None
         try:
             cookie, token = open_session(db, body.token, request.app.state.session_policy)
         except AuthError:
-            limiter.failed(client)
+            limiter.failed(client, body.token)
             raise
         response.set_cookie(COOKIE, cookie, httponly=True, samesite="strict", path="/",
                             secure=request.url.scheme == "https")  # fmt: skip  # no max_age: gone with the browser

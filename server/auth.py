@@ -13,6 +13,7 @@ matching Origin. Tokens are never read from query strings.
 from __future__ import annotations
 
 import hashlib
+import ipaddress
 import math
 import os
 import secrets
@@ -143,40 +144,74 @@ def open_session(db: Database, secret: str, policy: SessionPolicy) -> tuple[str,
 
 
 class SignInLimiter:
-    """At most ``failures`` failed sign-ins per client address within ``window_s``; past that,
-    :meth:`check` refuses (429) until the oldest failure ages out. Tokens are 256-bit random,
-    so this is defence in depth against guessing, and it keeps the audit log readable."""
+    """Failed sign-ins within ``window_s``, counted per caller: per client address and the
+    token's first characters (``per_token``: the caller who keeps mistyping, or guessing, one
+    token), and per client address alone (``per_address``: a guesser trying many). Past either,
+    :meth:`check` refuses (429) until the oldest failure ages out, so one caller's wrong tokens
+    lock out neither another token's holder behind the same proxy nor, with the proxy trusted
+    (:func:`client_address`), another address. Tokens are 256-bit random, so this is defence in
+    depth against guessing, and it keeps the audit log readable."""
 
-    def __init__(self, failures: int = 10, window_s: float = 60.0, clock: Callable[[], float] = time.monotonic):
-        self.failures, self.window_s, self.clock = failures, window_s, clock
-        self._recent: dict[str, deque[float]] = {}
+    PREFIX_CHARS = 12  # "udp_" and 8 random characters: 48 bits, one token's, not enough to guess it
+
+    def __init__(self, per_token: int = 10, per_address: int = 30, window_s: float = 60.0,
+                 clock: Callable[[], float] = time.monotonic):  # fmt: skip
+        self.per_token, self.per_address, self.window_s, self.clock = per_token, per_address, window_s, clock
+        self._recent: dict[tuple[str, ...], deque[float]] = {}
         self._lock = threading.Lock()
 
-    def _pruned(self, client: str) -> deque[float]:
-        recent = self._recent.setdefault(client, deque())
+    def _keys(self, address: str, token: str) -> list[tuple[tuple[str, ...], int]]:
+        return [((address,), self.per_address), ((address, token[: self.PREFIX_CHARS]), self.per_token)]
+
+    def _pruned(self, key: tuple[str, ...]) -> deque[float]:
+        recent = self._recent.setdefault(key, deque())
         while recent and recent[0] <= self.clock() - self.window_s:
             recent.popleft()
         return recent
 
-    def check(self, client: str) -> None:
-        """Raise :class:`TooManyAttempts` if ``client`` has used up its failures."""
+    def check(self, address: str, token: str) -> None:
+        """Raise :class:`TooManyAttempts` if this caller has used up its failures."""
         with self._lock:
-            recent = self._pruned(client)
-            if len(recent) >= self.failures:
-                raise TooManyAttempts(max(1, math.ceil(recent[0] + self.window_s - self.clock())))
+            for key, limit in self._keys(address, token):
+                recent = self._pruned(key)
+                if len(recent) >= limit:
+                    raise TooManyAttempts(max(1, math.ceil(recent[0] + self.window_s - self.clock())))
 
-    def failed(self, client: str) -> None:
+    def failed(self, address: str, token: str) -> None:
         with self._lock:
-            self._pruned(client).append(self.clock())
-            for stale in [c for c, r in self._recent.items() if not r]:
+            for key, _ in self._keys(address, token):
+                self._pruned(key).append(self.clock())
+            for stale in [k for k, r in self._recent.items() if not r]:
                 del self._recent[stale]
 
 
+def client_address(peer: str | None, forwarded_for: str | None, trusted_proxies: list[str]) -> str:
+    """The caller's address: the TCP peer's, unless the peer is a trusted reverse proxy (an address
+    or network of ``trusted_proxies``); then the last ``X-Forwarded-For`` entry that no trusted
+    proxy added. An untrusted peer's ``X-Forwarded-For`` is ignored: anyone can send one."""
+    networks = [ipaddress.ip_network(p, strict=False) for p in trusted_proxies]
+
+    def trusted(address: str) -> bool:
+        try:
+            return any(ipaddress.ip_address(address) in n for n in networks)
+        except ValueError:
+            return False
+
+    address = peer or "?"
+    if not forwarded_for or not trusted(address):
+        return address
+    for hop in reversed([h.strip() for h in forwarded_for.split(",") if h.strip()]):
+        if not trusted(hop):
+            return hop
+        address = hop
+    return address
+
+
 class TooManyAttempts(Exception):
-    """Too many failed sign-ins from one address: 429, retry after ``retry_after_s``."""
+    """Too many failed sign-ins from one caller: 429, retry after ``retry_after_s``."""
 
     def __init__(self, retry_after_s: int):
-        super().__init__(f"too many failed sign-ins from this address; retry in {retry_after_s} s")
+        super().__init__(f"too many failed sign-ins from this caller; retry in {retry_after_s} s")
         self.retry_after_s = retry_after_s
 
 

@@ -36,6 +36,11 @@ class ServerSettings(BaseModel):
         le=720,
         description="a browser session ends this long after sign-in at the latest (ULTRADP_SESSION_HOURS)",
     )
+    trusted_proxies: list[str] = Field(
+        default_factory=list,
+        description="reverse proxies (addresses or networks) whose X-Forwarded-For names the caller, for the "
+        "sign-in limit; none by default: X-Forwarded-For is ignored (ULTRADP_TRUSTED_PROXIES)",
+    )
     allowed_origins: list[str] = Field(
         default_factory=list,
         description="origins besides http(s)://127.0.0.1|localhost:<port> (a reverse proxy's; ULTRADP_ALLOWED_ORIGINS)",
@@ -56,8 +61,8 @@ class ServerSettings(BaseModel):
     @classmethod
     def from_env(cls, **overrides) -> ServerSettings:
         """Settings from ``ULTRADP_DATA``, ``DATABASE_URL``, ``ULTRADP_WEBHOOK_URL``,
-        ``ULTRADP_SESSION_IDLE_MINUTES``, ``ULTRADP_SESSION_HOURS`` and ``ULTRADP_ALLOWED_ORIGINS``,
-        then ``overrides`` (non-None flags)."""
+        ``ULTRADP_SESSION_IDLE_MINUTES``, ``ULTRADP_SESSION_HOURS``, ``ULTRADP_ALLOWED_ORIGINS`` and
+        ``ULTRADP_TRUSTED_PROXIES`` (comma-separated), then ``overrides`` (non-None flags)."""
         values: dict = {}
         if os.environ.get("ULTRADP_DATA"):
             values["data_dir"] = Path(os.environ["ULTRADP_DATA"])
@@ -68,9 +73,8 @@ class ServerSettings(BaseModel):
         for name in ("session_idle_minutes", "session_hours"):
             if os.environ.get(f"ULTRADP_{name.upper()}"):
                 values[name] = float(os.environ[f"ULTRADP_{name.upper()}"])
-        if os.environ.get("ULTRADP_ALLOWED_ORIGINS"):
-            values["allowed_origins"] = [
-                o.strip() for o in os.environ["ULTRADP_ALLOWED_ORIGINS"].split(",") if o.strip()
-            ]
+        for name in ("allowed_origins", "trusted_proxies"):
+            if os.environ.get(f"ULTRADP_{name.upper()}"):
+                values[name] = [o.strip() for o in os.environ[f"ULTRADP_{name.upper()}"].split(",") if o.strip()]
         values.update({k: v for k, v in overrides.items() if v is not None})
         return cls(**values)
