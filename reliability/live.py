@@ -42,7 +42,8 @@ class LiveServer:
         self.process: subprocess.Popen | None = None
         self.log = data / "server.log"
 
-    def start(self, timeout_s: float = 60.0) -> LiveServer:
+    def start(self, timeout_s: float = 120.0, probe: str = "/readyz") -> LiveServer:
+        """Start the server and wait until ``probe`` answers 200 (``/healthz``: the process answers)."""
         self.data.mkdir(parents=True, exist_ok=True)
         env = {**os.environ, "MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "egl", **self.env}
         command = [sys.executable, "-m", "ultradp.cli", "serve", "--data", str(self.data), "--port", str(self.port),
@@ -54,7 +55,7 @@ class LiveServer:
             if self.process.poll() is not None:
                 raise RuntimeError(f"server exited with {self.process.returncode}:\n{self.log.read_text()[-3000:]}")
             try:
-                if httpx.get(f"{self.url}/readyz", timeout=1).status_code == 200:
+                if httpx.get(f"{self.url}{probe}", timeout=1).status_code == 200:
                     return self
             except httpx.TransportError:
                 pass

@@ -168,7 +168,8 @@ def create_app(settings: ServerSettings, manager: ScanManager | None = None) -> 
     app.state.settings, app.state.db, app.state.view = settings, db, None
     app.state.manager = manager or ScanManager(db, settings.recordings_dir, paced=not settings.unpaced,
                                                queue_size=settings.queue_size,
-                                               fault_injection=settings.fault_injection)  # fmt: skip
+                                               fault_injection=settings.fault_injection,
+                                               default_policy=settings.default_policy)  # fmt: skip
 
     app.state.session_policy = SessionPolicy(idle=timedelta(minutes=settings.session_idle_minutes),
                                              lifetime=timedelta(hours=settings.session_hours))  # fmt: skip
@@ -219,9 +220,13 @@ def _health_routes(app: FastAPI) -> None:
 
     @app.get("/readyz", tags=["health"], openapi_extra={"x-roles": ["public"]})
     def readyz(request: Request) -> JSONResponse:
-        """The database answers, the recordings folder is writable and the scan loop runs."""
+        """The database answers, the recordings folder is writable, the scan loop runs and the robot
+        process waits for scans with the default policy loaded and warmed (the first scan starts at
+        once)."""
         state = request.app.state
-        checks = {"database": True, "recordings": True, "scan_loop": state.manager.alive}
+        robot = state.manager.robot_process
+        checks = {"database": True, "recordings": True, "scan_loop": state.manager.alive,
+                  "robot": robot.ready, "default_policy": robot.ready and robot.warm_error is None}  # fmt: skip
         try:
             state.db.ping()
         except Exception:

@@ -29,6 +29,11 @@ def add_serve(commands, usage_error: type[Exception]) -> None:
     serve.add_argument("--port", type=int, default=None, help="port (default 8000; 0 picks a free one)")
     serve.add_argument("--unpaced", action="store_true", default=None, help="run scans as fast as possible")
     serve.add_argument("--fault-injection", action="store_true", default=None, help="accept options.faults")
+    serve.add_argument(
+        "--default-policy",
+        default=None,
+        help="the policy of a scan that names none, loaded before /readyz says ready (default ultradp)",
+    )
     serve.set_defaults(run=lambda args: _serve(args, usage_error))
 
 
@@ -37,9 +42,14 @@ def _serve(args: argparse.Namespace, usage_error: type[Exception]) -> int:
 
     from server.app import create_app
     from server.logs import configure_logging
+    from ultradp.policies.registry import describe
 
     settings = _settings(args, host=args.host, port=args.port, unpaced=args.unpaced,
-                         fault_injection=args.fault_injection)  # fmt: skip
+                         fault_injection=args.fault_injection, default_policy=args.default_policy)  # fmt: skip
+    try:
+        describe(settings.default_policy)
+    except (KeyError, ValueError) as error:
+        raise usage_error(f"--default-policy {settings.default_policy}: {str(error).strip(chr(39))}") from None
     configure_logging()
     app = create_app(settings)
     url = f"http://{settings.host}:{settings.port}"

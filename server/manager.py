@@ -113,13 +113,14 @@ class ScanManager:
     """
 
     def __init__(self, db: Database, recordings: Path, paced: bool = True, queue_size: int = 4,
-                 fault_injection: bool = False, telemetry: Telemetry | None = None):  # fmt: skip
+                 fault_injection: bool = False, telemetry: Telemetry | None = None,
+                 default_policy: str | None = None):  # fmt: skip
         self.db = db
         self.telemetry = telemetry or Telemetry()
         self.view = None  # a server.view.LiveView, set by the app when the 3D view runs
         self.on_ended: Callable[[ScanRow], None] | None = None  # told of every scan that ends (webhooks)
         self.recordings = recordings
-        self.robot_process = RobotProcess(paced)
+        self.robot_process = RobotProcess(paced, default_policy)  # it loads and warms the default policy
         self.fault_injection = fault_injection
         self.queue_size = queue_size
         self._pending: deque[ScanJob] = deque()

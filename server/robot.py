@@ -166,8 +166,9 @@ class Shared:
 class RobotProcess:
     """The server's handle on the robot process."""
 
-    def __init__(self, paced: bool):
-        self.paced = paced
+    def __init__(self, paced: bool, warm_policy: str | None = None):
+        self.paced, self.warm_policy = paced, warm_policy
+        self.warm_error: str | None = None  # why ``warm_policy`` did not load, once the process said ready
         self._context = mp.get_context("spawn")  # never fork a threaded server (EGL, torch, uvicorn)
         self.shared = Shared(self._context)
         self._process: Any = None
@@ -180,20 +181,26 @@ class RobotProcess:
         # dies with the server's process.
         self._process = self._context.Process(target=robot_main, name="ultradp-robot", daemon=False,
                                               args=(self._jobs, self._messages, self.shared, self.paced,
-                                                    os.getpid()))  # fmt: skip
+                                                    os.getpid(), self.warm_policy))  # fmt: skip
         self._process.start()
 
     @property
     def alive(self) -> bool:
         return self._process is not None and self._process.is_alive()
 
+    @property
+    def ready(self) -> bool:
+        """The process has loaded (torch, the compiled numerics, the warm policy) and waits for jobs."""
+        return self._ready and self.alive
+
     def wait_ready(self, timeout_s: float) -> bool:
-        """Whether the process has loaded (torch, the compiled numerics) and waits for jobs."""
+        """Whether the process has loaded and waits for jobs (see :attr:`ready`), waiting up to ``timeout_s``."""
         while not self._ready:
             message = self.receive(timeout_s)
             if message is None:
                 return False
-            self._ready = message[0] == "ready"
+            if message[0] == "ready":
+                self._ready, self.warm_error = True, message[1]
         return True
 
     def prepare(self) -> None:
@@ -224,8 +231,11 @@ class RobotProcess:
 
 
 # ------------------------------------------------------------------------------- in the process
-def robot_main(jobs: Any, messages: Any, shared: Shared, paced: bool, server_pid: int) -> None:
-    """The process: load, say ``ready``, then run each job until ``None`` (or the server is gone)."""
+def robot_main(jobs: Any, messages: Any, shared: Shared, paced: bool, server_pid: int,
+               warm_policy: str | None = None) -> None:  # fmt: skip
+    """The process: load (and make and warm ``warm_policy``, the server's default, so that its
+    first scan starts at once), say ``ready`` (with why the warm policy failed, or None), then run
+    each job until ``None`` (or the server is gone)."""
     die_with_parent(server_pid)
     limit_malloc_arenas(MALLOC_ARENAS)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -243,9 +253,14 @@ def robot_main(jobs: Any, messages: Any, shared: Shared, paced: bool, server_pid
     pacer = writer = None
     if paced:
         pacer, writer = WallClockPacer(), WriterProcess()
-        warm_up(load_subject("default"))  # the compiled numerics load before the first scan's clock starts
     policies: dict[str, Policy] = {}
-    messages.put(("ready", None))
+    warm_error = None
+    try:  # the compiled numerics and the default policy load before the first scan's clock starts
+        warm_up(load_subject("default"), _policy(warm_policy, policies, paced) if warm_policy else None)
+    except Exception as error:
+        warm_error = f"{type(error).__name__}: {error}"
+        log.exception("the default policy %s did not load", warm_policy)
+    messages.put(("ready", warm_error))
     while (job := _next_job(jobs, server_pid)) is not None:
         try:
             outcome = {"summary": _scan(job, shared, messages, pacer, writer, policies)}

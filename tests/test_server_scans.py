@@ -7,14 +7,17 @@ import hashlib
 import json
 import random
 import signal
+import subprocess
+import sys
 import time
 from datetime import datetime
 from pathlib import Path
 
+import httpx
 import numpy as np
 import pytest
 import sqlalchemy
-from live_server import LiveServer, module_server, wait_for, wait_terminal
+from live_server import ROOT, LiveServer, module_server, wait_for, wait_terminal
 
 from server.schemas import ScanCreate
 from ultradp.control.safety import SafetyLimits
@@ -429,6 +432,34 @@ def test_the_default_policy_is_the_bundled_ultradp(server, clinician):
     policies = clinician.get("/policies").json()
     assert policies["default"] == "ultradp"
     assert {"name": "ultradp", "kind": "learned", "available": True} in policies["items"]
+
+
+def wait_until(ask, done, timeout_s: float = 120.0):
+    """``ask()`` again every 0.2 s until ``done(answer)``; that answer."""
+    deadline = time.monotonic() + timeout_s
+    while not done(answer := ask()):
+        assert time.monotonic() < deadline, f"still {answer.text}"
+        time.sleep(0.2)
+    return answer
+
+
+def test_ready_means_the_default_policy_is_loaded_and_warmed(server, tmp_path):
+    """Issue 29, item 8: /readyz is ready only once the robot process has made the default
+    policy and run it once (the first scan then starts at once); a default that cannot load
+    keeps the server unready, and one the registry does not know is refused at start."""
+    ready = httpx.get(f"{server.url}/readyz").json()
+    assert ready["status"] == "ready" and ready["checks"]["robot"] and ready["checks"]["default_policy"]
+    broken = tmp_path / "broken.pt"
+    broken.write_bytes(b"not a checkpoint")
+    live = LiveServer(tmp_path / "console", "--unpaced", "--default-policy", str(broken)).start(probe="/healthz")
+    try:
+        answer = wait_until(lambda: httpx.get(f"{live.url}/readyz"), lambda a: a.json()["checks"]["robot"])
+        assert answer.status_code == 503 and answer.json()["checks"]["default_policy"] is False
+    finally:
+        live.kill()
+    unknown = subprocess.run([sys.executable, "-m", "ultradp.cli", "serve", "--data", str(tmp_path / "other"),
+                              "--default-policy", "nonesuch"], capture_output=True, text=True, cwd=ROOT)  # fmt: skip
+    assert unknown.returncode != 0 and "--default-policy nonesuch" in unknown.stderr, unknown.stderr
 
 
 def test_the_queue_is_bounded_and_a_cancelled_scan_frees_its_place(server, clinician):

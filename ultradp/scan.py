@@ -108,12 +108,18 @@ class WallClockPacer:
         return float(np.percentile(np.frombuffer(self.lags_s), q) * 1e3) if len(self.lags_s) else 0.0
 
 
-def warm_up(subject: Subject) -> None:
+def warm_up(subject: Subject, policy: Policy | None = None) -> None:
     """Take one control step of a throwaway trial following a chunk, so that the compiled
     numerics are loaded (≈0.1 s, once per process; seconds if they must be compiled) before a
-    paced scan's clock starts rather than in its first step."""
-    env = ScanEnv(subject, EnvConfig(render_camera=False, render_ultrasound=False))
-    env.reset(0)
+    paced scan's clock starts rather than in its first step; with a ``policy`` (not a
+    demonstrator, which needs a trial's ground truth), ask it once for a chunk of that trial's
+    first observation too, so that its network is loaded and has run before its first scan."""
+    warm_policy = policy is not None and demonstrator(policy) is None
+    env = ScanEnv(subject, EnvConfig(render_camera=warm_policy, render_ultrasound=warm_policy))
+    obs = env.reset(0)
+    if warm_policy:
+        policy.reset(0)
+        policy.act([obs])
     env.submit(constant_chunk(env.config.horizon, np.zeros(3), 0.0))
     env.tick()
     env.scene.close()
