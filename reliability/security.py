@@ -392,10 +392,10 @@ def viser_port(c: Console, row: Row) -> None:
     if address != "0100007F":
         row.fail(f"Viser listens on {address} (as /proc/net/tcp writes it), not 127.0.0.1")
     row.cases += 1
-    try:  # the port found is Viser's: its page, on loopback
+    try:  # the port found is Viser's, and it refuses a local client without the console's secret
         page = httpx.get(f"http://127.0.0.1:{port}/", timeout=10)
-        if "Viser" not in page.text:
-            row.fail(f"port {port} answers, but not with Viser's page")
+        if page.status_code != 403 or "Viser" in page.text:
+            row.fail(f"Viser's port {port} answers a local unauthenticated client with {page.status_code}, not 403")
     except httpx.HTTPError as error:
         row.fail(f"Viser's port {port} does not answer on 127.0.0.1: {error}")
     addresses = other_addresses()
@@ -490,8 +490,8 @@ ROWS: tuple[tuple[str, str, Callable[[Console, Row], None]], ...] = (
                   "id the route validates), never a file outside its folder", traversal),
     ("oversized", "bodies of 1 MiB + 1 byte on every POST/PUT, with a Content-Length and chunked: 413, nothing "
                   "stored", oversized),
-    ("viser-port", "Viser's port: on 127.0.0.1 only, refused on the machine's other addresses; the "
-                   "authenticated proxy path answers", viser_port),
+    ("viser-port", "Viser's port: on 127.0.0.1 only, refused on the machine's other addresses and (403) to a "
+                   "local client without the console's secret; the authenticated proxy path answers", viser_port),
     ("sign-in-rate", f"{SIGN_INS} wrong sign-ins in {SIGN_IN_WINDOW_S:.0f} s from one client: 429 with Retry-After "
                      f"after {ALLOWED_FAILURES} failures; a right token still works by bearer header and from "
                      "another client", sign_in_rate),

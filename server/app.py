@@ -878,9 +878,12 @@ def _view_routes(api: FastAPI) -> None:
         absurd length), and any error Viser answers, is a problem document."""
         if len(path) > VIEW_FILE_MAX or not VIEW_FILE.fullmatch(path) or ".." in path.split("/"):
             raise Problem(404, f"no 3D-view file {path[:64]!r}", "path")
+        from server.view import VIEW_SECRET_HEADER  # with Viser, loaded only where the view runs
+
         try:
             async with httpx.AsyncClient(timeout=10) as client:
-                upstream = await client.get(f"http://127.0.0.1:{view.port}/{path}")
+                upstream = await client.get(f"http://127.0.0.1:{view.port}/{path}",
+                                            headers={VIEW_SECRET_HEADER: view.secret})  # fmt: skip
         except httpx.HTTPError:
             raise Problem(502, "the 3D view did not answer", "path") from None
         if upstream.status_code >= 500:
@@ -952,13 +955,15 @@ def _view_routes(api: FastAPI) -> None:
         # sends first, its camera, waits here rather than being dropped by a page that is not yet
         # connected. Viser counts a client as connected at that first camera message; the next client
         # waits until then (at most 15 s), so each scene goes to the page it was meant for.
+        from server.view import VIEW_SECRET_HEADER
+
         await websocket.accept(subprotocol=offered[0] if offered else None)
         await connecting.acquire()
         try:
             view.expect(replay_id)
-            upstream = await websockets.asyncio.client.connect(f"ws://127.0.0.1:{view.port}", max_size=None,
-                                                               subprotocols=offered or None,
-                                                               open_timeout=10)  # fmt: skip
+            upstream = await websockets.asyncio.client.connect(
+                f"ws://127.0.0.1:{view.port}", max_size=None, subprotocols=offered or None, open_timeout=10,
+                additional_headers={VIEW_SECRET_HEADER: view.secret})  # fmt: skip
         except BaseException:
             connecting.release()
             with contextlib.suppress(RuntimeError, WebSocketDisconnect):

@@ -35,3 +35,6 @@ def configure_logging(level: int = logging.INFO) -> None:
         logging.getLogger(name).handlers[:] = []
         logging.getLogger(name).propagate = True
     logging.getLogger("alembic").setLevel(logging.WARNING)
+    # Viser's port stays out of the log: its server's "listening on", the proxy's own requests to it.
+    for name in ("websockets.server", "httpx"):
+        logging.getLogger(name).setLevel(logging.WARNING)

@@ -1,7 +1,10 @@
 """The live 3D view: a Viser scene of the scan, reached only through the console's proxy.
 
 Viser binds 127.0.0.1 on an ephemeral port; ``server.app`` serves its page and forwards its
-websocket at ``/api/v1/view/`` behind the console's authentication and Origin rule. The scene:
+websocket at ``/api/v1/view/`` behind the console's authentication and Origin rule. Viser itself
+answers nobody else: its server refuses (403) every request and WebSocket upgrade without the
+per-start secret the proxy adds (:func:`_guarded_viser`), so another process on the machine that
+finds the port sees nothing. The scene:
 the Panda (the project's one URDF, through yourdfpy and ViserUrdf) posed from the measured joint
 angles, the subject's body (torso, neck surface, head) on its table, the probe's frame with the
 B-mode image drawn in its image plane; panels with the ultrasound and wrist-camera images,
@@ -18,17 +21,26 @@ come from the scan manager's thread at most every 0.1 s, and only while someone 
 
 from __future__ import annotations
 
+import contextlib
+import hmac
+import inspect
+import io
+import secrets
 import socket
 import tempfile
 import threading
 import uuid
 from collections import OrderedDict, deque
+from collections.abc import Iterator
 from dataclasses import dataclass
+from http import HTTPStatus
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import trimesh
 import viser
+import websockets.asyncio.server
 import yourdfpy
 from viser.extras import ViserUrdf
 
@@ -57,6 +69,35 @@ class ViewFrame:
     progress: float
     events: list[dict]
     artery_column: float | None = None  # the policy's landmark detection (image column)
+
+
+VIEW_SECRET_HEADER = "X-UltraDP-View-Secret"  # what the console's proxy adds to reach Viser
+
+
+@contextlib.contextmanager
+def _guarded_viser(secret: str) -> Iterator[None]:
+    """While a ViserServer starts: the ``websockets`` server it opens refuses (403) every HTTP
+    request and WebSocket upgrade whose :data:`VIEW_SECRET_HEADER` is not ``secret``, before
+    Viser's own request handler (its file server) sees it. Viser (pinned 1.1.1) opens its server
+    with ``websockets.asyncio.server.serve`` from its start-up thread before its constructor
+    returns; ``tests/test_server_view.py`` checks that a client without the secret is refused."""
+    module = websockets.asyncio.server
+    original = module.serve
+
+    def serve(handler: Any, *args: Any, process_request: Any = None, **kwargs: Any) -> Any:
+        async def guard(connection: Any, request: Any) -> Any:
+            if not hmac.compare_digest(request.headers.get(VIEW_SECRET_HEADER, ""), secret):
+                return connection.respond(HTTPStatus.FORBIDDEN, "the 3D view opens through the console only\n")
+            answer = process_request(connection, request) if process_request is not None else None
+            return await answer if inspect.isawaitable(answer) else answer
+
+        return original(handler, *args, process_request=guard, **kwargs)
+
+    module.serve = serve
+    try:
+        yield
+    finally:
+        module.serve = original
 
 
 def _free_port() -> int:
@@ -244,8 +285,10 @@ class LiveView:
     page (:meth:`open_replay`, :meth:`expect`)."""
 
     def __init__(self):
-        self.port = _free_port()
-        self.server = viser.ViserServer(host="127.0.0.1", port=self.port, label="UltraDP scan", verbose=False)
+        self.port, self.secret = _free_port(), secrets.token_urlsafe(32)
+        # Viser prints its address whatever ``verbose`` says; the port stays out of the log.
+        with _guarded_viser(self.secret), contextlib.redirect_stdout(io.StringIO()):
+            self.server = viser.ViserServer(host="127.0.0.1", port=self.port, label="UltraDP scan", verbose=False)
         # Lit without shadows and without an environment map (its prefiltering, in software
         # WebGL, held the page for seconds): the default lights and a sky/ground fill. Decision 49.
         self.server.scene.configure_default_lights(cast_shadow=False)

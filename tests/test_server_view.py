@@ -18,7 +18,7 @@ from websockets.sync.client import connect
 from reliability.security import listening_addresses
 from server.auth import COOKIE
 from server.robot import artery_column
-from server.view import MESH_MAX_FACES, ClientScene, LiveView, ViewFrame, mark_column
+from server.view import MESH_MAX_FACES, VIEW_SECRET_HEADER, ClientScene, LiveView, ViewFrame, mark_column
 from ultradp.policies.visual_servo import VisualServoPolicy
 
 server = module_server("--unpaced")
@@ -28,6 +28,22 @@ def test_viser_listens_on_loopback_only(server):
     sockets = listening_addresses(server.process.pid)
     assert len(sockets) >= 2, sockets  # the API and Viser
     assert {address for address, _ in sockets} == {"0100007F"}, sockets  # 127.0.0.1, nothing else
+
+
+def test_a_local_client_without_the_consoles_secret_cannot_open_visers_transport(server):
+    """Issue 29, item 4: another process on the machine that finds Viser's port gets neither its
+    page nor its websocket (403); only the console's authenticated proxy reaches it."""
+    ports = [port for _, port in listening_addresses(server.process.pid) if port != server.port]
+    assert len(ports) == 1, ports
+    page = httpx.get(f"http://127.0.0.1:{ports[0]}/", timeout=10)
+    assert page.status_code == 403 and "Viser" not in page.text
+    with pytest.raises(InvalidStatus) as refused:
+        connect(f"ws://127.0.0.1:{ports[0]}", subprotocols=[f"viser-v{viser.__version__}"], open_timeout=10)
+    assert refused.value.response.status_code == 403
+    with server.client("clinician") as client:  # the proxy still opens it
+        proxied = client.get("/view/")
+    assert proxied.status_code == 200 and "Viser" in proxied.text
+    assert str(ports[0]) not in server.log.read_text()  # nor is the port in the log
 
 
 def test_the_view_is_refused_without_credentials_or_from_a_foreign_origin(server):
@@ -141,9 +157,9 @@ CAMERA = msgspec.msgpack.encode(  # what a browser's Viser client reports first 
 
 
 def _viser_client(view: LiveView):
-    """A protocol-level Viser client, connected directly (as the console's proxy does)."""
+    """A protocol-level Viser client, connected directly, with the secret (as the console's proxy does)."""
     ws = connect(f"ws://127.0.0.1:{view.port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None,
-                 open_timeout=10)  # fmt: skip
+                 open_timeout=10, additional_headers={VIEW_SECRET_HEADER: view.secret})  # fmt: skip
     ws.send(CAMERA)
     return ws
 
