@@ -143,6 +143,7 @@ def caller_of(request: Request) -> Caller:
 def create_app(settings: ServerSettings, manager: ScanManager | None = None) -> FastAPI:
     """The app for ``settings``; ``manager`` replaces the default scan manager (tests)."""
     settings.data_dir.mkdir(parents=True, exist_ok=True)
+    settings.data_dir.chmod(0o700)  # the database and the recordings name patients: the server's user only
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -377,8 +378,10 @@ def _scan_routes(api: FastAPI) -> None:
         manager, caller = request.app.state.manager, caller_of(request)
         state = manager.abort(scan_id)
         request.app.state.db.audit("scan_abort", caller.token_id, caller.role, scan_id, state=state)
-        row = manager.scan_row(scan_id)
-        return JSONResponse(scan_summary(row, manager.live(scan_id)).model_dump(mode="json"), status_code=202)
+        summary = scan_summary(manager.scan_row(scan_id), manager.live(scan_id))
+        if summary.state not in TERMINAL:  # the state the abort put it in, not the one it is leaving
+            summary.state = state
+        return JSONResponse(summary.model_dump(mode="json"), status_code=202)
 
     @api.post(PREFIX + "/scans/{scan_id}/heartbeat", tags=["scans"], status_code=204, **access(*STARTERS))
     def heartbeat(request: Request, scan_id: Annotated[str, Path(max_length=36, pattern=SCAN_ID)]) -> Response:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 
 from server.settings import ServerSettings
@@ -50,6 +51,7 @@ def _serve(args: argparse.Namespace, usage_error: type[Exception]) -> int:
         describe(settings.default_policy)
     except (KeyError, ValueError) as error:
         raise usage_error(f"--default-policy {settings.default_policy}: {str(error).strip(chr(39))}") from None
+    os.umask(0o077)  # every file the server and its robot process write is the server's user's alone
     configure_logging()
     app = create_app(settings)
     url = f"http://{settings.host}:{settings.port}"

@@ -208,12 +208,14 @@ class ScanManager:
         return row
 
     def abort(self, scan_id: str, reason: str = "abort_request") -> str:
-        """Abort a queued (→ aborted), running or retracting scan; returns its state after the call."""
+        """Abort a queued (→ aborted), running or retracting scan; returns the state it is in
+        now: ``aborted`` (a queued one), ``retracting`` (a live one: its loop retracts at its next
+        1 ms step, before anyone could read another state)."""
         with self._lock:
             live = self._live
             if live is not None and live.id == scan_id:  # from memory: no database in the way
                 self._request_abort(reason)
-                return live.state
+                return "retracting"
             row = self.scan_row(scan_id)
             if row.state in TERMINAL:
                 raise Conflict(f"scan {scan_id} is already {row.state}", "scan_id")
@@ -397,7 +399,7 @@ class ScanManager:
     def _finish(self, scan_id: str, end_reason: str, summary: dict | None) -> None:
         """Write the terminal state; retried while the database is down (up to a minute)."""
         log.info("scan %s ended: %s (%s)", scan_id, terminal_state(end_reason), end_reason)
-        self.telemetry.publish_event("state", scan_id, state=terminal_state(end_reason), end_reason=end_reason)
+        self._announce_end(scan_id, terminal_state(end_reason), end_reason)
         live = self._live
         for attempt in range(60):
             try:
@@ -420,8 +422,14 @@ class ScanManager:
         with self.db.session() as s:
             row = s.scalars(select(ScanRow).where(ScanRow.id == scan_id)).one()
             row.state, row.end_reason, row.ended_at = state, end_reason, utcnow()
-        self.telemetry.publish_event("state", scan_id, state=state, end_reason=end_reason)
+        self._announce_end(scan_id, state, end_reason)
         self._ended(scan_id)
+
+    def _announce_end(self, scan_id: str, state: str, end_reason: str) -> None:
+        """A scan's terminal state, to the telemetry stream and the 3D view."""
+        self.telemetry.publish_event("state", scan_id, state=state, end_reason=end_reason)
+        if self.view is not None:
+            self.view.end(scan_id, state, end_reason)
 
     def _ended(self, scan_id: str) -> None:
         if self.on_ended is not None:

@@ -217,6 +217,11 @@ class ClientScene:
             self.events.content = "**Safety events**\n" + "\n".join(lines) if lines else ""
 
 
+    def show_end(self, scan_id: str, state: str, end_reason: str | None) -> None:
+        """The scan is over: its final state, which no frame carries (frames stop at the retract)."""
+        self.status.content = f"**Scan** `{scan_id}` — {state}" + (f" ({end_reason})" if end_reason else "")
+
+
 def _chart_row(frame: ViewFrame) -> tuple[float, ...]:
     """t, F_z measured and desired, τ_x measured and predicted, τ_y measured and predicted."""
     tau, predicted = frame.wrench[3:5], frame.torque_predicted_nm[:2]
@@ -303,7 +308,9 @@ class LiveView:
         self._urdf = self._load_urdf()
         self.scenes: dict[int, ClientScene] = {}
         self.replays: OrderedDict[str, Replay] = OrderedDict()
-        self._subject: tuple[str, dict] | None = None  # the running scan's id and body meshes (world)
+        self._subject: tuple[str, dict] | None = None  # the latest scan's id and body meshes (world)
+        self._latest: ViewFrame | None = None  # its latest frame, for a client that connects later
+        self._ended: tuple[str, str, str | None] | None = None  # its id, final state and end reason, once over
         self._expected: str | None = None  # the replay the next client to connect shows (None: live)
         self._connected = threading.Event()
         self.server.on_client_connect(self._connect)
@@ -328,8 +335,12 @@ class LiveView:
             if replay is not None:
                 scene.replay(replay_id, replay.track)
                 scene.timeline.value = replay.t
-            elif self._subject is not None:
+            elif self._subject is not None:  # what the others see: the latest frame, or how the scan ended
                 scene.show_subject(*self._subject)
+                if self._latest is not None:
+                    scene.update(self._latest)
+                if self._ended is not None:
+                    scene.show_end(*self._ended)
             self.scenes[client.client_id] = scene
         self._connected.set()
 
@@ -380,7 +391,7 @@ class LiveView:
         """A new scan: the subject's body and the table (``Scene.body_meshes``), for every client
         that follows the live scan."""
         with self._lock:
-            self._subject = (scan_id, meshes)
+            self._subject, self._latest, self._ended = (scan_id, meshes), None, None
             for scene in self.scenes.values():
                 if scene.track is None:
                     scene.show_subject(*self._subject)
@@ -388,9 +399,20 @@ class LiveView:
     def update(self, frame: ViewFrame) -> None:
         """Every client's scene that follows the live scan; called from the scan manager's thread."""
         with self._lock:
+            self._latest = frame
             for scene in self.scenes.values():
                 if scene.track is None and not scene.frozen.value:
                     scene.update(frame)
+
+    def end(self, scan_id: str, state: str, end_reason: str | None) -> None:
+        """Scan ``scan_id`` ended (or was cancelled; shown only if it is the scan on view)."""
+        with self._lock:
+            if self._subject is None or self._subject[0] != scan_id:
+                return
+            self._ended = (scan_id, state, end_reason)
+            for scene in self.scenes.values():
+                if scene.track is None:
+                    scene.show_end(*self._ended)
 
     def close(self) -> None:
         self.server.stop()

@@ -83,7 +83,7 @@ def test_abort_mid_scan_retracts_at_the_next_control_step(server, clinician):
     scan = start(clinician).json()
     wait_for(clinician, scan["id"], scanning, what="scanned")
     response = clinician.post(f"/scans/{scan['id']}/abort")
-    assert response.status_code == 202 and response.json()["state"] in ("running", "retracting")
+    assert response.status_code == 202 and response.json()["state"] == "retracting"  # what the abort does now
     retracting = wait_for(clinician, scan["id"], lambda s: s["state"] != "running", what="left running")
     assert retracting["state"] == "retracting", retracting
     done = wait_terminal(clinician, scan["id"])
@@ -102,6 +102,17 @@ def test_abort_mid_scan_retracts_at_the_next_control_step(server, clinician):
     assert episode["trace/true_fz_n"][-1] == 0.0
     again = clinician.post(f"/scans/{scan['id']}/abort")
     assert again.status_code == 409 and again.json()["errors"][0]["field"] == "scan_id"
+
+
+def test_the_database_and_recordings_are_the_servers_users_alone(server, clinician):
+    """Issue 29, item 10: nothing under the data folder is readable by another user."""
+    scan = start(clinician, {**EXPERT, "options": {"max_duration_s": 1.0}}).json()
+    wait_terminal(clinician, scan["id"])
+    assert server.data.stat().st_mode & 0o777 == 0o700
+    paths = [server.data / "console.db", *(server.data / "recordings").rglob("*")]
+    assert len(paths) > 5
+    loose = [str(p) for p in paths if p.stat().st_mode & 0o077]
+    assert loose == [], loose[:5]
 
 
 def test_abort_of_a_queued_scan_cancels_it_without_motion(server, clinician):

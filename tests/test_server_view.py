@@ -187,6 +187,30 @@ def test_each_client_has_its_own_scene_and_a_frozen_one_stops_following():
         view.close()
 
 
+def test_a_viewer_that_connects_late_sees_the_scan_as_it_is_and_how_it_ended():
+    """Issue 29, item 10: a new viewer saw a running scan as "starting" until the next frame, and
+    an aborted one as "retracting" for good (frames stop at the retract)."""
+    view = LiveView()
+    try:
+        meshes = {"table": (np.zeros((3, 3)), np.array([[0, 1, 2]]))}
+        view.show_subject("scan-1", meshes)
+        view.update(_frame(3))
+        with _viser_client(view):
+            _until(lambda: len(view.scenes) == 1)
+            (late,) = view.scenes.values()
+            assert "starting" not in late.status.content and "t = " in late.status.content, late.status.content
+            view.end("another-scan", "aborted", "abort_request")  # a cancelled queued scan: not the one on view
+            assert "aborted" not in late.status.content
+            view.end("scan-1", "aborted", "abort_request")
+            assert late.status.content.endswith("aborted (abort_request)")
+        with _viser_client(view):  # a viewer that comes after the end sees the end
+            _until(lambda: len(view.scenes) == 1)
+            (after,) = view.scenes.values()
+            assert after.status.content.endswith("aborted (abort_request)"), after.status.content
+    finally:
+        view.close()
+
+
 def test_a_client_gets_a_scene_cheap_to_draw_in_software():
     """Decision 49: no shadows, no environment map (its prefiltering held a software-WebGL page
     for seconds), and the image plane one node whose image is replaced, not a node per frame."""

@@ -58,7 +58,7 @@ async function loadPage() {
       row.append(cell);
     }
     const cell = document.createElement("td");
-    if (["succeeded", "aborted", "failed"].includes(scan.state)) {
+    if (["succeeded", "aborted", "failed"].includes(scan.state) && scan.started_at) { // a cancelled scan recorded nothing
       const link = document.createElement("a");
       link.href = `#/replays/${encodeURIComponent(scan.id)}`;
       link.textContent = t("replays.open");
