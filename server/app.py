@@ -895,7 +895,7 @@ def _view_routes(api: FastAPI) -> None:
             raise Problem(404, f"no 3D-view file {path[:64]!r}", "path")
         media = upstream.headers.get("content-type", "application/octet-stream")
         return Response(upstream.content, status_code=upstream.status_code, media_type=media,
-                        headers={"Cache-Control": "no-store"})  # fmt: skip
+                        headers={"Cache-Control": "no-store", "Content-Security-Policy": VIEW_POLICY})  # fmt: skip
 
     @api.post(PREFIX + "/view/replays", tags=["view"], status_code=201, **access(*WATCHERS),
               responses={404: {"description": "no such scan, or no recording"},
@@ -1021,6 +1021,14 @@ WEB_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; chars
 # frames only the 3D view (same origin); nothing inline.
 CONSOLE_POLICY = ("default-src 'self'; img-src 'self' data: blob:; media-src 'self' blob:; frame-src 'self'; "
                   "connect-src 'self'; object-src 'none'; base-uri 'none'; frame-ancestors 'none'")  # fmt: skip
+
+# Viser's page is one inline, compressed script that it decodes and evaluates, so its policy must
+# allow inline script and eval; it still may talk only to this origin (its websocket included),
+# load nothing from elsewhere, and be framed only by the console.
+VIEW_POLICY = ("default-src 'self'; script-src 'self' 'unsafe-inline' 'unsafe-eval' 'wasm-unsafe-eval' blob:; "
+               "style-src 'self' 'unsafe-inline'; img-src 'self' data: blob:; font-src 'self' data:; "
+               "worker-src 'self' blob:; connect-src 'self' blob: data:; object-src 'none'; base-uri 'none'; "
+               "form-action 'none'; frame-ancestors 'self'")  # fmt: skip
 
 
 def _console_routes(app: FastAPI) -> None:

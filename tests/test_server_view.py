@@ -40,9 +40,11 @@ def test_a_local_client_without_the_consoles_secret_cannot_open_visers_transport
     with pytest.raises(InvalidStatus) as refused:
         connect(f"ws://127.0.0.1:{ports[0]}", subprotocols=[f"viser-v{viser.__version__}"], open_timeout=10)
     assert refused.value.response.status_code == 403
-    with server.client("clinician") as client:  # the proxy still opens it
+    with server.client("clinician") as client:  # the proxy still opens it, under a policy of its own
         proxied = client.get("/view/")
     assert proxied.status_code == 200 and "Viser" in proxied.text
+    policy = proxied.headers["content-security-policy"]
+    assert "connect-src 'self'" in policy and "frame-ancestors 'self'" in policy and "object-src 'none'" in policy
     assert str(ports[0]) not in server.log.read_text()  # nor is the port in the log
 
 
