@@ -284,7 +284,12 @@ def test_safety_events_are_listed_and_announced_to_screen_readers(chromium, serv
             "max_duration_s": 30.0, "faults": {"at_s": 2.0, "sensor": "wrench_nan"}}}).json()  # fmt: skip
         expect(page.locator("#events li", has_text="sensor_fault").first).to_be_visible(timeout=TIMEOUT_MS)
         wait_terminal(client, scan["id"])
-    assert any("sensor_fault" in text for text in page.evaluate("() => window.announced"))
+    # The fault holds first (listed as a hold, summed up politely), then retracts (announced at once).
+    expect(page.locator('#events li[data-severity="caution"]', has_text="sensor_fault").first).to_be_visible()
+    expect(page.locator('#events li[data-severity="serious"]', has_text="sensor_fault").first).to_be_visible()
+    announced = page.evaluate("() => window.announced")
+    assert any("sensor_fault" in text for text in announced) and all("retract" in text for text in announced if text)
+    expect(page.locator("#safety-status")).to_contain_text("safety hold(s)", timeout=TIMEOUT_MS)
     page.close()
 
 

@@ -10,6 +10,7 @@ const CHART_SECONDS = 10;
 const STALE_AFTER_MS = 1500;
 const HEARTBEAT_MS = 2000;
 const ROBOT_POLL_MS = 1000; // how often the page asks what the robot does (GET /robot)
+const HOLDS_SUMMARY_S = 5; // holds are summed up politely at most this often; a retract is announced at once
 const HEARTBEAT_TIMEOUT_S = 10; // the server aborts a scan whose page stops sending heartbeats
 const SUBJECT_FIELDS = [
   ["id", "text"], ["sex", "select"], ["age_years", "number"], ["bmi", "number"], ["neck_length_m", "number"],
@@ -231,12 +232,30 @@ export class ScanScreen {
       }
     } else if (event.kind === "safety" && event.scan_id === this.active?.id) {
       const e = event.event;
-      const text = t("scan.event", { t: Number(e.t).toFixed(2), kind: e.kind, response: e.response });
+      const severity = e.response === "retract" ? "serious" : "caution";
+      const text = t("scan.event", { severity: t(`severity.${severity}`), t: Number(e.t).toFixed(2), kind: e.kind,
+                                     response: e.response });
       const item = document.createElement("li");
       item.textContent = text;
+      item.dataset.severity = severity;
       $("events").append(item);
-      $("safety-announcer").textContent = text; // read out by screen readers at once
+      if (severity === "serious") $("safety-announcer").textContent = text; // read out by screen readers at once
+      else this.summariseHold(e.kind);
     }
+  }
+
+  /** Holds (a lag, a dry stream, a refused chunk) can come many a second: screen readers hear a
+   * polite count at most every HOLDS_SUMMARY_S, not each one assertively. */
+  summariseHold(kind) {
+    this.holds = this.holds || { count: 0, kind: null, timer: null };
+    this.holds.count += 1;
+    this.holds.kind = kind;
+    if (this.holds.timer) return;
+    this.holds.timer = setTimeout(() => {
+      $("safety-status").textContent = t("scan.holds", { count: this.holds.count, seconds: HOLDS_SUMMARY_S,
+                                                         kind: this.holds.kind });
+      this.holds = { count: 0, kind: null, timer: null };
+    }, HOLDS_SUMMARY_S * 1000);
   }
 
   onFrame(frame) {
