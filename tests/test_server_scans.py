@@ -9,6 +9,7 @@ import random
 import signal
 import subprocess
 import sys
+import threading
 import time
 from datetime import datetime
 from pathlib import Path
@@ -332,13 +333,27 @@ def test_sigkill_at_random_moments_leaves_interrupted_readable_scans(tmp_path, d
 
 
 def test_a_scan_that_asks_for_heartbeats_retracts_without_them(server, clinician):
-    options = {"heartbeat_timeout_s": 0.5, "max_duration_s": 6.0}
+    # Kept alive: heartbeats every 0.1 s from a thread of their own, against a 3 s timeout, so a
+    # loaded machine that stalls this process for a second (CI did) still keeps the scan alive;
+    # 20 s of scan take far longer than 3 s of wall time, so without them it would have ended.
+    options = {"heartbeat_timeout_s": 3.0, "max_duration_s": 20.0}
     kept = start(clinician, {**EXPERT, "options": options}).json()
-    while (scan := clinician.get(f"/scans/{kept['id']}").json())["state"] in ("queued", "running", "retracting"):
-        if scan["state"] == "running":
-            assert clinician.post(f"/scans/{kept['id']}/heartbeat").status_code == 204
-        time.sleep(0.1)
-    assert scan["end_reason"] == "did_not_stop", scan  # ran its 6 s: the heartbeats kept it alive
+    answers: list[int] = []
+    done = threading.Event()
+
+    def beat() -> None:
+        with server.client("clinician") as beating:
+            while not done.wait(0.1):
+                answers.append(beating.post(f"/scans/{kept['id']}/heartbeat").status_code)
+
+    beater = threading.Thread(target=beat, daemon=True)
+    beater.start()
+    scan = wait_terminal(clinician, kept["id"])
+    done.set()
+    beater.join(10)
+    assert scan["end_reason"] == "did_not_stop", scan  # ran its 20 s: the heartbeats kept it alive
+    assert 204 in answers and set(answers) <= {204, 409}, set(answers)  # 409 before it ran and after it ended
+    options = {"heartbeat_timeout_s": 0.5, "max_duration_s": 6.0}
     with server.client("integration") as other:  # only the client that started it sends its heartbeats
         assert other.post(f"/scans/{kept['id']}/heartbeat").status_code == 403
     lost = start(clinician, {**EXPERT, "options": {**options, "faults": {"at_s": 2.0, "client": "silent"}}}).json()
