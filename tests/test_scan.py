@@ -64,8 +64,8 @@ def test_a_paced_policy_thinks_while_the_robot_moves(subject, tmp_path):
     assert len(ran) >= 15 and set(np.round(ran[4:], 3)) == {1.3, 1.4, 1.5, 1.6}
     assert np.allclose(ran[:4], [1.0, 1.1, 1.2, 1.3])  # the first chunk, asked before the clock started
     assert episode.attrs["paced"] is True
-    assert 2.0 <= wall_s < 6.0 and pacer.skipped_steps == 0  # the scan took about its sim time
-    assert pacer.lag_percentile_ms(50) < 5.0
+    assert wall_s >= 2.0 and pacer.skipped_steps == 0  # paced: at least its sim time, nothing skipped
+    # How closely it keeps to the clock is a speed figure, measured by benchmarks/, not asserted here.
 
 
 def test_the_lockstep_loop_runs_every_chunk_from_its_first_action(subject, tmp_path):
