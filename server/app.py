@@ -1009,8 +1009,12 @@ def _view_routes(api: FastAPI) -> None:
 def _doc_routes(api: FastAPI, app: FastAPI) -> None:
     @api.get(PREFIX + "/openapi.json", tags=["docs"], include_in_schema=False, **access(*ALL))
     def openapi() -> dict[str, Any]:
-        """The OpenAPI document (each operation's admitted roles under ``x-roles``)."""
-        return app.openapi()
+        """The OpenAPI document: each operation's admitted roles under ``x-roles``, its security
+        schemes and the problem documents it may answer (:func:`server.problems.document_errors`)."""
+        schema = app.openapi()  # built once and kept by FastAPI; completed once
+        if "securitySchemes" not in schema.get("components", {}):
+            problems.document_errors(schema, COOKIE)
+        return schema
 
 
 # ------------------------------------------------------------------------------ the web console

@@ -169,3 +169,77 @@ def install(app: FastAPI) -> None:
     async def _unexpected(request: Request, error: Exception):  # never expected: logged, answered as a problem
         log.exception("unhandled error on %s %s", request.method, request.url.path)
         return _one(500, f"internal error ({type(error).__name__})", "request", request)
+
+
+# The problem document as the OpenAPI document describes it (components.schemas.Problem).
+PROBLEM_SCHEMA = {
+    "type": "object",
+    "required": ["type", "title", "status", "detail", "errors"],
+    "properties": {
+        "type": {"type": "string", "description": "https://ultradp.invalid/problems/<status>"},
+        "title": {"type": "string", "description": "the status's phrase"},
+        "status": {"type": "integer"},
+        "detail": {"type": "string"},
+        "instance": {"type": "string", "description": "the request's path"},
+        "errors": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "required": ["field", "message"],
+                "properties": {
+                    "field": {
+                        "type": "string",
+                        "description": "body.<…>, query.<…>, path.<…>, header.<…>, or "
+                        "the state that refused it (robot, queue, scan_id, safety)",
+                    },  # fmt: skip
+                    "message": {"type": "string"},
+                },
+            },
+        },
+    },
+}
+FHIR_MEDIA_TYPE = "application/fhir+json"  # its errors are OperationOutcomes (server.fhir), not problems
+
+
+def document_errors(schema: dict, session_cookie: str) -> dict:
+    """The app's OpenAPI document with what its routes do on error written in: the bearer and
+    cookie security schemes, on every operation but the public ones; and the problem documents
+    every operation may answer (401 and 403 behind authentication, 404 for a path with an id,
+    413 for a body over 1 MiB, 422 for an invalid field, 503 while the database is down), each
+    as ``application/problem+json`` with the Problem schema, beside what a route declared."""
+    components = schema.setdefault("components", {})
+    components.setdefault("schemas", {})["Problem"] = PROBLEM_SCHEMA
+    for name in ("HTTPValidationError", "ValidationError"):  # FastAPI's own 422 shape, which the API never sends
+        components["schemas"].pop(name, None)
+    components["securitySchemes"] = {
+        "bearer": {"type": "http", "scheme": "bearer", "description": "a console token (docs/api.md, Tokens)"},
+        "session": {
+            "type": "apiKey",
+            "in": "cookie",
+            "name": session_cookie,
+            "description": "a browser session from POST /api/v1/session",
+        },  # fmt: skip
+    }
+    problem = {"application/problem+json": {"schema": {"$ref": "#/components/schemas/Problem"}}}
+    for path, item in schema.get("paths", {}).items():
+        for method, operation in item.items():
+            public = operation.get("x-roles") == ["public"]
+            operation["security"] = [] if public else [{"bearer": []}, {"session": []}]
+            responses = operation.setdefault("responses", {})
+            errors = {"503": "the database is down (Retry-After)"}
+            if not public:
+                errors |= {"401": "no, a malformed, unknown, revoked or expired credential",
+                           "403": "a role this route does not admit, or a foreign Origin"}  # fmt: skip
+            if "{" in path:
+                errors["404"] = "nothing has that id"
+            if method in ("post", "put") or operation.get("parameters"):
+                errors["422"] = "an invalid field, named in errors"
+            if method in ("post", "put"):
+                errors["413"] = "a body over 1 MiB"
+            for code, description in errors.items():
+                responses.setdefault(code, {"description": description})
+            for code, response in responses.items():
+                fhir = FHIR_MEDIA_TYPE in response.get("content", {})
+                if code[0] in "45" and not fhir:
+                    response["content"] = problem
+    return schema

@@ -216,7 +216,6 @@ class ClientScene:
             lines = [f"- {e['t']:.2f} s `{e['kind']}` → {e['response']}" for e in frame.events[-5:]]
             self.events.content = "**Safety events**\n" + "\n".join(lines) if lines else ""
 
-
     def show_end(self, scan_id: str, state: str, end_reason: str | None) -> None:
         """The scan is over: its final state, which no frame carries (frames stop at the retract)."""
         self.status.content = f"**Scan** `{scan_id}` — {state}" + (f" ({end_reason})" if end_reason else "")

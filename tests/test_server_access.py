@@ -3,6 +3,7 @@ table, on a live server, with every role and with bad credentials; no token in a
 
 from __future__ import annotations
 
+import json
 import re
 import subprocess
 import sys
@@ -145,6 +146,29 @@ def test_sessions_and_origins(server):
     assert bearer_foreign.status_code == 403
     bad_sign_in = httpx.post(f"{own}/api/v1/session", json={"token": "udp_nope"})
     assert bad_sign_in.status_code == 401 and bad_sign_in.json()["errors"][0]["field"] == "token"
+
+
+def test_the_api_document_says_how_to_authenticate_and_what_every_error_looks_like(server):
+    """Issue 29, item 9: bearer and cookie security schemes on every operation but the public
+    ones; every error an operation may answer documented as the problem document the server
+    sends (FHIR routes: their OperationOutcomes), never FastAPI's unused validation shape."""
+    with server.client("clinician") as client:
+        document = client.get("/openapi.json").json()
+    assert set(document["components"]["securitySchemes"]) == {"bearer", "session"}
+    assert document["components"]["securitySchemes"]["session"]["name"] == COOKIE
+    assert "HTTPValidationError" not in json.dumps(document)
+    for path, item in document["paths"].items():
+        for method, operation in item.items():
+            public = operation["x-roles"] == ["public"]
+            assert operation["security"] == ([] if public else [{"bearer": []}, {"session": []}]), (method, path)
+            codes = set(operation["responses"])
+            assert public or {"401", "403"} <= codes, (method, path, codes)
+            for code, response in operation["responses"].items():
+                if code[0] in "45":
+                    assert set(response["content"]) & {"application/problem+json", "application/fhir+json"}, \
+                        (method, path, code)  # fmt: skip
+    refused = httpx.get(f"{server.url}/api/v1/scans")
+    assert refused.status_code == 401 and refused.headers["content-type"] == "application/problem+json"
 
 
 def test_a_browser_session_ends_on_the_server_when_idle_and_at_its_lifetime(tmp_path):
