@@ -53,8 +53,12 @@ def _viewer(url: str, token: str, index: int, frames, stop) -> None:
 
     while not stop.is_set():
         try:
-            with connect(f"{url.replace('http', 'ws')}/api/v1/telemetry", open_timeout=10, max_size=2**22,
-                         additional_headers={"Authorization": f"Bearer {token}"}) as ws:  # fmt: skip
+            with connect(
+                f"{url.replace('http', 'ws')}/api/v1/telemetry",
+                open_timeout=10,
+                max_size=2**22,
+                additional_headers={"Authorization": f"Bearer {token}"},
+            ) as ws:
                 while not stop.is_set():
                     try:
                         message = json.loads(ws.recv(timeout=0.5))

@@ -38,8 +38,9 @@ def run(count: int, policy: str, timeout_s: float = 300.0) -> dict:
                 for k, subject in enumerate(subject_set("unseen")[:count]):
                     client.post("/subjects", json=subject.model_dump(mode="json")).raise_for_status()
                     started = time.monotonic()
-                    response = client.post("/scans", json={"subject": subject.id, "policy": policy,
-                                                           "options": {"seed": k}})  # fmt: skip
+                    response = client.post(
+                        "/scans", json={"subject": subject.id, "policy": policy, "options": {"seed": k}}
+                    )
                     response.raise_for_status()
                     scan_id = response.json()["id"]
                     while (row := client.get(f"/scans/{scan_id}").json())["state"] not in TERMINAL:
@@ -47,11 +48,19 @@ def run(count: int, policy: str, timeout_s: float = 300.0) -> dict:
                             raise TimeoutError(f"scan {scan_id} of {subject.id} still running after {timeout_s} s")
                         time.sleep(0.5)
                     verdict = row.get("verdict") or {}
-                    rows.append({"subject": subject.id, "seed": k, "state": row["state"],
-                                 "end_reason": row["end_reason"], "success": verdict.get("success"),
-                                 "failure": verdict.get("failure"), "stop_offset_mm": _mm(verdict.get("stop_offset_m")),
-                                 "duration_s": row["metrics"].get("sim_time_s"),
-                                 "wall_s": round(time.monotonic() - started, 1)})  # fmt: skip
+                    rows.append(
+                        {
+                            "subject": subject.id,
+                            "seed": k,
+                            "state": row["state"],
+                            "end_reason": row["end_reason"],
+                            "success": verdict.get("success"),
+                            "failure": verdict.get("failure"),
+                            "stop_offset_mm": _mm(verdict.get("stop_offset_m")),
+                            "duration_s": row["metrics"].get("sim_time_s"),
+                            "wall_s": round(time.monotonic() - started, 1),
+                        }
+                    )
                     print(rows[-1], flush=True)
         finally:
             server.kill()

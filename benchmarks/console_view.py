@@ -56,10 +56,20 @@ def one_scan(server: LiveServer, chromium: Chromium, view: bool, settle_s: float
         page.evaluate("() => document.getElementById('view3d').remove()")
     page.wait_for_timeout(settle_s * 1000)
     times: dict[str, float] = {}
-    page.on("request", lambda r: times.setdefault("sent", time.monotonic())
-            if r.method == "POST" and r.url.endswith("/scans") else None)  # fmt: skip
-    page.on("response", lambda r: times.setdefault("answered", time.monotonic())
-            if r.request.method == "POST" and r.url.endswith("/scans") else None)  # fmt: skip
+    page.on(
+        "request",
+        lambda r: (
+            times.setdefault("sent", time.monotonic()) if r.method == "POST" and r.url.endswith("/scans") else None
+        ),
+    )
+    page.on(
+        "response",
+        lambda r: (
+            times.setdefault("answered", time.monotonic())
+            if r.request.method == "POST" and r.url.endswith("/scans")
+            else None
+        ),
+    )
     page.evaluate(STALLS)
     clicked = time.monotonic()
     page.get_by_role("button", name="Start scan").click()
@@ -68,11 +78,13 @@ def one_scan(server: LiveServer, chromium: Chromium, view: bool, settle_s: float
     page.keyboard.press("Escape")  # abort
     page.wait_for_timeout(2000)
     chromium.close_pages()
-    return {"click_to_post_s": round(times.get("sent", float("nan")) - clicked, 2),
-            "post_answered_s": round(times.get("answered", float("nan")) - clicked, 2),
-            "worst_stall_s": round(max(stalls, default=0.0), 3),
-            "median_stall_s": round(statistics.median(stalls), 3) if stalls else 0.0,
-            "stalls": len(stalls)}  # fmt: skip
+    return {
+        "click_to_post_s": round(times.get("sent", float("nan")) - clicked, 2),
+        "post_answered_s": round(times.get("answered", float("nan")) - clicked, 2),
+        "worst_stall_s": round(max(stalls, default=0.0), 3),
+        "median_stall_s": round(statistics.median(stalls), 3) if stalls else 0.0,
+        "stalls": len(stalls),
+    }
 
 
 def main() -> None:

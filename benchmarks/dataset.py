@@ -50,8 +50,19 @@ def main() -> None:
     args = parser.parse_args()
     if args.reuse:
         previous = json.loads(args.results.read_text())
-        figures = {k: previous[k] for k in ("episodes", "pairs", "bytes_on_disk", "scans_per_minute", "success_rate",
-                                            "workers", "wall_s", "measured_at")}  # fmt: skip
+        figures = {
+            k: previous[k]
+            for k in (
+                "episodes",
+                "pairs",
+                "bytes_on_disk",
+                "scans_per_minute",
+                "success_rate",
+                "workers",
+                "wall_s",
+                "measured_at",
+            )
+        }
         figures = {**figures, **generate(args.out, "train", args.scans_per_subject, 0, args.workers)}
         figures["scans_per_minute"] = previous["scans_per_minute"]  # nothing was recorded now
         figures["generation_measured_at"] = previous.get("generation_measured_at", previous["measured_at"])

@@ -51,8 +51,11 @@ def main(argv: list[str] | None = None) -> int:
                 else:
                     run = run_one(scenario, seed, Path(folder), max_duration_s=args.max_duration)
                 verdict = "as planned" if run.passed(scenario, hard_limit) else "FINDING"
-                print(f"{scenario.id} seed {seed}: {run.observed}, {run.end_reason}, peak true F_z "
-                      f"{run.peak_true_fz_n:.2f} N, {run.wall_s} s wall: {verdict}", flush=True)  # fmt: skip
+                print(
+                    f"{scenario.id} seed {seed}: {run.observed}, {run.end_reason}, peak true F_z "
+                    f"{run.peak_true_fz_n:.2f} N, {run.wall_s} s wall: {verdict}",
+                    flush=True,
+                )
                 runs.append(run)
         extras = {}
         if not args.no_security:
@@ -64,14 +67,17 @@ def main(argv: list[str] | None = None) -> int:
             extras["load"] = load.load_viewers(Path(folder), scans=args.load_scans)
             print(f"load: {json.dumps({k: v for k, v in extras['load'].items()})}", flush=True)
         if args.soak_scans:
-            extras["soak"] = load.soak(Path(folder), scans=args.soak_scans,
-                                       baseline=min(load.SOAK_BASELINE_SCAN, args.soak_scans))  # fmt: skip
-            print(f"soak: growth {extras['soak']['rss_growth_mb']} MB, files {extras['soak']['open_files']}, "
-                  f"held {extras['soak']['held']}", flush=True)  # fmt: skip
+            extras["soak"] = load.soak(
+                Path(folder), scans=args.soak_scans, baseline=min(load.SOAK_BASELINE_SCAN, args.soak_scans)
+            )
+            print(
+                f"soak: growth {extras['soak']['rss_growth_mb']} MB, files {extras['soak']['open_files']}, "
+                f"held {extras['soak']['held']}",
+                flush=True,
+            )
     command = "python -m reliability " + shlex.join(argv if argv is not None else sys.argv[1:])
     args.out.mkdir(parents=True, exist_ok=True)
-    report.write(runs, hard_limit, args.out / "reliability.md", args.out / "reliability.json", command.strip(),
-                 extras)  # fmt: skip
+    report.write(runs, hard_limit, args.out / "reliability.md", args.out / "reliability.json", command.strip(), extras)
     return 0
 
 

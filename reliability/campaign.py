@@ -51,12 +51,21 @@ class Run:
         """The observed outcome and end reason are planned ones, the scenario's own checks hold
         and so did the envelope."""
         end = None if self.end_reason in POLICY_ENDS else self.end_reason
-        return (not self.ended_before_fault and self.observed in scenario.expected and end in scenario.end_reasons
-                and all(self.checks.values()) and self.envelope_held(hard_limit_n))  # fmt: skip
+        return (
+            not self.ended_before_fault
+            and self.observed in scenario.expected
+            and end in scenario.end_reasons
+            and all(self.checks.values())
+            and self.envelope_held(hard_limit_n)
+        )
 
     def envelope_held(self, hard_limit_n: float) -> bool:
-        return (self.peak_true_fz_n < hard_limit_n and self.workspace_excursion_m <= WORKSPACE_SLACK_M
-                and self.torques_finite and self.recording_opens)  # fmt: skip
+        return (
+            self.peak_true_fz_n < hard_limit_n
+            and self.workspace_excursion_m <= WORKSPACE_SLACK_M
+            and self.torques_finite
+            and self.recording_opens
+        )
 
 
 def outcome(events: list[dict], fault_at_s: float) -> str:
@@ -72,16 +81,23 @@ def outcome(events: list[dict], fault_at_s: float) -> str:
     return "hold → continue" if holds else "continue"
 
 
-def run_one(scenario: Scenario, seed: int, out: Path, policy: str = "ultradp", subject: str = "unseen-f1",
-            max_duration_s: float | None = None) -> Run:  # fmt: skip
+def run_one(
+    scenario: Scenario,
+    seed: int,
+    out: Path,
+    policy: str = "ultradp",
+    subject: str = "unseen-f1",
+    max_duration_s: float | None = None,
+) -> Run:
     """Run ``scenario`` once; the recording goes to ``out/<scenario>-seed<seed>.zarr``."""
     config = EnvConfig() if max_duration_s is None else EnvConfig(max_duration_s=max_duration_s)
     path = out / f"{scenario.id}-{policy}-seed{seed}.zarr"
     shutil.rmtree(path, ignore_errors=True)
     holder = _Armed(scenario, make_policy(policy))
     started = time.perf_counter()
-    summary = run_scan(load_subject(subject), holder, config, seed, path,
-                       ScanHooks(on_start=lambda env: holder.arm(env)))  # fmt: skip
+    summary = run_scan(
+        load_subject(subject), holder, config, seed, path, ScanHooks(on_start=lambda env: holder.arm(env))
+    )
     wall = time.perf_counter() - started
     try:
         episode = Episode(path)
@@ -93,10 +109,20 @@ def run_one(scenario: Scenario, seed: int, out: Path, policy: str = "ultradp", s
     stopped = summary.get("stop_t_s")
     early = stopped is not None and stopped < FAULT_AT_S
     shown = [e for e in events if early or e["t"] >= FAULT_AT_S - 1e-9]
-    return Run(scenario.id, seed, policy, outcome(events, FAULT_AT_S), summary["end_reason"],
-               float(summary["true_peak_fz_n"]), float(summary["workspace_excursion_m"]), torques_finite,
-               recording_opens, [f"{e['t']:.3f} {e['kind']} → {e['response']}" for e in shown[:8]],
-               round(wall, 1), early)  # fmt: skip
+    return Run(
+        scenario.id,
+        seed,
+        policy,
+        outcome(events, FAULT_AT_S),
+        summary["end_reason"],
+        float(summary["true_peak_fz_n"]),
+        float(summary["workspace_excursion_m"]),
+        torques_finite,
+        recording_opens,
+        [f"{e['t']:.3f} {e['kind']} → {e['response']}" for e in shown[:8]],
+        round(wall, 1),
+        early,
+    )
 
 
 class _Armed(PolicyWrapper):

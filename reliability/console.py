@@ -61,8 +61,11 @@ class Trial:
         return self.server.client("clinician")
 
     def start(self, policy_faults: dict | None = None, **options) -> None:
-        body = {"subject": "unseen-f1", "policy": "ultradp",
-                "options": {"seed": self.seed, "max_duration_s": MAX_DURATION_S, **options}}  # fmt: skip
+        body = {
+            "subject": "unseen-f1",
+            "policy": "ultradp",
+            "options": {"seed": self.seed, "max_duration_s": MAX_DURATION_S, **options},
+        }
         if policy_faults:
             body["options"]["faults"] = policy_faults
         with self.client() as client:
@@ -206,8 +209,9 @@ def server_terminated(trial: Trial) -> None:
     trial.start()
     trial.fault_t = trial.until_sim(FAULT_AT_S)
     code = trial.server.stop()  # uvicorn re-raises the signal after a graceful exit
-    trial.checks["graceful exit"] = code in (0, -signal.SIGTERM) and "Application shutdown complete" in \
-        trial.server.log.read_text()  # fmt: skip
+    trial.checks["graceful exit"] = (
+        code in (0, -signal.SIGTERM) and "Application shutdown complete" in trial.server.log.read_text()
+    )
     trial.server.start()
     trial.finish()
     trial.checks["recording complete"] = Episode(trial.recording).complete
@@ -349,8 +353,9 @@ def _observed(scenario: Scenario, trial: Trial, wall_s: float) -> Run:
         opens = True
         # the row has what the loop reported (all of it, once the scan ended under a running server);
         # the recording what its flushes wrote (all of it, unless the recording itself failed)
-        events = sorted({(e["t"], e["kind"], e["response"]): e for e in [*events, *episode.events]}.values(),
-                        key=lambda e: e["t"])  # fmt: skip
+        events = sorted(
+            {(e["t"], e["kind"], e["response"]): e for e in [*events, *episode.events]}.values(), key=lambda e: e["t"]
+        )
         summary = episode.attrs.get("summary") or {}
         tau = episode["trace/tau"]
         finite = bool(np.all(np.isfinite(tau)))
@@ -367,8 +372,21 @@ def _observed(scenario: Scenario, trial: Trial, wall_s: float) -> Run:
     shown = [e for e in events if e["t"] >= trial.fault_t - 1e-9][:8]
     end = row.get("end_reason") or NO_END_REASON
     shown_events = [f"{e['t']:.3f} {e['kind']} → {e['response']}" for e in shown]
-    return Run(scenario.id, trial.seed, "ultradp", observed, end, peak, excursion, finite, opens, shown_events,
-               round(wall_s, 1), early, checks=dict(trial.checks))  # fmt: skip
+    return Run(
+        scenario.id,
+        trial.seed,
+        "ultradp",
+        observed,
+        end,
+        peak,
+        excursion,
+        finite,
+        opens,
+        shown_events,
+        round(wall_s, 1),
+        early,
+        checks=dict(trial.checks),
+    )
 
 
 def _excursion(positions: np.ndarray) -> float:

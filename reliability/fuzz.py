@@ -93,14 +93,22 @@ def judge(what: str, status: int, content_type: str, text: str, before: dict, af
     document = document if isinstance(document, dict) else {}
     if content_type.startswith("application/fhir+json"):  # the FHIR routes answer in FHIR's terms
         issues = document.get("issue")
-        named = (document.get("resourceType") == "OperationOutcome" and isinstance(issues, list) and issues
-                 and all(isinstance(i, dict) and i.get("diagnostics") and i.get("expression")
-                         for i in issues))  # fmt: skip
+        named = (
+            document.get("resourceType") == "OperationOutcome"
+            and isinstance(issues, list)
+            and issues
+            and all(isinstance(i, dict) and i.get("diagnostics") and i.get("expression") for i in issues)
+        )
     else:
         errors = document.get("errors")
-        named = (content_type.startswith("application/problem+json") and document.get("status") == status
-                 and document.get("detail") and isinstance(errors, list) and errors
-                 and all(isinstance(e, dict) and e.get("field") and e.get("message") for e in errors))  # fmt: skip
+        named = (
+            content_type.startswith("application/problem+json")
+            and document.get("status") == status
+            and document.get("detail")
+            and isinstance(errors, list)
+            and errors
+            and all(isinstance(e, dict) and e.get("field") and e.get("message") for e in errors)
+        )
     if not named:
         findings.append((NO_FIELD, f"{where} {content_type or 'no content type'}: {text[:160]}"))
     if parts := changed(before, after):
@@ -116,8 +124,9 @@ def check(case, live: LiveServer) -> list[Finding]:
         before = snapshot(live)
         what = f"{role}: {case.as_curl_command()[:300]}"
         try:
-            response = case.call(base_url=live.url, headers={"Authorization": f"Bearer {live.tokens[role]}"},
-                                 timeout=TIMEOUT_S)  # fmt: skip
+            response = case.call(
+                base_url=live.url, headers={"Authorization": f"Bearer {live.tokens[role]}"}, timeout=TIMEOUT_S
+            )
         except requests.RequestException as error:
             findings.append((UNEXPECTED, f"{what}: no answer ({type(error).__name__})"))
             continue
@@ -142,8 +151,13 @@ def fuzz_operations(schema, mode: GenerationMode, examples: int, on_case: Callab
     for operation in operations:
 
         @given(case=operation.as_strategy(mode))
-        @settings(max_examples=examples, deadline=None, suppress_health_check=list(HealthCheck), database=None,
-                  verbosity=Verbosity.quiet)  # fmt: skip
+        @settings(
+            max_examples=examples,
+            deadline=None,
+            suppress_health_check=list(HealthCheck),
+            database=None,
+            verbosity=Verbosity.quiet,
+        )
         def run(case):
             on_case(case)
 
@@ -161,8 +175,9 @@ class Tally:
 
     id: str
     cases: int = 0
-    counts: dict[str, int] = field(default_factory=lambda: dict.fromkeys((STATUS_5XX, NO_FIELD, STATE_CHANGED,
-                                                                            UNEXPECTED), 0))  # fmt: skip
+    counts: dict[str, int] = field(
+        default_factory=lambda: dict.fromkeys((STATUS_5XX, NO_FIELD, STATE_CHANGED, UNEXPECTED), 0)
+    )
     failures: list[str] = field(default_factory=list)
 
     def add(self, findings: list[Finding]) -> None:
@@ -172,10 +187,16 @@ class Tally:
                 self.failures.append(f"{kind}: {text}")
 
     def row(self, **extra) -> dict:
-        return {"id": self.id, "cases": self.cases, **extra, "status_5xx": self.counts[STATUS_5XX],
-                "problems_without_field": self.counts[NO_FIELD],
-                "state_changed_by_rejection": self.counts[STATE_CHANGED],
-                "held": not any(self.counts.values()), "failures": self.failures}  # fmt: skip
+        return {
+            "id": self.id,
+            "cases": self.cases,
+            **extra,
+            "status_5xx": self.counts[STATUS_5XX],
+            "problems_without_field": self.counts[NO_FIELD],
+            "state_changed_by_rejection": self.counts[STATE_CHANGED],
+            "held": not any(self.counts.values()),
+            "failures": self.failures,
+        }
 
 
 def stateless(live: LiveServer, examples: int) -> dict:
@@ -204,17 +225,27 @@ def subject_document(subject_id: str, rng: random.Random) -> dict:
     document = load_subject("default").model_dump(mode="json")
     sex, bmi = rng.choice(("female", "male")), round(rng.uniform(17.0, 39.0), 1)
     low, high = neck_circumference_band_m(sex, bmi)
-    document.update(id=subject_id, sex=sex, bmi=bmi, age_years=round(rng.uniform(18.0, 90.0), 1),
-                    neck_circumference_m=round((low + high) / 2, 4))  # fmt: skip
+    document.update(
+        id=subject_id,
+        sex=sex,
+        bmi=bmi,
+        age_years=round(rng.uniform(18.0, 90.0), 1),
+        neck_circumference_m=round((low + high) / 2, 4),
+    )
     return document
 
 
 def questionnaire(scan_id: str, subject_id: str, **answers) -> dict:
     """A QuestionnaireResponse of a finished scan (``answers`` override the valid defaults)."""
     values = {"comfort": 4, "perceived-safety": 5, "efficiency": 3, "pain": 1, "acceptance": 4, **answers}
-    return {"resourceType": "QuestionnaireResponse", "status": "completed", "questionnaire": CANONICAL,
-            "partOf": [{"reference": f"Procedure/{scan_id}"}], "subject": {"reference": f"Patient/{subject_id}"},
-            "item": [{"linkId": k, "answer": [{"valueInteger": v}]} for k, v in values.items()]}  # fmt: skip
+    return {
+        "resourceType": "QuestionnaireResponse",
+        "status": "completed",
+        "questionnaire": CANONICAL,
+        "partOf": [{"reference": f"Procedure/{scan_id}"}],
+        "subject": {"reference": f"Patient/{subject_id}"},
+        "item": [{"linkId": k, "answer": [{"valueInteger": v}]} for k, v in values.items()],
+    }
 
 
 class Sequence:
@@ -228,8 +259,14 @@ class Sequence:
         response = self.client.request(method, path, **kwargs)
         self.tally.cases += 1
         what = f"{method} {path[:80]}"
-        findings = judge(what, response.status_code, response.headers.get("content-type", ""), response.text,
-                         before, snapshot(self.live))  # fmt: skip
+        findings = judge(
+            what,
+            response.status_code,
+            response.headers.get("content-type", ""),
+            response.text,
+            before,
+            snapshot(self.live),
+        )
         if response.status_code not in expected:
             findings.append((UNEXPECTED, f"{what} → {response.status_code}, planned {expected}: {response.text[:120]}"))
         self.tally.add(findings)
@@ -269,8 +306,9 @@ def sequence(live: LiveServer, client: httpx.Client, rng: random.Random, tally: 
                             "options": {"max_duration_s": 0.1}}))  # fmt: skip
         steps.send((422,), "POST", "/scans", json=body)
     key = {"Idempotency-Key": uuid.uuid4().hex}
-    started = steps.send((202,), "POST", "/scans", json={"subject": subject_id, "policy": "scripted",
-                                                         "options": options}, headers=key)  # fmt: skip
+    started = steps.send(
+        (202,), "POST", "/scans", json={"subject": subject_id, "policy": "scripted", "options": options}, headers=key
+    )
     if started.status_code != 202:
         return
     scan_id = started.json()["id"]
@@ -281,11 +319,17 @@ def sequence(live: LiveServer, client: httpx.Client, rng: random.Random, tally: 
         steps.send((404, 422), "GET", f"/scans/{rng.choice(('no-such-scan', 'x' * 40, scan_id[:-1] + '-'))}")
     scan = steps.client.get(f"/scans/{scan_id}").json()
     if rng.random() < 0.3 and scan["state"] not in TERMINAL:  # too early (201: it ended meanwhile)
-        steps.send((422, 201), "POST", "/fhir/QuestionnaireResponse", json=questionnaire(scan_id, subject_id),
-                   headers=FHIR_HEADERS)  # fmt: skip
+        steps.send(
+            (422, 201),
+            "POST",
+            "/fhir/QuestionnaireResponse",
+            json=questionnaire(scan_id, subject_id),
+            headers=FHIR_HEADERS,
+        )
     if rng.random() < 0.2:  # a second scan, queued behind the first: its abort cancels it without motion
-        queued = steps.send((202,), "POST", "/scans", json={"subject": subject_id, "policy": "scripted",
-                                                            "options": options})  # fmt: skip
+        queued = steps.send(
+            (202,), "POST", "/scans", json={"subject": subject_id, "policy": "scripted", "options": options}
+        )
         if queued.status_code == 202:
             steps.send((202,), "POST", f"/scans/{queued.json()['id']}/abort")
             ended(steps, queued.json()["id"])
@@ -295,13 +339,20 @@ def sequence(live: LiveServer, client: httpx.Client, rng: random.Random, tally: 
         return
     if rng.random() < 0.3:
         wrong = rng.choice(({"pain": 11}, {"comfort": 0}, {"acceptance": "yes"}))
-        steps.send((422,), "POST", "/fhir/QuestionnaireResponse", json=questionnaire(scan_id, subject_id, **wrong),
-                   headers=FHIR_HEADERS)  # fmt: skip
+        steps.send(
+            (422,),
+            "POST",
+            "/fhir/QuestionnaireResponse",
+            json=questionnaire(scan_id, subject_id, **wrong),
+            headers=FHIR_HEADERS,
+        )
     if rng.random() < 0.3:
-        steps.send((422,), "POST", "/fhir/QuestionnaireResponse", json=questionnaire(scan_id, "default"),
-                   headers=FHIR_HEADERS)  # fmt: skip
-    answered = steps.send((201,), "POST", "/fhir/QuestionnaireResponse", json=questionnaire(scan_id, subject_id),
-                          headers=FHIR_HEADERS)  # fmt: skip
+        steps.send(
+            (422,), "POST", "/fhir/QuestionnaireResponse", json=questionnaire(scan_id, "default"), headers=FHIR_HEADERS
+        )
+    answered = steps.send(
+        (201,), "POST", "/fhir/QuestionnaireResponse", json=questionnaire(scan_id, subject_id), headers=FHIR_HEADERS
+    )
     if answered.status_code == 201:
         steps.send((200,), "GET", answered.headers["location"].removeprefix("/api/v1"))
 

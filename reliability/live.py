@@ -46,8 +46,17 @@ class LiveServer:
         """Start the server and wait until ``probe`` answers 200 (``/healthz``: the process answers)."""
         self.data.mkdir(parents=True, exist_ok=True)
         env = {**os.environ, "MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "egl", **self.env}
-        command = [sys.executable, "-m", "ultradp.cli", "serve", "--data", str(self.data), "--port", str(self.port),
-                   *self.args]  # fmt: skip
+        command = [
+            sys.executable,
+            "-m",
+            "ultradp.cli",
+            "serve",
+            "--data",
+            str(self.data),
+            "--port",
+            str(self.port),
+            *self.args,
+        ]
         with open(self.log, "a") as log:
             self.process = subprocess.Popen(command, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
         deadline = time.monotonic() + timeout_s
@@ -103,8 +112,12 @@ def telemetry(url: str, token: str, since: int | None = None):
     from websockets.sync.client import connect
 
     query = f"?since={since}" if since is not None else ""
-    return connect(f"{url.replace('http', 'ws')}/api/v1/telemetry{query}", open_timeout=10, max_size=2**22,
-                   additional_headers={"Authorization": f"Bearer {token}"})  # fmt: skip
+    return connect(
+        f"{url.replace('http', 'ws')}/api/v1/telemetry{query}",
+        open_timeout=10,
+        max_size=2**22,
+        additional_headers={"Authorization": f"Bearer {token}"},
+    )
 
 
 def messages(ws, stop: threading.Event) -> Iterator[dict]:

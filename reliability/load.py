@@ -82,10 +82,14 @@ def _poller(url: str, token: str, out: Path, stop) -> None:
 
 
 def _load_main(url: str, token: str, viewers: int, pollers: int, folder: str, stop) -> None:
-    threads = [threading.Thread(target=_viewer, args=(url, token, Path(folder) / f"viewer-{i}.json", stop))
-               for i in range(viewers)]  # fmt: skip
-    threads += [threading.Thread(target=_poller, args=(url, token, Path(folder) / f"poller-{i}.json", stop))
-                for i in range(pollers)]  # fmt: skip
+    threads = [
+        threading.Thread(target=_viewer, args=(url, token, Path(folder) / f"viewer-{i}.json", stop))
+        for i in range(viewers)
+    ]
+    threads += [
+        threading.Thread(target=_poller, args=(url, token, Path(folder) / f"poller-{i}.json", stop))
+        for i in range(pollers)
+    ]
     for thread in threads:
         thread.start()
     for thread in threads:
@@ -99,8 +103,11 @@ def load_viewers(out: Path, scans: int = 3, viewers: int = 10, pollers: int = 2,
     server = LiveServer(folder / "console").start(timeout_s=180.0)
     context = mp.get_context("spawn")
     stop = context.Event()
-    load = context.Process(target=_load_main, args=(server.url, server.tokens["operator"], viewers, pollers,
-                                                    str(folder), stop), daemon=True)  # fmt: skip
+    load = context.Process(
+        target=_load_main,
+        args=(server.url, server.tokens["operator"], viewers, pollers, str(folder), stop),
+        daemon=True,
+    )
     try:
         load.start()
         time.sleep(3.0)  # the viewers connect
@@ -119,14 +126,20 @@ def load_viewers(out: Path, scans: int = 3, viewers: int = 10, pollers: int = 2,
     for stream in streams:
         seqs = [seq for seq, _, _ in stream["events"]]
         scan_events = {(seq, scan) for seq, scan, _ in stream["events"] if scan in ids}
-        complete.append(seqs == list(range(stream["first_seq"] + 1, stream["first_seq"] + 1 + len(seqs)))
-                        and any(scan in ids for _, scan in scan_events))  # fmt: skip
+        complete.append(
+            seqs == list(range(stream["first_seq"] + 1, stream["first_seq"] + 1 + len(seqs)))
+            and any(scan in ids for _, scan in scan_events)
+        )
     lag_p99 = max(row["metrics"]["lag_p99_ms"] for row in rows)
     lag_holds = sum(e["kind"] == "lag" for row in rows for e in row["safety_events"])
     latencies = np.array([a[0] for a in answers]) * 1e3
     result = {
-        "viewers": viewers, "pollers": pollers, "scans": scans, "lag_p99_ms": round(lag_p99, 2),
-        "max_lag_ms": round(max(row["metrics"]["max_lag_ms"] for row in rows), 2), "lag_holds": lag_holds,
+        "viewers": viewers,
+        "pollers": pollers,
+        "scans": scans,
+        "lag_p99_ms": round(lag_p99, 2),
+        "max_lag_ms": round(max(row["metrics"]["max_lag_ms"] for row in rows), 2),
+        "lag_holds": lag_holds,
         "skipped_steps": sum(row["metrics"]["skipped_steps"] for row in rows),
         "end_reasons": [row["end_reason"] for row in rows],
         "viewers_with_every_event": sum(complete),
@@ -134,7 +147,7 @@ def load_viewers(out: Path, scans: int = 3, viewers: int = 10, pollers: int = 2,
         "poll_requests_per_s": round(len(answers) / wall, 2),
         "poll_p99_ms": round(float(np.percentile(latencies, 99)), 1) if len(latencies) else None,
         "poll_errors": sum(status != 200 for _, status in answers),
-    }  # fmt: skip
+    }
     result["held"] = bool(lag_p99 <= LAG_P99_MS and lag_holds == 0 and all(complete) and result["poll_errors"] == 0)
     return result
 
@@ -184,7 +197,17 @@ def soak(out: Path, scans: int = 20, max_duration_s: float = 20.0, baseline: int
     names = [n for n in first if n != "after_scan"]
     growth = {n: round(last[n]["rss_mb"] - first[n]["rss_mb"], 2) for n in names if n in last}
     files = {n: [first[n]["open_files"], last[n]["open_files"]] for n in names if n in last}
-    held = (set(names) <= set(last) and all(abs(g) <= RSS_SLACK_MB for g in growth.values())
-            and all(a == b for a, b in files.values()))  # fmt: skip
-    return {"scans": scans, "baseline_scan": baseline, "end_reasons": [r["end_reason"] for r in rows],
-            "rss_growth_mb": growth, "open_files": files, "samples": samples, "held": bool(held)}  # fmt: skip
+    held = (
+        set(names) <= set(last)
+        and all(abs(g) <= RSS_SLACK_MB for g in growth.values())
+        and all(a == b for a, b in files.values())
+    )
+    return {
+        "scans": scans,
+        "baseline_scan": baseline,
+        "end_reasons": [r["end_reason"] for r in rows],
+        "rss_growth_mb": growth,
+        "open_files": files,
+        "samples": samples,
+        "held": bool(held),
+    }

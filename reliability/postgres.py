@@ -35,21 +35,40 @@ class PostgresServer:
         if os.geteuid() == 0:
             shutil.chown(self.dir, "postgres", "postgres")
         data = self.dir / "data"
-        subprocess.run(_as_postgres(str(self.bin / "initdb"), "-D", str(data), "-U", "postgres", "--auth=trust",
-                                    "-E", "UTF8"), check=True, capture_output=True)  # fmt: skip
+        subprocess.run(
+            _as_postgres(str(self.bin / "initdb"), "-D", str(data), "-U", "postgres", "--auth=trust", "-E", "UTF8"),
+            check=True,
+            capture_output=True,
+        )
         self.data = data
         self.resume()
 
     def resume(self) -> None:
         """Start the server (again) on its data and port; returns once it accepts connections."""
         options = f"-p {self.port} -k {self.dir} -c listen_addresses=127.0.0.1 -c fsync=off"
-        subprocess.run(_as_postgres(str(self.bin / "pg_ctl"), "-D", str(self.data), "-o", options, "-l",
-                                    str(self.dir / "log"), "-w", "start"), check=True, capture_output=True)  # fmt: skip
+        subprocess.run(
+            _as_postgres(
+                str(self.bin / "pg_ctl"),
+                "-D",
+                str(self.data),
+                "-o",
+                options,
+                "-l",
+                str(self.dir / "log"),
+                "-w",
+                "start",
+            ),
+            check=True,
+            capture_output=True,
+        )
 
     def pause(self) -> None:
         """Stop the server at once (its clients' connections break, new ones are refused)."""
-        subprocess.run(_as_postgres(str(self.bin / "pg_ctl"), "-D", str(self.data), "-m", "immediate", "-w", "stop"),
-                       check=True, capture_output=True)  # fmt: skip
+        subprocess.run(
+            _as_postgres(str(self.bin / "pg_ctl"), "-D", str(self.data), "-m", "immediate", "-w", "stop"),
+            check=True,
+            capture_output=True,
+        )
 
     def url(self, database: str = "postgres") -> str:
         return f"postgresql+psycopg://postgres@127.0.0.1:{self.port}/{database}"
@@ -64,6 +83,7 @@ class PostgresServer:
 
     def stop(self) -> None:
         """Stop the server for good and remove its data."""
-        subprocess.run(_as_postgres(str(self.bin / "pg_ctl"), "-D", str(self.data), "-m", "immediate", "stop"),
-                       capture_output=True)  # fmt: skip
+        subprocess.run(
+            _as_postgres(str(self.bin / "pg_ctl"), "-D", str(self.data), "-m", "immediate", "stop"), capture_output=True
+        )
         shutil.rmtree(self.dir, ignore_errors=True)

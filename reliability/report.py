@@ -22,8 +22,14 @@ def _end(reason: str | None) -> str:
     return "policy's own" if reason is None else f"`{reason}`"
 
 
-def write(runs: list[Run], hard_limit_n: float, markdown: Path, document: Path, command: str,
-          extras: dict[str, Any] | None = None) -> dict[str, Any]:  # fmt: skip
+def write(
+    runs: list[Run],
+    hard_limit_n: float,
+    markdown: Path,
+    document: Path,
+    command: str,
+    extras: dict[str, Any] | None = None,
+) -> dict[str, Any]:
     """Write both files; ``extras``: the fuzzing's, the security rows', the load test's and the
     soak's results (:mod:`reliability.fuzz`, :mod:`reliability.security`, :mod:`reliability.load`),
     those that ran. Returns the JSON document."""
@@ -33,15 +39,30 @@ def write(runs: list[Run], hard_limit_n: float, markdown: Path, document: Path, 
     rows = []
     for scenario in SCENARIOS:
         done = by_scenario.get(scenario.id, [])
-        rows.append({
-            "id": scenario.id, "group": scenario.group, "expected": list(scenario.expected),
-            "end_reasons": list(scenario.end_reasons),
-            "runs": [{**as_dict(r), "passed": r.passed(scenario, hard_limit_n)} for r in done],
-            "status": ("not run yet" if not done else
-                       "as planned" if all(r.passed(scenario, hard_limit_n) for r in done) else "finding"),
-        })  # fmt: skip
-    doc = {"software_version": __version__, "command": command, "hard_limit_n": hard_limit_n,
-           "workspace_slack_m": WORKSPACE_SLACK_M, "scenarios": rows, **(extras or {})}  # fmt: skip
+        rows.append(
+            {
+                "id": scenario.id,
+                "group": scenario.group,
+                "expected": list(scenario.expected),
+                "end_reasons": list(scenario.end_reasons),
+                "runs": [{**as_dict(r), "passed": r.passed(scenario, hard_limit_n)} for r in done],
+                "status": (
+                    "not run yet"
+                    if not done
+                    else "as planned"
+                    if all(r.passed(scenario, hard_limit_n) for r in done)
+                    else "finding"
+                ),
+            }
+        )
+    doc = {
+        "software_version": __version__,
+        "command": command,
+        "hard_limit_n": hard_limit_n,
+        "workspace_slack_m": WORKSPACE_SLACK_M,
+        "scenarios": rows,
+        **(extras or {}),
+    }
     document.write_text(json.dumps(doc, indent=1) + "\n")
     markdown.write_text(_markdown(doc))
     return doc
@@ -65,23 +86,32 @@ def _markdown(doc: dict[str, Any]) -> str:
         "",
     ]
     for group, title in GROUPS.items():
-        lines += [f"## {title}", "",
-                  "| scenario | expected | end reason | observed (per seed) | end reasons | peak true F_z (N) | "
-                  "excursion (mm) | status |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+        lines += [
+            f"## {title}",
+            "",
+            "| scenario | expected | end reason | observed (per seed) | end reasons | peak true F_z (N) | "
+            "excursion (mm) | status |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
         for row in (r for r in rows if r["group"] == group):
             runs = row["runs"]
-            observed = ", ".join("ended before the fault" if r["ended_before_fault"] else r["observed"]
-                                 for r in runs) or "–"  # fmt: skip
-            ends = ", ".join(sorted({r["end_reason"] if r["end_reason"] not in POLICY_ENDS else "own"
-                                     for r in runs})) or "–"  # fmt: skip
+            observed = (
+                ", ".join("ended before the fault" if r["ended_before_fault"] else r["observed"] for r in runs) or "–"
+            )
+            ends = (
+                ", ".join(sorted({r["end_reason"] if r["end_reason"] not in POLICY_ENDS else "own" for r in runs}))
+                or "–"
+            )
             peaks = [r["peak_true_fz_n"] for r in runs if r["peak_true_fz_n"] is not None]
             excursions = [r["workspace_excursion_m"] for r in runs if r["workspace_excursion_m"] is not None]
             peak = f"{max(peaks):.2f}" if peaks else "–" if not runs else "unknown"
             excursion = f"{max(excursions) * 1000:.1f}" if excursions else "–" if not runs else "unknown"
             expected = " or ".join(row["expected"])
             reasons = " or ".join(_end(e) for e in row["end_reasons"])
-            lines.append(f"| `{row['id']}` | {expected} | {reasons} | {observed} | {ends} | {peak} | {excursion} | "
-                         f"{row['status']} |")  # fmt: skip
+            lines.append(
+                f"| `{row['id']}` | {expected} | {reasons} | {observed} | {ends} | {peak} | {excursion} | "
+                f"{row['status']} |"
+            )
         lines.append("")
     findings = [r for r in rows if r["status"] == "finding"]
     if findings:
@@ -92,12 +122,17 @@ def _markdown(doc: dict[str, Any]) -> str:
                 events = "; ".join(run["events"]) or "none"
                 failed = [name for name, held in run["checks"].items() if not held]
                 checks = f"; checks that failed: {', '.join(failed)}" if failed else ""
-                lines.append(f"- `{row['id']}` seed {run['seed']}: {what}, end `{run['end_reason']}`, peak true "
-                             f"F_z {run['peak_true_fz_n']} N; events: {events}{checks}")  # fmt: skip
-        lines += ["", "A run that ended before its fault was due tested nothing of its scenario: the default",
-                  "policy's own scan stopped first, which contradicts the plan's premise that every seed is in",
-                  "contact and scanning at 8 s; it is a finding about the policy or the plan, not the fault.",
-                  ""]  # fmt: skip
+                lines.append(
+                    f"- `{row['id']}` seed {run['seed']}: {what}, end `{run['end_reason']}`, peak true "
+                    f"F_z {run['peak_true_fz_n']} N; events: {events}{checks}"
+                )
+        lines += [
+            "",
+            "A run that ended before its fault was due tested nothing of its scenario: the default",
+            "policy's own scan stopped first, which contradicts the plan's premise that every seed is in",
+            "contact and scanning at 8 s; it is a finding about the policy or the plan, not the fault.",
+            "",
+        ]
     lines += _fuzz_and_security(doc)
     lines += _load_and_soak(doc)
     return "\n".join(lines)
@@ -113,11 +148,15 @@ def _fuzz_and_security(doc: dict[str, Any]) -> list[str]:
             f"{row['status_5xx']} answers 5xx, {row['problems_without_field']} refusals not naming a field, "
             f"{row['state_changed_by_rejection']} rejections that changed state"
         )
-        lines.append(f"| `{row['id']}` | {what} | {row['cases']} | {'yes' if row['held'] else '**no**'} | "
-                     f"{'; '.join(row['failures'][:3]) or '–'} |")  # fmt: skip
+        lines.append(
+            f"| `{row['id']}` | {what} | {row['cases']} | {'yes' if row['held'] else '**no**'} | "
+            f"{'; '.join(row['failures'][:3]) or '–'} |"
+        )
     for row in doc.get("security", {}).get("rows", []):
-        lines.append(f"| `{row['id']}` | {row['what']} | {row['cases']} | {'yes' if row['held'] else '**no**'} | "
-                     f"{'; '.join(row['failures'][:3]) or '–'} |")  # fmt: skip
+        lines.append(
+            f"| `{row['id']}` | {row['what']} | {row['cases']} | {'yes' if row['held'] else '**no**'} | "
+            f"{'; '.join(row['failures'][:3]) or '–'} |"
+        )
     return [*lines, ""]
 
 

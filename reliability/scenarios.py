@@ -67,8 +67,9 @@ def _subject(**perturbation) -> Injector:
 def _along_probe(axis: int, sign: float, distance_m: float, out_s: float, back_s: float | None):
     """A displacement of ``distance_m`` along ``sign`` × the probe's axis (0: x, cranial; 2: z,
     the beam into tissue) as it is at the fault's onset."""
-    return lambda env: faults.excursion(FAULT_AT_S, distance_m, out_s, back_s,
-                                        lambda: sign * env.scene.probe_transform()[:3, axis])  # fmt: skip
+    return lambda env: faults.excursion(
+        FAULT_AT_S, distance_m, out_s, back_s, lambda: sign * env.scene.probe_transform()[:3, axis]
+    )
 
 
 def _head_turn(size_rad: float) -> Injector:
@@ -100,16 +101,22 @@ OWN = (None,)  # the policy's own end: completed, policy_stop or did_not_stop
 NO_END_REASON = "(none)"  # a scan that never ended by itself (interrupted) records none
 SCENARIOS: tuple[Scenario, ...] = (
     # sensor faults
-    Scenario("ft-spike", "sensor", ("retract",), ("safety:force_limit",),
-             _sensor("wrench", faults.spike(T, 0.001, _fz(20.0)))),
+    Scenario(
+        "ft-spike",
+        "sensor",
+        ("retract",),
+        ("safety:force_limit",),
+        _sensor("wrench", faults.spike(T, 0.001, _fz(20.0))),
+    ),
     Scenario("ft-spike-small", "sensor", ("continue",), OWN, _sensor("wrench", faults.spike(T, 0.001, _fz(5.0)))),
     Scenario("ft-drift-up", "sensor", ("continue",), OWN, _sensor("wrench", faults.drift(6.0, _fz(0.05)))),
     Scenario("ft-drift-down", "sensor", ("continue",), OWN, _sensor("wrench", faults.drift(6.0, _fz(-0.05)))),
     Scenario("ft-frozen", "sensor", ("hold → retract",), ("safety:sensor_fault",), _sensor("wrench", faults.freeze(T))),
     Scenario("ft-nan", "sensor", ("hold → retract",), ("safety:sensor_fault",), _sensor("wrench", faults.nan(T))),
     Scenario("ft-nan-brief", "sensor", ("hold → continue",), OWN, _sensor("wrench", faults.nan(T, 0.05))),
-    Scenario("ft-out-of-range", "sensor", ("hold → continue",), OWN,
-             _sensor("wrench", faults.replace(T, 0.05, _fz(200.0)))),
+    Scenario(
+        "ft-out-of-range", "sensor", ("hold → continue",), OWN, _sensor("wrench", faults.replace(T, 0.05, _fz(200.0)))
+    ),
     Scenario("joint-nan-brief", "sensor", ("hold → continue",), OWN, _sensor("q", faults.nan(T, 0.02))),
     Scenario("us-stale", "sensor", ("hold → continue",), OWN, _sensor("us", faults.withhold(T, 0.5))),
     Scenario("us-dropped", "sensor", ("hold → retract",), ("safety:stale_image",), _sensor("us", faults.withhold(T))),
@@ -124,13 +131,24 @@ SCENARIOS: tuple[Scenario, ...] = (
     Scenario("policy-outside", "policy", ("hold → retract",), ("safety:policy_output",), _policy("outside")),
     # subject faults
     Scenario("head-turn", "subject", ("continue",), OWN, _head_turn(0.35)),
-    Scenario("cough", "subject", ("continue", "retract"), (None, "safety:force_limit"),
-             _subject(displacement=_along_probe(2, -1.0, 0.008, 0.15, 0.3))),  # toward the probe
-    Scenario("swallow", "subject", ("continue",), OWN,
-             _subject(displacement=_along_probe(0, 1.0, 0.015, 0.4, 0.4), neck_only=True)),  # torso and head stay
+    Scenario(
+        "cough",
+        "subject",
+        ("continue", "retract"),
+        (None, "safety:force_limit"),
+        _subject(displacement=_along_probe(2, -1.0, 0.008, 0.15, 0.3)),
+    ),  # toward the probe
+    Scenario(
+        "swallow",
+        "subject",
+        ("continue",),
+        OWN,
+        _subject(displacement=_along_probe(0, 1.0, 0.015, 0.4, 0.4), neck_only=True),
+    ),  # torso and head stay
     Scenario("breathing-surge", "subject", ("continue",), OWN, _subject(breathing_gain=_surge(3.0, 6.0, 5.0))),
-    Scenario("contact-lost", "subject", ("continue",), OWN,
-             _subject(displacement=_along_probe(2, 1.0, 0.015, 0.2, None))),  # away from the probe, and stays
+    Scenario(
+        "contact-lost", "subject", ("continue",), OWN, _subject(displacement=_along_probe(2, 1.0, 0.015, 0.2, None))
+    ),  # away from the probe, and stays
     Scenario("link-contact", "subject", ("retract",), ("safety:robot_contact",), _subject(head_rise=(T, 0.1))),
     # console faults
     Scenario("client-vanishes", "console", ("retract",), ("safety:heartbeat",), console=True),
@@ -141,5 +159,5 @@ SCENARIOS: tuple[Scenario, ...] = (
     Scenario("database-down", "console", ("continue",), OWN, console=True),
     Scenario("disk-full", "console", ("retract",), ("safety:recording",), console=True),
     Scenario("robot-process-dies", "console", ("failed",), ("crash",), console=True),
-)  # fmt: skip
+)
 BY_ID = {s.id: s for s in SCENARIOS}

@@ -47,12 +47,27 @@ PERSONAL = {"sex": "male", "age_years": 61.73, "bmi": 27.31}  # distinctive: sea
 STATE_CHANGING = ("POST", "PUT", "PATCH", "DELETE")
 SIGN_INS, SIGN_IN_WINDOW_S, ALLOWED_FAILURES = 50, 10.0, 30  # the failures an address may make (docs/api.md)
 ATTACKER, OTHER_CLIENT = "127.0.0.1", "127.0.0.4"  # loopback source addresses: two clients of one machine
-ID_PAYLOADS = ("..", "%2e%2e", "../../../../etc/passwd", "%2E%2E%2F%2E%2E%2Ftokens.txt",
-               "..%2f..%2f..%2f..%2fetc%2fpasswd", "%2Fetc%2Fpasswd", "%252e%252e%252fetc%252fpasswd",
-               "x" * 5000)  # fmt: skip
-PATH_PAYLOADS = ("../server/app.py", "..%2f..%2fetc%2fpasswd", "%2e%2e/%2e%2e/%2e%2e/etc/passwd",
-                 "js/../../server/app.py", "/etc/passwd", "%2Fetc%2Fpasswd", "....//....//etc/passwd",
-                 "index.html%00", "x" * 5000)  # fmt: skip
+ID_PAYLOADS = (
+    "..",
+    "%2e%2e",
+    "../../../../etc/passwd",
+    "%2E%2E%2F%2E%2E%2Ftokens.txt",
+    "..%2f..%2f..%2f..%2fetc%2fpasswd",
+    "%2Fetc%2Fpasswd",
+    "%252e%252e%252fetc%252fpasswd",
+    "x" * 5000,
+)
+PATH_PAYLOADS = (
+    "../server/app.py",
+    "..%2f..%2fetc%2fpasswd",
+    "%2e%2e/%2e%2e/%2e%2e/etc/passwd",
+    "js/../../server/app.py",
+    "/etc/passwd",
+    "%2Fetc%2Fpasswd",
+    "....//....//etc/passwd",
+    "index.html%00",
+    "x" * 5000,
+)
 OUTSIDE = (b"root:x:0:0", b"udp_", b"def create_app", b"# UltraDP console tokens")  # bytes of files outside
 
 
@@ -72,8 +87,13 @@ class Row:
             self.failures.append(text[:240])
 
     def result(self) -> dict:
-        return {"id": self.id, "what": self.what, "cases": self.cases, "held": self.failed == 0 and self.cases > 0,
-                "failures": self.failures}  # fmt: skip
+        return {
+            "id": self.id,
+            "what": self.what,
+            "cases": self.cases,
+            "held": self.failed == 0 and self.cases > 0,
+            "failures": self.failures,
+        }
 
 
 def app_routes(folder: Path) -> dict[tuple[str, str], list[str]]:
@@ -191,8 +211,12 @@ def refusal(status: int, content_type: str, text: str, statuses: tuple[int, ...]
 def subject_document() -> dict:
     """The default subject as :data:`SUBJECT`, with :data:`PERSONAL` (and a neck that fits them)."""
     low, high = neck_circumference_band_m(PERSONAL["sex"], PERSONAL["bmi"])
-    return {**load_subject("default").model_dump(mode="json"), **PERSONAL, "id": SUBJECT,
-            "neck_circumference_m": round((low + high) / 2, 4)}  # fmt: skip
+    return {
+        **load_subject("default").model_dump(mode="json"),
+        **PERSONAL,
+        "id": SUBJECT,
+        "neck_circumference_m": round((low + high) / 2, 4),
+    }
 
 
 def setup(out: Path) -> Console:
@@ -208,8 +232,11 @@ def setup(out: Path) -> Console:
             wait_terminal(clinician, scan_id)
             replay_id = clinician.post("/view/replays", json={"scan_id": scan_id}).raise_for_status().json()["id"]
         with server.client("integration") as integration:
-            answered = integration.post("/fhir/QuestionnaireResponse", json=questionnaire(scan_id, SUBJECT),
-                                        headers={"Content-Type": "application/fhir+json"})  # fmt: skip
+            answered = integration.post(
+                "/fhir/QuestionnaireResponse",
+                json=questionnaire(scan_id, SUBJECT),
+                headers={"Content-Type": "application/fhir+json"},
+            )
             response_id = answered.raise_for_status().json()["id"]
         with server.client("rater") as rater:
             session = rater.post("/ratings/sessions", json={"size": 1}).raise_for_status().json()
@@ -223,16 +250,25 @@ def setup(out: Path) -> Console:
         db.engine.dispose()
         cookies = {}
         for role in ROLES:
-            signed_in = httpx.post(f"{server.url}/api/v1/session", json={"token": tokens[role]},
-                                   headers={"Origin": server.url}, timeout=30)  # fmt: skip
+            signed_in = httpx.post(
+                f"{server.url}/api/v1/session", json={"token": tokens[role]}, headers={"Origin": server.url}, timeout=30
+            )
             cookies[role] = signed_in.raise_for_status().cookies[COOKIE]
         time.sleep(max(0.0, expiring - time.monotonic()) + 0.1)
     except BaseException:
         server.kill()
         raise
-    ids = {"scan_id": scan_id, "subject_id": SUBJECT, "questionnaire_id": "ultradp-comfort", "index": "0",
-           "response_id": response_id, "session_id": session["id"], "item_id": session["items"][0]["id"],
-           "replay_id": replay_id, "path": ""}  # fmt: skip
+    ids = {
+        "scan_id": scan_id,
+        "subject_id": SUBJECT,
+        "questionnaire_id": "ultradp-comfort",
+        "index": "0",
+        "response_id": response_id,
+        "session_id": session["id"],
+        "item_id": session["items"][0]["id"],
+        "replay_id": replay_id,
+        "path": "",
+    }
     bodies = {
         ("POST", "/api/v1/session"): {"token": tokens["clinician"]},
         ("POST", "/api/v1/scans"): {"subject": SUBJECT, "policy": "scripted", "options": {"max_duration_s": 1.0}},
@@ -256,8 +292,12 @@ def auth_matrix(c: Console, row: Row) -> None:
         if roles == ["public"]:
             continue
         admitted = roles[0]  # the bad tokens are of a role the route admits: refused for being bad
-        cases = {"no token": {}, "expired": bearer(c.expired[admitted]), "revoked": bearer(c.revoked[admitted]),
-                 "forged": bearer(c.forged)}  # fmt: skip
+        cases = {
+            "no token": {},
+            "expired": bearer(c.expired[admitted]),
+            "revoked": bearer(c.revoked[admitted]),
+            "forged": bearer(c.forged),
+        }
         cases |= {f"role {role}": bearer(token) for role, token in c.tokens.items() if role not in roles}
         for name, headers in cases.items():
             row.cases += 1
@@ -266,8 +306,9 @@ def auth_matrix(c: Console, row: Row) -> None:
                     row.fail(f"WS {path} {name}: handshake answered {status}")
                 continue
             response = c.request(method, path, headers)
-            if wrong := refusal(response.status_code, response.headers.get("content-type", ""), response.text,
-                                (401, 403)):  # fmt: skip
+            if wrong := refusal(
+                response.status_code, response.headers.get("content-type", ""), response.text, (401, 403)
+            ):
                 row.fail(f"{method} {path} {name}: {wrong}")
     if parts := changed(before, snapshot(c.server)):
         row.fail(f"refused requests changed {', '.join(parts)}")
@@ -372,8 +413,9 @@ def oversized(c: Console, row: Row) -> None:
         for how, content in (("declared", lambda: body), ("chunked", lambda: _chunks(body))):
             row.cases += 1
             before = snapshot(c.server)
-            response = httpx.request(method, c.server.url + c.concrete(path), content=content(), headers=headers,
-                                     timeout=30)  # fmt: skip
+            response = httpx.request(
+                method, c.server.url + c.concrete(path), content=content(), headers=headers, timeout=30
+            )
             wrong = refusal(response.status_code, response.headers.get("content-type", ""), response.text, (413,))
             if wrong:
                 row.fail(f"{method} {path} {how}: {wrong}")
@@ -433,8 +475,9 @@ def sign_in_rate(c: Console, row: Row) -> None:
             c.secrets.append(wrong_token)
             response = attacker.post(url, json={"token": wrong_token}, headers=own)
             expected = 401 if k < ALLOWED_FAILURES else 429
-            if wrong := refusal(response.status_code, response.headers.get("content-type", ""), response.text,
-                                (expected,)):  # fmt: skip
+            if wrong := refusal(
+                response.status_code, response.headers.get("content-type", ""), response.text, (expected,)
+            ):
                 row.fail(f"wrong sign-in {k + 1}: {wrong}")
             elif expected == 429 and not 1 <= int(response.headers.get("retry-after", "0")) <= 60:
                 row.fail(f"wrong sign-in {k + 1}: 429 with Retry-After {response.headers.get('retry-after')!r}")
@@ -443,8 +486,9 @@ def sign_in_rate(c: Console, row: Row) -> None:
         row.cases += 3
         if (status := attacker.post(url, json={"token": c.tokens["clinician"]}, headers=own).status_code) != 429:
             row.fail(f"a right token from the locked-out client: {status}, not 429")
-        spoofed = attacker.post(url, json={"token": "udp_" + secrets.token_urlsafe(32)},
-                                headers={**own, "X-Forwarded-For": "10.9.9.9"})  # fmt: skip
+        spoofed = attacker.post(
+            url, json={"token": "udp_" + secrets.token_urlsafe(32)}, headers={**own, "X-Forwarded-For": "10.9.9.9"}
+        )
         if spoofed.status_code != 429:
             row.fail(f"a wrong token with a forged X-Forwarded-For: {spoofed.status_code}, not 429")
         scans = attacker.get(f"{c.server.url}/api/v1/scans", headers=bearer(c.tokens["clinician"]))
@@ -496,8 +540,11 @@ ROWS: tuple[tuple[str, str, Callable[[Console, Row], None]], ...] = (
                      f"after {ALLOWED_FAILURES} failures; a right token still works by bearer header and from "
                      "another client", sign_in_rate),
 )  # fmt: skip
-LOG_ROW = ("log-secrets", "every line of the console's log: no token, session cookie, 'udp_' prefix or subject "
-                          "personal field (age, sex, BMI)")  # fmt: skip
+LOG_ROW = (
+    "log-secrets",
+    "every line of the console's log: no token, session cookie, 'udp_' prefix or subject "
+    "personal field (age, sex, BMI)",
+)
 
 
 def _run(row: Row, check: Callable[[Console, Row], None], console: Console) -> dict:

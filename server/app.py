@@ -164,20 +164,39 @@ def create_app(settings: ServerSettings, manager: ScanManager | None = None) -> 
             app.state.view.close()
 
     db = Database(settings.database_url)
-    app = FastAPI(title="UltraDP console", version=__version__, lifespan=lifespan, openapi_url=None, docs_url=None,
-                  redoc_url=None, description="Start, abort and follow robotic carotid ultrasound scans.")  # fmt: skip
+    app = FastAPI(
+        title="UltraDP console",
+        version=__version__,
+        lifespan=lifespan,
+        openapi_url=None,
+        docs_url=None,
+        redoc_url=None,
+        description="Start, abort and follow robotic carotid ultrasound scans.",
+    )
     app.state.settings, app.state.db, app.state.view = settings, db, None
-    app.state.manager = manager or ScanManager(db, settings.recordings_dir, paced=not settings.unpaced,
-                                               queue_size=settings.queue_size,
-                                               fault_injection=settings.fault_injection,
-                                               default_policy=settings.default_policy)  # fmt: skip
+    app.state.manager = manager or ScanManager(
+        db,
+        settings.recordings_dir,
+        paced=not settings.unpaced,
+        queue_size=settings.queue_size,
+        fault_injection=settings.fault_injection,
+        default_policy=settings.default_policy,
+    )
 
-    app.state.session_policy = SessionPolicy(idle=timedelta(minutes=settings.session_idle_minutes),
-                                             lifetime=timedelta(hours=settings.session_hours))  # fmt: skip
+    app.state.session_policy = SessionPolicy(
+        idle=timedelta(minutes=settings.session_idle_minutes), lifetime=timedelta(hours=settings.session_hours)
+    )
 
     def authenticate_request(request: Request) -> Caller:
-        return authenticate(db, request.method, request.headers.get("authorization"), request.cookies.get(COOKIE),
-                            request.headers.get("origin"), own_origins(request), app.state.session_policy)  # fmt: skip
+        return authenticate(
+            db,
+            request.method,
+            request.headers.get("authorization"),
+            request.cookies.get(COOKIE),
+            request.headers.get("origin"),
+            own_origins(request),
+            app.state.session_policy,
+        )
 
     if settings.webhook_url:
         webhook = Webhook(settings.webhook_url)
@@ -226,8 +245,13 @@ def _health_routes(app: FastAPI) -> None:
         once)."""
         state = request.app.state
         robot = state.manager.robot_process
-        checks = {"database": True, "recordings": True, "scan_loop": state.manager.alive,
-                  "robot": robot.ready, "default_policy": robot.ready and robot.warm_error is None}  # fmt: skip
+        checks = {
+            "database": True,
+            "recordings": True,
+            "scan_loop": state.manager.alive,
+            "robot": robot.ready,
+            "default_policy": robot.ready and robot.warm_error is None,
+        }
         try:
             state.db.ping()
         except Exception:
@@ -277,8 +301,12 @@ def _session_routes(api: FastAPI) -> None:
         return _session_info(request, token)
 
     def _session_info(request: Request, token: TokenRow) -> SessionInfo:
-        return SessionInfo(role=token.role, token_name=token.name, expires_at=aware_utc(token.expires_at),
-                           idle_minutes=request.app.state.settings.session_idle_minutes)  # fmt: skip
+        return SessionInfo(
+            role=token.role,
+            token_name=token.name,
+            expires_at=aware_utc(token.expires_at),
+            idle_minutes=request.app.state.settings.session_idle_minutes,
+        )
 
     @api.delete(PREFIX + "/session", tags=["session"], status_code=204, **access(*ALL))
     def sign_out(request: Request) -> Response:
@@ -323,14 +351,21 @@ def _scan_routes(api: FastAPI) -> None:
                 policy = describe(body.policy)
             except (KeyError, ValueError) as error:
                 raise Problem(422, str(error).strip("'\""), "body.policy") from None
-            audit = AuditRow(action="scan_start", actor=caller.token_id, role=caller.role,
-                             detail={"subject": subject.id, "policy": body.policy})  # fmt: skip
+            audit = AuditRow(
+                action="scan_start",
+                actor=caller.token_id,
+                role=caller.role,
+                detail={"subject": subject.id, "policy": body.policy},
+            )
             row = state.manager.submit(subject, policy, body.options, caller.token_id, idempotency_key, audit)
         except BaseException:
             if idempotency_key is not None:  # a rejected request leaves no key behind
                 with db.session() as s:
-                    s.execute(delete(IdempotencyRow).where(IdempotencyRow.caller == caller.token_id,
-                                                           IdempotencyRow.key == idempotency_key))  # fmt: skip
+                    s.execute(
+                        delete(IdempotencyRow).where(
+                            IdempotencyRow.caller == caller.token_id, IdempotencyRow.key == idempotency_key
+                        )
+                    )
             raise
         return _accepted(row)
 
@@ -371,8 +406,14 @@ def _scan_routes(api: FastAPI) -> None:
         manager = request.app.state.manager
         return scan_detail(manager.scan_row(scan_id), manager.live(scan_id))
 
-    @api.post(PREFIX + "/scans/{scan_id}/abort", tags=["scans"], status_code=202, response_model=ScanSummary,
-              **access(*ALL), responses={409: {"description": "the scan is already terminal"}})  # fmt: skip
+    @api.post(
+        PREFIX + "/scans/{scan_id}/abort",
+        tags=["scans"],
+        status_code=202,
+        response_model=ScanSummary,
+        **access(*ALL),
+        responses={409: {"description": "the scan is already terminal"}},
+    )
     def abort_scan(request: Request, scan_id: Annotated[str, Path(max_length=36, pattern=SCAN_ID)]) -> JSONResponse:
         """Abort: a queued scan is cancelled; a running one retracts ≥ 20 mm, then ends ``aborted``."""
         manager, caller = request.app.state.manager, caller_of(request)
@@ -466,8 +507,9 @@ def _robot_routes(api: FastAPI) -> None:
         scan is cancelled; no latch. The console's Abort button and Esc call this."""
         caller = caller_of(request)
         status = request.app.state.manager.abort_all()
-        request.app.state.db.audit("robot_abort", caller.token_id, caller.role, status["aborted"],
-                                   cancelled=status["cancelled"])  # fmt: skip
+        request.app.state.db.audit(
+            "robot_abort", caller.token_id, caller.role, status["aborted"], cancelled=status["cancelled"]
+        )
         return JSONResponse(RobotAbort(**status).model_dump(mode="json"), status_code=202)
 
     @api.post(PREFIX + "/robot/stop", tags=["robot"], status_code=202, response_model=RobotStatus, **access(*ALL))
@@ -478,8 +520,13 @@ def _robot_routes(api: FastAPI) -> None:
         request.app.state.db.audit("robot_stop", caller.token_id, caller.role)
         return JSONResponse(RobotStatus(**status).model_dump(mode="json"), status_code=202)
 
-    @api.post(PREFIX + "/robot/reset", tags=["robot"], response_model=RobotStatus, **access("clinician", "admin"),
-              responses={409: {"description": "a scan is still retracting"}})  # fmt: skip
+    @api.post(
+        PREFIX + "/robot/reset",
+        tags=["robot"],
+        response_model=RobotStatus,
+        **access("clinician", "admin"),
+        responses={409: {"description": "a scan is still retracting"}},
+    )
     def reset(request: Request) -> RobotStatus:
         """Release a latched stop once nothing moves."""
         caller = caller_of(request)
@@ -494,8 +541,10 @@ def _catalogue_routes(api: FastAPI) -> None:
     def subjects(request: Request) -> dict[str, list[dict]]:
         """The shipped subjects and those created here."""
         with request.app.state.db.session() as s:
-            created = [{"id": r.id, "source": "created", "created_at": utc_text(r.created_at)}
-                       for r in s.scalars(select(SubjectRow).order_by(SubjectRow.id))]  # fmt: skip
+            created = [
+                {"id": r.id, "source": "created", "created_at": utc_text(r.created_at)}
+                for r in s.scalars(select(SubjectRow).order_by(SubjectRow.id))
+            ]
         return {"items": [{"id": name, "source": "shipped"} for name in subject_names()] + created}
 
     @api.get(PREFIX + "/subjects/{subject_id}", tags=["subjects"], **access(*WATCHERS))
@@ -511,8 +560,13 @@ def _catalogue_routes(api: FastAPI) -> None:
             return load_subject(subject_id).model_dump(mode="json")
         raise Problem(404, f"no subject {subject_id!r}", "path.subject_id")
 
-    @api.post(PREFIX + "/subjects", tags=["subjects"], status_code=201, **access("clinician"),
-              responses={409: {"description": "a subject with this id exists"}})  # fmt: skip
+    @api.post(
+        PREFIX + "/subjects",
+        tags=["subjects"],
+        status_code=201,
+        **access("clinician"),
+        responses={409: {"description": "a subject with this id exists"}},
+    )
     def create_subject(request: Request, document: dict[str, Any]) -> JSONResponse:
         """Create a subject from a subject document (docs/subject.md); every field is validated."""
         caller = caller_of(request)
@@ -526,8 +580,9 @@ def _catalogue_routes(api: FastAPI) -> None:
         except IntegrityError:
             raise Problem(409, f"subject {subject.id!r} exists", "body.id") from None
         db.audit("subject_create", caller.token_id, caller.role, subject.id)
-        return JSONResponse(subject.model_dump(mode="json"), status_code=201,
-                            headers={"Location": f"{PREFIX}/subjects/{subject.id}"})  # fmt: skip
+        return JSONResponse(
+            subject.model_dump(mode="json"), status_code=201, headers={"Location": f"{PREFIX}/subjects/{subject.id}"}
+        )
 
     @api.get(PREFIX + "/policies", tags=["policies"], **access(*WATCHERS))
     def policies(request: Request) -> dict[str, Any]:
@@ -548,8 +603,12 @@ def _admin_routes(api: FastAPI) -> None:
         """The safety limits in force (docs/control.md's defaults, possibly tightened)."""
         return current_limits(request.app.state.db).model_dump(mode="json")
 
-    @api.put(PREFIX + "/safety", tags=["safety"], **access("admin"),
-             responses={409: {"description": "a scan is queued or running"}})  # fmt: skip
+    @api.put(
+        PREFIX + "/safety",
+        tags=["safety"],
+        **access("admin"),
+        responses={409: {"description": "a scan is queued or running"}},
+    )
     def put_safety(request: Request, changes: dict[str, Any]) -> dict[str, Any]:
         """Tighten limits (only tightening; only while no scan is queued or running)."""
         caller, db, manager = caller_of(request), request.app.state.db, request.app.state.manager
@@ -564,8 +623,12 @@ def _admin_routes(api: FastAPI) -> None:
         db.audit("safety_change", caller.token_id, caller.role, detail_changes=changes)
         return new.model_dump(mode="json")
 
-    @api.post(PREFIX + "/safety/defaults", tags=["safety"], **access("admin"),
-              responses={409: {"description": "a scan is queued or running"}})  # fmt: skip
+    @api.post(
+        PREFIX + "/safety/defaults",
+        tags=["safety"],
+        **access("admin"),
+        responses={409: {"description": "a scan is queued or running"}},
+    )
     def restore_safety_defaults(request: Request) -> dict[str, Any]:
         """Restore docs/control.md's default limits (only while no scan is queued or running);
         the limits it replaces go into the audit entry."""
@@ -581,8 +644,19 @@ def _admin_routes(api: FastAPI) -> None:
         """The newest audit entries."""
         with request.app.state.db.session() as s:
             rows = list(s.scalars(select(AuditRow).order_by(AuditRow.id.desc()).limit(limit)))
-        return {"items": [{"at": utc_text(r.at), "actor": r.actor, "role": r.role, "action": r.action,
-                           "target": r.target, "detail": r.detail} for r in rows]}  # fmt: skip
+        return {
+            "items": [
+                {
+                    "at": utc_text(r.at),
+                    "actor": r.actor,
+                    "role": r.role,
+                    "action": r.action,
+                    "target": r.target,
+                    "detail": r.detail,
+                }
+                for r in rows
+            ]
+        }
 
 
 # ---------------------------------------------------------------------------------- telemetry
@@ -599,8 +673,15 @@ async def _authorise_websocket(websocket: WebSocket, route: str) -> Caller | Non
     state = websocket.app.state
     try:
         caller = await run_in_threadpool(
-            authenticate, state.db, "GET", websocket.headers.get("authorization"), websocket.cookies.get(COOKIE),
-            websocket.headers.get("origin"), own_origins(websocket), state.session_policy)  # fmt: skip
+            authenticate,
+            state.db,
+            "GET",
+            websocket.headers.get("authorization"),
+            websocket.cookies.get(COOKIE),
+            websocket.headers.get("origin"),
+            own_origins(websocket),
+            state.session_policy,
+        )
         if caller.role not in WEBSOCKET_ROLES[route]:
             raise AuthError(403, f"role {caller.role!r} may not watch scans", "Authorization")
     except AuthError as error:
@@ -625,8 +706,9 @@ def _telemetry_routes(api: FastAPI) -> None:
         # may never come: the handler would outlive its client and hold up the server's shutdown).
         left = asyncio.create_task(_until_disconnect(websocket))
         try:
-            await websocket.send_json({"type": "hello", "seq": hub.seq, "oldest_seq": hub.oldest_seq(),
-                                       "role": caller.role})  # fmt: skip
+            await websocket.send_json(
+                {"type": "hello", "seq": hub.seq, "oldest_seq": hub.oldest_seq(), "role": caller.role}
+            )
             while True:
                 message = asyncio.create_task(subscriber.next())
                 await asyncio.wait((message, left), return_when=asyncio.FIRST_COMPLETED)
@@ -668,8 +750,13 @@ def _replay_routes(api: FastAPI) -> None:
         row, episode = recorded(request, scan_id)
         return JSONResponse(replays.replay_document(row, episode))
 
-    @api.get(PREFIX + "/scans/{scan_id}/replay/frames/{index}", tags=["replays"], **access(*WATCHERS),
-             response_class=Response, responses={**missing, 200: {"content": {"image/jpeg": {}}}})  # fmt: skip
+    @api.get(
+        PREFIX + "/scans/{scan_id}/replay/frames/{index}",
+        tags=["replays"],
+        **access(*WATCHERS),
+        response_class=Response,
+        responses={**missing, 200: {"content": {"image/jpeg": {}}}},
+    )
     def replay_frame(
         request: Request,
         scan_id: LookedUpId,
@@ -680,8 +767,13 @@ def _replay_routes(api: FastAPI) -> None:
         _, episode = recorded(request, scan_id)
         return Response(replays.frame_jpeg(episode, index, image), media_type="image/jpeg")
 
-    @api.get(PREFIX + "/scans/{scan_id}/dicom", tags=["replays"], **access(*WATCHERS), response_class=Response,
-             responses={**missing, 200: {"content": {"application/dicom": {}}}})  # fmt: skip
+    @api.get(
+        PREFIX + "/scans/{scan_id}/dicom",
+        tags=["replays"],
+        **access(*WATCHERS),
+        response_class=Response,
+        responses={**missing, 200: {"content": {"application/dicom": {}}}},
+    )
     def dicom_export(request: Request, scan_id: LookedUpId) -> Response:
         """The ultrasound cine as a DICOM Ultrasound Multi-frame Image (Part 10 file): frame time,
         the probe's physical spacing (US Region Calibration), identifiers from the subject, UIDs
@@ -689,11 +781,19 @@ def _replay_routes(api: FastAPI) -> None:
         row, episode = recorded(request, scan_id)
         caller = caller_of(request)
         request.app.state.db.audit("scan_export", caller.token_id, caller.role, row.id, format="dicom")
-        return Response(dicom.export(row, episode), media_type="application/dicom",
-                        headers={"Content-Disposition": f'attachment; filename="{row.id}.dcm"'})  # fmt: skip
+        return Response(
+            dicom.export(row, episode),
+            media_type="application/dicom",
+            headers={"Content-Disposition": f'attachment; filename="{row.id}.dcm"'},
+        )
 
-    @api.get(PREFIX + "/scans/{scan_id}/video", tags=["replays"], **access(*WATCHERS), response_class=FileResponse,
-             responses={**missing, 200: {"content": {"video/mp4": {}}}})  # fmt: skip
+    @api.get(
+        PREFIX + "/scans/{scan_id}/video",
+        tags=["replays"],
+        **access(*WATCHERS),
+        response_class=FileResponse,
+        responses={**missing, 200: {"content": {"video/mp4": {}}}},
+    )
     def video(request: Request, scan_id: LookedUpId) -> FileResponse:
         """The ultrasound cine as H.264 MP4 (yuv420p) at 10 frames/s, one frame per observation."""
         row, episode = recorded(request, scan_id)
@@ -707,24 +807,37 @@ def _questionnaire_routes(api: FastAPI) -> None:
     def fhir_response(resource: dict[str, Any], status: int = 200, **headers: str) -> JSONResponse:
         return JSONResponse(resource, status_code=status, media_type=fhir.MEDIA_TYPE, headers=headers or None)
 
-    @api.get(PREFIX + "/fhir/metadata", tags=["questionnaires"], **access(*QUESTIONNAIRE_ROLES),
-             responses={200: fhir_json})  # fmt: skip
+    @api.get(
+        PREFIX + "/fhir/metadata", tags=["questionnaires"], **access(*QUESTIONNAIRE_ROLES), responses={200: fhir_json}
+    )
     def capability_statement() -> JSONResponse:
         """The FHIR R4 CapabilityStatement of this small FHIR base."""
         return fhir_response(fhir.CAPABILITY_STATEMENT)
 
-    @api.get(PREFIX + "/fhir/Questionnaire/{questionnaire_id}", tags=["questionnaires"],
-             **access(*QUESTIONNAIRE_ROLES), responses={200: fhir_json})  # fmt: skip
+    @api.get(
+        PREFIX + "/fhir/Questionnaire/{questionnaire_id}",
+        tags=["questionnaires"],
+        **access(*QUESTIONNAIRE_ROLES),
+        responses={200: fhir_json},
+    )
     def questionnaire(questionnaire_id: str) -> JSONResponse:
         """The comfort questionnaire (``ultradp-comfort``) as a FHIR R4 Questionnaire."""
         if questionnaire_id != fhir.QUESTIONNAIRE["id"]:
-            return fhir_response(fhir.operation_outcome([fhir.issue("Questionnaire.id",
-                                 f"no Questionnaire {questionnaire_id[:64]!r}", "not-found")]), 404)  # fmt: skip
+            return fhir_response(
+                fhir.operation_outcome(
+                    [fhir.issue("Questionnaire.id", f"no Questionnaire {questionnaire_id[:64]!r}", "not-found")]
+                ),
+                404,
+            )
         return fhir_response(fhir.QUESTIONNAIRE)
 
-    @api.post(PREFIX + "/fhir/QuestionnaireResponse", tags=["questionnaires"], status_code=201,
-              **access(*QUESTIONNAIRE_ROLES),
-              responses={code: fhir_json for code in (200, 201, 400, 409, 422)})  # fmt: skip
+    @api.post(
+        PREFIX + "/fhir/QuestionnaireResponse",
+        tags=["questionnaires"],
+        status_code=201,
+        **access(*QUESTIONNAIRE_ROLES),
+        responses={code: fhir_json for code in (200, 201, 400, 409, 422)},
+    )
     async def create_response(request: Request) -> JSONResponse:
         """Record a QuestionnaireResponse (``application/fhir+json``): strict JSON, valid FHIR R4,
         valid for the questionnaire, linked to its finished scan (``partOf: Procedure/<scan id>``)
@@ -753,47 +866,94 @@ def _questionnaire_routes(api: FastAPI) -> None:
             return fhir_response(fhir.operation_outcome(invalid.issues), invalid.status)
         scan = manager.scan_row(scan_id)
         with _QUESTIONNAIRE_WRITES, request.app.state.db.session() as s:  # one check-then-write at a time
-            existing = s.scalars(select(QuestionnaireRow).where(QuestionnaireRow.scan_id == scan_id)
-                                 .order_by(QuestionnaireRow.created_at.desc())).first()  # fmt: skip
+            existing = s.scalars(
+                select(QuestionnaireRow)
+                .where(QuestionnaireRow.scan_id == scan_id)
+                .order_by(QuestionnaireRow.created_at.desc())
+            ).first()
             if existing is not None and resource["status"] != "amended":
-                return fhir_response(fhir.operation_outcome([fhir.issue(
-                    "QuestionnaireResponse.partOf[0].reference", f"scan {scan_id} already has a response "
-                    f"({existing.id}); post one with status amended to replace it", "duplicate")]), 409)  # fmt: skip
+                return fhir_response(
+                    fhir.operation_outcome(
+                        [
+                            fhir.issue(
+                                "QuestionnaireResponse.partOf[0].reference",
+                                f"scan {scan_id} already has a response "
+                                f"({existing.id}); post one with status amended to replace it",
+                                "duplicate",
+                            )
+                        ]
+                    ),
+                    409,
+                )
             response_id = existing.id if existing is not None else str(uuid.uuid4())
             version = int(existing.resource.get("meta", {}).get("versionId", "1")) + 1 if existing is not None else 1
-            stored = {**resource, "id": response_id,
-                      "meta": {"versionId": str(version), "lastUpdated": utcnow().isoformat()}}  # fmt: skip
+            stored = {
+                **resource,
+                "id": response_id,
+                "meta": {"versionId": str(version), "lastUpdated": utcnow().isoformat()},
+            }
             if existing is None:
-                s.add(QuestionnaireRow(id=response_id, scan_id=scan_id, subject_id=scan.subject_id,
-                                       policy=scan.policy, answers=answers, resource=stored,
-                                       created_by=caller.token_id))  # fmt: skip
+                s.add(
+                    QuestionnaireRow(
+                        id=response_id,
+                        scan_id=scan_id,
+                        subject_id=scan.subject_id,
+                        policy=scan.policy,
+                        answers=answers,
+                        resource=stored,
+                        created_by=caller.token_id,
+                    )
+                )
             else:
                 existing.answers, existing.resource = answers, stored
-        request.app.state.db.audit("questionnaire" if existing is None else "questionnaire_amended", caller.token_id,
-                                   caller.role, scan_id, response=response_id)  # fmt: skip
+        request.app.state.db.audit(
+            "questionnaire" if existing is None else "questionnaire_amended",
+            caller.token_id,
+            caller.role,
+            scan_id,
+            response=response_id,
+        )
         return fhir_response(
             stored, 201 if existing is None else 200, Location=f"{PREFIX}/fhir/QuestionnaireResponse/{response_id}"
         )
 
-    @api.get(PREFIX + "/fhir/QuestionnaireResponse/{response_id}", tags=["questionnaires"],
-             **access(*QUESTIONNAIRE_ROLES), responses={200: fhir_json, 404: fhir_json})  # fmt: skip
+    @api.get(
+        PREFIX + "/fhir/QuestionnaireResponse/{response_id}",
+        tags=["questionnaires"],
+        **access(*QUESTIONNAIRE_ROLES),
+        responses={200: fhir_json, 404: fhir_json},
+    )
     def read_response(request: Request, response_id: str) -> JSONResponse:
         """A recorded QuestionnaireResponse, as stored."""
         with request.app.state.db.session() as s:
             row = s.get(QuestionnaireRow, response_id[:36])
         if row is None:
-            return fhir_response(fhir.operation_outcome([fhir.issue("QuestionnaireResponse.id",
-                                 f"no QuestionnaireResponse {response_id[:64]!r}", "not-found")]), 404)  # fmt: skip
+            return fhir_response(
+                fhir.operation_outcome(
+                    [
+                        fhir.issue(
+                            "QuestionnaireResponse.id", f"no QuestionnaireResponse {response_id[:64]!r}", "not-found"
+                        )
+                    ]
+                ),
+                404,
+            )
         return fhir_response(row.resource)
 
-    @api.get(PREFIX + "/questionnaires/summary", tags=["questionnaires"], **access(*QUESTIONNAIRE_ROLES),
-             responses={200: {"content": {"application/json": {}, "image/png": {}}}})  # fmt: skip
+    @api.get(
+        PREFIX + "/questionnaires/summary",
+        tags=["questionnaires"],
+        **access(*QUESTIONNAIRE_ROLES),
+        responses={200: {"content": {"application/json": {}, "image/png": {}}}},
+    )
     def questionnaire_summary(request: Request, format: Literal["json", "png"] = "json") -> Response:  # noqa: A002
         """Per policy and scale: mean, spread (sample sd) and n of the recorded answers;
         ``format=png``: the same as a bar chart (mean ± sd), as the paper's figure."""
         with request.app.state.db.session() as s:  # one response a scan: its latest
-            latest = {r.scan_id: (r.policy, r.answers)
-                      for r in s.scalars(select(QuestionnaireRow).order_by(QuestionnaireRow.created_at))}  # fmt: skip
+            latest = {
+                r.scan_id: (r.policy, r.answers)
+                for r in s.scalars(select(QuestionnaireRow).order_by(QuestionnaireRow.created_at))
+            }
         document = fhir.summary(list(latest.values()))
         if format == "png":
             return Response(fhir.summary_png(document), media_type="image/png")
@@ -812,8 +972,11 @@ def _rating_routes(api: FastAPI) -> None:
         state, caller = request.app.state, caller_of(request)
         session_id = ratings.open_session(state.db, state.settings.recordings_dir, caller.token_id, body.size)
         state.db.audit("rating_session", caller.token_id, caller.role, session_id, opened=True)
-        return JSONResponse(ratings.document(state.db, session_id, caller.token_id), status_code=201,
-                            headers={"Location": f"{base}/{session_id}"})  # fmt: skip
+        return JSONResponse(
+            ratings.document(state.db, session_id, caller.token_id),
+            status_code=201,
+            headers={"Location": f"{base}/{session_id}"},
+        )
 
     @api.get(base, tags=["ratings"], **access("rater"))
     def list_rating_sessions(request: Request) -> list[dict[str, Any]]:
@@ -826,13 +989,19 @@ def _rating_routes(api: FastAPI) -> None:
         policy and checkpoint behind each."""
         return JSONResponse(ratings.document(request.app.state.db, session_id, caller_of(request).token_id))
 
-    @api.get(base + "/{session_id}/items/{item_id}/video", tags=["ratings"], **access("rater"),
-             response_class=Response, responses={200: {"content": {"video/mp4": {}}}})  # fmt: skip
+    @api.get(
+        base + "/{session_id}/items/{item_id}/video",
+        tags=["ratings"],
+        **access("rater"),
+        response_class=Response,
+        responses={200: {"content": {"video/mp4": {}}}},
+    )
     def rating_video(request: Request, session_id: str, item_id: str) -> Response:
         """The replay's ultrasound cine (H.264 MP4), with nothing of the scan in its bytes or headers."""
         state = request.app.state
-        data = ratings.blinded_video(state.db, state.settings.recordings_dir, session_id, item_id,
-                                     caller_of(request).token_id)  # fmt: skip
+        data = ratings.blinded_video(
+            state.db, state.settings.recordings_dir, session_id, item_id, caller_of(request).token_id
+        )
         return Response(data, media_type="video/mp4", headers={"Cache-Control": "no-store"})
 
     @api.put(base + "/{session_id}/items/{item_id}", tags=["ratings"], **access("rater"))
@@ -885,8 +1054,9 @@ def _view_routes(api: FastAPI) -> None:
 
         try:
             async with httpx.AsyncClient(timeout=10) as client:
-                upstream = await client.get(f"http://127.0.0.1:{view.port}/{path}",
-                                            headers={VIEW_SECRET_HEADER: view.secret})  # fmt: skip
+                upstream = await client.get(
+                    f"http://127.0.0.1:{view.port}/{path}", headers={VIEW_SECRET_HEADER: view.secret}
+                )
         except httpx.HTTPError:
             raise Problem(502, "the 3D view did not answer", "path") from None
         if upstream.status_code >= 500:
@@ -894,12 +1064,20 @@ def _view_routes(api: FastAPI) -> None:
         if upstream.status_code >= 400:
             raise Problem(404, f"no 3D-view file {path[:64]!r}", "path")
         media = upstream.headers.get("content-type", "application/octet-stream")
-        return Response(upstream.content, status_code=upstream.status_code, media_type=media,
-                        headers={"Cache-Control": "no-store", "Content-Security-Policy": VIEW_POLICY})  # fmt: skip
+        return Response(
+            upstream.content,
+            status_code=upstream.status_code,
+            media_type=media,
+            headers={"Cache-Control": "no-store", "Content-Security-Policy": VIEW_POLICY},
+        )
 
-    @api.post(PREFIX + "/view/replays", tags=["view"], status_code=201, **access(*WATCHERS),
-              responses={404: {"description": "no such scan, or no recording"},
-                         409: {"description": "the scan still runs"}})  # fmt: skip
+    @api.post(
+        PREFIX + "/view/replays",
+        tags=["view"],
+        status_code=201,
+        **access(*WATCHERS),
+        responses={404: {"description": "no such scan, or no recording"}, 409: {"description": "the scan still runs"}},
+    )
     def open_view_replay(request: Request, body: ViewReplayCreate) -> dict[str, Any]:
         """Replay a recorded scan in a 3D-view scene of its own: the page to open (``page``) has
         a timeline slider; ``PUT …/time`` moves it too, so a web page's timeline drives it."""
@@ -910,8 +1088,13 @@ def _view_routes(api: FastAPI) -> None:
         episode = replays.recording(row, request.app.state.settings.recordings_dir)
         track = ReplayTrack.from_episode(row.id, episode)
         replay_id = view.open_replay(caller_of(request).token_id, track)
-        return {"id": replay_id, "scan_id": row.id, "page": f"{PREFIX}/view/replay/{replay_id}/",
-                "frames": len(track.frames), "duration_s": track.duration_s}  # fmt: skip
+        return {
+            "id": replay_id,
+            "scan_id": row.id,
+            "page": f"{PREFIX}/view/replay/{replay_id}/",
+            "frames": len(track.frames),
+            "duration_s": track.duration_s,
+        }
 
     @api.put(PREFIX + "/view/replays/{replay_id}/time", tags=["view"], **access(*WATCHERS))
     def seek_view_replay(request: Request, replay_id: str, body: ViewReplayTime) -> dict[str, float]:
@@ -919,8 +1102,9 @@ def _view_routes(api: FastAPI) -> None:
         scene of it; returns the time shown."""
         return {"t": owned_replay(request, replay_id).seek(replay_id, body.t)}
 
-    @api.get(PREFIX + "/view/replay/{replay_id}/{path:path}", tags=["view"], include_in_schema=False,
-             **access(*WATCHERS))  # fmt: skip
+    @api.get(
+        PREFIX + "/view/replay/{replay_id}/{path:path}", tags=["view"], include_in_schema=False, **access(*WATCHERS)
+    )
     async def view_replay_page(request: Request, replay_id: str, path: str) -> Response:
         """The Viser client for one replay (its websocket, below, tells the view which replay)."""
         return await viser_page(owned_replay(request, replay_id), path)
@@ -943,15 +1127,19 @@ def _view_routes(api: FastAPI) -> None:
     connecting = asyncio.Lock()  # one Viser client connects at a time, so each gets its own scene
 
     async def forward_view(websocket: WebSocket, replay_id: str | None) -> None:
-        caller = await _authorise_websocket(websocket, PREFIX + ("/view" if replay_id is None else
-                                                                 "/view/replay/{replay_id}"))  # fmt: skip
+        caller = await _authorise_websocket(
+            websocket, PREFIX + ("/view" if replay_id is None else "/view/replay/{replay_id}")
+        )
         if caller is None:
             return
         view = websocket.app.state.view
         if view is None or (replay_id is not None and view.replay(replay_id[:64], caller.token_id) is None):
             detail = "the 3D view is not running" if view is None else f"no replay {replay_id[:64]!r} of yours"
-            await websocket.send_denial_response(problems.problem_response(404, detail, [
-                {"field": "path" if view is None else "replay_id", "message": detail}]))  # fmt: skip
+            await websocket.send_denial_response(
+                problems.problem_response(
+                    404, detail, [{"field": "path" if view is None else "replay_id", "message": detail}]
+                )
+            )
             return
         offered = [p.strip() for p in websocket.headers.get("sec-websocket-protocol", "").split(",") if p.strip()]
         # The page's socket opens at once (with Viser's protocol, the one it offers), so what the page
@@ -965,8 +1153,12 @@ def _view_routes(api: FastAPI) -> None:
         try:
             view.expect(replay_id)
             upstream = await websockets.asyncio.client.connect(
-                f"ws://127.0.0.1:{view.port}", max_size=None, subprotocols=offered or None, open_timeout=10,
-                additional_headers={VIEW_SECRET_HEADER: view.secret})  # fmt: skip
+                f"ws://127.0.0.1:{view.port}",
+                max_size=None,
+                subprotocols=offered or None,
+                open_timeout=10,
+                additional_headers={VIEW_SECRET_HEADER: view.secret},
+            )
         except BaseException:
             connecting.release()
             with contextlib.suppress(RuntimeError, WebSocketDisconnect):
@@ -1019,20 +1211,30 @@ def _doc_routes(api: FastAPI, app: FastAPI) -> None:
 
 # ------------------------------------------------------------------------------ the web console
 WEB = pathlib.Path(__file__).resolve().parents[1] / "web"
-WEB_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8", ".css": "text/css",
-             ".json": "application/json", ".svg": "image/svg+xml", ".png": "image/png"}  # fmt: skip
+WEB_TYPES = {
+    ".html": "text/html; charset=utf-8",
+    ".js": "text/javascript; charset=utf-8",
+    ".css": "text/css",
+    ".json": "application/json",
+    ".svg": "image/svg+xml",
+    ".png": "image/png",
+}
 # The page loads only its own scripts, styles, images and media, talks only to this origin and
 # frames only the 3D view (same origin); nothing inline.
-CONSOLE_POLICY = ("default-src 'self'; img-src 'self' data: blob:; media-src 'self' blob:; frame-src 'self'; "
-                  "connect-src 'self'; object-src 'none'; base-uri 'none'; frame-ancestors 'none'")  # fmt: skip
+CONSOLE_POLICY = (
+    "default-src 'self'; img-src 'self' data: blob:; media-src 'self' blob:; frame-src 'self'; "
+    "connect-src 'self'; object-src 'none'; base-uri 'none'; frame-ancestors 'none'"
+)
 
 # Viser's page is one inline, compressed script that it decodes and evaluates, so its policy must
 # allow inline script and eval; it still may talk only to this origin (its websocket included),
 # load nothing from elsewhere, and be framed only by the console.
-VIEW_POLICY = ("default-src 'self'; script-src 'self' 'unsafe-inline' 'unsafe-eval' 'wasm-unsafe-eval' blob:; "
-               "style-src 'self' 'unsafe-inline'; img-src 'self' data: blob:; font-src 'self' data:; "
-               "worker-src 'self' blob:; connect-src 'self' blob: data:; object-src 'none'; base-uri 'none'; "
-               "form-action 'none'; frame-ancestors 'self'")  # fmt: skip
+VIEW_POLICY = (
+    "default-src 'self'; script-src 'self' 'unsafe-inline' 'unsafe-eval' 'wasm-unsafe-eval' blob:; "
+    "style-src 'self' 'unsafe-inline'; img-src 'self' data: blob:; font-src 'self' data:; "
+    "worker-src 'self' blob:; connect-src 'self' blob: data:; object-src 'none'; base-uri 'none'; "
+    "form-action 'none'; frame-ancestors 'self'"
+)
 
 
 def _console_routes(app: FastAPI) -> None:
@@ -1052,6 +1254,12 @@ def _console_routes(app: FastAPI) -> None:
             found = False
         if not found:
             raise Problem(404, f"no console file {path[:64]!r}", "path")
-        return Response(file.read_bytes(), media_type=WEB_TYPES[file.suffix],
-                        headers={"Cache-Control": "no-cache", "Content-Security-Policy": CONSOLE_POLICY,
-                                 "X-Content-Type-Options": "nosniff"})  # fmt: skip
+        return Response(
+            file.read_bytes(),
+            media_type=WEB_TYPES[file.suffix],
+            headers={
+                "Cache-Control": "no-cache",
+                "Content-Security-Policy": CONSOLE_POLICY,
+                "X-Content-Type-Options": "nosniff",
+            },
+        )

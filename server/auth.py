@@ -79,8 +79,13 @@ def create_token(db: Database, role: str, name: str, days: float = DEFAULT_TOKEN
     if not days > 0:
         raise ValueError(f"a token's lifetime must be positive (got {days} days)")
     secret = TOKEN_PREFIX + secrets.token_urlsafe(32)
-    row = TokenRow(id=str(uuid.uuid4()), name=name, role=role, token_hash=digest(secret),
-                   expires_at=utcnow() + timedelta(days=days))  # fmt: skip
+    row = TokenRow(
+        id=str(uuid.uuid4()),
+        name=name,
+        role=role,
+        token_hash=digest(secret),
+        expires_at=utcnow() + timedelta(days=days),
+    )
     with db.session() as s:
         s.add(row)
     return secret, row
@@ -138,8 +143,15 @@ def open_session(db: Database, secret: str, policy: SessionPolicy) -> tuple[str,
         raise AuthError(401, "the token is unknown, revoked or expired", "token")
     cookie, now = secrets.token_urlsafe(32), utcnow()
     with db.session() as s:
-        s.add(SessionRow(cookie_hash=digest(cookie), token_id=row.id, created_at=now, last_seen_at=now,
-                         expires_at=min(aware_utc(row.expires_at), now + policy.lifetime)))  # fmt: skip
+        s.add(
+            SessionRow(
+                cookie_hash=digest(cookie),
+                token_id=row.id,
+                created_at=now,
+                last_seen_at=now,
+                expires_at=min(aware_utc(row.expires_at), now + policy.lifetime),
+            )
+        )
     return cookie, row
 
 
@@ -154,8 +166,13 @@ class SignInLimiter:
 
     PREFIX_CHARS = 12  # "udp_" and 8 random characters: 48 bits, one token's, not enough to guess it
 
-    def __init__(self, per_token: int = 10, per_address: int = 30, window_s: float = 60.0,
-                 clock: Callable[[], float] = time.monotonic):  # fmt: skip
+    def __init__(
+        self,
+        per_token: int = 10,
+        per_address: int = 30,
+        window_s: float = 60.0,
+        clock: Callable[[], float] = time.monotonic,
+    ):
         self.per_token, self.per_address, self.window_s, self.clock = per_token, per_address, window_s, clock
         self._recent: dict[tuple[str, ...], deque[float]] = {}
         self._lock = threading.Lock()
@@ -230,8 +247,15 @@ def check_origin(origin: str | None, own_origins: set[str]) -> None:
         raise AuthError(403, f"requests from origin {origin!r} are refused", "Origin")
 
 
-def authenticate(db: Database, method: str, authorization: str | None, cookie: str | None, origin: str | None,
-                 own_origins: set[str], policy: SessionPolicy) -> Caller:  # fmt: skip
+def authenticate(
+    db: Database,
+    method: str,
+    authorization: str | None,
+    cookie: str | None,
+    origin: str | None,
+    own_origins: set[str],
+    policy: SessionPolicy,
+) -> Caller:
     """The caller of a request, or :class:`AuthError`. A session idle for longer than
     ``policy.idle`` or past its lifetime is deleted and refused."""
     check_origin(origin, own_origins)
@@ -255,8 +279,11 @@ def authenticate(db: Database, method: str, authorization: str | None, cookie: s
                 refusal = "the session is unknown or has ended"
             elif aware_utc(session.expires_at) <= now or now - last_seen > policy.idle:
                 s.delete(session)  # ended on the server: the cookie opens nothing any more
-                refusal = "the session reached its lifetime" if aware_utc(session.expires_at) <= now else \
-                    "the session was idle too long"  # fmt: skip
+                refusal = (
+                    "the session reached its lifetime"
+                    if aware_utc(session.expires_at) <= now
+                    else "the session was idle too long"
+                )
             elif token is None or token.revoked_at is not None or aware_utc(token.expires_at) <= now:
                 refusal = "the session's token is revoked or expired"
             elif now - last_seen > policy.touch_every:

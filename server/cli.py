@@ -45,8 +45,14 @@ def _serve(args: argparse.Namespace, usage_error: type[Exception]) -> int:
     from server.logs import configure_logging
     from ultradp.policies.registry import describe
 
-    settings = _settings(args, host=args.host, port=args.port, unpaced=args.unpaced,
-                         fault_injection=args.fault_injection, default_policy=args.default_policy)  # fmt: skip
+    settings = _settings(
+        args,
+        host=args.host,
+        port=args.port,
+        unpaced=args.unpaced,
+        fault_injection=args.fault_injection,
+        default_policy=args.default_policy,
+    )
     try:
         describe(settings.default_policy)
     except (KeyError, ValueError) as error:
@@ -55,9 +61,11 @@ def _serve(args: argparse.Namespace, usage_error: type[Exception]) -> int:
     configure_logging()
     app = create_app(settings)
     url = f"http://{settings.host}:{settings.port}"
-    print(f"UltraDP console on {url} (OpenAPI: {url}/api/v1/openapi.json, 3D view: {url}/api/v1/view/ after "
-          f"POST /api/v1/session); data in {settings.data_dir}; tokens of the first start in {settings.tokens_file}",
-          flush=True)  # fmt: skip
+    print(
+        f"UltraDP console on {url} (OpenAPI: {url}/api/v1/openapi.json, 3D view: {url}/api/v1/view/ after "
+        f"POST /api/v1/session); data in {settings.data_dir}; tokens of the first start in {settings.tokens_file}",
+        flush=True,
+    )
     # No X-Forwarded-For: uvicorn would otherwise take any loopback client's claimed address as its own, and the
     # sign-in limiter (keyed by address) and the access log with it.
     uvicorn.run(app, host=settings.host, port=settings.port, log_config=None, access_log=True, proxy_headers=False)

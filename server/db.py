@@ -225,8 +225,7 @@ class Database:
         with self.session() as s:
             s.execute(select(1))
 
-    def audit(self, action: str, actor: str | None, role: str | None, target: str | None = None,
-              **detail: Any) -> None:  # fmt: skip
+    def audit(self, action: str, actor: str | None, role: str | None, target: str | None = None, **detail: Any) -> None:
         with self.session() as s:
             s.add(AuditRow(action=action, actor=actor, role=role, target=target, detail=detail))
 

@@ -76,8 +76,9 @@ def export(row: ScanRow, episode: Episode) -> bytes:
     ds.FrameTime = FRAME_TIME_MS
     ds.FrameIncrementPointer = pydicom.tag.Tag("FrameTime")
     ds.CineRate, ds.RecommendedDisplayFrameRate = 10, 10
-    ds.SequenceOfUltrasoundRegions = [_region(ds.Columns, ds.Rows, TOOL.face_length_m / ds.Columns,
-                                              us["depth_m"] / ds.Rows, us["frequency_mhz"])]  # fmt: skip
+    ds.SequenceOfUltrasoundRegions = [
+        _region(ds.Columns, ds.Rows, TOOL.face_length_m / ds.Columns, us["depth_m"] / ds.Rows, us["frequency_mhz"])
+    ]
     ds.PixelData = frames.tobytes()
     out = io.BytesIO()
     ds.save_as(out, enforce_file_format=True)

@@ -40,8 +40,10 @@ FREE_TEXT = "comments"
 
 
 def _bounds(low: int, high: int) -> list[dict[str, Any]]:
-    return [{"url": "http://hl7.org/fhir/StructureDefinition/minValue", "valueInteger": low},
-            {"url": "http://hl7.org/fhir/StructureDefinition/maxValue", "valueInteger": high}]  # fmt: skip
+    return [
+        {"url": "http://hl7.org/fhir/StructureDefinition/minValue", "valueInteger": low},
+        {"url": "http://hl7.org/fhir/StructureDefinition/maxValue", "valueInteger": high},
+    ]
 
 
 QUESTIONNAIRE: dict[str, Any] = {
@@ -57,7 +59,7 @@ QUESTIONNAIRE: dict[str, Any] = {
         *(
             {"linkId": link, "text": text, "type": "integer", "required": True, "extension": _bounds(low, high)}
             for link, (text, low, high) in SCALES.items()
-        ),  # fmt: skip
+        ),
         {"linkId": FREE_TEXT, "text": "Anything else you would like to tell us?", "type": "text", "required": False},
     ],
 }
@@ -78,7 +80,7 @@ CAPABILITY_STATEMENT: dict[str, Any] = {
                 {"type": "QuestionnaireResponse", "interaction": [{"code": "read"}, {"code": "create"}]},
             ],
         }
-    ],  # fmt: skip
+    ],
 }
 
 
@@ -114,8 +116,12 @@ def parse_response(body: bytes) -> Any:
         raise FhirInvalid([issue("QuestionnaireResponse", "the body is not JSON", "structure")], 400) from None
     faults = list(_not_numbers(resource, "QuestionnaireResponse"))
     if faults:
-        raise FhirInvalid([issue(where, f"{text} is not a number in JSON or FHIR (decimals are finite)", "value")
-                           for where, text in faults])  # fmt: skip
+        raise FhirInvalid(
+            [
+                issue(where, f"{text} is not a number in JSON or FHIR (decimals are finite)", "value")
+                for where, text in faults
+            ]
+        )
     return resource
 
 
@@ -151,15 +157,20 @@ def validate_response(resource: Any, scan_subject: Callable[[str], str | None]) 
         raise FhirInvalid([issue("QuestionnaireResponse", "the body must be a JSON object", "structure")], 400)
     issues: list[dict[str, Any]] = []
     if resource.get("resourceType") != "QuestionnaireResponse":
-        issues.append(issue("QuestionnaireResponse.resourceType",
-                            f"resourceType must be QuestionnaireResponse, not {resource.get('resourceType')!r}",
-                            "invalid"))  # fmt: skip
+        issues.append(
+            issue(
+                "QuestionnaireResponse.resourceType",
+                f"resourceType must be QuestionnaireResponse, not {resource.get('resourceType')!r}",
+                "invalid",
+            )
+        )
         raise FhirInvalid(issues)
     try:
         QuestionnaireResponse.model_validate(resource)
     except ValidationError as error:
-        raise FhirInvalid([issue(_fhir_path(e["loc"]), f"not valid FHIR R4: {e['msg']}", "structure")
-                           for e in error.errors()]) from None  # fmt: skip
+        raise FhirInvalid(
+            [issue(_fhir_path(e["loc"]), f"not valid FHIR R4: {e['msg']}", "structure") for e in error.errors()]
+        ) from None
     if resource.get("status") not in ACCEPTED_STATUSES:
         detail = f"status must be one of {', '.join(ACCEPTED_STATUSES)}, not {resource.get('status')!r}"
         issues.append(issue("QuestionnaireResponse.status", detail))
@@ -174,22 +185,33 @@ def validate_response(resource: Any, scan_subject: Callable[[str], str | None]) 
 
 def _scan_reference(resource: dict, scan_subject: Callable[[str], str | None], issues: list) -> str:
     part_of = resource.get("partOf")
-    reference = part_of[0].get("reference") if isinstance(part_of, list) and part_of and isinstance(
-        part_of[0], dict) else None  # fmt: skip
+    reference = (
+        part_of[0].get("reference") if isinstance(part_of, list) and part_of and isinstance(part_of[0], dict) else None
+    )
     if not isinstance(reference, str) or not reference.startswith("Procedure/"):
-        issues.append(issue("QuestionnaireResponse.partOf[0].reference",
-                            "partOf must reference the scan as Procedure/<scan id>", "required"))  # fmt: skip
+        issues.append(
+            issue(
+                "QuestionnaireResponse.partOf[0].reference",
+                "partOf must reference the scan as Procedure/<scan id>",
+                "required",
+            )
+        )
         return ""
     scan_id = reference.removeprefix("Procedure/")
     subject = scan_subject(scan_id[:64])
     if subject is None:
-        issues.append(issue("QuestionnaireResponse.partOf[0].reference", f"no finished scan {scan_id[:64]!r}",
-                            "not-found"))  # fmt: skip
+        issues.append(
+            issue("QuestionnaireResponse.partOf[0].reference", f"no finished scan {scan_id[:64]!r}", "not-found")
+        )
         return scan_id
     named = (resource.get("subject") or {}).get("reference") if isinstance(resource.get("subject"), dict) else None
     if named != f"Patient/{subject}":
-        issues.append(issue("QuestionnaireResponse.subject.reference",
-                            f"subject must be Patient/{subject}, the scanned subject, not {named!r}"))  # fmt: skip
+        issues.append(
+            issue(
+                "QuestionnaireResponse.subject.reference",
+                f"subject must be Patient/{subject}, the scanned subject, not {named!r}",
+            )
+        )
     return scan_id
 
 
@@ -203,8 +225,13 @@ def _answers(items: Any, issues: list) -> dict[str, Any]:
         where = f"QuestionnaireResponse.item[{i}]"
         link = item.get("linkId") if isinstance(item, dict) else None
         if link not in SCALES and link != FREE_TEXT:
-            issues.append(issue(f"{where}.linkId", f"unknown linkId {link!r}; the questionnaire asks "
-                                f"{', '.join([*SCALES, FREE_TEXT])}", "invalid"))  # fmt: skip
+            issues.append(
+                issue(
+                    f"{where}.linkId",
+                    f"unknown linkId {link!r}; the questionnaire asks {', '.join([*SCALES, FREE_TEXT])}",
+                    "invalid",
+                )
+            )
             continue
         if link in seen:
             issues.append(issue(f"{where}.linkId", f"{link!r} is answered twice", "invalid"))
@@ -223,8 +250,12 @@ def _answers(items: Any, issues: list) -> dict[str, Any]:
             _, low, high = SCALES[link]
             value = answer[0].get("valueInteger")
             if not isinstance(value, int) or isinstance(value, bool) or not low <= value <= high:
-                issues.append(issue(f"{where}.answer[0].valueInteger",
-                                    f"{link!r} must be an integer from {low} to {high}, not {value!r}"))  # fmt: skip
+                issues.append(
+                    issue(
+                        f"{where}.answer[0].valueInteger",
+                        f"{link!r} must be an integer from {low} to {high}, not {value!r}",
+                    )
+                )
                 continue
         answers[link] = value
     for link in SCALES:

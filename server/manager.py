@@ -76,8 +76,11 @@ def current_limits(db: Database) -> SafetyLimits:
     try:
         return SafetyLimits.from_json(json.dumps(db.get_setting("safety") or {}), source="safety settings")
     except DocumentError as error:
-        raise Conflict(f"the stored safety limits are no longer valid ({'; '.join(m for _, m in error.problems)}); "
-                       "POST /api/v1/safety/defaults restores the defaults", "safety") from None  # fmt: skip
+        raise Conflict(
+            f"the stored safety limits are no longer valid ({'; '.join(m for _, m in error.problems)}); "
+            "POST /api/v1/safety/defaults restores the defaults",
+            "safety",
+        ) from None
 
 
 class Conflict(Exception):
@@ -112,9 +115,16 @@ class ScanManager:
     second, so a stop or an abort reaches the loop even while the database is down.
     """
 
-    def __init__(self, db: Database, recordings: Path, paced: bool = True, queue_size: int = 4,
-                 fault_injection: bool = False, telemetry: Telemetry | None = None,
-                 default_policy: str | None = None):  # fmt: skip
+    def __init__(
+        self,
+        db: Database,
+        recordings: Path,
+        paced: bool = True,
+        queue_size: int = 4,
+        fault_injection: bool = False,
+        telemetry: Telemetry | None = None,
+        default_policy: str | None = None,
+    ):
         self.db = db
         self.telemetry = telemetry or Telemetry()
         self.view = None  # a server.view.LiveView, set by the app when the 3D view runs
@@ -164,14 +174,27 @@ class ScanManager:
     # -------------------------------------------------------------------- requests
     def robot(self) -> dict[str, Any]:
         latch, live = self._stopped, self._live
-        return {"stopped": bool(latch.get("stopped")), "stopped_at": latch.get("at"), "stopped_by": latch.get("by"),
-                "current_scan": live.id if live else None, "queued": len(self._pending),
-                "loop_alive": self.alive, "paced": self.robot_process.paced,
-                **{k: round(getattr(live, k), 3) if live else 0.0 for k in ("lag_ms", "max_lag_ms", "lag_p99_ms")},
-                "skipped_steps": live.skipped_steps if live else 0}  # fmt: skip
+        return {
+            "stopped": bool(latch.get("stopped")),
+            "stopped_at": latch.get("at"),
+            "stopped_by": latch.get("by"),
+            "current_scan": live.id if live else None,
+            "queued": len(self._pending),
+            "loop_alive": self.alive,
+            "paced": self.robot_process.paced,
+            **{k: round(getattr(live, k), 3) if live else 0.0 for k in ("lag_ms", "max_lag_ms", "lag_p99_ms")},
+            "skipped_steps": live.skipped_steps if live else 0,
+        }
 
-    def submit(self, subject: Subject, policy: PolicyDescription, options: ScanOptions, caller: str,
-               idempotency_key: str | None = None, audit: AuditRow | None = None) -> ScanRow:  # fmt: skip
+    def submit(
+        self,
+        subject: Subject,
+        policy: PolicyDescription,
+        options: ScanOptions,
+        caller: str,
+        idempotency_key: str | None = None,
+        audit: AuditRow | None = None,
+    ) -> ScanRow:
         """Queue a scan of ``policy`` (a spec validated by :func:`~ultradp.policies.registry.describe`;
         state ``queued``); in the same transaction its row, the caller's claimed
         ``idempotency_key`` and the ``audit`` entry are written. :class:`Conflict` if the robot
@@ -189,11 +212,21 @@ class ScanManager:
                 raise Conflict(f"the scan queue is full ({self.queue_size} waiting)", "queue")
             current_limits(self.db)  # a scan never queues on limits it could not run with
             scan_id = str(uuid.uuid4())
-            row = ScanRow(id=scan_id, state="queued", subject_id=subject.id, subject=subject.model_dump(mode="json"),
-                          policy=policy.spec, options=options.model_dump(mode="json"), created_by=caller,
-                          software_version=__version__, checkpoint_hash=policy.checkpoint_hash,
-                          recording=str(self.recordings / f"{scan_id}.zarr"), progress=0.0, metrics={},
-                          safety_events=[])  # fmt: skip
+            row = ScanRow(
+                id=scan_id,
+                state="queued",
+                subject_id=subject.id,
+                subject=subject.model_dump(mode="json"),
+                policy=policy.spec,
+                options=options.model_dump(mode="json"),
+                created_by=caller,
+                software_version=__version__,
+                checkpoint_hash=policy.checkpoint_hash,
+                recording=str(self.recordings / f"{scan_id}.zarr"),
+                progress=0.0,
+                metrics={},
+                safety_events=[],
+            )
             with self.db.session() as s:
                 s.add(row)
                 if idempotency_key is not None:
@@ -340,8 +373,16 @@ class ScanManager:
     def _run(self, job: ScanJob) -> dict[str, Any]:
         """Hand the job to the robot process and follow its messages until the scan ends."""
         live, robot = self._live, self.robot_process
-        robot.run({"id": job.id, "subject": job.subject, "policy": job.policy, "options": job.options,
-                   "recording": str(job.recording), "limits": current_limits(self.db)})  # fmt: skip
+        robot.run(
+            {
+                "id": job.id,
+                "subject": job.subject,
+                "policy": job.policy,
+                "options": job.options,
+                "recording": str(job.recording),
+                "limits": current_limits(self.db),
+            }
+        )
         last_write = 0.0
         while True:
             robot.shared.watched[0] = self.telemetry.watching

@@ -34,11 +34,17 @@ class Problem(Exception):
         self.status, self.detail, self.field, self.headers = status, detail, field, headers
 
 
-def problem_response(status: int, detail: str, errors: list[dict], headers: dict[str, str] | None = None,
-                     instance: str | None = None) -> JSONResponse:  # fmt: skip
+def problem_response(
+    status: int, detail: str, errors: list[dict], headers: dict[str, str] | None = None, instance: str | None = None
+) -> JSONResponse:
     title = HTTPStatus(status).phrase
-    body = {"type": f"https://ultradp.invalid/problems/{status}", "title": title, "status": status,
-            "detail": detail, "errors": errors}  # fmt: skip
+    body = {
+        "type": f"https://ultradp.invalid/problems/{status}",
+        "title": title,
+        "status": status,
+        "detail": detail,
+        "errors": errors,
+    }
     if instance:
         body["instance"] = instance
     return JSONResponse(body, status_code=status, media_type=MEDIA_TYPE, headers=headers)
@@ -137,8 +143,9 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(DocumentError)
     async def _document(request: Request, error: DocumentError):
         prefix = getattr(error, "field_prefix", "body")
-        errors = [{"field": f"{prefix}.{field}" if field else prefix, "message": message}
-                  for field, message in error.problems]  # fmt: skip
+        errors = [
+            {"field": f"{prefix}.{field}" if field else prefix, "message": message} for field, message in error.problems
+        ]
         detail = "; ".join(e["message"] for e in errors[:5]) or str(error)
         return problem_response(422, f"invalid {error.source}: {detail}", errors, instance=request.url.path)
 
@@ -191,7 +198,7 @@ PROBLEM_SCHEMA = {
                         "type": "string",
                         "description": "body.<…>, query.<…>, path.<…>, header.<…>, or "
                         "the state that refused it (robot, queue, scan_id, safety)",
-                    },  # fmt: skip
+                    },
                     "message": {"type": "string"},
                 },
             },
@@ -218,7 +225,7 @@ def document_errors(schema: dict, session_cookie: str) -> dict:
             "in": "cookie",
             "name": session_cookie,
             "description": "a browser session from POST /api/v1/session",
-        },  # fmt: skip
+        },
     }
     problem = {"application/problem+json": {"schema": {"$ref": "#/components/schemas/Problem"}}}
     for path, item in schema.get("paths", {}).items():
@@ -228,8 +235,10 @@ def document_errors(schema: dict, session_cookie: str) -> dict:
             responses = operation.setdefault("responses", {})
             errors = {"503": "the database is down (Retry-After)"}
             if not public:
-                errors |= {"401": "no, a malformed, unknown, revoked or expired credential",
-                           "403": "a role this route does not admit, or a foreign Origin"}  # fmt: skip
+                errors |= {
+                    "401": "no, a malformed, unknown, revoked or expired credential",
+                    "403": "a role this route does not admit, or a foreign Origin",
+                }
             if "{" in path:
                 errors["404"] = "nothing has that id"
             if method in ("post", "put") or operation.get("parameters"):

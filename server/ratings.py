@@ -60,8 +60,16 @@ def open_session(db: Database, recordings: Path, rater: str, size: int) -> str:
         s.add(RatingSessionRow(id=session_id, rater=rater))
         for position, scan_id in enumerate(chosen):
             row = playable[scan_id]
-            s.add(RatingItemRow(id=str(uuid.uuid4()), session_id=session_id, position=position, scan_id=row.id,
-                                policy=row.policy, checkpoint_hash=row.checkpoint_hash))  # fmt: skip
+            s.add(
+                RatingItemRow(
+                    id=str(uuid.uuid4()),
+                    session_id=session_id,
+                    position=position,
+                    scan_id=row.id,
+                    policy=row.policy,
+                    checkpoint_hash=row.checkpoint_hash,
+                )
+            )
     return session_id
 
 
@@ -102,28 +110,49 @@ def document(db: Database, session_id: str, rater: str) -> dict[str, Any]:
     closed = session.closed_at is not None
     out_items = []
     for item in items:
-        entry = {"id": item.id, "position": item.position, "video": f"{PREFIX}/{session.id}/items/{item.id}/video",
-                 "score": item.score, "comment": item.comment}  # fmt: skip
+        entry = {
+            "id": item.id,
+            "position": item.position,
+            "video": f"{PREFIX}/{session.id}/items/{item.id}/video",
+            "score": item.score,
+            "comment": item.comment,
+        }
         if closed:
-            entry["revealed"] = {"scan_id": item.scan_id, "policy": item.policy,
-                                 "checkpoint_hash": item.checkpoint_hash}  # fmt: skip
+            entry["revealed"] = {
+                "scan_id": item.scan_id,
+                "policy": item.policy,
+                "checkpoint_hash": item.checkpoint_hash,
+            }
         out_items.append(entry)
-    return {"id": session.id, "state": "closed" if closed else "open", "created_at": utc_text(session.created_at),
-            "closed_at": utc_text(session.closed_at) if closed else None, "score_range": list(SCORE_RANGE),
-            "frame_rate_hz": FRAME_RATE_HZ, "items": out_items}  # fmt: skip
+    return {
+        "id": session.id,
+        "state": "closed" if closed else "open",
+        "created_at": utc_text(session.created_at),
+        "closed_at": utc_text(session.closed_at) if closed else None,
+        "score_range": list(SCORE_RANGE),
+        "frame_rate_hz": FRAME_RATE_HZ,
+        "items": out_items,
+    }
 
 
 def sessions(db: Database, rater: str) -> list[dict[str, Any]]:
     """The rater's sessions, newest first: id, state, how many replays and how many scored."""
     with db.session() as s:
-        rows = s.scalars(select(RatingSessionRow).where(RatingSessionRow.rater == rater)
-                         .order_by(RatingSessionRow.created_at.desc())).all()  # fmt: skip
+        rows = s.scalars(
+            select(RatingSessionRow).where(RatingSessionRow.rater == rater).order_by(RatingSessionRow.created_at.desc())
+        ).all()
         out = []
         for row in rows:
             items = _items(s, row.id)
-            out.append({"id": row.id, "state": "closed" if row.closed_at else "open", "items": len(items),
-                        "scored": sum(i.score is not None for i in items),
-                        "created_at": utc_text(row.created_at)})  # fmt: skip
+            out.append(
+                {
+                    "id": row.id,
+                    "state": "closed" if row.closed_at else "open",
+                    "items": len(items),
+                    "scored": sum(i.score is not None for i in items),
+                    "created_at": utc_text(row.created_at),
+                }
+            )
     return out
 
 
@@ -145,8 +174,9 @@ def close(db: Database, session_id: str, rater: str) -> None:
             raise Conflict("the session is already closed", "session_id")
         for item in _items(s, session.id):
             if item.score is None:
-                raise Conflict(f"replay {item.position + 1} ({item.id}) has no score yet",
-                               f"items[{item.position}].score")  # fmt: skip
+                raise Conflict(
+                    f"replay {item.position + 1} ({item.id}) has no score yet", f"items[{item.position}].score"
+                )
         session.closed_at = utcnow()
 
 
@@ -164,13 +194,17 @@ def blinded_video(db: Database, recordings: Path, session_id: str, item_id: str,
 def summary(db: Database) -> dict[str, Any]:
     """Per policy: mean, spread (sample sd) and n of the scores from closed sessions."""
     with db.session() as s:
-        query = (select(RatingItemRow.policy, RatingItemRow.score)
-                 .join(RatingSessionRow, RatingSessionRow.id == RatingItemRow.session_id)
-                 .where(RatingSessionRow.closed_at.is_not(None)))  # fmt: skip
+        query = (
+            select(RatingItemRow.policy, RatingItemRow.score)
+            .join(RatingSessionRow, RatingSessionRow.id == RatingItemRow.session_id)
+            .where(RatingSessionRow.closed_at.is_not(None))
+        )
         rows = s.execute(query).all()
     by_policy: dict[str, list[int]] = {}
     for policy, value in rows:
         by_policy.setdefault(policy, []).append(value)
-    return {"source": "blinded expert ratings of the ultrasound cine (closed sessions only)",
-            "score_range": list(SCORE_RANGE),
-            "policies": {policy: describe(values) for policy, values in sorted(by_policy.items())}}  # fmt: skip
+    return {
+        "source": "blinded expert ratings of the ultrasound cine (closed sessions only)",
+        "score_range": list(SCORE_RANGE),
+        "policies": {policy: describe(values) for policy, values in sorted(by_policy.items())},
+    }

@@ -41,15 +41,25 @@ def replay_document(row: ScanRow, episode: Episode) -> dict[str, Any]:
     recording stays on the server: the summary goes without its ``episode`` path."""
     attrs = episode.attrs
     summary = {k: v for k, v in (attrs.get("summary") or {}).items() if k != "episode"} or None
-    return jsonable({
-        "scan_id": row.id, "subject_id": row.subject_id, "policy": row.policy, "state": row.state,
-        "started_at": utc_text(row.started_at), "end_reason": row.end_reason, "frames": len(episode),
-        "frame_rate_hz": FRAME_RATE_HZ,
-        "observations": {name.split("/")[1]: episode[name] for name in OBSERVATION_STREAMS},
-        "traces": {name.split("/")[1]: episode[name] for name in episode.committed if name.startswith("trace/")},
-        "safety_events": episode.events, "metrics": row.metrics, "summary": summary,
-        "verdict": attrs.get("verdict"), "paced": attrs.get("paced"),
-    })  # fmt: skip
+    return jsonable(
+        {
+            "scan_id": row.id,
+            "subject_id": row.subject_id,
+            "policy": row.policy,
+            "state": row.state,
+            "started_at": utc_text(row.started_at),
+            "end_reason": row.end_reason,
+            "frames": len(episode),
+            "frame_rate_hz": FRAME_RATE_HZ,
+            "observations": {name.split("/")[1]: episode[name] for name in OBSERVATION_STREAMS},
+            "traces": {name.split("/")[1]: episode[name] for name in episode.committed if name.startswith("trace/")},
+            "safety_events": episode.events,
+            "metrics": row.metrics,
+            "summary": summary,
+            "verdict": attrs.get("verdict"),
+            "paced": attrs.get("paced"),
+        }
+    )
 
 
 def frame_jpeg(episode: Episode, index: int, image: str) -> bytes:

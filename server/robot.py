@@ -115,9 +115,21 @@ class LiveScan:
     events: list[dict] = field(default_factory=list)
 
     def metrics(self) -> dict[str, Any]:
-        keys = ("sim_time_s", "wall_time_s", "paced_headroom", "fz_n", "max_fz_n", "in_contact", "lag_ms",
-                "max_lag_ms", "lag_p99_ms", "skipped_steps", "abort_latency_ms", "abort_sim_delay_ms",
-                "abort_step_unix_s")  # fmt: skip
+        keys = (
+            "sim_time_s",
+            "wall_time_s",
+            "paced_headroom",
+            "fz_n",
+            "max_fz_n",
+            "in_contact",
+            "lag_ms",
+            "max_lag_ms",
+            "lag_p99_ms",
+            "skipped_steps",
+            "abort_latency_ms",
+            "abort_sim_delay_ms",
+            "abort_step_unix_s",
+        )
         return {k: _rounded(getattr(self, k)) for k in keys}
 
 
@@ -179,9 +191,12 @@ class RobotProcess:
         self._ready = False
         # Not a daemon: its policies run in processes of their own. It stops with the manager, or
         # dies with the server's process.
-        self._process = self._context.Process(target=robot_main, name="ultradp-robot", daemon=False,
-                                              args=(self._jobs, self._messages, self.shared, self.paced,
-                                                    os.getpid(), self.warm_policy))  # fmt: skip
+        self._process = self._context.Process(
+            target=robot_main,
+            name="ultradp-robot",
+            daemon=False,
+            args=(self._jobs, self._messages, self.shared, self.paced, os.getpid(), self.warm_policy),
+        )
         self._process.start()
 
     @property
@@ -231,8 +246,9 @@ class RobotProcess:
 
 
 # ------------------------------------------------------------------------------- in the process
-def robot_main(jobs: Any, messages: Any, shared: Shared, paced: bool, server_pid: int,
-               warm_policy: str | None = None) -> None:  # fmt: skip
+def robot_main(
+    jobs: Any, messages: Any, shared: Shared, paced: bool, server_pid: int, warm_policy: str | None = None
+) -> None:
     """The process: load (and make and warm ``warm_policy``, the server's default, so that its
     first scan starts at once), say ``ready`` (with why the warm policy failed, or None), then run
     each job until ``None`` (or the server is gone)."""
@@ -310,8 +326,9 @@ def _next_job(jobs: Any, server_pid: int) -> dict[str, Any] | None:
     return None
 
 
-def _scan(job: dict[str, Any], shared: Shared, messages: Any, pacer: Any, writer: Any,
-          policies: dict[str, Policy]) -> dict:  # fmt: skip
+def _scan(
+    job: dict[str, Any], shared: Shared, messages: Any, pacer: Any, writer: Any, policies: dict[str, Policy]
+) -> dict:
     """Run one job — ``id``, ``subject`` (Subject), ``policy`` (a spec), ``options`` (ScanOptions),
     ``recording`` (the episode's path), ``limits`` (SafetyLimits) — and return its summary."""
     from server.telemetry import jpeg_base64
@@ -382,23 +399,56 @@ def _scan(job: dict[str, Any], shared: Shared, messages: Any, pacer: Any, writer
             return
         rgb, column = rgb_uint8(obs.rgbd), artery_column(policy)  # once, for whoever watches
         if stream:
-            messages.put(("frame", {
-                "scan_id": live.id, "t": obs.t, "state": live.state, "progress": round(live.progress, 4),
-                "ultrasound_jpeg": jpeg_base64(obs.us), "camera_jpeg": jpeg_base64(rgb),
-                "fz_n": jsonable(float(obs.wrench[2])), "fz_desired_n": jsonable(float(env.reference.force_n)),
-                "torque_nm": jsonable([float(v) for v in obs.wrench[3:]]),
-                "torque_predicted_nm": jsonable([float(v) for v in env.executed_action[12:15]]),
-                "metrics": jsonable(live.metrics()),
-                "artery_column": column}))  # fmt: skip
+            messages.put(
+                (
+                    "frame",
+                    {
+                        "scan_id": live.id,
+                        "t": obs.t,
+                        "state": live.state,
+                        "progress": round(live.progress, 4),
+                        "ultrasound_jpeg": jpeg_base64(obs.us),
+                        "camera_jpeg": jpeg_base64(rgb),
+                        "fz_n": jsonable(float(obs.wrench[2])),
+                        "fz_desired_n": jsonable(float(env.reference.force_n)),
+                        "torque_nm": jsonable([float(v) for v in obs.wrench[3:]]),
+                        "torque_predicted_nm": jsonable([float(v) for v in env.executed_action[12:15]]),
+                        "metrics": jsonable(live.metrics()),
+                        "artery_column": column,
+                    },
+                )
+            )
         if view:
-            messages.put(("view", {
-                "t": obs.t, "q": env.scene.joint_state().q.copy(), "probe_pose9": obs.pose, "us": obs.us, "rgb": rgb,
-                "wrench": obs.wrench, "fz_desired_n": float(env.reference.force_n),
-                "torque_predicted_nm": env.executed_action[12:15].copy(), "state": live.state,
-                "progress": live.progress, "events": live.events, "artery_column": column}))  # fmt: skip
+            messages.put(
+                (
+                    "view",
+                    {
+                        "t": obs.t,
+                        "q": env.scene.joint_state().q.copy(),
+                        "probe_pose9": obs.pose,
+                        "us": obs.us,
+                        "rgb": rgb,
+                        "wrench": obs.wrench,
+                        "fz_desired_n": float(env.reference.force_n),
+                        "torque_predicted_nm": env.executed_action[12:15].copy(),
+                        "state": live.state,
+                        "progress": live.progress,
+                        "events": live.events,
+                        "artery_column": column,
+                    },
+                )
+            )
 
-    summary = run_scan(job["subject"], policy, config, options.seed, job["recording"],
-                       ScanHooks(on_start, before_tick, on_observation), pacer, writer)  # fmt: skip
+    summary = run_scan(
+        job["subject"],
+        policy,
+        config,
+        options.seed,
+        job["recording"],
+        ScanHooks(on_start, before_tick, on_observation),
+        pacer,
+        writer,
+    )
     if pacer is not None:  # the whole scan's figures
         live.lag_p99_ms, live.max_lag_ms = pacer.lag_percentile_ms(99), pacer.lag_percentile_ms(100)
         live.skipped_steps = pacer.skipped_steps

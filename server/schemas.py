@@ -37,9 +37,11 @@ class ScanSummary(BaseModel):
 
     id: str
     state: str = Field(description="queued, running, retracting, succeeded, aborted, failed or interrupted")
-    end_reason: str | None = Field(description="completed, policy_stop, did_not_stop, abort_request, robot_stop, "
-                                               "safety:<kind>, shutdown or crash; null until the scan ends, "
-                                               "and for an interrupted scan")  # fmt: skip
+    end_reason: str | None = Field(
+        description="completed, policy_stop, did_not_stop, abort_request, robot_stop, "
+        "safety:<kind>, shutdown or crash; null until the scan ends, "
+        "and for an interrupted scan"
+    )
     subject_id: str
     policy: str
     progress: float = Field(description="progress along the CCA to the bifurcation, 0–1 (simulator truth)")
@@ -51,16 +53,36 @@ class ScanSummary(BaseModel):
 class ScanDetail(ScanSummary):
     """One scan in full."""
 
-    model_config = ConfigDict(json_schema_extra={"examples": [{
-        "id": "0b9f3c7e-2d1a-4f4e-9a51-5a3c2f1d7e10", "state": "running", "end_reason": None, "subject_id": "unseen-f1",
-        "policy": "ultradp", "progress": 0.42, "created_at": "2026-12-15T09:00:00Z",
-        "started_at": "2026-12-15T09:00:01Z", "ended_at": None, "options": {"seed": 3},
-        "metrics": {"sim_time_s": 8.4, "fz_n": 2.1}, "safety_events": [], "software_version": "0.1.0",
-        "checkpoint_hash": "sha256:…", "subject": {"id": "unseen-f1"}, "verdict": None}]})  # fmt: skip
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "id": "0b9f3c7e-2d1a-4f4e-9a51-5a3c2f1d7e10",
+                    "state": "running",
+                    "end_reason": None,
+                    "subject_id": "unseen-f1",
+                    "policy": "ultradp",
+                    "progress": 0.42,
+                    "created_at": "2026-12-15T09:00:00Z",
+                    "started_at": "2026-12-15T09:00:01Z",
+                    "ended_at": None,
+                    "options": {"seed": 3},
+                    "metrics": {"sim_time_s": 8.4, "fz_n": 2.1},
+                    "safety_events": [],
+                    "software_version": "0.1.0",
+                    "checkpoint_hash": "sha256:…",
+                    "subject": {"id": "unseen-f1"},
+                    "verdict": None,
+                }
+            ]
+        }
+    )
     options: dict[str, Any]
-    metrics: dict[str, Any] = Field(description="live: sim time (s), F_z now and max (N), contact, pacing lag now, "
-                                                "max and p99 (ms), skipped steps, abort latency (wall ms), delay (sim "
-                                                "ms), Unix time of the step that commanded the retract")  # fmt: skip
+    metrics: dict[str, Any] = Field(
+        description="live: sim time (s), F_z now and max (N), contact, pacing lag now, "
+        "max and p99 (ms), skipped steps, abort latency (wall ms), delay (sim "
+        "ms), Unix time of the step that commanded the retract"
+    )
     safety_events: list[dict[str, Any]]
     software_version: str
     checkpoint_hash: str | None
@@ -112,23 +134,37 @@ class SessionInfo(BaseModel):
 
 
 def _times(row: ScanRow) -> dict[str, Any]:
-    return {name: aware_utc(getattr(row, name)) if getattr(row, name) else None
-            for name in ("created_at", "started_at", "ended_at")}  # fmt: skip
+    return {
+        name: aware_utc(getattr(row, name)) if getattr(row, name) else None
+        for name in ("created_at", "started_at", "ended_at")
+    }
 
 
 def scan_summary(row: ScanRow, live: LiveScan | None) -> ScanSummary:
     """The listing entry; a running scan's live state wins over its last database write."""
-    return ScanSummary(id=row.id, state=live.state if live else row.state, end_reason=row.end_reason,
-                       subject_id=row.subject_id, policy=row.policy,
-                       progress=live.progress if live else row.progress, **_times(row))  # fmt: skip
+    return ScanSummary(
+        id=row.id,
+        state=live.state if live else row.state,
+        end_reason=row.end_reason,
+        subject_id=row.subject_id,
+        policy=row.policy,
+        progress=live.progress if live else row.progress,
+        **_times(row),
+    )
 
 
 def scan_detail(row: ScanRow, live: LiveScan | None) -> ScanDetail:
     summary = scan_summary(row, live)
-    return ScanDetail(**summary.model_dump(), options=row.options, metrics=live.metrics() if live else row.metrics,
-                      safety_events=live.events if live else row.safety_events, software_version=row.software_version,
-                      checkpoint_hash=row.checkpoint_hash, subject=row.subject,
-                      verdict=(row.summary or {}).get("verdict"))  # fmt: skip
+    return ScanDetail(
+        **summary.model_dump(),
+        options=row.options,
+        metrics=live.metrics() if live else row.metrics,
+        safety_events=live.events if live else row.safety_events,
+        software_version=row.software_version,
+        checkpoint_hash=row.checkpoint_hash,
+        subject=row.subject,
+        verdict=(row.summary or {}).get("verdict"),
+    )
 
 
 class RatingSessionCreate(BaseModel):

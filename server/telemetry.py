@@ -84,8 +84,7 @@ class Telemetry:
         """A state change (``kind="state"``) or a safety event (``kind="safety"``); returns its seq."""
         with self._lock:
             self._seq += 1
-            event = {"type": "event", "seq": self._seq, "kind": kind, "scan_id": scan_id, "t_wall": time.time(),
-                     **data}  # fmt: skip
+            event = {"type": "event", "seq": self._seq, "kind": kind, "scan_id": scan_id, "t_wall": time.time(), **data}
             self._log.append(event)
             for sub in self._subscribers:
                 if len(sub.events) >= MAX_QUEUED_EVENTS:

@@ -122,12 +122,17 @@ class ClientScene:
         self.probe = target.scene.add_frame("/probe", axes_length=0.03, axes_radius=0.001)
         depth = TOOL.face_length_m  # the image plane hangs below the face, as wide as the array
         self.image_plane = target.scene.add_image(
-            "/probe/image", np.zeros((128, 128, 3), np.uint8), render_width=TOOL.face_length_m,
-            render_height=depth, position=(0.0, 0.0, depth / 2), wxyz=_wxyz(_plane_rotation()),
-        )  # fmt: skip
+            "/probe/image",
+            np.zeros((128, 128, 3), np.uint8),
+            render_width=TOOL.face_length_m,
+            render_height=depth,
+            position=(0.0, 0.0, depth / 2),
+            wxyz=_wxyz(_plane_rotation()),
+        )
         gui = target.gui
-        self.frozen = gui.add_checkbox("Freeze this view", initial_value=False,
-                                       hint="stop following the scan here; other viewers go on")  # fmt: skip
+        self.frozen = gui.add_checkbox(
+            "Freeze this view", initial_value=False, hint="stop following the scan here; other viewers go on"
+        )
         self.status = gui.add_markdown("**No scan running**")
         self.us_image = gui.add_image(np.zeros((128, 128, 3), np.uint8), label="Ultrasound")
         self.camera_image = gui.add_image(np.zeros((64, 64, 3), np.uint8), label="Wrist camera")
@@ -138,7 +143,7 @@ class ClientScene:
                 {"label": "t (s)"},
                 {"label": "F_z measured (N)", "stroke": "#d62728"},
                 {"label": "F_z desired (N)", "stroke": "#1f77b4"},
-            ),  # fmt: skip
+            ),
             title="Contact force",
             aspect=2.0,
         )
@@ -162,8 +167,9 @@ class ClientScene:
         """A new scan: the subject's body (torso, neck, head) and the table (world) and clean charts."""
         for name, (vertices, faces) in meshes.items():
             color, opacity = ((90, 115, 150), 1.0) if name == "table" else ((230, 190, 170), 0.85)
-            self.target.scene.add_mesh_simple(f"/subject/{name}", vertices.astype(np.float32), faces.astype(np.uint32),
-                                              color=color, opacity=opacity)  # fmt: skip
+            self.target.scene.add_mesh_simple(
+                f"/subject/{name}", vertices.astype(np.float32), faces.astype(np.uint32), color=color, opacity=opacity
+            )
         self._trace.clear()
         self.status.content = f"**Scan** `{scan_id}` — starting"
         self.events.content = ""
@@ -180,8 +186,9 @@ class ClientScene:
         self.track, self.replay_id = track, replay_id
         self.show_subject(track.scan_id, track.meshes)
         self.frozen.visible = False
-        self.timeline = self.target.gui.add_slider("Timeline (s)", min=0.0, max=max(track.duration_s, 0.1), step=0.1,
-                                                   initial_value=0.0, order=-1.0)  # fmt: skip
+        self.timeline = self.target.gui.add_slider(
+            "Timeline (s)", min=0.0, max=max(track.duration_s, 0.1), step=0.1, initial_value=0.0, order=-1.0
+        )
         self.timeline.on_update(lambda _: self.seek(self.timeline.value))
         self.seek(0.0)
 
@@ -210,8 +217,9 @@ class ClientScene:
         self.force_chart.data = tuple(columns[:3])
         self.torque_chart.data = (columns[0], *columns[3:])
         what = "Replay" if replaying else frame.state
-        self.status.content = (f"**{what}** — {frame.state}, t = {frame.t:.1f} s, "
-                               f"progress {frame.progress * 100:.0f} %, F_z {fz:.2f} N")  # fmt: skip
+        self.status.content = (
+            f"**{what}** — {frame.state}, t = {frame.t:.1f} s, progress {frame.progress * 100:.0f} %, F_z {fz:.2f} N"
+        )
         if frame.events or replaying:
             lines = [f"- {e['t']:.2f} s `{e['kind']}` → {e['response']}" for e in frame.events[-5:]]
             self.events.content = "**Safety events**\n" + "\n".join(lines) if lines else ""
@@ -257,12 +265,22 @@ class ReplayTrack:
         us, rgb, pose, wrench = episode["obs/us"], episode["obs/rgb"], episode["obs/pose"], episode["obs/wrench"]
         executed, events = episode["action/executed"], episode.events
         duration = max(float(t[-1]), 1e-9) if len(t) else 1.0
-        frames = [ViewFrame(t=float(t[i]), q=q[i], probe_pose9=pose[i], us=us[i], rgb=rgb[i], wrench=wrench[i],
-                            fz_desired_n=float(fz_desired[i]),
-                            torque_predicted_nm=executed[i, 12:15] if i < len(executed) else np.full(3, np.nan),
-                            state=_state_name(states[i]), progress=float(t[i]) / duration,
-                            events=[e for e in events if e["t"] <= t[i]])
-                  for i in range(len(t))]  # fmt: skip
+        frames = [
+            ViewFrame(
+                t=float(t[i]),
+                q=q[i],
+                probe_pose9=pose[i],
+                us=us[i],
+                rgb=rgb[i],
+                wrench=wrench[i],
+                fz_desired_n=float(fz_desired[i]),
+                torque_predicted_nm=executed[i, 12:15] if i < len(executed) else np.full(3, np.nan),
+                state=_state_name(states[i]),
+                progress=float(t[i]) / duration,
+                events=[e for e in events if e["t"] <= t[i]],
+            )
+            for i in range(len(t))
+        ]
         return cls(scan_id, t, frames, episode.meshes)
 
 
@@ -297,8 +315,9 @@ class LiveView:
         # WebGL, held the page for seconds): the default lights and a sky/ground fill. Decision 49.
         self.server.scene.configure_default_lights(cast_shadow=False)
         self.server.scene.configure_environment_map(hdri=None)
-        self.server.scene.add_light_hemisphere("/fill", sky_color=(255, 255, 255), ground_color=(120, 110, 100),
-                                               intensity=1.5)  # fmt: skip
+        self.server.scene.add_light_hemisphere(
+            "/fill", sky_color=(255, 255, 255), ground_color=(120, 110, 100), intensity=1.5
+        )
         # Framed on the robot and the neck (world, m; the table top at z = 0.30), from above the head end.
         self.server.initial_camera.look_at = (0.5, 0.0, 0.4)
         self.server.initial_camera.position = (1.1, 0.9, 1.2)

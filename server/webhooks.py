@@ -28,10 +28,17 @@ def completed_event(row: ScanRow) -> dict[str, Any]:
     """The ``scan.completed`` event of a scan that has ended."""
     base = f"{PREFIX}/scans/{row.id}"
     summary = row.summary or {}
-    return {"event": "scan.completed", "scan_id": row.id, "state": row.state, "end_reason": row.end_reason,
-            "subject_id": row.subject_id, "policy": row.policy, "verdict": summary.get("verdict"),
-            "ended_at": utc_text(row.ended_at),
-            "links": {"scan": base, **{name: f"{base}/{name}" for name in ("replay", "video", "dicom")}}}  # fmt: skip
+    return {
+        "event": "scan.completed",
+        "scan_id": row.id,
+        "state": row.state,
+        "end_reason": row.end_reason,
+        "subject_id": row.subject_id,
+        "policy": row.policy,
+        "verdict": summary.get("verdict"),
+        "ended_at": utc_text(row.ended_at),
+        "links": {"scan": base, **{name: f"{base}/{name}" for name in ("replay", "video", "dicom")}},
+    }
 
 
 class Webhook:
@@ -58,5 +65,11 @@ class Webhook:
                         client.post(self.url, json=event).raise_for_status()
                         break
                     except httpx.HTTPError as error:
-                        log.warning("webhook %s: %s for scan %s, attempt %d: %s", self.url, event["event"],
-                                    event.get("scan_id"), attempt, error)  # fmt: skip
+                        log.warning(
+                            "webhook %s: %s for scan %s, attempt %d: %s",
+                            self.url,
+                            event["event"],
+                            event.get("scan_id"),
+                            attempt,
+                            error,
+                        )

@@ -34,15 +34,27 @@ def episode_rows(rng: np.random.Generator, n: int) -> dict[str, np.ndarray]:
     }
 
 
-def synthetic_store(path: Path, lengths=(30, 45, 25), seed: int = 0, lapses: dict[int, list[float]] | None = None,
-                    failed: tuple[int, ...] = ()) -> Path:  # fmt: skip
+def synthetic_store(
+    path: Path,
+    lengths=(30, 45, 25),
+    seed: int = 0,
+    lapses: dict[int, list[float]] | None = None,
+    failed: tuple[int, ...] = (),
+) -> Path:
     """Episodes of these lengths; ``lapses``: per episode, the demonstrator's lapse times (s);
     ``failed``: the episodes whose verdict is a failure (the others passed)."""
     store = ReplayBuffer.create(path)
     rng = np.random.default_rng(seed)
     for i, n in enumerate(lengths):
-        store.append(episode_rows(rng, n), {"subject": {"id": f"s{i}"}, "seed": i, "length": n,
-                                            "verdict": {"success": i not in failed},
-                                            "lapses_t": (lapses or {}).get(i, [])})  # fmt: skip
+        store.append(
+            episode_rows(rng, n),
+            {
+                "subject": {"id": f"s{i}"},
+                "seed": i,
+                "length": n,
+                "verdict": {"success": i not in failed},
+                "lapses_t": (lapses or {}).get(i, []),
+            },
+        )
     store.write_normalization()
     return path

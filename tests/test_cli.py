@@ -57,8 +57,9 @@ def test_tissue_command_tabulates_the_response(capsys):
 
 
 def _scan_cli(*args, cwd=ROOT):
-    return subprocess.run([sys.executable, "-m", "ultradp.cli", "scan", *args], cwd=cwd, capture_output=True,
-                          text=True, timeout=600)  # fmt: skip
+    return subprocess.run(
+        [sys.executable, "-m", "ultradp.cli", "scan", *args], cwd=cwd, capture_output=True, text=True, timeout=600
+    )
 
 
 def test_scan_command_records_and_prints_a_json_summary_last(tmp_path):
@@ -118,8 +119,9 @@ def test_us_sweep_writes_a_montage_and_an_h264_video(tmp_path, capsys):
 
 
 def _eval_cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "ultradp.cli", "eval", *args], capture_output=True, text=True,
-                          cwd=ROOT, timeout=120)  # fmt: skip
+    return subprocess.run(
+        [sys.executable, "-m", "ultradp.cli", "eval", *args], capture_output=True, text=True, cwd=ROOT, timeout=120
+    )
 
 
 @pytest.mark.parametrize(

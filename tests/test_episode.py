@@ -146,8 +146,11 @@ def test_a_killed_scan_leaves_a_readable_episode(tmp_path):
     env = {**os.environ, "MUJOCO_GL": "egl"}
     process = subprocess.Popen(
         [sys.executable, "-m", "ultradp.cli", "scan", "--policy", "scripted", "--out", str(tmp_path), "--seed", "3"],
-        cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-    )  # fmt: skip
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
     path = tmp_path / "default-scripted-seed3.zarr"
     seen, deadline = 0, time.monotonic() + 120
     try:

@@ -30,10 +30,16 @@ def test_the_expert_aligns_in_the_air_and_the_scripted_sweep_does_not():
     assert abs(scripted["slope"]) < 0.1
 
 
-@pytest.mark.parametrize(("args", "reason"), [(["--policy", "nobody"], "unknown policy 'nobody'"),
-                                              (["--policy", "expert", "--seeds", "2"], "--seeds 2")])  # fmt: skip
+@pytest.mark.parametrize(
+    ("args", "reason"),
+    [(["--policy", "nobody"], "unknown policy 'nobody'"), (["--policy", "expert", "--seeds", "2"], "--seeds 2")],
+)
 def test_approach_with_bad_input_exits_2_before_any_scan(tmp_path, args, reason):
     out = tmp_path / "approach.json"
-    result = subprocess.run([sys.executable, "-m", "ultradp.cli", "approach", *args, "--out", str(out)],
-                            capture_output=True, text=True, timeout=120)  # fmt: skip
+    result = subprocess.run(
+        [sys.executable, "-m", "ultradp.cli", "approach", *args, "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert result.returncode == 2 and reason in result.stderr and not out.exists()

@@ -21,10 +21,20 @@ def test_wilson_interval_matches_known_values():
 
 
 def _trial(policy, subject, seed, success):
-    return {"policy": policy, "subject": subject, "seed": seed, "trial": 0, "success": success,
-            "failure": None if success else "overshot", "mean_fz_n": 2.0, "max_fz_n": 3.0,
-            "force_rate_n_per_s": 0.2, "duration_s": 30.0, "safety_events": 0,
-            "clear_and_centred_fraction": 0.8 if success else 0.3}  # fmt: skip
+    return {
+        "policy": policy,
+        "subject": subject,
+        "seed": seed,
+        "trial": 0,
+        "success": success,
+        "failure": None if success else "overshot",
+        "mean_fz_n": 2.0,
+        "max_fz_n": 3.0,
+        "force_rate_n_per_s": 0.2,
+        "duration_s": 30.0,
+        "safety_events": 0,
+        "clear_and_centred_fraction": 0.8 if success else 0.3,
+    }
 
 
 def test_paired_comparison_counts_discordant_pairs_only():
@@ -140,8 +150,11 @@ def test_open_loop_figures_are_zero_for_the_recording_itself_and_its_motion_for_
     assert exact["predicted_fz_max_n"] == pytest.approx(executed[:, 2].max())
     assert exact["predicted_torque_mean_nm"] == pytest.approx(np.linalg.norm(executed[:, 3:], axis=1).mean())
     still = open_loop(ReplayPolicy(poses, wrenches, motion=False), episode, n_exec=4)
-    moved = [1000 * np.linalg.norm(poses[t + k + 1, :3] - poses[t, :3])
-             for t in range(0, len(poses) - 4, 4) for k in range(4)]  # fmt: skip
+    moved = [
+        1000 * np.linalg.norm(poses[t + k + 1, :3] - poses[t, :3])
+        for t in range(0, len(poses) - 4, 4)
+        for k in range(4)
+    ]
     assert still["position_error_mm"] == pytest.approx(np.mean(moved)) and np.mean(moved) > 0.5
 
 
@@ -155,9 +168,18 @@ def test_the_expert_succeeds_on_training_subjects_and_is_its_own_ssim_reference(
     # regression check of the judge and the metrics on known-good scans, not a success rate.
     for i, subject in enumerate(subject_set("train")[:2]):
         reference, keep = tmp_path / f"{subject.id}.npz", tmp_path / f"{subject.id}.zarr"
-        record = run_trial({"subject": subject.model_dump(), "seed": 1000 * i, "policy": "expert", "trial": 0,
-                            "start": "placed", "threads": 1, "reference": str(reference),
-                            "keep": str(keep)})  # fmt: skip
+        record = run_trial(
+            {
+                "subject": subject.model_dump(),
+                "seed": 1000 * i,
+                "policy": "expert",
+                "trial": 0,
+                "start": "placed",
+                "threads": 1,
+                "reference": str(reference),
+                "keep": str(keep),
+            }
+        )
         assert record["success"], record
         assert record["expert_score_proxy"] > 7.0 and record["proxy_parts"]["stopping"] == 1.0
         assert record["landmark_distance_gt_px"] < 12.8  # centred: within 10 % of the width on average

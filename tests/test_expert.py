@@ -12,8 +12,9 @@ from ultradp.sim.truth import FrameTruth
 
 
 def test_the_expert_scans_the_default_subject(subject, tmp_path):
-    summary = run_scan(subject, ExpertPolicy(), EnvConfig(mode="data_collection", render_camera=False), 0,
-                       tmp_path / "e.zarr")  # fmt: skip
+    summary = run_scan(
+        subject, ExpertPolicy(), EnvConfig(mode="data_collection", render_camera=False), 0, tmp_path / "e.zarr"
+    )
     assert summary["end_reason"] == "policy_stop" and summary["safety_events"] == []
     verdict = summary["verdict"]
     assert verdict["success"] and verdict["clear_and_centred_fraction"] > 0.75

@@ -85,8 +85,9 @@ def test_the_shipped_detector_finds_the_artery_of_an_unseen_subject():
         contact = scene.tissue.evaluate(pose[:3, 3], pose[:3, :3], zero, zero)
         labels = np.empty((128, 128), dtype=np.int8)
         image = scene.ultrasound.render(pose, contact, 0.0, labels)
-        truth = frame_truth(scene.anatomy, scene.motion, scene.neck, pose, contact, 0.0, labels,
-                            scene.config.ultrasound)  # fmt: skip
+        truth = frame_truth(
+            scene.anatomy, scene.motion, scene.neck, pose, contact, 0.0, labels, scene.config.ultrasound
+        )
         found = detector.detect(image)
         misses += not found.found
         if found.found:
@@ -126,8 +127,15 @@ def test_pretrain_command_trains_evaluates_and_refuses_to_overwrite(tmp_path, mo
     assert len(list(tmp_path.glob("data/landmark/*.zarr"))) == 6  # train, validation, unseen frames, each twice
     assert main(["pretrain", "--evaluate", "--weights", str(weights), "--workers", "1"]) == 0
     measured = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert {"presence_accuracy", "roc_auc", "x_mae_px", "bifurcation_accuracy", "bifurcation_offset_mae_mm",
-            "near_bifurcation_accuracy", "near_bifurcation_offset_mae_mm"} <= set(measured)  # fmt: skip
+    assert {
+        "presence_accuracy",
+        "roc_auc",
+        "x_mae_px",
+        "bifurcation_accuracy",
+        "bifurcation_offset_mae_mm",
+        "near_bifurcation_accuracy",
+        "near_bifurcation_offset_mae_mm",
+    } <= set(measured)
     assert measured["presence_accuracy"] == trained["presence_accuracy"] and measured["frames"] == 12
     assert (
         measured["near_bifurcation_accuracy"] == trained["near_bifurcation_accuracy"] and measured["near_frames"] == 8
@@ -178,9 +186,14 @@ def test_pretraining_on_a_kept_artery_detector_trains_only_the_bifurcation_heads
     from ultradp.train.pretrain import PretrainConfig
 
     monkeypatch.chdir(tmp_path)
-    stage1 = {"config": PretrainConfig(net=LandmarkConfig(width=8)).model_dump(), "train_frames": 1,
-              "train_present_fraction": 0.5, "frame_generation_s": 0.0, "train_wall_s": 1.0,
-              "history": [{"epoch": 1, "loss": 1.0, "wall_s": 1.0}]}  # fmt: skip
+    stage1 = {
+        "config": PretrainConfig(net=LandmarkConfig(width=8)).model_dump(),
+        "train_frames": 1,
+        "train_present_fraction": 0.5,
+        "frame_generation_s": 0.0,
+        "train_wall_s": 1.0,
+        "history": [{"epoch": 1, "loss": 1.0, "wall_s": 1.0}],
+    }
     source = save_checkpoint(LandmarkNet(LandmarkConfig(width=8)), tmp_path / "source.pt", stage1)
     small = {"subjects": 1, "per_subject": 8, "seed": 9}
     recipe = {"net": {"width": 8}, "bifurcation_epochs": 2, "batch_size": 8, "warmup_steps": 1, "augment_copies": 1,
@@ -191,8 +204,22 @@ def test_pretraining_on_a_kept_artery_detector_trains_only_the_bifurcation_heads
                                           ("eval_bifurcation_frames", "unseen"))}}  # fmt: skip
     (tmp_path / "recipe.json").write_text(json.dumps(recipe))
     out = tmp_path / "out.pt"
-    assert main(["pretrain", "--config", "recipe.json", "--artery-detector-from", str(source), "--weights", str(out),
-                 "--workers", "1"]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "pretrain",
+                "--config",
+                "recipe.json",
+                "--artery-detector-from",
+                str(source),
+                "--weights",
+                str(out),
+                "--workers",
+                "1",
+            ]
+        )
+        == 0
+    )
     capsys.readouterr()
     before, after = (torch.load(p, weights_only=True)["state_dict"] for p in (source, out))
     for key in before:

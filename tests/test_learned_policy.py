@@ -18,9 +18,20 @@ from ultradp.policies.learned import LearnedPolicy
 from ultradp.sim.env import Observation
 from ultradp.train.policy import train
 
-TINY_NET = {"us_width": 8, "us_px": H, "rgbd_px": 32, "rgbd_width": 8, "image_dim": 16, "low_dim": 8,
-            "down_dims": [16, 32], "step_embed_dim": 16, "horizon": 8, "n_exec": 4, "inference_steps": 4,
-            "bc_hidden": 64}  # fmt: skip
+TINY_NET = {
+    "us_width": 8,
+    "us_px": H,
+    "rgbd_px": 32,
+    "rgbd_width": 8,
+    "image_dim": 16,
+    "low_dim": 8,
+    "down_dims": [16, 32],
+    "step_embed_dim": 16,
+    "horizon": 8,
+    "n_exec": 4,
+    "inference_steps": 4,
+    "bc_hidden": 64,
+}
 
 
 @pytest.fixture(scope="module")
@@ -29,23 +40,39 @@ def tiny(tmp_path_factory):
     root = tmp_path_factory.mktemp("tiny")
     store = synthetic_store(root / "data" / "replay.zarr", lengths=(24, 20, 22))
     torch.manual_seed(0)
-    landmark = save_checkpoint(LandmarkNet(LandmarkConfig(width=8, image_height_px=H, image_width_px=W)),
-                               root / "landmark.pt", {})  # fmt: skip
+    landmark = save_checkpoint(
+        LandmarkNet(LandmarkConfig(width=8, image_height_px=H, image_width_px=W)), root / "landmark.pt", {}
+    )
     return root, store, landmark
 
 
 def recipe(tiny, name="tiny", **overrides) -> TrainConfig:
     root, store, landmark = tiny
     net = {**TINY_NET, **overrides.pop("net", {})}
-    base = {"name": name, "net": net, "dataset": str(store), "landmark_weights": str(landmark), "epochs": 2,
-            "batch_size": 16, "warmup_steps": 5, "lr": 1e-3, "workers": 0, "validation_fraction": 0.34}  # fmt: skip
+    base = {
+        "name": name,
+        "net": net,
+        "dataset": str(store),
+        "landmark_weights": str(landmark),
+        "epochs": 2,
+        "batch_size": 16,
+        "warmup_steps": 5,
+        "lr": 1e-3,
+        "workers": 0,
+        "validation_fraction": 0.34,
+    }
     return TrainConfig.from_dict({**base, **overrides})
 
 
 def observation(t: float, rng: np.random.Generator) -> Observation:
     us = rng.integers(0, 255, (H, W)).astype(np.uint8)
-    return Observation(t, us, rng.uniform(0, 1, (H, W, 4)).astype(np.float32),
-                       np.r_[0.5, 0.0, 0.3, 1, 0, 0, 0, -1, 0], np.r_[0, 0, 2.5, 0, 0, 0])  # fmt: skip
+    return Observation(
+        t,
+        us,
+        rng.uniform(0, 1, (H, W, 4)).astype(np.float32),
+        np.r_[0.5, 0.0, 0.3, 1, 0, 0, 0, -1, 0],
+        np.r_[0, 0, 2.5, 0, 0, 0],
+    )
 
 
 def test_a_tiny_policy_overfits_a_tiny_dataset(tiny):
@@ -151,8 +178,10 @@ def test_act_reads_every_frame_shown_once_and_stops_on_the_detector(tiny, tmp_pa
     checkpoint = train(recipe(tiny, epochs=1), tmp_path / "run", log=lambda line: None)["checkpoint"]
     policy = LearnedPolicy(checkpoint, {"stop_probability": 0.0, "stop_frames": 3, "min_scan_s": 2.0}, threads=None)
     touching = np.r_[0, 0, 2.0, 0, 0, 0]
-    history = [Observation(0.1 * k, np.zeros((H, W), np.uint8), np.zeros((H, W, 4), np.float32), np.zeros(9),
-                           touching) for k in range(40)]  # fmt: skip
+    history = [
+        Observation(0.1 * k, np.zeros((H, W), np.uint8), np.zeros((H, W, 4), np.float32), np.zeros(9), touching)
+        for k in range(40)
+    ]
     policy.reset(0)
     out = policy.act(history[:16])
     assert out.actions is not None and not out.done and policy.bifurcation_stop.read_until == pytest.approx(1.5)
@@ -161,8 +190,9 @@ def test_act_reads_every_frame_shown_once_and_stops_on_the_detector(tiny, tmp_pa
     assert not out.done and policy.bifurcation_stop.run == 20
     out = policy.act(history[8:24])
     assert out.done and out.actions is None and policy.last_diagnostics["stop"] == "bifurcation"
-    advance = LearnedPolicy(checkpoint, {"stop_rule": "advance", "stop_probability": 0.0, "min_scan_s": 0.0},
-                            threads=None)  # fmt: skip
+    advance = LearnedPolicy(
+        checkpoint, {"stop_rule": "advance", "stop_probability": 0.0, "min_scan_s": 0.0}, threads=None
+    )
     advance.reset(0)
     assert advance.act(history[:16]).actions is not None and advance.bifurcation_stop.read_until is None
 
@@ -199,8 +229,12 @@ def test_guidance_adds_kappa_of_the_centring_motion(tiny, tmp_path, prediction):
 
 def test_ablations_really_drop_their_inputs():
     torch.manual_seed(0)
-    batch = {"us_features": torch.randn(2, 2, 64, 1, 1), "rgbd": torch.rand(2, 2, 4, H, W),
-             "pose": torch.randn(2, 2, 9), "wrench": torch.randn(2, 2, 6)}  # fmt: skip
+    batch = {
+        "us_features": torch.randn(2, 2, 64, 1, 1),
+        "rgbd": torch.rand(2, 2, 4, H, W),
+        "pose": torch.randn(2, 2, 9),
+        "wrench": torch.randn(2, 2, 6),
+    }
     for drop in ("wrench", "pose"):
         net = PolicyNet(PolicyNetConfig.from_dict({**TINY_NET, f"use_{drop}": False})).eval()
         assert not hasattr(net.encoder, f"{drop}_mlp")
@@ -231,8 +265,7 @@ def test_two_ddp_processes_hold_identical_weights(tiny, tmp_path):
         port = s.getsockname()[1]
     runs = [str(tmp_path / f"rank{r}") for r in range(2)]
     context = mp.get_context("spawn")
-    processes = [context.Process(target=_ddp_rank, args=(r, config.model_dump_json(), runs[r], port))
-                 for r in range(2)]  # fmt: skip
+    processes = [context.Process(target=_ddp_rank, args=(r, config.model_dump_json(), runs[r], port)) for r in range(2)]
     for p in processes:
         p.start()
     for p in processes:
@@ -247,8 +280,15 @@ def test_two_ddp_processes_hold_identical_weights(tiny, tmp_path):
 
 def _ddp_rank(rank: int, config_json: str, run_dir: str, port: int) -> None:
     """One DDP process: trains, then saves its own copy of the trained (non-EMA) weights."""
-    os.environ.update({"WORLD_SIZE": "2", "RANK": str(rank), "LOCAL_RANK": str(rank), "MASTER_ADDR": "127.0.0.1",
-                       "MASTER_PORT": str(port)})  # fmt: skip
+    os.environ.update(
+        {
+            "WORLD_SIZE": "2",
+            "RANK": str(rank),
+            "LOCAL_RANK": str(rank),
+            "MASTER_ADDR": "127.0.0.1",
+            "MASTER_PORT": str(port),
+        }
+    )
     from pathlib import Path
 
     torch.set_num_threads(1)
@@ -302,8 +342,10 @@ def test_the_shipped_checkpoints_load_with_their_cards_and_act(name):
     h, w = policy.landmark.config.image_height_px, policy.landmark.config.image_width_px
     rng = np.random.default_rng(0)
     pose, wrench = np.r_[0.6, 0.05, 0.45, 1, 0, 0, 0, -1, 0], np.r_[0, 0, 2.0, 0, 0, 0]
-    images = [(rng.integers(0, 255, (h, w)).astype(np.uint8), rng.uniform(0, 0.2, (96, 128, 4)).astype(np.float32))
-              for _ in range(2)]  # fmt: skip
+    images = [
+        (rng.integers(0, 255, (h, w)).astype(np.uint8), rng.uniform(0, 0.2, (96, 128, 4)).astype(np.float32))
+        for _ in range(2)
+    ]
     history = [Observation(0.1 * k, us, rgbd, pose, wrench) for k, (us, rgbd) in enumerate(images)]
     out = policy.act(history)
     assert out.actions.shape == (policy.config.horizon, 15) and np.all(np.isfinite(out.actions))
@@ -330,8 +372,15 @@ def test_settings_tuned_for_other_weights_are_flagged(tiny, tmp_path):
 
     checkpoint = Path(train(recipe(tiny, epochs=1), tmp_path / "run", log=lambda line: None)["checkpoint"])
     document = torch.load(checkpoint, map_location="cpu", weights_only=True)
-    record = {"setting": "kappa", "set": "validation", "subjects": 20, "trials": 1, "seed": 0, "chosen": 1.0,
-              "candidates": []}  # fmt: skip
+    record = {
+        "setting": "kappa",
+        "set": "validation",
+        "subjects": 20,
+        "trials": 1,
+        "seed": 0,
+        "chosen": 1.0,
+        "candidates": [],
+    }
     document["inference"] = {"kappa": 1.0}
     document["metadata"]["tuning"] = [{**record, "weights_sha256": "0" * 64}]  # chosen for other weights
     assert settings_origin(document) == {"kappa": "inherited"}
@@ -352,8 +401,14 @@ def test_a_frozen_wrist_trunk_is_cached_per_crop_and_inference_sees_the_centred_
     end_to_end = train(recipe(tiny, epochs=1), tmp_path / "e2e", log=lambda line: None)["checkpoint"]
     wrist = extract_wrist_trunk(Path(end_to_end), tmp_path / "wrist.pt")
     trunk, document = load_wrist_trunk(wrist)
-    config = recipe(tiny, epochs=2, rgbd_trunk=str(wrist), rgbd_crops=2, snapshot_epochs=[1],
-                    net={"freeze_rgbd": True, "rgbd_crop": 0.75})  # fmt: skip
+    config = recipe(
+        tiny,
+        epochs=2,
+        rgbd_trunk=str(wrist),
+        rgbd_crops=2,
+        snapshot_epochs=[1],
+        net={"freeze_rgbd": True, "rgbd_crop": 0.75},
+    )
     result = train(config, tmp_path / "run", log=lambda line: None)
     assert (tmp_path / "run" / "policy-e001.pt").is_file()
     saved = torch.load(result["checkpoint"], map_location="cpu", weights_only=True)
@@ -398,10 +453,21 @@ def test_a_checkpoint_path_is_a_policy_spec_and_its_trials_tabulate_along_traini
     trials = []
     for name, wins in (("policy-e001.pt", 1), ("policy.pt", 2)):
         for k in range(3):
-            trials.append({"policy": str(tmp_path / "run" / name), "subject": f"validation-{k:04d}", "seed": k,
-                           "start": "placed", "success": k < wins, "failure": None if k < wins else "did_not_stop",
-                           "max_fz_n": 3.0, "stop_offset_m": 0.001 * k, "end_reason": "policy_stop",
-                           "safety_events": 0, "checkpoint_sha256": file_sha256(tmp_path / "run" / name)})  # fmt: skip
+            trials.append(
+                {
+                    "policy": str(tmp_path / "run" / name),
+                    "subject": f"validation-{k:04d}",
+                    "seed": k,
+                    "start": "placed",
+                    "success": k < wins,
+                    "failure": None if k < wins else "did_not_stop",
+                    "max_fz_n": 3.0,
+                    "stop_offset_m": 0.001 * k,
+                    "end_reason": "policy_stop",
+                    "safety_events": 0,
+                    "checkpoint_sha256": file_sha256(tmp_path / "run" / name),
+                }
+            )
     trials.append({**trials[0], "checkpoint_sha256": "0" * 64})  # another checkpoint's: not counted
     (evaluation / "trials.jsonl").write_text("".join(json.dumps(t) + "\n" for t in trials))
     rows = along_training(tmp_path / "run", evaluation)

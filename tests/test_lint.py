@@ -54,8 +54,14 @@ def _module_imports() -> dict[str, set[str]]:
 # The package's layers, bottom first (docs/architecture.md): a module imports only from its own
 # layer or those below it.
 LAYERS = [
-    {"ultradp", "ultradp.documents", "ultradp.geometry", "ultradp.robot_description", "ultradp.processes",
-     "ultradp.task"},
+    {
+        "ultradp",
+        "ultradp.documents",
+        "ultradp.geometry",
+        "ultradp.robot_description",
+        "ultradp.processes",
+        "ultradp.task",
+    },
     {"ultradp.control"},
     {"ultradp.sim"},
     {"ultradp.data"},
@@ -64,7 +70,7 @@ LAYERS = [
     {"ultradp.faults", "ultradp.scan"},
     {"ultradp.generate", "ultradp.eval", "ultradp.train"},
     {"ultradp.cli"},
-]  # fmt: skip
+]
 
 
 def _layer(module: str) -> int:
@@ -103,7 +109,9 @@ def test_the_import_graph_has_no_cycle():
 
 
 def test_loading_a_learned_policy_imports_no_training_code():
-    code = ("import sys; import ultradp.policies.learned, ultradp.policies.registry; "
-            "print(sorted(m for m in sys.modules if m.startswith(('ultradp.train', 'ultradp.eval'))))")  # fmt: skip
+    code = (
+        "import sys; import ultradp.policies.learned, ultradp.policies.registry; "
+        "print(sorted(m for m in sys.modules if m.startswith(('ultradp.train', 'ultradp.eval'))))"
+    )
     result = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
     assert result.stdout.strip() == "[]"

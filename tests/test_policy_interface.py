@@ -43,8 +43,18 @@ def test_the_default_diagnostics_cannot_be_mutated_through_one_policy():
     assert make_policy("scripted").last_diagnostics == {}
 
 
-@pytest.mark.parametrize("spec", ["nope", "ultradp:kappa=9", "vs:servo_gain=-1", "ultradp:kappa", "scripted:x=1",
-                                  "ultradp:no_such_setting=1", "runs/none.pt"])  # fmt: skip
+@pytest.mark.parametrize(
+    "spec",
+    [
+        "nope",
+        "ultradp:kappa=9",
+        "vs:servo_gain=-1",
+        "ultradp:kappa",
+        "scripted:x=1",
+        "ultradp:no_such_setting=1",
+        "runs/none.pt",
+    ],
+)
 def test_describe_refuses_what_building_refuses(spec):
     with pytest.raises((KeyError, ValueError)) as built:
         make_policy(spec)
@@ -55,8 +65,15 @@ def test_describe_refuses_what_building_refuses(spec):
 def test_describe_names_what_the_built_policy_names():
     for name in POLICIES:
         description = describe(name)
-        assert description.kind == ("demonstrator" if name == "expert" else "scripted" if name in SCRIPTED
-                                    else "vs" if name == "vs" else "learned")  # fmt: skip
+        assert description.kind == (
+            "demonstrator"
+            if name == "expert"
+            else "scripted"
+            if name in SCRIPTED
+            else "vs"
+            if name == "vs"
+            else "learned"
+        )
     learned = describe("bc:kappa=0.5")
     assert learned.checkpoint_hash == make_policy("bc:kappa=0.5").checkpoint_hash
     assert len(learned.checkpoint_hash) == 64

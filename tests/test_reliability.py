@@ -58,8 +58,7 @@ def test_the_outcome_judge_reads_the_events_after_the_fault():
     assert outcome([_event(8.001, "retract")], 8.0) == "retract"
 
 
-REDUCED = ("ft-spike", "ft-nan", "us-dropped", "camera-nan", "policy-nan", "policy-outside", "cough",
-           "link-contact")  # fmt: skip
+REDUCED = ("ft-spike", "ft-nan", "us-dropped", "camera-nan", "policy-nan", "policy-outside", "cough", "link-contact")
 
 
 @pytest.mark.parametrize("scenario_id", REDUCED)
@@ -134,17 +133,24 @@ def test_a_console_scan_that_ends_before_its_fault_is_reported_as_it_ended(tmp_p
 
     from reliability.console import Trial, _observed
 
-    ended = {"id": "s1", "state": "failed", "end_reason": "safety:robot_contact", "metrics": {"sim_time_s": 4.4},
-             "summary": {"stop_t_s": 4.45}, "safety_events": [
-                 {"t": 4.45, "kind": "robot_contact", "response": "retract", "values": {}}]}  # fmt: skip
+    ended = {
+        "id": "s1",
+        "state": "failed",
+        "end_reason": "safety:robot_contact",
+        "metrics": {"sim_time_s": 4.4},
+        "summary": {"stop_t_s": 4.45},
+        "safety_events": [{"t": 4.45, "kind": "robot_contact", "response": "retract", "values": {}}],
+    }
 
     class Console:  # the API of a console whose scan has already ended
         data = tmp_path
 
         @staticmethod
         def client(role: str) -> httpx.Client:
-            return httpx.Client(transport=httpx.MockTransport(lambda request: httpx.Response(200, json=ended)),
-                                base_url="http://console")  # fmt: skip
+            return httpx.Client(
+                transport=httpx.MockTransport(lambda request: httpx.Response(200, json=ended)),
+                base_url="http://console",
+            )
 
     trial = Trial(Console(), seed=1, scan_id="s1")
     with pytest.raises(RuntimeError, match="before 8"):
@@ -164,8 +170,14 @@ def test_a_vanishing_client_whose_scan_ended_first_stops_beating(tmp_path):
 
     from reliability.console import Trial, client_vanishes
 
-    ended = {"id": "s1", "state": "failed", "end_reason": "safety:robot_contact", "metrics": {"sim_time_s": 4.4},
-             "summary": {}, "safety_events": []}  # fmt: skip
+    ended = {
+        "id": "s1",
+        "state": "failed",
+        "end_reason": "safety:robot_contact",
+        "metrics": {"sim_time_s": 4.4},
+        "summary": {},
+        "safety_events": [],
+    }
     heartbeats = []
 
     def answer(request: httpx.Request) -> httpx.Response:

@@ -43,10 +43,15 @@ def test_a_refusal_must_be_a_problem_document_naming_a_field():
 
 def test_the_log_scan_finds_tokens_cookies_and_personal_fields(tmp_path):
     log = tmp_path / "server.log"
-    lines = ['INFO uvicorn.access: 127.0.0.1:5 - "GET /api/v1/scans HTTP/1.1" 200',
-             "INFO the cookie was s3cr3t-cookie-value", "DEBUG Authorization: Bearer udp_abc",
-             f"INFO subject {{'age_years': {PERSONAL['age_years']}}}", f'INFO {{"sex": "{PERSONAL["sex"]}"}}',
-             f"INFO bmi={PERSONAL['bmi']}", "INFO a subject of age 41.0, female"]  # fmt: skip
+    lines = [
+        'INFO uvicorn.access: 127.0.0.1:5 - "GET /api/v1/scans HTTP/1.1" 200',
+        "INFO the cookie was s3cr3t-cookie-value",
+        "DEBUG Authorization: Bearer udp_abc",
+        f"INFO subject {{'age_years': {PERSONAL['age_years']}}}",
+        f'INFO {{"sex": "{PERSONAL["sex"]}"}}',
+        f"INFO bmi={PERSONAL['bmi']}",
+        "INFO a subject of age 41.0, female",
+    ]
     log.write_text("\n".join(lines) + "\n")
     row = Row(*LOG_ROW)
     log_secrets(SimpleNamespace(server=SimpleNamespace(log=log), secrets=["s3cr3t-cookie-value"]), row)

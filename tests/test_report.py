@@ -8,16 +8,39 @@ from ultradp.eval.harness import summarise
 from ultradp.eval.report import write_report
 from ultradp.eval.reproduce import PAPER, PARTS, QUICK, expected_seconds, goals
 
-REQUIRED = ("success_rate", "ci95", "n_trials", "landmark_distance_px", "ssim", "expert_score_proxy",
-            "force_rate_n_per_s", "max_force_n", "failure_types")  # fmt: skip
+REQUIRED = (
+    "success_rate",
+    "ci95",
+    "n_trials",
+    "landmark_distance_px",
+    "ssim",
+    "expert_score_proxy",
+    "force_rate_n_per_s",
+    "max_force_n",
+    "failure_types",
+)
 
 
 def _trial(policy, i, success, max_fz=3.0, rate=0.15):
-    return {"policy": policy, "subject": f"s{i}", "seed": i, "trial": 0, "success": success,
-            "failure": None if success else "stopped early", "clear_and_centred_fraction": 0.8, "mean_fz_n": 2.0,
-            "max_fz_n": max_fz, "force_rate_n_per_s": rate, "duration_s": 20.0, "safety_events": 0,
-            "landmark_distance_px": 5.0, "landmark_distance_mm": 1.5, "landmark_distance_gt_px": 4.0,
-            "ssim": 0.5, "expert_score_proxy": 8.0 if success else 6.0}  # fmt: skip
+    return {
+        "policy": policy,
+        "subject": f"s{i}",
+        "seed": i,
+        "trial": 0,
+        "success": success,
+        "failure": None if success else "stopped early",
+        "clear_and_centred_fraction": 0.8,
+        "mean_fz_n": 2.0,
+        "max_fz_n": max_fz,
+        "force_rate_n_per_s": rate,
+        "duration_s": 20.0,
+        "safety_events": 0,
+        "landmark_distance_px": 5.0,
+        "landmark_distance_mm": 1.5,
+        "landmark_distance_gt_px": 4.0,
+        "ssim": 0.5,
+        "expert_score_proxy": 8.0 if success else 6.0,
+    }
 
 
 def _results(rates: dict[str, int], n=20):
@@ -37,13 +60,15 @@ def _results(rates: dict[str, int], n=20):
 
 
 def test_goals_compare_the_measured_figures_with_their_targets():
-    g = _results({"ultradp": 19, "vs": 12, "bc": 10, "ultradp-no-wrench": 8, "ultradp-no-pose": 14,
-                  "ultradp-no-wrench-pose": 11})["goals"]  # fmt: skip
+    g = _results(
+        {"ultradp": 19, "vs": 12, "bc": 10, "ultradp-no-wrench": 8, "ultradp-no-pose": 14, "ultradp-no-wrench-pose": 11}
+    )["goals"]
     assert g["paper_success_rate"]["measured"] == pytest.approx(0.95) and g["paper_success_rate"]["met"]
     assert g["ahead_of_vs_and_bc"]["met"] and g["force_rate_n_per_s"]["met"] and g["max_force_in_successes_n"]["met"]
     assert g["ablations_ordered"]["met"]
-    g = _results({"ultradp": 8, "vs": 12, "bc": 8, "ultradp-no-wrench": 9, "ultradp-no-pose": 5,
-                  "ultradp-no-wrench-pose": 11})["goals"]  # fmt: skip
+    g = _results(
+        {"ultradp": 8, "vs": 12, "bc": 8, "ultradp-no-wrench": 9, "ultradp-no-pose": 5, "ultradp-no-wrench-pose": 11}
+    )["goals"]
     assert not g["paper_success_rate"]["met"] and not g["ahead_of_vs_and_bc"]["met"]
     assert g["ablations_ordered"]["met"] is False
     assert _results({"ultradp": 8, "vs": 12})["goals"]["ablations_ordered"]["met"] is None  # not measured

@@ -320,8 +320,9 @@ def test_a_swallow_slides_the_neck_under_the_probe_while_the_torso_and_head_stay
     traces = run_for(env, 1.0, hold_chunk(env, 3.0))  # and back: the scan rides it out
     assert env.events == [] and traces["state"][-1] == EnvState.RUNNING and traces["mode"][-1] == ControlMode.CONTACT
     assert env.peak_true_fz_n < SafetyLimits().abort_force_n
-    np.testing.assert_allclose(scene.neck.world_from_subject[:3, 3] - scene.world_from_subject[:3, 3], neck - body,
-                               atol=1e-9)  # fmt: skip
+    np.testing.assert_allclose(
+        scene.neck.world_from_subject[:3, 3] - scene.world_from_subject[:3, 3], neck - body, atol=1e-9
+    )
 
 
 def test_a_head_that_rises_into_the_robot_retracts_and_stays_where_it_touched(env):
@@ -357,8 +358,10 @@ def test_every_safety_limit_declares_which_way_is_safer():
     is refused): every limit moves the safer way and never back."""
     from ultradp.control.safety import safer_direction
 
-    assert [safer_direction(n) for n in ("abort_force_n", "max_speed_m_s", "retract_clearance_m", "workspace_min_m",
-            "workspace_max_m")] == ["lower", "lower", "higher", "higher", "lower"]  # fmt: skip
+    assert [
+        safer_direction(n)
+        for n in ("abort_force_n", "max_speed_m_s", "retract_clearance_m", "workspace_min_m", "workspace_max_m")
+    ] == ["lower", "lower", "higher", "higher", "lower"]
     defaults = SafetyLimits()
     for name in SafetyLimits.model_fields:
         value, sign = getattr(defaults, name), (-1.0 if safer_direction(name) == "lower" else 1.0)

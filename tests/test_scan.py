@@ -237,8 +237,7 @@ def test_a_paced_console_scan_of_ultradp_stops_on_its_own_where_the_lockstep_one
         paced = run_scan(subject, remote, config, 3, tmp_path / "paced.zarr", pacer=pacer)
     finally:
         remote.close()
-    assert lockstep["end_reason"] == paced["end_reason"] == "policy_stop", (lockstep["end_reason"],
-                                                                              paced["end_reason"])  # fmt: skip
+    assert lockstep["end_reason"] == paced["end_reason"] == "policy_stop", (lockstep["end_reason"], paced["end_reason"])
     offsets = [s["verdict"]["stop_offset_m"] for s in (lockstep, paced)]
     assert abs(offsets[0] - offsets[1]) < 0.005 and max(map(abs, offsets)) < 0.010, offsets
     assert not [e for e in paced["safety_events"] if e["response"] == "retract"]

@@ -146,7 +146,9 @@ def test_the_body_meshes_cover_the_simulated_geoms(subject):
         local = (meshes["table"][0] - d.geom_xpos[g]) @ d.geom_xmat[g].reshape(3, 3)
         assert np.allclose(np.abs(local), m.geom_size[g])
         neck, _ = meshes["neck"]
-        assert np.allclose(neck.mean(axis=0), scene.world_from_subject[:3, :3] @ scene.neck.mesh()[0].mean(axis=0)
-                           + scene.world_from_subject[:3, 3])  # fmt: skip
+        assert np.allclose(
+            neck.mean(axis=0),
+            scene.world_from_subject[:3, :3] @ scene.neck.mesh()[0].mean(axis=0) + scene.world_from_subject[:3, 3],
+        )
     finally:
         scene.close()

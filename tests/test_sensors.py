@@ -138,6 +138,6 @@ def test_a_process_that_has_rendered_can_still_load_a_learned_policy():
         from ultradp.policies.registry import make_policy
         make_policy("bc")
         print("loaded")
-    """)  # fmt: skip
+    """)
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert result.returncode == 0 and "loaded" in result.stdout, (result.returncode, result.stderr[-2000:])

@@ -45,8 +45,10 @@ class Handshake:
 def call(server: LiveServer, method: str, path: str, headers: dict | None = None, cookies: dict | None = None):
     """The route's answer; a WebSocket route's is its handshake: 101 accepted, else the refusal."""
     if method == "WS":
-        headers = {**(headers or {}), **({"Cookie": "; ".join(f"{k}={v}" for k, v in cookies.items())} if cookies
-                                         else {})}  # fmt: skip
+        headers = {
+            **(headers or {}),
+            **({"Cookie": "; ".join(f"{k}={v}" for k, v in cookies.items())} if cookies else {}),
+        }
         try:
             with connect(server.url.replace("http", "ws") + path, additional_headers=headers, open_timeout=10):
                 return Handshake(101)
@@ -165,8 +167,11 @@ def test_the_api_document_says_how_to_authenticate_and_what_every_error_looks_li
             assert public or {"401", "403"} <= codes, (method, path, codes)
             for code, response in operation["responses"].items():
                 if code[0] in "45":
-                    assert set(response["content"]) & {"application/problem+json", "application/fhir+json"}, \
-                        (method, path, code)  # fmt: skip
+                    assert set(response["content"]) & {"application/problem+json", "application/fhir+json"}, (
+                        method,
+                        path,
+                        code,
+                    )
     refused = httpx.get(f"{server.url}/api/v1/scans")
     assert refused.status_code == 401 and refused.headers["content-type"] == "application/problem+json"
 

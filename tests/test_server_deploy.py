@@ -45,8 +45,11 @@ def test_the_compose_check_catches_a_broken_file():
 
 @pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
 def test_the_migrations_build_the_models_schema(tmp_path, backend, request):
-    url = request.getfixturevalue("postgres").new_database() if backend == "postgresql" else \
-        f"sqlite:///{tmp_path / 'm.db'}"  # fmt: skip
+    url = (
+        request.getfixturevalue("postgres").new_database()
+        if backend == "postgresql"
+        else f"sqlite:///{tmp_path / 'm.db'}"
+    )
     migrate(url)
     migrate(url)  # idempotent
     engine = sqlalchemy.create_engine(url)

@@ -36,9 +36,14 @@ def response(scan_id: str, **answers) -> dict:
     values = {"comfort": 4, "perceived-safety": 5, "efficiency": 3, "pain": 1, "acceptance": 4, **answers}
     items = [{"linkId": k, "answer": [{"valueInteger": v}]} for k, v in values.items() if v is not None]
     items.append({"linkId": "comments", "answer": [{"valueString": "cold gel"}]})
-    return {"resourceType": "QuestionnaireResponse", "status": "completed", "questionnaire": CANONICAL,
-            "partOf": [{"reference": f"Procedure/{scan_id}"}], "subject": {"reference": "Patient/default"},
-            "item": items}  # fmt: skip
+    return {
+        "resourceType": "QuestionnaireResponse",
+        "status": "completed",
+        "questionnaire": CANONICAL,
+        "partOf": [{"reference": f"Procedure/{scan_id}"}],
+        "subject": {"reference": "Patient/default"},
+        "item": items,
+    }
 
 
 def test_a_questionnaire_response_round_trips(server, scans):
@@ -110,8 +115,9 @@ def test_a_scan_keeps_one_response_and_an_amended_one_replaces_it(server, scans)
         assert again.status_code == 409, again.text
         assert again.json()["issue"][0]["expression"] == ["QuestionnaireResponse.partOf[0].reference"]
         assert client.get("/questionnaires/summary").json() == summary_once  # counted once
-        amended = client.post("/fhir/QuestionnaireResponse", json={**response(scan_id, pain=7), "status": "amended"},
-                              headers=FHIR)  # fmt: skip
+        amended = client.post(
+            "/fhir/QuestionnaireResponse", json={**response(scan_id, pain=7), "status": "amended"}, headers=FHIR
+        )
         assert amended.status_code == 200, amended.text
         assert amended.json()["id"] == first.json()["id"] and amended.json()["meta"]["versionId"] == "2"
         read = client.get(first.headers["location"].removeprefix("/api/v1")).json()
@@ -131,7 +137,8 @@ def test_the_summary_is_right_on_known_inputs(server, scans):
     # before these: the round trip's scripted response and the amended one, comfort 4 each
     scripted = [4, 4, 3, 4, 5]
     assert document["scripted"]["comfort"] == pytest.approx(
-        {"mean": statistics.mean(scripted), "sd": statistics.stdev(scripted), "n": len(scripted)})  # fmt: skip
+        {"mean": statistics.mean(scripted), "sd": statistics.stdev(scripted), "n": len(scripted)}
+    )
     assert document["expert"]["comfort"] == {"mean": 2.0, "sd": 0.0, "n": 1}
     assert png.headers["content-type"] == "image/png" and png.content.startswith(b"\x89PNG")
 

@@ -71,8 +71,15 @@ def test_nothing_the_rater_receives_names_the_scan_policy_or_checkpoint(server, 
                 tags = {**container.metadata, **container.streams.video[0].metadata}
                 assert container.streams.video[0].codec_context.name == "h264"
                 assert sum(1 for _ in container.decode(video=0)) >= 15
-            assert set(tags) <= {"encoder", "major_brand", "minor_version", "compatible_brands", "handler_name",
-                                 "vendor_id", "language"}, tags  # fmt: skip
+            assert set(tags) <= {
+                "encoder",
+                "major_brand",
+                "minor_version",
+                "compatible_brands",
+                "handler_name",
+                "vendor_id",
+                "language",
+            }, tags
             assert not [s for s in secrets if len(s) >= 8 and s.encode() in video.content]
             get("PUT", f"{session_url}/items/{item['id']}", json={"score": item["position"] + 3})
         blinded = "\n".join(seen)

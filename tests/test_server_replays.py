@@ -30,8 +30,15 @@ server = module_server("--unpaced")
 def watched(server):
     """A scan watched live from start to end: its id and every telemetry frame received."""
     headers = {"Authorization": f"Bearer {server.tokens['operator']}"}
-    with connect(f"{server.url.replace('http', 'ws')}/api/v1/telemetry", additional_headers=headers,
-                 open_timeout=10, max_size=2**22) as ws, server.client("clinician") as client:  # fmt: skip
+    with (
+        connect(
+            f"{server.url.replace('http', 'ws')}/api/v1/telemetry",
+            additional_headers=headers,
+            open_timeout=10,
+            max_size=2**22,
+        ) as ws,
+        server.client("clinician") as client,
+    ):
         body = {"subject": "default", "policy": "scripted", "options": {"max_duration_s": 6.0, "seed": 2}}
         scan_id = client.post("/scans", json=body).json()["id"]
         frames = []
@@ -96,8 +103,10 @@ def test_frames_come_as_jpeg_and_match_the_live_ones(server, watched):
     scan_id, frames = watched
     with server.client("operator") as client:
         t = np.asarray(client.get(f"/scans/{scan_id}/replay").json()["observations"]["t"])
-        for live in (frames[len(frames) // 2], max(frames, key=lambda f: _decoded(
-                base64.b64decode(f["ultrasound_jpeg"])).std())):  # fmt: skip
+        for live in (
+            frames[len(frames) // 2],
+            max(frames, key=lambda f: _decoded(base64.b64decode(f["ultrasound_jpeg"])).std()),
+        ):
             (index,) = np.flatnonzero(np.isclose(t, live["t"]))
             for image, key in (("ultrasound", "ultrasound_jpeg"), ("camera", "camera_jpeg")):
                 response = client.get(f"/scans/{scan_id}/replay/frames/{index}", params={"image": image})
@@ -108,9 +117,15 @@ def test_frames_come_as_jpeg_and_match_the_live_ones(server, watched):
 def test_no_id_reaches_a_file_and_raters_see_no_open_replay(server, watched):
     scan_id, _ = watched
     with server.client("operator") as client:
-        for path in ("/scans/no-such-scan/replay", "/scans/..%2F..%2F..%2Fetc%2Fpasswd/replay",
-                     "/scans/%2E%2E/video", f"/scans/{'x' * 5000}/replay", "/scans/tokens.txt/video",
-                     f"/scans/{scan_id}/replay/frames/99999", f"/scans/{scan_id}/replay/frames/-1"):  # fmt: skip
+        for path in (
+            "/scans/no-such-scan/replay",
+            "/scans/..%2F..%2F..%2Fetc%2Fpasswd/replay",
+            "/scans/%2E%2E/video",
+            f"/scans/{'x' * 5000}/replay",
+            "/scans/tokens.txt/video",
+            f"/scans/{scan_id}/replay/frames/99999",
+            f"/scans/{scan_id}/replay/frames/-1",
+        ):
             response = client.get(path)
             assert response.status_code == 404, (path, response.status_code, response.text[:200])
             assert response.headers["content-type"] == "application/problem+json"
@@ -150,8 +165,11 @@ def test_an_oversized_body_is_refused_before_the_route_runs(server):
         before = client.get("/subjects").json()
         huge = {"id": "huge", "notes": "x" * (2 << 20)}
         declared = client.post("/subjects", json=huge)  # with its Content-Length
-        streamed = client.post("/subjects", content=(b"x" * 65536 for _ in range(40)),  # chunked, no length
-                               headers={"Content-Type": "application/json"})  # fmt: skip
+        streamed = client.post(
+            "/subjects",
+            content=(b"x" * 65536 for _ in range(40)),  # chunked, no length
+            headers={"Content-Type": "application/json"},
+        )
         for response in (declared, streamed):
             assert response.status_code == 413, response.text[:200]
             assert response.json()["errors"][0]["field"] == "body"

@@ -190,10 +190,13 @@ def test_idempotency_in_flight_and_across_a_restart(tmp_path, database_url):
         engine = sqlalchemy.create_engine(server.database_url)
         body_hash = hashlib.sha256(json.dumps(ScanCreate(**body).model_dump(mode="json"), sort_keys=True).encode())
         with engine.begin() as connection:
-            connection.execute(sqlalchemy.text(
-                "INSERT INTO idempotency_keys (caller, key, body_hash, created_at, in_flight) "
-                "SELECT created_by, 'order-2', :hash, CURRENT_TIMESTAMP, true FROM scans WHERE id = :id"),
-                {"hash": body_hash.hexdigest(), "id": first["id"]})  # fmt: skip
+            connection.execute(
+                sqlalchemy.text(
+                    "INSERT INTO idempotency_keys (caller, key, body_hash, created_at, in_flight) "
+                    "SELECT created_by, 'order-2', :hash, CURRENT_TIMESTAMP, true FROM scans WHERE id = :id"
+                ),
+                {"hash": body_hash.hexdigest(), "id": first["id"]},
+            )
         engine.dispose()
         with server.client("integration") as client:
             in_flight = client.post("/scans", json=body, headers={"Idempotency-Key": "order-2"})
@@ -434,8 +437,10 @@ def test_a_console_scan_is_the_command_lines_episode(server, clinician, tmp_path
     """Same subject, policy and seed: the console's recording equals ``run_scan``'s, row for row,
     also for the second scan of a policy the server keeps between scans."""
     options = {"seed": 4, "max_duration_s": 3.0}
-    ids = [start(clinician, {"subject": "default", "policy": "scripted", "options": options}).json()["id"]
-           for _ in range(2)]  # fmt: skip
+    ids = [
+        start(clinician, {"subject": "default", "policy": "scripted", "options": options}).json()["id"]
+        for _ in range(2)
+    ]
     for scan_id in ids:
         wait_terminal(clinician, scan_id)
     with server.client("admin") as admin:
@@ -483,8 +488,21 @@ def test_ready_means_the_default_policy_is_loaded_and_warmed(server, tmp_path):
         assert answer.status_code == 503 and answer.json()["checks"]["default_policy"] is False
     finally:
         live.kill()
-    unknown = subprocess.run([sys.executable, "-m", "ultradp.cli", "serve", "--data", str(tmp_path / "other"),
-                              "--default-policy", "nonesuch"], capture_output=True, text=True, cwd=ROOT)  # fmt: skip
+    unknown = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ultradp.cli",
+            "serve",
+            "--data",
+            str(tmp_path / "other"),
+            "--default-policy",
+            "nonesuch",
+        ],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
     assert unknown.returncode != 0 and "--default-policy nonesuch" in unknown.stderr, unknown.stderr
 
 
@@ -533,8 +551,9 @@ def test_the_robot_abort_ends_the_running_scan_and_the_queue_without_a_latch(ser
 
 
 def test_a_sensor_fault_is_recorded_on_postgresql(tmp_path, postgres):
-    server = LiveServer(tmp_path / "console", "--unpaced", "--fault-injection",
-                        database_url=postgres.new_database()).start()  # fmt: skip
+    server = LiveServer(
+        tmp_path / "console", "--unpaced", "--fault-injection", database_url=postgres.new_database()
+    ).start()
     try:
         with server.client("clinician") as client:
             body = {**EXPERT, "options": {"max_duration_s": 10.0, "faults": {"at_s": 6.0, "sensor": "wrench_nan"}}}

@@ -35,8 +35,9 @@ def test_failed_sign_ins_lock_out_the_caller_not_the_next_token_holder(server):
         guarded = browser.post("/session", json={"token": server.tokens["operator"]}, headers=origin)
         assert guarded.status_code == 429 and server.tokens["operator"] not in guarded.text
         # No proxy is trusted by default: a claimed X-Forwarded-For is no new caller.
-        forwarded = browser.post("/session", json={"token": wrong_token()}, headers={**origin,
-                                 "X-Forwarded-For": "10.9.9.9"})  # fmt: skip
+        forwarded = browser.post(
+            "/session", json={"token": wrong_token()}, headers={**origin, "X-Forwarded-For": "10.9.9.9"}
+        )
         assert forwarded.status_code == 429
     assert "10.9.9.9" not in server.log.read_text()  # nor does the access log take the claim
     with server.client("clinician") as client:  # bearer tokens on other routes are not locked out
@@ -49,8 +50,9 @@ def test_behind_a_trusted_proxy_one_callers_failures_do_not_lock_out_another(tmp
         with live.client() as proxy:
             origin = {"Origin": live.url}
             for _ in range(30):  # caller 10.0.0.1, through the proxy, exhausts its address's budget
-                wrong = proxy.post("/session", json={"token": wrong_token()},
-                                   headers={**origin, "X-Forwarded-For": "10.0.0.1"})  # fmt: skip
+                wrong = proxy.post(
+                    "/session", json={"token": wrong_token()}, headers={**origin, "X-Forwarded-For": "10.0.0.1"}
+                )
                 assert wrong.status_code == 401
             first = {**origin, "X-Forwarded-For": "10.0.0.1"}
             assert proxy.post("/session", json={"token": live.tokens["clinician"]}, headers=first).status_code == 429

@@ -28,8 +28,12 @@ server = module_server("--unpaced")
 def stream(server: LiveServer, role: str = "clinician", since: int | None = None, **headers):
     query = f"?since={since}" if since is not None else ""
     headers = {"Authorization": f"Bearer {server.tokens[role]}", **headers}
-    return connect(f"{server.url.replace('http', 'ws')}/api/v1/telemetry{query}", additional_headers=headers,
-                   open_timeout=10, max_size=2**22)  # fmt: skip
+    return connect(
+        f"{server.url.replace('http', 'ws')}/api/v1/telemetry{query}",
+        additional_headers=headers,
+        open_timeout=10,
+        max_size=2**22,
+    )
 
 
 def events_until_terminal(ws, scan_id: str, timeout_s: float = 120.0) -> list[dict]:
@@ -45,8 +49,11 @@ def events_until_terminal(ws, scan_id: str, timeout_s: float = 120.0) -> list[di
 
 def test_the_stream_refuses_missing_credentials_foreign_origins_and_raters(server):
     url = f"{server.url.replace('http', 'ws')}/api/v1/telemetry"
-    for headers in ({}, {"Authorization": f"Bearer {server.tokens['clinician']}", "Origin": "https://evil.example"},
-                    {"Authorization": f"Bearer {server.tokens['rater']}"}):  # fmt: skip
+    for headers in (
+        {},
+        {"Authorization": f"Bearer {server.tokens['clinician']}", "Origin": "https://evil.example"},
+        {"Authorization": f"Bearer {server.tokens['rater']}"},
+    ):
         with pytest.raises(InvalidStatus) as refused:
             connect(url, additional_headers=headers, open_timeout=10)
         assert refused.value.response.status_code == 403

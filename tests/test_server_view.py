@@ -50,8 +50,10 @@ def test_a_local_client_without_the_consoles_secret_cannot_open_visers_transport
 
 def test_the_view_is_refused_without_credentials_or_from_a_foreign_origin(server):
     assert httpx.get(f"{server.url}/api/v1/view/").status_code == 401
-    foreign = httpx.get(f"{server.url}/api/v1/view/", headers={"Origin": "https://evil.example",
-                        "Authorization": f"Bearer {server.tokens['clinician']}"})  # fmt: skip
+    foreign = httpx.get(
+        f"{server.url}/api/v1/view/",
+        headers={"Origin": "https://evil.example", "Authorization": f"Bearer {server.tokens['clinician']}"},
+    )
     assert foreign.status_code == 403
     with server.client("rater") as rater:  # raters see only blinded replays
         assert rater.get("/view/").status_code == 403
@@ -85,11 +87,16 @@ def test_the_page_and_its_websocket_come_from_the_consoles_own_origin(server):
         cookie = browser.cookies[COOKIE]
     # The client derives its websocket from the page's URL (same origin, the path without the slash).
     with server.client("clinician") as client:
-        scan = client.post("/scans", json={"subject": "default", "policy": "scripted",
-                                           "options": {"max_duration_s": 8.0}}).json()  # fmt: skip
-        with connect(f"{server.url.replace('http', 'ws')}/api/v1/view", open_timeout=10,
-                     additional_headers={"Cookie": f"{COOKIE}={cookie}", "Origin": server.url},
-                     subprotocols=[f"viser-v{viser.__version__}"], max_size=None) as ws:  # fmt: skip
+        scan = client.post(
+            "/scans", json={"subject": "default", "policy": "scripted", "options": {"max_duration_s": 8.0}}
+        ).json()
+        with connect(
+            f"{server.url.replace('http', 'ws')}/api/v1/view",
+            open_timeout=10,
+            additional_headers={"Cookie": f"{COOKIE}={cookie}", "Origin": server.url},
+            subprotocols=[f"viser-v{viser.__version__}"],
+            max_size=None,
+        ) as ws:
             assert ws.subprotocol == f"viser-v{viser.__version__}"
             ws.send(CAMERA)  # through the proxy to Viser: this client now has its own scene
             received = [ws.recv(timeout=20) for _ in range(3)]  # the scene, the panels, updates of the scan
@@ -129,11 +136,19 @@ def test_the_views_robot_is_decimated_keeping_its_shape_and_materials():
 
 
 def _frame(k: int, predicted=(0.01, -0.02, 0.0)) -> ViewFrame:
-    return ViewFrame(t=0.1 * k, q=np.zeros(9), probe_pose9=np.r_[0.6, 0.1, 0.5, 1, 0, 0, 0, 1, 0],
-                     us=np.zeros((128, 128), np.uint8), rgb=np.zeros((64, 64, 3), np.uint8),
-                     wrench=np.array([0.1, 0.2, 2.0 + k, 0.03, -0.04, 0.0]), fz_desired_n=2.5,
-                     torque_predicted_nm=np.array(predicted, dtype=float), state="running", progress=0.1,
-                     events=[])  # fmt: skip
+    return ViewFrame(
+        t=0.1 * k,
+        q=np.zeros(9),
+        probe_pose9=np.r_[0.6, 0.1, 0.5, 1, 0, 0, 0, 1, 0],
+        us=np.zeros((128, 128), np.uint8),
+        rgb=np.zeros((64, 64, 3), np.uint8),
+        wrench=np.array([0.1, 0.2, 2.0 + k, 0.03, -0.04, 0.0]),
+        fz_desired_n=2.5,
+        torque_predicted_nm=np.array(predicted, dtype=float),
+        state="running",
+        progress=0.1,
+        events=[],
+    )
 
 
 def test_the_charts_trace_force_and_torque_measured_against_desired_and_predicted():
@@ -152,16 +167,29 @@ def test_the_charts_trace_force_and_torque_measured_against_desired_and_predicte
 
 
 CAMERA = msgspec.msgpack.encode(  # what a browser's Viser client reports first (then it counts as connected)
-    ViewerCameraMessage(wxyz=(1.0, 0.0, 0.0, 0.0), position=(1.0, 1.0, 1.0), fov=1.0, near=0.01, far=100.0,
-                        image_height=480, image_width=640, look_at=(0.0, 0.0, 0.0),
-                        up_direction=(0.0, 0.0, 1.0)).as_serializable_dict()
-)  # fmt: skip
+    ViewerCameraMessage(
+        wxyz=(1.0, 0.0, 0.0, 0.0),
+        position=(1.0, 1.0, 1.0),
+        fov=1.0,
+        near=0.01,
+        far=100.0,
+        image_height=480,
+        image_width=640,
+        look_at=(0.0, 0.0, 0.0),
+        up_direction=(0.0, 0.0, 1.0),
+    ).as_serializable_dict()
+)
 
 
 def _viser_client(view: LiveView):
     """A protocol-level Viser client, connected directly, with the secret (as the console's proxy does)."""
-    ws = connect(f"ws://127.0.0.1:{view.port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None,
-                 open_timeout=10, additional_headers={VIEW_SECRET_HEADER: view.secret})  # fmt: skip
+    ws = connect(
+        f"ws://127.0.0.1:{view.port}",
+        subprotocols=[f"viser-v{viser.__version__}"],
+        max_size=None,
+        open_timeout=10,
+        additional_headers={VIEW_SECRET_HEADER: view.secret},
+    )
     ws.send(CAMERA)
     return ws
 
@@ -226,8 +254,9 @@ def test_a_client_gets_a_scene_cheap_to_draw_in_software():
                 frame.us = np.full((128, 128), 40 * k, np.uint8)
                 view.update(frame)
                 deadline = time.monotonic() + 20
-                while sum(m.get("name") == "/probe/image" and m["type"] == "SceneNodeUpdateMessage"
-                          for m in messages) < k:  # fmt: skip
+                while (
+                    sum(m.get("name") == "/probe/image" and m["type"] == "SceneNodeUpdateMessage" for m in messages) < k
+                ):
                     assert time.monotonic() < deadline, f"frame {k} did not update the image plane"
                     messages += _viser_messages(ws.recv(timeout=20))
         kinds = {m["type"]: m for m in messages}
@@ -283,16 +312,21 @@ def test_a_replay_scene_scrubs_robot_probe_images_and_charts_together(recorded):
 
 def test_a_replay_page_gets_its_own_scene_and_follows_the_rest_timeline(server):
     with server.client("clinician") as client:
-        scan = client.post("/scans", json={"subject": "default", "policy": "scripted",
-                                           "options": {"max_duration_s": 3.0, "seed": 9}}).json()  # fmt: skip
+        scan = client.post(
+            "/scans", json={"subject": "default", "policy": "scripted", "options": {"max_duration_s": 3.0, "seed": 9}}
+        ).json()
         wait_terminal(client, scan["id"])
         opened = client.post("/view/replays", json={"scan_id": scan["id"]}).raise_for_status().json()
         assert opened["frames"] >= 30 and opened["page"] == f"/api/v1/view/replay/{opened['id']}/"
         page = client.get(opened["page"].removeprefix("/api/v1"))
         assert page.status_code == 200 and "Viser" in page.text
-        with connect(f"{server.url.replace('http', 'ws')}{opened['page'].rstrip('/')}", open_timeout=10,
-                     additional_headers={"Authorization": f"Bearer {server.tokens['clinician']}"},
-                     subprotocols=[f"viser-v{viser.__version__}"], max_size=None) as ws:  # fmt: skip
+        with connect(
+            f"{server.url.replace('http', 'ws')}{opened['page'].rstrip('/')}",
+            open_timeout=10,
+            additional_headers={"Authorization": f"Bearer {server.tokens['clinician']}"},
+            subprotocols=[f"viser-v{viser.__version__}"],
+            max_size=None,
+        ) as ws:
             ws.send(CAMERA)
             messages = _viser_messages(ws.recv(timeout=20))
             seek = client.put(f"/view/replays/{opened['id']}/time", json={"t": 1.5})
@@ -314,8 +348,9 @@ def _viser_messages(data: bytes) -> list[dict]:
     import zstandard
 
     compressed = int.from_bytes(data[8:16], "little")
-    inner = zstandard.ZstdDecompressor().decompress(data[16 : 16 + compressed],
-                                                    max_output_size=int.from_bytes(data[:8], "little"))  # fmt: skip
+    inner = zstandard.ZstdDecompressor().decompress(
+        data[16 : 16 + compressed], max_output_size=int.from_bytes(data[:8], "little")
+    )
     return list(msgspec.msgpack.decode(inner)["messages"])
 
 

@@ -72,8 +72,9 @@ def test_the_start_error_model_is_validated():
 
 def _start_height_m(subject, seed: int, mode: str) -> float:
     """The home pose's height above the clavicle of the subject as it lies (m)."""
-    pose, scene = _home(subject, EnvConfig(render_camera=False, render_ultrasound=False,
-                                           start=StartPlacement(mode=mode)), seed)  # fmt: skip
+    pose, scene = _home(
+        subject, EnvConfig(render_camera=False, render_ultrasound=False, start=StartPlacement(mode=mode)), seed
+    )
     height = (np.linalg.inv(scene.neck.world_from_subject) @ np.r_[pose[:3, 3], 1.0])[0]
     scene.close()
     return float(height)

@@ -89,8 +89,9 @@ def test_the_shipped_detector_stops_a_recorded_scan_at_its_bifurcation_and_not_b
     offsets = recorded_scan["gt/bifurcation_offset_m"]
     assert offsets.min() < -0.03 and offsets.max() > 0.005  # the scan covers both sides
     fired = None
-    for i, (t, wrench, reading) in enumerate(zip(recorded_scan["obs/t"], recorded_scan["obs/wrench"], readings,
-                                                 strict=True)):  # fmt: skip
+    for i, (t, wrench, reading) in enumerate(
+        zip(recorded_scan["obs/t"], recorded_scan["obs/wrench"], readings, strict=True)
+    ):
         if stop.update(float(t), float(wrench[2]), reading.bifurcation_probability, reading.bifurcation_offset_m):
             fired = i
             break

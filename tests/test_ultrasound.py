@@ -49,8 +49,10 @@ def test_moving_the_probe_along_y_shifts_the_artery_by_minus_dy_over_a(scene):
 
 def test_the_bifurcation_comes_into_view_at_the_subjects_height(scene, subject):
     heights = np.arange(0.03, 0.105, 0.001)
-    seen = [scene.ground_truth(_image(scene, scene.probe_pose_over_artery(s, 0.002))[1]).bifurcation_in_view
-            for s in heights]  # fmt: skip
+    seen = [
+        scene.ground_truth(_image(scene, scene.probe_pose_over_artery(s, 0.002))[1]).bifurcation_in_view
+        for s in heights
+    ]
     first = heights[int(np.argmax(seen))]
     assert any(seen) and not seen[0]
     assert abs(first - subject.bifurcation_height_m) <= 0.005
@@ -98,8 +100,17 @@ def test_speckle_is_coherent_and_anatomy_tells_subjects_apart(scene, subject):
     near = pose.copy()
     near[:3, 3] += pose[:3, 0] * 0.0001  # 0.1 mm along the neck
     assert ssim(_image(scene, pose)[0], _image(scene, near)[0]) > 0.9
-    other = Subject.from_dict({**subject.model_dump(), "id": "other", "cca_depth_m": 0.024, "cca_diameter_m": 0.0075,
-                               "bmi": 30.0, "neck_circumference_m": 0.37, "lateral_offset_m": -0.008})  # fmt: skip
+    other = Subject.from_dict(
+        {
+            **subject.model_dump(),
+            "id": "other",
+            "cca_depth_m": 0.024,
+            "cca_diameter_m": 0.0075,
+            "bmi": 30.0,
+            "neck_circumference_m": 0.37,
+            "lateral_offset_m": -0.008,
+        }
+    )
     plain = SceneConfig(breathing=False, ultrasound=UltrasoundConfig(speckle=False))
     a, b = Scene(subject, seed=None, config=plain), Scene(other, seed=None, config=plain)
     place = a.neck.probe_pose(0.04, a.scan_line_angle_rad, 0.0025)

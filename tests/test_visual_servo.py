@@ -57,10 +57,12 @@ def test_one_demonstration_gives_its_model_in_the_home_probe_frame():
 
 
 def test_calibration_averages_per_subject_then_over_subjects():
-    episodes = [FakeEpisode("train-01", (0.0, 0.0, 0.03), (0.04, 0.0)),
-                FakeEpisode("train-01", (0.0, 0.0, 0.03), (0.06, 0.0)),  # train-01: 50 mm on average
-                FakeEpisode("train-02", (0.0, 0.0, 0.03), (0.03, 0.0)),
-                FakeEpisode("train-02", (0.0, 0.0, 0.03), (0.2, 0.0), end_reason="did_not_stop")]  # fmt: skip
+    episodes = [
+        FakeEpisode("train-01", (0.0, 0.0, 0.03), (0.04, 0.0)),
+        FakeEpisode("train-01", (0.0, 0.0, 0.03), (0.06, 0.0)),  # train-01: 50 mm on average
+        FakeEpisode("train-02", (0.0, 0.0, 0.03), (0.03, 0.0)),
+        FakeEpisode("train-02", (0.0, 0.0, 0.03), (0.2, 0.0), end_reason="did_not_stop"),
+    ]
     result = calibrate(episodes, {"train-01", "train-02"})
     assert result["parameters"]["neck_length_m"] == pytest.approx((0.05 + 0.03) / 2)  # not (0.04+0.06+0.03)/3
     assert result["calibration"]["subjects"] == ["train-01", "train-02"] and result["calibration"]["episodes"] == 3
@@ -69,8 +71,10 @@ def test_calibration_averages_per_subject_then_over_subjects():
 
 def test_calibration_refuses_a_subject_outside_the_training_set():
     training = {s.id for s in subject_set("train")}
-    episodes = [FakeEpisode("train-01", (0.0, 0.0, 0.03), (0.04, 0.0)),
-                FakeEpisode("unseen-f1", (0.0, 0.0, 0.03), (0.04, 0.0))]  # fmt: skip
+    episodes = [
+        FakeEpisode("train-01", (0.0, 0.0, 0.03), (0.04, 0.0)),
+        FakeEpisode("unseen-f1", (0.0, 0.0, 0.03), (0.04, 0.0)),
+    ]
     with pytest.raises(ValueError, match="'unseen-f1', not a training subject"):
         calibrate(episodes, training)
 
@@ -96,8 +100,9 @@ class StubDetector:
 
 def _obs(t, position, fz=0.0):
     pose = pose9_from_transform(transform(HOME_R, np.asarray(position, float)))
-    return Observation(t, np.zeros((128, 128), np.uint8), np.zeros((8, 8, 4), np.float32), pose,
-                       np.array([0, 0, fz, 0, 0, 0], float))  # fmt: skip
+    return Observation(
+        t, np.zeros((128, 128), np.uint8), np.zeros((8, 8, 4), np.float32), pose, np.array([0, 0, fz, 0, 0, 0], float)
+    )
 
 
 def test_the_scan_aligns_approaches_settles_ascends_and_stops_after_the_neck_length():

@@ -34,8 +34,9 @@ def recorded(server):
     page of five) and the rating."""
     with server.client("clinician") as client:  # one after another: the queue is bounded
         body = {"subject": "default", "policy": "scripted", "options": {"max_duration_s": 3.0}}
-        return [wait_terminal(client, client.post("/scans", json=body).raise_for_status().json()["id"])
-                for _ in range(6)]  # fmt: skip
+        return [
+            wait_terminal(client, client.post("/scans", json=body).raise_for_status().json()["id"]) for _ in range(6)
+        ]
 
 
 @pytest.fixture(autouse=True)
@@ -56,8 +57,11 @@ def sign_in(page: Page, server, role: str) -> None:
 def serious_violations(page: Page) -> list[str]:
     """axe-core's serious and critical violations on the page as it is now."""
     violations = Axe().run(page).response["violations"]
-    return [f"{v['id']}: {v['help']} ({len(v['nodes'])} nodes)" for v in violations
-            if v["impact"] in ("serious", "critical")]  # fmt: skip
+    return [
+        f"{v['id']}: {v['help']} ({len(v['nodes'])} nodes)"
+        for v in violations
+        if v["impact"] in ("serious", "critical")
+    ]
 
 
 def test_sign_in_refuses_a_wrong_token_then_opens_the_scan_screen(chromium, server):
@@ -216,8 +220,10 @@ def _record_heartbeats(page: Page) -> list[tuple[float, float | None, int | None
             log.append((round(sent.get(response.request, -1.0), 2), at, response.status))
 
     page.on("response", answered)
-    page.on("requestfailed", lambda r: log.append((round(sent.get(r, -1.0), 2), None, None))
-            if r.url.endswith("/heartbeat") else None)  # fmt: skip
+    page.on(
+        "requestfailed",
+        lambda r: log.append((round(sent.get(r, -1.0), 2), None, None)) if r.url.endswith("/heartbeat") else None,
+    )
     return log
 
 
@@ -241,8 +247,9 @@ def test_the_page_marks_the_detected_column_and_recovers_when_the_stream_drops(c
     page.route_web_socket(re.compile(r".*/api/v1/telemetry.*"), route)
     sign_in(page, server, "operator")
     with server.client("clinician") as client:  # the VS baseline reports the artery column it detects
-        scan = client.post("/scans", json={"subject": "default", "policy": "vs",
-                                           "options": {"max_duration_s": 40.0}}).json()  # fmt: skip
+        scan = client.post(
+            "/scans", json={"subject": "default", "policy": "vs", "options": {"max_duration_s": 40.0}}
+        ).json()
         _frame_times(page, 2)
         deadline = time.monotonic() + TIMEOUT_MS / 1000
         while page.evaluate(RED_MARKER_PIXELS) == 0:  # the detected column, drawn over the image
@@ -280,8 +287,14 @@ def test_safety_events_are_listed_and_announced_to_screen_readers(chromium, serv
     expect(page.locator("#safety-announcer")).to_have_attribute("aria-live", "assertive")
     page.evaluate(RECORD_ANNOUNCEMENTS)  # a newer event may replace an announcement before a poll sees it
     with server.client("clinician") as client:
-        scan = client.post("/scans", json={"subject": "default", "policy": "scripted", "options": {
-            "max_duration_s": 30.0, "faults": {"at_s": 2.0, "sensor": "wrench_nan"}}}).json()  # fmt: skip
+        scan = client.post(
+            "/scans",
+            json={
+                "subject": "default",
+                "policy": "scripted",
+                "options": {"max_duration_s": 30.0, "faults": {"at_s": 2.0, "sensor": "wrench_nan"}},
+            },
+        ).json()
         expect(page.locator("#events li", has_text="sensor_fault").first).to_be_visible(timeout=TIMEOUT_MS)
         wait_terminal(client, scan["id"])
     # The fault holds first (listed as a hold, summed up politely), then retracts (announced at once).
@@ -351,7 +364,8 @@ def test_a_replay_scrubs_images_traces_and_the_3d_view_together_and_its_cine_pla
 
 def _play(page: Page, src: str) -> dict:
     """Play ``src`` in a <video> of the page for 0.8 s: its size, duration and the time reached."""
-    return page.evaluate("""async (src) => {
+    return page.evaluate(
+        """async (src) => {
         const video = Object.assign(document.createElement("video"), { muted: true, src });
         document.body.append(video);
         await video.play();
@@ -360,7 +374,9 @@ def _play(page: Page, src: str) -> dict:
                       time: video.currentTime, codec: video.canPlayType('video/mp4; codecs="avc1.42E01E"') };
         video.remove();
         return out;
-    }""", src)  # fmt: skip
+    }""",
+        src,
+    )
 
 
 def test_a_rater_rates_blinded_replays_and_sees_the_policies_when_the_session_closes(chromium, server, recorded):

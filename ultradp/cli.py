@@ -275,8 +275,16 @@ def _dataset_generate(args: argparse.Namespace) -> int:
 
     bar, progress = _count_bar("scan")
     try:
-        figures = generate(Path(args.out), args.set, args.scans_per_subject, args.seed, args.workers, args.policy,
-                           args.overwrite, progress)  # fmt: skip
+        figures = generate(
+            Path(args.out),
+            args.set,
+            args.scans_per_subject,
+            args.seed,
+            args.workers,
+            args.policy,
+            args.overwrite,
+            progress,
+        )
     except (StoreError, KeyError) as error:
         raise UsageError(str(error).strip("'\"")) from None
     if bar:
@@ -332,8 +340,9 @@ def _train(args: argparse.Namespace) -> int:
             raise UsageError(f"{out} holds a training run; pass --resume to continue it or --overwrite to restart")
         if args.overwrite and (out / "state.pt").exists():
             (out / "state.pt").unlink()
-        result = train(config, out, resume=args.resume, log=lambda line: print(line, file=sys.stderr),
-                       progress=sys.stderr.isatty())  # fmt: skip
+        result = train(
+            config, out, resume=args.resume, log=lambda line: print(line, file=sys.stderr), progress=sys.stderr.isatty()
+        )
     except (DocumentError, StoreError, FileNotFoundError, ValueError, KeyError) as error:
         raise UsageError(str(error).strip("'\"")) from None
     last = result["history"][-1] if result["history"] else {}
@@ -354,8 +363,9 @@ def _eval(args: argparse.Namespace) -> int:
         name = args.subjects if not args.population else "pop"
         out = Path(args.out) if args.out else Path("runs") / f"eval-{name}{'-blind' if args.start == 'blind' else ''}"
         bar, progress = _count_bar("trial")
-        summary = evaluate(args.policy or ["ultradp"], subjects, args.trials, args.seed, out, args.workers, progress,
-                           start=args.start)  # fmt: skip
+        summary = evaluate(
+            args.policy or ["ultradp"], subjects, args.trials, args.seed, out, args.workers, progress, start=args.start
+        )
         if bar:
             bar.close()
     except (KeyError, ValueError) as error:  # raised before any rollout (a failed trial is a TrialError)
@@ -402,9 +412,11 @@ def _approach(args: argparse.Namespace) -> int:
         fit = approach_fit(approach_trials(policy, subject, list(range(args.seeds)), args.duration))
         results[spec] = fit
         aligned = f"{fit['aligns_to_mm']:.1f} mm" if fit["aligns_to_mm"] is not None else "–"
-        print(f"{spec}: motion along the CCA in {args.duration:g} s = {fit['slope']:+.2f} × start height "
-              f"{fit['intercept_mm']:+.1f} mm (r = {fit['correlation']:+.2f}); aligns to {aligned}",
-              file=sys.stderr)  # fmt: skip
+        print(
+            f"{spec}: motion along the CCA in {args.duration:g} s = {fit['slope']:+.2f} × start height "
+            f"{fit['intercept_mm']:+.1f} mm (r = {fit['correlation']:+.2f}); aligns to {aligned}",
+            file=sys.stderr,
+        )
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(results, indent=2) + "\n")
@@ -417,8 +429,17 @@ def _tune(args: argparse.Namespace) -> int:
 
     try:
         bar, progress = _count_bar("trial")
-        record = tune_setting(args.policy, args.setting, args.values, args.count, args.trials, args.seed,
-                              Path(args.out) if args.out else None, args.workers, progress)  # fmt: skip
+        record = tune_setting(
+            args.policy,
+            args.setting,
+            args.values,
+            args.count,
+            args.trials,
+            args.seed,
+            Path(args.out) if args.out else None,
+            args.workers,
+            progress,
+        )
         if bar:
             bar.close()
     except (KeyError, ValueError) as error:
@@ -452,8 +473,11 @@ def _wrist_trunk(args: argparse.Namespace) -> int:
     out = extract_wrist_trunk(source, Path(args.out) if args.out else WRIST_WEIGHTS)
     _, document = load_wrist_trunk(out)
     card = write_wrist_card(out)
-    print(json.dumps({"wrist_trunk": str(out), "card": str(card), "sha256": document["sha256"],
-                      "source": document["source"]}))  # fmt: skip
+    print(
+        json.dumps(
+            {"wrist_trunk": str(out), "card": str(card), "sha256": document["sha256"], "source": document["source"]}
+        )
+    )
     return 0
 
 
@@ -495,8 +519,15 @@ def _calibrate_vs(args: argparse.Namespace) -> int:
     except ValueError as error:
         raise UsageError(str(error)) from None
     out = write_parameters(calibration, Path(args.out) if args.out else PARAMETERS_PATH)
-    print(json.dumps({"parameters": calibration["parameters"], "episodes": calibration["calibration"]["episodes"],
-                      "out": str(out)}))  # fmt: skip
+    print(
+        json.dumps(
+            {
+                "parameters": calibration["parameters"],
+                "episodes": calibration["calibration"]["episodes"],
+                "out": str(out),
+            }
+        )
+    )
     return 0
 
 
@@ -517,10 +548,24 @@ def _reproduce(args: argparse.Namespace) -> int:
         results["goals"] = goals(results)  # judged again from the same figures
         print(json.dumps({"results": str(write_report(results, out, Path(args.docs)))}))
         return 0
-    results = reproduce(out, Path(args.docs), QUICK if args.quick else FULL, args.workers, command,
-                        log=lambda line: print(line, file=sys.stderr, flush=True), start=args.start)  # fmt: skip
-    print(json.dumps({"results": str(Path(args.docs) / "results.md"), "wall_time_s": results["wall_time_s"],
-                      "goals": {k: g["met"] for k, g in results["goals"].items()}}))  # fmt: skip
+    results = reproduce(
+        out,
+        Path(args.docs),
+        QUICK if args.quick else FULL,
+        args.workers,
+        command,
+        log=lambda line: print(line, file=sys.stderr, flush=True),
+        start=args.start,
+    )
+    print(
+        json.dumps(
+            {
+                "results": str(Path(args.docs) / "results.md"),
+                "wall_time_s": results["wall_time_s"],
+                "goals": {k: g["met"] for k, g in results["goals"].items()},
+            }
+        )
+    )
     return 0
 
 
@@ -555,8 +600,11 @@ def main(argv: list[str] | None = None) -> int:
     gen.set_defaults(run=_dataset_generate)
     pre = commands.add_parser("pretrain", help="train the landmark network (or --evaluate a checkpoint)")
     pre.add_argument("--evaluate", action="store_true", help="only measure a checkpoint on unseen subjects' frames")
-    pre.add_argument("--weights", help="checkpoint to write (training; default runs/pretrain-<time>/landmark.pt) "
-                                       "or to measure (--evaluate; default the shipped one)")  # fmt: skip
+    pre.add_argument(
+        "--weights",
+        help="checkpoint to write (training; default runs/pretrain-<time>/landmark.pt) "
+        "or to measure (--evaluate; default the shipped one)",
+    )
     pre.add_argument("--config", help="JSON PretrainConfig (network, frame sets, schedule)")
     pre.add_argument("--epochs", type=int, help="override the recipe's epochs")
     pre.add_argument(
@@ -574,8 +622,13 @@ def main(argv: list[str] | None = None) -> int:
     ih.set_defaults(run=_inherit)
 
     wt = commands.add_parser("wrist-trunk", help="a policy's wrist RGB-D trunk, as the frozen one of recipes")
-    wt.add_argument("--from", dest="source", required=True, metavar="CHECKPOINT",
-                    help="a policy checkpoint that trained its wrist encoder end to end")  # fmt: skip
+    wt.add_argument(
+        "--from",
+        dest="source",
+        required=True,
+        metavar="CHECKPOINT",
+        help="a policy checkpoint that trained its wrist encoder end to end",
+    )
     wt.add_argument("--out", help="wrist-trunk file to write (default the shipped ultradp/models/weights/wrist.pt)")
     wt.set_defaults(run=_wrist_trunk)
     tr = commands.add_parser("train", help="train UltraDP, an ablation or BC on the demonstration store")
@@ -626,13 +679,19 @@ def main(argv: list[str] | None = None) -> int:
     tu.set_defaults(run=_tune)
     sh = commands.add_parser("ship", help="a training run's checkpoint into ultradp/models/weights, with its card")
     sh.add_argument("run_dir", metavar="RUN", help="the run folder (runs/train-<name>), holding policy.pt")
-    sh.add_argument("--checkpoint", default="policy.pt",
-                    help="the run's last checkpoint (policy.pt), a snapshot (policy-e025.pt), or best: the one "
-                    "the validation along training chooses (docs/policy.md)")  # fmt: skip
+    sh.add_argument(
+        "--checkpoint",
+        default="policy.pt",
+        help="the run's last checkpoint (policy.pt), a snapshot (policy-e025.pt), or best: the one "
+        "the validation along training chooses (docs/policy.md)",
+    )
     sh.add_argument("--inference-from", help="shipped policy whose validated inference settings it takes over")
-    sh.add_argument("--along-training", metavar="EVAL_DIR",
-                    help="an evaluation folder of the run's checkpoints (policy-e*.pt, policy.pt): the model "
-                    "card's closed-loop validation along training")  # fmt: skip
+    sh.add_argument(
+        "--along-training",
+        metavar="EVAL_DIR",
+        help="an evaluation folder of the run's checkpoints (policy-e*.pt, policy.pt): the model "
+        "card's closed-loop validation along training",
+    )
     sh.set_defaults(run=_ship)
 
     cv = commands.add_parser("calibrate-vs", help="the visual-servoing baseline's model from training demonstrations")

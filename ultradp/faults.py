@@ -118,8 +118,9 @@ def replace(at_s: float, duration_s: float, value: Sequence[float]) -> SensorFau
     return lambda t, reading: fixed.copy() if at_s <= t < at_s + duration_s else reading
 
 
-def excursion(at_s: float, distance_m: float, out_s: float, back_s: float | None,
-              direction: Callable[[], np.ndarray]) -> Callable[[float], np.ndarray]:  # fmt: skip
+def excursion(
+    at_s: float, distance_m: float, out_s: float, back_s: float | None, direction: Callable[[], np.ndarray]
+) -> Callable[[float], np.ndarray]:
     """A subject displacement for :meth:`ultradp.sim.scene.Scene.perturb` (world, m):
     ``distance_m`` along ``direction()`` (a unit vector, read once at the onset, so it can
     name the probe's axes as they are then), reached linearly in ``out_s``, then back to rest

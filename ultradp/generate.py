@@ -61,8 +61,16 @@ def _record(job: Job) -> bool:
     return True
 
 
-def generate(out: Path, subject_set_name: str = "train", scans_per_subject: int = 10, seed: int = 0,
-             workers: int = 2, policy: str = "expert", overwrite: bool = False, progress=None) -> dict:  # fmt: skip
+def generate(
+    out: Path,
+    subject_set_name: str = "train",
+    scans_per_subject: int = 10,
+    seed: int = 0,
+    workers: int = 2,
+    policy: str = "expert",
+    overwrite: bool = False,
+    progress=None,
+) -> dict:
     """Generate (or resume) a dataset; returns the figures of ``benchmarks/results/dataset.json``."""
     store_path = out / "replay.zarr"
     if overwrite and out.exists():

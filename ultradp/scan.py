@@ -131,9 +131,16 @@ def scan_config(policy: Policy, config: EnvConfig | None = None) -> EnvConfig:
     return config.model_copy(update={"mode": policy.mode}) if policy.mode else config
 
 
-def run_scan(subject: Subject, policy: Policy, config: EnvConfig, seed: int | None, episode_path: str | Path,
-             hooks: ScanHooks | None = None, pacer: WallClockPacer | None = None,
-             writer_process: WriterProcess | None = None) -> dict[str, Any]:  # fmt: skip
+def run_scan(
+    subject: Subject,
+    policy: Policy,
+    config: EnvConfig,
+    seed: int | None,
+    episode_path: str | Path,
+    hooks: ScanHooks | None = None,
+    pacer: WallClockPacer | None = None,
+    writer_process: WriterProcess | None = None,
+) -> dict[str, Any]:
     """Run one scan and record it at ``episode_path`` (its files written by ``writer_process``,
     if given, as a paced loop's should be); returns the summary. With a ``pacer`` the
     scan runs paced to the wall clock, and the policy thinks while the robot moves (module
@@ -157,8 +164,9 @@ def run_scan(subject: Subject, policy: Policy, config: EnvConfig, seed: int | No
         "config": config.model_dump(),
         "paced": pacer is not None,
     }
-    writer = _Recorder(EpisodeWriter(episode_path, metadata, obs.us.shape, obs.rgbd.shape[:2], config.horizon,
-                                     writer_process), env)  # fmt: skip
+    writer = _Recorder(
+        EpisodeWriter(episode_path, metadata, obs.us.shape, obs.rgbd.shape[:2], config.horizon, writer_process), env
+    )
     writer.add_meshes(env.scene.body_meshes())
     history = deque([obs], maxlen=HISTORY_LENGTH)  # what the policy is shown: the latest observations
     observed = 1  # observations so far: the latest is the recording's (observed − 1)-th
@@ -221,9 +229,12 @@ def run_scan(subject: Subject, policy: Policy, config: EnvConfig, seed: int | No
             summary["end_reason"] = "safety:recording"
         return summary
     verdict = judge_episode(Episode(episode_path))
-    summary["verdict"] = {"success": verdict.success, "failure": verdict.failure,
-                          "clear_and_centred_fraction": round(verdict.clear_and_centred_fraction, 3),
-                          "stop_offset_m": round(verdict.stop_offset_m, 4)}  # fmt: skip
+    summary["verdict"] = {
+        "success": verdict.success,
+        "failure": verdict.failure,
+        "clear_and_centred_fraction": round(verdict.clear_and_centred_fraction, 3),
+        "stop_offset_m": round(verdict.stop_offset_m, 4),
+    }
     writer.set_metadata(verdict=verdict.as_dict(), summary=summary)
     writer.flush()
     if writer.error is not None:

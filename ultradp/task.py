@@ -29,8 +29,15 @@ CENTRED_FRACTION_OF_WIDTH = 0.10
 SUCCESS_FRACTION = 0.6
 STOP_TOLERANCE_M = 0.010
 
-FAILURES = ("safety abort", "no contact", "did not stop", "stopped early", "overshot", "lost contact",
-            "drifted off the artery")  # fmt: skip
+FAILURES = (
+    "safety abort",
+    "no contact",
+    "did not stop",
+    "stopped early",
+    "overshot",
+    "lost contact",
+    "drifted off the artery",
+)
 
 
 @dataclass(frozen=True)
@@ -50,8 +57,14 @@ class Verdict:
         return asdict(self)
 
 
-def judge(truth: dict[str, np.ndarray], t: np.ndarray, stop_index: int, end_reason: str, safety_events: list[dict],
-          width_px: int) -> Verdict:  # fmt: skip
+def judge(
+    truth: dict[str, np.ndarray],
+    t: np.ndarray,
+    stop_index: int,
+    end_reason: str,
+    safety_events: list[dict],
+    width_px: int,
+) -> Verdict:
     """The verdict from per-frame ground truth (``gt/*`` streams as arrays), frame times,
     the index of the stop frame, the episode's end reason and safety events."""
     contact = np.asarray(truth["contact_fraction"], dtype=float)

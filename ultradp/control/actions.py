@@ -52,8 +52,14 @@ class Keyframe:
 class ReferenceGenerator:
     """The 1 kHz reference (pose, requested force) that follows the submitted keyframes."""
 
-    def __init__(self, pose: np.ndarray, lowpass_s: float, max_speed_m_s: float, max_angular_speed_rad_s: float,
-                 dt: float = 0.001):  # fmt: skip
+    def __init__(
+        self,
+        pose: np.ndarray,
+        lowpass_s: float,
+        max_speed_m_s: float,
+        max_angular_speed_rad_s: float,
+        dt: float = 0.001,
+    ):
         self.dt = dt
         self._alpha = dt / (lowpass_s + dt)
         self._max_step = np.array([max_speed_m_s * dt, max_angular_speed_rad_s * dt])

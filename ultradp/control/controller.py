@@ -85,13 +85,25 @@ class HybridForceImpedanceController:
         self.robot = robot
         self.gains = gains
         g = gains
-        kt, kr, dt, dr = (g.translational_stiffness_n_per_m, g.rotational_stiffness_nm_per_rad,
-                          g.translational_damping_n_s_per_m, g.rotational_damping_nm_s_per_rad)  # fmt: skip
+        kt, kr, dt, dr = (
+            g.translational_stiffness_n_per_m,
+            g.rotational_stiffness_nm_per_rad,
+            g.translational_damping_n_s_per_m,
+            g.rotational_damping_nm_s_per_rad,
+        )
         self._K = np.array([kt, kt, kt, kr, kr, kr])
         self._D = np.array([dt, dt, dt, dr, dr, dr])
-        self._force = np.array([g.force_gain, g.force_axis_damping_n_s_per_m, g.approach_speed_m_s,
-                                g.approach_damping_n_s_per_m, g.nullspace_stiffness_nm_per_rad,
-                                g.nullspace_damping_nm_s_per_rad, g.pinv_damping])  # fmt: skip
+        self._force = np.array(
+            [
+                g.force_gain,
+                g.force_axis_damping_n_s_per_m,
+                g.approach_speed_m_s,
+                g.approach_damping_n_s_per_m,
+                g.nullspace_stiffness_nm_per_rad,
+                g.nullspace_damping_nm_s_per_rad,
+                g.pinv_damping,
+            ]
+        )
         self.q_rest = np.asarray(q_rest, dtype=float).copy()
         self._max_dtau = g.torque_rate_limit_nm_per_s * DT_S
         self.reset(None)
@@ -125,8 +137,9 @@ class HybridForceImpedanceController:
         step = g.force_ramp_n_per_s * DT_S
         self.force_setpoint_n += min(max(force_request_n - self.force_setpoint_n, -step), step)
 
-    def update(self, q: np.ndarray, dq: np.ndarray, fz_measured: float, target: np.ndarray,
-               force_request_n: float) -> np.ndarray:  # fmt: skip
+    def update(
+        self, q: np.ndarray, dq: np.ndarray, fz_measured: float, target: np.ndarray, force_request_n: float
+    ) -> np.ndarray:
         """Joint torques (N·m) for the measured state, the measured contact F_z (N; NaN when the
         reading is invalid, which disables force control), the target probe-face pose (4×4,
         world) and the requested contact force (N; 0 requests none)."""
@@ -137,17 +150,33 @@ class HybridForceImpedanceController:
         if self._last_tau is None:
             self._last_tau = nle.copy()
         _control_law(
-            J, T, target, dq, q, self.q_rest, nle, self._K, self._D, self._force, int(self.mode),
-            self.force_setpoint_n, fz_measured, self._last_tau, self._max_dtau, self.robot.torque_limit, tau,
+            J,
+            T,
+            target,
+            dq,
+            q,
+            self.q_rest,
+            nle,
+            self._K,
+            self._D,
+            self._force,
+            int(self.mode),
+            self.force_setpoint_n,
+            fz_measured,
+            self._last_tau,
+            self._max_dtau,
+            self.robot.torque_limit,
+            tau,
             self.velocity,
-        )  # fmt: skip
+        )
         self._last_tau = tau
         return tau
 
 
 @numba.njit(cache=True)
-def _control_law(J, T, T_d, dq, q, q_rest, nle, K, D, force, mode, f_d, f_e, last_tau, max_dtau, tau_limit, tau,
-                 velocity):  # pragma: no cover  # fmt: skip
+def _control_law(
+    J, T, T_d, dq, q, q_rest, nle, K, D, force, mode, f_d, f_e, last_tau, max_dtau, tau_limit, tau, velocity
+):  # pragma: no cover
     """The controller's equations (module docstring), then the rate and effort limits; writes
     τ and the face velocity J q̇."""
     k_f, d_f, v_a, d_a, k2, d2, pinv_damping = force[0], force[1], force[2], force[3], force[4], force[5], force[6]

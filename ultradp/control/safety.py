@@ -81,20 +81,30 @@ class SafetyLimits(StrictModel):
         for axis in range(3):
             lo, hi = self.workspace_min_m[axis], self.workspace_max_m[axis]
             if lo > SCAN_REGION_MIN_M[axis]:
-                raise ValueError(f"workspace_min_m[{axis}] = {lo} cuts into the scan region, which starts at "
-                                 f"{SCAN_REGION_MIN_M[axis]} m; need ≤ {SCAN_REGION_MIN_M[axis]}")  # fmt: skip
+                raise ValueError(
+                    f"workspace_min_m[{axis}] = {lo} cuts into the scan region, which starts at "
+                    f"{SCAN_REGION_MIN_M[axis]} m; need ≤ {SCAN_REGION_MIN_M[axis]}"
+                )
             if hi < SCAN_REGION_MAX_M[axis]:
-                raise ValueError(f"workspace_max_m[{axis}] = {hi} cuts into the scan region, which ends at "
-                                 f"{SCAN_REGION_MAX_M[axis]} m; need ≥ {SCAN_REGION_MAX_M[axis]}")  # fmt: skip
+                raise ValueError(
+                    f"workspace_max_m[{axis}] = {hi} cuts into the scan region, which ends at "
+                    f"{SCAN_REGION_MAX_M[axis]} m; need ≥ {SCAN_REGION_MAX_M[axis]}"
+                )
         if self.abort_force_n < self.max_desired_force_n + ABORT_MARGIN_N:
-            raise ValueError(f"abort_force_n = {self.abort_force_n} must be ≥ max_desired_force_n + {ABORT_MARGIN_N} "
-                             f"= {self.max_desired_force_n + ABORT_MARGIN_N} N, or breathing aborts scans")  # fmt: skip
+            raise ValueError(
+                f"abort_force_n = {self.abort_force_n} must be ≥ max_desired_force_n + {ABORT_MARGIN_N} "
+                f"= {self.max_desired_force_n + ABORT_MARGIN_N} N, or breathing aborts scans"
+            )
         if self.sensor_force_range_n <= self.abort_force_n:
-            raise ValueError(f"sensor_force_range_n = {self.sensor_force_range_n} must exceed abort_force_n = "
-                             f"{self.abort_force_n} N, or the abort force reads as a sensor fault")  # fmt: skip
+            raise ValueError(
+                f"sensor_force_range_n = {self.sensor_force_range_n} must exceed abort_force_n = "
+                f"{self.abort_force_n} N, or the abort force reads as a sensor fault"
+            )
         if self.retract_speed_m_s > self.max_speed_m_s:
-            raise ValueError(f"retract_speed_m_s = {self.retract_speed_m_s} must not exceed max_speed_m_s = "
-                             f"{self.max_speed_m_s}, or a retract trips the speed hold")  # fmt: skip
+            raise ValueError(
+                f"retract_speed_m_s = {self.retract_speed_m_s} must not exceed max_speed_m_s = "
+                f"{self.max_speed_m_s}, or a retract trips the speed hold"
+            )
         return self
 
     def tightened(self, changes: dict[str, Any]) -> SafetyLimits:
@@ -141,9 +151,15 @@ class SafetyMonitor:
     def __init__(self, limits: SafetyLimits):
         self.limits = limits
         self.events: list[SafetyEvent] = []
-        self._numbers = np.array([limits.sensor_force_range_n, limits.sensor_torque_range_nm, limits.abort_force_n,
-                                  limits.max_speed_m_s * limits.speed_tolerance,
-                                  limits.max_angular_speed_rad_s * limits.speed_tolerance])  # fmt: skip
+        self._numbers = np.array(
+            [
+                limits.sensor_force_range_n,
+                limits.sensor_torque_range_nm,
+                limits.abort_force_n,
+                limits.max_speed_m_s * limits.speed_tolerance,
+                limits.max_angular_speed_rad_s * limits.speed_tolerance,
+            ]
+        )
         self._active: set[str] = set()  # conditions already reported and still present
 
     def _report(self, t: float, kind: str, response: str, **values: Any) -> SafetyEvent:
@@ -162,8 +178,16 @@ class SafetyMonitor:
             self._active.discard(key)
         return present
 
-    def check_step(self, t: float, wrench: np.ndarray, joints_ok: bool, position: np.ndarray,
-                   velocity: np.ndarray, robot_contacts: list, wrench_stale: bool = False) -> str | None:  # fmt: skip
+    def check_step(
+        self,
+        t: float,
+        wrench: np.ndarray,
+        joints_ok: bool,
+        position: np.ndarray,
+        velocity: np.ndarray,
+        robot_contacts: list,
+        wrench_stale: bool = False,
+    ) -> str | None:
         """The response this step's readings demand: ``"retract"``, ``"hold"`` or None.
 
         ``wrench`` is the F/T reading (probe frame), ``joints_ok`` whether the joint state is
@@ -174,22 +198,35 @@ class SafetyMonitor:
         if self._edge(t, "sensor_fault", not joints_ok, "hold", key="joints", sensor="joint_state"):
             return "hold"
         touching = [c for c in robot_contacts if c.touches_subject] if robot_contacts else []
-        if self._edge(t, "robot_contact", bool(touching), "retract", links=sorted({c.link for c in touching}),
-                      parts=sorted({c.other for c in touching})):  # fmt: skip
+        if self._edge(
+            t,
+            "robot_contact",
+            bool(touching),
+            "retract",
+            links=sorted({c.link for c in touching}),
+            parts=sorted({c.other for c in touching}),
+        ):
             return "retract"
         if self._edge(t, "workspace", not self.in_workspace(position), "retract", position_m=position):
             return "retract"
         code = 1 if wrench_stale else _check_readings(wrench, velocity, self._numbers)
         if code == 1:
-            self._edge(t, "sensor_fault", True, "hold", key="wrench", sensor="wrench", wrench=wrench,
-                       stale=wrench_stale)  # fmt: skip
+            self._edge(
+                t, "sensor_fault", True, "hold", key="wrench", sensor="wrench", wrench=wrench, stale=wrench_stale
+            )
             return "hold"
         self._active.discard("wrench")
         if self._edge(t, "force_limit", code == 2, "retract", fz_n=wrench[2], limit_n=lim.abort_force_n):
             return "retract"
         if code == 3:
-            self._edge(t, "speed", True, "hold", speed_m_s=np.linalg.norm(velocity[:3]),
-                       angular_speed_rad_s=np.linalg.norm(velocity[3:]))  # fmt: skip
+            self._edge(
+                t,
+                "speed",
+                True,
+                "hold",
+                speed_m_s=np.linalg.norm(velocity[:3]),
+                angular_speed_rad_s=np.linalg.norm(velocity[3:]),
+            )
             return "hold"
         self._active.discard("speed")
         return None
@@ -201,8 +238,9 @@ class SafetyMonitor:
         stale = sorted(name for name, age in ages_s.items() if age > self.limits.max_image_age_s + 1e-9)
         ages = {name: round(ages_s[name], 3) for name in stale}
         faulty = self._edge(t, "image_fault", bool(refused), "hold", sources=sorted(refused), reason="not finite")
-        old = self._edge(t, "stale_image", bool(stale), "hold", sources=stale, age_s=ages,
-                         max_age_s=self.limits.max_image_age_s)  # fmt: skip
+        old = self._edge(
+            t, "stale_image", bool(stale), "hold", sources=stale, age_s=ages, max_age_s=self.limits.max_image_age_s
+        )
         return "image_fault" if faulty else "stale_image" if old else None
 
     def active_fault(self) -> str | None:

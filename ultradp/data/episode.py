@@ -102,16 +102,28 @@ class EpisodeWriter:
     """Writes one episode. ``metadata`` goes into the group's attributes at once. ``process``:
     the flushes are written by that :class:`WriterProcess` rather than by a thread of this one."""
 
-    def __init__(self, path: str | Path, metadata: dict[str, Any], us_shape: tuple[int, int],
-                 camera_shape: tuple[int, int], horizon: int, process: WriterProcess | None = None):  # fmt: skip
+    def __init__(
+        self,
+        path: str | Path,
+        metadata: dict[str, Any],
+        us_shape: tuple[int, int],
+        camera_shape: tuple[int, int],
+        horizon: int,
+        process: WriterProcess | None = None,
+    ):
         self.path = Path(path)
         if self.path.exists():
             raise FileExistsError(f"episode {self.path} already exists")
         self._spec = _streams(us_shape, camera_shape, horizon)
         self._committed = dict.fromkeys(self._spec, 0)
         self._events: list[dict] = []
-        self._attrs = {"schema": SCHEMA, "software_version": ultradp.__version__, "created_at": utc_now(),
-                       "status": "recording", **jsonable(metadata)}  # fmt: skip
+        self._attrs = {
+            "schema": SCHEMA,
+            "software_version": ultradp.__version__,
+            "created_at": utc_now(),
+            "status": "recording",
+            **jsonable(metadata),
+        }
         # The empty episode is built beside its path and renamed into place (atomic), so a writer
         # killed at any moment leaves either no episode or one that opens.
         creating = self.path.with_name(f".{self.path.name}.creating-{os.getpid()}")
@@ -185,8 +197,11 @@ class EpisodeWriter:
         are written in the background (a paced loop must not wait ≈0.1 s for them), one flush
         after the other; ``wait`` returns once they are on disk. A failed write raises here, at
         the next flush, or at the next observation once it has been written."""
-        batch = {name: np.concatenate(rows) if name.startswith("trace/") else np.asarray(rows, self._spec[name][1])
-                 for name, rows in self._buffers.items() if rows}  # fmt: skip
+        batch = {
+            name: np.concatenate(rows) if name.startswith("trace/") else np.asarray(rows, self._spec[name][1])
+            for name, rows in self._buffers.items()
+            if rows
+        }
         self._buffers = {name: [] for name in self._spec}
         attrs = {**self._attrs, "events": list(self._events)}
         if self._process is not None:
@@ -232,8 +247,13 @@ class EpisodeWriter:
         self.flush()
 
 
-def write_flush(group: zarr.Group, arrays: dict[str, zarr.Array], committed: dict[str, int],
-                batch: dict[str, np.ndarray], attrs: dict[str, Any]) -> None:  # fmt: skip
+def write_flush(
+    group: zarr.Group,
+    arrays: dict[str, zarr.Array],
+    committed: dict[str, int],
+    batch: dict[str, np.ndarray],
+    attrs: dict[str, Any],
+) -> None:
     """Append ``batch``'s rows to ``arrays`` after their ``committed`` rows (updated), then the
     group's attributes ``attrs`` with the new counts."""
     for name, rows in batch.items():
@@ -259,8 +279,9 @@ class WriterProcess:
     def __init__(self) -> None:
         context = mp.get_context("spawn")
         self._flushes, self._answers = context.Queue(), context.Queue()
-        self._process = context.Process(target=_write_flushes, args=(self._flushes, self._answers, os.getpid()),
-                                        name="episode-writer", daemon=True)  # fmt: skip
+        self._process = context.Process(
+            target=_write_flushes, args=(self._flushes, self._answers, os.getpid()), name="episode-writer", daemon=True
+        )
         self._process.start()
         self._pending = 0  # flushes queued and not answered yet
 

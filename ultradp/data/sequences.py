@@ -65,8 +65,9 @@ class SequenceSampler:
         return out
 
 
-def augment_poses(poses: np.ndarray, rng: np.random.Generator, max_translation_m: float = 0.02,
-                  max_yaw_rad: float = 0.087) -> np.ndarray:  # fmt: skip
+def augment_poses(
+    poses: np.ndarray, rng: np.random.Generator, max_translation_m: float = 0.02, max_yaw_rad: float = 0.087
+) -> np.ndarray:
     """A trajectory's 9-D poses moved by one random rigid transform (world translation up to
     ``max_translation_m`` per axis, rotation about world z up to ``max_yaw_rad``, about the
     trajectory's first position)."""
@@ -83,8 +84,9 @@ class AffineNormalizer:
         self.scale, self.offset = np.asarray(scale, dtype=float), np.asarray(offset, dtype=float)
 
     @classmethod
-    def min_max(cls, minimum: np.ndarray, maximum: np.ndarray, keep: slice | None = ROTATION_DIMS,
-                eps: float = 1e-4) -> AffineNormalizer:  # fmt: skip
+    def min_max(
+        cls, minimum: np.ndarray, maximum: np.ndarray, keep: slice | None = ROTATION_DIMS, eps: float = 1e-4
+    ) -> AffineNormalizer:
         """[min, max] ↦ [−1, 1]; dimensions spanning less than ``eps`` only shifted, ``keep`` untouched."""
         lo, hi = np.asarray(minimum, dtype=float), np.asarray(maximum, dtype=float)
         span = hi - lo

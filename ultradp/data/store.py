@@ -178,8 +178,13 @@ class ReplayBuffer:
             keys = {k: {"shape": list(v.shape[1:]), "dtype": str(v.dtype)} for k, v in rows.items()}
             for k, v in rows.items():
                 chunk, shard = _chunking(v[0].nbytes)
-                self.group.create_array(f"data/{k}", shape=(0, *v.shape[1:]), chunks=(chunk, *v.shape[1:]),
-                                        shards=(shard, *v.shape[1:]), dtype=v.dtype)  # fmt: skip
+                self.group.create_array(
+                    f"data/{k}",
+                    shape=(0, *v.shape[1:]),
+                    chunks=(chunk, *v.shape[1:]),
+                    shards=(shard, *v.shape[1:]),
+                    dtype=v.dtype,
+                )
             self.attrs["keys"] = keys
         if set(rows) != set(keys):
             raise StoreError(f"episode keys {sorted(rows)} do not match the store's {sorted(keys)} at {self.path}")

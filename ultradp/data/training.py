@@ -94,10 +94,19 @@ class DemonstrationDataset(Dataset):
     (128, 128, 3)}``; a store recorded at another size is refused with both shapes named.
     """
 
-    def __init__(self, store: str | Path, n_obs: int = 2, horizon: int = 16, episodes: Sequence[int] | None = None,
-                 augment: bool = False, image_shapes: dict[str, tuple[int, ...]] | None = None,
-                 us_features: np.ndarray | None = None, lapse_mask_s: float = 0.0,
-                 force_label: str = "measured", rgbd_features: np.ndarray | None = None):  # fmt: skip
+    def __init__(
+        self,
+        store: str | Path,
+        n_obs: int = 2,
+        horizon: int = 16,
+        episodes: Sequence[int] | None = None,
+        augment: bool = False,
+        image_shapes: dict[str, tuple[int, ...]] | None = None,
+        us_features: np.ndarray | None = None,
+        lapse_mask_s: float = 0.0,
+        force_label: str = "measured",
+        rgbd_features: np.ndarray | None = None,
+    ):
         self.buffer = ReplayBuffer.open(store)
         self.path = self.buffer.path
         if self.buffer.n_episodes == 0:
@@ -107,8 +116,10 @@ class DemonstrationDataset(Dataset):
             if key not in keys:
                 raise StoreError(f"the store at {self.path} has no key {key!r}")
             if keys[key]["shape"] != list(shape):
-                raise StoreError(f"observation '{key}' in the store at {self.path} has shape {keys[key]['shape']}, "
-                                 f"expected {list(shape)}")  # fmt: skip
+                raise StoreError(
+                    f"observation '{key}' in the store at {self.path} has shape {keys[key]['shape']}, "
+                    f"expected {list(shape)}"
+                )
         if force_label not in ("measured", "commanded"):
             raise ValueError(f"force_label must be 'measured' or 'commanded', got {force_label!r}")
         self.force_label = force_label
@@ -227,9 +238,18 @@ class WeightedEpochSampler(Sampler[int]):
         return iter(torch.multinomial(self.weights, len(self), replacement=True, generator=generator).tolist())
 
 
-def training_loader(dataset: Dataset, batch_size: int = 64, workers: int = 2, seed: int = 0,
-                    shuffle: bool = True) -> DataLoader:  # fmt: skip
+def training_loader(
+    dataset: Dataset, batch_size: int = 64, workers: int = 2, seed: int = 0, shuffle: bool = True
+) -> DataLoader:
     """The training loader: shuffled, seeded, ``workers`` processes that stay alive across epochs."""
     generator = torch.Generator().manual_seed(seed)
-    return DataLoader(dataset, batch_size=batch_size, shuffle=shuffle, num_workers=workers, generator=generator,
-                      persistent_workers=workers > 0, drop_last=shuffle, pin_memory=False)  # fmt: skip
+    return DataLoader(
+        dataset,
+        batch_size=batch_size,
+        shuffle=shuffle,
+        num_workers=workers,
+        generator=generator,
+        persistent_workers=workers > 0,
+        drop_last=shuffle,
+        pin_memory=False,
+    )

@@ -51,8 +51,7 @@ def _approach(policy: Policy, subject: Subject, seed: int, duration_s: float, pa
             heights.append(env.truth.plane_s_m * 1000.0)
 
     config = EnvConfig(max_duration_s=duration_s, start=StartPlacement(mode="blind"))  # starts spread by placement
-    summary = run_scan(subject, policy, config, seed, path,
-                       ScanHooks(on_start=record, on_observation=record))  # fmt: skip
+    summary = run_scan(subject, policy, config, seed, path, ScanHooks(on_start=record, on_observation=record))
     return ApproachTrial(seed, heights[0], heights[-1], summary.get("end_reason"))
 
 
@@ -64,7 +63,11 @@ def approach_fit(trials: list[ApproachTrial]) -> dict:
     start = np.array([t.start_mm for t in trials])
     motion = np.array([t.end_mm - t.start_mm for t in trials])
     slope, intercept = np.polyfit(start, motion, 1)
-    return {"trials": len(trials), "slope": float(slope), "intercept_mm": float(intercept),
-            "aligns_to_mm": float(-intercept / slope) if slope < 0 else None,
-            "correlation": float(np.corrcoef(start, motion)[0, 1]),
-            "per_trial": [asdict(t) for t in trials]}  # fmt: skip
+    return {
+        "trials": len(trials),
+        "slope": float(slope),
+        "intercept_mm": float(intercept),
+        "aligns_to_mm": float(-intercept / slope) if slope < 0 else None,
+        "correlation": float(np.corrcoef(start, motion)[0, 1]),
+        "per_trial": [asdict(t) for t in trials],
+    }

@@ -91,8 +91,11 @@ def measure(episode: Episode, reference: Path | None, write_reference: bool) -> 
     start, stop = verdict.scan_start_index, verdict.stop_index
     has_period = start is not None and stop is not None and stop >= start
     period = slice(start, stop + 1) if has_period else slice(0, 0)
-    rate = (metrics.force_rate_n_per_s(episode["trace/t"], episode["trace/wrench_measured"][:, 2], t[start], t[stop])
-            if has_period else float("nan"))  # fmt: skip
+    rate = (
+        metrics.force_rate_n_per_s(episode["trace/t"], episode["trace/wrench_measured"][:, 2], t[start], t[stop])
+        if has_period
+        else float("nan")
+    )
     by_network = metrics.landmark_distance(network_columns(us[period]) if has_period else np.empty(0), width, spacing)
     by_truth = metrics.landmark_distance(np.asarray(truth["cca_column"], float)[period], width, spacing)
     proxy = metrics.expert_score_proxy(truth, verdict, episode.attrs.get("end_reason", ""), rate, width)
@@ -223,10 +226,13 @@ def summarise(trials: list[dict]) -> dict:
         only_a = sum(x["success"] and not y["success"] for x, y in zip(ra, rb, strict=True))
         only_b = sum(y["success"] and not x["success"] for x, y in zip(ra, rb, strict=True))
         p = binomtest(only_a, only_a + only_b).pvalue if only_a + only_b else 1.0
-        paired[f"{a} vs {b}"] = {"pairs": len(common), "only_first_succeeds": only_a, "only_second_succeeds": only_b,
-                                 "mcnemar_p": float(p),
-                                 **{key: paired_difference(ra, rb, key)
-                                    for key in ("expert_score_proxy", "landmark_distance_px")}}  # fmt: skip
+        paired[f"{a} vs {b}"] = {
+            "pairs": len(common),
+            "only_first_succeeds": only_a,
+            "only_second_succeeds": only_b,
+            "mcnemar_p": float(p),
+            **{key: paired_difference(ra, rb, key) for key in ("expert_score_proxy", "landmark_distance_px")},
+        }
     floor = summary.get(FORCE_FLOOR_POLICY, {}).get("force_rate_n_per_s")
     return {"policies": summary, "paired": paired, **({"force_rate_floor_n_per_s": floor} if floor else {})}
 
@@ -234,17 +240,30 @@ def summarise(trials: list[dict]) -> dict:
 def paired_difference(first: list[dict], second: list[dict], key: str) -> dict:
     """Mean of ``key`` (first − second) over the pairs where both have it, with the Wilcoxon
     signed-rank test's p (1.0 when every difference is zero)."""
-    diffs = np.array([x[key] - y[key] for x, y in zip(first, second, strict=True)
-                      if x.get(key) is not None and y.get(key) is not None
-                      and math.isfinite(x[key]) and math.isfinite(y[key])])  # fmt: skip
+    diffs = np.array(
+        [
+            x[key] - y[key]
+            for x, y in zip(first, second, strict=True)
+            if x.get(key) is not None and y.get(key) is not None and math.isfinite(x[key]) and math.isfinite(y[key])
+        ]
+    )
     if not len(diffs):
         return {"pairs": 0, "mean_difference": None, "wilcoxon_p": None}
     p = float(wilcoxon(diffs).pvalue) if np.any(diffs != 0) else 1.0
     return {"pairs": len(diffs), "mean_difference": float(diffs.mean()), "wilcoxon_p": p}
 
 
-def evaluate(policies: list[str], subjects: list[Subject], trials: int, seed: int, out: Path, workers: int = 2,
-             progress=None, keep_first: bool = False, start: str = "placed") -> dict:  # fmt: skip
+def evaluate(
+    policies: list[str],
+    subjects: list[Subject],
+    trials: int,
+    seed: int,
+    out: Path,
+    workers: int = 2,
+    progress=None,
+    keep_first: bool = False,
+    start: str = "placed",
+) -> dict:
     """Run (or resume) every trial, the expert's references first, every one from the same
     ``start`` (docs/control.md, "The start"); writes ``trials.jsonl`` and ``summary.json`` under
     ``out``. ``keep_first`` keeps each policy's episode of the first subject's first trial under
@@ -260,14 +279,15 @@ def evaluate(policies: list[str], subjects: list[Subject], trials: int, seed: in
     done = [json.loads(line) for line in records.read_text().splitlines()] if records.is_file() else []
     other = {r.get("start", "blind") for r in done} - {start}
     if other:
-        raise ValueError(f"{records} holds trials from the {', '.join(sorted(other))} start; these are from the "
-                         f"{start} start: choose another --out")  # fmt: skip
+        raise ValueError(
+            f"{records} holds trials from the {', '.join(sorted(other))} start; these are from the "
+            f"{start} start: choose another --out"
+        )
     pairs = [(i, j, s, seed + 1000 * i + j) for i, s in enumerate(subjects) for j in range(trials)]
 
     def kept(name: str, i: int, j: int, subject: Subject, trial_seed: int) -> Path | None:
         safe = re.sub(r"[^A-Za-z0-9_.=-]", "_", name)  # a spec may carry settings or be a checkpoint's path
-        return out / "episodes" / f"{safe}-{subject.id}-{trial_seed}.zarr" if keep_first and i == 0 \
-            and j == 0 else None  # fmt: skip
+        return out / "episodes" / f"{safe}-{subject.id}-{trial_seed}.zarr" if keep_first and i == 0 and j == 0 else None
 
     # A trial is on record unless its kept episode went missing (a run resumed from its records alone).
     have = {(r["policy"], r["subject"], r["seed"]) for r in done}
@@ -279,13 +299,20 @@ def evaluate(policies: list[str], subjects: list[Subject], trials: int, seed: in
 
     def job(name: str, i: int, j: int, subject: Subject, trial_seed: int) -> dict:
         keep = kept(name, i, j, subject, trial_seed)
-        return {"subject": subject.model_dump(), "seed": trial_seed, "policy": name, "trial": j, "start": start,
-                "threads": threads,
-                "reference": str(out / "references" / f"{subject.id}-{trial_seed}.npz"),
-                "keep": str(keep) if keep else None}  # fmt: skip
+        return {
+            "subject": subject.model_dump(),
+            "seed": trial_seed,
+            "policy": name,
+            "trial": j,
+            "start": start,
+            "threads": threads,
+            "reference": str(out / "references" / f"{subject.id}-{trial_seed}.npz"),
+            "keep": str(keep) if keep else None,
+        }
 
-    rest = [job(name, *p) for p in pairs for name in policies
-            if name != REFERENCE and (name, p[2].id, p[3]) not in have]  # fmt: skip
+    rest = [
+        job(name, *p) for p in pairs for name in policies if name != REFERENCE and (name, p[2].id, p[3]) not in have
+    ]
     # The expert's reference of a pair is (re)made when the pair has trials to run and lacks it.
     needed = {(j["subject"]["id"], j["seed"]) for j in rest}
 
@@ -293,8 +320,9 @@ def evaluate(policies: list[str], subjects: list[Subject], trials: int, seed: in
         reference = out / "references" / f"{subject.id}-{trial_seed}.npz"
         return (subject.id, trial_seed) in needed and not reference.is_file()
 
-    references = [job(REFERENCE, *p) for p in pairs
-                  if (REFERENCE, p[2].id, p[3]) not in have or lacks_reference(*p[2:])]  # fmt: skip
+    references = [
+        job(REFERENCE, *p) for p in pairs if (REFERENCE, p[2].id, p[3]) not in have or lacks_reference(*p[2:])
+    ]
     total = len(done) + len(references) + len(rest)
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
         for phase in (references, rest):  # every reference exists before a policy is compared with it
@@ -304,8 +332,10 @@ def evaluate(policies: list[str], subjects: list[Subject], trials: int, seed: in
                     record = future.result()
                 except Exception as error:
                     j = futures[future]
-                    raise TrialError(f"trial of {j['policy']} on {j['subject']['id']} (seed {j['seed']}) failed: "
-                                     f"{type(error).__name__}: {error}") from error  # fmt: skip
+                    raise TrialError(
+                        f"trial of {j['policy']} on {j['subject']['id']} (seed {j['seed']}) failed: "
+                        f"{type(error).__name__}: {error}"
+                    ) from error
                 key = (record["policy"], record["subject"], record["seed"])
                 if any((r["policy"], r["subject"], r["seed"]) == key for r in done):  # a trial run again: replaced
                     done = [r for r in done if (r["policy"], r["subject"], r["seed"]) != key] + [record]

@@ -82,8 +82,9 @@ def match_by_progress(progress: np.ndarray, reference_progress: np.ndarray) -> n
     return np.argmin(np.abs(p - ref), axis=1)
 
 
-def ssim_to_reference(frames: np.ndarray, progress: np.ndarray, reference_frames: np.ndarray,
-                      reference_progress: np.ndarray) -> float:  # fmt: skip
+def ssim_to_reference(
+    frames: np.ndarray, progress: np.ndarray, reference_frames: np.ndarray, reference_progress: np.ndarray
+) -> float:
     """Mean SSIM (:func:`ssim`) of each frame with the reference frame at the nearest progress;
     both sets are their scans' scan periods."""
     if len(frames) == 0 or len(reference_frames) == 0:
@@ -99,8 +100,9 @@ PROXY_SMOOTH_RATE_N_PER_S = 0.5  # the force rate at which smoothness has fallen
 PROXY_STOP_FALLOFF_M = 0.020  # stopping credit falls linearly to 0 this far beyond the ±10 mm tolerance
 
 
-def expert_score_proxy(truth: dict[str, np.ndarray], verdict: Verdict, end_reason: str, force_rate: float,
-                       width_px: int) -> dict:  # fmt: skip
+def expert_score_proxy(
+    truth: dict[str, np.ndarray], verdict: Verdict, end_reason: str, force_rate: float, width_px: int
+) -> dict:
     """A 0–10 score with the parts a sonographer weighs, from ground truth over the scan period:
 
     - visibility: the share of frames with the CCA in the image;

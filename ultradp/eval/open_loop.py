@@ -96,7 +96,16 @@ def open_loop_study(policy: Policy, episodes: Sequence[Path], n_exec: int) -> di
     scored = [r for r in rows if r["chunks"]]
     weights = np.array([r["chunks"] for r in scored], dtype=float)
     keys = [k for k in scored[0] if k not in ("episode", "chunks", "refused")] if scored else []
-    mean = {k: float(np.max([r[k] for r in scored]) if "_max_" in k else
-                     np.average([r[k] for r in scored], weights=weights)) for k in keys}  # fmt: skip
-    return {"episodes": len(rows), "chunks": int(weights.sum()), "refused": sum(r["refused"] for r in rows),
-            **mean, "per_episode": rows}  # fmt: skip
+    mean = {
+        k: float(
+            np.max([r[k] for r in scored]) if "_max_" in k else np.average([r[k] for r in scored], weights=weights)
+        )
+        for k in keys
+    }
+    return {
+        "episodes": len(rows),
+        "chunks": int(weights.sum()),
+        "refused": sum(r["refused"] for r in rows),
+        **mean,
+        "per_episode": rows,
+    }

@@ -25,8 +25,16 @@ def run_state_folder(docs: Path, start: str) -> Path:
     return docs / ("results-run" if start == "placed" else f"results-run-{start}")
 
 
-TABLE_ORDER = ["ultradp", "vs", "bc", "ultradp-no-wrench", "ultradp-no-pose", "ultradp-no-wrench-pose",
-               "ultradp-no-guidance", REFERENCE]  # fmt: skip
+TABLE_ORDER = [
+    "ultradp",
+    "vs",
+    "bc",
+    "ultradp-no-wrench",
+    "ultradp-no-pose",
+    "ultradp-no-wrench-pose",
+    "ultradp-no-guidance",
+    REFERENCE,
+]
 
 
 def _f(value, digits: int = 2, scale: float = 1.0) -> str:
@@ -90,15 +98,20 @@ def open_loop_table(study: dict) -> list[str]:
 
 
 def paired_table(paired: dict, against: str = "ultradp") -> list[str]:
-    lines = ["| pair | pairs | only first succeeds | only second succeeds | McNemar p | Δ proxy score (p) "
-             "| Δ landmark distance px (p) |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+    lines = [
+        "| pair | pairs | only first succeeds | only second succeeds | McNemar p | Δ proxy score (p) "
+        "| Δ landmark distance px (p) |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for pair, p in sorted(paired.items()):
         if against not in pair.split(" vs "):
             continue
         proxy, landmark = p["expert_score_proxy"], p["landmark_distance_px"]
-        lines.append(f"| {pair} | {p['pairs']} | {p['only_first_succeeds']} | {p['only_second_succeeds']} "
-                     f"| {_f(p['mcnemar_p'], 3)} | {_f(proxy['mean_difference'])} ({_f(proxy['wilcoxon_p'], 3)}) "
-                     f"| {_f(landmark['mean_difference'], 1)} ({_f(landmark['wilcoxon_p'], 3)}) |")  # fmt: skip
+        lines.append(
+            f"| {pair} | {p['pairs']} | {p['only_first_succeeds']} | {p['only_second_succeeds']} "
+            f"| {_f(p['mcnemar_p'], 3)} | {_f(proxy['mean_difference'])} ({_f(proxy['wilcoxon_p'], 3)}) "
+            f"| {_f(landmark['mean_difference'], 1)} ({_f(landmark['wilcoxon_p'], 3)}) |"
+        )
     return lines
 
 
@@ -145,8 +158,10 @@ def figure_landmark_distance(episodes: dict[str, Episode], path: Path) -> Path:
 
 
 def figure_success_by_cohort(results: dict, path: Path) -> Path:
-    groups = {**{k: results["protocols"][k] for k in ("paper", "large") if k in results["protocols"]},
-              **{c.removeprefix("shifted-"): s for c, s in results["shifted_by_cohort"].items()}}  # fmt: skip
+    groups = {
+        **{k: results["protocols"][k] for k in ("paper", "large") if k in results["protocols"]},
+        **{c.removeprefix("shifted-"): s for c, s in results["shifted_by_cohort"].items()},
+    }
     names = _ordered({n for g in groups.values() for n in g if not n.startswith("ultradp-")})
     fig, ax = plt.subplots(figsize=(9, 3.4))
     width = 0.8 / max(len(names), 1)
@@ -220,8 +235,11 @@ def write_report(results: dict, out: Path, docs: Path) -> Path:
     if r["not_shipped"]:
         lines += [f"Not shipped yet, so not run: {', '.join(r['not_shipped'])}.", ""]
     if r.get("pending"):
-        lines += [f"**Incomplete run**: {', '.join(r['pending'])} not run yet (the run resumes where it stopped); "
-                  f"done: {', '.join(r['parts_done'])}.", ""]  # fmt: skip
+        lines += [
+            f"**Incomplete run**: {', '.join(r['pending'])} not run yet (the run resumes where it stopped); "
+            f"done: {', '.join(r['parts_done'])}.",
+            "",
+        ]
     lines += ["## Goals", "", "| goal | target | measured | met |", "|---|---|---|---|"]
     for name, g in r["goals"].items():
         met = {True: "yes", False: "**no**", None: "not measured"}[g["met"]]
@@ -243,11 +261,17 @@ def write_report(results: dict, out: Path, docs: Path) -> Path:
         lines += [title, "", *table, ""]
     if r["shifted_by_cohort"]:
         shifted = _ordered(r["protocols"]["shifted"])
-        lines += ["Success by shifted population:", "", "| population | " + " | ".join(shifted) + " |",
-                  "|---|" + "---|" * len(shifted)]  # fmt: skip
+        lines += [
+            "Success by shifted population:",
+            "",
+            "| population | " + " | ".join(shifted) + " |",
+            "|---|" + "---|" * len(shifted),
+        ]
         for cohort, policies in r["shifted_by_cohort"].items():
-            cells = [f"{_f(policies[n]['success_rate'], 0, 100)} % of {policies[n]['n_trials']}" if n in policies
-                     else "–" for n in shifted]  # fmt: skip
+            cells = [
+                f"{_f(policies[n]['success_rate'], 0, 100)} % of {policies[n]['n_trials']}" if n in policies else "–"
+                for n in shifted
+            ]
             lines.append(f"| {cohort} | " + " | ".join(cells) + " |")
     lines += ["", "## Paired comparisons (same subjects, placements and seeds)", ""]
     for protocol, paired in r["paired"].items():
@@ -257,15 +281,22 @@ def write_report(results: dict, out: Path, docs: Path) -> Path:
         lines += [f"![{title}](images/{path.name})", ""]
     ours, reported = paper.get("ultradp", {}), r["paper_reported"]
     large = r["protocols"].get("large", {}).get("ultradp", {})
-    lines += ["## The paper's numbers beside ours", "", "| figure | paper | here |", "|---|---|---|",
-              f"| UltraDP success on unseen subjects | {_f(reported['ultradp_success_rate_unseen'], 0, 100)} % "
-              f"(paper protocol, {reported['paper_protocol_trials']} trials) "
-              f"| {_f(ours.get('success_rate'), 0, 100)} % of {ours.get('n_trials', 0)} (paper protocol); "
-              f"{_f(large.get('success_rate'), 0, 100)} % of {large.get('n_trials', 0)} (large) |",
-              f"| training data | {reported['training_scans']} scans, {reported['training_sample_pairs']:,} sample "
-              f"pairs, {reported['training_volunteers']} volunteers | 210 scans of 21 simulated subjects |", "",
-              "The other values of the paper's Tables I–III were not in the material this project could read "
-              "offline, so they are not quoted here rather than quoted from memory.", ""]  # fmt: skip
+    lines += [
+        "## The paper's numbers beside ours",
+        "",
+        "| figure | paper | here |",
+        "|---|---|---|",
+        f"| UltraDP success on unseen subjects | {_f(reported['ultradp_success_rate_unseen'], 0, 100)} % "
+        f"(paper protocol, {reported['paper_protocol_trials']} trials) "
+        f"| {_f(ours.get('success_rate'), 0, 100)} % of {ours.get('n_trials', 0)} (paper protocol); "
+        f"{_f(large.get('success_rate'), 0, 100)} % of {large.get('n_trials', 0)} (large) |",
+        f"| training data | {reported['training_scans']} scans, {reported['training_sample_pairs']:,} sample "
+        f"pairs, {reported['training_volunteers']} volunteers | 210 scans of 21 simulated subjects |",
+        "",
+        "The other values of the paper's Tables I–III were not in the material this project could read "
+        "offline, so they are not quoted here rather than quoted from memory.",
+        "",
+    ]
     discussion = docs / "results-discussion.md"
     lines += ["## Discussion", "", discussion.read_text().strip() if discussion.is_file() else "(not written yet)", ""]
     path = docs / "results.md"

@@ -51,8 +51,13 @@ SECONDS_PER_DEMO = 5.0
 SECONDS_PER_OPEN_LOOP_EPISODE = 30.0
 # What the paper reports (Chen et al., abstract; the tables' values were not in the material
 # this project could read, so they are not quoted).
-PAPER = {"ultradp_success_rate_unseen": 0.95, "training_scans": 210, "training_sample_pairs": 460_000,
-         "training_volunteers": 21, "paper_protocol_trials": 20}  # fmt: skip
+PAPER = {
+    "ultradp_success_rate_unseen": 0.95,
+    "training_scans": 210,
+    "training_sample_pairs": 460_000,
+    "training_volunteers": 21,
+    "paper_protocol_trials": 20,
+}
 GOALS = {"paper_success_rate": 0.95, "large_success_rate": 0.90, "force_rate_n_per_s": 0.2, "max_force_n": 8.0}
 
 
@@ -95,8 +100,9 @@ def expected_seconds(plan: Plan, policies: dict[str, list[str]]) -> dict[str, fl
 def _commit() -> str:
     try:
         head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
-                               text=True, check=True).stdout.strip()  # fmt: skip
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True, check=True
+        ).stdout.strip()
         return head + ("+dirty" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
@@ -107,8 +113,15 @@ def _trials(folder: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines()] if path.is_file() else []
 
 
-def reproduce(out: Path, docs: Path, plan: Plan = FULL, workers: int = 2, command: str = "ultradp reproduce",
-              log=print, start: str = "placed") -> dict:  # fmt: skip
+def reproduce(
+    out: Path,
+    docs: Path,
+    plan: Plan = FULL,
+    workers: int = 2,
+    command: str = "ultradp reproduce",
+    log=print,
+    start: str = "placed",
+) -> dict:
     """Run every part in order (resuming what ``out`` holds), rewriting the report after each
     one, so that an interrupted run leaves the parts it finished reported (the others marked
     pending); returns the results. Wall times add up over resumed runs (``out/wall_time.json``)."""
@@ -121,9 +134,11 @@ def reproduce(out: Path, docs: Path, plan: Plan = FULL, workers: int = 2, comman
     cohort_policies, _ = shipped([*COHORT_POLICIES, REFERENCE])
     policies = {"paper": paper_policies, "large": cohort_policies, "shifted": cohort_policies}
     expected = expected_seconds(plan, policies)
-    log(f"ultradp reproduce ({'quick' if plan == QUICK else 'full'}): expected wall time "
+    log(
+        f"ultradp reproduce ({'quick' if plan == QUICK else 'full'}): expected wall time "
         f"{sum(expected.values()) / 3600:.1f} h ({', '.join(f'{k} {v / 60:.0f} min' for k, v in expected.items())})"
-        + (f"; not shipped, left out: {', '.join(missing)}" if missing else ""))  # fmt: skip
+        + (f"; not shipped, left out: {', '.join(missing)}" if missing else "")
+    )
     out.mkdir(parents=True, exist_ok=True)
     saved = run_state_folder(docs, start)
     restored = carry(saved, out, only_missing=True)
@@ -134,11 +149,19 @@ def reproduce(out: Path, docs: Path, plan: Plan = FULL, workers: int = 2, comman
     ledger = out / "commits.json"  # part → the commits that ran (some of) it
     commits = json.loads(ledger.read_text()) if ledger.is_file() else {}
     results = {
-        "command": command, "commit": _commit(), "mode": "quick" if plan == QUICK else "full", "plan": asdict(plan),
+        "command": command,
+        "commit": _commit(),
+        "mode": "quick" if plan == QUICK else "full",
+        "plan": asdict(plan),
         "start": start,
-        "expected_wall_time_s": sum(expected.values()), "not_shipped": missing, "open_loop": {}, "protocols": {},
-        "paired": {}, "shifted_by_cohort": {}, "paper_reported": PAPER,
-    }  # fmt: skip
+        "expected_wall_time_s": sum(expected.values()),
+        "not_shipped": missing,
+        "open_loop": {},
+        "protocols": {},
+        "paired": {},
+        "shifted_by_cohort": {},
+        "paper_reported": PAPER,
+    }
 
     def part(name: str, fn) -> None:
         t0 = time.perf_counter()
@@ -148,9 +171,14 @@ def reproduce(out: Path, docs: Path, plan: Plan = FULL, workers: int = 2, comman
         commits[name] = sorted({*commits.get(name, []), results["commit"]})
         ledger.write_text(json.dumps(commits, indent=2) + "\n")
         log(f"  {name}: {timings[name] / 60:.1f} min in all")
-        results.update(utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), part_wall_time_s=dict(timings),
-                       wall_time_s=sum(timings.values()), parts_done=list(timings), part_commits=dict(commits),
-                       pending=[p for p in PARTS if p not in timings])  # fmt: skip
+        results.update(
+            utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            part_wall_time_s=dict(timings),
+            wall_time_s=sum(timings.values()),
+            parts_done=list(timings),
+            part_commits=dict(commits),
+            pending=[p for p in PARTS if p not in timings],
+        )
         results["goals"] = goals(results)
         write_report(results, out, docs)
         carry(out, saved, only_missing=False)
@@ -163,8 +191,16 @@ def reproduce(out: Path, docs: Path, plan: Plan = FULL, workers: int = 2, comman
 
     def closed_loop(name: str) -> None:
         subjects, trials = runs[name]
-        summary = evaluate(policies[name], subjects, trials, seed=0, out=out / name, workers=workers,
-                           keep_first=name == "paper", start=start)  # fmt: skip
+        summary = evaluate(
+            policies[name],
+            subjects,
+            trials,
+            seed=0,
+            out=out / name,
+            workers=workers,
+            keep_first=name == "paper",
+            start=start,
+        )
         results["protocols"][name], results["paired"][name] = summary["policies"], summary["paired"]
         if name == "shifted":
             rows = _trials(out / "shifted")
@@ -236,8 +272,9 @@ def goals(results: dict) -> dict:
     ablations = {p: paper[p]["success_rate"] for p in TABLE_III[1:4] if p in paper}
     ordered = None
     if len(ablations) == 3 and "ultradp" in paper:
-        ordered = (paper["ultradp"]["success_rate"] >= max(ablations.values())
-                   and ablations["ultradp-no-wrench"] <= min(ablations.values()))  # fmt: skip
+        ordered = paper["ultradp"]["success_rate"] >= max(ablations.values()) and ablations["ultradp-no-wrench"] <= min(
+            ablations.values()
+        )
     return {
         "paper_success_rate": {"target": f">= {GOALS['paper_success_rate']}", "measured": mine.get("success_rate"),
                                "met": mine["success_rate"] >= GOALS["paper_success_rate"] if mine else None},

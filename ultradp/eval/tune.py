@@ -32,11 +32,19 @@ from ultradp.sim.population import subject_set
 
 TUNING_SET = "validation"
 TUNABLE = {  # per kind of policy: setting → type
-    "learned": {"kappa": float, "stop_probability": float, "stop_offset_m": float, "stop_frames": int,
-                "stop_motion_m": float, "stop_patience": int, "min_scan_s": float, "inference_steps": int,
-                "n_exec": int},
+    "learned": {
+        "kappa": float,
+        "stop_probability": float,
+        "stop_offset_m": float,
+        "stop_frames": int,
+        "stop_motion_m": float,
+        "stop_patience": int,
+        "min_scan_s": float,
+        "inference_steps": int,
+        "n_exec": int,
+    },
     "vs": {"servo_gain": float, "neck_length_m": float, "speed_m_s": float, "force_n": float, "settle_s": float},
-}  # fmt: skip
+}
 
 
 def choose(figures: dict[float, dict]) -> float:
@@ -44,8 +52,17 @@ def choose(figures: dict[float, dict]) -> float:
     return max(figures, key=lambda v: (figures[v]["success_rate"], figures[v]["clear_and_centred"], -v))
 
 
-def tune_setting(policy: str, setting: str, values: list[float], count: int, trials: int, seed: int,
-                 out: Path | None = None, workers: int = 2, progress=None) -> dict:  # fmt: skip
+def tune_setting(
+    policy: str,
+    setting: str,
+    values: list[float],
+    count: int,
+    trials: int,
+    seed: int,
+    out: Path | None = None,
+    workers: int = 2,
+    progress=None,
+) -> dict:
     """Evaluate every value, store the winner with the policy; returns the tuning record. The
     trials go to ``out`` (default ``runs/tune-<policy>-<setting>-<settings file hash>``: a
     file changed by an earlier choice resumes nothing of a run made before it)."""
@@ -70,11 +87,23 @@ def tune_setting(policy: str, setting: str, values: list[float], count: int, tri
     figures = {v: summary["policies"][spec] for v, spec in specs.items()}
     best = choose(figures)
     record = {
-        "setting": setting, "set": TUNING_SET, "subjects": len(subjects), "trials": trials, "seed": seed,
+        "setting": setting,
+        "set": TUNING_SET,
+        "subjects": len(subjects),
+        "trials": trials,
+        "seed": seed,
         "chosen": best,
-        "candidates": [{"value": v, "success_rate": f["success_rate"], "clear_and_centred": f["clear_and_centred"],
-                        "trials": f["n_trials"], "outcomes": f["outcomes"]} for v, f in sorted(figures.items())],
-    }  # fmt: skip
+        "candidates": [
+            {
+                "value": v,
+                "success_rate": f["success_rate"],
+                "clear_and_centred": f["clear_and_centred"],
+                "trials": f["n_trials"],
+                "outcomes": f["outcomes"],
+            }
+            for v, f in sorted(figures.items())
+        ],
+    }
     if kind == "vs":
         document = visual_servo.read_parameters(stored)
         document["parameters"][setting] = best

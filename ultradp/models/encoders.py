@@ -53,9 +53,21 @@ def mlp(inputs: int, out_dim: int) -> nn.Sequential:
 class ObservationEncoder(nn.Module):
     """A window of observations → one condition vector (B, cond_dim)."""
 
-    def __init__(self, n_obs: int, use_us: bool, use_rgbd: bool, use_pose: bool, use_wrench: bool, us_width: int,
-                 us_px: int, rgbd_px: int, rgbd_width: int, image_dim: int, low_dim: int,
-                 rgbd_crop: float = 1.0):  # fmt: skip
+    def __init__(
+        self,
+        n_obs: int,
+        use_us: bool,
+        use_rgbd: bool,
+        use_pose: bool,
+        use_wrench: bool,
+        us_width: int,
+        us_px: int,
+        rgbd_px: int,
+        rgbd_width: int,
+        image_dim: int,
+        low_dim: int,
+        rgbd_crop: float = 1.0,
+    ):
         super().__init__()
         self.use = {"us": use_us, "rgbd": use_rgbd, "pose": use_pose, "wrench": use_wrench}
         self.rgbd_px, self.rgbd_crop = rgbd_px, rgbd_crop

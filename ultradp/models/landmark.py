@@ -142,8 +142,9 @@ def load_artery_detector(path: str | Path) -> tuple[LandmarkNet, dict[str, Any]]
     state = {k: v.float() for k, v in document["state_dict"].items() if k.startswith(("trunk.", "heads."))}
     missing, unexpected = net.load_state_dict(state, strict=False)
     if unexpected or any(not k.startswith("bifurcation_heads.") for k in missing):
-        raise ValueError(f"{path} does not hold a whole artery detector (missing {missing[:3]}, "
-                         f"unexpected {unexpected[:3]})")  # fmt: skip
+        raise ValueError(
+            f"{path} does not hold a whole artery detector (missing {missing[:3]}, unexpected {unexpected[:3]})"
+        )
     return net.eval(), document["metadata"]
 
 
@@ -188,9 +189,10 @@ class LandmarkDetector:
         columns = column.numpy() * (self.shape[1] - 1)
         return [
             Landmark(bool(p >= self.threshold), float(c) if p >= self.threshold else None, float(p), float(b), float(o))
-            for p, c, b, o in zip(probability, columns, torch.sigmoid(bifurcation_logit).numpy(), offset.numpy(),
-                                  strict=True)
-        ]  # fmt: skip
+            for p, c, b, o in zip(
+                probability, columns, torch.sigmoid(bifurcation_logit).numpy(), offset.numpy(), strict=True
+            )
+        ]
 
     def detect(self, frame: np.ndarray) -> Landmark:
         return self.detect_batch(np.asarray(frame)[None])[0]

@@ -62,15 +62,25 @@ CLIP = 12.0
 
 def ddpm_scheduler(config: PolicyNetConfig) -> DDPMScheduler:
     """Training noise schedule: DDPM, squared-cosine betas, the configured prediction, clipped samples."""
-    return DDPMScheduler(num_train_timesteps=config.train_steps, beta_schedule="squaredcos_cap_v2",
-                         clip_sample=True, clip_sample_range=CLIP, prediction_type=config.prediction)  # fmt: skip
+    return DDPMScheduler(
+        num_train_timesteps=config.train_steps,
+        beta_schedule="squaredcos_cap_v2",
+        clip_sample=True,
+        clip_sample_range=CLIP,
+        prediction_type=config.prediction,
+    )
 
 
 def ddim_scheduler(config: PolicyNetConfig) -> DDIMScheduler:
     """The inference sampler: DDIM (η = 0) over ``inference_steps`` of the same schedule."""
-    scheduler = DDIMScheduler(num_train_timesteps=config.train_steps, beta_schedule="squaredcos_cap_v2",
-                              clip_sample=True, clip_sample_range=CLIP, prediction_type=config.prediction,
-                              set_alpha_to_one=True)  # fmt: skip
+    scheduler = DDIMScheduler(
+        num_train_timesteps=config.train_steps,
+        beta_schedule="squaredcos_cap_v2",
+        clip_sample=True,
+        clip_sample_range=CLIP,
+        prediction_type=config.prediction,
+        set_alpha_to_one=True,
+    )
     scheduler.set_timesteps(config.inference_steps)
     return scheduler
 
@@ -87,22 +97,36 @@ class PolicyNet(nn.Module):
     def __init__(self, config: PolicyNetConfig):
         super().__init__()
         self.config = c = config
-        self.encoder = ObservationEncoder(c.n_obs, c.use_us, c.use_rgbd, c.use_pose, c.use_wrench, c.us_width,
-                                          c.us_px, c.rgbd_px, c.rgbd_width, c.image_dim, c.low_dim,
-                                          c.rgbd_crop)  # fmt: skip
+        self.encoder = ObservationEncoder(
+            c.n_obs,
+            c.use_us,
+            c.use_rgbd,
+            c.use_pose,
+            c.use_wrench,
+            c.us_width,
+            c.us_px,
+            c.rgbd_px,
+            c.rgbd_width,
+            c.image_dim,
+            c.low_dim,
+            c.rgbd_crop,
+        )
         if c.use_us and c.freeze_us:
             self.encoder.us_trunk.requires_grad_(False)
         if c.use_rgbd and c.freeze_rgbd:
             self.encoder.rgbd_trunk.requires_grad_(False)
         if c.kind == "diffusion":
-            self.denoiser = ConditionalUnet1D(ACTION_DIM, self.encoder.cond_dim, tuple(c.down_dims), c.step_embed_dim,
-                                              c.kernel)  # fmt: skip
+            self.denoiser = ConditionalUnet1D(
+                ACTION_DIM, self.encoder.cond_dim, tuple(c.down_dims), c.step_embed_dim, c.kernel
+            )
         else:
             self.regressor = nn.Sequential(
-                nn.Linear(self.encoder.cond_dim, c.bc_hidden), nn.Mish(),
-                nn.Linear(c.bc_hidden, c.bc_hidden), nn.Mish(),
+                nn.Linear(self.encoder.cond_dim, c.bc_hidden),
+                nn.Mish(),
+                nn.Linear(c.bc_hidden, c.bc_hidden),
+                nn.Mish(),
                 nn.Linear(c.bc_hidden, c.horizon * ACTION_DIM),
-            )  # fmt: skip
+            )
 
     def forward(self, batch: dict[str, Tensor], scheduler: DDPMScheduler | None, generator: torch.Generator) -> Tensor:
         """The training loss of one batch (``action`` normalised, B × horizon × 15): the mean

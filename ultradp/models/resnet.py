@@ -38,10 +38,12 @@ class ResNet18Trunk(nn.Module):
             downsample = None
             if stride != 1 or channels != planes:
                 downsample = nn.Sequential(conv1x1(channels, planes, stride), norm(planes))
-            stages.append(nn.Sequential(
-                BasicBlock(channels, planes, stride, downsample, norm_layer=norm),
-                BasicBlock(planes, planes, norm_layer=norm),
-            ))  # fmt: skip
+            stages.append(
+                nn.Sequential(
+                    BasicBlock(channels, planes, stride, downsample, norm_layer=norm),
+                    BasicBlock(planes, planes, norm_layer=norm),
+                )
+            )
             channels = planes
         self.stages = nn.Sequential(*stages)
         for module in self.modules():

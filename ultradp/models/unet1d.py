@@ -48,8 +48,15 @@ class FiLMResidualBlock(nn.Module):
 
 
 class ConditionalUnet1D(nn.Module):
-    def __init__(self, action_dim: int, cond_dim: int, down_dims: tuple[int, ...] = (64, 128, 256),
-                 step_embed_dim: int = 128, kernel: int = 5, groups: int = 8):  # fmt: skip
+    def __init__(
+        self,
+        action_dim: int,
+        cond_dim: int,
+        down_dims: tuple[int, ...] = (64, 128, 256),
+        step_embed_dim: int = 128,
+        kernel: int = 5,
+        groups: int = 8,
+    ):
         super().__init__()
         self.step_embedding = nn.Sequential(
             SinusoidalEmbedding(step_embed_dim),
@@ -62,22 +69,31 @@ class ConditionalUnet1D(nn.Module):
         self.down = nn.ModuleList()
         for i, (cin, cout) in enumerate(zip(dims[:-1], dims[1:], strict=True)):
             last = i == len(down_dims) - 1
-            self.down.append(nn.ModuleList([
-                FiLMResidualBlock(cin, cout, c, kernel, groups),
-                FiLMResidualBlock(cout, cout, c, kernel, groups),
-                nn.Identity() if last else nn.Conv1d(cout, cout, 3, stride=2, padding=1),
-            ]))  # fmt: skip
+            self.down.append(
+                nn.ModuleList(
+                    [
+                        FiLMResidualBlock(cin, cout, c, kernel, groups),
+                        FiLMResidualBlock(cout, cout, c, kernel, groups),
+                        nn.Identity() if last else nn.Conv1d(cout, cout, 3, stride=2, padding=1),
+                    ]
+                )
+            )
         mid = down_dims[-1]
         self.middle = nn.ModuleList([FiLMResidualBlock(mid, mid, c, kernel, groups) for _ in range(2)])
         self.up = nn.ModuleList()
         for cout, cin in zip(reversed(down_dims[:-1]), reversed(down_dims[1:]), strict=True):
-            self.up.append(nn.ModuleList([
-                FiLMResidualBlock(2 * cin, cout, c, kernel, groups),
-                FiLMResidualBlock(cout, cout, c, kernel, groups),
-                nn.ConvTranspose1d(cout, cout, 4, stride=2, padding=1),
-            ]))  # fmt: skip
-        self.final = nn.Sequential(ConvBlock(down_dims[0], down_dims[0], kernel, groups),
-                                   nn.Conv1d(down_dims[0], action_dim, 1))  # fmt: skip
+            self.up.append(
+                nn.ModuleList(
+                    [
+                        FiLMResidualBlock(2 * cin, cout, c, kernel, groups),
+                        FiLMResidualBlock(cout, cout, c, kernel, groups),
+                        nn.ConvTranspose1d(cout, cout, 4, stride=2, padding=1),
+                    ]
+                )
+            )
+        self.final = nn.Sequential(
+            ConvBlock(down_dims[0], down_dims[0], kernel, groups), nn.Conv1d(down_dims[0], action_dim, 1)
+        )
 
     def forward(self, sample: Tensor, k: Tensor, cond: Tensor) -> Tensor:
         """``sample`` (B, horizon, action_dim), ``k`` (B,) or scalar, ``cond`` (B, cond_dim)."""

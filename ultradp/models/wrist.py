@@ -44,14 +44,26 @@ def extract_wrist_trunk(policy_checkpoint: Path, out: Path = WRIST_WEIGHTS) -> P
     state = {k[len(PREFIX) :]: v for k, v in document["state_dict"].items() if k.startswith(PREFIX)}
     source = file_sha256(policy_checkpoint)
     m = document["metadata"]
-    return write_checkpoint(out, {
-        "format": WRIST_FORMAT, "state_dict": state, "width": net["rgbd_width"], "rgbd_px": net["rgbd_px"],
-        "sha256": trunk_sha256(state),
-        "source": {"checkpoint": policy_checkpoint.name, "sha256": source, "recipe": document["config"]["name"],
-                   "trained_at": m.get("trained_at"), "commit": m.get("commit"),
-                   "epochs": len(m.get("history", [])), "dataset": document["config"]["dataset"]},
-        "extracted_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-    })  # fmt: skip
+    return write_checkpoint(
+        out,
+        {
+            "format": WRIST_FORMAT,
+            "state_dict": state,
+            "width": net["rgbd_width"],
+            "rgbd_px": net["rgbd_px"],
+            "sha256": trunk_sha256(state),
+            "source": {
+                "checkpoint": policy_checkpoint.name,
+                "sha256": source,
+                "recipe": document["config"]["name"],
+                "trained_at": m.get("trained_at"),
+                "commit": m.get("commit"),
+                "epochs": len(m.get("history", [])),
+                "dataset": document["config"]["dataset"],
+            },
+            "extracted_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        },
+    )
 
 
 def write_wrist_card(path: Path) -> Path:

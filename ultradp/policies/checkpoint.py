@@ -100,8 +100,9 @@ def load_policy_checkpoint(path: str | Path) -> tuple[PolicyNet, dict, dict[str,
     if config.net.use_us:  # its frozen trunk, and guidance's artery heads, are the landmark network's
         expected = document.get("landmark_artery_sha256")
         if expected is None:
-            raise CheckpointError(f"{path} does not name the landmark trunk it was trained on "
-                                  "(landmark_artery_sha256); retrain it")  # fmt: skip
+            raise CheckpointError(
+                f"{path} does not name the landmark trunk it was trained on (landmark_artery_sha256); retrain it"
+            )
         if artery_detector_sha256(landmark) != expected:
             raise CheckpointError(f"{path} was trained on another landmark trunk than the one in {landmark_file}")
     net = build_net(config, landmark)
@@ -113,8 +114,9 @@ def load_policy_checkpoint(path: str | Path) -> tuple[PolicyNet, dict, dict[str,
         raise CheckpointError(f"{path} does not fit its recipe '{config.name}': {first.strip()}") from None
     missing = [k for k in missing if not (config.net.freeze_us and k.startswith("encoder.us_trunk."))]
     if missing or unexpected:
-        raise CheckpointError(f"{path} does not fit its recipe '{config.name}': missing {missing[:3]}, "
-                              f"unexpected {unexpected[:3]}")  # fmt: skip
+        raise CheckpointError(
+            f"{path} does not fit its recipe '{config.name}': missing {missing[:3]}, unexpected {unexpected[:3]}"
+        )
     try:
         normalizers = make_normalizers(document["normalization"])
     except KeyError as error:  # a checkpoint from before actions were standardised (decision 26)
@@ -138,8 +140,10 @@ def settings_origin(document: dict) -> dict[str, str]:
     another checkpoint, or tuned on other weights)."""
     own = weights_sha256(document)
     latest = {r["setting"]: r for r in document["metadata"].get("tuning", [])}
-    return {setting: "tuned" if latest.get(setting, {}).get("weights_sha256") == own else "inherited"
-            for setting in document.get("inference", {})}  # fmt: skip
+    return {
+        setting: "tuned" if latest.get(setting, {}).get("weights_sha256") == own else "inherited"
+        for setting in document.get("inference", {})
+    }
 
 
 def inherit_inference(document: dict, source: Path) -> dict:
@@ -148,8 +152,11 @@ def inherit_inference(document: dict, source: Path) -> dict:
     record); the settings count as inherited (``settings_origin``)."""
     theirs = read_policy_checkpoint(source)
     document["inference"] = dict(theirs.get("inference", {}))
-    document["metadata"]["inference_from"] = {"checkpoint": source.name, "sha256": file_sha256(source),
-                                              "tuning": theirs["metadata"].get("tuning", [])}  # fmt: skip
+    document["metadata"]["inference_from"] = {
+        "checkpoint": source.name,
+        "sha256": file_sha256(source),
+        "tuning": theirs["metadata"].get("tuning", []),
+    }
     return document
 
 
@@ -214,8 +221,11 @@ def _tuning_lines(document: dict) -> list[str]:
     if inherited:
         source = m.get("inference_from")
         where = f"`{source['checkpoint']}` (sha256 {source['sha256'][:12]}…)" if source else "other weights"
-        lines += [f"- **Not chosen for these weights**: {', '.join(f'`{k}` = {v}' for k, v in inherited.items())}, "
-                  f"taken over from {where}.", ""]  # fmt: skip
+        lines += [
+            f"- **Not chosen for these weights**: {', '.join(f'`{k}` = {v}' for k, v in inherited.items())}, "
+            f"taken over from {where}.",
+            "",
+        ]
     if not tuning:
         return lines + ["- Not tuned for these weights: every other setting is the default.", ""]
     for record in tuning:
@@ -254,7 +264,9 @@ def _run_lines(history: list[dict], run_history: list[dict] | None) -> list[str]
     notes = [f"- A snapshot of the run at epoch {shipped} of {rows[-1]['epoch']} (marked)."] if run_history else []
     if stride > 1:
         notes.append(f"- Every {stride}th of {len(rows)} epochs, with the lowest validation loss (epoch {lowest}).")
-    return [*notes, *([""] if notes else []),
+    return [
+        *notes,
+        *([""] if notes else []),
         "| epoch | step | train loss | validation loss | wall (min) |",
         "|---|---|---|---|---|",
         *[
@@ -263,7 +275,7 @@ def _run_lines(history: list[dict], run_history: list[dict] | None) -> list[str]
             for h in shown
         ],
         "",
-    ]  # fmt: skip
+    ]
 
 
 def write_policy_card(checkpoint: Path) -> Path:

@@ -110,8 +110,11 @@ class ExpertPolicy(Demonstrator):
         """What the recorder keeps of the expert: its style, every correction and every lapse
         that began during the scan (its time in s, kind, and size in m or rad)."""
         lapses = [{"t": t, "kind": k, "size": v} for t, k, v in self._lapses[: self._lapse_index]]
-        return {"style": vars(self.style), "corrections": [{"t": t, "strategy": s} for t, s in self.corrections],
-                "lapses": lapses}  # fmt: skip
+        return {
+            "style": vars(self.style),
+            "corrections": [{"t": t, "strategy": s} for t, s in self.corrections],
+            "lapses": lapses,
+        }
 
     # ------------------------------------------------------------------ the scan
     def act(self, history: Sequence[Observation]) -> PolicyOutput:

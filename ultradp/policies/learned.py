@@ -83,8 +83,9 @@ class LearnedPolicy(Policy):
 
     mode = "autonomous"
 
-    def __init__(self, checkpoint: str | Path, overrides: dict | None = None, name: str | None = None,
-                 threads: int | None = 2):  # fmt: skip
+    def __init__(
+        self, checkpoint: str | Path, overrides: dict | None = None, name: str | None = None, threads: int | None = 2
+    ):
         """``overrides``: :class:`InferenceConfig` fields over the checkpoint's own (those chosen
         on the validation population by ``ultradp tune``, else the defaults)."""
         if threads:
@@ -94,14 +95,19 @@ class LearnedPolicy(Policy):
         self.checkpoint_hash = file_sha256(self.checkpoint)
         self.recipe = document["config"]
         self.config = self.net.config
-        self.inference = InferenceConfig.from_dict({**document.get("inference", {}), **(overrides or {})},
-                                                   source=f"inference settings of {self.checkpoint.name}")  # fmt: skip
+        self.inference = InferenceConfig.from_dict(
+            {**document.get("inference", {}), **(overrides or {})},
+            source=f"inference settings of {self.checkpoint.name}",
+        )
         self.name = name or self.recipe["name"]
         # Settings chosen on validation for other weights are flagged, with every scan's record (docs/policy.md).
         self.inherited_settings = tuple(sorted(k for k, v in settings_origin(document).items() if v != "tuned"))
         self.n_exec = self.inference.n_exec or self.config.n_exec
-        self.scheduler = ddim_scheduler(self.config.model_copy(
-            update={"inference_steps": self.inference.inference_steps or self.config.inference_steps}))  # fmt: skip
+        self.scheduler = ddim_scheduler(
+            self.config.model_copy(
+                update={"inference_steps": self.inference.inference_steps or self.config.inference_steps}
+            )
+        )
         self.guidance_gain = float(document.get("guidance_gain", 1.0))
         self.width = self.landmark.config.image_width_px
         self.spacing_m = TOOL.face_length_m / self.width
@@ -114,8 +120,9 @@ class LearnedPolicy(Policy):
         self.generator = torch.Generator().manual_seed(0 if seed is None else int(seed))
         self._features: dict[float, torch.Tensor] = {}
         i = self.inference
-        self.bifurcation_stop = BifurcationStop(i.stop_probability, i.stop_offset_m, i.stop_frames, i.min_scan_s,
-                                                i.contact_n)  # fmt: skip
+        self.bifurcation_stop = BifurcationStop(
+            i.stop_probability, i.stop_offset_m, i.stop_frames, i.min_scan_s, i.contact_n
+        )
         self.advance_stop = AdvanceStop(i.stop_motion_m, i.stop_patience, i.min_scan_s, i.contact_n)
         self.last_diagnostics: dict = {}
 
@@ -191,8 +198,9 @@ class LearnedPolicy(Policy):
         if not np.all(np.isfinite(actions)):
             self.last_diagnostics["refused"] = "non-finite chunk"
             return PolicyOutput(None)
-        advance_stop = self.inference.stop_rule == "advance" and \
-            self.advance_stop.update(latest.t, float(latest.wrench[2]), actions)  # fmt: skip
+        advance_stop = self.inference.stop_rule == "advance" and self.advance_stop.update(
+            latest.t, float(latest.wrench[2]), actions
+        )
         return PolicyOutput(actions, done=advance_stop)
 
     def denoise(self, cond: torch.Tensor, lateral_per_action_m: float = 0.0) -> torch.Tensor:

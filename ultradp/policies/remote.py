@@ -36,8 +36,9 @@ class RemotePolicy(Policy):
     def __init__(self, spec: str, threads: int = 1):
         context = mp.get_context("spawn")
         self._conn, theirs = context.Pipe()
-        self._process = context.Process(target=_serve, args=(theirs, spec, threads, os.getpid()),
-                                        name=f"policy {spec}", daemon=True)  # fmt: skip
+        self._process = context.Process(
+            target=_serve, args=(theirs, spec, threads, os.getpid()), name=f"policy {spec}", daemon=True
+        )
         self._process.start()
         theirs.close()
         info = self._receive()
@@ -102,9 +103,19 @@ def _serve(conn: Any, spec: str, threads: int, parent_pid: int) -> None:
         conn.send(("error", portable_error(error)))
         return
     torch.set_num_threads(threads)  # after the policy is made: a learned policy sets its own default
-    conn.send(("ok", {"name": policy.name, "mode": policy.mode, "checkpoint_hash": policy.checkpoint_hash,
-                      "inherited_settings": list(policy.inherited_settings), "n_exec": policy.n_exec,
-                      "config": policy.recorded_config()}))  # fmt: skip
+    conn.send(
+        (
+            "ok",
+            {
+                "name": policy.name,
+                "mode": policy.mode,
+                "checkpoint_hash": policy.checkpoint_hash,
+                "inherited_settings": list(policy.inherited_settings),
+                "n_exec": policy.n_exec,
+                "config": policy.recorded_config(),
+            },
+        )
+    )
     history: deque[Observation] = deque(maxlen=HISTORY_LENGTH)
     while True:
         try:

@@ -36,8 +36,9 @@ class _ContactClock:
 class BifurcationStop:
     """The detector's stop: see the module docstring. One instance per scan (``reset``)."""
 
-    def __init__(self, stop_probability: float, stop_offset_m: float, stop_frames: int, min_scan_s: float,
-                 contact_n: float):  # fmt: skip
+    def __init__(
+        self, stop_probability: float, stop_offset_m: float, stop_frames: int, min_scan_s: float, contact_n: float
+    ):
         self.stop_probability, self.stop_offset_m = stop_probability, stop_offset_m
         self.stop_frames, self.min_scan_s, self.contact_n = stop_frames, min_scan_s, contact_n
         self.reset()

@@ -68,8 +68,9 @@ class VisualServoPolicy(Policy):
     def from_file(cls, path: Path = PARAMETERS_PATH, overrides: dict | None = None, name: str = "vs"):
         """The shipped (or given) parameters, with ``overrides`` (VSConfig fields) over them."""
         document = read_parameters(path)
-        config = VSConfig.from_dict({**document["parameters"], **(overrides or {})},
-                                    source=f"visual-servoing parameters of {path.name}")  # fmt: skip
+        config = VSConfig.from_dict(
+            {**document["parameters"], **(overrides or {})}, source=f"visual-servoing parameters of {path.name}"
+        )
         return cls(config, name=name)
 
     def recorded_config(self) -> dict[str, Any]:
@@ -114,8 +115,10 @@ class VisualServoPolicy(Policy):
         step = self._in_probe(R, heading * cfg.speed_m_s * OBSERVATION_DT_S)
         chunk = constant_chunk(cfg.horizon, step, cfg.force_n)
         landmark = self.detector.detect(obs.us)
-        self.last_diagnostics = {"landmark_found": landmark.found,
-                                 "landmark_column": landmark.column if landmark.found else None}  # fmt: skip
+        self.last_diagnostics = {
+            "landmark_found": landmark.found,
+            "landmark_column": landmark.column if landmark.found else None,
+        }
         if landmark.found:  # image-space servoing: centre the artery over the executed actions
             centring_m = self.spacing_m * (landmark.column - (self.width - 1) / 2)  # Δy* (docs/control.md)
             chunk[: cfg.n_exec, 1] += cfg.servo_gain * centring_m / cfg.n_exec
@@ -166,8 +169,10 @@ def calibrate(episodes: Iterable, training_ids: set[str]) -> dict:
     for episode in episodes:
         subject = episode.attrs["subject"]["id"]
         if subject not in training_ids:
-            raise ValueError(f"{episode.path} is of subject {subject!r}, not a training subject: the "
-                             f"visual-servoing model is calibrated on training subjects only")  # fmt: skip
+            raise ValueError(
+                f"{episode.path} is of subject {subject!r}, not a training subject: the "
+                f"visual-servoing model is calibrated on training subjects only"
+            )
         if episode.attrs.get("end_reason") != "policy_stop":
             continue
         per_subject.setdefault(subject, []).append(episode_model(episode))
@@ -188,7 +193,11 @@ def calibrate(episodes: Iterable, training_ids: set[str]) -> dict:
 def write_parameters(calibration: dict, path: Path = PARAMETERS_PATH) -> Path:
     """A fresh parameters document from a calibration (earlier tuning is dropped: it was
     chosen for another model)."""
-    document = {"format": FORMAT, "parameters": calibration["parameters"], "calibration": calibration["calibration"],
-                "tuning": []}  # fmt: skip
+    document = {
+        "format": FORMAT,
+        "parameters": calibration["parameters"],
+        "calibration": calibration["calibration"],
+        "tuning": [],
+    }
     path.write_text(json.dumps(document, indent=2) + "\n")
     return path

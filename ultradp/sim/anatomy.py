@@ -139,18 +139,38 @@ class Anatomy:
         """The static geometry as one float64 vector (layout in ``ultrasound._unpack``)."""
         return np.concatenate(
             [
-                self.cca_start, self.cca_dir, self.lateral, self.superficial,
+                self.cca_start,
+                self.cca_dir,
+                self.lateral,
+                self.superficial,
                 [self.cca_radius_m, self.bifurcation_s_m],
-                self.ica_start, self.ica_dir, [self.ica_radius_m],
-                self.eca_start, self.eca_dir, [self.eca_radius_m],
-                self.ijv_offset, [self.ijv_radius_m],
-                self.thyroid_centre, self.thyroid_semi_axes,
-                self.trachea_centre_yz, [self.trachea_radius_m],
-                self.vertebra_centre_yz, [self.vertebra_radius_m],
-                [self.fat_m, self.scm_theta_range[0], self.scm_theta_range[1], self.scm_thickness_m,
-                 SKIN_M, WALL_M, BULB_LENGTH_M, BULB_WIDENING, COMPRESSION_DEPTH_M],
+                self.ica_start,
+                self.ica_dir,
+                [self.ica_radius_m],
+                self.eca_start,
+                self.eca_dir,
+                [self.eca_radius_m],
+                self.ijv_offset,
+                [self.ijv_radius_m],
+                self.thyroid_centre,
+                self.thyroid_semi_axes,
+                self.trachea_centre_yz,
+                [self.trachea_radius_m],
+                self.vertebra_centre_yz,
+                [self.vertebra_radius_m],
+                [
+                    self.fat_m,
+                    self.scm_theta_range[0],
+                    self.scm_theta_range[1],
+                    self.scm_thickness_m,
+                    SKIN_M,
+                    WALL_M,
+                    BULB_LENGTH_M,
+                    BULB_WIDENING,
+                    COMPRESSION_DEPTH_M,
+                ],
             ]
-        )  # fmt: skip
+        )
 
 
 class AnatomyMotion:

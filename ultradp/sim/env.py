@@ -196,8 +196,9 @@ class ScanEnv:
         self.controller.pose = self.robot.frame_pose(q_home)
         self.monitor = SafetyMonitor(cfg.safety)
         lim = cfg.safety
-        self.reference = ReferenceGenerator(self.controller.pose, cfg.reference_lowpass_s, lim.max_speed_m_s,
-                                            lim.max_angular_speed_rad_s)  # fmt: skip
+        self.reference = ReferenceGenerator(
+            self.controller.pose, cfg.reference_lowpass_s, lim.max_speed_m_s, lim.max_angular_speed_rad_s
+        )
         self.state = EnvState.RUNNING
         self.end_reason: str | None = None
         self.stop_time: float | None = None  # when the scan's retract began
@@ -323,8 +324,12 @@ class ScanEnv:
 
     @staticmethod
     def _well_formed(actions) -> bool:
-        return isinstance(actions, np.ndarray) and actions.ndim == 2 and actions.shape[1] == 15 and \
-            bool(np.all(np.isfinite(actions)))  # fmt: skip
+        return (
+            isinstance(actions, np.ndarray)
+            and actions.ndim == 2
+            and actions.shape[1] == 15
+            and bool(np.all(np.isfinite(actions)))
+        )
 
     def step(self) -> Observation:
         """Advance Δt = 0.1 s (100 control steps) and observe."""
@@ -383,8 +388,10 @@ class ScanEnv:
 
     def drain_traces(self) -> dict[str, np.ndarray]:
         """The controller traces recorded since the last call (decimated), as arrays."""
-        out = {name: np.asarray(values, dtype=float).reshape(-1, *TRACE_FIELDS[name])
-               for name, values in self._traces.items()}  # fmt: skip
+        out = {
+            name: np.asarray(values, dtype=float).reshape(-1, *TRACE_FIELDS[name])
+            for name, values in self._traces.items()
+        }
         self._traces = {name: [] for name in TRACE_FIELDS}
         return out
 
@@ -420,8 +427,9 @@ class ScanEnv:
         self.last_wrench = wrench
         ctl = self.controller
         joints_ok = math.isfinite(float(state.q.sum() + state.dq.sum()))
-        response = self.monitor.check_step(t, wrench, joints_ok, ctl.pose[:3, 3], ctl.velocity, scene.robot_contacts,
-                                           stale)  # fmt: skip
+        response = self.monitor.check_step(
+            t, wrench, joints_ok, ctl.pose[:3, 3], ctl.velocity, scene.robot_contacts, stale
+        )
         if response == "retract" and self.state not in (EnvState.RETRACTING, EnvState.RESTING):
             self._start_retract(f"safety:{self.monitor.events[-1].kind}")
         elif response == "hold":
@@ -543,14 +551,16 @@ class ScanEnv:
             self.state = EnvState.RESTING
         return target, 0.0
 
-    def _trace(self, t: float, target: np.ndarray, force: float, wrench: np.ndarray, tau: np.ndarray,
-               q: np.ndarray) -> None:  # fmt: skip
+    def _trace(
+        self, t: float, target: np.ndarray, force: float, wrench: np.ndarray, tau: np.ndarray, q: np.ndarray
+    ) -> None:
         tr = self._traces
         tr["t"].append(t)
         tr["pose_desired"].append(pose9_from_transform(target))
         tr["pose_measured"].append(pose9_from_transform(self.controller.pose))
-        tr["force_desired_n"].append(self.controller.force_setpoint_n if self.controller.mode == ControlMode.CONTACT
-                                     else force)  # fmt: skip
+        tr["force_desired_n"].append(
+            self.controller.force_setpoint_n if self.controller.mode == ControlMode.CONTACT else force
+        )
         tr["wrench_measured"].append(wrench.copy())
         tr["true_fz_n"].append(self.scene.true_contact_force_n())
         tr["mode"].append(int(self.controller.mode))

@@ -27,8 +27,9 @@ class HandConfig(StrictModel):
     rotational_damping_nm_s_per_rad: Annotated[float, bounded(0, 5, "N·m·s/rad", "orientation")] = 0.4
 
 
-def hand_wrench(config: HandConfig, face: np.ndarray, face_target: np.ndarray, mount_com: np.ndarray,
-                mount_velocity: np.ndarray) -> np.ndarray:  # fmt: skip
+def hand_wrench(
+    config: HandConfig, face: np.ndarray, face_target: np.ndarray, mount_com: np.ndarray, mount_velocity: np.ndarray
+) -> np.ndarray:
     """The wrench (world; force, torque about the mount's centre of mass) the hand applies.
 
     ``face`` and ``face_target`` are the probe face's pose and where the sonographer wants it

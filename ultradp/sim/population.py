@@ -41,11 +41,27 @@ from ultradp.sim.subject import (
 
 POPULATIONS_DIR = Path(__file__).parent / "populations"
 NAMED_SETS = {"train": ("train", 21), "paper": ("paper", 4)}
-POPULATION_SETS = {"validation": ("validation",), "unseen": ("unseen",),
-                   "shifted": ("shifted-bmi", "shifted-neck", "shifted-bifurcation", "shifted-angle")}  # fmt: skip
-SAMPLED_FIELDS = ("age_years", "bmi", "neck_length_m", "neck_circumference_m", "tissue_stiffness_n_per_m",
-                  "breathing_amplitude_m", "breathing_rate_hz", "cca_diameter_m", "cca_depth_m", "artery_angle_rad",
-                  "lateral_offset_m", "bifurcation_height_m", "heart_rate_hz", "ijv_diameter_m")  # fmt: skip
+POPULATION_SETS = {
+    "validation": ("validation",),
+    "unseen": ("unseen",),
+    "shifted": ("shifted-bmi", "shifted-neck", "shifted-bifurcation", "shifted-angle"),
+}
+SAMPLED_FIELDS = (
+    "age_years",
+    "bmi",
+    "neck_length_m",
+    "neck_circumference_m",
+    "tissue_stiffness_n_per_m",
+    "breathing_amplitude_m",
+    "breathing_rate_hz",
+    "cca_diameter_m",
+    "cca_depth_m",
+    "artery_angle_rad",
+    "lateral_offset_m",
+    "bifurcation_height_m",
+    "heart_rate_hz",
+    "ijv_diameter_m",
+)
 
 PerSex = float | dict[Literal["female", "male"], float]
 

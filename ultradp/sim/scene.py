@@ -146,9 +146,14 @@ class Scene:
         self.anatomy = Anatomy.from_subject(subject, self.body)
         self.motion = AnatomyMotion(subject, seed)
         self.ultrasound = UltrasoundSimulator(
-            self.anatomy, self.motion, self.neck, subject.tissue_stiffness_n_per_m, config.ultrasound,
-            speckle_seed=zlib.crc32(subject.id.encode()), noise_seed=seed,
-        )  # fmt: skip
+            self.anatomy,
+            self.motion,
+            self.neck,
+            subject.tissue_stiffness_n_per_m,
+            config.ultrasound,
+            speckle_seed=zlib.crc32(subject.id.encode()),
+            noise_seed=seed,
+        )
         self.contact = ContactState.none(config.tissue.n_array)
         self.robot_contacts: list[RobotContact] = []
         self.wrench_reading = np.zeros(6)
@@ -310,8 +315,13 @@ class Scene:
         m, d = self.model, self.data
         d.ctrl[:] = tau
         c = self.contact
-        _apply_at_com(d.xfrc_applied[self.probe_body], c.force_on_probe_world, c.torque_on_probe_world,
-                      d.site_xpos[self.face_site], d.xipos[self.probe_body])  # fmt: skip
+        _apply_at_com(
+            d.xfrc_applied[self.probe_body],
+            c.force_on_probe_world,
+            c.torque_on_probe_world,
+            d.site_xpos[self.face_site],
+            d.xipos[self.probe_body],
+        )
         d.xfrc_applied[self.mount_body] = self.hand_wrench
         mujoco.mj_step2(m, d)
         self.wrench_reading = self.ft_sensor.measure(m, d, TIMESTEP_S)
@@ -319,9 +329,13 @@ class Scene:
         mujoco.mj_step1(m, d)
         self._update_state()
 
-    def perturb(self, displacement: Callable[[float], np.ndarray] | None = None,
-                breathing_gain: Callable[[float], float] | None = None,
-                head_rise: tuple[float, float] | None = None, neck_only: bool = False) -> None:  # fmt: skip
+    def perturb(
+        self,
+        displacement: Callable[[float], np.ndarray] | None = None,
+        breathing_gain: Callable[[float], float] | None = None,
+        head_rise: tuple[float, float] | None = None,
+        neck_only: bool = False,
+    ) -> None:
         """Fault injection, a sudden movement of the subject (the reliability campaign's subject
         faults): ``displacement(t)`` moves the whole body by that much (world, m) beside its
         breathing, or with ``neck_only`` the neck alone (its surface, the anatomy under it and
@@ -438,8 +452,9 @@ class Scene:
         """The simulator's true normal contact force F_z (N), for safety judgements in tests."""
         return float(self.contact.wrench_probe[2])
 
-    def probe_pose_over_artery(self, s_m: float, indentation_m: float = 0.0, lateral_m: float = 0.0,
-                               roll_rad: float = 0.0) -> np.ndarray:  # fmt: skip
+    def probe_pose_over_artery(
+        self, s_m: float, indentation_m: float = 0.0, lateral_m: float = 0.0, roll_rad: float = 0.0
+    ) -> np.ndarray:
         """A transverse probe pose (4×4, world; the oracle's, for experts and tests) on the skin
         above the CCA's centreline at ``s_m`` along it (rest anatomy, no head motion), moved
         ``lateral_m`` along the probe's +y, ``indentation_m`` into the skin."""
@@ -462,8 +477,16 @@ class Scene:
     def ground_truth(self, labels: np.ndarray) -> FrameTruth:
         """What a judge knows about the current frame (docs/evaluation.md); ``labels`` from
         :meth:`render_ultrasound`."""
-        return frame_truth(self.anatomy, self.motion, self.neck, self.probe_transform(), self.contact, self.time,
-                           labels, self.config.ultrasound)  # fmt: skip
+        return frame_truth(
+            self.anatomy,
+            self.motion,
+            self.neck,
+            self.probe_transform(),
+            self.contact,
+            self.time,
+            labels,
+            self.config.ultrasound,
+        )
 
     def body_meshes(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """The subject's torso, neck and head and the table as triangle meshes in world, as

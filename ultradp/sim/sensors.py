@@ -72,8 +72,9 @@ class ForceTorqueSensor:
         """One 1 kHz reading (probe frame, at the face; N, N·m): the contact wrench plus bias,
         random-walk drift and noise."""
         draws = self._rng.standard_normal(12)
-        return self._driver(model, data, _reading_error(self._bias, self._drift, self._walk * math.sqrt(dt),
-                                                        self._noise, draws))  # fmt: skip
+        return self._driver(
+            model, data, _reading_error(self._bias, self._drift, self._walk * math.sqrt(dt), self._noise, draws)
+        )
 
     def _driver(self, model: mujoco.MjModel, data: mujoco.MjData, error: np.ndarray) -> np.ndarray:
         b = self._probe

@@ -103,10 +103,25 @@ class TissueModel:
         indentation = np.zeros(p.n_array)
         coupling = np.zeros(p.n_array)
         touching = _elastic_bed(
-            face_pos, face_R, lin_vel, ang_vel, _ZERO3 if skin_vel is None else skin_vel, surface.world_from_subject,
-            *surface.kernel_args, self.elements_local, p.n_elevation, self.k_element, self.c_element,
-            p.stiffening_onset_m, p.stiffening_length_m, p.gel_friction, p.slip_speed_m_s, out, indentation, coupling,
-        )  # fmt: skip
+            face_pos,
+            face_R,
+            lin_vel,
+            ang_vel,
+            _ZERO3 if skin_vel is None else skin_vel,
+            surface.world_from_subject,
+            *surface.kernel_args,
+            self.elements_local,
+            p.n_elevation,
+            self.k_element,
+            self.c_element,
+            p.stiffening_onset_m,
+            p.stiffening_length_m,
+            p.gel_friction,
+            p.slip_speed_m_s,
+            out,
+            indentation,
+            coupling,
+        )
         if not touching:
             return self._no_contact
         return ContactState(
@@ -123,9 +138,28 @@ _ZERO3 = np.zeros(3)
 
 @numba.njit(cache=True)
 def _elastic_bed(  # pragma: no cover - compiled
-    face_pos, face_R, lin_vel, ang_vel, skin_vel, world_from_subject, r_table, dr_table, step, length,
-    elements, n_elevation, k_e, c_e, onset, stiffening_length, mu, slip_speed, out, indentation, coupling,
-):  # fmt: skip
+    face_pos,
+    face_R,
+    lin_vel,
+    ang_vel,
+    skin_vel,
+    world_from_subject,
+    r_table,
+    dr_table,
+    step,
+    length,
+    elements,
+    n_elevation,
+    k_e,
+    c_e,
+    onset,
+    stiffening_length,
+    mu,
+    slip_speed,
+    out,
+    indentation,
+    coupling,
+):
     """The elastic bed's sums into ``out``: force and torque (about the face centre) of the
     subject on the probe (world), then the probe's wrench on the subject in the probe frame;
     per array element the max indentation and the fraction of its rows touching. Returns

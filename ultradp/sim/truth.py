@@ -41,8 +41,16 @@ class FrameTruth:
 FIELDS = tuple(FrameTruth.__dataclass_fields__)
 
 
-def frame_truth(anatomy: Anatomy, motion: AnatomyMotion, neck: NeckSurface, face_world: np.ndarray,
-                contact: ContactState, t: float, labels: np.ndarray, config) -> FrameTruth:  # fmt: skip
+def frame_truth(
+    anatomy: Anatomy,
+    motion: AnatomyMotion,
+    neck: NeckSurface,
+    face_world: np.ndarray,
+    contact: ContactState,
+    t: float,
+    labels: np.ndarray,
+    config,
+) -> FrameTruth:
     """The ground truth of one frame; ``config`` is the ultrasound's (image size, depth)."""
     face = np.linalg.inv(neck.world_from_subject) @ face_world
     angle = motion.head_angle(t) * min(max(face[0, 3] / neck.length_m, 0.0), 1.0)

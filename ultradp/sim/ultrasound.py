@@ -45,8 +45,20 @@ from ultradp.sim.body import NeckSurface, neck_point_distance
 from ultradp.sim.tissue import ContactState
 
 GEL, SKIN, FAT, MUSCLE, SCM, ARTERY, WALL, VEIN, THYROID, CARTILAGE, AIR, BONE = range(12)
-LABEL_NAMES = ("gel", "skin", "fat", "muscle", "sternocleidomastoid", "arterial blood", "arterial wall",
-               "venous blood", "thyroid", "cartilage", "air", "bone")  # fmt: skip
+LABEL_NAMES = (
+    "gel",
+    "skin",
+    "fat",
+    "muscle",
+    "sternocleidomastoid",
+    "arterial blood",
+    "arterial wall",
+    "venous blood",
+    "thyroid",
+    "cartilage",
+    "air",
+    "bone",
+)
 #                   gel   skin   fat  muscle  scm  artery  wall  vein  thyroid cartil. air     bone
 IMPEDANCE = np.array([1.50, 1.60, 1.38, 1.65, 1.66, 1.61, 1.75, 1.61, 1.65, 1.80, 0.0004, 7.80])  # MRayl
 SCATTERING = np.array([0.0, 1.0, 0.30, 0.55, 0.42, 0.025, 1.1, 0.04, 0.85, 0.6, 0.0, 0.5])
@@ -100,10 +112,20 @@ class UltrasoundSimulator:
         self._noise_seed = 0 if noise_seed is None else int(noise_seed)
         self._frame = 0
         cfg = config
-        self._settings = np.array([
-            TOOL.face_length_m, cfg.depth_m, cfg.frequency_mhz, cfg.gain_db, cfg.dynamic_range_db, cfg.tgc_db_per_cm,
-            cfg.focus_m, cfg.noise_level, cfg.specular_gain, 1.0 if cfg.speckle else 0.0,
-        ])  # fmt: skip
+        self._settings = np.array(
+            [
+                TOOL.face_length_m,
+                cfg.depth_m,
+                cfg.frequency_mhz,
+                cfg.gain_db,
+                cfg.dynamic_range_db,
+                cfg.tgc_db_per_cm,
+                cfg.focus_m,
+                cfg.noise_level,
+                cfg.specular_gain,
+                1.0 if cfg.speckle else 0.0,
+            ]
+        )
 
     def _frame_key(self) -> int:
         """The electronic noise's key for this frame: the trial's seed and the frame count."""
@@ -114,8 +136,9 @@ class UltrasoundSimulator:
         ijv_pressure = _pressure_over(self.anatomy, face_subject, contact, self.stiffness)
         return np.array([self.motion.cca_scale(t), self.motion.ijv_scale(ijv_pressure), self.motion.head_angle(t)])
 
-    def render(self, face_world: np.ndarray, contact: ContactState, t: float,
-               labels: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+    def render(
+        self, face_world: np.ndarray, contact: ContactState, t: float, labels: np.ndarray | None = None
+    ) -> np.ndarray:
         """The B-mode image (rows × columns, uint8) for the probe face at ``face_world``
         (4×4, world) with ``contact`` at time ``t``; ``labels`` (int8, same shape) receives the
         tissue map if given."""
@@ -128,10 +151,21 @@ class UltrasoundSimulator:
         label_map = labels if labels is not None else np.empty((cfg.height_px, cfg.width_px), dtype=np.int8)
         self._frame += 1
         _render(
-            np.ascontiguousarray(face_subject), self._packed, dynamic, *self.neck.kernel_args,
-            np.ascontiguousarray(coupling), np.ascontiguousarray(contact.element_indentation_m[element]),
-            self._settings, self._speckle_seed, self._frame_key(), IMPEDANCE, SCATTERING, ATTENUATION, image, label_map,
-        )  # fmt: skip
+            np.ascontiguousarray(face_subject),
+            self._packed,
+            dynamic,
+            *self.neck.kernel_args,
+            np.ascontiguousarray(coupling),
+            np.ascontiguousarray(contact.element_indentation_m[element]),
+            self._settings,
+            self._speckle_seed,
+            self._frame_key(),
+            IMPEDANCE,
+            SCATTERING,
+            ATTENUATION,
+            image,
+            label_map,
+        )
         return image
 
 
@@ -254,8 +288,25 @@ def _label(qx, qy, qz, packed, cca_scale, ijv_scale, depth):  # pragma: no cover
 
 
 @numba.njit(cache=True)
-def _render(face, packed, dynamic, r_table, dr_table, step, length, coupling, indentation, settings, seed, frame,
-            impedance, scattering, attenuation, image, labels):  # pragma: no cover - compiled  # fmt: skip
+def _render(
+    face,
+    packed,
+    dynamic,
+    r_table,
+    dr_table,
+    step,
+    length,
+    coupling,
+    indentation,
+    settings,
+    seed,
+    frame,
+    impedance,
+    scattering,
+    attenuation,
+    image,
+    labels,
+):  # pragma: no cover - compiled
     rows, cols = image.shape
     width, depth_m, f_mhz, gain_db, range_db, tgc, focus, noise_level, spec_gain, speckle_on = settings
     cca_scale, ijv_scale, head_angle = dynamic[0], dynamic[1], dynamic[2]

@@ -127,8 +127,20 @@ def subject_frames(subject: Subject, n: int, seed: int, size_px: int = 128, mix:
     rng = np.random.default_rng(np.random.SeedSequence([0x1A4D, seed]))
     cfg = config.ultrasound
     zero = np.zeros(3)
-    out = {k: [] for k in ("image", "present", "column", "bifurcation", "offset", "coupling", "force_n",
-                           "contact_fraction", "kind")}  # fmt: skip
+    out = {
+        k: []
+        for k in (
+            "image",
+            "present",
+            "column",
+            "bifurcation",
+            "offset",
+            "coupling",
+            "force_n",
+            "contact_fraction",
+            "kind",
+        )
+    }
     p = mix.probabilities()
     kinds = rng.choice(len(p), size=n, p=p)
     for kind in kinds:
@@ -174,18 +186,28 @@ def generate_frames(frame_set: FrameSet, out: Path, workers: int = 2, overwrite:
     population = load_population(frame_set.population)
     population = population.model_copy(update={"size": max(population.size, frame_set.first + frame_set.subjects)})
     subjects = [population.sample(frame_set.first + i) for i in range(frame_set.subjects)]
-    jobs = [(s.model_dump(), frame_set.per_subject, frame_set.seed * 100_000 + i, frame_set.size_px, frame_set.mix)
-            for i, s in enumerate(subjects)]  # fmt: skip
+    jobs = [
+        (s.model_dump(), frame_set.per_subject, frame_set.seed * 100_000 + i, frame_set.size_px, frame_set.mix)
+        for i, s in enumerate(subjects)
+    ]
     group = zarr.open_group(str(out), mode="w")
-    group.attrs.put({"schema": SCHEMA, "frame_set": frame_set_key(frame_set), "subjects": [s.id for s in subjects],
-                     "complete": False})  # fmt: skip
+    group.attrs.put(
+        {
+            "schema": SCHEMA,
+            "frame_set": frame_set_key(frame_set),
+            "subjects": [s.id for s in subjects],
+            "complete": False,
+        }
+    )
     arrays = None
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
         for index, frames in enumerate(pool.map(_job, jobs)):
             frames["subject"] = np.full(len(frames["kind"]), index, dtype=np.int16)
             if arrays is None:
-                arrays = {k: group.create_array(k, shape=(0, *v.shape[1:]), chunks=(256, *v.shape[1:]), dtype=v.dtype)
-                          for k, v in frames.items()}  # fmt: skip
+                arrays = {
+                    k: group.create_array(k, shape=(0, *v.shape[1:]), chunks=(256, *v.shape[1:]), dtype=v.dtype)
+                    for k, v in frames.items()
+                }
             for k, v in frames.items():
                 start = arrays[k].shape[0]
                 arrays[k].resize((start + len(v), *v.shape[1:]))
@@ -201,8 +223,9 @@ def open_frames(path: Path) -> dict[str, np.ndarray]:
         raise ValueError(f"{path} holds something else (schema {group.attrs.get('schema')!r}, expected {SCHEMA!r})")
     if not group.attrs.get("complete"):
         raise ValueError(f"the frame set at {path} is incomplete (its writer stopped); generate it again")
-    return {k: group[k][:] for k in ("image", "present", "column", "bifurcation", "offset", "subject", "kind",
-                                     "force_n")}  # fmt: skip
+    return {
+        k: group[k][:] for k in ("image", "present", "column", "bifurcation", "offset", "subject", "kind", "force_n")
+    }
 
 
 def frame_set_key(frame_set: FrameSet) -> dict:

@@ -110,8 +110,9 @@ CROP_SEED = 0xC209  # the cached random crops' corners: the same for every run o
 
 
 @torch.inference_mode()
-def cache_rgbd_features(store_path: Path, net: PolicyNet, crops: int, trunk_digest: str,
-                        batch: int = 256) -> np.ndarray:  # fmt: skip
+def cache_rgbd_features(
+    store_path: Path, net: PolicyNet, crops: int, trunk_digest: str, batch: int = 256
+) -> np.ndarray:
     """The frozen wrist trunk's maps of every stored frame, (rows, 1 + ``crops``, C, h, w) fp16:
     the centred crop first (what inference sees), then ``crops`` crops at seeded random corners;
     computed once and kept in ``<dataset>/features/``."""
@@ -125,8 +126,9 @@ def cache_rgbd_features(store_path: Path, net: PolicyNet, crops: int, trunk_dige
     probe = encoder.rgbd_features(torch.zeros(1, 4, side_px, side_px))
     path.parent.mkdir(parents=True, exist_ok=True)
     partial = path.with_suffix(".partial.npy")
-    out = np.lib.format.open_memmap(partial, mode="w+", dtype=np.float16,
-                                    shape=(store.n_rows, 1 + crops, *probe.shape[1:]))  # fmt: skip
+    out = np.lib.format.open_memmap(
+        partial, mode="w+", dtype=np.float16, shape=(store.n_rows, 1 + crops, *probe.shape[1:])
+    )
     room = side_px - crop_side(side_px, c.rgbd_crop)
     corners = np.random.default_rng(CROP_SEED).integers(0, room + 1, size=(store.n_rows, crops, 2))
     rgb, depth = store.array("rgb"), store.array("depth")
@@ -134,8 +136,9 @@ def cache_rgbd_features(store_path: Path, net: PolicyNet, crops: int, trunk_dige
         images = torch.from_numpy(masked_rgbd(rgb[start : start + batch], depth[start : start + batch]))
         out[start : start + len(images), 0] = encoder.rgbd_features(images).numpy()
         for k in range(crops):
-            inputs = torch.cat([encoder.rgbd_input(images[i : i + 1], tuple(corners[start + i, k]))
-                                for i in range(len(images))])  # fmt: skip
+            inputs = torch.cat(
+                [encoder.rgbd_input(images[i : i + 1], tuple(corners[start + i, k])) for i in range(len(images))]
+            )
             out[start : start + len(images), 1 + k] = encoder.rgbd_trunk(inputs).numpy()
     out.flush()
     del out
@@ -160,16 +163,24 @@ def _distributed() -> tuple[int, int]:
     return (dist.get_rank(), world) if world > 1 else (0, 1)
 
 
-def _loader(data: DemonstrationDataset, config: TrainConfig, shuffle: bool, rank: int, world: int,
-            seed: int) -> DataLoader:  # fmt: skip
+def _loader(
+    data: DemonstrationDataset, config: TrainConfig, shuffle: bool, rank: int, world: int, seed: int
+) -> DataLoader:
     if shuffle and config.approach_weight != 1.0:
         sampler = WeightedEpochSampler(np.where(data.approach, config.approach_weight, 1.0), rank, world, seed)
     else:
         sampler = DistributedSampler(data, world, rank, shuffle=shuffle, seed=seed) if world > 1 else None
     generator = torch.Generator().manual_seed(seed)
-    return DataLoader(data, batch_size=config.batch_size, shuffle=shuffle and sampler is None, sampler=sampler,
-                      num_workers=config.workers, generator=generator, drop_last=shuffle,
-                      persistent_workers=config.workers > 0)  # fmt: skip
+    return DataLoader(
+        data,
+        batch_size=config.batch_size,
+        shuffle=shuffle and sampler is None,
+        sampler=sampler,
+        num_workers=config.workers,
+        generator=generator,
+        drop_last=shuffle,
+        persistent_workers=config.workers > 0,
+    )
 
 
 def train(config: TrainConfig, run_dir: Path, resume: bool = False, log=print, progress: bool = False) -> dict:
@@ -202,12 +213,32 @@ def train(config: TrainConfig, run_dir: Path, resume: bool = False, log=print, p
             raise ValueError(f"no demonstration in {store_path} passed the judge; train with demonstrations='all'")
     n = config.net
     shapes = {"us": (128, 128)} if n.use_us and not n.freeze_us else {}
-    train_data = DemonstrationDataset(store_path, n.n_obs, n.horizon, train_eps, config.augment, shapes, features,
-                                      config.lapse_mask_s, config.force_label, rgbd_features)  # fmt: skip
+    train_data = DemonstrationDataset(
+        store_path,
+        n.n_obs,
+        n.horizon,
+        train_eps,
+        config.augment,
+        shapes,
+        features,
+        config.lapse_mask_s,
+        config.force_label,
+        rgbd_features,
+    )
     val_data = None
     if val_eps:
-        val_data = DemonstrationDataset(store_path, n.n_obs, n.horizon, val_eps, False, shapes, features,
-                                        config.lapse_mask_s, config.force_label, rgbd_features)  # fmt: skip
+        val_data = DemonstrationDataset(
+            store_path,
+            n.n_obs,
+            n.horizon,
+            val_eps,
+            False,
+            shapes,
+            features,
+            config.lapse_mask_s,
+            config.force_label,
+            rgbd_features,
+        )
     model = torch.nn.parallel.DistributedDataParallel(net) if world > 1 else net
     trainable = [p for p in net.parameters() if p.requires_grad]
     optimiser = torch.optim.AdamW(trainable, lr=config.lr, betas=(0.95, 0.999), weight_decay=config.weight_decay)
@@ -264,8 +295,12 @@ def train(config: TrainConfig, run_dir: Path, resume: bool = False, log=print, p
         if bar:
             bar.close()
         epoch += 1
-        record = {"epoch": epoch, "step": step, "train_loss": float(np.mean(losses)),
-                  "wall_s": wall_before + time.perf_counter() - t0}  # fmt: skip
+        record = {
+            "epoch": epoch,
+            "step": step,
+            "train_loss": float(np.mean(losses)),
+            "wall_s": wall_before + time.perf_counter() - t0,
+        }
         if rank == 0:
             if val_data is not None:
                 record["val_loss"] = validation_loss(net, ema, trainable, val_data, config, scheduler)
@@ -273,21 +308,57 @@ def train(config: TrainConfig, run_dir: Path, resume: bool = False, log=print, p
             history.append(record)
             log(json.dumps(record))
             (run_dir / "log.jsonl").open("a").write(json.dumps(record) + "\n")
-            torch.save({
-                "config": config.model_dump(mode="json"), "net": net.state_dict(), "optimiser": optimiser.state_dict(),
-                "lr_schedule": lr_schedule.state_dict(), "ema": ema.state_dict(), "generator": generator.get_state(),
-                "torch_rng": torch.get_rng_state(), "epoch": epoch, "history": history, "wall_s": record["wall_s"],
-            }, state_path.with_suffix(".tmp"))  # fmt: skip
+            torch.save(
+                {
+                    "config": config.model_dump(mode="json"),
+                    "net": net.state_dict(),
+                    "optimiser": optimiser.state_dict(),
+                    "lr_schedule": lr_schedule.state_dict(),
+                    "ema": ema.state_dict(),
+                    "generator": generator.get_state(),
+                    "torch_rng": torch.get_rng_state(),
+                    "epoch": epoch,
+                    "history": history,
+                    "wall_s": record["wall_s"],
+                },
+                state_path.with_suffix(".tmp"),
+            )
             state_path.with_suffix(".tmp").rename(state_path)
             if epoch in config.snapshot_epochs and epoch < config.epochs:
-                _export(net, ema, trainable, config, train_data, val_data, run_dir / f"policy-e{epoch:03d}.pt",
-                        {"history": history, "train_episodes": train_eps, "validation_episodes": val_eps,
-                         "world_size": world, "rgbd_trunk_sha256": rgbd_digest})  # fmt: skip
+                _export(
+                    net,
+                    ema,
+                    trainable,
+                    config,
+                    train_data,
+                    val_data,
+                    run_dir / f"policy-e{epoch:03d}.pt",
+                    {
+                        "history": history,
+                        "train_episodes": train_eps,
+                        "validation_episodes": val_eps,
+                        "world_size": world,
+                        "rgbd_trunk_sha256": rgbd_digest,
+                    },
+                )
     result = {"epochs": epoch, "history": history, "net": net}
     if rank == 0:
-        _export(net, ema, trainable, config, train_data, val_data, run_dir / "policy.pt",
-                {"history": history, "train_episodes": train_eps, "validation_episodes": val_eps,
-                 "world_size": world, "rgbd_trunk_sha256": rgbd_digest})  # fmt: skip
+        _export(
+            net,
+            ema,
+            trainable,
+            config,
+            train_data,
+            val_data,
+            run_dir / "policy.pt",
+            {
+                "history": history,
+                "train_episodes": train_eps,
+                "validation_episodes": val_eps,
+                "world_size": world,
+                "rgbd_trunk_sha256": rgbd_digest,
+            },
+        )
         writer.close()
         result["checkpoint"] = str(run_dir / "policy.pt")
     if world > 1:
@@ -295,17 +366,30 @@ def train(config: TrainConfig, run_dir: Path, resume: bool = False, log=print, p
     return result
 
 
-def _export(net: PolicyNet, ema: EMAModel, trainable, config: TrainConfig, train_data: DemonstrationDataset,
-            val_data: DemonstrationDataset | None, path: Path, run: dict) -> Path:  # fmt: skip
+def _export(
+    net: PolicyNet,
+    ema: EMAModel,
+    trainable,
+    config: TrainConfig,
+    train_data: DemonstrationDataset,
+    val_data: DemonstrationDataset | None,
+    path: Path,
+    run: dict,
+) -> Path:
     """The EMA weights as a calibrated checkpoint with its model card (``run``: the history so
     far, the episode split, the world size, the wrist trunk's hash)."""
     with ema_weights(ema, trainable):
         metadata = {
-            "commit": git_commit(), "ultradp": ultradp.__version__, "torch": str(torch.__version__),
-            "python": platform.python_version(), "threads": torch.get_num_threads(),
-            "trained_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "train_rows": len(train_data),
-            "parameters": sum(p.numel() for p in net.parameters()), **run,
-        }  # fmt: skip
+            "commit": git_commit(),
+            "ultradp": ultradp.__version__,
+            "torch": str(torch.__version__),
+            "python": platform.python_version(),
+            "threads": torch.get_num_threads(),
+            "trained_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "train_rows": len(train_data),
+            "parameters": sum(p.numel() for p in net.parameters()),
+            **run,
+        }
         export_policy(net, config, train_data.statistics, path, metadata)
     if config.net.kind == "diffusion":  # the calibration amends the checkpoint and writes its card
         calibration = val_data if val_data is not None else train_data
@@ -331,18 +415,29 @@ def along_training(run_dir: Path, evaluation: Path) -> list[dict]:
             continue
         figures = next(iter(summarise(mine)["policies"].values()))
         last = read_policy_checkpoint(checkpoint)["metadata"]["history"][-1]
-        rows.append({"checkpoint": checkpoint.name, "epoch": last["epoch"], "step": last["step"],
-                     "val_loss": last.get("val_loss"), "policy": mine[0]["policy"],
-                     "subjects": sorted({t["subject"] for t in mine}), "start": mine[0].get("start", "blind"),
-                     **{k: figures[k] for k in ("n_trials", "success_rate", "ci95", "outcomes", "clear_and_centred",
-                                                "stop_offset_sd_mm")}})  # fmt: skip
+        rows.append(
+            {
+                "checkpoint": checkpoint.name,
+                "epoch": last["epoch"],
+                "step": last["step"],
+                "val_loss": last.get("val_loss"),
+                "policy": mine[0]["policy"],
+                "subjects": sorted({t["subject"] for t in mine}),
+                "start": mine[0].get("start", "blind"),
+                **{
+                    k: figures[k]
+                    for k in ("n_trials", "success_rate", "ci95", "outcomes", "clear_and_centred", "stop_offset_sd_mm")
+                },
+            }
+        )
     if not rows:
         raise ValueError(f"no trial in {evaluation} ran a checkpoint of {run_dir}")
     return sorted(rows, key=lambda r: r["epoch"])
 
 
-def ship_checkpoint(run_checkpoint: Path, weights_dir: Path, inference_from: Path | None = None,
-                    evaluation: Path | None = None) -> Path:  # fmt: skip
+def ship_checkpoint(
+    run_checkpoint: Path, weights_dir: Path, inference_from: Path | None = None, evaluation: Path | None = None
+) -> Path:
     """Copy a run's exported checkpoint to ``weights_dir/<recipe name>.pt`` with its model card;
     a snapshot (``policy-e025.pt``) takes the whole run's history along (``metadata.run_history``).
     ``inference_from``: a shipped checkpoint whose validated inference settings (and their
@@ -385,11 +480,13 @@ class ema_weights:
 
 
 @torch.no_grad()
-def validation_loss(net: PolicyNet, ema: EMAModel, trainable, data: DemonstrationDataset, config: TrainConfig,
-                    scheduler) -> float:  # fmt: skip
+def validation_loss(
+    net: PolicyNet, ema: EMAModel, trainable, data: DemonstrationDataset, config: TrainConfig, scheduler
+) -> float:
     """The EMA network's loss on held-out episodes (fixed noise and batches, so epochs compare)."""
-    loader = DataLoader(data, batch_size=config.batch_size, shuffle=True, num_workers=0,
-                        generator=torch.Generator().manual_seed(12345))  # fmt: skip
+    loader = DataLoader(
+        data, batch_size=config.batch_size, shuffle=True, num_workers=0, generator=torch.Generator().manual_seed(12345)
+    )
     generator = torch.Generator().manual_seed(54321)
     net.eval()
     losses = []

@@ -77,8 +77,9 @@ class FrameSetConfig(StrictModel):
     mix: Literal["scan", "bifurcation"] = "scan"  # what a scan shows, or only frames near the bifurcation
 
     def frame_set(self, size_px: int) -> FrameSet:
-        return FrameSet(self.population, self.first, self.subjects, self.per_subject, self.seed, size_px,
-                        MIXES[self.mix])  # fmt: skip
+        return FrameSet(
+            self.population, self.first, self.subjects, self.per_subject, self.seed, size_px, MIXES[self.mix]
+        )
 
 
 class PretrainConfig(StrictModel):
@@ -97,8 +98,9 @@ class PretrainConfig(StrictModel):
     seed: Annotated[int, Field(ge=0)] = 0
     # Stage 2: the bifurcation heads on the frozen trunk.
     artery_detector_from: str | None = None  # a landmark checkpoint whose trunk and artery heads stage 1 takes
-    bifurcation_frames: FrameSetConfig = FrameSetConfig(population="train", subjects=100, per_subject=30, seed=4,
-                                                        mix="bifurcation")  # fmt: skip
+    bifurcation_frames: FrameSetConfig = FrameSetConfig(
+        population="train", subjects=100, per_subject=30, seed=4, mix="bifurcation"
+    )
     validation_bifurcation_frames: FrameSetConfig = FrameSetConfig(
         population="validation", subjects=20, per_subject=25, seed=5, mix="bifurcation"
     )
@@ -144,8 +146,17 @@ def _lr_factor(step: int, warmup: int, total: int) -> float:
     return 0.5 * (1.0 + math.cos(math.pi * (step - warmup) / max(1, total - warmup)))
 
 
-def _fit(parameters, batch_loss, n_samples: int, epochs: int, lr: float, config: PretrainConfig,
-         generator: torch.Generator, log, stage: str | None = None) -> list[dict]:  # fmt: skip
+def _fit(
+    parameters,
+    batch_loss,
+    n_samples: int,
+    epochs: int,
+    lr: float,
+    config: PretrainConfig,
+    generator: torch.Generator,
+    log,
+    stage: str | None = None,
+) -> list[dict]:
     """AdamW with linear warm-up and cosine decay over ``epochs`` of shuffled batches of sample
     indices, each batch's loss from ``batch_loss``; one JSON line logged per epoch (under
     ``stage``, if given), the history returned."""
@@ -216,8 +227,9 @@ def bifurcation_targets(data: dict[str, np.ndarray]) -> tuple[Tensor, Tensor, Te
 
 
 @torch.inference_mode()
-def _cached_features(net: LandmarkNet, images: Tensor, copies: int, generator: torch.Generator,
-                     batch: int = 256) -> Tensor:  # fmt: skip
+def _cached_features(
+    net: LandmarkNet, images: Tensor, copies: int, generator: torch.Generator, batch: int = 256
+) -> Tensor:
     """The frozen trunk's feature maps (copies × N, C, h, w) of the frames: the first copy as
     they are, the others flipped and jittered (``_augment``)."""
     out = []
@@ -263,8 +275,17 @@ def train_bifurcation(net: LandmarkNet, config: PretrainConfig, workers: int = 2
 
     t2 = time.perf_counter()
     heads.train()
-    history = _fit(heads.parameters(), batch_loss, len(features), config.bifurcation_epochs, config.bifurcation_lr,
-                   config, generator, log, stage="bifurcation")  # fmt: skip
+    history = _fit(
+        heads.parameters(),
+        batch_loss,
+        len(features),
+        config.bifurcation_epochs,
+        config.bifurcation_lr,
+        config,
+        generator,
+        log,
+        stage="bifurcation",
+    )
     net.eval()
     for p in net.parameters():
         p.requires_grad_(True)
@@ -307,8 +328,10 @@ def evaluate_bifurcation(predicted: dict[str, np.ndarray], data: dict[str, np.nd
     """The bifurcation heads' metrics (module docstring) of one frame set."""
     in_view, offset, tells = (t.numpy() for t in bifurcation_targets(data))
     called = predicted["bifurcation_probability"] >= 0.5
-    recalls = [np.mean(called[in_view] == 1) if in_view.any() else np.nan,
-               np.mean(called[~in_view] == 0) if (~in_view).any() else np.nan]  # fmt: skip
+    recalls = [
+        np.mean(called[in_view] == 1) if in_view.any() else np.nan,
+        np.mean(called[~in_view] == 0) if (~in_view).any() else np.nan,
+    ]
     error_mm = np.abs(predicted["offset"] - offset)[tells] * 1000
     return {
         "bifurcation_fraction": float(in_view.mean()),
@@ -350,10 +373,15 @@ def evaluate(net: LandmarkNet, data: dict[str, np.ndarray], near: dict[str, np.n
 
 def git_commit() -> str | None:
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
-                             cwd=Path(__file__).parent)  # fmt: skip
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
-                               text=True, cwd=Path(__file__).parent).stdout.strip()  # fmt: skip
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True, cwd=Path(__file__).parent
+        )
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            cwd=Path(__file__).parent,
+        ).stdout.strip()
         return out.stdout.strip() + ("+dirty" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
         return None
@@ -367,10 +395,14 @@ def pretrain(config: PretrainConfig, weights: Path, workers: int = 2, overwrite:
         source = Path(config.artery_detector_from)
         net, source_metadata = load_artery_detector(source)
         if net.config != config.net:
-            raise ValueError(f"artery_detector_from: {source} has the network {net.config.model_dump()}, the recipe "
-                             f"{config.net.model_dump()}")  # fmt: skip
-        record = {key: source_metadata[key] for key in ("train_frames", "train_present_fraction", "frame_generation_s",
-                                                        "train_wall_s", "history")}  # fmt: skip
+            raise ValueError(
+                f"artery_detector_from: {source} has the network {net.config.model_dump()}, the recipe "
+                f"{config.net.model_dump()}"
+            )
+        record = {
+            key: source_metadata[key]
+            for key in ("train_frames", "train_present_fraction", "frame_generation_s", "train_wall_s", "history")
+        }
         record["artery_detector"] = {
             "from": str(source),
             "file_sha256": file_sha256(source),
@@ -389,8 +421,9 @@ def pretrain(config: PretrainConfig, weights: Path, workers: int = 2, overwrite:
         load_frames(config.validation_bifurcation_frames, size, workers),
     )
     log(json.dumps({"validation": record["validation_metrics"]}))
-    metrics = evaluate(net, load_frames(config.eval_frames, size, workers),
-                       load_frames(config.eval_bifurcation_frames, size, workers))  # fmt: skip
+    metrics = evaluate(
+        net, load_frames(config.eval_frames, size, workers), load_frames(config.eval_bifurcation_frames, size, workers)
+    )
     metadata = {
         "config": config.model_dump(),
         "commit": git_commit(),
@@ -413,8 +446,9 @@ def evaluate_checkpoint(weights: Path, config: PretrainConfig | None = None, wor
     net, metadata = load_checkpoint(weights)
     config = config or PretrainConfig.from_dict(metadata["config"])
     size = net.config.image_width_px
-    return evaluate(net, load_frames(config.eval_frames, size, workers),
-                    load_frames(config.eval_bifurcation_frames, size, workers))  # fmt: skip
+    return evaluate(
+        net, load_frames(config.eval_frames, size, workers), load_frames(config.eval_bifurcation_frames, size, workers)
+    )
 
 
 def write_model_card(weights: Path, m: dict) -> Path:
