@@ -40,7 +40,8 @@ from typing import Any
 from sqlalchemy import select
 
 from server.db import AuditRow, Database, IdempotencyRow, ScanRow, utcnow
-from server.robot import LiveScan, RobotProcess, ScanOptions
+from server.robot import LiveScan, RobotProcess
+from server.schemas import ScanOptions
 from server.telemetry import Telemetry
 from server.view import ViewFrame
 from ultradp import __version__

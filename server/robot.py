@@ -10,7 +10,7 @@ scan manager (``server.manager``) starts this process once and drives it:
   :func:`ultradp.scan.run_scan`, paced to the wall clock with its policy and its recording's
   writes in processes of their own (:class:`~ultradp.policies.remote.RemotePolicy`,
   :class:`~ultradp.data.episode.WriterProcess`), or in lockstep under ``--unpaced``, with the
-  fault hooks of :class:`FaultPlan`;
+  fault hooks of :class:`~server.schemas.FaultPlan`;
 - what the server needs comes back over a queue: the live state after every observation,
   telemetry frames (JPEG-encoded here) and 3D-view updates while someone watches, the
   subject's surface at the start, the summary (or the crash) at the end;
@@ -39,11 +39,11 @@ import signal
 import time
 import traceback
 from dataclasses import asdict, dataclass, field
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, Field
 
+from server.schemas import FaultPlan, ScanOptions
 from ultradp import faults as sensor_faults
 from ultradp.faults import FaultyPolicy
 from ultradp.policies.base import Demonstrator, Policy
@@ -56,40 +56,6 @@ ROBOT_NICE = -10  # the robot process's scheduling priority (the server's is 0)
 KEPT_POLICIES = 2  # policies kept loaded (paced, each is a process with its own torch)
 MALLOC_ARENAS = 2  # glibc malloc arenas of the robot process (limit_malloc_arenas)
 log = logging.getLogger("ultradp.server.robot")
-
-
-# ------------------------------------------------------------------------------- fault injection
-class FaultPlan(BaseModel):
-    """Faults to inject into one scan from sim time ``at_s`` (accepted only by a server started
-    with fault injection enabled)."""
-
-    model_config = {"extra": "forbid"}
-    at_s: float = Field(1.0, ge=0.0, le=300.0, description="sim time when the faults begin (s)")
-    sensor: Literal["wrench_nan", "wrench_frozen"] | None = Field(
-        None, description="the F/T reading becomes NaN, or freezes at its last value (stale)"
-    )
-    policy: Literal["raise", "nan", "silent", "stall", "slow"] | None = Field(
-        None,
-        description="the policy raises, returns NaN actions, returns nothing, stalls once for 3 s, "
-        "or answers 0.15 s later every time",
-    )
-    client: Literal["silent"] | None = Field(None, description="the client's heartbeats stop reaching the loop")
-    process: Literal["crash", "kill"] | None = Field(
-        None, description="the scan loop raises (a crash), or the server process is SIGKILLed"
-    )
-
-
-# ---------------------------------------------------------------------------------------- scans
-class ScanOptions(BaseModel):
-    """How a scan runs (the body's ``options``)."""
-
-    model_config = {"extra": "forbid"}
-    seed: int = Field(0, ge=0, le=2**31 - 1, description="the trial's seed (placement, breathing, noise)")
-    max_duration_s: float = Field(90.0, ge=1.0, le=300.0, description="a scan still running then ends did_not_stop")
-    heartbeat_timeout_s: float | None = Field(
-        None, gt=0.0, le=60.0, description="require POST /scans/{id}/heartbeat at least this often (wall s)"
-    )
-    faults: FaultPlan | None = Field(None, description="fault injection (servers started with it enabled only)")
 
 
 @dataclass

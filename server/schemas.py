@@ -3,15 +3,49 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any
+from typing import TYPE_CHECKING, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
 from server.db import ScanRow, aware_utc
-from server.robot import LiveScan, ScanOptions
+
+if TYPE_CHECKING:
+    from server.robot import LiveScan  # the robot process's live state; the robot process imports these models
 
 SUBJECT_ID = r"^[A-Za-z0-9][A-Za-z0-9_.-]*$"  # as the subject document's id
 POLICY_SPEC = r"^[A-Za-z0-9_.:=,+-]+$"  # name[:key=value,…]
+
+
+class FaultPlan(BaseModel):
+    """Faults to inject into one scan from sim time ``at_s`` (accepted only by a server started
+    with fault injection enabled)."""
+
+    model_config = {"extra": "forbid"}
+    at_s: float = Field(1.0, ge=0.0, le=300.0, description="sim time when the faults begin (s)")
+    sensor: Literal["wrench_nan", "wrench_frozen"] | None = Field(
+        None, description="the F/T reading becomes NaN, or freezes at its last value (stale)"
+    )
+    policy: Literal["raise", "nan", "silent", "stall", "slow"] | None = Field(
+        None,
+        description="the policy raises, returns NaN actions, returns nothing, stalls once for 3 s, "
+        "or answers 0.15 s later every time",
+    )
+    client: Literal["silent"] | None = Field(None, description="the client's heartbeats stop reaching the loop")
+    process: Literal["crash", "kill"] | None = Field(
+        None, description="the scan loop raises (a crash), or the server process is SIGKILLed"
+    )
+
+
+class ScanOptions(BaseModel):
+    """How a scan runs (the body's ``options``)."""
+
+    model_config = {"extra": "forbid"}
+    seed: int = Field(0, ge=0, le=2**31 - 1, description="the trial's seed (placement, breathing, noise)")
+    max_duration_s: float = Field(90.0, ge=1.0, le=300.0, description="a scan still running then ends did_not_stop")
+    heartbeat_timeout_s: float | None = Field(
+        None, gt=0.0, le=60.0, description="require POST /scans/{id}/heartbeat at least this often (wall s)"
+    )
+    faults: FaultPlan | None = Field(None, description="fault injection (servers started with it enabled only)")
 
 
 class ScanCreate(BaseModel):
