@@ -8,16 +8,14 @@ import json
 import os
 import pathlib
 import shutil
-from datetime import timedelta
 from typing import Annotated
 
 from fastapi import APIRouter, Header, Path, Query, Request, Response
 from fastapi.responses import JSONResponse
-from sqlalchemy import delete, select
-from sqlalchemy.exc import IntegrityError
 
+from server import repository
 from server.auth import AuthError
-from server.db import AuditRow, Database, IdempotencyRow, ScanRow, SubjectRow, aware_utc, utcnow
+from server.db import AuditRow, Database, ScanRow
 from server.dependencies import ALL, PREFIX, PRINTABLE, SCAN_ID, STARTERS, STATES, WATCHERS, access, caller_of
 from server.manager import TERMINAL
 from server.problems import Problem
@@ -33,10 +31,6 @@ from server.schemas import (
 )
 from ultradp.policies.registry import describe
 from ultradp.sim.subject import Subject, load_subject, subject_names
-
-IDEMPOTENCY_HOURS = 24
-
-IN_FLIGHT_LIMIT = timedelta(seconds=60)  # a claim older than this with no scan was abandoned
 
 MIN_FREE_BYTES = 256 * 2**20  # a 90 s scan records ≈ 30 MB
 
@@ -65,9 +59,13 @@ def start_scan(
     body = body.model_copy(update={"policy": body.policy or state.settings.default_policy})
     body_hash = hashlib.sha256(json.dumps(body.model_dump(mode="json"), sort_keys=True).encode()).hexdigest()
     if idempotency_key is not None:  # a replay answers as the original did, whatever changed since
-        replay = _claim_key(db, caller.token_id, idempotency_key, body_hash)
-        if replay is not None:
-            return _accepted(replay)
+        claim = repository.claim_idempotency_key(db, caller.token_id, idempotency_key, body_hash)
+        if claim.outcome == "replay":
+            return _accepted(claim.scan)
+        if claim.outcome == "reused":
+            raise Problem(422, "this Idempotency-Key was used with a different body", "header.Idempotency-Key")
+        if claim.outcome == "in_flight":
+            raise Problem(409, "a request with this Idempotency-Key is still in flight", "header.Idempotency-Key")
     try:
         subject = _resolve_subject(db, body.subject)
         _require_disk(state.settings.recordings_dir)
@@ -84,12 +82,7 @@ def start_scan(
         row = state.manager.submit(subject, policy, body.options, caller.token_id, idempotency_key, audit)
     except BaseException:
         if idempotency_key is not None:  # a rejected request leaves no key behind
-            with db.session() as s:
-                s.execute(
-                    delete(IdempotencyRow).where(
-                        IdempotencyRow.caller == caller.token_id, IdempotencyRow.key == idempotency_key
-                    )
-                )
+            repository.release_idempotency_key(db, caller.token_id, idempotency_key)
         raise
     return _accepted(row)
 
@@ -108,20 +101,9 @@ def list_scans(
     """Scans, newest first, filtered; cursor pagination."""
     if state is not None and state not in STATES:
         raise Problem(422, f"state {state!r} is not one of {', '.join(STATES)}", "query.state")
-    query = select(ScanRow).order_by(ScanRow.seq.desc()).limit(limit + 1)
-    if cursor is not None:
-        query = query.where(ScanRow.seq < _decode_cursor(cursor))
-    if state is not None:
-        query = query.where(ScanRow.state == state)
-    if subject is not None:
-        query = query.where(ScanRow.subject_id == subject)
-    if policy is not None:
-        query = query.where(ScanRow.policy == policy)
-    with request.app.state.db.session() as s:
-        rows = list(s.scalars(query))
-    more = len(rows) > limit
-    rows = rows[:limit]
-    next_cursor = base64.urlsafe_b64encode(str(rows[-1].seq).encode()).decode() if more else None
+    before = _decode_cursor(cursor) if cursor is not None else None
+    rows, next_seq = repository.scans_page(request.app.state.db, limit, before, state, subject, policy)
+    next_cursor = base64.urlsafe_b64encode(str(next_seq).encode()).decode() if next_seq is not None else None
     manager = request.app.state.manager
     return ScanList(items=[scan_summary(r, manager.live(r.id)) for r in rows], next_cursor=next_cursor)
 
@@ -168,30 +150,6 @@ def _accepted(row: ScanRow) -> JSONResponse:
     return JSONResponse(body, status_code=202, headers={"Location": f"{PREFIX}/scans/{row.id}"})
 
 
-def _claim_key(db: Database, caller: str, key: str, body_hash: str) -> ScanRow | None:
-    """Claim an Idempotency-Key: None if it is new (now in flight); the original scan for a replay."""
-    cutoff = utcnow() - timedelta(hours=IDEMPOTENCY_HOURS)
-    try:
-        with db.session() as s:
-            row = s.get(IdempotencyRow, (caller, key))
-            abandoned = row is not None and row.in_flight and aware_utc(row.created_at) < utcnow() - IN_FLIGHT_LIMIT
-            if row is not None and (aware_utc(row.created_at) < cutoff or abandoned):
-                s.delete(row)  # expired, or claimed by a request that died before it queued its scan
-                s.flush()
-                row = None
-            if row is None:
-                s.add(IdempotencyRow(caller=caller, key=key, body_hash=body_hash))
-                return None
-    except IntegrityError:  # a concurrent request claimed it between our read and our write
-        raise Problem(409, "a request with this Idempotency-Key is still in flight", "header.Idempotency-Key") from None
-    if row.body_hash != body_hash:
-        raise Problem(422, "this Idempotency-Key was used with a different body", "header.Idempotency-Key")
-    if row.in_flight:
-        raise Problem(409, "a request with this Idempotency-Key is still in flight", "header.Idempotency-Key")
-    with db.session() as s:
-        return s.scalars(select(ScanRow).where(ScanRow.id == row.scan_id)).one()
-
-
 def _require_disk(recordings: pathlib.Path) -> None:
     """503 while the recordings folder cannot take a scan (unwritable, or under 256 MB free)."""
     try:
@@ -213,10 +171,9 @@ def _decode_cursor(cursor: str) -> int:
 
 
 def _resolve_subject(db: Database, subject_id: str) -> Subject:
-    with db.session() as s:
-        row = s.get(SubjectRow, subject_id)
-    if row is not None:
-        return Subject.from_dict(row.document)
+    document = repository.stored_subject(db, subject_id)
+    if document is not None:
+        return Subject.from_dict(document)
     if subject_id in subject_names():
         return load_subject(subject_id)
     raise Problem(422, f"unknown subject {subject_id!r}; GET {PREFIX}/subjects lists them", "body.subject")
