@@ -10,6 +10,21 @@ from server.results import policy_results
 from server.stats import describe
 
 
+def scan_row(scan_id: str, state: str, **fields) -> ScanRow:
+    """A scan of policy ``p`` in ``state``."""
+    return ScanRow(
+        id=scan_id,
+        state=state,
+        subject_id="default",
+        subject={},
+        policy="p",
+        options={},
+        created_by="t",
+        software_version="0",
+        **fields,
+    )
+
+
 def test_policy_results_count_every_judged_scan_and_skip_missing_figures(tmp_path):
     url = f"sqlite:///{tmp_path / 'r.db'}"
     migrate(url)
@@ -20,31 +35,8 @@ def test_policy_results_count_every_judged_scan_and_skip_missing_figures(tmp_pat
     with db.session() as s:
         for k, (state, verdict, max_fz) in enumerate(rows):
             summary = {"max_fz_n": max_fz, "duration_s": 10.0 + k, **({"verdict": verdict} if verdict else {})}
-            s.add(
-                ScanRow(
-                    id=f"s{k}",
-                    state=state,
-                    subject_id="default",
-                    subject={},
-                    policy="p",
-                    options={},
-                    created_by="t",
-                    software_version="0",
-                    summary=summary,
-                )
-            )
-        s.add(
-            ScanRow(
-                id="live",
-                state="running",
-                subject_id="default",
-                subject={},
-                policy="p",
-                options={},
-                created_by="t",
-                software_version="0",
-            )
-        )
+            s.add(scan_row(f"s{k}", state, summary=summary))
+        s.add(scan_row("live", "running"))
     result = policy_results(db)["policies"]["p"]
     assert (result["scans"], result["successes"], result["failures"], result["success_rate"]) == (2, 1, 1, 0.5)
     assert result["max_fz_n"] == {"mean": 6.0, "sd": 0.0, "n": 1}

@@ -45,12 +45,7 @@ def capability_statement() -> JSONResponse:
 def questionnaire(questionnaire_id: str) -> JSONResponse:
     """The comfort questionnaire (``ultradp-comfort``) as a FHIR R4 Questionnaire."""
     if questionnaire_id != fhir.QUESTIONNAIRE["id"]:
-        return fhir_response(
-            fhir.operation_outcome(
-                [fhir.issue("Questionnaire.id", f"no Questionnaire {questionnaire_id[:64]!r}", "not-found")]
-            ),
-            404,
-        )
+        return _not_found("Questionnaire", questionnaire_id)
     return fhir_response(fhir.QUESTIONNAIRE)
 
 
@@ -153,13 +148,14 @@ def read_response(request: Request, response_id: str) -> JSONResponse:
     with request.app.state.db.session() as s:
         row = s.get(QuestionnaireRow, response_id[:36])
     if row is None:
-        return fhir_response(
-            fhir.operation_outcome(
-                [fhir.issue("QuestionnaireResponse.id", f"no QuestionnaireResponse {response_id[:64]!r}", "not-found")]
-            ),
-            404,
-        )
+        return _not_found("QuestionnaireResponse", response_id)
     return fhir_response(row.resource)
+
+
+def _not_found(resource: str, resource_id: str) -> JSONResponse:
+    """404 as FHIR says it: an OperationOutcome naming the id that names nothing."""
+    issue = fhir.issue(f"{resource}.id", f"no {resource} {resource_id[:64]!r}", "not-found")
+    return fhir_response(fhir.operation_outcome([issue]), 404)
 
 
 @router.get(

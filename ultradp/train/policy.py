@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 import time
 from pathlib import Path
 
@@ -40,7 +39,6 @@ from diffusers.optimization import get_cosine_schedule_with_warmup
 from diffusers.training_utils import EMAModel
 from torch.utils.data import DataLoader, DistributedSampler
 
-import ultradp
 from ultradp.data.store import ReplayBuffer
 from ultradp.data.training import (
     DemonstrationDataset,
@@ -65,7 +63,7 @@ from ultradp.policies.checkpoint import (
     write_policy_card,
 )
 from ultradp.policies.learned import calibrate_guidance
-from ultradp.train.pretrain import git_commit
+from ultradp.train.pretrain import provenance
 
 CONFIGS_DIR = Path(__file__).parent / "configs"
 
@@ -266,6 +264,18 @@ def train(config: TrainConfig, run_dir: Path, resume: bool = False, log=print, p
         from torch.utils.tensorboard import SummaryWriter
 
         writer = SummaryWriter(str(run_dir / "tb"))
+
+    def export(path: Path) -> Path:
+        """The EMA weights now, with the run so far, as a checkpoint at ``path``."""
+        run = {
+            "history": history,
+            "train_episodes": train_eps,
+            "validation_episodes": val_eps,
+            "world_size": world,
+            "rgbd_trunk_sha256": rgbd_digest,
+        }
+        return _export(net, ema, trainable, config, train_data, val_data, path, run)
+
     t0 = time.perf_counter()
     step = epoch * len(loader)
     while epoch < config.epochs and wall_before + time.perf_counter() - t0 < config.max_minutes * 60:
@@ -325,40 +335,10 @@ def train(config: TrainConfig, run_dir: Path, resume: bool = False, log=print, p
             )
             state_path.with_suffix(".tmp").rename(state_path)
             if epoch in config.snapshot_epochs and epoch < config.epochs:
-                _export(
-                    net,
-                    ema,
-                    trainable,
-                    config,
-                    train_data,
-                    val_data,
-                    run_dir / f"policy-e{epoch:03d}.pt",
-                    {
-                        "history": history,
-                        "train_episodes": train_eps,
-                        "validation_episodes": val_eps,
-                        "world_size": world,
-                        "rgbd_trunk_sha256": rgbd_digest,
-                    },
-                )
+                export(run_dir / f"policy-e{epoch:03d}.pt")
     result = {"epochs": epoch, "history": history, "net": net}
     if rank == 0:
-        _export(
-            net,
-            ema,
-            trainable,
-            config,
-            train_data,
-            val_data,
-            run_dir / "policy.pt",
-            {
-                "history": history,
-                "train_episodes": train_eps,
-                "validation_episodes": val_eps,
-                "world_size": world,
-                "rgbd_trunk_sha256": rgbd_digest,
-            },
-        )
+        export(run_dir / "policy.pt")
         writer.close()
         result["checkpoint"] = str(run_dir / "policy.pt")
     if world > 1:
@@ -379,17 +359,7 @@ def _export(
     """The EMA weights as a calibrated checkpoint with its model card (``run``: the history so
     far, the episode split, the world size, the wrist trunk's hash)."""
     with ema_weights(ema, trainable):
-        metadata = {
-            "commit": git_commit(),
-            "ultradp": ultradp.__version__,
-            "torch": str(torch.__version__),
-            "python": platform.python_version(),
-            "threads": torch.get_num_threads(),
-            "trained_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "train_rows": len(train_data),
-            "parameters": sum(p.numel() for p in net.parameters()),
-            **run,
-        }
+        metadata = {**provenance(net), "train_rows": len(train_data), **run}
         export_policy(net, config, train_data.statistics, path, metadata)
     if config.net.kind == "diffusion":  # the calibration amends the checkpoint and writes its card
         calibration = val_data if val_data is not None else train_data

@@ -387,6 +387,20 @@ def git_commit() -> str | None:
         return None
 
 
+def provenance(net: torch.nn.Module) -> dict:
+    """What made a trained network, for its checkpoint's metadata: the commit, the versions of
+    ultradp, torch and Python, the threads, the time, the parameter count."""
+    return {
+        "commit": git_commit(),
+        "ultradp": ultradp.__version__,
+        "torch": str(torch.__version__),
+        "python": platform.python_version(),
+        "threads": torch.get_num_threads(),
+        "trained_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "parameters": sum(p.numel() for p in net.parameters()),
+    }
+
+
 def pretrain(config: PretrainConfig, weights: Path, workers: int = 2, overwrite: bool = False, log=print) -> dict:
     """Both stages, the checkpoint (fp16) and its model card, the evaluation on unseen frames."""
     if weights.exists() and not overwrite:
@@ -426,13 +440,7 @@ def pretrain(config: PretrainConfig, weights: Path, workers: int = 2, overwrite:
     )
     metadata = {
         "config": config.model_dump(),
-        "commit": git_commit(),
-        "ultradp": ultradp.__version__,
-        "torch": str(torch.__version__),
-        "python": platform.python_version(),
-        "threads": torch.get_num_threads(),
-        "trained_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "parameters": sum(p.numel() for p in net.parameters()),
+        **provenance(net),
         **record,
         "unseen_metrics": metrics,
     }
