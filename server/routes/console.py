@@ -8,7 +8,7 @@ from fastapi import APIRouter, Response
 
 from server.problems import Problem
 
-WEB = pathlib.Path(__file__).resolve().parents[1] / "web"
+WEB = pathlib.Path(__file__).resolve().parents[2] / "web"  # the repository's web/
 
 WEB_TYPES = {
     ".html": "text/html; charset=utf-8",
