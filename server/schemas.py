@@ -3,14 +3,22 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any, Literal, Protocol
 
 from pydantic import BaseModel, ConfigDict, Field
 
 from server.db import ScanRow, aware_utc
 
-if TYPE_CHECKING:
-    from server.robot import LiveScan  # the robot process's live state; the robot process imports these models
+
+class LiveState(Protocol):
+    """What the answers read of a running scan's live state (``server.robot.LiveScan``, which
+    the robot process fills; it imports the models here, so they do not import it)."""
+
+    state: str
+    progress: float
+    events: list[dict[str, Any]]
+
+    def metrics(self) -> dict[str, Any]: ...
 
 SUBJECT_ID = r"^[A-Za-z0-9][A-Za-z0-9_.-]*$"  # as the subject document's id
 POLICY_SPEC = r"^[A-Za-z0-9_.:=,+-]+$"  # name[:key=value,…]
@@ -174,7 +182,7 @@ def _times(row: ScanRow) -> dict[str, Any]:
     }
 
 
-def scan_summary(row: ScanRow, live: LiveScan | None) -> ScanSummary:
+def scan_summary(row: ScanRow, live: LiveState | None) -> ScanSummary:
     """The listing entry; a running scan's live state wins over its last database write."""
     return ScanSummary(
         id=row.id,
@@ -187,7 +195,7 @@ def scan_summary(row: ScanRow, live: LiveScan | None) -> ScanSummary:
     )
 
 
-def scan_detail(row: ScanRow, live: LiveScan | None) -> ScanDetail:
+def scan_detail(row: ScanRow, live: LiveState | None) -> ScanDetail:
     summary = scan_summary(row, live)
     return ScanDetail(
         **summary.model_dump(),
