@@ -5,9 +5,10 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Any, Literal, Protocol
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, create_model
 
 from server.db import ScanRow, aware_utc
+from ultradp.control.safety import SafetyLimits
 
 
 class LiveState(Protocol):
@@ -19,6 +20,7 @@ class LiveState(Protocol):
     events: list[dict[str, Any]]
 
     def metrics(self) -> dict[str, Any]: ...
+
 
 SUBJECT_ID = r"^[A-Za-z0-9][A-Za-z0-9_.-]*$"  # as the subject document's id
 POLICY_SPEC = r"^[A-Za-z0-9_.:=,+-]+$"  # name[:key=value,…]
@@ -236,3 +238,15 @@ class ViewReplayTime(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     t: float = Field(ge=0.0, le=86400.0, allow_inf_nan=False)
+
+
+# ``PUT /safety``'s body: any of the safety limits, each typed and described as the limit itself;
+# its range and which way it may move are checked by ``SafetyLimits.tightened`` (docs/control.md).
+SafetyChanges = create_model(
+    "SafetyChanges",
+    __config__=ConfigDict(extra="forbid", json_schema_extra={"examples": [{"abort_force_n": 12.0}]}),
+    **{
+        name: (info.annotation | None, Field(None, description=info.description))
+        for name, info in SafetyLimits.model_fields.items()
+    },
+)

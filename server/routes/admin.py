@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated
 
 from fastapi import APIRouter, Query, Request
 from sqlalchemy import select
@@ -10,26 +10,29 @@ from sqlalchemy import select
 from server.db import AuditRow, utc_text
 from server.dependencies import PREFIX, access, caller_of
 from server.manager import current_limits
+from server.schemas import SafetyChanges
 from ultradp.control.safety import SafetyLimits
 
 router = APIRouter()
 
 
-@router.get(PREFIX + "/safety", tags=["safety"], **access("admin"))
-def get_safety(request: Request) -> dict[str, Any]:
+@router.get(PREFIX + "/safety", tags=["safety"], response_model=SafetyLimits, **access("admin"))
+def get_safety(request: Request) -> SafetyLimits:
     """The safety limits in force (docs/control.md's defaults, possibly tightened)."""
-    return current_limits(request.app.state.db).model_dump(mode="json")
+    return current_limits(request.app.state.db)
 
 
 @router.put(
     PREFIX + "/safety",
     tags=["safety"],
+    response_model=SafetyLimits,
     **access("admin"),
     responses={409: {"description": "a scan is queued or running"}},
 )
-def put_safety(request: Request, changes: dict[str, Any]) -> dict[str, Any]:
+def put_safety(request: Request, body: SafetyChanges) -> SafetyLimits:
     """Tighten limits (only tightening; only while no scan is queued or running)."""
     caller, db, manager = caller_of(request), request.app.state.db, request.app.state.manager
+    changes = body.model_dump(exclude_unset=True)
     with manager.between_scans():
         current = current_limits(db)
         try:
@@ -39,16 +42,17 @@ def put_safety(request: Request, changes: dict[str, Any]) -> dict[str, Any]:
             raise
         db.put_setting("safety", new.model_dump(mode="json"))
     db.audit("safety_change", caller.token_id, caller.role, detail_changes=changes)
-    return new.model_dump(mode="json")
+    return new
 
 
 @router.post(
     PREFIX + "/safety/defaults",
     tags=["safety"],
+    response_model=SafetyLimits,
     **access("admin"),
     responses={409: {"description": "a scan is queued or running"}},
 )
-def restore_safety_defaults(request: Request) -> dict[str, Any]:
+def restore_safety_defaults(request: Request) -> SafetyLimits:
     """Restore docs/control.md's default limits (only while no scan is queued or running);
     the limits it replaces go into the audit entry."""
     caller, db, manager = caller_of(request), request.app.state.db, request.app.state.manager
@@ -56,7 +60,7 @@ def restore_safety_defaults(request: Request) -> dict[str, Any]:
         replaced = db.get_setting("safety")  # as stored: it may no longer validate
         db.put_setting("safety", {})
     db.audit("safety_defaults", caller.token_id, caller.role, replaced=replaced)
-    return SafetyLimits().model_dump(mode="json")
+    return SafetyLimits()
 
 
 @router.get(PREFIX + "/audit", tags=["audit"], **access("admin"))
