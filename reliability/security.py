@@ -37,7 +37,7 @@ from server.app import create_app
 from server.auth import COOKIE, ROLES, create_token, revoke_token
 from server.db import Database
 from server.dependencies import WEBSOCKET_ROLES
-from server.problems import MAX_BODY_BYTES
+from server.problems import MAX_BODY_BYTES, flat_routes
 from server.settings import ServerSettings
 from ultradp.sim.subject import load_subject, neck_circumference_band_m
 
@@ -97,22 +97,11 @@ class Row:
         }
 
 
-def _flat(routes: list) -> Iterator:
-    """The routes of an app whose routers are included (FastAPI includes them lazily: each is one
-    entry holding its router); the routers carry full paths, no prefix."""
-    for route in routes:
-        router = getattr(route, "original_router", None)
-        if router is not None:
-            yield from _flat(router.routes)
-        else:
-            yield route
-
-
 def app_routes(folder: Path) -> dict[tuple[str, str], list[str]]:
     """Every route of the app, (method or ``WS``, path template) → admitted roles (``["public"]``)."""
     app = create_app(ServerSettings(data_dir=folder))
     routes = {}
-    for route in _flat(app.routes):
+    for route in flat_routes(app.routes):
         if isinstance(route, APIWebSocketRoute):
             routes[("WS", route.path)] = list(WEBSOCKET_ROLES[route.path])
             continue

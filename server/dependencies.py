@@ -10,7 +10,9 @@ from typing import Annotated, Any
 from fastapi import Depends, Path, Request, WebSocket
 from starlette.concurrency import run_in_threadpool
 
+from server import strict_json
 from server.auth import COOKIE, ROLES, AuthError, Caller, authenticate
+from server.problems import Problem
 
 log = logging.getLogger("ultradp.server")
 
@@ -37,8 +39,10 @@ PRINTABLE = r"^[\x21-\x7e]+$"  # visible ASCII: no NUL, no spaces
 STATES = ("queued", "running", "retracting", "succeeded", "aborted", "failed", "interrupted")
 
 
-def access(*roles: str) -> dict[str, Any]:
-    """The route's admitted roles: an authorising dependency and the ``x-roles`` OpenAPI entry."""
+def access(*roles: str, body: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The route's admitted roles: an authorising dependency and the ``x-roles`` OpenAPI entry;
+    ``body``, for a route that reads its own request body (:mod:`server.strict_json`), documents
+    it: ``{media type: JSON schema}``, a required body."""
 
     def authorise(request: Request) -> Caller:
         caller = request.app.state.authenticate(request)
@@ -47,7 +51,36 @@ def access(*roles: str) -> dict[str, Any]:
         request.state.caller = caller
         return caller
 
-    return {"dependencies": [Depends(authorise)], "openapi_extra": {"x-roles": list(roles)}}
+    extra: dict[str, Any] = {"x-roles": list(roles)}
+    if body is not None:
+        extra["requestBody"] = {"required": True, "content": {media: {"schema": s} for media, s in body.items()}}
+    return {"dependencies": [Depends(authorise)], "openapi_extra": extra}
+
+
+def links(**targets: tuple[str, str, str]) -> dict[str, Any]:
+    """A response's OpenAPI links (what a client, or a stateful fuzzer, can call next with what it
+    returned): ``name=(method, path template, parameter)``, the parameter taken from the
+    response body's ``id``."""
+    return {
+        "links": {
+            name: {
+                "operationRef": "#/paths/" + (PREFIX + path).replace("~", "~0").replace("/", "~1") + "/" + method,
+                "parameters": {parameter: "$response.body#/id"},
+            }
+            for name, (method, path, parameter) in targets.items()
+        }
+    }
+
+
+async def json_body(request: Request) -> Any:
+    """The request body as strict JSON (a route's ``Depends``): 400 for text that is not JSON,
+    422 naming the place of a NaN or an infinity."""
+    try:
+        return strict_json.loads(await request.body(), "body")
+    except strict_json.NotJson as error:
+        raise Problem(400, str(error), "body") from None
+    except strict_json.NotANumber as error:
+        raise Problem(422, str(error), error.faults[0][0]) from None
 
 
 def own_origins(request: Request | WebSocket) -> set[str]:

@@ -15,13 +15,13 @@ against this questionnaire.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from typing import Any
 
 from fhir.resources.R4B.questionnaireresponse import QuestionnaireResponse
 from pydantic import ValidationError
 
+from server import strict_json
 from server.stats import describe
 
 CANONICAL = "https://ultradp.invalid/fhir/Questionnaire/ultradp-comfort"
@@ -84,6 +84,84 @@ CAPABILITY_STATEMENT: dict[str, Any] = {
 }
 
 
+_REFERENCE = {"type": "object", "required": ["reference"], "properties": {"reference": {"type": "string"}}}
+_ANSWER = {
+    "type": "object",
+    "minProperties": 1,
+    "maxProperties": 1,
+    "properties": {"valueInteger": {"type": "integer"}, "valueString": {"type": "string"}},
+    "additionalProperties": False,
+}
+# What POST /fhir/QuestionnaireResponse takes, as the OpenAPI document describes it: the R4
+# resource's elements (the ones this questionnaire uses typed; the rest, validated by the R4B
+# model, loosely), and what this server requires of them. Which scan and subject a response may
+# name, and the answers' ranges, are checked against the database and the questionnaire.
+RESPONSE_SCHEMA: dict[str, Any] = {
+    "type": "object",
+    "description": "A FHIR R4 QuestionnaireResponse to ultradp-comfort about one finished scan",
+    "required": ["resourceType", "status", "questionnaire", "partOf", "subject", "item"],
+    "additionalProperties": False,
+    "patternProperties": {"^_[a-zA-Z]+$": {"type": "object", "description": "a primitive element's extensions"}},
+    "properties": {
+        "resourceType": {"const": "QuestionnaireResponse"},
+        "status": {"enum": list(ACCEPTED_STATUSES)},
+        "questionnaire": {"type": "string", "description": f"{CANONICAL} (optionally |<version>)"},
+        "partOf": {"type": "array", "minItems": 1, "items": _REFERENCE, "description": "[Procedure/<scan id>]"},
+        "subject": {**_REFERENCE, "description": "Patient/<the scanned subject's id>"},
+        "authored": {"type": "string", "description": "FHIR dateTime"},
+        "item": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "required": ["linkId"],
+                "properties": {
+                    "linkId": {"enum": [*SCALES, FREE_TEXT]},
+                    "answer": {"type": "array", "maxItems": 1, "items": _ANSWER},
+                },
+            },
+        },
+        **{
+            element: {"type": kind}
+            for element, kind in {
+                "id": "string",
+                "meta": "object",
+                "implicitRules": "string",
+                "language": "string",
+                "text": "object",
+                "contained": "array",
+                "extension": "array",
+                "modifierExtension": "array",
+                "identifier": "object",
+                "basedOn": "array",
+                "encounter": "object",
+                "author": "object",
+                "source": "object",
+            }.items()
+        },
+    },
+}
+OPERATION_OUTCOME_SCHEMA: dict[str, Any] = {
+    "type": "object",
+    "required": ["resourceType", "issue"],
+    "properties": {
+        "resourceType": {"const": "OperationOutcome"},
+        "issue": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "required": ["severity", "code", "diagnostics", "expression"],
+                "properties": {
+                    "severity": {"type": "string"},
+                    "code": {"type": "string"},
+                    "diagnostics": {"type": "string"},
+                    "expression": {"type": "array", "items": {"type": "string", "description": "FHIRPath"}},
+                },
+            },
+        },
+    },
+}
+
+
 class FhirInvalid(Exception):
     """A resource that does not validate: its OperationOutcome issues."""
 
@@ -100,40 +178,20 @@ def operation_outcome(issues: list[dict[str, Any]]) -> dict[str, Any]:
     return {"resourceType": "OperationOutcome", "issue": issues}
 
 
-class _NotANumber:
-    """Where the JSON parser met NaN, Infinity or -Infinity (so the fault can be located)."""
-
-    def __init__(self, text: str):
-        self.text = text
-
-
 def parse_response(body: bytes) -> Any:
-    """The request body as strict JSON; :class:`FhirInvalid` (400 for text that is not JSON, 422
-    naming the element for a NaN or an infinity anywhere in it)."""
+    """The request body as strict JSON (:mod:`server.strict_json`); :class:`FhirInvalid` (400 for
+    text that is not JSON, 422 naming the element for a NaN or an infinity anywhere in it)."""
     try:
-        resource = json.loads(body, parse_constant=_NotANumber)
-    except (ValueError, UnicodeDecodeError):
+        return strict_json.loads(body, "QuestionnaireResponse")
+    except strict_json.NotJson:
         raise FhirInvalid([issue("QuestionnaireResponse", "the body is not JSON", "structure")], 400) from None
-    faults = list(_not_numbers(resource, "QuestionnaireResponse"))
-    if faults:
+    except strict_json.NotANumber as constants:
         raise FhirInvalid(
             [
                 issue(where, f"{text} is not a number in JSON or FHIR (decimals are finite)", "value")
-                for where, text in faults
+                for where, text in constants.faults
             ]
-        )
-    return resource
-
-
-def _not_numbers(value: Any, where: str):
-    if isinstance(value, _NotANumber):
-        yield where, value.text
-    elif isinstance(value, dict):
-        for key, item in value.items():
-            yield from _not_numbers(item, f"{where}.{key}")
-    elif isinstance(value, list):
-        for i, item in enumerate(value):
-            yield from _not_numbers(item, f"{where}[{i}]")
+        ) from None
 
 
 def _fhir_path(location: tuple) -> str:

@@ -9,11 +9,13 @@ dotted path into the request (``body.options.seed``, ``header.Idempotency-Key``,
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterator
 from http import HTTPStatus
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from fastapi.routing import APIRoute
 from sqlalchemy.exc import DataError, DBAPIError
 from sqlalchemy.exc import TimeoutError as PoolTimeout
 from starlette.exceptions import HTTPException as StarletteHTTPException
@@ -106,6 +108,29 @@ def _validation_field(loc: tuple) -> str:
     return ".".join(parts) if parts else "body"
 
 
+def flat_routes(routes: list) -> Iterator:
+    """The routes of an app whose routers are included (FastAPI includes them lazily: each is one
+    entry holding its router); the routers carry full paths, no prefix."""
+    for route in routes:
+        router = getattr(route, "original_router", None)
+        if router is not None:
+            yield from flat_routes(router.routes)
+        else:
+            yield route
+
+
+def documented_methods(request: Request) -> list[str]:
+    """The methods the OpenAPI document gives the request's path (from the routes in it)."""
+    path = request.url.path
+    methods = {
+        method
+        for route in flat_routes(request.app.routes)
+        if isinstance(route, APIRoute) and route.include_in_schema and route.path_regex.match(path)
+        for method in route.methods
+    }
+    return sorted(methods)
+
+
 def install(app: FastAPI) -> None:
     """Register the handlers that turn every failure into a problem document, and the body limit."""
     app.add_middleware(BodyLimit)
@@ -153,7 +178,12 @@ def install(app: FastAPI) -> None:
     async def _http(request: Request, error: StarletteHTTPException):
         field = "path" if error.status_code in (404, 405) else "request"
         detail = f"no route {request.method} {request.url.path}" if error.status_code == 404 else str(error.detail)
-        return _one(error.status_code, detail, field, request, getattr(error, "headers", None))
+        headers = getattr(error, "headers", None)
+        if error.status_code == 405:  # every method of the path, not only the first route's (RFC 9110 §15.5.6)
+            allowed = documented_methods(request)
+            detail = f"{request.method} is not a method of {request.url.path}; it has {', '.join(allowed)}"
+            headers = {**(headers or {}), "Allow": ", ".join(allowed)}
+        return _one(error.status_code, detail, field, request, headers)
 
     @app.exception_handler(DataError)
     async def _unstorable(request: Request, error: DataError):
@@ -245,6 +275,8 @@ def document_errors(schema: dict, session_cookie: str) -> dict:
                 errors["422"] = "an invalid field, named in errors"
             if method in ("post", "put"):
                 errors["413"] = "a body over 1 MiB"
+            if "requestBody" in operation:
+                errors["400"] = "a body that is not JSON text"
             for code, description in errors.items():
                 responses.setdefault(code, {"description": description})
             for code, response in responses.items():

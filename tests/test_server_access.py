@@ -18,6 +18,7 @@ from websockets.sync.client import connect
 
 from reliability.security import app_routes
 from server.auth import COOKIE, ROLES, digest
+from ultradp.sim.subject import load_subject
 
 DOC = ROOT / "docs" / "api.md"
 
@@ -174,6 +175,42 @@ def test_the_api_document_says_how_to_authenticate_and_what_every_error_looks_li
                     )
     refused = httpx.get(f"{server.url}/api/v1/scans")
     assert refused.status_code == 401 and refused.headers["content-type"] == "application/problem+json"
+
+
+def test_every_body_is_typed_and_a_wrong_method_names_all_the_right_ones(server):
+    """Issue 29, item 9: the routes that read their own bodies document them (a subject document,
+    a QuestionnaireResponse), a non-JSON body is the documented 400 and a NaN a 422 naming its
+    place, with nothing stored; OPTIONS, or a method a path lacks, answers 405 with every method
+    the path has, also where the 3D view's pages share the path's prefix."""
+    with server.client("clinician") as client:
+        document = client.get("/openapi.json").json()
+        for method, path in (("post", "/api/v1/subjects"), ("post", "/api/v1/fhir/QuestionnaireResponse")):
+            operation = document["paths"][path][method]
+            body = operation["requestBody"]
+            assert body["required"] and all(media["schema"] for media in body["content"].values()), path
+            assert "400" in operation["responses"], path
+        subject_body = document["paths"]["/api/v1/subjects"]["post"]["requestBody"]["content"]["application/json"]
+        assert subject_body["schema"] == {"$ref": "#/components/schemas/Subject"}
+        assert "bifurcation_height_m" in document["components"]["schemas"]["Subject"]["properties"]
+        before = client.get("/subjects").json()["items"]
+        subject = {**load_subject("default").model_dump(mode="json"), "id": "typed-1"}
+        document_text, bmi = json.dumps(subject), json.dumps({"bmi": subject["bmi"]})[1:-1]
+        not_json = client.post("/subjects", content=b"{not json", headers={"Content-Type": "application/json"})
+        assert not_json.status_code == 400 and not_json.json()["errors"][0]["field"] == "body", not_json.text
+        nan = client.post(
+            "/subjects",
+            content=document_text.replace(bmi, '"bmi": NaN').encode(),
+            headers={"Content-Type": "application/json"},
+        )
+        assert bmi in document_text
+        assert nan.status_code == 422 and nan.json()["errors"][0]["field"] == "body.bmi", nan.text
+        assert client.get("/subjects").json()["items"] == before
+        for path, methods in (("/scans", "GET, POST"), ("/session", "DELETE, GET, POST"), ("/safety", "GET, PUT")):
+            answer = client.options(path)
+            assert answer.status_code == 405 and answer.headers["allow"] == methods, (path, answer.headers)
+        wrong = client.get("/view/replays")
+        assert wrong.status_code == 405 and wrong.headers["allow"] == "POST", wrong.text
+        assert client.get("/view/").status_code != 405  # the 3D view's own page is still there
 
 
 def test_a_browser_session_ends_on_the_server_when_idle_and_at_its_lifetime(tmp_path):

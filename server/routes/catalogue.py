@@ -4,13 +4,13 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Path, Request
+from fastapi import APIRouter, Depends, Path, Request
 from fastapi.responses import JSONResponse
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
 from server.db import Database, SubjectRow, utc_text
-from server.dependencies import PREFIX, WATCHERS, access, caller_of
+from server.dependencies import PREFIX, WATCHERS, access, caller_of, json_body, links
 from server.problems import Problem
 from server.schemas import SUBJECT_ID
 from ultradp.policies.registry import LEARNED, POLICIES, checkpoint_path
@@ -30,7 +30,7 @@ def subjects(request: Request) -> dict[str, list[dict]]:
     return {"items": [{"id": name, "source": "shipped"} for name in subject_names()] + created}
 
 
-@router.get(PREFIX + "/subjects/{subject_id}", tags=["subjects"], **access(*WATCHERS))
+@router.get(PREFIX + "/subjects/{subject_id}", tags=["subjects"], response_model=Subject, **access(*WATCHERS))
 def subject(request: Request, subject_id: Annotated[str, Path(max_length=64, pattern=SUBJECT_ID)]) -> dict[str, Any]:
     """One subject document."""
     with request.app.state.db.session() as s:
@@ -46,11 +46,15 @@ def subject(request: Request, subject_id: Annotated[str, Path(max_length=64, pat
     PREFIX + "/subjects",
     tags=["subjects"],
     status_code=201,
-    **access("clinician"),
-    responses={409: {"description": "a subject with this id exists"}},
+    **access("clinician", body={"application/json": {"$ref": "#/components/schemas/Subject"}}),
+    responses={
+        201: {"model": Subject} | links(GetSubject=("get", "/subjects/{subject_id}", "subject_id")),
+        409: {"description": "a subject with this id exists"},
+    },
 )
-def create_subject(request: Request, document: dict[str, Any]) -> JSONResponse:
-    """Create a subject from a subject document (docs/subject.md); every field is validated."""
+def create_subject(request: Request, document: Annotated[Any, Depends(json_body)]) -> JSONResponse:
+    """Create a subject from a subject document (docs/subject.md); every field is validated,
+    and the rules between fields (the artery inside the neck, a neck that fits the body) too."""
     caller = caller_of(request)
     subject = Subject.from_dict(document, source="subject document")
     db: Database = request.app.state.db

@@ -13,7 +13,7 @@ from starlette.concurrency import run_in_threadpool
 
 from server import fhir
 from server.db import QuestionnaireRow, utcnow
-from server.dependencies import PREFIX, QUESTIONNAIRE_ROLES, access, caller_of
+from server.dependencies import PREFIX, QUESTIONNAIRE_ROLES, access, caller_of, links
 from server.manager import TERMINAL, NotFound
 
 _QUESTIONNAIRE_WRITES = threading.Lock()  # the one-response-a-scan check and its write, together
@@ -22,6 +22,14 @@ router = APIRouter()
 
 
 fhir_json = {"content": {fhir.MEDIA_TYPE: {}}}
+stored_response = {
+    "description": "the response as stored",
+    "content": {fhir.MEDIA_TYPE: {"schema": fhir.RESPONSE_SCHEMA}},
+}
+outcome = {
+    "description": "an OperationOutcome naming the element",
+    "content": {fhir.MEDIA_TYPE: {"schema": fhir.OPERATION_OUTCOME_SCHEMA}},
+}
 
 
 def fhir_response(resource: dict[str, Any], status: int = 200, **headers: str) -> JSONResponse:
@@ -40,7 +48,7 @@ def capability_statement() -> JSONResponse:
     PREFIX + "/fhir/Questionnaire/{questionnaire_id}",
     tags=["questionnaires"],
     **access(*QUESTIONNAIRE_ROLES),
-    responses={200: fhir_json},
+    responses={200: fhir_json, 404: outcome},
 )
 def questionnaire(questionnaire_id: str) -> JSONResponse:
     """The comfort questionnaire (``ultradp-comfort``) as a FHIR R4 Questionnaire."""
@@ -53,8 +61,14 @@ def questionnaire(questionnaire_id: str) -> JSONResponse:
     PREFIX + "/fhir/QuestionnaireResponse",
     tags=["questionnaires"],
     status_code=201,
-    **access(*QUESTIONNAIRE_ROLES),
-    responses={code: fhir_json for code in (200, 201, 400, 409, 422)},
+    **access(
+        *QUESTIONNAIRE_ROLES, body={fhir.MEDIA_TYPE: fhir.RESPONSE_SCHEMA, "application/json": fhir.RESPONSE_SCHEMA}
+    ),
+    responses={
+        200: stored_response,
+        201: stored_response | links(ReadResponse=("get", "/fhir/QuestionnaireResponse/{response_id}", "response_id")),
+    }
+    | {code: outcome for code in (400, 409, 422)},
 )
 async def create_response(request: Request) -> JSONResponse:
     """Record a QuestionnaireResponse (``application/fhir+json``): strict JSON, valid FHIR R4,
@@ -141,7 +155,7 @@ def _record_response(request: Request, resource: Any) -> JSONResponse:
     PREFIX + "/fhir/QuestionnaireResponse/{response_id}",
     tags=["questionnaires"],
     **access(*QUESTIONNAIRE_ROLES),
-    responses={200: fhir_json, 404: fhir_json},
+    responses={200: stored_response, 404: outcome},
 )
 def read_response(request: Request, response_id: str) -> JSONResponse:
     """A recorded QuestionnaireResponse, as stored."""

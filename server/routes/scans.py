@@ -16,7 +16,7 @@ from fastapi.responses import JSONResponse
 from server import repository
 from server.auth import AuthError
 from server.db import AuditRow, Database, ScanRow
-from server.dependencies import ALL, PREFIX, PRINTABLE, SCAN_ID, STARTERS, STATES, WATCHERS, access, caller_of
+from server.dependencies import ALL, PREFIX, PRINTABLE, SCAN_ID, STARTERS, STATES, WATCHERS, access, caller_of, links
 from server.manager import TERMINAL
 from server.problems import Problem
 from server.schemas import (
@@ -44,6 +44,11 @@ router = APIRouter()
     response_model=ScanDetail,
     **access(*STARTERS),
     responses={
+        202: links(
+            GetScan=("get", "/scans/{scan_id}", "scan_id"),
+            AbortScan=("post", "/scans/{scan_id}/abort", "scan_id"),
+            Heartbeat=("post", "/scans/{scan_id}/heartbeat", "scan_id"),
+        ),
         409: {"description": "robot stopped, queue full, or the same Idempotency-Key in flight"},
         422: {"description": "an invalid field, or an Idempotency-Key reused with another body"},
     },
@@ -134,7 +139,13 @@ def abort_scan(request: Request, scan_id: Annotated[str, Path(max_length=36, pat
     return JSONResponse(summary.model_dump(mode="json"), status_code=202)
 
 
-@router.post(PREFIX + "/scans/{scan_id}/heartbeat", tags=["scans"], status_code=204, **access(*STARTERS))
+@router.post(
+    PREFIX + "/scans/{scan_id}/heartbeat",
+    tags=["scans"],
+    status_code=204,
+    **access(*STARTERS),
+    responses={409: {"description": "the scan is not running"}},
+)
 def heartbeat(request: Request, scan_id: Annotated[str, Path(max_length=36, pattern=SCAN_ID)]) -> Response:
     """Keep a scan that asked for heartbeats (``options.heartbeat_timeout_s``) alive."""
     manager = request.app.state.manager

@@ -13,7 +13,17 @@ from server.schemas import SessionCreate, SessionInfo
 router = APIRouter()
 
 
-@router.post(PREFIX + "/session", tags=["session"], response_model=SessionInfo, openapi_extra={"x-roles": ["public"]})
+@router.post(
+    PREFIX + "/session",
+    tags=["session"],
+    response_model=SessionInfo,
+    openapi_extra={"x-roles": ["public"]},
+    responses={
+        401: {"description": "the token is unknown, revoked or expired"},
+        403: {"description": "a foreign Origin"},
+        429: {"description": "too many wrong tokens from this caller (Retry-After)"},
+    },
+)
 def sign_in(body: SessionCreate, request: Request, response: Response) -> SessionInfo:
     """Exchange a token for an HttpOnly, SameSite=Strict browser-session cookie; the server ends
     the session after ``session_idle_minutes`` without a request or ``session_hours`` at most."""

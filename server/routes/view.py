@@ -10,9 +10,10 @@ from typing import Any
 import httpx
 import websockets.asyncio.client
 from fastapi import APIRouter, Request, Response, WebSocket, WebSocketDisconnect
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from server import problems, replays
-from server.dependencies import PREFIX, WATCHERS, access, authorise_websocket, caller_of
+from server.dependencies import PREFIX, WATCHERS, access, authorise_websocket, caller_of, links
 from server.manager import NotFound
 from server.problems import Problem
 from server.schemas import ViewReplayCreate, ViewReplayTime
@@ -76,7 +77,11 @@ async def viser_page(view: Any, path: str) -> Response:
     tags=["view"],
     status_code=201,
     **access(*WATCHERS),
-    responses={404: {"description": "no such scan, or no recording"}, 409: {"description": "the scan still runs"}},
+    responses={
+        201: links(SeekReplay=("put", "/view/replays/{replay_id}/time", "replay_id")),
+        404: {"description": "no such scan, or no recording"},
+        409: {"description": "the scan still runs"},
+    },
 )
 def open_view_replay(request: Request, body: ViewReplayCreate) -> dict[str, Any]:
     """Replay a recorded scan in a 3D-view scene of its own: the page to open (``page``) has
@@ -114,7 +119,10 @@ async def view_replay_page(request: Request, replay_id: str, path: str) -> Respo
 
 @router.get(PREFIX + "/view/{path:path}", tags=["view"], include_in_schema=False, **access(*WATCHERS))
 async def view_page(request: Request, path: str) -> Response:
-    """The Viser client (one self-contained page), fetched from Viser on 127.0.0.1."""
+    """The Viser client (one self-contained page), fetched from Viser on 127.0.0.1; a path that
+    is one of the API's own resources (``replays``) answers 405 with its methods."""
+    if problems.documented_methods(request):
+        raise StarletteHTTPException(405)
     return await viser_page(running_view(request.app.state, "path"), path)
 
 

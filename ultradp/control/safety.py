@@ -21,7 +21,7 @@ from typing import Annotated, Any
 
 import numba
 import numpy as np
-from pydantic import Field, model_validator
+from pydantic import Field, WithJsonSchema, model_validator
 
 from ultradp.documents import DocumentError, StrictModel, bounded
 
@@ -36,6 +36,12 @@ def floor(lo: float, hi: float, unit: str, description: str) -> Any:
     return bounded(lo, hi, unit, description, safer="higher")
 
 
+# A world-frame point (x, y, z; m). Its schema is a 3-number array rather than pydantic's
+# prefixItems, which some OpenAPI tools cannot read (docs/api.md).
+WorldPoint = Annotated[
+    tuple[float, float, float],
+    WithJsonSchema({"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3}),
+]
 INWARDS_FROM_BELOW = Field(json_schema_extra={"safer": "higher"})  # the workspace box's corners: it only shrinks
 INWARDS_FROM_ABOVE = Field(json_schema_extra={"safer": "lower"})
 
@@ -61,8 +67,8 @@ class SafetyLimits(StrictModel):
     max_speed_m_s: Annotated[float, ceiling(0.02, 0.05, "m/s", "probe speed")] = 0.05
     max_angular_speed_rad_s: Annotated[float, ceiling(0.1, 0.5, "rad/s", "probe angular speed")] = 0.5
     speed_tolerance: Annotated[float, ceiling(1.0, 3.0, "", "measured speed over limit × this holds")] = 1.5
-    workspace_min_m: Annotated[tuple[float, float, float], INWARDS_FROM_BELOW] = (0.45, -0.15, 0.33)
-    workspace_max_m: Annotated[tuple[float, float, float], INWARDS_FROM_ABOVE] = (0.85, 0.35, 0.70)
+    workspace_min_m: Annotated[WorldPoint, INWARDS_FROM_BELOW] = (0.45, -0.15, 0.33)
+    workspace_max_m: Annotated[WorldPoint, INWARDS_FROM_ABOVE] = (0.85, 0.35, 0.70)
     watchdog_retract_s: Annotated[float, ceiling(0.1, 1.0, "s", "hold this long on a dry stream, then retract")] = 1.0
     fault_retract_s: Annotated[float, ceiling(0.1, 1.0, "s", "hold this long on a faulty sensor, then retract")] = 1.0
     max_lag_s: Annotated[float, ceiling(0.01, 0.1, "s", "a paced scan this far behind the wall clock holds")] = 0.1
