@@ -75,6 +75,7 @@ def test_schemathesis_with_every_check_finds_nothing_for_a_clinician_or_an_admin
                 capture_output=True,
                 text=True,
                 timeout=1500,
+                cwd=tmp_path,  # its cache folder (.schemathesis) lands there, not in the work tree
             )
             assert run.returncode == 0, f"{role}:\n{run.stdout[-8000:]}"
             assert " passed" in run.stdout and "failures" not in run.stdout.splitlines()[-1], run.stdout[-2000:]
