@@ -41,8 +41,9 @@ def test_named_subjects_are_the_populations_samples():
 
 
 def test_sets_are_disjoint():
-    sets = {name: subject_set(name) for name in ("train", "paper", "validation", "unseen", "shifted")}
-    assert [len(s) for s in sets.values()] == [21, 4, 200, 200, 100]
+    names = ("train", "paper", "validation", "unseen", "shifted", "combined", "stratified")
+    sets = {name: subject_set(name) for name in names}
+    assert [len(s) for s in sets.values()] == [21, 4, 200, 200, 100, 50, 240]
     ids = [s.id for subjects in sets.values() for s in subjects]
     assert len(ids) == len(set(ids))
     seeds = [json.loads(p.read_text())["seed"] for p in POPULATIONS_DIR.glob("*.json")]
@@ -93,6 +94,22 @@ def test_a_population_that_could_make_impossible_anatomy_is_rejected(changes, na
     with pytest.raises(PopulationError) as caught:
         Population.from_json(json.dumps(_document(**changes)))
     assert any(field == named or message.startswith(named) for field, message in caught.value.problems), caught.value
+
+
+def test_stratified_fields_are_placed_where_the_subject_allows_instead_of_rejected():
+    """The same wide ranges stratified: each subject's value lies within what its other fields
+    allow, so every document is valid (the sampler narrows, the loader need not refuse)."""
+    wide = {"dist": "stratified"}
+    document = _document(
+        bifurcation_height_m={**wide, "low": 0.04, "high": 0.11},
+        artery_angle_rad={**wide, "low": -0.35, "high": 0.35},
+        cca_depth_m={**wide, "low": 0.010, "high": 0.03},
+    )
+    document["size"] = 60
+    subjects = Population.from_json(json.dumps(document)).subjects()
+    for s in subjects:
+        assert s.bifurcation_height_m <= s.neck_length_m - 0.012 + 1e-9
+    assert max(s.cca_depth_m for s in subjects) > 0.025 and max(abs(s.artery_angle_rad) for s in subjects) > 0.3
 
 
 def test_unknown_and_missing_population_fields_are_named():

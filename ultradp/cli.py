@@ -21,6 +21,9 @@ Both print a JSON line last.
 resumable; prints the summary as JSON last. A learned policy may carry inference settings,
 ``--policy ultradp:kappa=1.0``.
 
+``ultradp sensitivity RUN``: an evaluation's figures band by band of each subject field
+(success, failure types, landmark detection; the goal per band), into ``sensitivity.{json,md,png}``.
+
 ``ultradp open-loop``: recorded demonstrations fed to a policy, its chunks compared with what
 followed (tracking, force and torque errors, force rate); prints JSON last.
 
@@ -352,14 +355,9 @@ def _train(args: argparse.Namespace) -> int:
 
 def _eval(args: argparse.Namespace) -> int:
     from ultradp.eval.harness import evaluate
-    from ultradp.sim.population import load_population, subject_set
 
     try:
-        if args.population:
-            population = load_population(args.population)
-            subjects = [population.sample(i) for i in range(min(args.count or population.size, population.size))]
-        else:
-            subjects = subject_set(args.subjects)[: args.count]
+        subjects = _eval_subjects(args)
         name = args.subjects if not args.population else "pop"
         out = Path(args.out) if args.out else Path("runs") / f"eval-{name}{'-blind' if args.start == 'blind' else ''}"
         bar, progress = _count_bar("trial")
@@ -371,6 +369,27 @@ def _eval(args: argparse.Namespace) -> int:
     except (KeyError, ValueError) as error:  # raised before any rollout (a failed trial is a TrialError)
         raise UsageError(str(error).strip("'\"")) from None
     print(json.dumps(summary))
+    return 0
+
+
+def _eval_subjects(args: argparse.Namespace) -> list:
+    """The subjects ``--subjects``/``--population`` and ``--count`` name (``eval``, ``sensitivity``)."""
+    from ultradp.sim.population import load_population, subject_set
+
+    if args.population:
+        population = load_population(args.population)
+        return [population.sample(i) for i in range(min(args.count or population.size, population.size))]
+    return subject_set(args.subjects)[: args.count]
+
+
+def _sensitivity(args: argparse.Namespace) -> int:
+    from ultradp.eval.sensitivity import write
+
+    try:
+        result = write(Path(args.folder), _eval_subjects(args), Path(args.out) if args.out else None)
+    except (KeyError, FileNotFoundError) as error:
+        raise UsageError(str(error).strip("'\"")) from None
+    print(json.dumps({"policies": result["policies"], "goal": result["goal"]}))
     return 0
 
 
@@ -591,7 +610,9 @@ def main(argv: list[str] | None = None) -> int:
     dataset = commands.add_parser("dataset", help="demonstration datasets").add_subparsers(dest="verb", required=True)
     gen = dataset.add_parser("generate", help="expert demonstrations into an episode store (resumable)")
     gen.add_argument("--out", required=True, help="dataset folder (episodes/, replay.zarr, dataset.json)")
-    gen.add_argument("--set", default="train", help="subject set: train, paper, validation, unseen, shifted")
+    gen.add_argument(
+        "--set", default="train", help="subject set: train, paper, validation, unseen, shifted, combined, stratified"
+    )
     gen.add_argument("--scans-per-subject", type=int, default=10)
     gen.add_argument("--seed", type=int, default=0)
     gen.add_argument("--workers", type=int, default=2)
@@ -642,7 +663,11 @@ def main(argv: list[str] | None = None) -> int:
     tr.set_defaults(run=_train)
     ev = commands.add_parser("eval", help="policies closed-loop on a subject set, paired and judged")
     ev.add_argument("--policy", action="append", help="registered policy (repeat for several; default ultradp)")
-    ev.add_argument("--subjects", default="paper", help="subject set: train, paper, validation, unseen, shifted")
+    ev.add_argument(
+        "--subjects",
+        default="paper",
+        help="subject set: train, paper, validation, unseen, shifted, combined, stratified",
+    )
     ev.add_argument("--population", help="a population document instead of a named set")
     ev.add_argument("--count", type=int, help="the first N subjects of the set or population")
     _trial_arguments(ev, trials=5)
@@ -655,6 +680,15 @@ def main(argv: list[str] | None = None) -> int:
         "error, or blind on its nominal placement",
     )
     ev.set_defaults(run=_eval)
+    se = commands.add_parser(
+        "sensitivity", help="an evaluation's success, failures and detection band by band of each subject field"
+    )
+    se.add_argument("folder", metavar="RUN", help="an `ultradp eval` output folder (its trials.jsonl)")
+    se.add_argument("--subjects", default="stratified", help="the subject set the run evaluated")
+    se.add_argument("--population", help="the population document the run evaluated instead")
+    se.add_argument("--count", type=int, help="the first N subjects, as the run was given")
+    se.add_argument("--out", help="folder for sensitivity.{json,md,png} (default: the run's)")
+    se.set_defaults(run=_sensitivity)
     ol = commands.add_parser("open-loop", help="recorded demonstrations fed to a policy (paper Table I)")
     ol.add_argument("--policy", default="ultradp", help="registered policy (or spec)")
     ol.add_argument("--episodes", default="data/paper/episodes", help="folder of recorded episodes (*.zarr)")

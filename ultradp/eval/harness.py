@@ -205,6 +205,7 @@ def summarise(trials: list[dict]) -> dict:
             "landmark_distance_px": _mean(rows, "landmark_distance_px"),
             "landmark_distance_mm": _mean(rows, "landmark_distance_mm"),
             "landmark_distance_gt_px": _mean(rows, "landmark_distance_gt_px"),
+            "landmark_found": _mean(rows, "landmark_found_fraction"),
             "ssim": _mean(rows, "ssim"),
             "expert_score_proxy": _mean(rows, "expert_score_proxy"),
             "mean_fz_n": _mean(rows, "mean_fz_n"),

@@ -9,11 +9,23 @@ that BMI drives fat thickness (through the anatomy), artery depth, tissue stiffn
 circumference. Sampling is deterministic: subject ``i`` of a population with seed ``s`` is drawn
 from ``SeedSequence([s, i])``; populations' seeds are disjoint.
 
+A ``stratified`` field covers [low, high] evenly (Latin hypercube sampling): of a population of
+``size`` subjects, each of the range's ``size`` equal strata holds exactly one subject's value,
+the strata shuffled per field from the population's seed, so every band of every stratified field
+is filled in proportion to its width, whatever the other fields. A stratified value is placed
+within what the subject's other fields allow (a neck circumference within its sex and BMI's band,
+an artery that stays inside the neck, a bifurcation below its top), so every subject is valid;
+bands beyond what some subjects allow hold fewer (the sensitivity maps count them).
+
 A population that could produce impossible anatomy — a bifurcation above the neck, an artery
-outside it — is rejected at load, from the extremes of its clipped ranges.
+outside it — from fields that are not stratified is rejected at load, from the extremes of its
+clipped ranges.
 
 Subject sets by name: ``train`` (the 21 named training subjects), ``paper`` (the paper
-protocol's four unseen subjects), ``validation``, ``unseen`` and ``shifted`` (populations).
+protocol's four unseen subjects), ``validation``, ``unseen``, ``shifted`` (four populations, one
+field moved each), ``combined`` (two populations with several fields near their accepted edges at
+once: heavy, deep and high; slim, shallow and low) and ``stratified`` (240 subjects spread evenly
+over every field's full accepted range), all populations.
 """
 
 from __future__ import annotations
@@ -35,6 +47,7 @@ from ultradp.sim.subject import (
     HeadMotion,
     Placement,
     Subject,
+    accepted_range,
     load_subject,
     neck_circumference_band_m,
 )
@@ -45,6 +58,8 @@ POPULATION_SETS = {
     "validation": ("validation",),
     "unseen": ("unseen",),
     "shifted": ("shifted-bmi", "shifted-neck", "shifted-bifurcation", "shifted-angle"),
+    "combined": ("combined-heavy", "combined-slim"),
+    "stratified": ("stratified",),
 }
 SAMPLED_FIELDS = (
     "age_years",
@@ -73,7 +88,7 @@ class PopulationError(DocumentError):
 class Distribution(StrictModel):
     """One field's distribution, clipped to [low, high]."""
 
-    dist: Literal["normal", "uniform", "intervals"]
+    dist: Literal["normal", "uniform", "intervals", "stratified"]
     low: float
     high: float
     mean: PerSex | None = None
@@ -95,6 +110,7 @@ class Distribution(StrictModel):
         return float(value[sex]) if isinstance(value, dict) else float(value)
 
     def draw(self, rng: np.random.Generator, sex: str, bmi: float) -> float:
+        """A value (not for ``stratified``: :meth:`Population.sample` places those)."""
         if self.dist == "normal":
             x = rng.normal(self._value(self.mean, sex), self._value(self.sd, sex))
         elif self.dist == "uniform":
@@ -135,13 +151,15 @@ class Population(StrictModel):
             if given is not None and len(given) != self.size:
                 raise ValueError(f"{name}: {len(given)} given for size {self.size}")
         f = self.fields
+        stratified = {name for name, dist in f.items() if dist.dist == "stratified"}
         for name, dist in f.items():
-            info = Subject.model_fields[name]
-            lo = next(m.ge for m in info.metadata if hasattr(m, "ge"))
-            hi = next(m.le for m in info.metadata if hasattr(m, "le"))
+            lo, hi = accepted_range(name)
             if dist.low < lo or dist.high > hi:
                 raise ValueError(f"fields.{name}: range [{dist.low}, {dist.high}] leaves the allowed {lo} … {hi}")
-        if f["bifurcation_height_m"].high > f["neck_length_m"].low - BRANCH_ROOM_M:
+        if (
+            "bifurcation_height_m" not in stratified
+            and f["bifurcation_height_m"].high > f["neck_length_m"].low - BRANCH_ROOM_M
+        ):
             raise ValueError(
                 f"fields.bifurcation_height_m: high = {f['bifurcation_height_m'].high} can put the bifurcation "
                 f"above the shortest neck ({f['neck_length_m'].low} m); need ≤ neck_length_m.low − {BRANCH_ROOM_M}"
@@ -151,14 +169,14 @@ class Population(StrictModel):
             + math.sin(max(abs(f["artery_angle_rad"].low), abs(f["artery_angle_rad"].high)))
             * f["bifurcation_height_m"].high
         )
-        if drift > MAX_ARTERY_DRIFT_M:
+        if drift > MAX_ARTERY_DRIFT_M and "artery_angle_rad" not in stratified:
             raise ValueError(
                 f"fields.artery_angle_rad: with lateral_offset_m and bifurcation_height_m it can take the artery "
                 f"{drift * 1000:.0f} mm off the scan line, outside the neck (limit {MAX_ARTERY_DRIFT_M * 1000:.0f} mm)"
             )
         deepest = f["cca_depth_m"].high + f["cca_diameter_m"].high / 2
         thinnest = f["neck_circumference_m"].low / (2 * math.pi)
-        if deepest > MAX_ARTERY_DEPTH_FRACTION * thinnest:
+        if deepest > MAX_ARTERY_DEPTH_FRACTION * thinnest and "cca_depth_m" not in stratified:
             raise ValueError(
                 f"fields.cca_depth_m: high = {f['cca_depth_m'].high} can put the artery outside the thinnest neck "
                 f"({f['neck_circumference_m'].low} m); need depth + radius ≤ {MAX_ARTERY_DEPTH_FRACTION} × radius"
@@ -171,11 +189,25 @@ class Population(StrictModel):
             raise IndexError(f"population {self.name} has {self.size} subjects; no index {index}")
         rng = np.random.default_rng(np.random.SeedSequence([self.seed, index]))
         sex = self.sexes[index] if self.sexes else ("female" if rng.uniform() < self.female_fraction else "male")
-        bmi = self.fields["bmi"].draw(rng, sex, 25.0)
+        quantiles: dict[str, float] = {}  # a stratified field's place in its range, 0–1
+
+        def draw(name: str, bmi: float) -> float:
+            dist = self.fields[name]
+            if dist.dist != "stratified":
+                return dist.draw(rng, sex, bmi)
+            quantiles[name] = (self._strata(name)[index] + rng.uniform()) / self.size
+            return math.nan  # placed below, once the fields it depends on are known
+
+        bmi = draw("bmi", 25.0)
+        if "bmi" in quantiles:
+            bmi = self._place("bmi", quantiles["bmi"], (-math.inf, math.inf))
         values = {"bmi": round(bmi, 2)}
         for name in SAMPLED_FIELDS:
             if name != "bmi":
-                values[name] = self.fields[name].draw(rng, sex, bmi)
+                values[name] = draw(name, bmi)
+        for name in PLACEMENT_ORDER:
+            if name in quantiles:
+                values[name] = self._place(name, quantiles[name], _allowed(name, sex, values))
         lo, hi = neck_circumference_band_m(sex, bmi)
         values["neck_circumference_m"] = float(np.clip(values["neck_circumference_m"], lo + 1e-4, hi - 1e-4))
         length = values["neck_length_m"]
@@ -189,11 +221,56 @@ class Population(StrictModel):
         }
         return Subject.from_dict(document, source=f"subject {index} of population {self.name}")
 
+    def _strata(self, name: str) -> np.ndarray:
+        """Which of ``size`` equal strata of ``name``'s range each subject takes (a permutation)."""
+        stream = np.random.default_rng(np.random.SeedSequence([self.seed, STRATA_STREAM, SAMPLED_FIELDS.index(name)]))
+        return stream.permutation(self.size)
+
+    def _place(self, name: str, quantile: float, allowed: tuple[float, float]) -> float:
+        """A stratified field's value: ``quantile`` of its range as narrowed to ``allowed``."""
+        dist = self.fields[name]
+        lo, hi = max(dist.low, allowed[0]), min(dist.high, allowed[1])
+        if lo > hi:  # the subject's other fields allow nothing of the range: its nearest allowed value
+            return allowed[1] if allowed[1] < dist.low else allowed[0]
+        return lo + quantile * (hi - lo)
+
     def subject_id(self, index: int) -> str:
         return self.ids[index] if self.ids else self.id_format.format(name=self.name, index=index + 1)
 
     def subjects(self) -> list[Subject]:
         return [self.sample(i) for i in range(self.size)]
+
+
+STRATA_STREAM = 7919  # the strata's random stream, apart from the subjects' (SeedSequence([seed, index]))
+# Stratified fields are placed in this order, each within what the ones before it allow.
+PLACEMENT_ORDER = (
+    *(name for name in SAMPLED_FIELDS if name not in ("cca_depth_m", "artery_angle_rad", "bifurcation_height_m")),
+    "cca_depth_m",
+    "bifurcation_height_m",
+    "artery_angle_rad",
+)
+ALLOWANCE = 1e-6  # kept inside each bound a subject's other fields set
+
+
+def _allowed(name: str, sex: str, values: dict[str, float]) -> tuple[float, float]:
+    """The values of ``name`` that the subject's other fields (``values``) allow (docs/subject.md's
+    rules between fields): its anatomy inside its neck."""
+    if name == "neck_circumference_m":
+        lo, hi = neck_circumference_band_m(sex, values["bmi"])
+        return lo + 1e-4, hi - 1e-4
+    if name == "cca_depth_m":
+        radius = values["neck_circumference_m"] / (2 * math.pi)
+        return -math.inf, MAX_ARTERY_DEPTH_FRACTION * radius - values["cca_diameter_m"] / 2 - ALLOWANCE
+    if name == "bifurcation_height_m":
+        return -math.inf, values["neck_length_m"] - BRANCH_ROOM_M
+    if name == "artery_angle_rad":
+        offset, height = values["lateral_offset_m"], values["bifurcation_height_m"]
+        reach = (MAX_ARTERY_DRIFT_M - ALLOWANCE) / height
+        return (
+            math.asin(float(np.clip(-reach - offset / height, -1, 1))),
+            math.asin(float(np.clip(reach - offset / height, -1, 1))),
+        )
+    return -math.inf, math.inf
 
 
 def load_population(name_or_path: str | Path) -> Population:
@@ -208,7 +285,7 @@ def load_population(name_or_path: str | Path) -> Population:
 
 
 def subject_set(name: str) -> list[Subject]:
-    """A set of subjects by name: train, paper, validation, unseen, shifted."""
+    """A set of subjects by name: train, paper, validation, unseen, shifted, combined, stratified."""
     if name in NAMED_SETS:
         population, size = NAMED_SETS[name]
         named = load_population(population)

@@ -182,6 +182,12 @@ class Subject(StrictModel):
         return self
 
 
+def accepted_range(field: str) -> tuple[float, float]:
+    """The [low, high] a subject document accepts for the numeric ``field`` (SI units)."""
+    metadata = Subject.model_fields[field].metadata
+    return next(m.ge for m in metadata if hasattr(m, "ge")), next(m.le for m in metadata if hasattr(m, "le"))
+
+
 def subject_names() -> list[str]:
     """Names of the subjects shipped with the package."""
     return sorted(path.stem for path in SUBJECTS_DIR.glob("*.json"))

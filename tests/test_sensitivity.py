@@ -1,0 +1,104 @@
+"""Sensitivity maps (ultradp.eval.sensitivity): bands that add up, the goal judged per band,
+the stratified and combined-shift populations they are measured on."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from ultradp.eval.sensitivity import BANDS_PER_FIELD, FIELDS, band_edges, band_of, sensitivity, write
+from ultradp.sim.population import load_population, subject_set
+from ultradp.sim.subject import Subject, accepted_range
+
+
+def test_bands_cut_the_accepted_range_as_the_issue_names_them():
+    assert np.allclose(band_edges("cca_depth_m"), [0.010, 0.015, 0.020, 0.025, 0.030])  # 5 mm
+    assert np.allclose(band_edges("bmi"), [16, 22, 28, 34, 40])  # 6 kg/m²
+    edges = band_edges("bmi")
+    assert [band_of(v, edges) for v in (16.0, 21.99, 22.0, 39.0, 40.0)] == [0, 0, 1, 3, 3]
+
+
+STRATIFIED_BAND_FLOOR = 30  # subjects in every band of every mapped field (docs/evaluation.md)
+
+
+def test_the_stratified_population_fills_every_band_with_valid_subjects():
+    population = load_population("stratified")
+    subjects = population.subjects()
+    assert len(subjects) == 240 and len({s.id for s in subjects}) == 240
+    for subject in subjects:  # each document valid as a client would send it
+        assert Subject.from_dict(json.loads(json.dumps(subject.model_dump(mode="json"))), source="test") == subject
+    for field in FIELDS:
+        counts = np.bincount([band_of(getattr(s, field), band_edges(field)) for s in subjects], minlength=4)
+        assert counts.min() >= STRATIFIED_BAND_FLOOR, (field, counts)
+        low, high = accepted_range(field)
+        values = [getattr(s, field) for s in subjects]
+        assert min(values) >= low and max(values) <= high
+    for field in ("bmi", "neck_length_m", "lateral_offset_m", "tissue_stiffness_n_per_m", "breathing_amplitude_m"):
+        counts = np.bincount([band_of(getattr(s, field), band_edges(field)) for s in subjects], minlength=4)
+        assert np.abs(counts - 240 / BANDS_PER_FIELD).max() <= 1, (field, counts)  # no other field narrows
+        # these: one stratum per subject; a value rounded to the document's 6 decimals may cross an edge
+    assert population.subjects() == subjects  # deterministic
+
+
+def test_the_combined_shift_populations_carry_several_edges_at_once():
+    heavy, slim = subject_set("combined")[:25], subject_set("combined")[25:]
+    assert len(heavy) == len(slim) == 25
+    for s in heavy:
+        assert s.bmi >= 32 and s.cca_depth_m >= 0.022 - 1e-9 and s.bifurcation_height_m >= 0.085, s
+        assert s.tissue_stiffness_n_per_m <= 900
+    for s in slim:
+        assert s.bmi <= 19 and s.cca_depth_m <= 0.012 and s.bifurcation_height_m <= 0.05 and s.neck_length_m <= 0.095
+    unseen = subject_set("unseen")
+    assert np.mean([abs(s.artery_angle_rad) for s in heavy + slim]) > np.mean([abs(s.artery_angle_rad) for s in unseen])
+
+
+def _trial(policy: str, subject: str, success: bool, seed: int = 0) -> dict:
+    return {
+        "policy": policy,
+        "subject": subject,
+        "seed": seed,
+        "success": success,
+        "failure": None if success else "drifted_off",
+        "max_fz_n": 5.0,
+        "stop_offset_m": 0.002,
+        "end_reason": "policy_stop",
+        "safety_events": 0,
+        "landmark_found_fraction": 0.9 if success else 0.2,
+    }
+
+
+def test_the_bands_add_up_to_the_overall_figures_and_the_goal_is_judged_per_band(tmp_path):
+    subjects = load_population("stratified").subjects()[:80]
+    deep = {s.id for s in subjects if s.cca_depth_m >= 0.025}
+    assert 10 <= len(deep) < 40
+    trials = [_trial("expert", s.id, True) for s in subjects]
+    trials += [_trial("ultradp", s.id, s.id not in deep) for s in subjects]
+    trials.append(_trial("ultradp", subjects[0].id, True))  # a rerun of a trial counts once
+    result = sensitivity(trials, {s.id: s for s in subjects})
+    assert result["overall"]["ultradp"]["n_trials"] == 80
+    for field, data in result["fields"].items():
+        for name in ("ultradp", "expert"):
+            bands = [b["policies"][name] for b in data["bands"] if name in b["policies"]]
+            assert sum(b["n_trials"] for b in bands) == 80, field
+            wins = sum(round(b["success_rate"] * b["n_trials"]) for b in bands)
+            assert wins == round(result["overall"][name]["success_rate"] * 80), field
+    deepest = result["fields"]["cca_depth_m"]["bands"][3]
+    assert deepest["policies"]["ultradp"]["success_rate"] == 0.0
+    assert deepest["policies"]["ultradp"]["landmark_found"] == pytest.approx(0.2)
+    assert deepest["goal"]["held"] is False and deepest["goal"]["lead_over_expert_points"] == -100
+    assert result["fields"]["cca_depth_m"]["bands"][0]["goal"]["held"] is True
+    assert not result["goal"]["held"] and any(
+        b.startswith("cca_depth_m 0.025") for b in result["goal"]["bands_failing"]
+    )
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "trials.jsonl").write_text("".join(json.dumps(t) + "\n" for t in trials))
+    written = write(run, subjects)
+    assert written["goal"] == result["goal"]
+    assert (run / "sensitivity.png").stat().st_size > 10_000
+    assert "**missed**" in (run / "sensitivity.md").read_text()
+    with pytest.raises(KeyError, match="no subject document"):
+        sensitivity(trials, {s.id: s for s in subjects[1:]})

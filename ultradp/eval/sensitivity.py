@@ -1,0 +1,198 @@
+"""Sensitivity maps: an evaluation's figures band by band of each subject field.
+
+Each field of :data:`FIELDS` has its accepted range (the subject document's, docs/subject.md)
+cut into :data:`BANDS_PER_FIELD` equal bands (artery depth: 5 mm; BMI: 6 kg/m²). A trial falls
+in the band of its subject's value; per band and policy: the summary of
+:func:`ultradp.eval.harness.summarise` (success with its 95 % Wilson interval, failure types,
+the landmark network's detection rate ``landmark_found``) over the band's trials. Every trial
+lies in exactly one band of each field, so the bands' trials and successes add up to the
+overall figures. The goal checked (docs/evaluation.md, "Sensitivity"): no band where UltraDP's
+success falls more than :data:`DROP_POINTS` below its overall rate, and none where it trails
+the demonstrator by more than :data:`BEHIND_EXPERT_POINTS`; a band with fewer than
+:data:`MIN_BAND_TRIALS` trials is reported, not judged.
+
+    ultradp eval --policy ultradp --policy bc --policy vs --policy expert --subjects stratified --trials 1 \
+        --out runs/eval-stratified
+    ultradp sensitivity runs/eval-stratified --subjects stratified     # sensitivity.{json,md,png} there
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from ultradp.eval.harness import REFERENCE, summarise  # noqa: E402
+from ultradp.sim.subject import Subject, accepted_range  # noqa: E402
+
+FIELDS = (
+    "cca_depth_m",
+    "bmi",
+    "bifurcation_height_m",
+    "artery_angle_rad",
+    "lateral_offset_m",
+    "neck_length_m",
+    "neck_circumference_m",
+    "tissue_stiffness_n_per_m",
+    "breathing_amplitude_m",
+)
+BANDS_PER_FIELD = 4
+DROP_POINTS = 15.0  # UltraDP's success in a band at most this far below its overall rate
+BEHIND_EXPERT_POINTS = 10.0  # and at most this far behind the demonstrator's in the band
+MIN_BAND_TRIALS = 10
+JUDGED = "ultradp"
+
+
+def band_edges(field: str) -> np.ndarray:
+    """The edges of ``field``'s bands: its accepted range in :data:`BANDS_PER_FIELD` equal parts."""
+    low, high = accepted_range(field)
+    return np.linspace(low, high, BANDS_PER_FIELD + 1)
+
+
+def band_of(value: float, edges: np.ndarray) -> int:
+    """The band holding ``value`` (the top edge belongs to the last band)."""
+    return int(np.clip(np.searchsorted(edges, value, side="right") - 1, 0, len(edges) - 2))
+
+
+def sensitivity(trials: list[dict], subjects: dict[str, Subject]) -> dict:
+    """Per field and band, each policy's summary over the trials of the band's subjects; the
+    overall summary; the goal's verdict per band. ``subjects``: by id, every trial's subject."""
+    missing = sorted({t["subject"] for t in trials} - set(subjects))
+    if missing:
+        raise KeyError(f"no subject document for {', '.join(missing[:5])} (pass the set the run evaluated)")
+    overall = summarise(trials)["policies"]
+    fields = {}
+    for field in FIELDS:
+        edges = band_edges(field)
+        bands = [[] for _ in range(BANDS_PER_FIELD)]
+        for t in trials:
+            bands[band_of(getattr(subjects[t["subject"]], field), edges)].append(t)
+        fields[field] = {
+            "edges": edges.tolist(),
+            "bands": [
+                {
+                    "low": float(edges[i]),
+                    "high": float(edges[i + 1]),
+                    "policies": summarise(rows)["policies"] if rows else {},
+                }
+                for i, rows in enumerate(bands)
+            ],
+        }
+        for band in fields[field]["bands"]:
+            band["goal"] = _judge(band["policies"], overall)
+    return {"policies": sorted(overall), "overall": overall, "fields": fields, "goal": _goal(fields)}
+
+
+def _judge(policies: dict, overall: dict) -> dict:
+    """One band's verdict: UltraDP's drop from its overall rate and its lead over the demonstrator
+    (points), and whether the band holds the goal (None: too few trials, or a policy missing)."""
+    judged = policies.get(JUDGED)
+    if judged is None or JUDGED not in overall or judged["n_trials"] < MIN_BAND_TRIALS:
+        return {"drop_points": None, "lead_over_expert_points": None, "held": None}
+    drop = 100 * (overall[JUDGED]["success_rate"] - judged["success_rate"])
+    lead = 100 * (judged["success_rate"] - policies[REFERENCE]["success_rate"]) if REFERENCE in policies else None
+    held = drop <= DROP_POINTS and (lead is None or lead >= -BEHIND_EXPERT_POINTS)
+    return {"drop_points": drop, "lead_over_expert_points": lead, "held": held}
+
+
+def _goal(fields: dict) -> dict:
+    verdicts = [(f, b) for f, data in fields.items() for b in data["bands"] if b["goal"]["held"] is not None]
+    failing = [f"{f} {b['low']:.4g}–{b['high']:.4g}" for f, b in verdicts if not b["goal"]["held"]]
+    return {"bands_judged": len(verdicts), "bands_failing": failing, "held": bool(verdicts) and not failing}
+
+
+def _rate(summary: dict | None) -> str:
+    if not summary:
+        return "–"
+    lo, hi = summary["ci95"]
+    wins = round(summary["success_rate"] * summary["n_trials"])
+    return f"{wins}/{summary['n_trials']} ({100 * lo:.0f}–{100 * hi:.0f})"
+
+
+def markdown(result: dict) -> list[str]:
+    """The maps as markdown tables: one per field, a row per band, a column per policy (successes
+    of trials, 95 % interval), UltraDP's landmark detection rate and the goal's verdict."""
+    names = sorted(result["policies"], key=lambda n: (n != JUDGED, n == REFERENCE, n))
+    lines = [
+        "| overall | " + " | ".join(f"{n}: {_rate(result['overall'][n])}" for n in names) + " |",
+        "|---|" + "---|" * len(names),
+        "",
+    ]
+    for field, data in result["fields"].items():
+        lines += [
+            f"**{field}**",
+            "",
+            "| band | " + " | ".join(names) + " | UltraDP landmark found | goal |",
+            "|---|" + "---|" * (len(names) + 2),
+        ]
+        for band in data["bands"]:
+            judged = band["policies"].get(JUDGED)
+            found = judged.get("landmark_found") if judged else None
+            held = band["goal"]["held"]
+            verdict = "–" if held is None else ("held" if held else f"**missed** ({band['goal']['drop_points']:+.0f})")
+            cells = [_rate(band["policies"].get(n)) for n in names]
+            lines.append(
+                f"| {band['low']:.4g}–{band['high']:.4g} | "
+                + " | ".join(cells)
+                + f" | {'–' if found is None else f'{found:.2f}'} | {verdict} |"
+            )
+        lines.append("")
+    goal = result["goal"]
+    lines.append(
+        f"Goal over {goal['bands_judged']} bands: "
+        + ("held." if goal["held"] else f"missed in {', '.join(goal['bands_failing']) or 'no judged band'}.")
+    )
+    return lines
+
+
+def figure(result: dict, path: Path) -> None:
+    """Success against each field (band centres; 95 % intervals), one panel per field."""
+    columns = 3
+    rows = -(-len(result["fields"]) // columns)
+    fig, axes = plt.subplots(rows, columns, figsize=(4 * columns, 3 * rows), squeeze=False)
+    for ax, (field, data) in zip(axes.flat, result["fields"].items(), strict=False):
+        centres = [(b["low"] + b["high"]) / 2 for b in data["bands"]]
+        for offset, name in enumerate(result["policies"]):
+            points = [
+                (c, b["policies"][name]) for c, b in zip(centres, data["bands"], strict=True) if name in b["policies"]
+            ]
+            if not points:
+                continue
+            spread = (offset - (len(result["policies"]) - 1) / 2) * 0.02 * (data["edges"][-1] - data["edges"][0])
+            x = np.array([c for c, _ in points]) + spread
+            y = np.array([s["success_rate"] for _, s in points])
+            ci = np.array([s["ci95"] for _, s in points])
+            ax.errorbar(x, 100 * y, yerr=100 * np.abs(ci.T - y), marker="o", capsize=2, label=name)
+        for edge in data["edges"]:
+            ax.axvline(edge, color="0.85", linewidth=0.8, zorder=0)
+        ax.set_xlim(data["edges"][0], data["edges"][-1])  # the whole accepted range: empty bands show
+        ax.set_title(field, fontsize=9)
+        ax.set_ylim(0, 105)
+        ax.set_ylabel("success (%)", fontsize=8)
+    for ax in list(axes.flat)[len(result["fields"]) :]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write(run: Path, subjects: list[Subject], out: Path | None = None) -> dict:
+    """The maps of the evaluation in ``run`` (its ``trials.jsonl``) into ``out`` (default ``run``):
+    ``sensitivity.json``, ``sensitivity.md`` and ``sensitivity.png``."""
+    trials_path = run / "trials.jsonl"
+    if not trials_path.is_file():
+        raise FileNotFoundError(f"{trials_path}: no trials (run `ultradp eval --out {run}` first)")
+    trials = [json.loads(line) for line in trials_path.read_text().splitlines() if line.strip()]
+    result = sensitivity(trials, {s.id: s for s in subjects})
+    out = out or run
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "sensitivity.json").write_text(json.dumps(result, indent=2) + "\n")
+    (out / "sensitivity.md").write_text("\n".join(markdown(result)) + "\n")
+    figure(result, out / "sensitivity.png")
+    return result
