@@ -116,6 +116,7 @@ def test_pretrain_command_trains_evaluates_and_refuses_to_overwrite(tmp_path, mo
         **{name: {"population": population, "subjects": 1, "per_subject": 8, "seed": 9, "mix": "bifurcation"}
            for name, population in (("bifurcation_frames", "train"), ("validation_bifurcation_frames", "validation"),
                                     ("eval_bifurcation_frames", "unseen"))},
+        "band_frames": {"population": "stratified", "subjects": 4, "per_subject": 3, "seed": 9},
         "epochs": 1, "bifurcation_epochs": 1, "batch_size": 16, "warmup_steps": 1, "augment_copies": 2,
     }  # fmt: skip
     (tmp_path / "recipe.json").write_text(json.dumps(recipe))
@@ -124,9 +125,16 @@ def test_pretrain_command_trains_evaluates_and_refuses_to_overwrite(tmp_path, mo
     assert main(args) == 0
     trained = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert weights.is_file() and weights.with_suffix(".md").is_file()
-    assert len(list(tmp_path.glob("data/landmark/*.zarr"))) == 6  # train, validation, unseen frames, each twice
-    assert main(["pretrain", "--evaluate", "--weights", str(weights), "--workers", "1"]) == 0
+    assert len(list(tmp_path.glob("data/landmark/*.zarr"))) == 7  # train, validation, unseen frames twice; bands
+    card = weights.with_suffix(".md").read_text()
+    assert "## By band, on the `stratified` population" in card
+    weights.with_suffix(".md").write_text(card.split("## By band")[0])
+    assert main(["pretrain", "--evaluate", "--write-card", "--weights", str(weights), "--workers", "1"]) == 0
     measured = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for field in ("cca_depth_m", "bmi"):  # every band frame in exactly one band of each field
+        bands = measured["bands"]["fields"][field]
+        assert len(bands) == 4 and sum(b["frames"] for b in bands) == 12 and bands[0]["low"] < bands[-1]["high"]
+    assert measured["bands"]["held"] == all(b["held"] for r in measured["bands"]["fields"].values() for b in r)
     assert {
         "presence_accuracy",
         "roc_auc",
@@ -141,7 +149,7 @@ def test_pretrain_command_trains_evaluates_and_refuses_to_overwrite(tmp_path, mo
         measured["near_bifurcation_accuracy"] == trained["near_bifurcation_accuracy"] and measured["near_frames"] == 8
     )
     card = weights.with_suffix(".md").read_text()
-    assert f"{measured['near_bifurcation_accuracy']:.2%}" in card
+    assert f"{measured['near_bifurcation_accuracy']:.2%}" in card and "## By band" in card  # written again
     before = weights.read_bytes()
     assert main(args) == 2 and "already exists; pass --overwrite" in capsys.readouterr().err
     assert weights.read_bytes() == before
@@ -201,7 +209,8 @@ def test_pretraining_on_a_kept_artery_detector_trains_only_the_bifurcation_heads
                  for name, population in (("train_frames", "train"), ("validation_frames", "validation"),
                                           ("eval_frames", "unseen"), ("bifurcation_frames", "train"),
                                           ("validation_bifurcation_frames", "validation"),
-                                          ("eval_bifurcation_frames", "unseen"))}}  # fmt: skip
+                                          ("eval_bifurcation_frames", "unseen"),
+                                          ("band_frames", "stratified"))}}  # fmt: skip
     (tmp_path / "recipe.json").write_text(json.dumps(recipe))
     out = tmp_path / "out.pt"
     assert (

@@ -8,9 +8,9 @@ import json
 import numpy as np
 import pytest
 
-from ultradp.eval.sensitivity import BANDS_PER_FIELD, FIELDS, band_edges, band_of, sensitivity, write
+from ultradp.eval.sensitivity import BANDS_PER_FIELD, FIELDS, sensitivity, write
 from ultradp.sim.population import load_population, subject_set
-from ultradp.sim.subject import Subject, accepted_range
+from ultradp.sim.subject import Subject, accepted_range, band_edges, band_of
 
 
 def test_bands_cut_the_accepted_range_as_the_issue_names_them():

@@ -308,7 +308,7 @@ def _pretrain(args: argparse.Namespace) -> int:
         config = PretrainConfig.from_file(args.config) if args.config else None
         if args.evaluate:
             weights = Path(args.weights) if args.weights else SHIPPED_WEIGHTS
-            metrics = evaluate_checkpoint(weights, config, args.workers)
+            metrics = evaluate_checkpoint(weights, config, args.workers, write_card=args.write_card)
         else:
             config = config or PretrainConfig()
             if args.epochs is not None:
@@ -620,7 +620,10 @@ def main(argv: list[str] | None = None) -> int:
     gen.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
     gen.set_defaults(run=_dataset_generate)
     pre = commands.add_parser("pretrain", help="train the landmark network (or --evaluate a checkpoint)")
-    pre.add_argument("--evaluate", action="store_true", help="only measure a checkpoint on unseen subjects' frames")
+    pre.add_argument(
+        "--evaluate", action="store_true", help="only measure a checkpoint on unseen subjects' frames, also per band"
+    )
+    pre.add_argument("--write-card", action="store_true", help="with --evaluate: its model card with the band figures")
     pre.add_argument(
         "--weights",
         help="checkpoint to write (training; default runs/pretrain-<time>/landmark.pt) "

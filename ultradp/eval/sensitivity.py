@@ -28,7 +28,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ultradp.eval.harness import REFERENCE, summarise  # noqa: E402
-from ultradp.sim.subject import Subject, accepted_range  # noqa: E402
+from ultradp.sim.subject import Subject, band_edges, band_of  # noqa: E402
 
 FIELDS = (
     "cca_depth_m",
@@ -48,17 +48,6 @@ MIN_BAND_TRIALS = 10
 JUDGED = "ultradp"
 
 
-def band_edges(field: str) -> np.ndarray:
-    """The edges of ``field``'s bands: its accepted range in :data:`BANDS_PER_FIELD` equal parts."""
-    low, high = accepted_range(field)
-    return np.linspace(low, high, BANDS_PER_FIELD + 1)
-
-
-def band_of(value: float, edges: np.ndarray) -> int:
-    """The band holding ``value`` (the top edge belongs to the last band)."""
-    return int(np.clip(np.searchsorted(edges, value, side="right") - 1, 0, len(edges) - 2))
-
-
 def sensitivity(trials: list[dict], subjects: dict[str, Subject]) -> dict:
     """Per field and band, each policy's summary over the trials of the band's subjects; the
     overall summary; the goal's verdict per band. ``subjects``: by id, every trial's subject."""
@@ -68,7 +57,7 @@ def sensitivity(trials: list[dict], subjects: dict[str, Subject]) -> dict:
     overall = summarise(trials)["policies"]
     fields = {}
     for field in FIELDS:
-        edges = band_edges(field)
+        edges = band_edges(field, BANDS_PER_FIELD)
         bands = [[] for _ in range(BANDS_PER_FIELD)]
         for t in trials:
             bands[band_of(getattr(subjects[t["subject"]], field), edges)].append(t)

@@ -188,6 +188,18 @@ def accepted_range(field: str) -> tuple[float, float]:
     return next(m.ge for m in metadata if hasattr(m, "ge")), next(m.le for m in metadata if hasattr(m, "le"))
 
 
+def band_edges(field: str, bands: int = 4) -> np.ndarray:
+    """The edges of ``field``'s bands: its accepted range cut into ``bands`` equal parts (the
+    sensitivity maps' and the landmark network's per-band figures; artery depth: 5 mm, BMI: 6)."""
+    low, high = accepted_range(field)
+    return np.linspace(low, high, bands + 1)
+
+
+def band_of(value: float, edges: np.ndarray) -> int:
+    """The band holding ``value`` (the top edge belongs to the last band)."""
+    return int(np.clip(np.searchsorted(edges, value, side="right") - 1, 0, len(edges) - 2))
+
+
 def subject_names() -> list[str]:
     """Names of the subjects shipped with the package."""
     return sorted(path.stem for path in SUBJECTS_DIR.glob("*.json"))

@@ -60,6 +60,8 @@ from ultradp.models.landmark import (
     stored_precision,
 )
 from ultradp.robot_description import TOOL
+from ultradp.sim.population import load_population
+from ultradp.sim.subject import band_edges, band_of
 from ultradp.train.landmark_frames import FrameMix, FrameSet, frame_set_key, generate_frames, open_frames
 
 FRAMES_DIR = Path("data/landmark")
@@ -107,6 +109,9 @@ class PretrainConfig(StrictModel):
     eval_bifurcation_frames: FrameSetConfig = FrameSetConfig(
         population="unseen", subjects=40, per_subject=25, seed=6, mix="bifurcation"
     )
+    # Measured band by band (never trained or chosen on): the whole accepted range of each
+    # field of BAND_FIELDS, from the stratified population.
+    band_frames: FrameSetConfig = FrameSetConfig(population="stratified", subjects=240, per_subject=10, seed=7)
     bifurcation_epochs: Annotated[int, bounded(1, 1000, "epochs", "passes over the cached feature maps")] = 60
     bifurcation_lr: Annotated[float, bounded(1e-6, 1.0, "", "peak learning rate of the bifurcation heads")] = 1e-3
     offset_weight: Annotated[float, bounded(0.0, 100.0, "", "weight of the offset loss (mm / 5)")] = 1.0
@@ -371,6 +376,71 @@ def evaluate(net: LandmarkNet, data: dict[str, np.ndarray], near: dict[str, np.n
     return metrics
 
 
+BAND_FIELDS = ("cca_depth_m", "bmi")
+BAND_PRESENCE_GOAL = 0.95  # presence accuracy in every band
+BAND_COLUMN_GOAL_PX = 3.0  # and column MAE
+
+
+def evaluate_bands(net: LandmarkNet, data: dict[str, np.ndarray], frames: FrameSetConfig) -> dict:
+    """Presence accuracy and column MAE (px) per band of each field of :data:`BAND_FIELDS`
+    (``ultradp.sim.subject.band_edges``), over ``data``, the frames of ``frames``; each band's
+    goal (:data:`BAND_PRESENCE_GOAL`, :data:`BAND_COLUMN_GOAL_PX`) and whether every band holds it."""
+    population = load_population(frames.population)
+    subjects = [population.sample(frames.first + i) for i in range(frames.subjects)]
+    predicted = predict(net, data["image"])
+    present = data["present"].astype(bool)
+    correct = (predicted["probability"] >= 0.5) == present
+    error = np.abs(predicted["column"] - data["column"])
+    bands: dict = {}
+    for field in BAND_FIELDS:
+        edges = band_edges(field)
+        band = np.array([band_of(getattr(subjects[i], field), edges) for i in data["subject"]])
+        bands[field] = []
+        for b in range(len(edges) - 1):
+            chosen = band == b
+            shown = chosen & present
+            accuracy = float(correct[chosen].mean()) if chosen.any() else float("nan")
+            mae = float(error[shown].mean()) if shown.any() else float("nan")
+            bands[field].append(
+                {
+                    "low": float(edges[b]),
+                    "high": float(edges[b + 1]),
+                    "subjects": len(np.unique(data["subject"][chosen])),
+                    "frames": int(chosen.sum()),
+                    "present_frames": int(shown.sum()),
+                    "presence_accuracy": accuracy,
+                    "x_mae_px": mae,
+                    "held": bool(accuracy >= BAND_PRESENCE_GOAL and mae <= BAND_COLUMN_GOAL_PX),
+                }
+            )
+    return {
+        "population": frames.population,
+        "fields": bands,
+        "held": all(b["held"] for rows in bands.values() for b in rows),
+    }
+
+
+def bands_section(bands: dict) -> list[str]:
+    """The model card's per-band table."""
+    lines = [
+        f"## By band, on the `{bands['population']}` population (`ultradp pretrain --evaluate`)",
+        "",
+        "The whole accepted range of artery depth (5 mm bands) and BMI (bands of 6), never trained on. "
+        f"Goal in every band: presence accuracy ≥ {BAND_PRESENCE_GOAL:.0%}, column MAE ≤ {BAND_COLUMN_GOAL_PX:g} px.",
+        "",
+        "| field | band | subjects | frames (CCA shown) | presence accuracy | column MAE | goal |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for field, rows in bands["fields"].items():
+        for b in rows:
+            lines.append(
+                f"| {field} | {b['low']:.4g}–{b['high']:.4g} | {b['subjects']} | {b['frames']} "
+                f"({b['present_frames']}) | {b['presence_accuracy']:.2%} | {b['x_mae_px']:.2f} px | "
+                f"{'held' if b['held'] else '**missed**'} |"
+            )
+    return [*lines, ""]
+
+
 def git_commit() -> str | None:
     try:
         out = subprocess.run(
@@ -438,25 +508,35 @@ def pretrain(config: PretrainConfig, weights: Path, workers: int = 2, overwrite:
     metrics = evaluate(
         net, load_frames(config.eval_frames, size, workers), load_frames(config.eval_bifurcation_frames, size, workers)
     )
+    bands = evaluate_bands(net, load_frames(config.band_frames, size, workers), config.band_frames)
     metadata = {
         "config": config.model_dump(),
         **provenance(net),
         **record,
         "unseen_metrics": metrics,
+        "unseen_bands": bands,
     }
     save_checkpoint(net, weights, metadata)
     write_model_card(weights, metadata)
     return metrics
 
 
-def evaluate_checkpoint(weights: Path, config: PretrainConfig | None = None, workers: int = 2) -> dict:
-    """Metrics of a checkpoint on the unseen frames of its own recipe (or of ``config``)."""
+def evaluate_checkpoint(
+    weights: Path, config: PretrainConfig | None = None, workers: int = 2, write_card: bool = False
+) -> dict:
+    """Metrics of a checkpoint on the unseen frames of its own recipe (or of ``config``), and
+    per band (``bands``); ``write_card``: its model card rewritten with these band figures (the
+    checkpoint itself is left as it is)."""
     net, metadata = load_checkpoint(weights)
     config = config or PretrainConfig.from_dict(metadata["config"])
     size = net.config.image_width_px
-    return evaluate(
+    metrics = evaluate(
         net, load_frames(config.eval_frames, size, workers), load_frames(config.eval_bifurcation_frames, size, workers)
     )
+    bands = evaluate_bands(net, load_frames(config.band_frames, size, workers), config.band_frames)
+    if write_card:
+        write_model_card(weights, {**metadata, "unseen_bands": bands})
+    return {**metrics, "bands": bands}
 
 
 def write_model_card(weights: Path, m: dict) -> Path:
@@ -544,6 +624,7 @@ def write_model_card(weights: Path, m: dict) -> Path:
         f"| offset MAE (clipped to ±15 mm) | {e['bifurcation_offset_mae_mm']:.2f} mm | "
         f"{e['near_bifurcation_offset_mae_mm']:.2f} mm | |",
         "",
+        *(bands_section(m["unseen_bands"]) if "unseen_bands" in m else []),
         "## Limits",
         '- "Present" has sharp edges by definition: the CCA centre inside the image, at most 10 mm past the '
         "bifurcation, its element coupling ≥ 0.5. The errors seen on validation frames sit at those edges: one "
