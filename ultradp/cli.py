@@ -595,6 +595,14 @@ def _trial_arguments(parser: argparse.ArgumentParser, trials: int) -> None:
     parser.add_argument("--workers", type=int, default=2, help="worker processes")
 
 
+def _subject_arguments(parser: argparse.ArgumentParser, default: str) -> None:
+    """Which subjects (``eval``, ``sensitivity``): a named set or a population document, the first N."""
+    sets = "train, paper, validation, unseen, shifted, combined, stratified"
+    parser.add_argument("--subjects", default=default, help=f"subject set: {sets}")
+    parser.add_argument("--population", help="a population document instead of a named set")
+    parser.add_argument("--count", type=int, help="the first N subjects of the set or population")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="ultradp", description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest="command", required=True)
@@ -666,13 +674,7 @@ def main(argv: list[str] | None = None) -> int:
     tr.set_defaults(run=_train)
     ev = commands.add_parser("eval", help="policies closed-loop on a subject set, paired and judged")
     ev.add_argument("--policy", action="append", help="registered policy (repeat for several; default ultradp)")
-    ev.add_argument(
-        "--subjects",
-        default="paper",
-        help="subject set: train, paper, validation, unseen, shifted, combined, stratified",
-    )
-    ev.add_argument("--population", help="a population document instead of a named set")
-    ev.add_argument("--count", type=int, help="the first N subjects of the set or population")
+    _subject_arguments(ev, "paper")
     _trial_arguments(ev, trials=5)
     ev.add_argument("--out", help="folder for trials.jsonl and summary.json (default runs/eval-<set>[-blind])")
     ev.add_argument(
@@ -687,9 +689,7 @@ def main(argv: list[str] | None = None) -> int:
         "sensitivity", help="an evaluation's success, failures and detection band by band of each subject field"
     )
     se.add_argument("folder", metavar="RUN", help="an `ultradp eval` output folder (its trials.jsonl)")
-    se.add_argument("--subjects", default="stratified", help="the subject set the run evaluated")
-    se.add_argument("--population", help="the population document the run evaluated instead")
-    se.add_argument("--count", type=int, help="the first N subjects, as the run was given")
+    _subject_arguments(se, "stratified")  # as the run was given
     se.add_argument("--out", help="folder for sensitivity.{json,md,png} (default: the run's)")
     se.set_defaults(run=_sensitivity)
     ol = commands.add_parser("open-loop", help="recorded demonstrations fed to a policy (paper Table I)")
