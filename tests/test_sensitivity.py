@@ -102,3 +102,19 @@ def test_the_bands_add_up_to_the_overall_figures_and_the_goal_is_judged_per_band
     assert "**missed**" in (run / "sensitivity.md").read_text()
     with pytest.raises(KeyError, match="no subject document"):
         sensitivity(trials, {s.id: s for s in subjects[1:]})
+
+
+def test_the_command_writes_the_maps_and_names_what_is_missing(tmp_path, capsys):
+    from ultradp.cli import main
+
+    subjects = load_population("stratified").subjects()[:12]
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "trials.jsonl").write_text("".join(json.dumps(_trial("ultradp", s.id, True)) + "\n" for s in subjects))
+    assert main(["sensitivity", str(run), "--count", "12", "--out", str(tmp_path / "maps")]) == 0
+    printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert printed["policies"] == ["ultradp"] and (tmp_path / "maps" / "sensitivity.md").is_file()
+    assert main(["sensitivity", str(run), "--count", "5"]) == 2  # the run's subjects 6-12 are not among 5
+    assert "no subject document for stratified-0006" in capsys.readouterr().err
+    assert main(["sensitivity", str(tmp_path / "nothing")]) == 2
+    assert "no trials" in capsys.readouterr().err
