@@ -25,7 +25,8 @@ Subject sets by name: ``train`` (the 21 named training subjects), ``paper`` (the
 protocol's four unseen subjects), ``validation``, ``unseen``, ``shifted`` (four populations, one
 field moved each), ``combined`` (two populations with several fields near their accepted edges at
 once: heavy, deep and high; slim, shallow and low) and ``stratified`` (240 subjects spread evenly
-over every field's full accepted range), all populations.
+over every field's full accepted range), all populations; ``train-wide`` (63) and
+``validation-wide`` (100), stratified alike, train and choose the wide recipe (docs/policy.md).
 """
 
 from __future__ import annotations
@@ -60,6 +61,8 @@ POPULATION_SETS = {
     "shifted": ("shifted-bmi", "shifted-neck", "shifted-bifurcation", "shifted-angle"),
     "combined": ("combined-heavy", "combined-slim"),
     "stratified": ("stratified",),
+    "train-wide": ("train-wide",),
+    "validation-wide": ("validation-wide",),
 }
 SAMPLED_FIELDS = (
     "age_years",

@@ -184,7 +184,13 @@ def generate_frames(frame_set: FrameSet, out: Path, workers: int = 2, overwrite:
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out} already exists; pass overwrite to replace it")
     population = load_population(frame_set.population)
-    population = population.model_copy(update={"size": max(population.size, frame_set.first + frame_set.subjects)})
+    wanted = frame_set.first + frame_set.subjects
+    if wanted > population.size and any(d.dist == "stratified" for d in population.fields.values()):
+        raise ValueError(  # its strata are cut for its size: more subjects would be other subjects
+            f"population {population.name} is stratified over {population.size} subjects; a frame set of "
+            f"subjects {frame_set.first}–{wanted - 1} needs more"
+        )
+    population = population.model_copy(update={"size": max(population.size, wanted)})
     subjects = [population.sample(frame_set.first + i) for i in range(frame_set.subjects)]
     jobs = [
         (s.model_dump(), frame_set.per_subject, frame_set.seed * 100_000 + i, frame_set.size_px, frame_set.mix)
