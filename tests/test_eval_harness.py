@@ -211,6 +211,48 @@ def test_a_resumed_evaluation_runs_only_what_is_missing_and_never_duplicates_a_r
     shutil.rmtree(out / "references")  # nothing left to run: no reference is made, nothing rewritten
     evaluate(["scripted"], subjects, 1, seed=0, out=out, workers=2, keep_first=True)
     assert not any((out / "references").iterdir()) and (out / "trials.jsonl").stat().st_mtime_ns == stamp
+    # A record another version of the policy made (here: other settings) is run again and replaced.
+    records = [json.loads(r) for r in (out / "trials.jsonl").read_text().splitlines()]
+    changed = [{**r, "settings": {"hold_n": 3.0}} if r["policy"] == "scripted" else r for r in records]
+    (out / "trials.jsonl").write_text("".join(json.dumps(r) + "\n" for r in changed))
+    evaluate(["scripted"], subjects, 1, seed=0, out=out, workers=2, keep_first=True)
+    rerun = [json.loads(r) for r in (out / "trials.jsonl").read_text().splitlines()]
+    assert sorted(r["policy"] for r in rerun) == ["expert", "scripted"]
+    assert all(r["settings"] is None for r in rerun) and rerun != changed
+
+
+def test_a_record_not_made_by_the_policy_as_it_is_now_is_run_again():
+    """Issue 28, item 1: a record names its checkpoint, settings and the project's version; one
+    from another checkpoint, other settings or without provenance is stale; one from another
+    version of the project is refused (it cannot be compared with a rerun)."""
+    from ultradp.eval.harness import provenance, stale_records
+    from ultradp.policies.registry import make_policy
+
+    specs = ("bc", "bc:kappa=0.5", "vs", "expert")
+    current = {spec: provenance(make_policy(spec)) for spec in specs}
+    assert len(current["bc"]["checkpoint_sha256"]) == 64 and current["bc"]["settings"]["kappa"] != 0.5
+    assert current["bc:kappa=0.5"]["settings"]["kappa"] == 0.5 and current["vs"]["checkpoint_sha256"]
+    assert current["expert"] == {"checkpoint_sha256": None, "settings": None, "ultradp": current["bc"]["ultradp"]}
+
+    def record(spec, subject, **changes):
+        return {"policy": spec, "subject": subject, "seed": 0, **current[spec], **changes}
+
+    done = [
+        record("bc", "a"),
+        record("bc", "b", checkpoint_sha256="0" * 64),
+        record("bc", "c", settings={**current["bc"]["settings"], "kappa": 0.5}),
+        {"policy": "vs", "subject": "d", "seed": 0},  # written before records carried their provenance
+        record("expert", "e"),
+        record("bc:kappa=0.5", "f"),
+    ]
+    stale = stale_records(done, current)
+    assert set(stale) == {("bc", "b", 0), ("bc", "c", 0), ("vs", "d", 0)}, stale
+    assert stale[("bc", "b", 0)].startswith("checkpoint 000000000000 → ")
+    assert stale[("bc", "c", 0)] == "settings changed (kappa)"
+    assert stale[("vs", "d", 0)] == "recorded without its provenance"
+    assert stale_records(done, {"expert": current["expert"]}) == {}  # only the policies being run are judged
+    with pytest.raises(ValueError, match="made by ultradp 0.0.1, this is"):
+        stale_records([record("expert", "g", ultradp="0.0.1")], current)
 
 
 def test_a_run_folder_holds_the_trials_of_one_start(tmp_path):
@@ -225,3 +267,13 @@ def test_a_run_folder_holds_the_trials_of_one_start(tmp_path):
     assert records.read_text() == before
     with pytest.raises(ValueError, match="start:\n  - mode"):
         evaluate(["expert"], [], 1, 0, tmp_path / "other", workers=1, start="somewhere")
+    older = tmp_path / "older"
+    older.mkdir()
+    (older / "trials.jsonl").write_text(
+        json.dumps({"policy": "expert", "subject": "unseen-f1", "seed": 0, "start": "placed", "ultradp": "0.0.1"})
+        + "\n"
+    )
+    before = (older / "trials.jsonl").read_text()
+    with pytest.raises(ValueError, match="made by ultradp 0.0.1"):
+        evaluate(["expert"], [], 1, 0, older, workers=1, start="placed")
+    assert (older / "trials.jsonl").read_text() == before  # refused, nothing lost

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import logging
 import math
 import multiprocessing
 import os
@@ -44,6 +45,7 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import binomtest, wilcoxon
 
+import ultradp
 from ultradp.data.episode import Episode
 from ultradp.eval import metrics
 from ultradp.models.landmark import LandmarkDetector
@@ -56,6 +58,7 @@ from ultradp.task import Verdict, episode_truth
 
 # The landmark network's import above loads torch when a worker starts, before any EGL context
 # exists: torchvision imported after MuJoCo has rendered segfaults.
+log = logging.getLogger("ultradp.eval")
 REFERENCE = "expert"
 # The simulator's force-rate floor: the scripted sweep holds a constant 2.5 N request through the
 # controller over the same subjects and seeds (docs/evaluation.md).
@@ -161,9 +164,47 @@ def run_trial(job: dict) -> dict:
         "safety_events": sum(e["response"] in ("hold", "retract") for e in summary["safety_events"]),
         "touched": sorted(touched),  # body parts a robot link touched (robot_contact events)
         "inherited_settings": list(policy.inherited_settings),  # not chosen for its weights
-        **({"checkpoint_sha256": policy.checkpoint_hash} if policy.checkpoint_hash else {}),
+        **provenance(policy),
         **({"corrections": len(corrections)} if corrections is not None else {}),  # the expert's (docs/expert.md)
     }
+
+
+def provenance(policy) -> dict:
+    """What a trial's record says made it, beside its spec (``policy``) and ``start``: the
+    checkpoint's sha256 (VS: its parameters file's), the settings it acted with, and the
+    project's version (``ultradp``). A resumed evaluation reruns a record whose checkpoint or
+    settings differ from the policy's now (:func:`stale_records`)."""
+    return {
+        "checkpoint_sha256": policy.checkpoint_hash,
+        "settings": policy.settings(),
+        "ultradp": ultradp.__version__,
+    }
+
+
+def stale_records(done: list[dict], current: dict[str, dict]) -> dict[tuple, str]:
+    """The records (by ``(policy, subject, seed)``) of the policies in ``current`` (spec →
+    :func:`provenance`) that no longer describe them, each with the reason; ``ValueError`` for a
+    record of another version of the project, which a rerun here could not be compared with."""
+    stale = {}
+    for r in done:
+        now = current.get(r["policy"])
+        if now is None:
+            continue
+        if r.get("ultradp") not in (None, now["ultradp"]):
+            raise ValueError(
+                f"a record of {r['policy']} on {r['subject']} was made by ultradp {r['ultradp']}, this is "
+                f"{now['ultradp']}: its trials cannot be resumed here; choose another --out"
+            )
+        key = (r["policy"], r["subject"], r["seed"])
+        if "ultradp" not in r or "settings" not in r:
+            stale[key] = "recorded without its provenance"
+        elif r.get("checkpoint_sha256") != now["checkpoint_sha256"]:
+            stale[key] = f"checkpoint {str(r.get('checkpoint_sha256'))[:12]} → {str(now['checkpoint_sha256'])[:12]}"
+        elif r["settings"] != now["settings"]:
+            changed = sorted(k for k in {*(r["settings"] or {}), *(now["settings"] or {})}
+                             if (r["settings"] or {}).get(k) != (now["settings"] or {}).get(k))  # fmt: skip
+            stale[key] = f"settings changed ({', '.join(changed)})"
+    return stale
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -271,8 +312,11 @@ def evaluate(
     ``<out>/episodes/`` (for figures). A folder holds the trials of one start: records of the
     other (those without a start were blind) are refused, not mixed."""
     StartPlacement.from_dict({"mode": start}, source="the evaluation's start")  # a valid start before any work
-    for name in policies:  # fail before any work on an unknown name or a missing checkpoint
-        make_policy(name)
+    current = {}
+    for name in [REFERENCE, *policies]:  # fail before any work on an unknown name or a missing checkpoint
+        policy = make_policy(name)
+        current[name] = provenance(policy)
+        policy.close()
     out.mkdir(parents=True, exist_ok=True)
     (out / "references").mkdir(exist_ok=True)
     threads = max(1, (os.cpu_count() or 1) // workers)
@@ -290,8 +334,15 @@ def evaluate(
         safe = re.sub(r"[^A-Za-z0-9_.=-]", "_", name)  # a spec may carry settings or be a checkpoint's path
         return out / "episodes" / f"{safe}-{subject.id}-{trial_seed}.zarr" if keep_first and i == 0 and j == 0 else None
 
-    # A trial is on record unless its kept episode went missing (a run resumed from its records alone).
-    have = {(r["policy"], r["subject"], r["seed"]) for r in done}
+    # A trial is on record unless it no longer describes its policy (another checkpoint or other
+    # settings: run again, and its record replaced) or its kept episode went missing (a run
+    # resumed from its records alone).
+    stale = stale_records(done, current)
+    for reason in sorted(set(stale.values())):
+        which = sorted({k[0] for k, v in stale.items() if v == reason})
+        count = sum(v == reason for v in stale.values())
+        log.warning("%s: %d trial(s) of %s to run again: %s", records, count, ", ".join(which), reason)
+    have = {(r["policy"], r["subject"], r["seed"]) for r in done} - set(stale)
     for name in policies:
         for p in pairs:
             episode = kept(name, *p)

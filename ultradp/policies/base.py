@@ -69,6 +69,11 @@ class Policy(ABC):
         """What it reports of a finished scan, kept with the recording; None: nothing."""
         return None
 
+    def settings(self) -> dict[str, Any] | None:
+        """The settings it acts with (plain JSON: a learned policy's inference settings, VS's
+        parameters and gains), kept with every evaluation record; None: it has none."""
+        return None
+
     def close(self) -> None:
         """Release what it holds (a process, a file); the default holds nothing."""
         return None
@@ -108,6 +113,9 @@ class PolicyWrapper(Policy):
 
     def recorded_config(self) -> dict[str, Any] | None:
         return self.inner.recorded_config()
+
+    def settings(self) -> dict[str, Any] | None:
+        return self.inner.settings()
 
     def diagnostics(self) -> dict[str, Any] | None:
         return self.inner.diagnostics()

@@ -116,6 +116,9 @@ class LearnedPolicy(Policy):
     def recorded_config(self) -> dict[str, Any]:
         return self.config.model_dump(mode="json")
 
+    def settings(self) -> dict[str, Any]:
+        return self.inference.model_dump(mode="json")
+
     def reset(self, seed: int | None) -> None:
         self.generator = torch.Generator().manual_seed(0 if seed is None else int(seed))
         self._features: dict[float, torch.Tensor] = {}

@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from ultradp.control.actions import OBSERVATION_DT_S
+from ultradp.documents import file_sha256
 from ultradp.geometry import matrix_from_rot6d
 from ultradp.models.landmark import LandmarkDetector
 from ultradp.policies.base import Policy, PolicyOutput, constant_chunk
@@ -71,9 +72,14 @@ class VisualServoPolicy(Policy):
         config = VSConfig.from_dict(
             {**document["parameters"], **(overrides or {})}, source=f"visual-servoing parameters of {path.name}"
         )
-        return cls(config, name=name)
+        policy = cls(config, name=name)
+        policy.checkpoint_hash = file_sha256(path)  # its parameters file, as a learned policy's checkpoint
+        return policy
 
     def recorded_config(self) -> dict[str, Any]:
+        return self.config.model_dump(mode="json")
+
+    def settings(self) -> dict[str, Any]:
         return self.config.model_dump(mode="json")
 
     def reset(self, seed: int | None) -> None:
