@@ -50,12 +50,12 @@ from ultradp.data.episode import jsonable
 from ultradp.documents import DocumentError
 from ultradp.policies.registry import PolicyDescription
 from ultradp.sim.subject import Subject
+from ultradp.task import OPERATOR_ENDS
 
 log = logging.getLogger("ultradp.server.manager")
 
 TERMINAL = ("succeeded", "aborted", "failed", "interrupted")
 ACTIVE = ("queued", "running", "retracting")
-ABORTING_REASONS = ("abort_request", "robot_stop", "shutdown")
 READY_TIMEOUT_S = 120.0  # the robot process loads torch, the policies' code and the compiled numerics
 
 
@@ -65,7 +65,7 @@ def terminal_state(end_reason: str) -> str:
     ``failed`` otherwise (a safety response, the time limit, a crash)."""
     if end_reason in ("completed", "policy_stop"):
         return "succeeded"
-    if end_reason in ABORTING_REASONS:
+    if end_reason in OPERATOR_ENDS:
         return "aborted"
     return "failed"
 

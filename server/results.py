@@ -11,13 +11,15 @@ from sqlalchemy import select
 from server.db import Database, ScanRow
 from server.manager import TERMINAL
 from server.stats import describe
+from ultradp.task import OPERATOR_ENDS
 
 
 def policy_results(db: Database) -> dict[str, Any]:
     """Per policy, over its finished scans that have a verdict: how many, how many the judge
-    called a success (docs/evaluation.md) and a failure, the success rate, and mean/sd/n of the
-    clear-and-centred fraction, the maximum F_z (N) and the duration (s), over the scans that
-    recorded each (n says how many)."""
+    called a success (docs/evaluation.md) and a failure, how many the operator or the system
+    ended (``aborted``: a clinician's abort, the robot's stop, a shutdown; never a failure), the
+    success rate over the scans not aborted, and mean/sd/n of the clear-and-centred fraction,
+    the maximum F_z (N) and the duration (s), over the scans that recorded each (n says how many)."""
     with db.session() as s:
         rows = s.execute(select(ScanRow.policy, ScanRow.summary).where(ScanRow.state.in_(TERMINAL))).all()
     by_policy: dict[str, list[dict[str, Any]]] = {}
@@ -28,16 +30,27 @@ def policy_results(db: Database) -> dict[str, Any]:
     for policy, summaries in sorted(by_policy.items()):
         verdicts = [s["verdict"] for s in summaries]
         successes = sum(bool(v["success"]) for v in verdicts)
+        aborted = sum(aborted_verdict(s) for s in summaries)
+        judged = len(summaries) - aborted
         out[policy] = {
             "scans": len(summaries),
             "successes": successes,
-            "failures": sum(bool(v["failure"]) for v in verdicts),
-            "success_rate": successes / len(summaries),
+            "failures": sum(
+                bool(v["failure"]) and not aborted_verdict(s) for s, v in zip(summaries, verdicts, strict=True)
+            ),
+            "aborted": aborted,
+            "success_rate": successes / judged if judged else None,
             "clear_and_centred_fraction": describe(_numbers(v.get("clear_and_centred_fraction") for v in verdicts)),
             "max_fz_n": describe(_numbers(s.get("max_fz_n") for s in summaries)),
             "duration_s": describe(_numbers(s.get("duration_s") for s in summaries)),
         }
     return {"source": "the judge's verdicts of this console's finished scans (docs/evaluation.md)", "policies": out}
+
+
+def aborted_verdict(summary: dict[str, Any]) -> bool:
+    """Whether the operator or the system ended the scan (``ultradp.task.OPERATOR_ENDS``); a
+    verdict recorded before verdicts said so is read from its end reason."""
+    return bool(summary["verdict"].get("aborted", summary.get("end_reason") in OPERATOR_ENDS))
 
 
 def _numbers(values) -> list[float]:

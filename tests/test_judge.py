@@ -56,6 +56,41 @@ def test_a_safety_abort():
     assert not v.success and v.failure == "safety abort" and v.safety_limit_hit
 
 
+@pytest.mark.parametrize("reason", ["abort_request", "robot_stop", "shutdown"])
+def test_a_scan_the_operator_ended_is_aborted_never_a_failure(reason):
+    """Issue 28, item 4: a clinician's abort (or the robot's stop, a shutdown) is its own category:
+    not a success, not a failure, not a safety limit, even as clear and centred as can be."""
+    events = [{"t": 12.0, "kind": "abort", "response": "retract", "values": {"reason": reason}}]
+    v = _verdict(*_truth(), end_reason=reason, events=events, stop=120)
+    assert v.aborted and not v.success and v.failure is None and not v.safety_limit_hit
+    assert v.clear_and_centred_fraction == 1.0  # still measured
+    early = _verdict(*_truth(contact_from=200), end_reason=reason, events=events, stop=120)  # before contact
+    assert early.aborted and early.failure is None
+    limit = [{"t": 11.0, "kind": "force_limit", "response": "retract", "values": {}}, *events]
+    assert _verdict(*_truth(), end_reason=reason, events=limit, stop=120).safety_limit_hit  # a limit hit first
+    assert not _verdict(*_truth()).aborted
+
+
+def test_aborted_trials_count_apart_from_the_success_rate_and_the_pairs():
+    from ultradp.eval.harness import summarise
+
+    def trial(policy, subject, success, aborted=False):
+        failure = None if success or aborted else "drifted off the artery"
+        return {"policy": policy, "subject": subject, "seed": 0, "success": success, "failure": failure,
+                "aborted": aborted, "max_fz_n": 4.0, "stop_offset_m": 0.0, "end_reason": "policy_stop",
+                "safety_events": 0}  # fmt: skip
+
+    trials = [trial("a", "s1", True), trial("a", "s2", False, aborted=True), trial("a", "s3", False)]
+    trials += [trial("b", "s1", False), trial("b", "s2", True), trial("b", "s3", False)]
+    summary = summarise(trials)
+    a = summary["policies"]["a"]
+    assert a["n_trials"] == 3 and a["n_judged"] == 2 and a["success_rate"] == 0.5
+    assert a["outcomes"] == {"success": 1, "aborted": 1, "drifted off the artery": 1}
+    assert a["failure_types"] == {"drifted off the artery": 1}
+    assert summary["paired"]["a vs b"]["pairs"] == 2  # s2 left out: a's trial there was aborted
+    assert summary["paired"]["a vs b"]["only_first_succeeds"] == 1
+
+
 def test_a_clamp_is_not_a_safety_abort():
     events = [{"t": 3.0, "kind": "force_clamp", "response": "clamp", "values": {}}]
     assert _verdict(*_truth(), events=events).success

@@ -10,7 +10,10 @@ thresholds and one verdict per trial.
 - **Success**: clear and centred for more than 60 % of the scan period, AND the scan stopped on
   its own (``policy_stop``) with the image plane within ±10 mm of the bifurcation along the
   CCA, AND no safety limit was hit.
-- **Failure type** (the first that applies): ``safety abort`` (a safety retract, or an abort),
+- **Aborted**, a category of its own and never a failure: the operator or the system ended the
+  scan (:data:`OPERATOR_ENDS`: a clinician's abort, the robot's stop, the server's shutdown), so
+  the policy had no chance to finish it; its fractions are measured, its success not judged.
+- **Failure type** (the first that applies): ``safety abort`` (a safety limit's retract),
   ``no contact`` (never 80 % contact), ``did not stop`` (90 s), ``stopped early`` / ``overshot``
   (the stop more than 10 mm before / past the bifurcation), ``lost contact`` or ``drifted off
   the artery`` (not clear and centred for more than 60 %: whichever of contact and centring
@@ -29,6 +32,7 @@ CENTRED_FRACTION_OF_WIDTH = 0.10
 SUCCESS_FRACTION = 0.6
 STOP_TOLERANCE_M = 0.010
 
+OPERATOR_ENDS = ("abort_request", "robot_stop", "shutdown")  # end reasons that are nobody's failure
 FAILURES = (
     "safety abort",
     "no contact",
@@ -52,6 +56,7 @@ class Verdict:
     clear_and_centred_fraction: float
     stop_offset_m: float  # plane position at the stop − bifurcation, along the CCA
     safety_limit_hit: bool
+    aborted: bool = False  # ended by the operator or the system (OPERATOR_ENDS): neither success nor failure
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -71,17 +76,16 @@ def judge(
     in_image = np.asarray(truth["cca_in_image"], dtype=bool)
     column = np.asarray(truth["cca_column"], dtype=float)
     offset = np.asarray(truth["bifurcation_offset_m"], dtype=float)
-    safety_hit = (
-        end_reason.startswith("safety:")
-        or end_reason == "abort_request"
-        or any(e.get("response") == "retract" for e in safety_events)
-    )
+    aborted = end_reason in OPERATOR_ENDS
+    safety_hit = end_reason.startswith("safety:") or any(
+        e.get("response") == "retract" and e.get("kind") != "abort" for e in safety_events
+    )  # an abort's own retract is not a safety limit's
     touching = np.nonzero(contact >= CONTACT_CLEAR)[0]
     start = int(touching[0]) if len(touching) else None
     stop = int(min(max(stop_index, 0), len(t) - 1))
     if start is None or start > stop:
-        failure = "safety abort" if safety_hit else "no contact"
-        return Verdict(False, failure, start, stop, 0.0, 0.0, 0.0, 0.0, float(offset[stop]), safety_hit)
+        failure = None if aborted else "safety abort" if safety_hit else "no contact"
+        return Verdict(False, failure, start, stop, 0.0, 0.0, 0.0, 0.0, float(offset[stop]), safety_hit, aborted)
     period = slice(start, stop + 1)
     good_contact = contact[period] >= CONTACT_CLEAR
     centre = (width_px - 1) / 2
@@ -93,9 +97,9 @@ def judge(
     fraction = float(both.mean())
     stop_offset = float(offset[stop])
     stopped_well = end_reason == "policy_stop" and abs(stop_offset) <= STOP_TOLERANCE_M
-    success = fraction > SUCCESS_FRACTION and stopped_well and not safety_hit
+    success = fraction > SUCCESS_FRACTION and stopped_well and not safety_hit and not aborted
     failure = None
-    if not success:
+    if not success and not aborted:
         if safety_hit:
             failure = "safety abort"
         elif end_reason == "did_not_stop":
@@ -119,6 +123,7 @@ def judge(
         clear_and_centred_fraction=fraction,
         stop_offset_m=stop_offset,
         safety_limit_hit=safety_hit,
+        aborted=aborted,
     )
 
 

@@ -230,18 +230,21 @@ def summarise(trials: list[dict]) -> dict:
     summary = {}
     for name, keyed in by_policy.items():
         rows = list(keyed.values())
-        wins = sum(r["success"] for r in rows)
+        judged = [r for r in rows if not r.get("aborted")]  # an aborted trial is nobody's failure (ultradp.task)
+        wins = sum(r["success"] for r in judged)
         outcomes: dict[str, int] = {}
         for r in rows:
-            outcomes[r["failure"] or "success"] = outcomes.get(r["failure"] or "success", 0) + 1
+            outcome = "aborted" if r.get("aborted") else r["failure"] or "success"
+            outcomes[outcome] = outcomes.get(outcome, 0) + 1
         successes = [r["max_fz_n"] for r in rows if r["success"]]
         own_stops = np.array([r["stop_offset_m"] for r in rows if r.get("end_reason") == "policy_stop"]) * 1e3
         summary[name] = {
             "n_trials": len(rows),
-            "success_rate": wins / len(rows),
-            "ci95": wilson_interval(wins, len(rows)),
+            "n_judged": len(judged),  # the trials not aborted: success and its interval are over these
+            "success_rate": wins / len(judged) if judged else None,
+            "ci95": wilson_interval(wins, len(judged)),
             "outcomes": outcomes,
-            "failure_types": {k: v for k, v in outcomes.items() if k != "success"},
+            "failure_types": {k: v for k, v in outcomes.items() if k not in ("success", "aborted")},
             "clear_and_centred": _mean(rows, "clear_and_centred_fraction"),
             "landmark_distance_px": _mean(rows, "landmark_distance_px"),
             "landmark_distance_mm": _mean(rows, "landmark_distance_mm"),
@@ -263,7 +266,11 @@ def summarise(trials: list[dict]) -> dict:
         }
     paired = {}
     for a, b in itertools.combinations(sorted(by_policy), 2):
-        common = sorted(set(by_policy[a]) & set(by_policy[b]))
+        common = [  # the pairs both judged (neither aborted)
+            k
+            for k in sorted(set(by_policy[a]) & set(by_policy[b]))
+            if not (by_policy[a][k].get("aborted") or by_policy[b][k].get("aborted"))
+        ]
         ra, rb = [by_policy[a][k] for k in common], [by_policy[b][k] for k in common]
         only_a = sum(x["success"] and not y["success"] for x, y in zip(ra, rb, strict=True))
         only_b = sum(y["success"] and not x["success"] for x, y in zip(ra, rb, strict=True))

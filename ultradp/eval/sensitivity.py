@@ -81,10 +81,11 @@ def _judge(policies: dict, overall: dict) -> dict:
     """One band's verdict: UltraDP's drop from its overall rate and its lead over the demonstrator
     (points), and whether the band holds the goal (None: too few trials, or a policy missing)."""
     judged = policies.get(JUDGED)
-    if judged is None or JUDGED not in overall or judged["n_trials"] < MIN_BAND_TRIALS:
+    if judged is None or overall.get(JUDGED, {}).get("success_rate") is None or judged["n_judged"] < MIN_BAND_TRIALS:
         return {"drop_points": None, "lead_over_expert_points": None, "held": None}
     drop = 100 * (overall[JUDGED]["success_rate"] - judged["success_rate"])
-    lead = 100 * (judged["success_rate"] - policies[REFERENCE]["success_rate"]) if REFERENCE in policies else None
+    expert = policies.get(REFERENCE, {}).get("success_rate")
+    lead = 100 * (judged["success_rate"] - expert) if expert is not None else None
     held = drop <= DROP_POINTS and (lead is None or lead >= -BEHIND_EXPERT_POINTS)
     return {"drop_points": drop, "lead_over_expert_points": lead, "held": held}
 
@@ -96,11 +97,13 @@ def _goal(fields: dict) -> dict:
 
 
 def _rate(summary: dict | None) -> str:
-    if not summary:
+    """Successes of the judged trials (95 % interval), and the aborted ones if any."""
+    if not summary or not summary["n_judged"]:
         return "–"
     lo, hi = summary["ci95"]
-    wins = round(summary["success_rate"] * summary["n_trials"])
-    return f"{wins}/{summary['n_trials']} ({100 * lo:.0f}–{100 * hi:.0f})"
+    wins = round(summary["success_rate"] * summary["n_judged"])
+    aborted = summary["n_trials"] - summary["n_judged"]
+    return f"{wins}/{summary['n_judged']} ({100 * lo:.0f}–{100 * hi:.0f})" + (f", {aborted} aborted" if aborted else "")
 
 
 def markdown(result: dict) -> list[str]:
@@ -148,7 +151,9 @@ def figure(result: dict, path: Path) -> None:
         centres = [(b["low"] + b["high"]) / 2 for b in data["bands"]]
         for offset, name in enumerate(result["policies"]):
             points = [
-                (c, b["policies"][name]) for c, b in zip(centres, data["bands"], strict=True) if name in b["policies"]
+                (c, b["policies"][name])
+                for c, b in zip(centres, data["bands"], strict=True)
+                if b["policies"].get(name, {}).get("success_rate") is not None
             ]
             if not points:
                 continue

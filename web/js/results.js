@@ -30,10 +30,11 @@ export async function showResults() {
   $("results-table").closest("section").hidden = automatic === null; // the rater sees only the ratings
   if (automatic) {
     const policies = Object.entries(automatic.policies);
-    rows($("results-table").tBodies[0], policies.map(([name, r]) => [name, String(r.scans),
-      `${(100 * r.success_rate).toFixed(0)} % (${r.successes}/${r.scans})`, spread(r.clear_and_centred_fraction),
-      spread(r.max_fz_n)]));
-    drawBars($("results-success"), policies.map(([name]) => name), policies.map(([, r]) => r.success_rate),
+    // An aborted scan (the clinician's abort, the robot's stop) is nobody's failure: the rate is over the others.
+    rows($("results-table").tBodies[0], policies.map(([name, r]) => [name, String(r.scans), String(r.aborted),
+      r.success_rate === null ? "–" : `${(100 * r.success_rate).toFixed(0)} % (${r.successes}/${r.scans - r.aborted})`,
+      spread(r.clear_and_centred_fraction), spread(r.max_fz_n)]));
+    drawBars($("results-success"), policies.map(([name]) => name), policies.map(([, r]) => r.success_rate ?? 0),
              { format: (v) => `${(100 * v).toFixed(0)} %` });
   }
   rows($("ratings-table").tBodies[0], Object.entries(ratings.policies).map(([name, d]) => [name, spread(d), String(d.n)]));
