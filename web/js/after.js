@@ -29,7 +29,8 @@ export async function showAfter(scanId) {
 function showSummary(scan) {
   const verdict = scan.verdict;
   $("verdict").textContent = verdict
-    ? `${t("after.verdict")}: ${t(verdict.success ? "after.success" : verdict.failure ? "after.failure" : "after.neither")}`
+    ? `${t("after.verdict")}: ${t(verdict.success ? "after.success" : verdict.aborted ? "after.aborted"
+      : verdict.failure ? "after.failure" : "after.neither")}`
     : "";
   const values = { ...(scan.metrics || {}), state: scan.state, end_reason: scan.end_reason };
   const rows = [];
