@@ -487,6 +487,31 @@ def test_a_checkpoint_path_is_a_policy_spec_and_its_trials_tabulate_along_traini
     assert "A snapshot of the run at epoch 1 of 2" in card and "| 1 ← shipped |" in card
     with pytest.raises(ValueError, match="no trial in"):
         along_training(tmp_path / "e2e-missing", evaluation)
+    # Data scaling: another run's checkpoints validated with the same settings, put beside the
+    # shipped run's own rows in its card (here the same run stands in for the larger one).
+    from ultradp.train.policy import record_data_scaling
+
+    scaling = tmp_path / "scaling"
+    scaling.mkdir()
+    (scaling / "trials.jsonl").write_text(
+        "".join(json.dumps({**t, "policy": f"{t['policy']}:kappa=1.0"}) + "\n" for t in trials)
+        + "".join(json.dumps({**t, "policy": f"{t['policy']}:kappa=2.0", "success": True}) + "\n" for t in trials)
+    )
+    assert [r["success_rate"] for r in along_training(tmp_path / "run", scaling, "kappa=1.0")] == [1 / 3, 2 / 3]
+    target = ship_checkpoint(tmp_path / "run" / "policy.pt", tmp_path / "weights", evaluation=evaluation)
+    with pytest.raises(ValueError, match="no validation along training run as 'kappa=1.0'"):
+        record_data_scaling(target, tmp_path / "run", scaling, "kappa=1.0")  # its own rows ran without settings
+    own = tmp_path / "own"  # the shipped run's validation along training, as kappa=1.0
+    own.mkdir()
+    (own / "trials.jsonl").write_text(
+        "".join(json.dumps({**t, "policy": f"{t['policy']}:kappa=1.0"}) + "\n" for t in trials)
+    )
+    target = ship_checkpoint(tmp_path / "run" / "policy.pt", tmp_path / "weights", evaluation=own)
+    rows = record_data_scaling(target, tmp_path / "run", scaling, "kappa=1.0")  # kappa=2.0's trials left out
+    assert [(r["epoch"], r["success_rate"]) for r in rows] == [(1, 1 / 3), (2, 2 / 3)] * 2
+    assert rows[0]["episodes"] >= 1 and rows[0]["recipe"] == rows[2]["recipe"]
+    card = target.with_suffix(".md").read_text()
+    assert card.split("## Data scaling (closed loop, validation)")[1].count("| 33% (") == 2
 
 
 def test_a_checkpoint_write_killed_midway_leaves_the_old_file_loadable(tiny, tmp_path, monkeypatch):

@@ -525,6 +525,20 @@ def _ship(args: argparse.Namespace) -> int:
     return 0
 
 
+def _data_scaling(args: argparse.Namespace) -> int:
+    from ultradp.policies.registry import checkpoint_path
+    from ultradp.train.policy import record_data_scaling
+
+    try:
+        rows = record_data_scaling(
+            checkpoint_path(args.policy), Path(args.run_dir), Path(args.evaluation), args.settings
+        )
+    except (KeyError, ValueError, FileNotFoundError, StopIteration) as error:
+        raise UsageError(str(error).strip("'\"") or f"no checkpoint in {args.run_dir}") from None
+    print(json.dumps([{k: r[k] for k in ("recipe", "episodes", "epoch", "step", "success_rate")} for r in rows]))
+    return 0
+
+
 def _calibrate_vs(args: argparse.Namespace) -> int:
     from ultradp.data.episode import Episode
     from ultradp.policies.visual_servo import PARAMETERS_PATH, calibrate, write_parameters
@@ -731,6 +745,14 @@ def main(argv: list[str] | None = None) -> int:
     )
     sh.set_defaults(run=_ship)
 
+    ds = commands.add_parser(
+        "data-scaling", help="a shipped policy's card: another recipe's run (more data) validated as it was"
+    )
+    ds.add_argument("policy", help="the shipped learned policy (ultradp)")
+    ds.add_argument("run_dir", metavar="RUN", help="the other recipe's run folder (runs/train-ultradp-630)")
+    ds.add_argument("--evaluation", required=True, help="the evaluation folder of both runs' checkpoints")
+    ds.add_argument("--settings", required=True, help="the settings both were run with (kappa=1.0,stop_frames=4)")
+    ds.set_defaults(run=_data_scaling)
     cv = commands.add_parser("calibrate-vs", help="the visual-servoing baseline's model from training demonstrations")
     cv.add_argument("--episodes", default="data/paper/episodes", help="folder of training subjects' episodes")
     cv.add_argument("--out", help="parameters document to write (default: the shipped vs.json; drops its tuning)")

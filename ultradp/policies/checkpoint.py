@@ -197,13 +197,40 @@ def _along_training_lines(metadata: dict) -> list[str]:
         "|---|---|---|---|---|---|---|---|",
         *[
             f"| {r['epoch']}{' ← shipped' if r['epoch'] == shipped else ''} | {r['step']:,} | {r['val_loss']:.4f} | "
-            f"{r['n_trials']} | {r['success_rate']:.0%} ({r['ci95'][0]:.0%}–{r['ci95'][1]:.0%}) | "
-            + (f"{r['clear_and_centred']:.3f}" if r["clear_and_centred"] is not None else "–")
-            + " | "
-            + (f"{r['stop_offset_sd_mm']:.1f}" if r["stop_offset_sd_mm"] is not None else "–")
-            + " | "
-            + ", ".join(f"{k} {v}" for k, v in sorted(r["outcomes"].items()))
-            + " |"
+            f"{_closed_loop_cells(r)} |"
+            for r in rows
+        ],
+        "",
+    ]
+
+
+def _closed_loop_cells(r: dict) -> str:
+    """A validation row's closed-loop cells: trials, success (95 % CI), clear & centred, stop SD, outcomes."""
+    centred = f"{r['clear_and_centred']:.3f}" if r["clear_and_centred"] is not None else "–"
+    spread = f"{r['stop_offset_sd_mm']:.1f}" if r["stop_offset_sd_mm"] is not None else "–"
+    outcomes = ", ".join(f"{k} {v}" for k, v in sorted(r["outcomes"].items()))
+    ci = f"{r['ci95'][0]:.0%}–{r['ci95'][1]:.0%}"
+    return f"{r['n_trials']} | {r['success_rate']:.0%} ({ci}) | {centred} | {spread} | {outcomes}"
+
+
+def _data_scaling_lines(metadata: dict) -> list[str]:
+    """The model card's data-scaling rows: the same protocol on runs of more data (``ultradp
+    data-scaling``), at (nearly) equal gradient steps."""
+    rows = metadata.get("data_scaling")
+    if not rows:
+        return []
+    return [
+        "## Data scaling (closed loop, validation)",
+        f"- The same {len(rows[0]['subjects'])} validation subjects and protocol as above, each checkpoint run as "
+        f"`{rows[0]['policy'].partition(':')[2]}`; episodes: the dataset's passed demonstrations (training and "
+        "held-out).",
+        "",
+        "| recipe | dataset | episodes | epoch | step | trials | success (95 % CI) | clear & centred "
+        "| stop-offset SD (mm) | outcomes |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+        *[
+            f"| {r['recipe']} | `{r['dataset']}` | {r['episodes']} | {r['epoch']} | {r['step']:,} | "
+            f"{_closed_loop_cells(r)} |"
             for r in rows
         ],
         "",
@@ -318,6 +345,7 @@ def write_policy_card(checkpoint: Path) -> Path:
         *_run_lines(history, m.get("run_history")),
         *([f"- Stopped {m['stopped']}.", ""] if m.get("stopped") else []),
         *_along_training_lines(m),
+        *_data_scaling_lines(m),
         *(_guidance_lines(document) if net["kind"] == "diffusion" else []),
         *_tuning_lines(document),
     ]

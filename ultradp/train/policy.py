@@ -55,6 +55,7 @@ from ultradp.models.policy_net import PolicyNet, ddpm_scheduler
 from ultradp.models.recipe import TrainConfig
 from ultradp.models.wrist import WRIST_WEIGHTS, load_wrist_trunk
 from ultradp.policies.checkpoint import (
+    amend_policy_checkpoint,
     build_net,
     export_policy,
     inherit_inference,
@@ -370,17 +371,22 @@ def _export(
     return path
 
 
-def along_training(run_dir: Path, evaluation: Path) -> list[dict]:
+def along_training(run_dir: Path, evaluation: Path, settings: str | None = None) -> list[dict]:
     """The closed-loop figures of a run's checkpoints (``policy-e<epoch>.pt`` and ``policy.pt``)
     in an evaluation folder (``ultradp eval --policy runs/…/policy-e025.pt …``), by epoch; a
-    trial counts for a checkpoint when it names the checkpoint's sha256."""
+    trial counts for a checkpoint when it names the checkpoint's sha256 (and, with ``settings``,
+    when its spec's settings are those: ``kappa=1.0,stop_frames=4``)."""
     from ultradp.eval.harness import summarise
 
     trials = [json.loads(line) for line in (evaluation / "trials.jsonl").read_text().splitlines() if line]
     rows = []
     for checkpoint in sorted(run_dir.glob("policy*.pt")):
         digest = file_sha256(checkpoint)
-        mine = [t for t in trials if t.get("checkpoint_sha256") == digest]
+        mine = [
+            t
+            for t in trials
+            if t.get("checkpoint_sha256") == digest and (settings is None or t["policy"].partition(":")[2] == settings)
+        ]
         if not mine:
             continue
         figures = next(iter(summarise(mine)["policies"].values()))
@@ -425,6 +431,32 @@ def ship_checkpoint(
     target = write_checkpoint(weights_dir / f"{document['config']['name']}.pt", document)
     write_policy_card(target)
     return target
+
+
+def record_data_scaling(shipped: Path, run_dir: Path, evaluation: Path, settings: str) -> list[dict]:
+    """Put into the shipped checkpoint's card (``metadata.data_scaling``) the validation of
+    another recipe's run (more data, the same protocol: its checkpoints' trials in ``evaluation``
+    run with ``settings``), beside the shipped run's own validation along training at those
+    settings; the rows, the shipped run's first."""
+    document = read_policy_checkpoint(shipped)
+    own = [r for r in document["metadata"].get("along_training", []) if r["policy"].partition(":")[2] == settings]
+    if not own:
+        raise ValueError(f"{shipped.name} has no validation along training run as {settings!r}")
+    other = along_training(run_dir, evaluation, settings)
+    recipe = read_policy_checkpoint(next(run_dir.glob("policy*.pt")))
+
+    def described(rows: list[dict], document: dict) -> list[dict]:
+        m = document["metadata"]
+        data = {
+            "recipe": document["config"]["name"],
+            "dataset": document["config"]["dataset"],
+            "episodes": len(m.get("train_episodes", [])) + len(m.get("validation_episodes", [])),
+        }
+        return [{**data, **r} for r in rows]
+
+    rows = described(own, document) + described(other, recipe)
+    amend_policy_checkpoint(shipped, lambda d: d["metadata"].__setitem__("data_scaling", rows))
+    return rows
 
 
 RUN_LENGTH_FIELDS = ("epochs", "max_minutes")  # a resumed run may be extended; the cosine schedule follows
