@@ -231,7 +231,7 @@ def test_a_record_not_made_by_the_policy_as_it_is_now_is_run_again():
     specs = ("bc", "bc:kappa=0.5", "vs", "expert")
     current = {spec: provenance(make_policy(spec)) for spec in specs}
     assert len(current["bc"]["checkpoint_sha256"]) == 64 and current["bc"]["settings"]["kappa"] != 0.5
-    assert current["bc:kappa=0.5"]["settings"]["kappa"] == 0.5 and current["vs"]["checkpoint_sha256"]
+    assert current["bc:kappa=0.5"]["settings"]["kappa"] == 0.5 and current["vs"]["settings"]["servo_gain"] is not None
     assert current["expert"] == {"checkpoint_sha256": None, "settings": None, "ultradp": current["bc"]["ultradp"]}
 
     def record(spec, subject, **changes):

@@ -83,7 +83,10 @@ def test_a_chunk_later_than_its_lead_is_held_by_the_watchdog_and_skips_what_has_
     assert "watchdog" in kinds
     fz = Episode(tmp_path / "late.zarr")["action/executed"][:, 11]
     ran = set(np.round(fz[np.isfinite(fz)][4:], 3))
-    assert ran and min(ran) >= 1.4  # a chunk that arrived four steps after its request starts at index 4
+    # A chunk that arrived k steps after its request starts at index k: 4 on an idle machine (asked
+    # 3 Δt ahead, it takes 3.5), never under 3 once the stream ran dry (a loaded machine's slower
+    # simulation may see fewer steps pass in the same wall time); index 0–2 never run again.
+    assert ran and min(ran) >= 1.3
 
 
 class TiltOncePresser(Policy):

@@ -171,9 +171,10 @@ def run_trial(job: dict) -> dict:
 
 def provenance(policy) -> dict:
     """What a trial's record says made it, beside its spec (``policy``) and ``start``: the
-    checkpoint's sha256 (VS: its parameters file's), the settings it acted with, and the
-    project's version (``ultradp``). A resumed evaluation reruns a record whose checkpoint or
-    settings differ from the policy's now (:func:`stale_records`)."""
+    checkpoint's sha256 (None without weights), the settings it acted with (VS: its whole model
+    and gains, what its parameters file gives), and the project's version (``ultradp``). A
+    resumed evaluation reruns a record whose checkpoint or settings differ from the policy's now
+    (:func:`stale_records`)."""
     return {
         "checkpoint_sha256": policy.checkpoint_hash,
         "settings": policy.settings(),

@@ -222,15 +222,15 @@ def _data_scaling_lines(metadata: dict) -> list[str]:
     return [
         "## Data scaling (closed loop, validation)",
         f"- The same {len(rows[0]['subjects'])} validation subjects and protocol as above, each checkpoint run as "
-        f"`{rows[0]['policy'].partition(':')[2]}`; episodes: the dataset's passed demonstrations (training and "
-        "held-out).",
+        f"`{rows[0]['policy'].partition(':')[2]}`; scans: the demonstrations generated, of which the judge "
+        "passed the episodes trained on (training and held-out).",
         "",
-        "| recipe | dataset | episodes | epoch | step | trials | success (95 % CI) | clear & centred "
+        "| recipe | dataset | scans (passed) | epoch | step | trials | success (95 % CI) | clear & centred "
         "| stop-offset SD (mm) | outcomes |",
         "|---|---|---|---|---|---|---|---|---|---|",
         *[
-            f"| {r['recipe']} | `{r['dataset']}` | {r['episodes']} | {r['epoch']} | {r['step']:,} | "
-            f"{_closed_loop_cells(r)} |"
+            f"| {r['recipe']} | `{r['dataset']}` | {r.get('scans') or '–'} ({r['episodes']}) | {r['epoch']} | "
+            f"{r['step']:,} | {_closed_loop_cells(r)} |"
             for r in rows
         ],
         "",

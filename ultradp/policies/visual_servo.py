@@ -31,7 +31,6 @@ from typing import Any
 import numpy as np
 
 from ultradp.control.actions import OBSERVATION_DT_S
-from ultradp.documents import file_sha256
 from ultradp.geometry import matrix_from_rot6d
 from ultradp.models.landmark import LandmarkDetector
 from ultradp.policies.base import Policy, PolicyOutput, constant_chunk
@@ -72,14 +71,13 @@ class VisualServoPolicy(Policy):
         config = VSConfig.from_dict(
             {**document["parameters"], **(overrides or {})}, source=f"visual-servoing parameters of {path.name}"
         )
-        policy = cls(config, name=name)
-        policy.checkpoint_hash = file_sha256(path)  # its parameters file, as a learned policy's checkpoint
-        return policy
+        return cls(config, name=name)
 
     def recorded_config(self) -> dict[str, Any]:
         return self.config.model_dump(mode="json")
 
     def settings(self) -> dict[str, Any]:
+        """Its whole model and gains: what its parameters file gives, and the spec's overrides."""
         return self.config.model_dump(mode="json")
 
     def reset(self, seed: int | None) -> None:

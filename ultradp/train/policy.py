@@ -64,6 +64,7 @@ from ultradp.policies.checkpoint import (
     write_policy_card,
 )
 from ultradp.policies.learned import calibrate_guidance
+from ultradp.sim.population import subject_set
 from ultradp.train.pretrain import provenance
 
 CONFIGS_DIR = Path(__file__).parent / "configs"
@@ -433,6 +434,16 @@ def ship_checkpoint(
     return target
 
 
+def _scans_generated(store: Path) -> int | None:
+    """How many demonstrations the dataset's generator ran (its ``dataset.json``), passed or not;
+    None where the dataset is not on this machine."""
+    manifest = store.parent / "dataset.json"
+    if not manifest.is_file():
+        return None
+    generated = json.loads(manifest.read_text())
+    return generated["scans_per_subject"] * len(subject_set(generated["set"]))
+
+
 def record_data_scaling(shipped: Path, run_dir: Path, evaluation: Path, settings: str) -> list[dict]:
     """Put into the shipped checkpoint's card (``metadata.data_scaling``) the validation of
     another recipe's run (more data, the same protocol: its checkpoints' trials in ``evaluation``
@@ -451,6 +462,7 @@ def record_data_scaling(shipped: Path, run_dir: Path, evaluation: Path, settings
             "recipe": document["config"]["name"],
             "dataset": document["config"]["dataset"],
             "episodes": len(m.get("train_episodes", [])) + len(m.get("validation_episodes", [])),
+            "scans": _scans_generated(Path(document["config"]["dataset"])),
         }
         return [{**data, **r} for r in rows]
 
