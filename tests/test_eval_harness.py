@@ -222,9 +222,10 @@ def test_a_resumed_evaluation_runs_only_what_is_missing_and_never_duplicates_a_r
 
 
 def test_a_record_not_made_by_the_policy_as_it_is_now_is_run_again():
-    """Issue 28, item 1: a record names its checkpoint, settings and the project's version; one
-    from another checkpoint, other settings or without provenance is stale; one from another
-    version of the project is refused (it cannot be compared with a rerun)."""
+    """Issue 28, item 1: a record names its checkpoint, settings, the project's version and its
+    subject's document; one from another checkpoint, other settings, another document of its
+    subject (a redrawn population) or without provenance is stale; one from another version of
+    the project is refused (it cannot be compared with a rerun)."""
     from ultradp.eval.harness import provenance, stale_records
     from ultradp.policies.registry import make_policy
 
@@ -234,8 +235,11 @@ def test_a_record_not_made_by_the_policy_as_it_is_now_is_run_again():
     assert current["bc:kappa=0.5"]["settings"]["kappa"] == 0.5 and current["vs"]["settings"]["servo_gain"] is not None
     assert current["expert"] == {"checkpoint_sha256": None, "settings": None, "ultradp": current["bc"]["ultradp"]}
 
+    subjects = {name: name * 64 for name in "abcdefgh"}  # id → the document's sha256 now
+
     def record(spec, subject, **changes):
-        return {"policy": spec, "subject": subject, "seed": 0, **current[spec], **changes}
+        return {"policy": spec, "subject": subject, "seed": 0, **current[spec], "subject_sha256": subjects[subject],
+                **changes}  # fmt: skip
 
     done = [
         record("bc", "a"),
@@ -244,15 +248,17 @@ def test_a_record_not_made_by_the_policy_as_it_is_now_is_run_again():
         {"policy": "vs", "subject": "d", "seed": 0},  # written before records carried their provenance
         record("expert", "e"),
         record("bc:kappa=0.5", "f"),
+        record("expert", "h", subject_sha256="0" * 64),  # scanned on an earlier draw of subject h
     ]
-    stale = stale_records(done, current)
-    assert set(stale) == {("bc", "b", 0), ("bc", "c", 0), ("vs", "d", 0)}, stale
+    stale = stale_records(done, current, subjects)
+    assert set(stale) == {("bc", "b", 0), ("bc", "c", 0), ("vs", "d", 0), ("expert", "h", 0)}, stale
+    assert stale[("expert", "h", 0)] == "the subject's document changed"
     assert stale[("bc", "b", 0)].startswith("checkpoint 000000000000 → ")
     assert stale[("bc", "c", 0)] == "settings changed (kappa)"
     assert stale[("vs", "d", 0)] == "recorded without its provenance"
-    assert stale_records(done, {"expert": current["expert"]}) == {}  # only the policies being run are judged
+    assert stale_records(done[:-1], {"expert": current["expert"]}, subjects) == {}  # only the policies run
     with pytest.raises(ValueError, match="made by ultradp 0.0.1, this is"):
-        stale_records([record("expert", "g", ultradp="0.0.1")], current)
+        stale_records([record("expert", "g", ultradp="0.0.1")], current, subjects)
 
 
 def test_a_run_folder_holds_the_trials_of_one_start(tmp_path):

@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ultradp.sim.anatomy import fat_thickness_m
+from ultradp.sim.anatomy import fat_thickness_m, trachea_gap_m
 from ultradp.sim.population import (
     POPULATIONS_DIR,
     Population,
@@ -112,6 +112,34 @@ def test_stratified_fields_are_placed_where_the_subject_allows_instead_of_reject
     assert max(s.cca_depth_m for s in subjects) > 0.025 and max(abs(s.artery_angle_rad) for s in subjects) > 0.3
 
 
+def test_a_draw_that_runs_the_artery_into_the_trachea_is_drawn_again_and_no_other_changes():
+    """unseen-0075's first draw (a thin neck, a medial artery) would cross the trachea: it is
+    drawn again; every subject whose first draw was possible is that first draw."""
+    population = load_population("unseen")
+    first = population._draw(74, 0)
+    assert trachea_gap_m(Subject.model_construct(**first)) < 0
+    redrawn = population.sample(74)
+    assert redrawn.id == "unseen-0075" and trachea_gap_m(redrawn) >= 0
+    for index in range(8):
+        assert population.sample(index) == Subject.from_dict(population._draw(index, 0))
+
+
+def test_a_stratified_artery_is_turned_or_raised_beside_the_trachea_within_its_strata():
+    """A stratified population of thin necks and deep, medial arteries: every subject valid
+    (the sampler narrows depth and angle), and the steepest medial band still filled."""
+    wide = {"dist": "stratified"}
+    document = _document(
+        neck_circumference_m={**wide, "low": 0.28, "high": 0.34},
+        artery_angle_rad={**wide, "low": -0.35, "high": 0.35},
+        cca_depth_m={**wide, "low": 0.010, "high": 0.03},
+        bifurcation_height_m={**wide, "low": 0.04, "high": 0.11},
+    )
+    document["size"] = 40
+    subjects = Population.from_json(json.dumps(document)).subjects()
+    assert all(trachea_gap_m(s) >= 0 for s in subjects)
+    assert min(s.artery_angle_rad for s in subjects) < -0.25
+
+
 def test_unknown_and_missing_population_fields_are_named():
     document = _document()
     document["fields"]["colour"] = {"dist": "uniform", "low": 0, "high": 1}
@@ -130,6 +158,10 @@ def test_a_subject_with_impossible_anatomy_names_the_field():
     with pytest.raises(SubjectDocumentError, match="outside the neck") as caught:
         Subject.from_dict({**document, "artery_angle_rad": 0.35, "lateral_offset_m": 0.015})
     assert caught.value.problems[0][0] == "artery_angle_rad"
+    with pytest.raises(SubjectDocumentError, match="runs the CCA 3.4 mm into the trachea") as caught:
+        Subject.from_dict({**document, "artery_angle_rad": -0.3, "bifurcation_height_m": 0.1})
+    assert caught.value.problems[0][0] == "artery_angle_rad"
+    assert trachea_gap_m(Subject.from_dict({**document, "artery_angle_rad": 0.25, "bifurcation_height_m": 0.1})) > 0
     with pytest.raises(SubjectDocumentError, match="cca_diameter_m: Input should be a valid number"):
         Subject.from_dict({**document, "cca_diameter_m": "6 mm"})
 

@@ -28,6 +28,7 @@ distance with the Wilcoxon signed-rank test.
 
 from __future__ import annotations
 
+import hashlib
 import itertools
 import json
 import logging
@@ -165,6 +166,7 @@ def run_trial(job: dict) -> dict:
         "touched": sorted(touched),  # body parts a robot link touched (robot_contact events)
         "inherited_settings": list(policy.inherited_settings),  # not chosen for its weights
         **provenance(policy),
+        "subject_sha256": subject_hash(subject),
         **({"corrections": len(corrections)} if corrections is not None else {}),  # the expert's (docs/expert.md)
     }
 
@@ -182,9 +184,16 @@ def provenance(policy) -> dict:
     }
 
 
-def stale_records(done: list[dict], current: dict[str, dict]) -> dict[tuple, str]:
+def subject_hash(subject: Subject) -> str:
+    """The sha256 of a subject's document (its canonical JSON): a record names the anatomy it
+    was scanned on, so a population redrawn since (docs/decisions.md, 65) reruns it."""
+    return hashlib.sha256(subject.model_dump_json().encode()).hexdigest()
+
+
+def stale_records(done: list[dict], current: dict[str, dict], subjects: dict[str, str]) -> dict[tuple, str]:
     """The records (by ``(policy, subject, seed)``) of the policies in ``current`` (spec →
-    :func:`provenance`) that no longer describe them, each with the reason; ``ValueError`` for a
+    :func:`provenance`) that no longer describe them or their subject (``subjects``: id →
+    :func:`subject_hash` of the subjects being run), each with the reason; ``ValueError`` for a
     record of another version of the project, which a rerun here could not be compared with."""
     stale = {}
     for r in done:
@@ -197,8 +206,10 @@ def stale_records(done: list[dict], current: dict[str, dict]) -> dict[tuple, str
                 f"{now['ultradp']}: its trials cannot be resumed here; choose another --out"
             )
         key = (r["policy"], r["subject"], r["seed"])
-        if "ultradp" not in r or "settings" not in r:
+        if "ultradp" not in r or "settings" not in r or "subject_sha256" not in r:
             stale[key] = "recorded without its provenance"
+        elif r["subject"] in subjects and r["subject_sha256"] != subjects[r["subject"]]:
+            stale[key] = "the subject's document changed"
         elif r.get("checkpoint_sha256") != now["checkpoint_sha256"]:
             stale[key] = f"checkpoint {str(r.get('checkpoint_sha256'))[:12]} → {str(now['checkpoint_sha256'])[:12]}"
         elif r["settings"] != now["settings"]:
@@ -345,7 +356,7 @@ def evaluate(
     # A trial is on record unless it no longer describes its policy (another checkpoint or other
     # settings: run again, and its record replaced) or its kept episode went missing (a run
     # resumed from its records alone).
-    stale = stale_records(done, current)
+    stale = stale_records(done, current, {s.id: subject_hash(s) for s in subjects})
     for reason in sorted(set(stale.values())):
         which = sorted({k[0] for k, v in stale.items() if v == reason})
         count = sum(v == reason for v in stale.values())

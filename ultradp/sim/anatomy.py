@@ -135,6 +135,22 @@ class Anatomy:
             scm_thickness_m=0.006,
         )
 
+    def lumen_radius_m(self, s_m: np.ndarray) -> np.ndarray:
+        """The CCA's diastolic lumen radius (m) at ``s_m`` along it: widening into the bulb over
+        the last ``BULB_LENGTH_M`` below the bifurcation (the ultrasound kernel's profile)."""
+        s_m = np.asarray(s_m, dtype=float)
+        into_bulb = np.clip((s_m - (self.bifurcation_s_m - BULB_LENGTH_M)) / BULB_LENGTH_M, 0.0, 1.0)
+        return self.cca_radius_m * (1.0 + BULB_WIDENING * 0.5 * (1.0 - np.cos(np.pi * into_bulb)))
+
+    def trachea_gap_m(self) -> float:
+        """The least distance (m) from the CCA's lumen (diastolic, the bulb included) to the
+        trachea's cartilage, over the CCA's course from the clavicle to the bifurcation;
+        negative where the artery would run through the trachea (docs/subject.md)."""
+        s = np.linspace(0.0, self.bifurcation_s_m, 201)
+        centres = self.cca_start[None, :] + s[:, None] * self.cca_dir[None, :]
+        apart = np.hypot(centres[:, 1] - self.trachea_centre_yz[0], centres[:, 2] - self.trachea_centre_yz[1])
+        return float(np.min(apart - self.trachea_radius_m - self.lumen_radius_m(s)))
+
     def packed(self) -> np.ndarray:
         """The static geometry as one float64 vector (layout in ``ultrasound._unpack``)."""
         return np.concatenate(
@@ -218,6 +234,11 @@ class AnatomyMotion:
     def ijv_scale(pressure_pa: float) -> float:
         """IJV thickness along the beam / its uncompressed value under a probe pressure (Pa)."""
         return max(math.exp(-max(pressure_pa, 0.0) / IJV_COLLAPSE_PA), 0.05)
+
+
+def trachea_gap_m(subject: Subject) -> float:
+    """:meth:`Anatomy.trachea_gap_m` of the anatomy a subject document builds (m)."""
+    return Anatomy.from_subject(subject, BodyGeometry.from_subject(subject)).trachea_gap_m()
 
 
 def face_pressure_pa(indentation_m: np.ndarray, stiffness_n_per_m: float) -> np.ndarray:

@@ -19,7 +19,10 @@ bands beyond what some subjects allow hold fewer (the sensitivity maps count the
 
 A population that could produce impossible anatomy — a bifurcation above the neck, an artery
 outside it — from fields that are not stratified is rejected at load, from the extremes of its
-clipped ranges.
+clipped ranges. An artery that would run through the trachea depends on too many fields at once
+for that: such a draw is drawn again (a stratified subject's depth and angle are first kept
+where its artery stays beside the trachea), so a subject whose first draw is possible is
+unchanged (docs/decisions.md, 65).
 
 Subject sets by name: ``train`` (the 21 named training subjects), ``paper`` (the paper
 protocol's four unseen subjects), ``validation``, ``unseen``, ``shifted`` (four populations, one
@@ -40,6 +43,7 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from ultradp.documents import DocumentError, StrictModel, bounded
+from ultradp.sim.anatomy import trachea_gap_m
 from ultradp.sim.subject import (
     BRANCH_ROOM_M,
     MAX_ARTERY_DEPTH_FRACTION,
@@ -187,10 +191,23 @@ class Population(StrictModel):
         return self
 
     def sample(self, index: int) -> Subject:
-        """Subject ``index`` (0-based) of the population."""
+        """Subject ``index`` (0-based) of the population: its first draw whose artery stays beside
+        the trachea (a draw that fails is drawn again from ``SeedSequence([seed, index, attempt])``;
+        a stratified angle is first turned laterally just enough, within what the subject allows)."""
         if not 0 <= index < self.size:
             raise IndexError(f"population {self.name} has {self.size} subjects; no index {index}")
-        rng = np.random.default_rng(np.random.SeedSequence([self.seed, index]))
+        for attempt in range(MAX_DRAWS):
+            document = self._draw(index, attempt)
+            if trachea_gap_m(Subject.model_construct(**document)) >= 0.0:
+                return Subject.from_dict(document, source=f"subject {index} of population {self.name}")
+        raise ValueError(
+            f"population {self.name}: subject {index} runs its artery into the trachea in all {MAX_DRAWS} draws; "
+            "narrow fields.artery_angle_rad, lateral_offset_m or cca_depth_m"
+        )
+
+    def _draw(self, index: int, attempt: int) -> dict:
+        """One draw of subject ``index``'s document (attempt 0 from ``SeedSequence([seed, index])``)."""
+        rng = np.random.default_rng(np.random.SeedSequence([self.seed, index] + ([attempt] if attempt else [])))
         sex = self.sexes[index] if self.sexes else ("female" if rng.uniform() < self.female_fraction else "male")
         quantiles: dict[str, float] = {}  # a stratified field's place in its range, 0–1
 
@@ -222,7 +239,9 @@ class Population(StrictModel):
             "head_motion": self.head_motion.model_dump(),
             "placement": self.placement.model_dump(),
         }
-        return Subject.from_dict(document, source=f"subject {index} of population {self.name}")
+        if "artery_angle_rad" in quantiles:
+            document["artery_angle_rad"] = _beside_the_trachea(document, _allowed("artery_angle_rad", sex, values)[1])
+        return document
 
     def _strata(self, name: str) -> np.ndarray:
         """Which of ``size`` equal strata of ``name``'s range each subject takes (a permutation)."""
@@ -255,6 +274,35 @@ PLACEMENT_ORDER = (
 ALLOWANCE = 1e-6  # kept inside each bound a subject's other fields set
 
 
+MAX_DRAWS = 50  # draws of one subject before a population is called unable to keep its arteries beside the trachea
+
+
+def _trachea_gap(sex: str, values: dict, **changes: float) -> float:
+    """:func:`trachea_gap_m` (m) of the subject that ``values`` (with ``changes``) describe."""
+    return trachea_gap_m(Subject.model_construct(**(values | {"sex": sex} | changes)))
+
+
+def _last_clear(gap, clear: float, blocked: float) -> float:
+    """Between a value whose artery stays beside the trachea (``gap(clear)`` ≥ 0) and one
+    whose does not, the nearest to ``blocked`` that still does (bisection to 1e-6)."""
+    while abs(blocked - clear) > 1e-6:
+        middle = 0.5 * (clear + blocked)
+        clear, blocked = (middle, blocked) if gap(middle) >= 0.0 else (clear, middle)
+    return clear
+
+
+def _beside_the_trachea(document: dict, highest: float) -> float:
+    """The document's artery angle (rad), turned laterally (up to ``highest``) just enough that
+    the artery stays beside the trachea, where that is possible."""
+    def gap(angle: float) -> float:
+        return _trachea_gap(document["sex"], document, artery_angle_rad=angle)
+
+    angle = document["artery_angle_rad"]
+    if gap(angle) >= 0.0 or gap(highest) < 0.0:
+        return angle
+    return round(_last_clear(gap, highest, angle), 6)
+
+
 def _allowed(name: str, sex: str, values: dict[str, float]) -> tuple[float, float]:
     """The values of ``name`` that the subject's other fields (``values``) allow (docs/subject.md's
     rules between fields): its anatomy inside its neck."""
@@ -263,7 +311,16 @@ def _allowed(name: str, sex: str, values: dict[str, float]) -> tuple[float, floa
         return lo + 1e-4, hi - 1e-4
     if name == "cca_depth_m":
         radius = values["neck_circumference_m"] / (2 * math.pi)
-        return -math.inf, MAX_ARTERY_DEPTH_FRACTION * radius - values["cca_diameter_m"] / 2 - ALLOWANCE
+        deepest = MAX_ARTERY_DEPTH_FRACTION * radius - values["cca_diameter_m"] / 2 - ALLOWANCE
+        # and no deeper than a straight artery (its bulb included) can run beside the trachea
+        def gap(depth: float) -> float:
+            top = values["neck_length_m"] - BRANCH_ROOM_M
+            return _trachea_gap(sex, values, cca_depth_m=depth, artery_angle_rad=0.0, bifurcation_height_m=top)
+
+        shallowest = accepted_range("cca_depth_m")[0]
+        if gap(deepest) < 0.0 and gap(shallowest) >= 0.0:
+            deepest = _last_clear(gap, shallowest, deepest)
+        return -math.inf, deepest
     if name == "bifurcation_height_m":
         return -math.inf, values["neck_length_m"] - BRANCH_ROOM_M
     if name == "artery_angle_rad":

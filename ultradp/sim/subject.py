@@ -181,6 +181,22 @@ class Subject(StrictModel):
             )
         return self
 
+    @model_validator(mode="after")
+    def _artery_beside_the_trachea(self) -> Subject:
+        # The anatomy is built from this document; importing it here keeps the module order.
+        from ultradp.sim.anatomy import trachea_gap_m
+
+        gap = trachea_gap_m(self)
+        if gap < 0.0:
+            raise ValueError(
+                f"artery_angle_rad = {self.artery_angle_rad} with lateral_offset_m = {self.lateral_offset_m}, "
+                f"cca_depth_m = {self.cca_depth_m} and bifurcation_height_m = {self.bifurcation_height_m} runs the "
+                f"CCA {-gap * 1000:.1f} mm into the trachea of a neck of circumference {self.neck_circumference_m} m; "
+                "the artery must stay beside the trachea over its whole course (a less medial angle or offset, "
+                "a shallower artery or a lower bifurcation)"
+            )
+        return self
+
 
 def accepted_range(field: str) -> tuple[float, float]:
     """The [low, high] a subject document accepts for the numeric ``field`` (SI units)."""
