@@ -294,6 +294,7 @@ def _last_clear(gap, clear: float, blocked: float) -> float:
 def _beside_the_trachea(document: dict, highest: float) -> float:
     """The document's artery angle (rad), turned laterally (up to ``highest``) just enough that
     the artery stays beside the trachea, where that is possible."""
+
     def gap(angle: float) -> float:
         return _trachea_gap(document["sex"], document, artery_angle_rad=angle)
 
@@ -312,6 +313,7 @@ def _allowed(name: str, sex: str, values: dict[str, float]) -> tuple[float, floa
     if name == "cca_depth_m":
         radius = values["neck_circumference_m"] / (2 * math.pi)
         deepest = MAX_ARTERY_DEPTH_FRACTION * radius - values["cca_diameter_m"] / 2 - ALLOWANCE
+
         # and no deeper than a straight artery (its bulb included) can run beside the trachea
         def gap(depth: float) -> float:
             top = values["neck_length_m"] - BRANCH_ROOM_M
