@@ -124,9 +124,9 @@ def test_a_draw_that_runs_the_artery_into_the_trachea_is_drawn_again_and_no_othe
         assert population.sample(index) == Subject.from_dict(population._draw(index, 0))
 
 
-def test_a_stratified_artery_is_turned_or_raised_beside_the_trachea_within_its_strata():
-    """A stratified population of thin necks and deep, medial arteries: every subject valid
-    (the sampler narrows depth and angle), and the steepest medial band still filled."""
+def test_a_stratified_artery_is_turned_or_raised_just_enough_to_pass_beside_the_trachea():
+    """A stratified population of thin necks and deep, medial arteries: every subject valid (the
+    sampler turns the angle or raises the artery), and the steepest medial band still filled."""
     wide = {"dist": "stratified"}
     document = _document(
         neck_circumference_m={**wide, "low": 0.28, "high": 0.34},
@@ -158,9 +158,13 @@ def test_a_subject_with_impossible_anatomy_names_the_field():
     with pytest.raises(SubjectDocumentError, match="outside the neck") as caught:
         Subject.from_dict({**document, "artery_angle_rad": 0.35, "lateral_offset_m": 0.015})
     assert caught.value.problems[0][0] == "artery_angle_rad"
-    with pytest.raises(SubjectDocumentError, match="runs the CCA 3.4 mm into the trachea") as caught:
+    with pytest.raises(
+        SubjectDocumentError, match=r"takes an artery \(the CCA or a branch\) 8.7 mm into the trachea"
+    ) as caught:
         Subject.from_dict({**document, "artery_angle_rad": -0.3, "bifurcation_height_m": 0.1})
     assert caught.value.problems[0][0] == "artery_angle_rad"
+    with pytest.raises(SubjectDocumentError, match="0.4 mm into the trachea"):  # the CCA clear, its ECA not
+        Subject.from_dict({**document, "artery_angle_rad": -0.26, "bifurcation_height_m": 0.08})
     assert trachea_gap_m(Subject.from_dict({**document, "artery_angle_rad": 0.25, "bifurcation_height_m": 0.1})) > 0
     with pytest.raises(SubjectDocumentError, match="cca_diameter_m: Input should be a valid number"):
         Subject.from_dict({**document, "cca_diameter_m": "6 mm"})

@@ -8,6 +8,7 @@ import json
 import numpy as np
 import pytest
 
+from ultradp.eval.harness import subject_hash
 from ultradp.eval.sensitivity import BANDS_PER_FIELD, FIELDS, sensitivity, write
 from ultradp.sim.population import load_population, subject_set
 from ultradp.sim.subject import Subject, accepted_range, band_edges, band_of
@@ -54,10 +55,11 @@ def test_the_combined_shift_populations_carry_several_edges_at_once():
     assert np.mean([abs(s.artery_angle_rad) for s in heavy + slim]) > np.mean([abs(s.artery_angle_rad) for s in unseen])
 
 
-def _trial(policy: str, subject: str, success: bool, seed: int = 0) -> dict:
+def _trial(policy: str, subject, success: bool, seed: int = 0) -> dict:
     return {
         "policy": policy,
-        "subject": subject,
+        "subject": subject.id,
+        "subject_sha256": subject_hash(subject),
         "seed": seed,
         "success": success,
         "failure": None if success else "drifted_off",
@@ -73,9 +75,9 @@ def test_the_bands_add_up_to_the_overall_figures_and_the_goal_is_judged_per_band
     subjects = load_population("stratified").subjects()[:80]
     deep = {s.id for s in subjects if s.cca_depth_m >= 0.025}
     assert 10 <= len(deep) < 40
-    trials = [_trial("expert", s.id, True) for s in subjects]
-    trials += [_trial("ultradp", s.id, s.id not in deep) for s in subjects]
-    trials.append(_trial("ultradp", subjects[0].id, True))  # a rerun of a trial counts once
+    trials = [_trial("expert", s, True) for s in subjects]
+    trials += [_trial("ultradp", s, s.id not in deep) for s in subjects]
+    trials.append(_trial("ultradp", subjects[0], True))  # a rerun of a trial counts once
     result = sensitivity(trials, {s.id: s for s in subjects})
     assert result["overall"]["ultradp"]["n_trials"] == 80
     for field, data in result["fields"].items():
@@ -102,6 +104,9 @@ def test_the_bands_add_up_to_the_overall_figures_and_the_goal_is_judged_per_band
     assert "**missed**" in (run / "sensitivity.md").read_text()
     with pytest.raises(KeyError, match="no subject document"):
         sensitivity(trials, {s.id: s for s in subjects[1:]})
+    redrawn = subjects[2].model_copy(update={"bmi": subjects[2].bmi + 1.0})  # the population drew it again
+    with pytest.raises(KeyError, match=f"trials of {redrawn.id} were scanned on another document of the subject"):
+        sensitivity(trials, {s.id: s for s in subjects} | {redrawn.id: redrawn})
 
 
 def test_the_command_writes_the_maps_and_names_what_is_missing(tmp_path, capsys):
@@ -110,7 +115,7 @@ def test_the_command_writes_the_maps_and_names_what_is_missing(tmp_path, capsys)
     subjects = load_population("stratified").subjects()[:12]
     run = tmp_path / "run"
     run.mkdir()
-    (run / "trials.jsonl").write_text("".join(json.dumps(_trial("ultradp", s.id, True)) + "\n" for s in subjects))
+    (run / "trials.jsonl").write_text("".join(json.dumps(_trial("ultradp", s, True)) + "\n" for s in subjects))
     assert main(["sensitivity", str(run), "--count", "12", "--out", str(tmp_path / "maps")]) == 0
     printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert printed["policies"] == ["ultradp"] and (tmp_path / "maps" / "sensitivity.md").is_file()

@@ -27,7 +27,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ultradp.eval.harness import REFERENCE, summarise  # noqa: E402
+from ultradp.eval.harness import REFERENCE, subject_hash, summarise  # noqa: E402
 from ultradp.sim.subject import Subject, band_edges, band_of  # noqa: E402
 
 FIELDS = (
@@ -50,10 +50,18 @@ JUDGED = "ultradp"
 
 def sensitivity(trials: list[dict], subjects: dict[str, Subject]) -> dict:
     """Per field and band, each policy's summary over the trials of the band's subjects; the
-    overall summary; the goal's verdict per band. ``subjects``: by id, every trial's subject."""
+    overall summary; the goal's verdict per band. ``subjects``: by id, every trial's subject, the
+    document it was scanned on (``subject_sha256``: a KeyError names trials of another)."""
     missing = sorted({t["subject"] for t in trials} - set(subjects))
     if missing:
         raise KeyError(f"no subject document for {', '.join(missing[:5])} (pass the set the run evaluated)")
+    hashes = {i: subject_hash(subjects[i]) for i in {t["subject"] for t in trials}}
+    other = sorted({t["subject"] for t in trials if t.get("subject_sha256") != hashes[t["subject"]]})
+    if other:
+        raise KeyError(
+            f"trials of {', '.join(other[:5])}{' …' if len(other) > 5 else ''} were scanned on another document "
+            "of the subject (or name none): `ultradp eval` into the same folder runs them again"
+        )
     overall = summarise(trials)["policies"]
     fields = {}
     for field in FIELDS:

@@ -31,7 +31,6 @@ import numpy as np
 
 from ultradp.robot_description import TOOL
 from ultradp.sim.body import FLATTEN_ANGLE_RAD, BodyGeometry, NeckSurface
-from ultradp.sim.subject import Subject
 
 SKIN_M = 0.0015
 WALL_M = 0.0008  # arterial wall (intima-media) thickness
@@ -77,7 +76,7 @@ class Anatomy:
     scm_thickness_m: float
 
     @classmethod
-    def from_subject(cls, subject: Subject, body: BodyGeometry) -> Anatomy:
+    def from_subject(cls, subject, body: BodyGeometry) -> Anatomy:
         side = 1.0 if subject.scanned_side == "right" else -1.0
         neck = NeckSurface(body, np.eye(4))
         theta = side * FLATTEN_ANGLE_RAD
@@ -142,14 +141,26 @@ class Anatomy:
         into_bulb = np.clip((s_m - (self.bifurcation_s_m - BULB_LENGTH_M)) / BULB_LENGTH_M, 0.0, 1.0)
         return self.cca_radius_m * (1.0 + BULB_WIDENING * 0.5 * (1.0 - np.cos(np.pi * into_bulb)))
 
-    def trachea_gap_m(self) -> float:
-        """The least distance (m) from the CCA's lumen (diastolic, the bulb included) to the
-        trachea's cartilage, over the CCA's course from the clavicle to the bifurcation;
-        negative where the artery would run through the trachea (docs/subject.md)."""
+    def trachea_gap_m(self, neck_length_m: float) -> float:
+        """The least distance (m) from the arteries' lumens (diastolic) to the trachea's
+        cartilage: the CCA from the clavicle to the bifurcation, its bulb included, then the ICA
+        and ECA from the fork to the top of the neck (``neck_length_m``); negative where an
+        artery would run through the trachea (docs/subject.md)."""
+
+        def gap(start: np.ndarray, direction: np.ndarray, along: np.ndarray, radius) -> float:
+            centres = start[None, :] + along[:, None] * direction[None, :]
+            apart = np.hypot(centres[:, 1] - self.trachea_centre_yz[0], centres[:, 2] - self.trachea_centre_yz[1])
+            return float(np.min(apart - self.trachea_radius_m - radius))
+
         s = np.linspace(0.0, self.bifurcation_s_m, 201)
-        centres = self.cca_start[None, :] + s[:, None] * self.cca_dir[None, :]
-        apart = np.hypot(centres[:, 1] - self.trachea_centre_yz[0], centres[:, 2] - self.trachea_centre_yz[1])
-        return float(np.min(apart - self.trachea_radius_m - self.lumen_radius_m(s)))
+        gaps = [gap(self.cca_start, self.cca_dir, s, self.lumen_radius_m(s))]
+        for start, direction, radius in (
+            (self.ica_start, self.ica_dir, self.ica_radius_m),
+            (self.eca_start, self.eca_dir, self.eca_radius_m),
+        ):
+            length = max((neck_length_m - start[0]) / max(direction[0], 1e-6), 0.0)
+            gaps.append(gap(start, direction, np.linspace(0.0, length, 101), radius))
+        return min(gaps)
 
     def packed(self) -> np.ndarray:
         """The static geometry as one float64 vector (layout in ``ultrasound._unpack``)."""
@@ -193,7 +204,7 @@ class AnatomyMotion:
     """The time-varying part: pulsation, head motion (a twist of the neck's interior) and the
     IJV's flattening under pressure. Deterministic for a trial's seed."""
 
-    def __init__(self, subject: Subject, seed: int | None, duration_s: float = 300.0):
+    def __init__(self, subject, seed: int | None, duration_s: float = 300.0):
         rng = np.random.default_rng(np.random.SeedSequence([0xA7A7] + ([] if seed is None else [seed])))
         self.subject = subject
         self._cardiac_phase = float(rng.uniform(0, 2 * math.pi))
@@ -236,9 +247,11 @@ class AnatomyMotion:
         return max(math.exp(-max(pressure_pa, 0.0) / IJV_COLLAPSE_PA), 0.05)
 
 
-def trachea_gap_m(subject: Subject) -> float:
-    """:meth:`Anatomy.trachea_gap_m` of the anatomy a subject document builds (m)."""
-    return Anatomy.from_subject(subject, BodyGeometry.from_subject(subject)).trachea_gap_m()
+def trachea_gap_m(subject) -> float:
+    """:meth:`Anatomy.trachea_gap_m` of the anatomy a subject document builds (m). The document
+    (``ultradp.sim.subject.Subject``) validates with this, so this module does not import it."""
+    anatomy = Anatomy.from_subject(subject, BodyGeometry.from_subject(subject))
+    return anatomy.trachea_gap_m(subject.neck_length_m)
 
 
 def face_pressure_pa(indentation_m: np.ndarray, stiffness_n_per_m: float) -> np.ndarray:

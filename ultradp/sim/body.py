@@ -22,7 +22,6 @@ import numba
 import numpy as np
 
 from ultradp.geometry import rot_x, rot_y, transform
-from ultradp.sim.subject import Subject
 
 N_THETA = 2048
 FLATTEN_ANGLE_RAD = 0.9  # centre of each flattened anterolateral region, from anterior
@@ -53,7 +52,9 @@ class BodyGeometry:
     head: Ellipsoid
 
     @classmethod
-    def from_subject(cls, subject: Subject) -> BodyGeometry:
+    def from_subject(cls, subject) -> BodyGeometry:
+        """Sized from a subject document (``ultradp.sim.subject.Subject``, which validates with
+        this geometry and so is not imported here)."""
         male = subject.sex == "male"
         r_mean = subject.neck_circumference_m / (2 * np.pi)
         fat = subject.bmi - 22.0

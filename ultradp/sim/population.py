@@ -20,9 +20,9 @@ bands beyond what some subjects allow hold fewer (the sensitivity maps count the
 A population that could produce impossible anatomy — a bifurcation above the neck, an artery
 outside it — from fields that are not stratified is rejected at load, from the extremes of its
 clipped ranges. An artery that would run through the trachea depends on too many fields at once
-for that: such a draw is drawn again (a stratified subject's depth and angle are first kept
-where its artery stays beside the trachea), so a subject whose first draw is possible is
-unchanged (docs/decisions.md, 65).
+for that: such a draw is drawn again (a stratified subject's angle is first turned laterally, or
+its artery raised, just enough, where that keeps it beside the trachea), so a subject whose first
+draw is possible is unchanged (docs/decisions.md, 65).
 
 Subject sets by name: ``train`` (the 21 named training subjects), ``paper`` (the paper
 protocol's four unseen subjects), ``validation``, ``unseen``, ``shifted`` (four populations, one
@@ -193,7 +193,7 @@ class Population(StrictModel):
     def sample(self, index: int) -> Subject:
         """Subject ``index`` (0-based) of the population: its first draw whose artery stays beside
         the trachea (a draw that fails is drawn again from ``SeedSequence([seed, index, attempt])``;
-        a stratified angle is first turned laterally just enough, within what the subject allows)."""
+        a stratified subject's angle is first turned laterally, or its artery raised, just enough)."""
         if not 0 <= index < self.size:
             raise IndexError(f"population {self.name} has {self.size} subjects; no index {index}")
         for attempt in range(MAX_DRAWS):
@@ -239,8 +239,11 @@ class Population(StrictModel):
             "head_motion": self.head_motion.model_dump(),
             "placement": self.placement.model_dump(),
         }
-        if "artery_angle_rad" in quantiles:
-            document["artery_angle_rad"] = _beside_the_trachea(document, _allowed("artery_angle_rad", sex, values)[1])
+        if "artery_angle_rad" in quantiles:  # first turned laterally, then (if that cannot do) raised
+            highest = min(_allowed("artery_angle_rad", sex, values)[1], self.fields["artery_angle_rad"].high)
+            document["artery_angle_rad"] = _turned_beside_the_trachea(document, highest)
+        if "cca_depth_m" in quantiles:
+            document["cca_depth_m"] = _raised_beside_the_trachea(document)
         return document
 
     def _strata(self, name: str) -> np.ndarray:
@@ -291,7 +294,7 @@ def _last_clear(gap, clear: float, blocked: float) -> float:
     return clear
 
 
-def _beside_the_trachea(document: dict, highest: float) -> float:
+def _turned_beside_the_trachea(document: dict, highest: float) -> float:
     """The document's artery angle (rad), turned laterally (up to ``highest``) just enough that
     the artery stays beside the trachea, where that is possible."""
 
@@ -301,7 +304,20 @@ def _beside_the_trachea(document: dict, highest: float) -> float:
     angle = document["artery_angle_rad"]
     if gap(angle) >= 0.0 or gap(highest) < 0.0:
         return angle
-    return round(_last_clear(gap, highest, angle), 6)
+    return min(math.ceil(_last_clear(gap, highest, angle) * 1e6) / 1e6, highest)  # toward the clear side
+
+
+def _raised_beside_the_trachea(document: dict) -> float:
+    """The document's artery depth (m), raised just enough that the artery stays beside the
+    trachea, where that is possible."""
+
+    def gap(depth: float) -> float:
+        return _trachea_gap(document["sex"], document, cca_depth_m=depth)
+
+    depth, shallowest = document["cca_depth_m"], accepted_range("cca_depth_m")[0]
+    if gap(depth) >= 0.0 or gap(shallowest) < 0.0:
+        return depth
+    return max(math.floor(_last_clear(gap, shallowest, depth) * 1e6) / 1e6, shallowest)  # toward the clear side
 
 
 def _allowed(name: str, sex: str, values: dict[str, float]) -> tuple[float, float]:
@@ -312,17 +328,7 @@ def _allowed(name: str, sex: str, values: dict[str, float]) -> tuple[float, floa
         return lo + 1e-4, hi - 1e-4
     if name == "cca_depth_m":
         radius = values["neck_circumference_m"] / (2 * math.pi)
-        deepest = MAX_ARTERY_DEPTH_FRACTION * radius - values["cca_diameter_m"] / 2 - ALLOWANCE
-
-        # and no deeper than a straight artery (its bulb included) can run beside the trachea
-        def gap(depth: float) -> float:
-            top = values["neck_length_m"] - BRANCH_ROOM_M
-            return _trachea_gap(sex, values, cca_depth_m=depth, artery_angle_rad=0.0, bifurcation_height_m=top)
-
-        shallowest = accepted_range("cca_depth_m")[0]
-        if gap(deepest) < 0.0 and gap(shallowest) >= 0.0:
-            deepest = _last_clear(gap, shallowest, deepest)
-        return -math.inf, deepest
+        return -math.inf, MAX_ARTERY_DEPTH_FRACTION * radius - values["cca_diameter_m"] / 2 - ALLOWANCE
     if name == "bifurcation_height_m":
         return -math.inf, values["neck_length_m"] - BRANCH_ROOM_M
     if name == "artery_angle_rad":

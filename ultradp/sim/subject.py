@@ -19,6 +19,7 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from ultradp.documents import DocumentError, StrictModel, bounded
+from ultradp.sim.anatomy import trachea_gap_m
 
 SUBJECTS_DIR = Path(__file__).parent / "subjects"
 
@@ -183,17 +184,14 @@ class Subject(StrictModel):
 
     @model_validator(mode="after")
     def _artery_beside_the_trachea(self) -> Subject:
-        # The anatomy is built from this document; importing it here keeps the module order.
-        from ultradp.sim.anatomy import trachea_gap_m
-
         gap = trachea_gap_m(self)
         if gap < 0.0:
             raise ValueError(
                 f"artery_angle_rad = {self.artery_angle_rad} with lateral_offset_m = {self.lateral_offset_m}, "
-                f"cca_depth_m = {self.cca_depth_m} and bifurcation_height_m = {self.bifurcation_height_m} runs the "
-                f"CCA {-gap * 1000:.1f} mm into the trachea of a neck of circumference {self.neck_circumference_m} m; "
-                "the artery must stay beside the trachea over its whole course (a less medial angle or offset, "
-                "a shallower artery or a lower bifurcation)"
+                f"cca_depth_m = {self.cca_depth_m} and bifurcation_height_m = {self.bifurcation_height_m} takes "
+                f"an artery (the CCA or a branch) {-gap * 1000:.1f} mm into the trachea of a neck of "
+                f"circumference {self.neck_circumference_m} m; the arteries must stay beside the trachea over their "
+                "whole course (a less medial angle or offset, a shallower artery or a lower bifurcation)"
             )
         return self
 

@@ -31,6 +31,7 @@ uint8), ``present``, ``column``, ``bifurcation``, ``offset``, ``coupling``, ``fo
 
 from __future__ import annotations
 
+import hashlib
 import multiprocessing
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
@@ -190,8 +191,7 @@ def generate_frames(frame_set: FrameSet, out: Path, workers: int = 2, overwrite:
             f"population {population.name} is stratified over {population.size} subjects; a frame set of "
             f"subjects {frame_set.first}–{wanted - 1} needs more"
         )
-    population = population.model_copy(update={"size": max(population.size, wanted)})
-    subjects = [population.sample(frame_set.first + i) for i in range(frame_set.subjects)]
+    subjects = frame_subjects(frame_set)
     jobs = [
         (s.model_dump(), frame_set.per_subject, frame_set.seed * 100_000 + i, frame_set.size_px, frame_set.mix)
         for i, s in enumerate(subjects)
@@ -234,6 +234,19 @@ def open_frames(path: Path) -> dict[str, np.ndarray]:
     }
 
 
+def frame_subjects(frame_set: FrameSet) -> list[Subject]:
+    """The subjects whose frames the set holds (beyond a population's size, more of its draws)."""
+    population = load_population(frame_set.population)
+    population = population.model_copy(update={"size": max(population.size, frame_set.first + frame_set.subjects)})
+    return [population.sample(frame_set.first + i) for i in range(frame_set.subjects)]
+
+
 def frame_set_key(frame_set: FrameSet) -> dict:
-    """The frame set as a JSON-able document (its cache key)."""
-    return {**frame_set.__dict__, "mix": asdict(frame_set.mix)}
+    """The frame set as a JSON-able document (its cache key), with the sha256 of its subjects'
+    documents: frames of a population redrawn since (docs/decisions.md, 65) are made again."""
+    documents = "".join(s.model_dump_json() for s in frame_subjects(frame_set))
+    return {
+        **frame_set.__dict__,
+        "mix": asdict(frame_set.mix),
+        "subjects_sha256": hashlib.sha256(documents.encode()).hexdigest(),
+    }
