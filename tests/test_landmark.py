@@ -236,3 +236,13 @@ def test_pretraining_on_a_kept_artery_detector_trains_only_the_bifurcation_heads
         assert same != key.startswith("bifurcation_heads."), key  # everything else bit for bit
     _, metadata = load_checkpoint(out)
     assert metadata["artery_detector"]["from"] == str(source) and metadata["train_wall_s"] == 1.0
+
+
+def test_a_cards_reproduce_line_names_the_recipe_file_it_was_trained_with():
+    from ultradp.train.pretrain import RECIPES_DIR, PretrainConfig, _recipe_option
+
+    wide = PretrainConfig.from_file(RECIPES_DIR / "landmark-wide.json").model_dump()
+    assert _recipe_option(PretrainConfig().model_dump()) == ""
+    assert _recipe_option({**PretrainConfig().model_dump(), "artery_detector_from": "landmark-0.pt"}) == ""
+    assert _recipe_option(wide) == " --config ultradp/train/configs/pretrain/landmark-wide.json"
+    assert _recipe_option({**wide, "epochs": 3}).startswith(" --config FILE")

@@ -50,6 +50,7 @@ import ultradp
 from ultradp.documents import StrictModel, bounded, file_sha256
 from ultradp.models.landmark import (
     BIFURCATION_WINDOW_M,
+    SHIPPED_WEIGHTS,
     LandmarkConfig,
     LandmarkNet,
     artery_detector_sha256,
@@ -65,6 +66,7 @@ from ultradp.sim.subject import band_edges, band_of
 from ultradp.train.landmark_frames import FrameMix, FrameSet, frame_set_key, generate_frames, open_frames
 
 FRAMES_DIR = Path("data/landmark")
+RECIPES_DIR = Path(__file__).parent / "configs" / "pretrain"  # the shipped recipes other than the default
 
 
 MIXES = {"scan": FrameMix(), "bifurcation": FrameMix(on=0.0, beside=0.0, poor=0.0, near=1.0)}
@@ -420,10 +422,10 @@ def evaluate_bands(net: LandmarkNet, data: dict[str, np.ndarray], frames: FrameS
     }
 
 
-def bands_section(bands: dict) -> list[str]:
-    """The model card's per-band table."""
+def bands_section(bands: dict, evaluate: str = "ultradp pretrain --evaluate") -> list[str]:
+    """The model card's per-band table (``evaluate``: the command that measures it)."""
     lines = [
-        f"## By band, on the `{bands['population']}` population (`ultradp pretrain --evaluate`)",
+        f"## By band, on the `{bands['population']}` population (`{evaluate}`)",
         "",
         "The whole accepted range of artery depth (5 mm bands) and BMI (bands of 6), never trained on. "
         f"Goal in every band: presence accuracy ≥ {BAND_PRESENCE_GOAL:.0%}, column MAE ≤ {BAND_COLUMN_GOAL_PX:g} px.",
@@ -539,6 +541,22 @@ def evaluate_checkpoint(
     return {**metrics, "bands": bands}
 
 
+def _recipe_option(config: dict) -> str:
+    """``--config`` naming the shipped recipe file (``configs/pretrain/``) that ``config`` is, as
+    trained from scratch (whatever artery detector it kept); nothing for the default recipe."""
+
+    def scratch(c: dict) -> dict:
+        given = {k: v for k, v in c.items() if k in PretrainConfig.model_fields and v is not None}
+        return PretrainConfig.from_dict(given).model_dump() | {"artery_detector_from": None}
+
+    if scratch(config) == scratch({}):
+        return ""
+    for path in sorted(RECIPES_DIR.glob("*.json")):
+        if scratch(PretrainConfig.from_file(path).model_dump()) == scratch(config):
+            return f" --config ultradp/train/configs/pretrain/{path.name}"
+    return " --config FILE (a file holding the recipe under Data and Training)"
+
+
 def write_model_card(weights: Path, m: dict) -> Path:
     """``<weights>.md``: what the network is, what it was trained on, how, and how well it does."""
     c, e, v, b = m["config"], m["unseen_metrics"], m["validation_metrics"], m["bifurcation"]
@@ -552,6 +570,9 @@ def write_model_card(weights: Path, m: dict) -> Path:
         else "- Stage 1, the trunk and the artery heads, end to end:"
     )
     s1 = kept["config"] if kept else c
+    shipped = f"ultradp/models/weights/{weights.name}"
+    evaluate = "ultradp pretrain --evaluate" + ("" if weights.name == SHIPPED_WEIGHTS.name else f" --weights {shipped}")
+    recipe = _recipe_option(c)
     lines = [
         "# Landmark network — model card",
         "",
@@ -599,15 +620,15 @@ def write_model_card(weights: Path, m: dict) -> Path:
         + ", ".join(f"{h['loss']:.3f}" for h in b["history"][:: max(1, len(b["history"]) // 12)])
         + f" … {b['history'][-1]['loss']:.3f}.",
         f"- {m['threads']} CPU threads (torch {m['torch']}); trained {m['trained_at']} at commit `{m['commit']}`.",
-        "- Reproduce, both stages: `ultradp pretrain --weights ultradp/models/weights/landmark.pt --overwrite`"
+        f"- Reproduce, both stages: `ultradp pretrain{recipe} --weights {shipped} --overwrite`"
         + (
             "; stage 2 alone, on the artery detector kept here: `ultradp pretrain --artery-detector-from FILE "
-            f"--weights ultradp/models/weights/landmark.pt --overwrite`, FILE being {kept['from']}."
+            f"--weights {shipped} --overwrite`, FILE being {kept['from']}."
             if kept
             else "."
         ),
         "",
-        "## Metrics on unseen subjects (`ultradp pretrain --evaluate`)",
+        f"## Metrics on unseen subjects (`{evaluate}`)",
         "",
         "| metric | scan-mix frames | frames near the bifurcation | goal |",
         "|---|---|---|---|",
@@ -624,7 +645,7 @@ def write_model_card(weights: Path, m: dict) -> Path:
         f"| offset MAE (clipped to ±15 mm) | {e['bifurcation_offset_mae_mm']:.2f} mm | "
         f"{e['near_bifurcation_offset_mae_mm']:.2f} mm | |",
         "",
-        *(bands_section(m["unseen_bands"]) if "unseen_bands" in m else []),
+        *(bands_section(m["unseen_bands"], evaluate) if "unseen_bands" in m else []),
         "## Limits",
         '- "Present" has sharp edges by definition: the CCA centre inside the image, at most 10 mm past the '
         "bifurcation, its element coupling ≥ 0.5. The errors seen on validation frames sit at those edges: one "
