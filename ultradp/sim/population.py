@@ -198,7 +198,7 @@ class Population(StrictModel):
             raise IndexError(f"population {self.name} has {self.size} subjects; no index {index}")
         for attempt in range(MAX_DRAWS):
             document = self._draw(index, attempt)
-            if trachea_gap_m(Subject.model_construct(**document)) >= 0.0:
+            if _trachea_gap(document) >= 0.0:
                 return Subject.from_dict(document, source=f"subject {index} of population {self.name}")
         raise ValueError(
             f"population {self.name}: subject {index} runs its artery into the trachea in all {MAX_DRAWS} draws; "
@@ -241,9 +241,10 @@ class Population(StrictModel):
         }
         if "artery_angle_rad" in quantiles:  # first turned laterally, then (if that cannot do) raised
             highest = min(_allowed("artery_angle_rad", sex, values)[1], self.fields["artery_angle_rad"].high)
-            document["artery_angle_rad"] = _turned_beside_the_trachea(document, highest)
+            document["artery_angle_rad"] = _moved_beside_the_trachea(document, "artery_angle_rad", highest)
         if "cca_depth_m" in quantiles:
-            document["cca_depth_m"] = _raised_beside_the_trachea(document)
+            shallowest = accepted_range("cca_depth_m")[0]
+            document["cca_depth_m"] = _moved_beside_the_trachea(document, "cca_depth_m", shallowest)
         return document
 
     def _strata(self, name: str) -> np.ndarray:
@@ -280,44 +281,24 @@ ALLOWANCE = 1e-6  # kept inside each bound a subject's other fields set
 MAX_DRAWS = 50  # draws of one subject before a population is called unable to keep its arteries beside the trachea
 
 
-def _trachea_gap(sex: str, values: dict, **changes: float) -> float:
-    """:func:`trachea_gap_m` (m) of the subject that ``values`` (with ``changes``) describe."""
-    return trachea_gap_m(Subject.model_construct(**(values | {"sex": sex} | changes)))
+def _trachea_gap(document: dict, **changes: float) -> float:
+    """:func:`trachea_gap_m` (m) of the subject ``document`` describes, with ``changes``."""
+    return trachea_gap_m(Subject.model_construct(**(document | changes)))
 
 
-def _last_clear(gap, clear: float, blocked: float) -> float:
-    """Between a value whose artery stays beside the trachea (``gap(clear)`` ≥ 0) and one
-    whose does not, the nearest to ``blocked`` that still does (bisection to 1e-6)."""
+def _moved_beside_the_trachea(document: dict, field: str, limit: float) -> float:
+    """The document's ``field`` moved toward ``limit`` (a value whose artery stays beside the
+    trachea) just enough that it does, by bisection to 1e-6 rounded toward ``limit``; unmoved
+    where it already does or ``limit`` does not."""
+    value = document[field]
+    if _trachea_gap(document, **{field: value}) >= 0.0 or _trachea_gap(document, **{field: limit}) < 0.0:
+        return value
+    clear, blocked = limit, value
     while abs(blocked - clear) > 1e-6:
         middle = 0.5 * (clear + blocked)
-        clear, blocked = (middle, blocked) if gap(middle) >= 0.0 else (clear, middle)
-    return clear
-
-
-def _turned_beside_the_trachea(document: dict, highest: float) -> float:
-    """The document's artery angle (rad), turned laterally (up to ``highest``) just enough that
-    the artery stays beside the trachea, where that is possible."""
-
-    def gap(angle: float) -> float:
-        return _trachea_gap(document["sex"], document, artery_angle_rad=angle)
-
-    angle = document["artery_angle_rad"]
-    if gap(angle) >= 0.0 or gap(highest) < 0.0:
-        return angle
-    return min(math.ceil(_last_clear(gap, highest, angle) * 1e6) / 1e6, highest)  # toward the clear side
-
-
-def _raised_beside_the_trachea(document: dict) -> float:
-    """The document's artery depth (m), raised just enough that the artery stays beside the
-    trachea, where that is possible."""
-
-    def gap(depth: float) -> float:
-        return _trachea_gap(document["sex"], document, cca_depth_m=depth)
-
-    depth, shallowest = document["cca_depth_m"], accepted_range("cca_depth_m")[0]
-    if gap(depth) >= 0.0 or gap(shallowest) < 0.0:
-        return depth
-    return max(math.floor(_last_clear(gap, shallowest, depth) * 1e6) / 1e6, shallowest)  # toward the clear side
+        clear, blocked = (middle, blocked) if _trachea_gap(document, **{field: middle}) >= 0.0 else (clear, middle)
+    rounded = math.ceil(clear * 1e6) / 1e6 if limit > value else math.floor(clear * 1e6) / 1e6
+    return min(rounded, limit) if limit > value else max(rounded, limit)
 
 
 def _allowed(name: str, sex: str, values: dict[str, float]) -> tuple[float, float]:

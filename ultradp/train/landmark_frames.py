@@ -35,6 +35,7 @@ import hashlib
 import multiprocessing
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
+from functools import cache
 from pathlib import Path
 
 import numpy as np
@@ -234,8 +235,10 @@ def open_frames(path: Path) -> dict[str, np.ndarray]:
     }
 
 
+@cache
 def frame_subjects(frame_set: FrameSet) -> list[Subject]:
-    """The subjects whose frames the set holds (beyond a population's size, more of its draws)."""
+    """The subjects whose frames the set holds (beyond a population's size, more of its draws; cached
+    per frame set, as its key and its frames both need them)."""
     population = load_population(frame_set.population)
     population = population.model_copy(update={"size": max(population.size, frame_set.first + frame_set.subjects)})
     return [population.sample(frame_set.first + i) for i in range(frame_set.subjects)]

@@ -61,9 +61,15 @@ from ultradp.models.landmark import (
     stored_precision,
 )
 from ultradp.robot_description import TOOL
-from ultradp.sim.population import load_population
 from ultradp.sim.subject import band_edges, band_of
-from ultradp.train.landmark_frames import FrameMix, FrameSet, frame_set_key, generate_frames, open_frames
+from ultradp.train.landmark_frames import (
+    FrameMix,
+    FrameSet,
+    frame_set_key,
+    frame_subjects,
+    generate_frames,
+    open_frames,
+)
 
 FRAMES_DIR = Path("data/landmark")
 RECIPES_DIR = Path(__file__).parent / "configs" / "pretrain"  # the shipped recipes other than the default
@@ -387,8 +393,7 @@ def evaluate_bands(net: LandmarkNet, data: dict[str, np.ndarray], frames: FrameS
     """Presence accuracy and column MAE (px) per band of each field of :data:`BAND_FIELDS`
     (``ultradp.sim.subject.band_edges``), over ``data``, the frames of ``frames``; each band's
     goal (:data:`BAND_PRESENCE_GOAL`, :data:`BAND_COLUMN_GOAL_PX`) and whether every band holds it."""
-    population = load_population(frames.population)
-    subjects = [population.sample(frames.first + i) for i in range(frames.subjects)]
+    subjects = frame_subjects(frames.frame_set(net.config.image_width_px))
     predicted = predict(net, data["image"])
     present = data["present"].astype(bool)
     correct = (predicted["probability"] >= 0.5) == present
