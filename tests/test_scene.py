@@ -1,5 +1,8 @@
 """The scene: the subject's body from its document, placement by seed, reported contacts."""
 
+import copy
+
+import mujoco
 import numpy as np
 import pytest
 
@@ -64,6 +67,40 @@ def test_two_scenes_from_one_seed_are_identical(subject, robot):
             scene.step(hold.torque(state.q, state.dq))
     np.testing.assert_array_equal(a.data.qpos, b.data.qpos)
     np.testing.assert_array_equal(a.wrench_reading, b.wrench_reading)  # same sensor noise too
+
+
+def test_the_compiled_step_is_mujocos_step_with_the_tissue_wrench_applied(subject, robot):
+    """The one compiled call (scene._physics_step) against MuJoCo's own Python bindings on a copy
+    of the state: the same torques and tissue wrench applied, mj_step2, the subject moved as
+    breathing has it, mj_step1; then the tissue contact of the new state."""
+    scene = Scene(subject, seed=4)
+    place_probe(scene, robot, 0.04, 0.002)
+    hold = JointHold(robot, scene.joint_state().q)
+    for _ in range(150):
+        state = scene.joint_state()
+        tau = hold.torque(state.q, state.dq)
+        twin = copy.copy(scene.data)
+        twin.xfrc_applied[:] = 0.0
+        c = scene.contact
+        lever = twin.site_xpos[scene.face_site] - twin.xipos[scene.probe_body]
+        twin.xfrc_applied[scene.probe_body] = np.r_[
+            c.force_on_probe_world, c.torque_on_probe_world + np.cross(lever, c.force_on_probe_world)
+        ]
+        twin.ctrl[:] = tau
+        scene.step(tau)
+        mujoco.mj_step2(scene.model, twin)
+        twin.mocap_pos[:] = scene.data.mocap_pos  # the breathing subject where the scene put it
+        mujoco.mj_step1(scene.model, twin)
+        np.testing.assert_allclose(twin.qpos, scene.data.qpos, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(twin.qvel, scene.data.qvel, rtol=0, atol=1e-9)
+        assert twin.time == scene.data.time
+        face = scene.probe_transform()
+        velocity = np.zeros(6)
+        mujoco.mj_objectVelocity(scene.model, twin, mujoco.mjtObj.mjOBJ_SITE, scene.face_site, velocity, 0)
+        expected = scene.tissue.evaluate(face[:3, 3], face[:3, :3], velocity[3:], velocity[:3], scene.skin_velocity)
+        np.testing.assert_allclose(scene.contact.wrench_probe, expected.wrench_probe, rtol=0, atol=1e-9)
+        np.testing.assert_array_equal(scene.contact.element_coupling, expected.element_coupling)
+    assert scene.contact.contact_fraction > 0.5  # it stepped in contact
 
 
 def test_two_seeds_place_the_subject_differently(subject):

@@ -217,7 +217,7 @@ class ScanEnv:
         # The envelope as the simulator saw it, every 1 kHz step (for tests and the reliability campaign):
         self.peak_true_fz_n = 0.0  # the true normal contact force's maximum (N)
         self.workspace_excursion_m = 0.0  # how far the probe's measured position ever left the workspace box (m)
-        self._workspace = (np.array(lim.workspace_min_m), np.array(lim.workspace_max_m))
+        self._workspace = (lim.workspace_min_m, lim.workspace_max_m)
         self._last_finite_q = q_home
         self._repeats = 0  # how many F/T readings in a row equal the one before
         return self.observe()
@@ -453,9 +453,9 @@ class ScanEnv:
             tau = self.robot.gravity(self._last_finite_q)
         scene.step(tau)
         self.peak_true_fz_n = max(self.peak_true_fz_n, scene.true_contact_force_n())
-        position = ctl.pose[:3, 3]
-        lo, hi = self._workspace
-        outside = float(np.max(np.maximum(lo - position, position - hi)))
+        x, y, z = ctl.pose[:3, 3].tolist()
+        (x0, y0, z0), (x1, y1, z1) = self._workspace
+        outside = max(x0 - x, x - x1, y0 - y, y - y1, z0 - z, z - z1)
         if outside > self.workspace_excursion_m:
             self.workspace_excursion_m = outside
         self._ticks += 1
@@ -467,7 +467,7 @@ class ScanEnv:
         row; only a noisy sensor can tell (an ideal, noise-free one repeats legitimately)."""
         if self.config.scene.force_torque.force_noise_n <= 0:
             return False
-        self._repeats = self._repeats + 1 if np.array_equal(wrench, self.last_wrench) else 0
+        self._repeats = self._repeats + 1 if bool((wrench == self.last_wrench).all()) else 0
         return self._repeats >= STALE_WRENCH_READINGS - 1
 
     def _reference(self, t: float, trusted: bool) -> tuple[np.ndarray, float]:

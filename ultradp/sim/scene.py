@@ -10,7 +10,10 @@ pair, and any contact between a robot part and the subject or the table is repor
 One :meth:`Scene.step` is 1 ms: the torques and the tissue wrench computed at the current
 state are applied, physics advances, the F/T driver reads the step's interaction wrench
 (1 ms latency, as a real sensor's), and the new state's kinematics, collisions and tissue
-contact are computed, so that everything read after a step describes the same instant.
+contact are computed, so that everything read after a step describes the same instant. The
+subject's motion for the new instant is set first (it moves only where the new kinematics
+are computed). All but that motion is one compiled call, :func:`_physics_step`, which calls
+MuJoCo itself (:mod:`ultradp.sim.native`).
 """
 
 from __future__ import annotations
@@ -38,11 +41,19 @@ from ultradp.robot_description import (
     TOOL_MOUNT_LINK,
     scanning_robot_urdf,
 )
+from ultradp.sim import native
 from ultradp.sim.anatomy import Anatomy, AnatomyMotion
 from ultradp.sim.body import FLATTEN_ANGLE_RAD, BodyGeometry, NeckSurface
-from ultradp.sim.sensors import CameraConfig, CameraFrame, ForceTorqueConfig, ForceTorqueSensor, WristCamera
+from ultradp.sim.sensors import (
+    CameraConfig,
+    CameraFrame,
+    ForceTorqueConfig,
+    ForceTorqueSensor,
+    WristCamera,
+    read_wrench,
+)
 from ultradp.sim.subject import PlacementSample, Subject
-from ultradp.sim.tissue import ContactState, TissueModel, TissueParams
+from ultradp.sim.tissue import ContactState, TissueModel, TissueParams, _elastic_bed
 from ultradp.sim.truth import FrameTruth, frame_truth
 from ultradp.sim.ultrasound import UltrasoundConfig, UltrasoundSimulator
 
@@ -112,6 +123,99 @@ def _apply_at_com(xfrc, force, torque, point, com):  # pragma: no cover - compil
     xfrc[5] = torque[2] + r0 * force[1] - r1 * force[0]
 
 
+# The MjData arrays the compiled step reads and writes (their addresses, in this order), the
+# integers it needs, and its float64 buffer (Scene._buffer): inputs, scratch and the F/T reading.
+STEP_FIELDS = ("ctrl", "xfrc_applied", "site_xpos", "site_xmat", "xipos", "xmat", "ximat", "xpos", "sensordata")
+PROBE, MOUNT, FACE_SITE, FORCE_ADR, TORQUE_ADR, NU, OBJ_BODY, OBJ_SITE = range(8)
+TAU, HAND, DRAWS, ACC, VEL, FACE_VEL, SKIN_VEL, WRENCH, BUFFER_SIZE = 0, 7, 13, 25, 31, 37, 43, 46, 52
+
+
+@numba.njit(cache=True, nogil=True)
+def _physics_step(
+    functions,
+    model,
+    data,
+    fields,
+    ids,
+    buffer,
+    ft_state,
+    tissue_force,
+    tissue_torque,
+    contact,
+    neck_pose,
+    r_table,
+    dr_table,
+    step,
+    length,
+    elements,
+    tissue_params,
+):  # pragma: no cover - compiled
+    """One 1 ms step (module docstring) of ``model``/``data`` (addresses): the torques
+    ``buffer[TAU]`` and the hand's wrench ``buffer[HAND]`` applied with the tissue's wrench of
+    the last state (``tissue_force``, ``tissue_torque``: on the probe, world), mj_step2, the F/T reading
+    into ``buffer[WRENCH]`` (``ft_state``: :class:`ForceTorqueSensor`'s; ``buffer[DRAWS]``
+    its noise), mj_step1, and the new state's tissue contact into ``contact``. Returns whether
+    the probe touches the skin."""
+    p, face = ids[PROBE], ids[FACE_SITE]
+    ctrl = native.float64_view(fields[0], ids[NU])
+    xfrc = native.float64_view(fields[1], 6 * (max(p, ids[MOUNT]) + 1))
+    site_xpos = native.float64_view(fields[2], 3 * (face + 1))
+    site_xmat = native.float64_view(fields[3], 9 * (face + 1))
+    xipos = native.float64_view(fields[4], 3 * (p + 1))
+    xmat = native.float64_view(fields[5], 9 * (p + 1))
+    ximat = native.float64_view(fields[6], 9 * (p + 1))
+    xpos = native.float64_view(fields[7], 3 * (p + 1))
+    sensordata = native.float64_view(fields[8], max(ids[FORCE_ADR], ids[TORQUE_ADR]) + 3)
+    ctrl[:] = buffer[TAU : TAU + ids[NU]]
+    face_position, com = site_xpos[3 * face : 3 * face + 3], xipos[3 * p : 3 * p + 3]
+    _apply_at_com(xfrc[6 * p : 6 * p + 6], tissue_force, tissue_torque, face_position, com)
+    xfrc[6 * ids[MOUNT] : 6 * ids[MOUNT] + 6] = buffer[HAND : HAND + 6]
+    native.call_model_data(functions[native.STEP2], model, data)
+    address = buffer.ctypes.data
+    body, site = ids[OBJ_BODY], ids[OBJ_SITE]
+    native.call_object_motion(functions[native.OBJECT_ACCELERATION], model, data, body, p, address + 8 * ACC, 1)
+    native.call_object_motion(functions[native.OBJECT_VELOCITY], model, data, body, p, address + 8 * VEL, 1)
+    read_wrench(
+        ft_state,
+        TIMESTEP_S,
+        buffer[DRAWS : DRAWS + 12],
+        sensordata,
+        ids[FORCE_ADR],
+        ids[TORQUE_ADR],
+        xmat[9 * p : 9 * p + 9],
+        ximat[9 * p : 9 * p + 9],
+        xipos[3 * p : 3 * p + 3],
+        xpos[3 * p : 3 * p + 3],
+        buffer[ACC : ACC + 6],
+        buffer[VEL : VEL + 6],
+        buffer[WRENCH : WRENCH + 6],
+    )
+    native.call_model_data(functions[native.STEP1], model, data)
+    native.call_object_motion(functions[native.OBJECT_VELOCITY], model, data, site, face, address + 8 * FACE_VEL, 0)
+    return _elastic_bed(
+        face_position,
+        site_xmat[9 * face : 9 * face + 9].reshape(3, 3),
+        buffer[FACE_VEL + 3 : FACE_VEL + 6],
+        buffer[FACE_VEL : FACE_VEL + 3],
+        buffer[SKIN_VEL : SKIN_VEL + 3],
+        neck_pose,
+        r_table,
+        dr_table,
+        step,
+        length,
+        elements,
+        tissue_params,
+        contact,
+    )
+
+
+def _consecutive(addresses: list[int]) -> slice:
+    """The arm's joints' addresses in qpos or qvel, as the slice they are (a slice reads faster)."""
+    if list(addresses) != list(range(addresses[0], addresses[0] + len(addresses))):
+        raise ValueError(f"the arm's joint addresses {addresses} are not consecutive")
+    return slice(int(addresses[0]), int(addresses[0]) + len(addresses))
+
+
 def _quat(R: np.ndarray) -> np.ndarray:
     q = np.zeros(4)
     mujoco.mju_mat2Quat(q, np.ascontiguousarray(R).ravel())
@@ -139,9 +243,24 @@ class Scene:
         self._rest_pose = self.world_from_subject.copy()
         self._rest_position = tuple(self._rest_pose[:3, 3])
         self._anterior = tuple(self._rest_pose[:3, 2])
-        self.skin_velocity = np.zeros(3)
-        self._face_velocity = np.zeros(6)
+        self._buffer = np.zeros(BUFFER_SIZE)  # the compiled step's (_physics_step)
+        self.skin_velocity = self._buffer[SKIN_VEL : SKIN_VEL + 3]  # the skin's own velocity (world, m/s)
+        self._face_velocity = self._buffer[FACE_VEL : FACE_VEL + 6]
         self.ft_sensor = ForceTorqueSensor(self.model, self.probe_body, config.force_torque, rng)
+        self._step_ids = np.array(
+            [
+                self.probe_body,
+                self.mount_body,
+                self.face_site,
+                self.ft_sensor.force_adr,
+                self.ft_sensor.torque_adr,
+                self.model.nu,
+                mujoco.mjtObj.mjOBJ_BODY,
+                mujoco.mjtObj.mjOBJ_SITE,
+            ],
+            dtype=np.int64,
+        )
+        self._fields = native.field_addresses(self.data, STEP_FIELDS)
         self.camera = WristCamera(self.model, "wrist_camera", config.camera, rng)
         self.anatomy = Anatomy.from_subject(subject, self.body)
         self.motion = AnatomyMotion(subject, seed)
@@ -290,8 +409,8 @@ class Scene:
         self.probe_body = m.body(PROBE_LINK).id
         self.mount_body = m.body(TOOL_MOUNT_LINK).id
         self.face_site = m.site("probe_face").id
-        self.qpos_adr = np.array([m.jnt_qposadr[m.joint(j).id] for j in PANDA_JOINTS])
-        self.dof_adr = np.array([m.jnt_dofadr[m.joint(j).id] for j in PANDA_JOINTS])
+        self.qpos_adr = _consecutive([m.jnt_qposadr[m.joint(j).id] for j in PANDA_JOINTS])
+        self.dof_adr = _consecutive([m.jnt_dofadr[m.joint(j).id] for j in PANDA_JOINTS])
         self.torque_limit = m.actuator_ctrlrange[:, 1].copy()
         self._other_names = {m.geom(name).id: name for name in (*SUBJECT_PARTS, "table")}
         self._robot_geoms = {g for g in range(m.ngeom) if m.geom_contype[g] == ROBOT_GROUP}
@@ -302,7 +421,7 @@ class Scene:
     def reset(self, q: np.ndarray, dq: np.ndarray | None = None) -> None:
         """Put the robot at joint positions ``q`` (rad), velocities ``dq`` (rad/s), time 0."""
         mujoco.mj_resetData(self.model, self.data)
-        self._move_subject()
+        self._move_subject(self.data.time)
         self.data.qpos[self.qpos_adr] = q
         self.data.qvel[self.dof_adr] = 0.0 if dq is None else dq
         mujoco.mj_forward(self.model, self.data)
@@ -312,22 +431,31 @@ class Scene:
     def step(self, tau: np.ndarray) -> None:
         """Advance 1 ms applying joint torques ``tau`` (N·m; MuJoCo clamps them to the drives'
         effort limits, the motors' ``ctrlrange``)."""
-        m, d = self.model, self.data
-        d.ctrl[:] = tau
-        c = self.contact
-        _apply_at_com(
-            d.xfrc_applied[self.probe_body],
-            c.force_on_probe_world,
-            c.torque_on_probe_world,
-            d.site_xpos[self.face_site],
-            d.xipos[self.probe_body],
+        d, buffer, tissue, neck = self.data, self._buffer, self.tissue, self.neck
+        buffer[TAU : TAU + 7] = tau
+        buffer[HAND : HAND + 6] = self.hand_wrench
+        self.ft_sensor.rng.standard_normal(out=buffer[DRAWS : DRAWS + 12])
+        self._move_subject(d.time + TIMESTEP_S)
+        result = np.zeros(tissue.result_size)
+        touching = _physics_step(
+            native.FUNCTIONS,
+            self.model._address,
+            d._address,
+            self._fields,
+            self._step_ids,
+            buffer,
+            self.ft_sensor.state,
+            self.contact.force_on_probe_world,
+            self.contact.torque_on_probe_world,
+            result,
+            neck.world_from_subject,
+            *neck.kernel_args,
+            tissue.elements_local,
+            tissue.kernel_params,
         )
-        d.xfrc_applied[self.mount_body] = self.hand_wrench
-        mujoco.mj_step2(m, d)
-        self.wrench_reading = self.ft_sensor.measure(m, d, TIMESTEP_S)
-        self._move_subject()
-        mujoco.mj_step1(m, d)
-        self._update_state()
+        self.wrench_reading = buffer[WRENCH : WRENCH + 6].copy()
+        self.contact = tissue.state(result) if touching else tissue.no_contact
+        self.robot_contacts = self._robot_contacts()
 
     def perturb(
         self,
@@ -348,10 +476,10 @@ class Scene:
         self._displace_neck_only = neck_only
         self._head_rise = None if head_rise is None else {"at_s": head_rise[0], "speed_m_s": head_rise[1]}
 
-    def _move_subject(self) -> None:
-        """Breathing: the body rises and falls along its anterior axis (subject +z),
-        d(t) = A sin(2π f t + φ), φ drawn from the trial's seed; plus an injected perturbation."""
-        t = self.data.time
+    def _move_subject(self, t: float) -> None:
+        """The subject as it lies at time ``t`` (s). Breathing: the body rises and falls along its
+        anterior axis (subject +z), d(t) = A sin(2π f t + φ), φ drawn from the trial's seed; plus
+        an injected perturbation."""
         breathing = self.config.breathing and self.subject.breathing_amplitude_m != 0.0
         if self._head_rise is not None:
             self._raise_head(t)

@@ -48,54 +48,61 @@ class ForceTorqueConfig(StrictModel):
         )
 
 
+# Where the sensor's numbers start in ForceTorqueSensor.state (six per axis: bias, drift, random-walk
+# and noise scales; three: the probe's principal inertia, the face centre), for the compiled step.
+FT_BIAS, FT_DRIFT, FT_WALK, FT_NOISE, FT_INERTIA, FT_FACE, FT_MASS, FT_STATE_SIZE = 0, 6, 12, 18, 24, 27, 30, 31
+
+
 class ForceTorqueSensor:
-    """The F/T sensor and its driver, reading MuJoCo's force/torque sensors at the probe."""
+    """The F/T sensor and its driver, reading MuJoCo's force/torque sensors at the probe.
+
+    Its numbers live in :attr:`state` (bias, drift, random-walk and noise scales per axis, the
+    probe's principal inertia, the face centre in the sensor frame, the probe's mass); the
+    scene's compiled step reads a wrench with :func:`read_wrench` every 1 kHz step."""
 
     def __init__(self, model: mujoco.MjModel, probe_body: int, config: ForceTorqueConfig, rng: np.random.Generator):
         self.config = config
-        self._rng = rng
-        self._probe = probe_body
-        self._force_adr = model.sensor_adr[model.sensor("ft_force").id]
-        self._torque_adr = model.sensor_adr[model.sensor("ft_torque").id]
-        self._mass = float(model.body_subtreemass[probe_body])
-        self._face = np.array([0.0, 0.0, TOOL.probe_length_m])  # face centre in the sensor frame
+        self.rng = rng
+        self.force_adr = int(model.sensor_adr[model.sensor("ft_force").id])
+        self.torque_adr = int(model.sensor_adr[model.sensor("ft_torque").id])
+        self.state = np.zeros(FT_STATE_SIZE)
         scale = np.array([config.force_bias_n] * 3 + [config.torque_bias_nm] * 3)
-        self._bias = rng.normal(0.0, 1.0, 6) * scale
-        self._drift = np.zeros(6)
-        self._noise = np.array([config.force_noise_n] * 3 + [config.torque_noise_nm] * 3)
-        self._walk = np.array([config.force_drift_n_per_sqrt_s] * 3 + [config.torque_drift_nm_per_sqrt_s] * 3)
-        self._acc = np.zeros(6)
-        self._vel = np.zeros(6)
-        self._inertia = model.body_inertia[probe_body].copy()  # principal moments (kg·m²)
+        self.state[FT_BIAS : FT_BIAS + 6] = rng.normal(0.0, 1.0, 6) * scale  # drawn per scene
+        walk = [config.force_drift_n_per_sqrt_s] * 3 + [config.torque_drift_nm_per_sqrt_s] * 3
+        self.state[FT_WALK : FT_WALK + 6] = walk
+        self.state[FT_NOISE : FT_NOISE + 6] = [config.force_noise_n] * 3 + [config.torque_noise_nm] * 3
+        self.state[FT_INERTIA : FT_INERTIA + 3] = model.body_inertia[probe_body]  # principal moments (kg·m²)
+        self.state[FT_FACE : FT_FACE + 3] = [0.0, 0.0, TOOL.probe_length_m]  # face centre, sensor frame
+        self.state[FT_MASS] = model.body_subtreemass[probe_body]
 
-    def measure(self, model: mujoco.MjModel, data: mujoco.MjData, dt: float) -> np.ndarray:
-        """One 1 kHz reading (probe frame, at the face; N, N·m): the contact wrench plus bias,
-        random-walk drift and noise."""
-        draws = self._rng.standard_normal(12)
-        return self._driver(
-            model, data, _reading_error(self._bias, self._drift, self._walk * math.sqrt(dt), self._noise, draws)
-        )
 
-    def _driver(self, model: mujoco.MjModel, data: mujoco.MjData, error: np.ndarray) -> np.ndarray:
-        b = self._probe
-        mujoco.mj_objectAcceleration(model, data, mujoco.mjtObj.mjOBJ_BODY, b, self._acc, 1)
-        mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_BODY, b, self._vel, 1)
-        wrench = np.empty(6)
-        _compensate(
-            data.sensordata[self._force_adr : self._force_adr + 3],
-            data.sensordata[self._torque_adr : self._torque_adr + 3],
-            data.xmat[b],
-            data.ximat[b],
-            data.xipos[b] - data.xpos[b],
-            self._acc,
-            self._vel,
-            self._mass,
-            self._inertia,
-            self._face,
-            error,
-            wrench,
-        )
-        return wrench
+@numba.njit(cache=True)
+def read_wrench(
+    state, dt, draws, sensordata, force_adr, torque_adr, xmat, ximat, xipos, xpos, acc, vel, out
+):  # pragma: no cover - compiled
+    """One 1 kHz reading into ``out`` (probe frame, at the face; N, N·m): the contact wrench
+    (:func:`_compensate`, from MuJoCo's force and torque sensors and the probe body's pose
+    ``xmat``, ``ximat``, ``xipos``, ``xpos``, acceleration ``acc`` and velocity ``vel``, both
+    local) plus bias, the random-walk drift advanced by ``dt`` (s) and noise, from 12 standard
+    normal ``draws``."""
+    walk_step = state[FT_WALK : FT_WALK + 6] * math.sqrt(dt)
+    error = _reading_error(
+        state[FT_BIAS : FT_BIAS + 6], state[FT_DRIFT : FT_DRIFT + 6], walk_step, state[FT_NOISE : FT_NOISE + 6], draws
+    )
+    _compensate(
+        sensordata[force_adr : force_adr + 3],
+        sensordata[torque_adr : torque_adr + 3],
+        xmat,
+        ximat,
+        xipos - xpos,
+        acc,
+        vel,
+        state[FT_MASS],
+        state[FT_INERTIA : FT_INERTIA + 3],
+        state[FT_FACE : FT_FACE + 3],
+        error,
+        out,
+    )
 
 
 @numba.njit(cache=True)

@@ -84,7 +84,18 @@ class TissueModel:
         xs = (np.arange(params.n_elevation) + 0.5) / params.n_elevation * TOOL.face_width_m - TOOL.face_width_m / 2
         gx, gy = np.meshgrid(xs, ys)  # rows: array elements, columns: elevation rows
         self.elements_local = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], axis=1)
-        self._no_contact = ContactState.none(params.n_array)  # shared: contact states are read-only
+        self.no_contact = ContactState.none(params.n_array)  # shared: contact states are read-only
+        self.kernel_params = np.array(
+            [
+                params.n_elevation,
+                self.k_element,
+                self.c_element,
+                params.stiffening_onset_m,
+                params.stiffening_length_m,
+                params.gel_friction,
+                params.slip_speed_m_s,
+            ]
+        )
 
     def evaluate(
         self,
@@ -97,11 +108,8 @@ class TissueModel:
         """Contact for the probe face at ``face_pos`` (world, m) with rotation ``face_R``
         moving at ``lin_vel`` (m/s) and ``ang_vel`` (rad/s), both world; ``skin_vel`` is the
         skin's own velocity (world, m/s), zero by default."""
-        p = self.params
         surface = self.surface
-        out = np.zeros(12)
-        indentation = np.zeros(p.n_array)
-        coupling = np.zeros(p.n_array)
+        out = np.zeros(self.result_size)
         touching = _elastic_bed(
             face_pos,
             face_R,
@@ -111,25 +119,25 @@ class TissueModel:
             surface.world_from_subject,
             *surface.kernel_args,
             self.elements_local,
-            p.n_elevation,
-            self.k_element,
-            self.c_element,
-            p.stiffening_onset_m,
-            p.stiffening_length_m,
-            p.gel_friction,
-            p.slip_speed_m_s,
+            self.kernel_params,
             out,
-            indentation,
-            coupling,
         )
-        if not touching:
-            return self._no_contact
+        return self.state(out) if touching else self.no_contact
+
+    @property
+    def result_size(self) -> int:
+        """The length of the compiled kernel's result (:func:`_elastic_bed`)."""
+        return 12 + 2 * self.params.n_array
+
+    def state(self, result: np.ndarray) -> ContactState:
+        """The contact state held in a kernel's ``result`` (views of it)."""
+        n = self.params.n_array
         return ContactState(
-            wrench_probe=out[6:],
-            force_on_probe_world=out[:3],
-            torque_on_probe_world=out[3:6],
-            element_indentation_m=indentation,
-            element_coupling=coupling,
+            wrench_probe=result[6:12],
+            force_on_probe_world=result[:3],
+            torque_on_probe_world=result[3:6],
+            element_indentation_m=result[12 : 12 + n],
+            element_coupling=result[12 + n :],
         )
 
 
@@ -149,21 +157,19 @@ def _elastic_bed(  # pragma: no cover - compiled
     step,
     length,
     elements,
-    n_elevation,
-    k_e,
-    c_e,
-    onset,
-    stiffening_length,
-    mu,
-    slip_speed,
+    params,
     out,
-    indentation,
-    coupling,
 ):
     """The elastic bed's sums into ``out``: force and torque (about the face centre) of the
     subject on the probe (world), then the probe's wrench on the subject in the probe frame;
     per array element the max indentation and the fraction of its rows touching. Returns
-    whether any element touches."""
+    whether any element touches. ``params``: :attr:`TissueModel.kernel_params`; ``out``: 12 sums,
+    then the indentation and the coupling of each array element (:meth:`TissueModel.state`)."""
+    n_elevation = int(params[0])
+    k_e, c_e, onset, stiffening_length, mu, slip_speed = params[1:7]
+    n_array = (out.shape[0] - 12) // 2
+    indentation = out[12 : 12 + n_array]
+    coupling = out[12 + n_array :]
     n = elements.shape[0]
     Rs = world_from_subject[:3, :3]
     ps = world_from_subject[:3, 3]

@@ -1,0 +1,100 @@
+"""MuJoCo's C functions and MjData's arrays, from numba-compiled code.
+
+The 1 kHz physics step is one compiled call (:func:`ultradp.sim.scene._physics_step`): each
+array handed to a compiled function costs about half a microsecond to check, and a step
+touches a dozen of MjData's arrays and five MuJoCo functions. The step therefore receives
+addresses: of MuJoCo's functions in the library the Python bindings loaded (:data:`FUNCTIONS`)
+and of the MjData arrays it reads and writes (:func:`field_addresses`), and views them here.
+Addresses, not pointers baked into the compiled code, so numba's on-disk cache stays valid
+from one process to the next.
+
+An address is valid while its ``MjModel``/``MjData`` lives; the scene that owns them is the
+only caller.
+"""
+
+from __future__ import annotations
+
+import ctypes
+from pathlib import Path
+
+import mujoco
+import numba
+import numpy as np
+from llvmlite import ir
+from numba import types
+from numba.extending import intrinsic
+
+_LIBRARY = ctypes.CDLL(str(Path(mujoco.__file__).parent / f"libmujoco.so.{mujoco.__version__}"))
+# Indices into FUNCTIONS.
+STEP1, STEP2, OBJECT_VELOCITY, OBJECT_ACCELERATION = range(4)
+FUNCTIONS = np.array(
+    [
+        ctypes.cast(getattr(_LIBRARY, name), ctypes.c_void_p).value
+        for name in ("mj_step1", "mj_step2", "mj_objectVelocity", "mj_objectAcceleration")
+    ],
+    dtype=np.int64,
+)
+
+
+def field_addresses(data: mujoco.MjData, names: tuple[str, ...]) -> np.ndarray:
+    """The addresses of these MjData arrays (float64), for :func:`float64_view`."""
+    arrays = [getattr(data, name) for name in names]
+    if any(a.dtype != np.float64 or not a.flags.c_contiguous for a in arrays):
+        raise TypeError(f"MjData fields {names} must all be contiguous float64 arrays")
+    return np.array([a.ctypes.data for a in arrays], dtype=np.int64)
+
+
+@intrinsic
+def _float64_pointer(typingctx, address):
+    signature = types.CPointer(types.float64)(types.int64)
+
+    def codegen(context, builder, sig, args):
+        return builder.inttoptr(args[0], context.get_value_type(types.CPointer(types.float64)))
+
+    return signature, codegen
+
+
+@numba.njit(cache=True, inline="always")
+def float64_view(address, n):  # pragma: no cover - compiled
+    """The ``n`` float64 values at ``address`` as an array (no copy)."""
+    return numba.carray(_float64_pointer(address), (n,))
+
+
+@intrinsic
+def call_model_data(typingctx, function, model, data):
+    """``function(model, data)``: mj_step1, mj_step2 (all three are addresses)."""
+    signature = types.void(types.int64, types.int64, types.int64)
+
+    def codegen(context, builder, sig, args):
+        i64 = ir.IntType(64)
+        callee = builder.inttoptr(args[0], ir.FunctionType(ir.VoidType(), [i64, i64]).as_pointer())
+        builder.call(callee, [args[1], args[2]])
+        return context.get_dummy_value()
+
+    return signature, codegen
+
+
+@intrinsic
+def call_object_motion(typingctx, function, model, data, object_type, object_id, result, local):
+    """``function(model, data, object_type, object_id, result, local)``: mj_objectVelocity or
+    mj_objectAcceleration, ``result`` the address of 6 float64."""
+    signature = types.void(types.int64, types.int64, types.int64, types.int64, types.int64, types.int64, types.int64)
+
+    def codegen(context, builder, sig, args):
+        i32, i64 = ir.IntType(32), ir.IntType(64)
+        kind = ir.FunctionType(ir.VoidType(), [i64, i64, i32, i32, ir.DoubleType().as_pointer(), i32])
+        function, model, data, object_type, object_id, result, local = args
+        builder.call(
+            builder.inttoptr(function, kind.as_pointer()),
+            [
+                model,
+                data,
+                builder.trunc(object_type, i32),
+                builder.trunc(object_id, i32),
+                builder.inttoptr(result, ir.DoubleType().as_pointer()),
+                builder.trunc(local, i32),
+            ],
+        )
+        return context.get_dummy_value()
+
+    return signature, codegen
