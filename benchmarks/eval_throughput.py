@@ -7,11 +7,13 @@ runs from a git worktree of ``--baseline`` (default: the last commit before issu
 work) in the same run, with the same Python environment, and the ratio is reported: the
 machines are shared and noisy, so only the ratio means much.
 
-Where a trial's time goes is measured in this process on ``--breakdown-trials`` pairs per
-version (the earlier one in a subprocess of this script from its worktree): wall seconds per
-trial in the physics step (``Scene.step``), the rest of the 1 kHz control step (reference,
-safety, controller), the observation images (wrist RGB-D and B-mode), the policy's queries,
-the episode recorder, and the judge's measurements, each timed by wrapping those functions.
+Each version first runs one untimed trial pair, so that numba compiles and caches its kernels
+in that tree. Where a trial's time goes is measured on ``--breakdown-trials`` pairs per version
+(this script, run from each tree with ``--breakdown-only``): wall seconds per
+trial in the 1 kHz steps (physics, tissue, reference, safety, controller: ``ScanEnv.tick`` and
+the compiled runs, in which physics and control are one call; ``benchmarks/sim_speed.py``
+splits them), the observation images (wrist RGB-D and B-mode), the policy's queries, the
+episode recorder, and the judge's measurements, each timed by wrapping those functions.
 
 Prints a table and writes ``benchmarks/results/eval_throughput.json``.
 
@@ -39,23 +41,31 @@ ROOT = Path(__file__).resolve().parent.parent
 RESULTS = Path(__file__).parent / "results" / "eval_throughput.json"
 BASELINE = "0822a40"  # main before issue 31 (the fused physics step)
 EVAL = ["--policy", "ultradp", "--subjects", "paper", "--trials", "5", "--seed", "0", "--workers", "2"]
-PARTS = ("physics", "control", "images", "policy", "recorder", "judge")
+PARTS = ("steps", "images", "policy", "recorder", "judge")
 
 
-def _throughput(tree: Path, out: Path) -> dict:
-    """Run the evaluation from ``tree``; its trials, wall time and trials per hour."""
-    env = {**os.environ, "PYTHONPATH": str(tree), "MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "egl"}
+def _environment(tree: Path) -> dict:
+    return {**os.environ, "PYTHONPATH": str(tree), "MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "egl"}
+
+
+def _evaluate(tree: Path, out: Path, *extra: str) -> float:
+    """``ultradp eval`` from ``tree`` into ``out``; its wall time (s)."""
     t0 = time.perf_counter()
-    subprocess.run(
-        [sys.executable, "-m", "ultradp.cli", "eval", *EVAL, "--out", str(out)],
-        cwd=tree,
-        env=env,
-        check=True,
-        stdout=subprocess.DEVNULL,
-    )
-    wall = time.perf_counter() - t0
-    records = [json.loads(line) for line in (out / "trials.jsonl").read_text().splitlines()]
-    return {"trials": len(records), "wall_s": wall, "trials_per_hour": len(records) / wall * 3600}
+    command = [sys.executable, "-m", "ultradp.cli", "eval", *EVAL, *extra, "--out", str(out)]
+    subprocess.run(command, cwd=tree, env=_environment(tree), check=True, stdout=subprocess.DEVNULL)
+    return time.perf_counter() - t0
+
+
+def _measure(tree: Path, folder: Path, pairs: int) -> tuple[dict, dict]:
+    """From ``tree``: a warm-up trial pair (numba compiles and caches its kernels in the tree),
+    the part-by-part breakdown (this script, run there), then the timed evaluation."""
+    _evaluate(tree, folder / "warm-up", "--count", "1", "--trials", "1")
+    script = [sys.executable, str(Path(__file__).resolve()), "--breakdown-only", "--breakdown-trials", str(pairs)]
+    parts = subprocess.run(script, cwd=tree, env=_environment(tree), check=True, capture_output=True, text=True)
+    wall = _evaluate(tree, folder / "eval")
+    records = (folder / "eval" / "trials.jsonl").read_text().splitlines()
+    run = {"trials": len(records), "wall_s": wall, "trials_per_hour": len(records) / wall * 3600}
+    return run, json.loads(parts.stdout.splitlines()[-1])
 
 
 def breakdown(pairs: int) -> dict:
@@ -80,8 +90,9 @@ def breakdown(pairs: int) -> dict:
 
         setattr(owner, name, wrapper)
 
-    timed(scene.Scene, "step", "physics")
-    timed(env.ScanEnv, "tick", "tick")
+    timed(env.ScanEnv, "tick", "steps")
+    if hasattr(env.ScanEnv, "_compiled_ticks"):  # not in the baseline
+        timed(env.ScanEnv, "_compiled_ticks", "steps")
     timed(scene.Scene, "render_camera", "images")
     timed(scene.Scene, "render_ultrasound", "images")
     for name in ("__init__", "add_observation", "add_chunk", "add_meshes", "add_traces", "add_events", "close"):
@@ -105,8 +116,7 @@ def breakdown(pairs: int) -> dict:
             job = {"subject": subject.model_dump(), "seed": 1000 * (k % len(subjects)) + trial, "policy": name}
             harness.run_trial({**job, "trial": trial, "start": "placed", "threads": 1, "reference": None})
         wall = (time.perf_counter() - t0) / pairs
-        seconds = {part: spent[part] / pairs for part in ("physics", "images", "policy", "recorder", "judge")}
-        seconds["control"] = (spent["tick"] - spent["physics"]) / pairs
+        seconds = {part: spent[part] / pairs for part in PARTS}
         seconds["other"] = wall - sum(seconds.values())
         per_policy[name] = {"trial_s": wall, **{f"{part}_s": seconds[part] for part in (*PARTS, "other")}}
     return per_policy
@@ -127,28 +137,19 @@ def main() -> None:
         before = Path(folder) / "baseline"
         subprocess.run(["git", "worktree", "add", "--detach", str(before), args.baseline], cwd=ROOT, check=True)
         try:
-            env = {**os.environ, "PYTHONPATH": str(before), "MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "egl"}
-            # The baseline's parts from its own tree: this script, run there as a subprocess.
-            script = [sys.executable, str(Path(__file__).resolve()), "--breakdown-only"]
-            baseline_parts = subprocess.run(
-                [*script, "--breakdown-trials", str(args.breakdown_trials)],
-                cwd=before,
-                env=env,
-                check=True,
-                capture_output=True,
-                text=True,
-            )
-            results = {
-                "baseline": args.baseline,
-                "version": revision.stdout.strip(),
-                "protocol": " ".join(EVAL),
-                "baseline_run": _throughput(before, Path(folder) / "eval-baseline"),
-                "current_run": _throughput(ROOT, Path(folder) / "eval-current"),
-                "baseline_breakdown_s": json.loads(baseline_parts.stdout.splitlines()[-1]),
-                "current_breakdown_s": breakdown(args.breakdown_trials),
-            }
+            baseline_run, baseline_parts = _measure(before, Path(folder) / "runs-baseline", args.breakdown_trials)
+            current_run, current_parts = _measure(ROOT, Path(folder) / "runs-current", args.breakdown_trials)
         finally:
             subprocess.run(["git", "worktree", "remove", "--force", str(before)], cwd=ROOT, check=False)
+    results = {
+        "baseline": args.baseline,
+        "version": revision.stdout.strip(),
+        "protocol": " ".join(EVAL),
+        "baseline_run": baseline_run,
+        "current_run": current_run,
+        "baseline_breakdown_s": baseline_parts,
+        "current_breakdown_s": current_parts,
+    }
     results["throughput_ratio"] = results["current_run"]["trials_per_hour"] / results["baseline_run"]["trials_per_hour"]
     results["load_average"] = os.getloadavg()[0]
     print(f"{'':<22}{'baseline':>12}{'current':>12}")

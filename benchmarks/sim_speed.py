@@ -4,6 +4,10 @@ Prints a table and writes ``benchmarks/results/sim_speed.json``:
 
 - ``physics_step_us``: one 1 kHz ``Scene.step`` (MuJoCo, tissue model, F/T driver) in contact;
   the bare ``mj_step`` of the same model is measured in the same run as the baseline.
+- ``full_step_us``: one whole 1 kHz step of a running scan without images (physics, tissue,
+  reference, safety checks, controller with Pinocchio, and the 10 Hz observation's share),
+  the compiled steps as a scan runs them (``EnvConfig.compiled_steps``);
+  ``full_step_ratio_to_mj_step`` against the same bare ``mj_step``.
 - ``render_ms``: one 128×128 RGB-D frame with the depth mask.
 - ``real_time_factor``: simulated / wall time of a 30 s scripted scan with the wrist RGB-D and
   the B-mode image at 10 Hz (the lockstep loop of ``ultradp scan``, policy included,
@@ -154,6 +158,8 @@ def main() -> None:
         "physics_step_us": step_s * 1e6,
         "mj_step_baseline_us": mj_step_s * 1e6,
         "physics_step_ratio_to_mj_step": step_s / mj_step_s,
+        "full_step_us": control_tick_us,
+        "full_step_ratio_to_mj_step": control_tick_us / (mj_step_s * 1e6),
         "tissue_model_us": tissue_s * 1e6,
         "step_with_joint_hold_us": held_s * 1e6,
         "render_ms": render_s * 1e3,
@@ -175,6 +181,8 @@ def main() -> None:
         ("physics_step_us", "one 1 kHz Scene.step (tissue, F/T, contacts)", results["physics_step_us"], "µs"),
         ("mj_step_baseline_us", "bare mujoco.mj_step, same model", results["mj_step_baseline_us"], "µs"),
         ("physics_step_ratio", "Scene.step / mj_step", results["physics_step_ratio_to_mj_step"], "×"),
+        ("full_step_us", "a whole 1 kHz step of a scan, no images", control_tick_us, "µs"),
+        ("full_step_ratio", "full step / mj_step", results["full_step_ratio_to_mj_step"], "×"),
         ("tissue_model_us", "TissueModel.evaluate alone", results["tissue_model_us"], "µs"),
         ("step_with_joint_hold_us", "Scene.step + Pinocchio joint hold", results["step_with_joint_hold_us"], "µs"),
         ("render_ms", "one 128×128 RGB-D frame with depth mask", results["render_ms"], "ms"),

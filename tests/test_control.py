@@ -86,7 +86,7 @@ def test_chunk_targets_chain_from_the_measured_pose(subject):
     targets = chain_targets(measured, chunk[:4])
     np.testing.assert_allclose(targets[3][:3, 3], measured[:3, 3] + measured[:3, :3] @ [0.004, -0.008, 0.0])
     env.submit(chunk)
-    assert [k.t for k in env.reference._keyframes] == pytest.approx([0.1, 0.2, 0.3, 0.4])
+    assert env.reference.keyframe_times == pytest.approx([0.1, 0.2, 0.3, 0.4])
 
 
 def test_reference_respects_the_speed_limit(subject):

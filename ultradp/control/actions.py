@@ -49,8 +49,19 @@ class Keyframe:
     force_n: float  # requested contact F_z
 
 
+# ReferenceGenerator.state: the filtered and the unfiltered (raw) reference, their forces, the
+# segment being interpolated (its start: time, pose, force), the next keyframe's index, the number
+# of keyframes, the low-pass gain and the per-step caps (m, rad). Keyframe rows: t, pose, force.
+REF_RAW, REF_POSE, REF_FORCE, REF_RAW_FORCE, REF_SEG_T, REF_SEG_POSE, REF_SEG_FORCE = 0, 16, 32, 33, 34, 35, 51
+REF_NEXT, REF_COUNT, REF_ALPHA, REF_MAX_STEP, REF_STATE_SIZE = 52, 53, 54, 55, 57
+KEY_T, KEY_POSE, KEY_FORCE, KEY_SIZE = 0, 1, 17, 18
+
+
 class ReferenceGenerator:
-    """The 1 kHz reference (pose, requested force) that follows the submitted keyframes."""
+    """The 1 kHz reference (pose, requested force) that follows the submitted keyframes.
+
+    Its numbers live in two arrays, :attr:`state` and :attr:`keys`, which the compiled step
+    (:func:`reference_step`) advances; ``pose`` is a view of the filtered reference."""
 
     def __init__(
         self,
@@ -61,52 +72,83 @@ class ReferenceGenerator:
         dt: float = 0.001,
     ):
         self.dt = dt
-        self._alpha = dt / (lowpass_s + dt)
-        self._max_step = np.array([max_speed_m_s * dt, max_angular_speed_rad_s * dt])
-        self.pose = np.array(pose, dtype=float)  # filtered reference
-        self.force_n = 0.0
-        self._raw = self.pose.copy()
-        self._raw_force = 0.0
-        self._keyframes: list[Keyframe] = []
-        self._segment_start = (0.0, self.pose.copy(), 0.0)
+        self.state = np.zeros(REF_STATE_SIZE)
+        self.keys = np.zeros((16, KEY_SIZE))
+        self.state[REF_ALPHA] = dt / (lowpass_s + dt)
+        self.state[REF_MAX_STEP : REF_MAX_STEP + 2] = [max_speed_m_s * dt, max_angular_speed_rad_s * dt]
+        self.pose = self.state[REF_POSE : REF_POSE + 16].reshape(4, 4)  # filtered reference (world)
+        self._raw = self.state[REF_RAW : REF_RAW + 16].reshape(4, 4)
+        self.pose[:] = pose
+        self._raw[:] = pose
+        self.state[REF_SEG_POSE : REF_SEG_POSE + 16] = self._raw.ravel()
+
+    @property
+    def force_n(self) -> float:
+        """The filtered requested contact force (N)."""
+        return float(self.state[REF_FORCE])
 
     @property
     def intent(self) -> np.ndarray:
         """The unfiltered target being followed now (4×4, world)."""
         return self._raw.copy()
 
+    @property
+    def keyframe_times(self) -> list[float]:
+        """When the keyframes still to be reached are due (s)."""
+        return self.keys[int(self.state[REF_NEXT]) : int(self.state[REF_COUNT]), KEY_T].tolist()
+
     def submit(self, t: float, keyframes: list[Keyframe]) -> None:
         """Follow ``keyframes`` from now (``t``), starting where the reference is."""
-        self._keyframes = list(keyframes)
-        self._segment_start = (t, self._raw.copy(), self._raw_force)
+        if len(keyframes) > len(self.keys):
+            self.keys = np.zeros((len(keyframes), KEY_SIZE))
+        for row, k in zip(self.keys, keyframes, strict=False):
+            row[KEY_T], row[KEY_POSE : KEY_POSE + 16], row[KEY_FORCE] = k.t, k.pose.ravel(), k.force_n
+        state = self.state
+        state[REF_NEXT], state[REF_COUNT] = 0, len(keyframes)
+        state[REF_SEG_T], state[REF_SEG_FORCE] = t, state[REF_RAW_FORCE]
+        state[REF_SEG_POSE : REF_SEG_POSE + 16] = state[REF_RAW : REF_RAW + 16]
 
     def hold(self, pose: np.ndarray | None = None, force_n: float | None = None) -> None:
         """Stop following keyframes and hold: the current reference, or ``pose`` (which the
         reference then jumps to, e.g. the measured pose), with ``force_n`` (default: the
         current requested force)."""
-        self._keyframes = []
+        self.state[REF_NEXT] = self.state[REF_COUNT] = 0
         if pose is not None:
-            self._raw = np.array(pose, dtype=float)
-            self.pose = self._raw.copy()
+            self._raw[:] = pose
+            self.pose[:] = self._raw
         else:
-            self._raw = self.pose.copy()
+            self._raw[:] = self.pose
         if force_n is not None:
-            self._raw_force = self.force_n = force_n
+            self.state[REF_RAW_FORCE] = self.state[REF_FORCE] = force_n
 
     def step(self, t: float) -> None:
         """Advance the reference to time ``t`` (s)."""
-        if self._keyframes:
-            start_t, start_pose, start_force = self._segment_start
-            while len(self._keyframes) > 1 and t >= self._keyframes[0].t:
-                k = self._keyframes.pop(0)
-                start_t, start_pose, start_force = k.t, k.pose, k.force_n
-                self._segment_start = (start_t, start_pose, start_force)
-            nxt = self._keyframes[0]
-            s = 1.0 if nxt.t <= start_t else min(max((t - start_t) / (nxt.t - start_t), 0.0), 1.0)
-            _interpolate(start_pose, nxt.pose, s, self._raw)
-            self._raw_force = start_force + s * (nxt.force_n - start_force)
-        _follow(self.pose, self._raw, self._alpha, self._max_step)
-        self.force_n += self._alpha * (self._raw_force - self.force_n)
+        reference_step(t, self.state, self.keys)
+
+
+@numba.njit(cache=True)
+def reference_step(t, state, keys):  # pragma: no cover - compiled
+    """Advance a :class:`ReferenceGenerator` (``state``, ``keys``) to time ``t`` (s): from the
+    segment's start toward the next keyframe, passing those whose time has come, then the
+    low-pass and its caps."""
+    raw = state[REF_RAW : REF_RAW + 16].reshape(4, 4)
+    count, following = int(state[REF_COUNT]), int(state[REF_NEXT])
+    if count > following:
+        while count - following > 1 and t >= keys[following, KEY_T]:
+            state[REF_SEG_T] = keys[following, KEY_T]
+            state[REF_SEG_POSE : REF_SEG_POSE + 16] = keys[following, KEY_POSE : KEY_POSE + 16]
+            state[REF_SEG_FORCE] = keys[following, KEY_FORCE]
+            following += 1
+        state[REF_NEXT] = following
+        start_t, start_force = state[REF_SEG_T], state[REF_SEG_FORCE]
+        due, force = keys[following, KEY_T], keys[following, KEY_FORCE]
+        s = 1.0 if due <= start_t else min(max((t - start_t) / (due - start_t), 0.0), 1.0)
+        start_pose = state[REF_SEG_POSE : REF_SEG_POSE + 16].reshape(4, 4)
+        _interpolate(start_pose, keys[following, KEY_POSE : KEY_POSE + 16].reshape(4, 4), s, raw)
+        state[REF_RAW_FORCE] = start_force + s * (force - start_force)
+    alpha = state[REF_ALPHA]
+    _follow(state[REF_POSE : REF_POSE + 16].reshape(4, 4), raw, alpha, state[REF_MAX_STEP : REF_MAX_STEP + 2])
+    state[REF_FORCE] += alpha * (state[REF_RAW_FORCE] - state[REF_FORCE])
 
 
 @numba.njit(cache=True)

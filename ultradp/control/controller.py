@@ -47,6 +47,9 @@ class ControlMode(IntEnum):
     CONTACT = 2
 
 
+_FREE, _APPROACH, _CONTACT = (float(mode) for mode in ControlMode)  # as the compiled code stores them
+
+
 class ControllerGains(StrictModel):
     """Gains of the hybrid controller, with units."""
 
@@ -78,8 +81,38 @@ class ControllerGains(StrictModel):
         return self.model_copy(update=dict.fromkeys(zero, 0.0))
 
 
+# HybridForceImpedanceController.state: mode, force setpoint (N), contact debounce count, time
+# below the contact threshold (s), whether a last torque exists, the last torque (N·m), the probe
+# face's pose (4×4, world) and velocity [v; ω] from the last update. Its params: K₁, D₁ (6 each),
+# the force and null-space gains (7), q_rest (7), the torque step cap, the effort limits (7), the
+# contact threshold and the setpoint's ramp step.
+CTL_MODE, CTL_SETPOINT, CTL_ABOVE, CTL_BELOW, CTL_HAS_TAU, CTL_LAST_TAU, CTL_POSE, CTL_VELOCITY = (
+    0,
+    1,
+    2,
+    3,
+    4,
+    5,
+    12,
+    28,
+)
+CTL_STATE_SIZE = 34
+P_K, P_D, P_FORCE, P_Q_REST, P_MAX_DTAU, P_TAU_LIMIT, P_THRESHOLD, P_RAMP_STEP, P_SIZE = (
+    0,
+    6,
+    12,
+    19,
+    26,
+    27,
+    34,
+    35,
+    36,
+)
+
+
 class HybridForceImpedanceController:
-    """One instance per scan; ``update`` is called every millisecond."""
+    """One instance per scan; ``update`` is called every millisecond. Its numbers live in
+    :attr:`state` and :attr:`params`, which the compiled :func:`control_update` works on."""
 
     def __init__(self, robot: RobotModel, gains: ControllerGains = ControllerGains(), q_rest: np.ndarray = READY_Q):
         self.robot = robot
@@ -91,51 +124,58 @@ class HybridForceImpedanceController:
             g.translational_damping_n_s_per_m,
             g.rotational_damping_nm_s_per_rad,
         )
-        self._K = np.array([kt, kt, kt, kr, kr, kr])
-        self._D = np.array([dt, dt, dt, dr, dr, dr])
-        self._force = np.array(
-            [
-                g.force_gain,
-                g.force_axis_damping_n_s_per_m,
-                g.approach_speed_m_s,
-                g.approach_damping_n_s_per_m,
-                g.nullspace_stiffness_nm_per_rad,
-                g.nullspace_damping_nm_s_per_rad,
-                g.pinv_damping,
-            ]
-        )
-        self.q_rest = np.asarray(q_rest, dtype=float).copy()
-        self._max_dtau = g.torque_rate_limit_nm_per_s * DT_S
+        params = self.params = np.zeros(P_SIZE)
+        params[P_K : P_K + 6] = [kt, kt, kt, kr, kr, kr]
+        params[P_D : P_D + 6] = [dt, dt, dt, dr, dr, dr]
+        params[P_FORCE : P_FORCE + 7] = [
+            g.force_gain,
+            g.force_axis_damping_n_s_per_m,
+            g.approach_speed_m_s,
+            g.approach_damping_n_s_per_m,
+            g.nullspace_stiffness_nm_per_rad,
+            g.nullspace_damping_nm_s_per_rad,
+            g.pinv_damping,
+        ]
+        params[P_Q_REST : P_Q_REST + 7] = q_rest
+        params[P_MAX_DTAU] = g.torque_rate_limit_nm_per_s * DT_S
+        params[P_TAU_LIMIT : P_TAU_LIMIT + 7] = robot.torque_limit
+        params[P_THRESHOLD] = g.contact_threshold_n
+        params[P_RAMP_STEP] = g.force_ramp_n_per_s * DT_S
+        self.state = np.zeros(CTL_STATE_SIZE)
+        self._pose = self.state[CTL_POSE : CTL_POSE + 16].reshape(4, 4)
+        self.velocity = self.state[CTL_VELOCITY : CTL_VELOCITY + 6]  # probe face [v; ω], world
         self.reset(None)
+
+    @property
+    def q_rest(self) -> np.ndarray:
+        """The null-space rest posture (rad)."""
+        return self.params[P_Q_REST : P_Q_REST + 7].copy()
+
+    @property
+    def mode(self) -> ControlMode:
+        return ControlMode(int(self.state[CTL_MODE]))
+
+    @property
+    def force_setpoint_n(self) -> float:
+        """F_d (N): ramped from the force measured at contact toward the request."""
+        return float(self.state[CTL_SETPOINT])
+
+    @property
+    def pose(self) -> np.ndarray:
+        """The probe face's pose (4×4, world) at the last update."""
+        return self._pose
+
+    @pose.setter
+    def pose(self, value: np.ndarray) -> None:
+        self._pose[:] = value
 
     def reset(self, tau: np.ndarray | None) -> None:
         """Forget the mode and the force setpoint; ``tau`` is the last torque applied."""
-        self.mode = ControlMode.FREE
-        self.force_setpoint_n = 0.0
-        self._above = 0
-        self._below_s = 0.0
-        self._last_tau = None if tau is None else np.asarray(tau, dtype=float).copy()
-        self.pose = np.eye(4)
-        self.velocity = np.zeros(6)  # probe face [v; ω], world
-
-    def _update_mode(self, fz: float, force_request_n: float) -> None:
-        g = self.gains
-        if force_request_n <= 0.0 or not np.isfinite(fz):
-            self.mode, self.force_setpoint_n, self._above = ControlMode.FREE, 0.0, 0
-            return
-        if self.mode != ControlMode.CONTACT:
-            self._above = self._above + 1 if fz > g.contact_threshold_n else 0
-            if self._above >= CONTACT_DEBOUNCE_STEPS:
-                self.mode, self.force_setpoint_n, self._below_s = ControlMode.CONTACT, fz, 0.0
-            else:
-                self.mode = ControlMode.APPROACH
-                return
-        self._below_s = self._below_s + DT_S if fz < 0.5 * g.contact_threshold_n else 0.0
-        if self._below_s >= CONTACT_LOSS_S:
-            self.mode, self.force_setpoint_n, self._above = ControlMode.APPROACH, 0.0, 0
-            return
-        step = g.force_ramp_n_per_s * DT_S
-        self.force_setpoint_n += min(max(force_request_n - self.force_setpoint_n, -step), step)
+        state = self.state
+        state[:] = 0.0
+        if tau is not None:
+            state[CTL_HAS_TAU], state[CTL_LAST_TAU : CTL_LAST_TAU + 7] = 1.0, tau
+        self._pose[:] = np.eye(4)
 
     def update(
         self, q: np.ndarray, dq: np.ndarray, fz_measured: float, target: np.ndarray, force_request_n: float
@@ -144,33 +184,63 @@ class HybridForceImpedanceController:
         reading is invalid, which disables force control), the target probe-face pose (4×4,
         world) and the requested contact force (N; 0 requests none)."""
         T, J, nle = self.robot.kinematics(q, dq)
-        self.pose = T
-        self._update_mode(fz_measured, force_request_n)
         tau = np.empty(7)
-        if self._last_tau is None:
-            self._last_tau = nle.copy()
-        _control_law(
-            J,
-            T,
-            target,
-            dq,
-            q,
-            self.q_rest,
-            nle,
-            self._K,
-            self._D,
-            self._force,
-            int(self.mode),
-            self.force_setpoint_n,
-            fz_measured,
-            self._last_tau,
-            self._max_dtau,
-            self.robot.torque_limit,
-            tau,
-            self.velocity,
-        )
-        self._last_tau = tau
+        control_update(self.state, self.params, T, J, nle, q, dq, fz_measured, target, force_request_n, tau)
         return tau
+
+
+@numba.njit(cache=True)
+def control_update(state, params, T, J, nle, q, dq, fz, target, force_request, tau):  # pragma: no cover
+    """One update of a :class:`HybridForceImpedanceController` (``state``, ``params``) from the
+    kinematics (face pose ``T``, Jacobian ``J``, C(q, q̇)q̇ + g ``nle``) at ``q``, ``dq``: the
+    mode, then the control law into ``tau``."""
+    state[CTL_POSE : CTL_POSE + 16] = T.ravel()
+    _update_mode(state, params, fz, force_request)
+    if state[CTL_HAS_TAU] == 0.0:
+        state[CTL_HAS_TAU], state[CTL_LAST_TAU : CTL_LAST_TAU + 7] = 1.0, nle
+    _control_law(
+        J,
+        T,
+        target,
+        dq,
+        q,
+        params[P_Q_REST : P_Q_REST + 7],
+        nle,
+        params[P_K : P_K + 6],
+        params[P_D : P_D + 6],
+        params[P_FORCE : P_FORCE + 7],
+        int(state[CTL_MODE]),
+        state[CTL_SETPOINT],
+        fz,
+        state[CTL_LAST_TAU : CTL_LAST_TAU + 7],
+        params[P_MAX_DTAU],
+        params[P_TAU_LIMIT : P_TAU_LIMIT + 7],
+        tau,
+        state[CTL_VELOCITY : CTL_VELOCITY + 6],
+    )
+    state[CTL_LAST_TAU : CTL_LAST_TAU + 7] = tau
+
+
+@numba.njit(cache=True)
+def _update_mode(state, params, fz, force_request):  # pragma: no cover - compiled
+    """FREE, APPROACH or CONTACT and the force setpoint (module docstring)."""
+    threshold = params[P_THRESHOLD]
+    if force_request <= 0.0 or not np.isfinite(fz):
+        state[CTL_MODE], state[CTL_SETPOINT], state[CTL_ABOVE] = _FREE, 0.0, 0.0
+        return
+    if state[CTL_MODE] != _CONTACT:
+        state[CTL_ABOVE] = state[CTL_ABOVE] + 1.0 if fz > threshold else 0.0
+        if state[CTL_ABOVE] >= CONTACT_DEBOUNCE_STEPS:
+            state[CTL_MODE], state[CTL_SETPOINT], state[CTL_BELOW] = _CONTACT, fz, 0.0
+        else:
+            state[CTL_MODE] = _APPROACH
+            return
+    state[CTL_BELOW] = state[CTL_BELOW] + DT_S if fz < 0.5 * threshold else 0.0
+    if state[CTL_BELOW] >= CONTACT_LOSS_S:
+        state[CTL_MODE], state[CTL_SETPOINT], state[CTL_ABOVE] = _APPROACH, 0.0, 0.0
+        return
+    step = params[P_RAMP_STEP]
+    state[CTL_SETPOINT] += min(max(force_request - state[CTL_SETPOINT], -step), step)
 
 
 @numba.njit(cache=True)

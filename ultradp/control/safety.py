@@ -137,6 +137,10 @@ def safer_direction(name: str) -> str:
     return extra["safer"]
 
 
+# The conditions check_step tracks (SafetyMonitor._active keys), each reported once per onset.
+STEP_CONDITIONS = frozenset({"joints", "robot_contact", "workspace", "wrench", "force_limit", "speed"})
+
+
 @dataclass(frozen=True)
 class SafetyEvent:
     """One trip of the envelope."""
@@ -157,7 +161,7 @@ class SafetyMonitor:
     def __init__(self, limits: SafetyLimits):
         self.limits = limits
         self.events: list[SafetyEvent] = []
-        self._numbers = np.array(
+        self.reading_limits = np.array(  # what _check_readings takes
             [
                 limits.sensor_force_range_n,
                 limits.sensor_torque_range_nm,
@@ -215,7 +219,7 @@ class SafetyMonitor:
             return "retract"
         if self._edge(t, "workspace", not self.in_workspace(position), "retract", position_m=position):
             return "retract"
-        code = 1 if wrench_stale else _check_readings(wrench, velocity, self._numbers)
+        code = 1 if wrench_stale else _check_readings(wrench, velocity, self.reading_limits)
         if code == 1:
             self._edge(
                 t, "sensor_fault", True, "hold", key="wrench", sensor="wrench", wrench=wrench, stale=wrench_stale
@@ -248,6 +252,10 @@ class SafetyMonitor:
             t, "stale_image", bool(stale), "hold", sources=stale, age_s=ages, max_age_s=self.limits.max_image_age_s
         )
         return "image_fault" if faulty else "stale_image" if old else None
+
+    def step_conditions_clear(self) -> bool:
+        """Whether none of the conditions :meth:`check_step` reports on is present now."""
+        return not self._active & STEP_CONDITIONS
 
     def active_fault(self) -> str | None:
         """The most serious faulty-reading condition present now, each a hold that lasts while it

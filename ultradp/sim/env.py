@@ -23,18 +23,51 @@ from dataclasses import dataclass, replace
 from enum import IntEnum
 from typing import Annotated, Any, Literal
 
+import numba
 import numpy as np
 
-from ultradp.control.actions import FZ_INDEX, OBSERVATION_DT_S, Keyframe, ReferenceGenerator, chain_targets
-from ultradp.control.controller import ControllerGains, ControlMode, HybridForceImpedanceController
+from ultradp.control.actions import (
+    FZ_INDEX,
+    OBSERVATION_DT_S,
+    REF_FORCE,
+    REF_POSE,
+    Keyframe,
+    ReferenceGenerator,
+    chain_targets,
+    reference_step,
+)
+from ultradp.control.controller import (
+    CTL_POSE,
+    CTL_VELOCITY,
+    ControllerGains,
+    ControlMode,
+    HybridForceImpedanceController,
+    control_update,
+)
 from ultradp.control.robot_model import RobotModel
-from ultradp.control.safety import SafetyEvent, SafetyLimits, SafetyMonitor
+from ultradp.control.safety import SafetyEvent, SafetyLimits, SafetyMonitor, _check_readings
 from ultradp.documents import DocumentError, StrictModel, bounded
 from ultradp.geometry import pose9_from_transform, rot_z
 from ultradp.robot_description import TOOL, scanning_robot_urdf
+from ultradp.sim import native
 from ultradp.sim.body import NeckSurface
 from ultradp.sim.hand import HandConfig, hand_wrench
-from ultradp.sim.scene import TIMESTEP_S, Scene, SceneConfig, subject_pose_in_world
+from ultradp.sim.scene import (
+    DOF_ADR,
+    Q_ADR,
+    S_BUFFER,
+    S_IDS,
+    S_QPOS,
+    S_QVEL,
+    S_RESULTS,
+    TAU,
+    TIMESTEP_S,
+    WRENCH,
+    Scene,
+    SceneConfig,
+    step_from_table,
+    subject_pose_in_world,
+)
 from ultradp.sim.subject import Subject
 
 STEPS_PER_OBSERVATION = int(round(OBSERVATION_DT_S / TIMESTEP_S))
@@ -93,6 +126,9 @@ class EnvConfig(StrictModel):
     trace_decimation: Annotated[int, bounded(1, 100, "steps", "controller trace every N ms")] = 10
     render_camera: bool = True
     render_ultrasound: bool = True  # off only to time the control loop alone (no images, no image truth)
+    # Off: every 1 kHz step through ScanEnv.tick, the reference implementation the compiled steps
+    # equal bit for bit (docs/control.md, "Compiled steps"); for tests and debugging.
+    compiled_steps: bool = True
     controller_probe_mass_scale: Annotated[
         float, bounded(0.5, 1.5, "", "probe mass in the controller's model / true mass (model error)")
     ] = 1.0
@@ -141,6 +177,14 @@ IMAGE_HOLDS = ("image_fault", "stale_image")  # holds that last until fresh, val
 # (no force feedback for a sensor fault), what ends the hold and the retract's end reason.
 HOLD_PRIORITY = (*SENSOR_HOLDS, *IMAGE_HOLDS)
 IMAGE_SOURCES = ("us", "rgbd")
+
+# ScanEnv.tick_state: F/T readings repeated in a row, when the last submitted action is due (s),
+# the true F_z's peak (N), the workspace excursion (m), the last F/T reading, the workspace box
+# (min, max; m), whether the sensor is noisy (1) — what the compiled steps read and keep.
+TK_REPEATS, TK_DUE, TK_PEAK, TK_EXCURSION, TK_LAST_WRENCH, TK_BOX, TK_NOISY, TK_SIZE = 0, 1, 2, 3, 4, 10, 16, 17
+# The environment's rows of a compiled run's address table; the scene's follow (Scene.table_rows).
+K_TICK, K_LIMITS, K_REF_STATE, K_REF_KEYS, K_CTL_STATE, K_CTL_PARAMS, K_SCENE = range(7)
+NOMINAL, NOMINAL_TOUCHING = 0, 1  # a compiled step's outcomes; any other: left to ScanEnv.tick
 
 TRACE_FIELDS = {  # name → shape of one sample
     "t": (),
@@ -212,15 +256,33 @@ class ScanEnv:
         self._pending: list[np.ndarray] = []
         self._faults: dict[str, Callable] = {}
         self._frames: dict[str, tuple[float, np.ndarray]] = {}  # source → (time delivered (s), latest frame)
+        self.tick_state = np.zeros(TK_SIZE)
         self._stream_due = OBSERVATION_DT_S  # when the last submitted action is due (the first chunk: now)
-        self.last_wrench = scene.wrench_reading
-        # The envelope as the simulator saw it, every 1 kHz step (for tests and the reliability campaign):
-        self.peak_true_fz_n = 0.0  # the true normal contact force's maximum (N)
-        self.workspace_excursion_m = 0.0  # how far the probe's measured position ever left the workspace box (m)
-        self._workspace = (lim.workspace_min_m, lim.workspace_max_m)
+        self.last_wrench = self.tick_state[TK_LAST_WRENCH : TK_LAST_WRENCH + 6]  # the F/T reading the last step used
+        self.last_wrench[:] = scene.wrench_reading
+        self.tick_state[TK_BOX : TK_BOX + 6] = [*lim.workspace_min_m, *lim.workspace_max_m]
+        self.tick_state[TK_NOISY] = 1.0 if cfg.scene.force_torque.force_noise_n > 0 else 0.0
         self._last_finite_q = q_home
-        self._repeats = 0  # how many F/T readings in a row equal the one before
         return self.observe()
+
+    # The envelope as the simulator saw it, every 1 kHz step (for tests and the reliability campaign):
+    @property
+    def peak_true_fz_n(self) -> float:
+        """The true normal contact force's maximum (N)."""
+        return float(self.tick_state[TK_PEAK])
+
+    @property
+    def workspace_excursion_m(self) -> float:
+        """How far the probe's measured position ever left the workspace box (m); 0 if never."""
+        return float(self.tick_state[TK_EXCURSION])
+
+    @property
+    def _stream_due(self) -> float:
+        return float(self.tick_state[TK_DUE])
+
+    @_stream_due.setter
+    def _stream_due(self, t: float) -> None:
+        self.tick_state[TK_DUE] = t
 
     def _gains(self, mode: str) -> ControllerGains:
         """The controller's gains for ``mode``, its approach no faster than the safety limit."""
@@ -335,10 +397,12 @@ class ScanEnv:
         """Advance Δt = 0.1 s (100 control steps) and observe."""
         running = self._pending and self.state == EnvState.RUNNING
         self.executed_action = self._pending.pop(0) if running else np.full(15, np.nan)
-        for _ in range(STEPS_PER_OBSERVATION):
-            self.tick()
-            if self.done:
-                break
+        left = STEPS_PER_OBSERVATION
+        while left > 0 and not self.done:
+            left -= self._compiled_ticks(left) if self._nominal() else 0
+            if left > 0 and not self.done:  # the next step is not nominal: the full tick
+                self.tick()
+                left -= 1
         if not self.done and self.state != EnvState.RETRACTING and self.time >= self.config.max_duration_s - 1e-9:
             self.finish("did_not_stop")
         return self.observe()
@@ -424,7 +488,7 @@ class ScanEnv:
                 if name in self._faults:
                     setattr(state, name, self._faults[name](t, getattr(state, name).copy()))
         stale = self._wrench_repeats(wrench)
-        self.last_wrench = wrench
+        self.last_wrench[:] = wrench
         ctl = self.controller
         joints_ok = math.isfinite(float(state.q.sum() + state.dq.sum()))
         response = self.monitor.check_step(
@@ -452,23 +516,62 @@ class ScanEnv:
         else:  # never a command from a faulty reading: gravity where the robot last was
             tau = self.robot.gravity(self._last_finite_q)
         scene.step(tau)
-        self.peak_true_fz_n = max(self.peak_true_fz_n, scene.true_contact_force_n())
-        x, y, z = ctl.pose[:3, 3].tolist()
-        (x0, y0, z0), (x1, y1, z1) = self._workspace
-        outside = max(x0 - x, x - x1, y0 - y, y - y1, z0 - z, z - z1)
-        if outside > self.workspace_excursion_m:
-            self.workspace_excursion_m = outside
+        _envelope_as_seen(self.tick_state, scene.true_contact_force_n(), ctl.pose)
         self._ticks += 1
         if self._ticks % cfg.trace_decimation == 0:
             self._trace(t, target, force, wrench, tau, state.q)
 
+    def _nominal(self) -> bool:
+        """Whether the next steps may run compiled (:meth:`_compiled_ticks`): the scan follows
+        the policy's chunks autonomously, no caller's hook, abort or injected fault is pending,
+        and no condition the step's checks track is present."""
+        return (
+            self.config.compiled_steps
+            and self.before_tick is None
+            and self.state == EnvState.RUNNING
+            and self.config.mode == "autonomous"
+            and not self._abort_requested
+            and not self._faults
+            and self.monitor.step_conditions_clear()
+        )
+
+    def _compiled_ticks(self, n: int) -> int:
+        """Up to ``n`` 1 kHz steps, each one compiled call (:func:`_nominal_tick`) beside the
+        robot's kinematics (Pinocchio), while they stay nominal: the first step whose checks
+        would report anything (docs/control.md) is left undone, for :meth:`tick`. Returns how
+        many ran; each did exactly what :meth:`tick` would have."""
+        scene, reference, controller = self.scene, self.reference, self.controller
+        rows = [
+            native.table_row(a) for a in (self.tick_state, self.monitor.reading_limits, reference.state, reference.keys)
+        ] + [native.table_row(controller.state), native.table_row(controller.params), *scene.table_rows(n)]
+        table = np.array(rows, dtype=np.int64)
+        q, dq = scene.data.qpos[scene.qpos_adr], scene.data.qvel[scene.dof_adr]  # views
+        decimation, done = self.config.trace_decimation, 0
+        while done < n and not self._abort_requested:  # an abort from another thread: the next tick()'s
+            t = scene.time
+            T, J, nle = self.robot.kinematics(q, dq)
+            scene.prepare_run_step()
+            traced = (self._ticks + 1) % decimation == 0
+            q_before = q.copy() if traced else None
+            touching_subject = any(c.touches_subject for c in scene.robot_contacts)
+            outcome = _nominal_tick(table, done, t, T, J, nle, touching_subject)
+            if outcome not in (NOMINAL, NOMINAL_TOUCHING):
+                break
+            scene.finish_run_step(done, outcome == NOMINAL_TOUCHING)
+            done += 1
+            self._ticks += 1
+            if traced:
+                tau = scene.buffer_torques()
+                self._trace(t, reference.pose, reference.force_n, self.last_wrench, tau, q_before)
+        scene.end_run(done)
+        return done
+
     def _wrench_repeats(self, wrench: np.ndarray) -> bool:
         """Whether the F/T reading has repeated bit for bit ``STALE_WRENCH_READINGS`` times in a
         row; only a noisy sensor can tell (an ideal, noise-free one repeats legitimately)."""
-        if self.config.scene.force_torque.force_noise_n <= 0:
-            return False
-        self._repeats = self._repeats + 1 if bool((wrench == self.last_wrench).all()) else 0
-        return self._repeats >= STALE_WRENCH_READINGS - 1
+        repeats = _repeats(self.tick_state, wrench)
+        self.tick_state[TK_REPEATS] = repeats
+        return repeats >= STALE_WRENCH_READINGS - 1
 
     def _reference(self, t: float, trusted: bool) -> tuple[np.ndarray, float]:
         if self.state == EnvState.RETRACTING:
@@ -571,3 +674,76 @@ class ScanEnv:
 
 def _blank_rgbd(config: EnvConfig) -> np.ndarray:
     return np.zeros((config.scene.camera.height, config.scene.camera.width, 4), dtype=np.float32)
+
+
+@numba.njit(cache=True)
+def _repeats(tick, wrench):  # pragma: no cover - compiled
+    """How many F/T readings in a row ``wrench`` makes equal to the one before (0 for an ideal
+    sensor: only a noisy one can tell a stuck reading)."""
+    if tick[TK_NOISY] == 0.0:
+        return 0.0
+    last = tick[TK_LAST_WRENCH : TK_LAST_WRENCH + 6]
+    for i in range(6):
+        if not wrench[i] == last[i]:
+            return 0.0
+    return tick[TK_REPEATS] + 1.0
+
+
+@numba.njit(cache=True)
+def _envelope_as_seen(tick, true_fz, pose):  # pragma: no cover - compiled
+    """After a step: the true F_z's peak and the measured position's excursion from the box."""
+    tick[TK_PEAK] = max(tick[TK_PEAK], true_fz)
+    outside = -np.inf
+    for axis in range(3):
+        outside = max(outside, tick[TK_BOX + axis] - pose[axis, 3], pose[axis, 3] - tick[TK_BOX + 3 + axis])
+    if outside > tick[TK_EXCURSION]:
+        tick[TK_EXCURSION] = outside
+
+
+@numba.njit(cache=True, nogil=True)
+def _nominal_tick(table, k, t, T, J, nle, touching_subject):  # pragma: no cover - compiled
+    """Step ``k`` of a compiled run at time ``t`` (s), the robot's kinematics at the measured
+    state given (face pose ``T``, Jacobian ``J``, C(q, q̇)q̇ + g ``nle``): :meth:`ScanEnv.tick`
+    of a running, autonomous scan. First the checks of :meth:`SafetyMonitor.check_step` and the
+    watchdog: if any would report, nothing is done and a code ≥ 2 says so. Otherwise the
+    reference, the controller and the physics step; returns whether the probe touches the skin."""
+
+    def rows(row):
+        return native.float64_rows(table[row, 0], table[row, 1], table[row, 2])
+
+    def flat(row):
+        return native.float64_view(table[row, 0], table[row, 1] * table[row, 2])
+
+    tick, limits, ref_state, keys = flat(K_TICK), flat(K_LIMITS), flat(K_REF_STATE), rows(K_REF_KEYS)
+    ctl_state, ctl_params = flat(K_CTL_STATE), flat(K_CTL_PARAMS)
+    buffer = flat(K_SCENE + S_BUFFER)
+    ids = native.int64_view(table[K_SCENE + S_IDS, 0], table[K_SCENE + S_IDS, 2])
+    q = flat(K_SCENE + S_QPOS)[ids[Q_ADR] : ids[Q_ADR] + 7]
+    dq = flat(K_SCENE + S_QVEL)[ids[DOF_ADR] : ids[DOF_ADR] + 7]
+    wrench = buffer[WRENCH : WRENCH + 6]
+    if not np.isfinite(q.sum() + dq.sum()):
+        return 2  # a sensor fault
+    if touching_subject:
+        return 3  # a robot contact
+    pose = ctl_state[CTL_POSE : CTL_POSE + 16].reshape(4, 4)
+    for axis in range(3):
+        if not tick[TK_BOX + axis] <= pose[axis, 3] <= tick[TK_BOX + 3 + axis]:
+            return 4  # outside the workspace
+    repeats = _repeats(tick, wrench)
+    if repeats >= STALE_WRENCH_READINGS - 1:
+        return 5  # a stuck F/T reading
+    if _check_readings(wrench, ctl_state[CTL_VELOCITY : CTL_VELOCITY + 6], limits) != 0:
+        return 6  # a faulty reading, the abort force or a speed over the limit
+    if t > tick[TK_DUE] + 1e-9:
+        return 7  # the watchdog
+    tick[TK_REPEATS] = repeats
+    tick[TK_LAST_WRENCH : TK_LAST_WRENCH + 6] = wrench
+    reference_step(t, ref_state, keys)
+    target = ref_state[REF_POSE : REF_POSE + 16].reshape(4, 4)
+    control_update(
+        ctl_state, ctl_params, T, J, nle, q, dq, wrench[2], target, ref_state[REF_FORCE], buffer[TAU : TAU + 7]
+    )
+    touching = step_from_table(table, K_SCENE, k)
+    results = rows(K_SCENE + S_RESULTS)
+    _envelope_as_seen(tick, results[k + 1, 8] if touching else 0.0, pose)
+    return NOMINAL_TOUCHING if touching else NOMINAL

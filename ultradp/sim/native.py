@@ -8,8 +8,10 @@ and of the MjData arrays it reads and writes (:func:`field_addresses`), and view
 Addresses, not pointers baked into the compiled code, so numba's on-disk cache stays valid
 from one process to the next.
 
-An address is valid while its ``MjModel``/``MjData`` lives; the scene that owns them is the
-only caller.
+A run of compiled 1 kHz steps (``ScanEnv._compiled_ticks``) likewise receives one table of
+``(address, rows, columns)`` for every array it works on (:func:`table_row`), built at the
+start of the run. An address is valid while its array, ``MjModel`` or ``MjData`` lives and is
+not reallocated: the table's owner keeps them, and builds a new table for every run.
 """
 
 from __future__ import annotations
@@ -54,10 +56,41 @@ def _float64_pointer(typingctx, address):
     return signature, codegen
 
 
+@intrinsic
+def _int64_pointer(typingctx, address):
+    signature = types.CPointer(types.int64)(types.int64)
+
+    def codegen(context, builder, sig, args):
+        return builder.inttoptr(args[0], context.get_value_type(types.CPointer(types.int64)))
+
+    return signature, codegen
+
+
 @numba.njit(cache=True, inline="always")
 def float64_view(address, n):  # pragma: no cover - compiled
     """The ``n`` float64 values at ``address`` as an array (no copy)."""
     return numba.carray(_float64_pointer(address), (n,))
+
+
+@numba.njit(cache=True, inline="always")
+def float64_rows(address, rows, cols):  # pragma: no cover - compiled
+    """The ``rows`` × ``cols`` float64 values at ``address`` (C order) as an array (no copy)."""
+    return numba.carray(_float64_pointer(address), (rows, cols))
+
+
+@numba.njit(cache=True, inline="always")
+def int64_view(address, n):  # pragma: no cover - compiled
+    """The ``n`` int64 values at ``address`` as an array (no copy)."""
+    return numba.carray(_int64_pointer(address), (n,))
+
+
+def table_row(array: np.ndarray) -> tuple[int, int, int]:
+    """``(address, rows, columns)`` of a contiguous float64 or int64 array (one row if 1-D), for
+    an address table that a compiled function views with :func:`float64_rows` and the like."""
+    if array.dtype not in (np.float64, np.int64) or not array.flags.c_contiguous:
+        raise TypeError(f"an address table takes contiguous float64 or int64 arrays, not {array.dtype}")
+    rows, cols = (1, array.size) if array.ndim == 1 else (array.shape[0], array.size // array.shape[0])
+    return array.ctypes.data, rows, cols
 
 
 @intrinsic

@@ -126,8 +126,27 @@ def _apply_at_com(xfrc, force, torque, point, com):  # pragma: no cover - compil
 # The MjData arrays the compiled step reads and writes (their addresses, in this order), the
 # integers it needs, and its float64 buffer (Scene._buffer): inputs, scratch and the F/T reading.
 STEP_FIELDS = ("ctrl", "xfrc_applied", "site_xpos", "site_xmat", "xipos", "xmat", "ximat", "xpos", "sensordata")
-PROBE, MOUNT, FACE_SITE, FORCE_ADR, TORQUE_ADR, NU, OBJ_BODY, OBJ_SITE = range(8)
+PROBE, MOUNT, FACE_SITE, FORCE_ADR, TORQUE_ADR, NU, OBJ_BODY, OBJ_SITE, Q_ADR, DOF_ADR, MODEL, DATA = range(12)
 TAU, HAND, DRAWS, ACC, VEL, FACE_VEL, SKIN_VEL, WRENCH, BUFFER_SIZE = 0, 7, 13, 25, 31, 37, 43, 46, 52
+# The scene's rows of a compiled run's address table (Scene.table_rows), from its first row on.
+(
+    S_FUNCTIONS,
+    S_FIELDS,
+    S_IDS,
+    S_BUFFER,
+    S_FT,
+    S_DRAWS,
+    S_RESULTS,
+    S_NECK_POSE,
+    S_R,
+    S_DR,
+    S_NECK_SIZE,
+    S_ELEMENTS,
+    S_TISSUE,
+    S_QPOS,
+    S_QVEL,
+    S_ROWS,
+) = range(16)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -139,6 +158,7 @@ def _physics_step(
     ids,
     buffer,
     ft_state,
+    draws,
     tissue_force,
     tissue_torque,
     contact,
@@ -153,8 +173,8 @@ def _physics_step(
     """One 1 ms step (module docstring) of ``model``/``data`` (addresses): the torques
     ``buffer[TAU]`` and the hand's wrench ``buffer[HAND]`` applied with the tissue's wrench of
     the last state (``tissue_force``, ``tissue_torque``: on the probe, world), mj_step2, the F/T reading
-    into ``buffer[WRENCH]`` (``ft_state``: :class:`ForceTorqueSensor`'s; ``buffer[DRAWS]``
-    its noise), mj_step1, and the new state's tissue contact into ``contact``. Returns whether
+    into ``buffer[WRENCH]`` (``ft_state``: :class:`ForceTorqueSensor`'s; ``draws``, 12 standard
+    normal values, its noise), mj_step1, and the new state's tissue contact into ``contact``. Returns whether
     the probe touches the skin."""
     p, face = ids[PROBE], ids[FACE_SITE]
     ctrl = native.float64_view(fields[0], ids[NU])
@@ -178,7 +198,7 @@ def _physics_step(
     read_wrench(
         ft_state,
         TIMESTEP_S,
-        buffer[DRAWS : DRAWS + 12],
+        draws,
         sensordata,
         ids[FORCE_ADR],
         ids[TORQUE_ADR],
@@ -206,6 +226,42 @@ def _physics_step(
         elements,
         tissue_params,
         contact,
+    )
+
+
+@numba.njit(cache=True, inline="always")
+def step_from_table(table, first, k):  # pragma: no cover - compiled
+    """Step ``k`` of a compiled run (:meth:`Scene.table_rows` from row ``first`` of ``table``):
+    :func:`_physics_step` with draws row ``k`` and the tissue's results row ``k`` (the last
+    state's) → row ``k + 1``; the torques already in the buffer."""
+
+    def rows(row):
+        return native.float64_rows(table[first + row, 0], table[first + row, 1], table[first + row, 2])
+
+    def flat(row):
+        return native.float64_view(table[first + row, 0], table[first + row, 1] * table[first + row, 2])
+
+    ids = native.int64_view(table[first + S_IDS, 0], table[first + S_IDS, 2])
+    results, size = rows(S_RESULTS), flat(S_NECK_SIZE)
+    return _physics_step(
+        native.int64_view(table[first + S_FUNCTIONS, 0], table[first + S_FUNCTIONS, 2]),
+        ids[MODEL],
+        ids[DATA],
+        native.int64_view(table[first + S_FIELDS, 0], table[first + S_FIELDS, 2]),
+        ids,
+        flat(S_BUFFER),
+        flat(S_FT),
+        rows(S_DRAWS)[k],
+        results[k, :3],
+        results[k, 3:6],
+        results[k + 1],
+        rows(S_NECK_POSE),
+        flat(S_R),
+        flat(S_DR),
+        size[0],
+        size[1],
+        rows(S_ELEMENTS),
+        flat(S_TISSUE),
     )
 
 
@@ -257,6 +313,10 @@ class Scene:
                 self.model.nu,
                 mujoco.mjtObj.mjOBJ_BODY,
                 mujoco.mjtObj.mjOBJ_SITE,
+                self.qpos_adr.start,
+                self.dof_adr.start,
+                self.model._address,
+                self.data._address,
             ],
             dtype=np.int64,
         )
@@ -275,7 +335,6 @@ class Scene:
         )
         self.contact = ContactState.none(config.tissue.n_array)
         self.robot_contacts: list[RobotContact] = []
-        self.wrench_reading = np.zeros(6)
         self.hand_wrench = np.zeros(6)  # an external wrench on the tool mount (world, at its centre of mass)
         self._displacement: Callable[[float], np.ndarray] | None = None
         self._displace_neck_only = False
@@ -425,7 +484,7 @@ class Scene:
         self.data.qpos[self.qpos_adr] = q
         self.data.qvel[self.dof_adr] = 0.0 if dq is None else dq
         mujoco.mj_forward(self.model, self.data)
-        self.wrench_reading = np.zeros(6)
+        self._buffer[WRENCH : WRENCH + 6] = 0.0  # no reading yet
         self._update_state()
 
     def step(self, tau: np.ndarray) -> None:
@@ -445,6 +504,7 @@ class Scene:
             self._step_ids,
             buffer,
             self.ft_sensor.state,
+            buffer[DRAWS : DRAWS + 12],
             self.contact.force_on_probe_world,
             self.contact.torque_on_probe_world,
             result,
@@ -453,9 +513,71 @@ class Scene:
             tissue.elements_local,
             tissue.kernel_params,
         )
-        self.wrench_reading = buffer[WRENCH : WRENCH + 6].copy()
-        self.contact = tissue.state(result) if touching else tissue.no_contact
+        self._stepped(result, touching)
+
+    @property
+    def wrench_reading(self) -> np.ndarray:
+        """The F/T driver's last reading (probe frame, at the face; N, N·m): a copy."""
+        return self._buffer[WRENCH : WRENCH + 6].copy()
+
+    def buffer_torques(self) -> np.ndarray:
+        """The joint torques the last step applied (N·m): a copy."""
+        return self._buffer[TAU : TAU + 7].copy()
+
+    def _stepped(self, result: np.ndarray, touching: bool) -> None:
+        """After a step: the contact (``result``: the tissue model's) and the robot's contacts."""
+        self.contact = self.tissue.state(result) if touching else self.tissue.no_contact
         self.robot_contacts = self._robot_contacts()
+
+    # ------------------------------------------------------------ compiled runs of steps
+    def table_rows(self, n: int) -> list[tuple[int, int, int]]:
+        """The scene's rows of the address table of a run of up to ``n`` compiled steps
+        (``S_*`` order; :func:`step_from_table`). It draws the run's F/T noise ahead; the run
+        ends with :meth:`end_run`."""
+        self._buffer[HAND : HAND + 6] = self.hand_wrench
+        rng = self.ft_sensor.rng
+        self._run_rng_state = rng.bit_generator.state
+        self._run_draws = rng.standard_normal((n, 12))
+        self._run_results = np.zeros((n + 1, self.tissue.result_size))
+        c = self.contact
+        self._run_results[0, :6] = np.r_[c.force_on_probe_world, c.torque_on_probe_world]
+        self._run_neck_size = np.array([self.neck.kernel_args[2], self.neck.kernel_args[3]])
+        arrays = [
+            native.FUNCTIONS,
+            self._fields,
+            self._step_ids,
+            self._buffer,
+            self.ft_sensor.state,
+            self._run_draws,
+            self._run_results,
+            self.neck.world_from_subject,
+            self.neck.kernel_args[0],
+            self.neck.kernel_args[1],
+            self._run_neck_size,
+            self.tissue.elements_local,
+            self.tissue.kernel_params,
+            self.data.qpos,
+            self.data.qvel,
+        ]
+        return [native.table_row(a) for a in arrays]
+
+    def prepare_run_step(self) -> None:
+        """Before a compiled step: the subject where it will be at the step's end (idempotent:
+        a step the run leaves to :meth:`step` moves it again, to the same place)."""
+        self._move_subject(self.data.time + TIMESTEP_S)
+
+    def finish_run_step(self, k: int, touching: bool) -> None:
+        """After compiled step ``k`` of the run: as after :meth:`step`."""
+        self._stepped(self._run_results[k + 1], touching)
+
+    def end_run(self, steps: int) -> None:
+        """The run took ``steps`` steps: the F/T noise stream continues after their draws, as
+        had each been drawn by :meth:`step`."""
+        if steps < len(self._run_draws):
+            rng = self.ft_sensor.rng
+            rng.bit_generator.state = self._run_rng_state
+            rng.standard_normal((steps, 12))
+        del self._run_draws, self._run_results, self._run_rng_state
 
     def perturb(
         self,

@@ -1,0 +1,115 @@
+"""The compiled 1 kHz steps against ScanEnv.tick, the reference implementation, step for step."""
+
+import numpy as np
+import pytest
+
+from tests.conftest import harsh_env, hold_chunk
+from ultradp import faults
+from ultradp.policies.scripted import ScriptedPolicy
+from ultradp.sim.env import ScanEnv
+
+
+def _scan(subject, compiled: bool, seconds: float, policy=None, chunk=None, setup=None, seed=3):
+    """Step a harsh scan for ``seconds``, asking ``policy`` (or submitting ``chunk`` while any
+    action is left to run); every observation's state, the traces, the events, and how many
+    steps ran compiled."""
+    env = harsh_env(subject, compiled_steps=compiled)
+    history = [env.reset(seed)]
+    if policy is not None:
+        policy.reset(seed)
+    if setup is not None:
+        setup(env)
+    ran = {"compiled": 0}
+    run = env._compiled_ticks
+
+    def counted(n):
+        steps = run(n)
+        ran["compiled"] += steps
+        return steps
+
+    env._compiled_ticks = counted
+    states = []
+    while env.time < seconds and not env.done:
+        if env.actions_left == 0 and env.state.name in ("RUNNING", "HOLDING"):
+            if policy is not None:
+                out = policy.act(history)
+                env.finish("policy_stop") if out.done else env.submit(out.actions)
+            elif chunk is not None:
+                env.submit(chunk)
+        history.append(env.step())
+        scene = env.scene
+        states.append(np.r_[scene.data.qpos, scene.data.qvel, scene.wrench_reading, scene.contact.wrench_probe])
+    events = [(e.t, e.kind, e.response) for e in env.events]
+    return env, np.array(states), env.drain_traces(), events, ran["compiled"]
+
+
+def _assert_same(reference, compiled):
+    _, states_a, traces_a, events_a, _ = reference
+    env, states_b, traces_b, events_b, _ = compiled
+    np.testing.assert_array_equal(states_a, states_b)
+    for name in traces_a:
+        np.testing.assert_array_equal(traces_a[name], traces_b[name], err_msg=name)
+    assert events_a == events_b
+
+
+def test_a_scan_is_the_same_bit_for_bit_compiled_or_not_and_run_twice(subject):
+    reference = _scan(subject, False, 6.0, policy=ScriptedPolicy())
+    compiled = _scan(subject, True, 6.0, policy=ScriptedPolicy())
+    assert reference[4] == 0 and compiled[4] > 5000  # most steps of a running scan are nominal
+    _assert_same(reference, compiled)
+    _assert_same(compiled, _scan(subject, True, 6.0, policy=ScriptedPolicy()))
+
+
+def _push_into_the_probe(env: ScanEnv) -> None:  # the force limit: a retract
+    toward_the_probe = lambda: -env.scene.probe_transform()[:3, 2]  # noqa: E731  (read at the onset)
+    env.scene.perturb(displacement=faults.excursion(3.0, 0.03, 0.15, None, toward_the_probe))
+
+
+def _raise_the_head(env: ScanEnv) -> None:  # a robot contact: a retract
+    env.scene.perturb(head_rise=(2.0, 0.2))
+
+
+@pytest.mark.parametrize("setup", [_push_into_the_probe, _raise_the_head], ids=["force_limit", "robot_contact"])
+def test_a_safety_event_ends_the_compiled_run_at_the_step_it_occurs(subject, setup):
+    reference = _scan(subject, False, 8.0, chunk=hold_chunk_for(subject), setup=setup)
+    compiled = _scan(subject, True, 8.0, chunk=hold_chunk_for(subject), setup=setup)
+    assert any(response == "retract" for _, _, response in compiled[3]), compiled[3]
+    assert compiled[4] > 1000
+    _assert_same(reference, compiled)
+
+
+def test_a_dry_action_stream_trips_the_watchdog_at_the_same_step(subject):
+    def one_chunk(env):
+        env.submit(hold_chunk(env, 3.0))
+
+    reference = _scan(subject, False, 3.0, setup=one_chunk)
+    compiled = _scan(subject, True, 3.0, setup=one_chunk)
+    assert [kind for _, kind, _ in compiled[3]][:2] == ["watchdog", "watchdog"]  # the hold, then the retract
+    _assert_same(reference, compiled)
+
+
+def test_an_abort_requested_during_a_compiled_run_retracts_at_the_next_step(subject):
+    env = harsh_env(subject)
+    env.reset(3)
+    chunk = hold_chunk(env, 3.0)
+    prepare, asked = env.scene.prepare_run_step, {}
+
+    def prepare_and_abort():  # as another thread's request arriving between two steps
+        prepare()
+        if env.time >= 2.0 and not asked:
+            asked["t"] = env.time
+            env.request_abort("abort_request")
+
+    env.scene.prepare_run_step = prepare_and_abort
+    while not env.done and env.time < 5.0:
+        if env.actions_left == 0 and env.state.name == "RUNNING":
+            env.submit(chunk)
+        env.step()
+    assert env.end_reason == "abort_request"
+    assert env.stop_time == pytest.approx(asked["t"] + 0.001, abs=1e-9)  # the first step after the request
+    assert env.events[-1].kind == "abort" and env.events[-1].t == pytest.approx(env.stop_time)
+
+
+def hold_chunk_for(subject):
+    """A chunk holding 3 N in place, for any of these scans."""
+    return hold_chunk(harsh_env(subject), 3.0)
