@@ -6,13 +6,19 @@ new frames through the landmark trunk and the bifurcation heads (the stop reads 
 the artery heads, the wrist encoder, DDIM denoising with guidance, unnormalisation.
 Observations are rendered here, the probe in the air (no stop).
 
+``--threads`` sets torch's CPU threads (2 by default; the console's policy process and each
+evaluation worker run with 1). ``--loaded`` measures UltraDP alone while a 2-worker
+``ultradp eval`` of the paper protocol runs beside it, as on a workstation where the robot
+process, the server and the policy share the cores; it writes ``policy_latency_loaded.json``
+and records the load average.
+
 The reference is Diffusion Policy's real-world configuration (docs/policy.md) built with the same
 libraries: two ResNet-18 (torchvision, BatchNorm replaced by GroupNorm) on 128×128 images of
 two observation steps, global pooling, a conditional 1-D U-Net with down_dims (256, 512,
 1024), kernel 5, horizon 16, DDIM 16 steps — both images of both steps encoded every query,
 as the reference code does.
 
-    python benchmarks/policy_latency.py [--queries 60] [--checkpoint ultradp/models/weights/ultradp.pt]
+    python benchmarks/policy_latency.py [--queries 60] [--threads 2] [--loaded] [--checkpoint PATH]
 """
 
 from __future__ import annotations
@@ -21,6 +27,10 @@ import ultradp  # noqa: F401  (selects MuJoCo's headless EGL backend, so it must
 
 # isort: split
 import argparse
+import os
+import subprocess
+import sys
+import tempfile
 import time
 from functools import partial
 from pathlib import Path
@@ -72,20 +82,14 @@ def percentiles(samples: list[float]) -> tuple[float, float]:
     return float(np.percentile(ms, 50)), float(np.percentile(ms, 95))
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--queries", type=int, default=60)
-    parser.add_argument("--checkpoint", type=Path, default=CHECKPOINTS_DIR / "ultradp.pt")
-    parser.add_argument("--results", type=Path, default=RESULTS)
-    args = parser.parse_args()
-    torch.set_num_threads(2)
-    policy = LearnedPolicy(args.checkpoint, threads=2)
+def _ultradp_latency(checkpoint: Path, queries: int, threads: int) -> tuple[list[float], LearnedPolicy]:
+    """Seconds per ``LearnedPolicy.act`` over ``queries`` queries (module docstring)."""
+    policy = LearnedPolicy(checkpoint, threads=threads)
     env = ScanEnv(load_subject("default"), EnvConfig())
     observations = [env.reset(0)]
-    for _ in range((args.queries + 2) * policy.n_exec):
+    for _ in range((queries + 2) * policy.n_exec):
         observations.append(env.step())
     env.scene.close()
-
     policy.reset(0)
     times = []
     for k in range(0, len(observations), policy.n_exec):
@@ -93,7 +97,57 @@ def main() -> None:
         out = policy.act(observations[max(0, k + 1 - HISTORY_LENGTH) : k + 1])
         times.append(time.perf_counter() - t0)
         assert out.actions is not None, "the benchmark's probe is in the air: no query may stop"
-    ultradp_p50, ultradp_p95 = percentiles(times[2:])
+    return times[2:], policy
+
+
+def _loaded(args: argparse.Namespace) -> None:
+    """UltraDP's latency beside a 2-worker evaluation (module docstring)."""
+    with tempfile.TemporaryDirectory() as folder:
+        command = [sys.executable, "-m", "ultradp.cli", "eval", "--policy", "ultradp", "--subjects", "paper"]
+        command += ["--trials", "5", "--workers", "2", "--out", folder]
+        beside = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            time.sleep(30)  # the workers load their policies and start scanning
+            if beside.poll() is not None:
+                raise RuntimeError("the evaluation beside the benchmark ended before it was measured")
+            load = os.getloadavg()[0]
+            times, policy = _ultradp_latency(args.checkpoint, args.queries, args.threads)
+            still_running = beside.poll() is None
+        finally:
+            beside.kill()
+            beside.wait()
+    p50, p95 = percentiles(times)
+    report(
+        args.results.with_name("policy_latency_loaded.json"),
+        {
+            "ultradp_p50_ms": p50,
+            "ultradp_p95_ms": p95,
+            "queries": len(times),
+            "threads": args.threads,
+            "beside": "ultradp eval --policy ultradp --subjects paper --trials 5 --workers 2",
+            "evaluation_ran_throughout": still_running,
+            "load_average_1min": load,
+            "checkpoint": str(args.checkpoint),
+            "inference_steps": policy.scheduler.num_inference_steps,
+            "torch": str(torch.__version__),
+        },
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--queries", type=int, default=60)
+    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    parser.add_argument("--loaded", action="store_true", help="beside a 2-worker evaluation (UltraDP only)")
+    parser.add_argument("--checkpoint", type=Path, default=CHECKPOINTS_DIR / "ultradp.pt")
+    parser.add_argument("--results", type=Path, default=RESULTS)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    if args.loaded:
+        _loaded(args)
+        return
+    times, policy = _ultradp_latency(args.checkpoint, args.queries, args.threads)
+    ultradp_p50, ultradp_p95 = percentiles(times)
 
     reference = ReferencePolicy().eval()
     generator = torch.Generator().manual_seed(0)
@@ -111,7 +165,7 @@ def main() -> None:
         "reference_p50_ms": reference_p50,
         "reference_p95_ms": reference_p95,
         "speedup": reference_p50 / ultradp_p50,
-        "queries": len(times) - 2,
+        "queries": len(times),
         "threads": torch.get_num_threads(),
         "checkpoint": str(args.checkpoint),
         "inference_steps": policy.scheduler.num_inference_steps,

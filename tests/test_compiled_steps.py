@@ -9,11 +9,11 @@ from ultradp.policies.scripted import ScriptedPolicy
 from ultradp.sim.env import ScanEnv
 
 
-def _scan(subject, compiled: bool, seconds: float, policy=None, chunk=None, setup=None, seed=3):
+def _scan(subject, compiled: bool, seconds: float, policy=None, chunk=None, setup=None, seed=3, **config):
     """Step a harsh scan for ``seconds``, asking ``policy`` (or submitting ``chunk`` while any
     action is left to run); every observation's state, the traces, the events, and how many
     steps ran compiled."""
-    env = harsh_env(subject, compiled_steps=compiled)
+    env = harsh_env(subject, compiled_steps=compiled, **config)
     history = [env.reset(seed)]
     if policy is not None:
         policy.reset(seed)
@@ -52,12 +52,14 @@ def _assert_same(reference, compiled):
     assert events_a == events_b
 
 
-def test_a_scan_is_the_same_bit_for_bit_compiled_or_not_and_run_twice(subject):
-    reference = _scan(subject, False, 6.0, policy=ScriptedPolicy())
-    compiled = _scan(subject, True, 6.0, policy=ScriptedPolicy())
+@pytest.mark.parametrize("mode", ["autonomous", "data_collection"])
+def test_a_scan_is_the_same_bit_for_bit_compiled_or_not_and_run_twice(subject, mode):
+    """In the data-collection mode a sonographer's hand (here the scripted sweep's) moves the probe."""
+    reference = _scan(subject, False, 6.0, policy=ScriptedPolicy(), mode=mode)
+    compiled = _scan(subject, True, 6.0, policy=ScriptedPolicy(), mode=mode)
     assert reference[4] == 0 and compiled[4] > 5000  # most steps of a running scan are nominal
     _assert_same(reference, compiled)
-    _assert_same(compiled, _scan(subject, True, 6.0, policy=ScriptedPolicy()))
+    _assert_same(compiled, _scan(subject, True, 6.0, policy=ScriptedPolicy(), mode=mode))
 
 
 def _push_into_the_probe(env: ScanEnv) -> None:  # the force limit: a retract

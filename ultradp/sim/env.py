@@ -65,6 +65,7 @@ from ultradp.sim.scene import (
     WRENCH,
     Scene,
     SceneConfig,
+    hand_from_table,
     step_from_table,
     subject_pose_in_world,
 )
@@ -180,10 +181,12 @@ IMAGE_SOURCES = ("us", "rgbd")
 
 # ScanEnv.tick_state: F/T readings repeated in a row, when the last submitted action is due (s),
 # the true F_z's peak (N), the workspace excursion (m), the last F/T reading, the workspace box
-# (min, max; m), whether the sensor is noisy (1) — what the compiled steps read and keep.
-TK_REPEATS, TK_DUE, TK_PEAK, TK_EXCURSION, TK_LAST_WRENCH, TK_BOX, TK_NOISY, TK_SIZE = 0, 1, 2, 3, 4, 10, 16, 17
+# (min, max; m), whether the sensor is noisy (1), whether a hand guides the probe (1: the
+# data-collection mode) — what the compiled steps read and keep.
+TK_REPEATS, TK_DUE, TK_PEAK, TK_EXCURSION, TK_LAST_WRENCH, TK_BOX, TK_NOISY, TK_COLLECTING = 0, 1, 2, 3, 4, 10, 16, 17
+TK_SIZE = 18
 # The environment's rows of a compiled run's address table; the scene's follow (Scene.table_rows).
-K_TICK, K_LIMITS, K_REF_STATE, K_REF_KEYS, K_CTL_STATE, K_CTL_PARAMS, K_SCENE = range(7)
+K_TICK, K_LIMITS, K_REF_STATE, K_REF_KEYS, K_CTL_STATE, K_CTL_PARAMS, K_HAND, K_SCENE = range(8)
 NOMINAL, NOMINAL_TOUCHING = 0, 1  # a compiled step's outcomes; any other: left to ScanEnv.tick
 
 TRACE_FIELDS = {  # name → shape of one sample
@@ -262,6 +265,8 @@ class ScanEnv:
         self.last_wrench[:] = scene.wrench_reading
         self.tick_state[TK_BOX : TK_BOX + 6] = [*lim.workspace_min_m, *lim.workspace_max_m]
         self.tick_state[TK_NOISY] = 1.0 if cfg.scene.force_torque.force_noise_n > 0 else 0.0
+        self.tick_state[TK_COLLECTING] = 1.0 if cfg.mode == "data_collection" else 0.0
+        self._hand_params = cfg.hand.kernel_params()
         self._last_finite_q = q_home
         return self.observe()
 
@@ -507,7 +512,8 @@ class ScanEnv:
         if cfg.mode == "data_collection":
             if self.state in (EnvState.RUNNING, EnvState.HOLDING):
                 com, _, velocity = scene.mount_state()
-                scene.hand_wrench = hand_wrench(cfg.hand, ctl.pose, target, com, velocity)
+                scene.hand_wrench = np.empty(6)
+                hand_wrench(self._hand_params, ctl.pose, target, com, velocity, scene.hand_wrench)
             else:
                 scene.hand_wrench = np.zeros(6)  # the robot retracts on its own
         if joints_ok:
@@ -523,13 +529,13 @@ class ScanEnv:
 
     def _nominal(self) -> bool:
         """Whether the next steps may run compiled (:meth:`_compiled_ticks`): the scan follows
-        the policy's chunks autonomously, no caller's hook, abort or injected fault is pending,
-        and no condition the step's checks track is present."""
+        the policy's chunks (autonomously, or a sonographer's hand in the data-collection mode),
+        no caller's hook, abort or injected fault is pending, and no condition the step's
+        checks track is present."""
         return (
             self.config.compiled_steps
             and self.before_tick is None
             and self.state == EnvState.RUNNING
-            and self.config.mode == "autonomous"
             and not self._abort_requested
             and not self._faults
             and self.monitor.step_conditions_clear()
@@ -543,8 +549,8 @@ class ScanEnv:
         scene, reference, controller = self.scene, self.reference, self.controller
         rows = [
             native.table_row(a) for a in (self.tick_state, self.monitor.reading_limits, reference.state, reference.keys)
-        ] + [native.table_row(controller.state), native.table_row(controller.params), *scene.table_rows(n)]
-        table = np.array(rows, dtype=np.int64)
+        ] + [native.table_row(a) for a in (controller.state, controller.params, self._hand_params)]
+        table = np.array(rows + scene.table_rows(n), dtype=np.int64)
         q, dq = scene.data.qpos[scene.qpos_adr], scene.data.qvel[scene.dof_adr]  # views
         decimation, done = self.config.trace_decimation, 0
         while done < n and not self._abort_requested:  # an abort from another thread: the next tick()'s
@@ -706,7 +712,8 @@ def _nominal_tick(table, k, t, T, J, nle, touching_subject):  # pragma: no cover
     state given (face pose ``T``, Jacobian ``J``, C(q, q̇)q̇ + g ``nle``): :meth:`ScanEnv.tick`
     of a running, autonomous scan. First the checks of :meth:`SafetyMonitor.check_step` and the
     watchdog: if any would report, nothing is done and a code ≥ 2 says so. Otherwise the
-    reference, the controller and the physics step; returns whether the probe touches the skin."""
+    reference, the sonographer's hand (data-collection mode), the controller and the physics
+    step; returns whether the probe touches the skin."""
 
     def rows(row):
         return native.float64_rows(table[row, 0], table[row, 1], table[row, 2])
@@ -740,6 +747,8 @@ def _nominal_tick(table, k, t, T, J, nle, touching_subject):  # pragma: no cover
     tick[TK_LAST_WRENCH : TK_LAST_WRENCH + 6] = wrench
     reference_step(t, ref_state, keys)
     target = ref_state[REF_POSE : REF_POSE + 16].reshape(4, 4)
+    if tick[TK_COLLECTING] == 1.0:
+        hand_from_table(table, K_SCENE, flat(K_HAND), pose, target)
     control_update(
         ctl_state, ctl_params, T, J, nle, q, dq, wrench[2], target, ref_state[REF_FORCE], buffer[TAU : TAU + 7]
     )

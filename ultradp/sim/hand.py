@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
+import numba
 import numpy as np
 
 from ultradp.documents import StrictModel, bounded
@@ -26,24 +27,36 @@ class HandConfig(StrictModel):
     rotational_stiffness_nm_per_rad: Annotated[float, bounded(0, 50, "N·m/rad", "orientation")] = 4.0
     rotational_damping_nm_s_per_rad: Annotated[float, bounded(0, 5, "N·m·s/rad", "orientation")] = 0.4
 
+    def kernel_params(self) -> np.ndarray:
+        """The numbers :func:`hand_wrench` takes, in its order."""
+        return np.array(
+            [
+                self.stiffness_n_per_m,
+                self.damping_n_s_per_m,
+                self.beam_damping_n_s_per_m,
+                self.rotational_stiffness_nm_per_rad,
+                self.rotational_damping_nm_s_per_rad,
+            ]
+        )
 
-def hand_wrench(
-    config: HandConfig, face: np.ndarray, face_target: np.ndarray, mount_com: np.ndarray, mount_velocity: np.ndarray
-) -> np.ndarray:
-    """The wrench (world; force, torque about the mount's centre of mass) the hand applies.
+
+@numba.njit(cache=True)
+def hand_wrench(params, face, face_target, mount_com, mount_velocity, out):  # pragma: no cover - compiled
+    """The wrench (world; force, torque about the mount's centre of mass) the hand applies, into
+    ``out``; ``params``: :meth:`HandConfig.kernel_params`.
 
     ``face`` and ``face_target`` are the probe face's pose and where the sonographer wants it
     (4×4, world); the tool mount is rigid with the face, so the desired mount position is the
     current one moved by the face's error. ``mount_velocity`` is the mount's [v; ω]."""
-    R = face[:3, :3]
-    error_rot = so3_log(np.ascontiguousarray(face_target[:3, :3] @ R.T))
-    R_d = face_target[:3, :3] @ R.T  # rotation that takes the current face to the target
+    k, c, beam_c, k_rot, c_rot = params[0], params[1], params[2], params[3], params[4]
+    R = np.ascontiguousarray(face[:3, :3])
+    R_d = np.ascontiguousarray(face_target[:3, :3]) @ np.ascontiguousarray(R.T)  # current face → target
+    error_rot = so3_log(R_d)
     mount_target = face_target[:3, 3] + R_d @ (mount_com - face[:3, 3])
-    error = R.T @ (mount_target - mount_com)  # probe axes
-    v = R.T @ mount_velocity[:3]
-    k, c = config.stiffness_n_per_m, config.damping_n_s_per_m
-    local = np.array([k * error[0] - c * v[0], k * error[1] - c * v[1], -config.beam_damping_n_s_per_m * v[2]])
-    torque = (
-        config.rotational_stiffness_nm_per_rad * error_rot - config.rotational_damping_nm_s_per_rad * mount_velocity[3:]
-    )
-    return np.concatenate([R @ local, torque])
+    Rt = np.ascontiguousarray(R.T)
+    error = Rt @ (mount_target - mount_com)  # probe axes
+    v = Rt @ np.ascontiguousarray(mount_velocity[:3])
+    local = np.array([k * error[0] - c * v[0], k * error[1] - c * v[1], -beam_c * v[2]])
+    out[:3] = R @ local
+    for i in range(3):
+        out[3 + i] = k_rot * error_rot[i] - c_rot * mount_velocity[3 + i]

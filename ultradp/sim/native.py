@@ -46,24 +46,22 @@ def field_addresses(data: mujoco.MjData, names: tuple[str, ...]) -> np.ndarray:
     return np.array([a.ctypes.data for a in arrays], dtype=np.int64)
 
 
-@intrinsic
-def _float64_pointer(typingctx, address):
-    signature = types.CPointer(types.float64)(types.int64)
+def _pointer_to(element: types.Type):
+    """An intrinsic that turns an address (int64) into a pointer to ``element``."""
 
-    def codegen(context, builder, sig, args):
-        return builder.inttoptr(args[0], context.get_value_type(types.CPointer(types.float64)))
+    @intrinsic
+    def pointer(typingctx, address):
+        signature = types.CPointer(element)(types.int64)
 
-    return signature, codegen
+        def codegen(context, builder, sig, args):
+            return builder.inttoptr(args[0], context.get_value_type(types.CPointer(element)))
+
+        return signature, codegen
+
+    return pointer
 
 
-@intrinsic
-def _int64_pointer(typingctx, address):
-    signature = types.CPointer(types.int64)(types.int64)
-
-    def codegen(context, builder, sig, args):
-        return builder.inttoptr(args[0], context.get_value_type(types.CPointer(types.int64)))
-
-    return signature, codegen
+_float64_pointer, _int64_pointer = _pointer_to(types.float64), _pointer_to(types.int64)
 
 
 @numba.njit(cache=True, inline="always")

@@ -44,6 +44,7 @@ from ultradp.robot_description import (
 from ultradp.sim import native
 from ultradp.sim.anatomy import Anatomy, AnatomyMotion
 from ultradp.sim.body import FLATTEN_ANGLE_RAD, BodyGeometry, NeckSurface
+from ultradp.sim.hand import hand_wrench
 from ultradp.sim.sensors import (
     CameraConfig,
     CameraFrame,
@@ -127,7 +128,7 @@ def _apply_at_com(xfrc, force, torque, point, com):  # pragma: no cover - compil
 # integers it needs, and its float64 buffer (Scene._buffer): inputs, scratch and the F/T reading.
 STEP_FIELDS = ("ctrl", "xfrc_applied", "site_xpos", "site_xmat", "xipos", "xmat", "ximat", "xpos", "sensordata")
 PROBE, MOUNT, FACE_SITE, FORCE_ADR, TORQUE_ADR, NU, OBJ_BODY, OBJ_SITE, Q_ADR, DOF_ADR, MODEL, DATA = range(12)
-TAU, HAND, DRAWS, ACC, VEL, FACE_VEL, SKIN_VEL, WRENCH, BUFFER_SIZE = 0, 7, 13, 25, 31, 37, 43, 46, 52
+TAU, HAND, DRAWS, ACC, VEL, FACE_VEL, SKIN_VEL, WRENCH, MOUNT_VEL, BUFFER_SIZE = 0, 7, 13, 25, 31, 37, 43, 46, 52, 58
 # The scene's rows of a compiled run's address table (Scene.table_rows), from its first row on.
 (
     S_FUNCTIONS,
@@ -263,6 +264,26 @@ def step_from_table(table, first, k):  # pragma: no cover - compiled
         rows(S_ELEMENTS),
         flat(S_TISSUE),
     )
+
+
+@numba.njit(cache=True, inline="always")
+def hand_from_table(table, first, params, face, face_target):  # pragma: no cover - compiled
+    """The sonographer's hand for the next step of a compiled run (:meth:`Scene.table_rows`
+    from row ``first``), into the buffer's ``HAND``: :func:`hand_wrench` with ``params`` for the
+    probe face at ``face`` wanted at ``face_target``, from the tool mount's state now."""
+    ids = native.int64_view(table[first + S_IDS, 0], table[first + S_IDS, 2])
+    fields = native.int64_view(table[first + S_FIELDS, 0], table[first + S_FIELDS, 2])
+    functions = native.int64_view(table[first + S_FUNCTIONS, 0], table[first + S_FUNCTIONS, 2])
+    buffer = native.float64_view(table[first + S_BUFFER, 0], table[first + S_BUFFER, 2])
+    mount = ids[MOUNT]
+    xipos = native.float64_view(fields[4], 3 * (mount + 1))
+    address = buffer.ctypes.data + 8 * MOUNT_VEL
+    native.call_object_motion(
+        functions[native.OBJECT_VELOCITY], ids[MODEL], ids[DATA], ids[OBJ_BODY], mount, address, 0
+    )
+    velocity = np.empty(6)  # [v; ω]: MuJoCo gives [ω; v]
+    velocity[:3], velocity[3:] = buffer[MOUNT_VEL + 3 : MOUNT_VEL + 6], buffer[MOUNT_VEL : MOUNT_VEL + 3]
+    hand_wrench(params, face, face_target, xipos[3 * mount : 3 * mount + 3], velocity, buffer[HAND : HAND + 6])
 
 
 def _consecutive(addresses: list[int]) -> slice:
@@ -572,7 +593,8 @@ class Scene:
 
     def end_run(self, steps: int) -> None:
         """The run took ``steps`` steps: the F/T noise stream continues after their draws, as
-        had each been drawn by :meth:`step`."""
+        had each been drawn by :meth:`step`; ``hand_wrench`` is the one the last step applied."""
+        self.hand_wrench = self._buffer[HAND : HAND + 6].copy()
         if steps < len(self._run_draws):
             rng = self.ft_sensor.rng
             rng.bit_generator.state = self._run_rng_state
