@@ -1,4 +1,4 @@
-"""Latency of one action chunk on 2 CPU threads: the shipped UltraDP beside the reference.
+"""Latency of one action chunk on the CPU: the shipped UltraDP beside the reference.
 
 UltraDP is timed through ``LearnedPolicy.act`` as the scan loop queries it, every n_exec
 observations with the latest ``HISTORY_LENGTH`` shown — everything a query costs: the n_exec
@@ -6,11 +6,12 @@ new frames through the landmark trunk and the bifurcation heads (the stop reads 
 the artery heads, the wrist encoder, DDIM denoising with guidance, unnormalisation.
 Observations are rendered here, the probe in the air (no stop).
 
-``--threads`` sets torch's CPU threads (2 by default; the console's policy process and each
-evaluation worker run with 1). ``--loaded`` measures UltraDP alone while a 2-worker
-``ultradp eval`` of the paper protocol runs beside it, as on a workstation where the robot
-process, the server and the policy share the cores; it writes ``policy_latency_loaded.json``
-and records the load average.
+``--threads`` sets torch's CPU threads; by default those the shipped processes choose
+(``ultradp.processes.inference_threads``, docs/policy.md "Threads"): all the cores for the
+idle figure (a scan's own process), the console's policy process's share for ``--loaded``,
+which measures UltraDP alone while a 2-worker ``ultradp eval`` of the paper protocol runs
+beside it, as on a workstation where the robot process, the server and the policy share the
+cores; it writes ``policy_latency_loaded.json`` and records the load average.
 
 The reference is Diffusion Policy's real-world configuration (docs/policy.md) built with the same
 libraries: two ResNet-18 (torchvision, BatchNorm replaced by GroupNorm) on 128×128 images of
@@ -18,7 +19,7 @@ two observation steps, global pooling, a conditional 1-D U-Net with down_dims (2
 1024), kernel 5, horizon 16, DDIM 16 steps — both images of both steps encoded every query,
 as the reference code does.
 
-    python benchmarks/policy_latency.py [--queries 60] [--threads 2] [--loaded] [--checkpoint PATH]
+    python benchmarks/policy_latency.py [--queries 60] [--threads N] [--loaded] [--checkpoint PATH]
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ import ultradp  # noqa: F401  (selects MuJoCo's headless EGL backend, so it must
 # isort: split
 import argparse
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -46,6 +48,7 @@ from ultradp.models.unet1d import ConditionalUnet1D
 from ultradp.policies.base import HISTORY_LENGTH
 from ultradp.policies.learned import LearnedPolicy
 from ultradp.policies.registry import CHECKPOINTS_DIR
+from ultradp.processes import inference_threads
 from ultradp.sim.env import EnvConfig, ScanEnv
 from ultradp.sim.subject import load_subject
 
@@ -105,7 +108,7 @@ def _loaded(args: argparse.Namespace) -> None:
     with tempfile.TemporaryDirectory() as folder:
         command = [sys.executable, "-m", "ultradp.cli", "eval", "--policy", "ultradp", "--subjects", "paper"]
         command += ["--trials", "5", "--workers", "2", "--out", folder]
-        beside = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        beside = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
         try:
             time.sleep(30)  # the workers load their policies and start scanning
             if beside.poll() is not None:
@@ -114,7 +117,7 @@ def _loaded(args: argparse.Namespace) -> None:
             times, policy = _ultradp_latency(args.checkpoint, args.queries, args.threads)
             still_running = beside.poll() is None
         finally:
-            beside.kill()
+            os.killpg(beside.pid, signal.SIGKILL)  # the evaluation and its workers
             beside.wait()
     p50, p95 = percentiles(times)
     report(
@@ -137,11 +140,12 @@ def _loaded(args: argparse.Namespace) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--queries", type=int, default=60)
-    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    parser.add_argument("--threads", type=int, help="torch CPU threads (default: as the shipped processes size them)")
     parser.add_argument("--loaded", action="store_true", help="beside a 2-worker evaluation (UltraDP only)")
     parser.add_argument("--checkpoint", type=Path, default=CHECKPOINTS_DIR / "ultradp.pt")
     parser.add_argument("--results", type=Path, default=RESULTS)
     args = parser.parse_args()
+    args.threads = args.threads or inference_threads(2 if args.loaded else 1)
     torch.set_num_threads(args.threads)
     if args.loaded:
         _loaded(args)

@@ -65,7 +65,7 @@ def main() -> None:
         "fps_128": fps_128,
         "fps_256": fps_256,
         "camera_rgbd_fps_128": camera_fps,
-        "target_fps_128": 300,
+        "target_fps_128": 1000,  # issue 31
         "frames": args.frames,
         "ultradp": ultradp.__version__,
         "numba": numba.__version__,

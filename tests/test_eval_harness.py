@@ -3,6 +3,10 @@
 import dataclasses
 import json
 import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -283,3 +287,38 @@ def test_a_run_folder_holds_the_trials_of_one_start(tmp_path):
     with pytest.raises(ValueError, match="made by ultradp 0.0.1"):
         evaluate(["expert"], [], 1, 0, older, workers=1, start="placed")
     assert (older / "trials.jsonl").read_text() == before  # refused, nothing lost
+
+
+def _descendants(pid: int) -> set[int]:
+    """The live processes below ``pid`` (Linux /proc)."""
+    found, queue = set(), [pid]
+    while queue:
+        for task in Path(f"/proc/{queue.pop()}/task").glob("*"):
+            try:
+                children = {int(c) for c in (task / "children").read_text().split()}
+            except OSError:
+                continue
+            queue.extend(children - found)
+            found |= children
+    return found
+
+
+def test_a_killed_evaluation_takes_its_workers_with_it(tmp_path):
+    """SIGKILL of `ultradp eval` (an operator's kill, a benchmark's cleanup) leaves no worker
+    scanning on beside whatever runs next."""
+    command = [sys.executable, "-m", "ultradp.cli", "eval", "--policy", "scripted", "--subjects", "paper"]
+    command += ["--trials", "2", "--workers", "2", "--out", str(tmp_path / "run")]
+    evaluation = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 180
+        while len(workers := _descendants(evaluation.pid)) < 2 and time.monotonic() < deadline:
+            assert evaluation.poll() is None, "the evaluation ended before its workers were seen"
+            time.sleep(0.2)
+        assert len(workers) >= 2
+    finally:
+        evaluation.kill()
+        evaluation.wait()
+    deadline = time.monotonic() + 60
+    while (alive := {pid for pid in workers if Path(f"/proc/{pid}").exists()}) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not alive

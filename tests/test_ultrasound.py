@@ -1,8 +1,11 @@
 """The B-mode simulator and the anatomy behind it."""
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
+from bmode_reference import CASES, render_case
 
 from ultradp.eval.metrics import ssim
 from ultradp.sim.scene import Scene, SceneConfig
@@ -135,3 +138,14 @@ def test_the_artery_pulsates_seven_percent(scene, subject):
     areas = [(_image(scene, pose, t)[1] == ARTERY).sum() for t in np.linspace(0, period, 12, endpoint=False)]
     swing = np.sqrt(max(areas) / min(areas)) - 1.0  # diameter ratio from the area ratio
     assert 0.04 < swing < 0.10
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_frames_are_those_of_the_per_pixel_kernel(case):
+    """The shortcuts of the kernel (docs/ultrasound.md, "Speed") change no pixel: the tissue
+    map and the image equal those the kernel made before them (tests/bmode_reference.py)."""
+    reference = np.load(Path(__file__).parent / "data" / "bmode_reference.npz")
+    image, labels = render_case(case)
+    assert image.max() > 0
+    np.testing.assert_array_equal(labels, reference[f"{case}/labels"])
+    np.testing.assert_array_equal(image, reference[f"{case}/image"])

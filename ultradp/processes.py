@@ -9,6 +9,14 @@ import pickle
 import signal
 
 
+def inference_threads(sharing: int = 1) -> int:
+    """Torch CPU threads for a process that shares the cores it may run on with ``sharing`` − 1
+    other busy processes: its share of them, at least one. A team of OpenMP threads larger
+    than its share spins at every barrier against the other processes (docs/policy.md,
+    "Threads")."""
+    return max(1, len(os.sched_getaffinity(0)) // sharing)
+
+
 def die_with_parent(parent_pid: int) -> None:
     """Linux: SIGKILL this process when its parent (``parent_pid``) dies, SIGKILLed included;
     exit at once if it died already (while this process was starting)."""

@@ -51,6 +51,7 @@ from ultradp.data.episode import Episode
 from ultradp.eval import metrics
 from ultradp.models.landmark import LandmarkDetector
 from ultradp.policies.registry import make_policy
+from ultradp.processes import die_with_parent, inference_threads
 from ultradp.robot_description import TOOL
 from ultradp.scan import run_scan, scan_config
 from ultradp.sim.env import EnvConfig, StartPlacement
@@ -338,7 +339,7 @@ def evaluate(
         policy.close()
     out.mkdir(parents=True, exist_ok=True)
     (out / "references").mkdir(exist_ok=True)
-    threads = max(1, (os.cpu_count() or 1) // workers)
+    threads = inference_threads(workers)
     records = out / "trials.jsonl"
     done = [json.loads(line) for line in records.read_text().splitlines()] if records.is_file() else []
     other = {r.get("start", "blind") for r in done} - {start}
@@ -395,7 +396,9 @@ def evaluate(
         job(REFERENCE, *p) for p in pairs if (REFERENCE, p[2].id, p[3]) not in have or lacks_reference(*p[2:])
     ]
     total = len(done) + len(references) + len(rest)
-    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+    context = multiprocessing.get_context("spawn")
+    # the workers die with this process, SIGKILL included: a killed evaluation leaves none scanning on
+    with ProcessPoolExecutor(workers, mp_context=context, initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
         for phase in (references, rest):  # every reference exists before a policy is compared with it
             futures = {pool.submit(run_trial, j): j for j in phase}
             for future in as_completed(futures):

@@ -40,7 +40,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -52,6 +52,7 @@ from ultradp.policies.base import Policy, PolicyOutput
 from ultradp.policies.checkpoint import amend_policy_checkpoint, load_policy_checkpoint, settings_origin
 from ultradp.policies.settings import InferenceConfig
 from ultradp.policies.stopping import AdvanceStop, BifurcationStop
+from ultradp.processes import inference_threads
 from ultradp.robot_description import TOOL
 from ultradp.sim.env import Observation
 
@@ -84,12 +85,19 @@ class LearnedPolicy(Policy):
     mode = "autonomous"
 
     def __init__(
-        self, checkpoint: str | Path, overrides: dict | None = None, name: str | None = None, threads: int | None = 2
+        self,
+        checkpoint: str | Path,
+        overrides: dict | None = None,
+        name: str | None = None,
+        threads: int | Literal["all"] | None = "all",
     ):
         """``overrides``: :class:`InferenceConfig` fields over the checkpoint's own (those chosen
-        on the validation population by ``ultradp tune``, else the defaults)."""
+        on the validation population by ``ultradp tune``, else the defaults). ``threads``: torch's
+        CPU threads — ``"all"`` the cores this process may run on (a scan's process, where the
+        simulator and the policy take turns), a number where it shares them (docs/policy.md,
+        "Threads"), None leaves torch's setting."""
         if threads:
-            torch.set_num_threads(threads)
+            torch.set_num_threads(inference_threads() if threads == "all" else threads)
         self.net, document, self.normalizers, self.landmark = load_policy_checkpoint(checkpoint)
         self.checkpoint = Path(checkpoint)
         self.checkpoint_hash = file_sha256(self.checkpoint)

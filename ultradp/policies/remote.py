@@ -26,14 +26,16 @@ from collections.abc import Sequence
 from typing import Any
 
 from ultradp.policies.base import HISTORY_LENGTH, Policy, PolicyOutput, demonstrator
-from ultradp.processes import die_with_parent, name_process, portable_error
+from ultradp.processes import die_with_parent, inference_threads, name_process, portable_error
 from ultradp.sim.env import Observation
 
 
 class RemotePolicy(Policy):
-    """The registry's policy of ``spec`` in a process of its own (``threads`` torch threads)."""
+    """The registry's policy of ``spec`` in a process of its own, with ``threads`` torch threads
+    (default: its share of the cores beside the busy process that runs the 1 kHz loop)."""
 
-    def __init__(self, spec: str, threads: int = 1):
+    def __init__(self, spec: str, threads: int | None = None):
+        threads = threads or inference_threads(2)
         context = mp.get_context("spawn")
         self._conn, theirs = context.Pipe()
         self._process = context.Process(

@@ -19,7 +19,8 @@ Per frame (one compiled kernel, ``_render``):
 3. **Scatterers** are complex Gaussian amplitudes on a lattice fixed in the tissue (subject)
    frame — 0.4 mm across the neck, 1 mm along it, standing in for the elevation beam width of
    a transverse scan — interpolated trilinearly, so speckle stays coherent as the probe moves;
-   boundary echoes are added coherently.
+   boundary echoes are added coherently. Scatterers are drawn only where an echo can return
+   (scattering tissue under a coupled element).
 4. **Point-spread function**: a separable Gaussian (axial σ from the pulse length, lateral
    from the beam width, widening away from the focus), then **envelope** detection (the
    modulus of the complex field), electronic noise, **depth gain** (TGC) and **log
@@ -41,7 +42,7 @@ import numpy as np
 from ultradp.documents import StrictModel, bounded
 from ultradp.robot_description import TOOL
 from ultradp.sim.anatomy import Anatomy, AnatomyMotion, face_pressure_pa
-from ultradp.sim.body import NeckSurface, neck_point_distance
+from ultradp.sim.body import NECK_TAPER, NeckSurface, neck_point_distance
 from ultradp.sim.tissue import ContactState
 
 GEL, SKIN, FAT, MUSCLE, SCM, ARTERY, WALL, VEIN, THYROID, CARTILAGE, AIR, BONE = range(12)
@@ -112,6 +113,7 @@ class UltrasoundSimulator:
         self._noise_seed = 0 if noise_seed is None else int(noise_seed)
         self._frame = 0
         cfg = config
+        self._work = np.empty((10, cfg.height_px, cfg.width_px))  # the kernel's per-pixel fields
         self._settings = np.array(
             [
                 TOOL.face_length_m,
@@ -165,6 +167,7 @@ class UltrasoundSimulator:
             ATTENUATION,
             image,
             label_map,
+            self._work,
         )
         return image
 
@@ -287,6 +290,101 @@ def _label(qx, qy, qz, packed, cca_scale, ijv_scale, depth):  # pragma: no cover
     return MUSCLE
 
 
+STRUCTURE_MARGIN_M = 1e-4  # how far beyond a structure's bound a column is still tested against it
+
+
+@numba.njit(cache=True, inline="always")
+def _within(alpha, beta, radius, intervals, k):  # pragma: no cover - compiled
+    """Row k of ``intervals``: the u for which |alpha + beta·u| ≤ radius (vectors), empty
+    (lo > hi) if none."""
+    a = beta[0] * beta[0] + beta[1] * beta[1] + beta[2] * beta[2]
+    b = alpha[0] * beta[0] + alpha[1] * beta[1] + alpha[2] * beta[2]
+    c = alpha[0] * alpha[0] + alpha[1] * alpha[1] + alpha[2] * alpha[2] - radius * radius
+    if a < 1e-12:  # the column runs along the structure: all of it or none
+        intervals[k, 0], intervals[k, 1] = (-1e9, 1e9) if c <= 0.0 else (1.0, -1.0)
+        return
+    disc = b * b - a * c
+    if disc < 0.0:
+        intervals[k, 0], intervals[k, 1] = 1.0, -1.0
+        return
+    root = math.sqrt(disc)
+    intervals[k, 0], intervals[k, 1] = (-b - root) / a, (-b + root) / a
+
+
+@numba.njit(cache=True, inline="always")
+def _off_axis(v, axis):  # pragma: no cover - compiled
+    """v without its component along the unit vector ``axis``."""
+    along = v[0] * axis[0] + v[1] * axis[1] + v[2] * axis[2]
+    return np.array([v[0] - along * axis[0], v[1] - along * axis[1], v[2] - along * axis[2]])
+
+
+@numba.njit(cache=True)
+def _structure_intervals(origin, direction, packed, cca_scale, ijv_scale, intervals):  # pragma: no cover - compiled
+    """Where along one column — the rest-frame line origin + u·direction (m) — each structure
+    that :func:`_label` tests could be met, widened by STRUCTURE_MARGIN_M (rows of
+    ``intervals``: vertebra, trachea, CCA with its bulb, ICA, ECA, IJV, thyroid). Outside
+    them a pixel's label depends on its depth alone."""
+    m = STRUCTURE_MARGIN_M
+    x_axis = np.array([1.0, 0.0, 0.0])
+    for k, (cy, cz, radius) in enumerate(((packed[40], packed[41], packed[42]), (packed[37], packed[38], packed[39]))):
+        w = np.array([0.0, origin[1] - cy, origin[2] - cz])
+        _within(_off_axis(w, x_axis), _off_axis(direction, x_axis), radius + m, intervals, k)
+    wall, widen = packed[48], packed[50]
+    for k, base, radius in ((2, 0, packed[12] * (1.0 + max(widen, 0.0))), (3, 14, packed[20]), (4, 21, packed[27])):
+        axis = packed[base + 3 : base + 6]
+        w = origin - packed[base : base + 3]
+        _within(_off_axis(w, axis), _off_axis(direction, axis), radius * cca_scale + wall + m, intervals, k)
+    v = origin - packed[0:3]
+    lateral, superficial = packed[6:9], packed[9:12]
+    alpha = np.array([v @ lateral - packed[28], v @ superficial - packed[29], 0.0])
+    beta = np.array([direction @ lateral, direction @ superficial, 0.0])
+    _within(alpha, beta, max(1.2, 0.8 * ijv_scale) * packed[30] + m, intervals, 5)
+    t = origin - packed[31:34]
+    semi = packed[34:37] + m
+    axes = (packed[3:6], lateral, superficial)
+    alpha = np.array([t @ axes[k] / semi[k] for k in range(3)])
+    beta = np.array([direction @ axes[k] / semi[k] for k in range(3)])
+    _within(alpha, beta, 1.0, intervals, 6)
+
+
+@numba.njit(cache=True)
+def _section_bounds(origin, direction, u_first, u_last, r_table, dr_table, step):  # pragma: no cover - compiled
+    """Over one column — origin + u·direction, u_first ≤ u ≤ u_last, subject frame — the
+    least r(θ), the largest r(θ) and the largest |dr/dθ| of the neck's section table entries
+    that :func:`neck_point_distance` could interpolate between (every entry where the column
+    passes within 5 mm of the neck's axis)."""
+    n = r_table.shape[0]
+    y0, z0 = origin[1] + direction[1] * u_first, origin[2] + direction[2] * u_first
+    y1, z1 = origin[1] + direction[1] * u_last, origin[2] + direction[2] * u_last
+    dy, dz = y1 - y0, z1 - z0
+    span = dy * dy + dz * dz
+    t = min(max(-(y0 * dy + z0 * dz) / span, 0.0), 1.0) if span > 0.0 else 0.0
+    if (y0 + t * dy) ** 2 + (z0 + t * dz) ** 2 < 0.005**2:
+        first, count = 0, n
+    else:  # θ runs monotonically along a straight segment that misses the axis: its two ends bound it
+        f0 = (math.atan2(y0, z0) + math.pi) / step
+        f1 = (math.atan2(y1, z1) + math.pi) / step
+        if f1 < f0:
+            f0, f1 = f1, f0
+        if f1 - f0 > n / 2:  # the short way round crosses θ = ±π
+            f0, f1 = f1, f0 + n
+        # the entries floor(f) and floor(f) + 1 for every f between, and one more each side
+        # for the rounding of θ
+        first, count = int(math.floor(f0)) - 1, min(int(math.floor(f1)) - int(math.floor(f0)) + 4, n)
+    r_lo, r_hi, dr_hi = 1e9, 0.0, 0.0
+    for k in range(first, first + count):
+        r, dr = r_table[k % n], abs(dr_table[k % n])
+        r_lo, r_hi, dr_hi = min(r_lo, r), max(r_hi, r), max(dr_hi, dr)
+    return r_lo, r_hi, dr_hi
+
+
+@numba.njit(cache=True, inline="always")
+def _accumulate(total, weight, values):  # pragma: no cover - compiled
+    """total += weight · values, element by element (1-D, same length)."""
+    for j in range(total.shape[0]):
+        total[j] += weight * values[j]
+
+
 @numba.njit(cache=True)
 def _render(
     face,
@@ -306,6 +404,7 @@ def _render(
     attenuation,
     image,
     labels,
+    work,
 ):  # pragma: no cover - compiled
     rows, cols = image.shape
     width, depth_m, f_mhz, gain_db, range_db, tgc, focus, noise_level, spec_gain, speckle_on = settings
@@ -314,44 +413,75 @@ def _render(
     dy = width / cols
     R = face[:3, :3]
     beam = R[:, 2]
-    re = np.zeros((rows, cols))
-    im = np.zeros((rows, cols))
-    Z = np.empty((rows, cols))
-    scat = np.empty((rows, cols))
-    att = np.empty((rows, cols))
+    # C-contiguous views, one by one (unpacking the 3-D array would type them as strided: no SIMD)
+    re, im, Z, scat, passed = work[0], work[1], work[2], work[3], work[4]
+    qx, qy, qz, tre, tim = work[5], work[6], work[7], work[8], work[9]
+    loss_per_px = 10.0 ** (-2.0 * f_mhz * dz * 100.0 / 20.0)  # two-way, per dB/cm/MHz unit
+    loss = np.empty(attenuation.shape[0])  # the amplitude that crosses one row of each tissue
+    for label in range(attenuation.shape[0]):
+        loss[label] = loss_per_px ** attenuation[label]
     decay = np.empty(rows)
     for i in range(rows):
         decay[i] = math.exp(-(i + 0.5) * dz / packed[51])
     # the head's twist, taken at the face's height for the whole image (it varies by < 1 %)
     angle = head_angle * min(max(face[0, 3] / length, 0.0), 1.0)
     c, s = math.cos(angle), math.sin(angle)
+    # Each column is a straight line, face + y·R_y + u·beam with u = z − shift (m): where it
+    # may meet a structure (_structure_intervals), and bounds on the neck's section along it,
+    # let a pixel far below the sternocleidomastoid and clear of every structure be muscle
+    # without its depth or its label computed — the same label the full test gives.
+    intervals = np.empty((7, 2))
+    deep = packed[43] + packed[46] + 1e-9  # fat + SCM: below it, depth decides nothing
+    rotated_beam = np.array([beam[0], c * beam[1] + s * beam[2], -s * beam[1] + c * beam[2]])
     for j in range(cols):
         y = (j + 0.5) * dy - 0.5 * width
+        origin = face[:3, 3] + R[:, 1] * y
+        rotated = np.array([origin[0], c * origin[1] + s * origin[2], -s * origin[1] + c * origin[2]])
+        _structure_intervals(rotated, rotated_beam, packed, cca_scale, ijv_scale, intervals)
+        u_first = 0.5 * dz - indentation[j] * decay[0]
+        u_last = (rows - 0.5) * dz
+        r_lo, r_hi, dr_hi = _section_bounds(origin, beam, u_first, u_last, r_table, dr_table, step)
         for i in range(rows):
             z = (i + 0.5) * dz
             shift = indentation[j] * decay[i]
             px = face[0, 3] + R[0, 1] * y + R[0, 2] * z - beam[0] * shift
             py = face[1, 3] + R[1, 1] * y + R[1, 2] * z - beam[1] * shift
             pz = face[2, 3] + R[2, 1] * y + R[2, 2] * z - beam[2] * shift
-            depth = -neck_point_distance(px, py, pz, r_table, dr_table, step, length)[0]
             ry, rz = c * py + s * pz, -s * py + c * pz  # rotated by −angle about x: the rest frame
-            label = _label(px, ry, rz, packed, cca_scale, ijv_scale, depth)
+            label = -1
+            u = z - shift
+            clear = True
+            for k in range(7):
+                if intervals[k, 0] <= u <= intervals[k, 1]:
+                    clear = False
+                    break
+            if clear:  # depth ≥ (r_lo·s − ρ) / |∇F|max (docs/ultrasound.md)
+                rho = math.sqrt(py * py + pz * pz)
+                taper = 1.0 + NECK_TAPER * (0.5 - min(max(px, 0.0), length) / length)
+                slope = NECK_TAPER / length if 0.0 <= px <= length else 0.0
+                gradient = math.sqrt((r_hi * slope) ** 2 + 1.0 + (taper * dr_hi / max(rho, 1e-9)) ** 2)
+                if (r_lo * taper - rho) / gradient > deep:
+                    label = MUSCLE
+            if label < 0:
+                depth = -neck_point_distance(px, py, pz, r_table, dr_table, step, length)[0]
+                label = _label(px, ry, rz, packed, cca_scale, ijv_scale, depth)
             labels[i, j] = label
             Z[i, j] = impedance[label]
-            att[i, j] = attenuation[label]
+            passed[i, j] = loss[label]
             scat[i, j] = scattering[label]
-            if speckle_on > 0.5:
-                re[i, j], im[i, j] = _speckle(px, ry, rz, seed)
-            else:
-                re[i, j], im[i, j] = 1.0, 0.0
-    # ray march: transmission, attenuation, specular echoes
-    loss_per_px = 10.0 ** (-2.0 * f_mhz * dz * 100.0 / 20.0)  # two-way, per dB/cm/MHz unit
+            qx[i, j], qy[i, j], qz[i, j] = px, ry, rz
+    # ray march: transmission, attenuation, scatterers (only where they are heard), specular echoes
     for j in range(cols):
         amplitude = coupling[j]
         for i in range(rows):
             a = amplitude * scat[i, j]
-            re[i, j] *= a
-            im[i, j] *= a
+            if a == 0.0:
+                re[i, j], im[i, j] = 0.0, 0.0
+            elif speckle_on > 0.5:
+                s_re, s_im = _speckle(qx[i, j], qy[i, j], qz[i, j], seed)
+                re[i, j], im[i, j] = s_re * a, s_im * a
+            else:
+                re[i, j], im[i, j] = a, 0.0
             if i + 1 < rows and Z[i + 1, j] != Z[i, j]:
                 r = (Z[i + 1, j] - Z[i, j]) / (Z[i + 1, j] + Z[i, j])
                 gz = (Z[i + 1, j] - Z[i, j]) / dz
@@ -360,13 +490,13 @@ def _render(
                 incidence = abs(gz) / math.sqrt(gz * gz + gy * gy)
                 re[i, j] += spec_gain * abs(r) * incidence * amplitude
                 amplitude *= math.sqrt(max(1.0 - r * r, 0.0))
-            amplitude *= loss_per_px ** att[i, j]
+            amplitude *= passed[i, j]
     # point-spread function: separable Gaussian, beam widening away from the focus
     wavelength = SOUND_SPEED_M_S / (f_mhz * 1e6)
     sigma_axial = 1.2 * wavelength / dz
     half_a = max(1, int(math.ceil(2.5 * sigma_axial)))
-    tre = np.zeros((rows, cols))
-    tim = np.zeros((rows, cols))
+    tre[:] = 0.0
+    tim[:] = 0.0
     for i in range(rows):
         for k in range(-half_a, half_a + 1):
             ii = i + k
@@ -380,6 +510,9 @@ def _render(
     for j in range(cols):
         receive[j] = 1.0 if coupling[j] > 0.0 else 0.0
     weights = np.empty(2 * cols + 1)
+    sum_re = np.empty(cols)
+    sum_im = np.empty(cols)
+    norm = np.empty(cols)
     noise_seed = seed ^ np.uint64(frame) * np.uint64(0x2545F4914F6CDD1D)
     for i in range(rows):
         z = (i + 0.5) * dz
@@ -388,16 +521,19 @@ def _render(
         for k in range(-half_l, half_l + 1):
             weights[k + half_l] = math.exp(-0.5 * (k / sigma_lat) ** 2)
         gain = 10.0 ** ((gain_db - 12.0 + tgc * z * 100.0) / 20.0)
+        sum_re[:] = 0.0
+        sum_im[:] = 0.0
+        norm[:] = 0.0
+        # each column's sum over its taps inside the image in ascending order, as one tap at a
+        # time over all the columns it reaches (contiguous slices: the loops vectorise)
+        for k in range(-half_l, half_l + 1):
+            w = weights[k + half_l]
+            j0, j1 = max(0, -k), min(cols, cols - k)
+            _accumulate(sum_re[j0:j1], w, tre[i, j0 + k : j1 + k])
+            _accumulate(sum_im[j0:j1], w, tim[i, j0 + k : j1 + k])
+            norm[j0:j1] += w
         for j in range(cols):
-            sr = 0.0
-            si = 0.0
-            norm = 0.0
-            for k in range(max(-half_l, -j), min(half_l, cols - 1 - j) + 1):
-                w = weights[k + half_l]
-                sr += w * tre[i, j + k]
-                si += w * tim[i, j + k]
-                norm += w
-            envelope = math.sqrt(sr * sr + si * si) / norm
+            envelope = math.sqrt(sum_re[j] * sum_re[j] + sum_im[j] * sum_im[j]) / norm[j]
             if noise_level > 0.0:
                 nr = noise_level * _hash(i, j, 1, noise_seed)
                 ni = noise_level * _hash(i, j, 2, noise_seed)
