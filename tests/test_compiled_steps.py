@@ -115,3 +115,35 @@ def test_an_abort_requested_during_a_compiled_run_retracts_at_the_next_step(subj
 def hold_chunk_for(subject):
     """A chunk holding 3 N in place, for any of these scans."""
     return hold_chunk(harsh_env(subject), 3.0)
+
+
+WRENCH_SPIKE = ("wrench", faults.spike(2.0, 0.001, [0.0, 0.0, 40.0, 0.0, 0.0, 0.0]), "force_limit")
+JOINT_NAN = ("q", faults.nan(2.0, 0.02), "sensor_fault")  # holds with gravity at the last finite reading
+
+
+@pytest.mark.parametrize("sensor, fault, kind", [WRENCH_SPIKE, JOINT_NAN], ids=["wrench-spike", "joint-nan"])
+def test_a_sensor_fault_leaves_the_steps_compiled_until_its_onset(subject, sensor, fault, kind):
+    """A fault of ultradp.faults says when it begins: the steps before it run compiled, those
+    from it on through ScanEnv.tick, which reads the faulty sensor; the scan is the same."""
+
+    def inject(env):
+        env.inject_sensor_fault(sensor, fault)
+
+    reference = _scan(subject, False, 4.0, chunk=hold_chunk_for(subject), setup=inject)
+    compiled = _scan(subject, True, 4.0, chunk=hold_chunk_for(subject), setup=inject)
+    assert compiled[3][0][:2] == (pytest.approx(2.001, abs=1e-9), kind)  # reported at its step's end
+    # every step before the onset, none after (the 1 kHz clock accumulates in floating point:
+    # the step it reads as 2.0 − 1e-13 still comes before)
+    assert 1900 <= compiled[4] <= 2001
+    _assert_same(reference, compiled)
+
+
+def test_a_fault_that_does_not_say_when_it_begins_keeps_every_step_in_tick(subject):
+    untimed = _scan(
+        subject,
+        True,
+        1.0,
+        chunk=hold_chunk_for(subject),
+        setup=lambda env: env.inject_sensor_fault("wrench", lambda t, w: w),
+    )
+    assert untimed[4] == 0

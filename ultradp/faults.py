@@ -65,16 +65,23 @@ class FaultyPolicy(PolicyWrapper):
         return out
 
 
+def _begins(at_s: float, fault: SensorFault) -> SensorFault:
+    """``fault``, marked with the time from which it may change a reading (``at_s``): the scan
+    runs its compiled steps until then (``ScanEnv._fault_onset``)."""
+    fault.at_s = at_s
+    return fault
+
+
 def spike(at_s: float, duration_s: float, delta: Sequence[float]) -> SensorFault:
     """``delta`` added to the reading during [at_s, at_s + duration_s)."""
     offset = np.asarray(delta, dtype=float)
-    return lambda t, reading: reading + offset if at_s <= t < at_s + duration_s else reading
+    return _begins(at_s, lambda t, reading: reading + offset if at_s <= t < at_s + duration_s else reading)
 
 
 def drift(at_s: float, rate_per_s: Sequence[float]) -> SensorFault:
     """A bias growing at ``rate_per_s`` (per component) from ``at_s``."""
     rate = np.asarray(rate_per_s, dtype=float)
-    return lambda t, reading: reading + rate * max(t - at_s, 0.0)
+    return _begins(at_s, lambda t, reading: reading + rate * max(t - at_s, 0.0) if t >= at_s else reading)
 
 
 def freeze(at_s: float) -> SensorFault:
@@ -88,17 +95,17 @@ def freeze(at_s: float) -> SensorFault:
             held.append(reading.copy())
         return held[0].copy()
 
-    return fault
+    return _begins(at_s, fault)
 
 
 def nan(at_s: float, duration_s: float = float("inf")) -> SensorFault:
     """NaN in every component during [at_s, at_s + duration_s)."""
-    return lambda t, reading: np.full_like(reading, np.nan) if at_s <= t < at_s + duration_s else reading
+    return _begins(at_s, lambda t, reading: np.full_like(reading, np.nan) if at_s <= t < at_s + duration_s else reading)
 
 
 def withhold(at_s: float, duration_s: float = float("inf")) -> SensorFault:
     """An image source delivers no new frame during [at_s, at_s + duration_s) (``None``)."""
-    return lambda t, frame: None if at_s <= t < at_s + duration_s else frame
+    return _begins(at_s, lambda t, frame: None if at_s <= t < at_s + duration_s else frame)
 
 
 def nan_depth(at_s: float, duration_s: float) -> SensorFault:
@@ -109,13 +116,13 @@ def nan_depth(at_s: float, duration_s: float) -> SensorFault:
             frame[..., 3] = np.nan
         return frame
 
-    return fault
+    return _begins(at_s, fault)
 
 
 def replace(at_s: float, duration_s: float, value: Sequence[float]) -> SensorFault:
     """The reading replaced by ``value`` during [at_s, at_s + duration_s)."""
     fixed = np.asarray(value, dtype=float)
-    return lambda t, reading: fixed.copy() if at_s <= t < at_s + duration_s else reading
+    return _begins(at_s, lambda t, reading: fixed.copy() if at_s <= t < at_s + duration_s else reading)
 
 
 def excursion(

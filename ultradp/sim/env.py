@@ -178,6 +178,7 @@ IMAGE_HOLDS = ("image_fault", "stale_image")  # holds that last until fresh, val
 # (no force feedback for a sensor fault), what ends the hold and the retract's end reason.
 HOLD_PRIORITY = (*SENSOR_HOLDS, *IMAGE_HOLDS)
 IMAGE_SOURCES = ("us", "rgbd")
+JOINT_SENSORS = ("wrench", "q", "dq")  # the 1 kHz readings a fault can be injected into
 
 # ScanEnv.tick_state: F/T readings repeated in a row, when the last submitted action is due (s),
 # the true F_z's peak (N), the workspace excursion (m), the last F/T reading, the workspace box
@@ -468,8 +469,10 @@ class ScanEnv:
     def inject_sensor_fault(self, sensor: str, fault: Callable[[float, np.ndarray], np.ndarray] | None) -> None:
         """Fault injection: ``fault(t, reading)`` replaces every reading of ``sensor`` until
         removed with ``None``: the 1 kHz ``"wrench"``, ``"q"`` or ``"dq"``, or the Δt frames
-        ``"us"`` and ``"rgbd"`` (for which ``None`` withholds the frame: no new frame came)."""
-        if sensor not in ("wrench", "q", "dq", *IMAGE_SOURCES):
+        ``"us"`` and ``"rgbd"`` (for which ``None`` withholds the frame: no new frame came). A
+        fault with an ``at_s`` attribute (those of :mod:`ultradp.faults`) must return every
+        reading before that time unchanged."""
+        if sensor not in (*JOINT_SENSORS, *IMAGE_SOURCES):
             raise ValueError(f"unknown sensor {sensor!r}; faults can be injected into wrench, q, dq, us, rgbd")
         if fault is None:
             self._faults.pop(sensor, None)
@@ -530,16 +533,24 @@ class ScanEnv:
     def _nominal(self) -> bool:
         """Whether the next steps may run compiled (:meth:`_compiled_ticks`): the scan follows
         the policy's chunks (autonomously, or a sonographer's hand in the data-collection mode),
-        no caller's hook, abort or injected fault is pending, and no condition the step's
-        checks track is present."""
+        no caller's hook or abort is pending, no injected fault of a 1 kHz reading has begun (its
+        steps compile until it does; :meth:`_fault_onset`), and no condition the step's checks
+        track is present."""
         return (
             self.config.compiled_steps
             and self.before_tick is None
             and self.state == EnvState.RUNNING
             and not self._abort_requested
-            and not self._faults
+            and self.scene.time < self._fault_onset()
             and self.monitor.step_conditions_clear()
         )
+
+    def _fault_onset(self) -> float:
+        """The earliest sim time (s) at which an injected fault may change a 1 kHz reading
+        (``wrench``, ``q``, ``dq``; the image sources' faults act on observations alone): a
+        fault of :mod:`ultradp.faults` begins at its ``at_s``, any other from the start."""
+        onsets = (getattr(f, "at_s", -math.inf) for sensor, f in self._faults.items() if sensor in JOINT_SENSORS)
+        return min(onsets, default=math.inf)
 
     def _compiled_ticks(self, n: int) -> int:
         """Up to ``n`` 1 kHz steps, each one compiled call (:func:`_nominal_tick`) beside the
@@ -552,18 +563,20 @@ class ScanEnv:
         ] + [native.table_row(a) for a in (controller.state, controller.params, self._hand_params)]
         table = np.array(rows + scene.table_rows(n), dtype=np.int64)
         q, dq = scene.data.qpos[scene.qpos_adr], scene.data.qvel[scene.dof_adr]  # views
-        decimation, done = self.config.trace_decimation, 0
-        while done < n and not self._abort_requested:  # an abort from another thread: the next tick()'s
+        decimation, done, onset = self.config.trace_decimation, 0, self._fault_onset()
+        # an abort from another thread, or a fault's onset, leaves the next step to tick()
+        while done < n and not self._abort_requested and scene.time < onset:
             t = scene.time
             T, J, nle = self.robot.kinematics(q, dq)
             scene.prepare_run_step()
             traced = (self._ticks + 1) % decimation == 0
-            q_before = q.copy() if traced else None
+            q_before = q.copy()  # the step's joint reading: tick() keeps it as the last finite one
             touching_subject = any(c.touches_subject for c in scene.robot_contacts)
             outcome = _nominal_tick(table, done, t, T, J, nle, touching_subject)
             if outcome not in (NOMINAL, NOMINAL_TOUCHING):
                 break
             scene.finish_run_step(done, outcome == NOMINAL_TOUCHING)
+            self._last_finite_q = q_before  # a later faulty reading holds with gravity here, as after tick()
             done += 1
             self._ticks += 1
             if traced:
