@@ -45,7 +45,10 @@ PARTS = ("steps", "images", "policy", "recorder", "judge")
 
 
 def _environment(tree: Path) -> dict:
-    return {**os.environ, "PYTHONPATH": str(tree), "MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "egl"}
+    """The environment for a run from ``tree``: each version's own process defaults, so not
+    those this script's ``import ultradp`` has set (``LP_NUM_THREADS``)."""
+    inherited = {k: v for k, v in os.environ.items() if k != "LP_NUM_THREADS"}
+    return {**inherited, "PYTHONPATH": str(tree), "MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "egl"}
 
 
 def _evaluate(tree: Path, out: Path, *extra: str) -> float:
