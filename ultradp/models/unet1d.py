@@ -6,6 +6,9 @@ the chunk. Structure: a sinusoidal step embedding (→ MLP) joined to the condit
 blocks of two (Conv1d → GroupNorm → Mish) whose features are scaled and shifted by FiLM from
 that joint vector; down-sampling by strided convolution between levels, up-sampling by
 transposed convolution, skip connections; kernel 5, GroupNorm groups 8.
+
+Its convolutions are :class:`Conv1d`: ``nn.Conv1d``'s weights and result, computed as one
+matrix product (docs/policy.md, "Threads").
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 
@@ -28,9 +32,28 @@ class SinusoidalEmbedding(nn.Module):
         return torch.cat([angles.sin(), angles.cos()], dim=-1)
 
 
+class Conv1d(nn.Conv1d):
+    """``nn.Conv1d`` (bias, no dilation or groups) as one matrix product of the unfolded input
+    (B·L_out × C_in·k) with the weights (C_in·k × C_out): the same parameters and, to float
+    rounding (under 1e-6 relative), the same result. For the one-sample, 4–16-step chunks of
+    inference, torch's own CPU path (an im2col kernel chosen below two samples) is 2–5× slower
+    than the product; in training (256 chunks) it is about 10 % faster than oneDNN's kernel."""
+
+    def __init__(self, cin: int, cout: int, kernel: int, stride: int = 1, padding: int = 0):
+        super().__init__(cin, cout, kernel, stride=stride, padding=padding)
+
+    def forward(self, x: Tensor) -> Tensor:
+        (kernel,), (stride,), (pad,) = self.kernel_size, self.stride, self.padding
+        windows = F.pad(x, (pad, pad)).unfold(2, kernel, stride)  # B × C_in × L_out × k
+        batch, cin, length, _ = windows.shape
+        rows = windows.transpose(1, 2).reshape(batch * length, cin * kernel)
+        out = torch.addmm(self.bias, rows, self.weight.view(self.out_channels, -1).t())
+        return out.view(batch, length, self.out_channels).transpose(1, 2)
+
+
 class ConvBlock(nn.Sequential):
     def __init__(self, cin: int, cout: int, kernel: int, groups: int):
-        super().__init__(nn.Conv1d(cin, cout, kernel, padding=kernel // 2), nn.GroupNorm(groups, cout), nn.Mish())
+        super().__init__(Conv1d(cin, cout, kernel, padding=kernel // 2), nn.GroupNorm(groups, cout), nn.Mish())
 
 
 class FiLMResidualBlock(nn.Module):
@@ -40,7 +63,7 @@ class FiLMResidualBlock(nn.Module):
         super().__init__()
         self.first, self.second = ConvBlock(cin, cout, kernel, groups), ConvBlock(cout, cout, kernel, groups)
         self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * cout))
-        self.skip = nn.Conv1d(cin, cout, 1) if cin != cout else nn.Identity()
+        self.skip = Conv1d(cin, cout, 1) if cin != cout else nn.Identity()
 
     def forward(self, x: Tensor, cond: Tensor) -> Tensor:
         scale, shift = self.film(cond)[:, :, None].chunk(2, dim=1)
@@ -74,7 +97,7 @@ class ConditionalUnet1D(nn.Module):
                     [
                         FiLMResidualBlock(cin, cout, c, kernel, groups),
                         FiLMResidualBlock(cout, cout, c, kernel, groups),
-                        nn.Identity() if last else nn.Conv1d(cout, cout, 3, stride=2, padding=1),
+                        nn.Identity() if last else Conv1d(cout, cout, 3, stride=2, padding=1),
                     ]
                 )
             )
@@ -92,7 +115,7 @@ class ConditionalUnet1D(nn.Module):
                 )
             )
         self.final = nn.Sequential(
-            ConvBlock(down_dims[0], down_dims[0], kernel, groups), nn.Conv1d(down_dims[0], action_dim, 1)
+            ConvBlock(down_dims[0], down_dims[0], kernel, groups), Conv1d(down_dims[0], action_dim, 1)
         )
 
     def forward(self, sample: Tensor, k: Tensor, cond: Tensor) -> Tensor:

@@ -68,9 +68,10 @@ def parse_spec(spec: str) -> tuple[str, dict]:
     return name, overrides
 
 
-def make_policy(spec: str) -> Policy:
+def make_policy(spec: str, threads: int | Literal["all"] | None = "all") -> Policy:
     """A fresh policy by name or spec; ``KeyError`` lists the registered names, ``ValueError``
-    names a malformed or invalid setting."""
+    names a malformed or invalid setting. ``threads``: a learned policy's torch CPU threads
+    (:class:`~ultradp.policies.learned.LearnedPolicy`)."""
     name, overrides = parse_spec(spec)
     if name in SCRIPTED:
         return SCRIPTED[name]()
@@ -81,8 +82,8 @@ def make_policy(spec: str) -> Policy:
     from ultradp.policies.learned import LearnedPolicy
 
     if name.endswith(".pt"):
-        return LearnedPolicy(Path(name), overrides, name=spec)
-    return LearnedPolicy(checkpoint_path(name), {**LEARNED[name][1], **overrides}, name=spec)
+        return LearnedPolicy(Path(name), overrides, name=spec, threads=threads)
+    return LearnedPolicy(checkpoint_path(name), {**LEARNED[name][1], **overrides}, name=spec, threads=threads)
 
 
 def checkpoint_path(name: str) -> Path:
