@@ -14,9 +14,6 @@ trial in the 1 kHz steps (physics, tissue, reference, safety, controller: ``Scan
 the compiled runs, in which physics and control are one call; ``benchmarks/sim_speed.py``
 splits them), the observation images (wrist RGB-D and B-mode), the policy's queries, the
 episode recorder, and the judge's measurements, each timed by wrapping those functions.
-These trials run one at a time, so where the evaluation's workers run four at once and denoise
-their chunks together (docs/evaluation.md, "Workers"), a lone trial's policy time is what a
-whole batch costs, about 1.5 times its share in the evaluation.
 
 Prints a table and writes ``benchmarks/results/eval_throughput.json``.
 
@@ -106,8 +103,8 @@ def breakdown(pairs: int) -> dict:
     timed(harness, "measure", "judge")
     make_policy = harness.make_policy
 
-    def make_timed_policy(spec, **options):
-        policy = make_policy(spec, **options)
+    def make_timed_policy(spec):
+        policy = make_policy(spec)
         timed(policy, "act", "policy")
         return policy
 

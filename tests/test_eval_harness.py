@@ -322,14 +322,3 @@ def test_a_killed_evaluation_takes_its_workers_with_it(tmp_path):
     while (alive := {pid for pid in workers if Path(f"/proc/{pid}").exists()}) and time.monotonic() < deadline:
         time.sleep(0.2)
     assert not alive
-
-
-def test_a_trial_that_fails_in_a_worker_is_named_and_the_workers_end():
-    import multiprocessing
-
-    from ultradp.eval.harness import TrialError, _run_trials
-
-    job = {"subject": {"id": "broken"}, "seed": 7, "policy": "scripted", "trial": 0, "start": "placed"}
-    with pytest.raises(TrialError, match=r"trial of scripted on broken \(seed 7\) failed: \w+"):
-        list(_run_trials([[job]], workers=2))
-    assert not multiprocessing.active_children()

@@ -2,7 +2,6 @@
 
 import json
 import os
-import time
 from pathlib import Path
 
 import numpy as np
@@ -582,68 +581,3 @@ def test_the_unets_convolution_is_torchs_to_float_rounding(kernel, stride, paddi
     (grad_ours,) = torch.autograd.grad((y_ours * weights).sum(), ours.weight)
     (grad_theirs,) = torch.autograd.grad((y_theirs * weights).sum(), theirs.weight)
     torch.testing.assert_close(grad_ours, grad_theirs, rtol=1e-5, atol=1e-5)
-
-
-def test_a_shared_denoisers_chunks_do_not_depend_on_what_shares_their_batch():
-    """Three scans' chunks denoised at once in the shipped UltraDP's shared batches are those
-    each gets denoised alone there, and differ from a lone policy's only by float rounding;
-    a member that leaves lets the others' batch run without waiting for its request."""
-    import threading
-
-    from ultradp.policies.learned import SharedDenoiser, ddim
-    from ultradp.policies.registry import make_policy
-
-    policy = make_policy("ultradp")
-    generator = torch.Generator().manual_seed(3)
-    requests = [
-        (torch.randn(1, policy.config.horizon, 15, generator=generator),
-         torch.randn(1, policy.net.encoder.cond_dim, generator=generator),
-         torch.randn(15, generator=generator) * 0.1)
-        for _ in range(3)
-    ]  # fmt: skip
-    alone = []
-    for request in requests:
-        shared = SharedDenoiser(policy, slots=4, wait_s=60.0)
-        shared.join()
-        alone.append(shared.denoise(*request))
-        with torch.inference_mode():
-            lone = ddim(policy.net.denoiser, policy.scheduler, *request)
-        torch.testing.assert_close(alone[-1], lone, rtol=1e-4, atol=1e-5)
-    shared = SharedDenoiser(policy, slots=4, wait_s=600.0)
-    for _ in range(4):  # three that ask and one that leaves without asking
-        shared.join()
-    together: dict[int, torch.Tensor] = {}
-    threads = [
-        threading.Thread(target=lambda i=i: together.update({i: shared.denoise(*requests[i])}), daemon=True)
-        for i in range(3)
-    ]
-    for thread in threads:
-        thread.start()
-    deadline = time.monotonic() + 60
-    while len(shared._waiting) < 3 and time.monotonic() < deadline:  # all three wait for the fourth
-        time.sleep(0.01)
-    time.sleep(0.5)  # woken by the last arrival, each has gone back to waiting
-    assert not together
-    shared.leave()
-    for thread in threads:
-        thread.join(timeout=120)
-    assert sorted(together) == [0, 1, 2], "a batch waited for a member that had left"
-    for i in range(3):
-        assert torch.equal(together[i], alone[i]), f"chunk {i} changed with its companions"
-    # Waits shorter than a batch: a request's wait ends while another member runs its batch.
-    shared = SharedDenoiser(policy, slots=4, wait_s=0.002)
-    answers: dict[int, list] = {i: [] for i in range(3)}
-
-    def ask(i: int) -> None:
-        for _ in range(30):
-            answers[i].append(shared.denoise(*requests[i]))
-
-    threads = [threading.Thread(target=ask, args=(i,), daemon=True) for i in range(3)]
-    for _ in threads:
-        shared.join()
-    for thread in threads:
-        thread.start()
-    for thread in threads:
-        thread.join(timeout=120)
-    for i in range(3):
-        assert len(answers[i]) == 30 and all(torch.equal(a, alone[i]) for a in answers[i])

@@ -606,7 +606,7 @@ def _trial_arguments(parser: argparse.ArgumentParser, trials: int) -> None:
     """The paired-trial options of ``eval`` and ``tune``."""
     parser.add_argument("--trials", type=int, default=trials, help="trials per subject (and candidate)")
     parser.add_argument("--seed", type=int, default=0, help="base seed of the paired trials")
-    parser.add_argument("--workers", type=int, default=2, help="worker processes (each runs 4 trials at once)")
+    parser.add_argument("--workers", type=int, default=2, help="worker processes")
 
 
 def _subject_arguments(parser: argparse.ArgumentParser, default: str) -> None:

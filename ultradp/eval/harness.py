@@ -5,9 +5,7 @@ for every policy, so every policy meets the same subjects, placements, breathing
 sensor noise. The scripted expert scans every (subject, seed) first: its scan is the
 reference video of the SSIM metric (kept as ``<out>/references/<subject>-<seed>.npz``, the
 scan period's frames and their progress) and its trial is recorded as the ``expert``'s. Each
-trial runs in lockstep in a thread of a spawned worker process, ``TRIALS_PER_WORKER`` at once
-in each (a diffusion policy's chunks of those trials denoised as one batch:
-:class:`~ultradp.policies.learned.SharedDenoiser`, docs/evaluation.md "Workers"), is judged
+trial runs in lockstep in a spawned worker process, is judged
 (:func:`ultradp.task.judge_episode`), measured (:mod:`ultradp.eval.metrics`) and
 appended to ``<out>/trials.jsonl`` as soon as it ends; a rerun skips the trials already there
 (resumable). The summary per policy: success rate with a 95 % Wilson interval, failure types,
@@ -37,12 +35,11 @@ import logging
 import math
 import multiprocessing
 import os
-import queue
 import re
 import shutil
 import sys
 import tempfile
-import threading
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from functools import cache
 from pathlib import Path
 
@@ -53,7 +50,6 @@ import ultradp
 from ultradp.data.episode import Episode
 from ultradp.eval import metrics
 from ultradp.models.landmark import LandmarkDetector
-from ultradp.policies.learned import LearnedPolicy, SharedDenoiser
 from ultradp.policies.registry import make_policy
 from ultradp.processes import die_with_parent, inference_threads
 from ultradp.robot_description import TOOL
@@ -69,9 +65,6 @@ REFERENCE = "expert"
 # The simulator's force-rate floor: the scripted sweep holds a constant 2.5 N request through the
 # controller over the same subjects and seeds (docs/evaluation.md).
 FORCE_FLOOR_POLICY = "scripted"
-# Trials a worker process runs at once, each in a thread of its own: the diffusion policies'
-# chunks are denoised together (``SharedDenoiser``), and one trial simulates while another waits.
-TRIALS_PER_WORKER = 4
 
 
 class TrialError(RuntimeError):
@@ -139,21 +132,9 @@ def run_trial(job: dict) -> dict:
     (index), start (``placed`` or ``blind``: docs/control.md, "The start"), threads, reference
     (the expert's reference file), keep (a folder to keep the episode in, or None)."""
     subject = Subject.from_dict(job["subject"])
-    # torch's threads are the process's: every trial of a worker sets the same number, so none
-    # changes the rounding of a trial running beside it
-    policy = make_policy(job["policy"], threads=job.get("threads", 1))
-    try:
-        return _run_trial(job, subject, policy)
-    finally:
-        policy.close()
-
-
-def _run_trial(job: dict, subject: Subject, policy) -> dict:
+    policy = make_policy(job["policy"])
     if "torch" in sys.modules:  # a learned policy or the landmark network: the workers share the cores
         sys.modules["torch"].set_num_threads(job.get("threads", 1))
-    shares = isinstance(policy, LearnedPolicy) and policy.config.kind == "diffusion"
-    if shares:
-        policy.share_denoising(_shared_denoiser(policy))
     config = scan_config(policy, EnvConfig(start=StartPlacement(mode=job["start"])))
     reference = Path(job["reference"]) if job.get("reference") else None
     with tempfile.TemporaryDirectory() as folder:
@@ -188,82 +169,7 @@ def _run_trial(job: dict, subject: Subject, policy) -> dict:
         **provenance(policy),
         "subject_sha256": subject_hash(subject),
         **({"corrections": len(corrections)} if corrections is not None else {}),  # the expert's (docs/expert.md)
-        **({"denoise_slots": TRIALS_PER_WORKER} if shares else {}),  # its chunks' batch (docs/evaluation.md, "Workers")
     }
-
-
-_shared_denoisers: dict[tuple, SharedDenoiser] = {}  # this process's, by network
-_shared_lock = threading.Lock()
-
-
-def _shared_denoiser(policy: LearnedPolicy) -> SharedDenoiser:
-    """The process's shared denoiser of ``policy``'s network: its trials that run at once
-    denoise their chunks together, in batches of ``TRIALS_PER_WORKER`` slots (module docstring)."""
-    with _shared_lock:
-        if policy.denoising_key not in _shared_denoisers:
-            _shared_denoisers[policy.denoising_key] = SharedDenoiser(policy, slots=TRIALS_PER_WORKER)
-        return _shared_denoisers[policy.denoising_key]
-
-
-def _worker(jobs: multiprocessing.Queue, results: multiprocessing.Queue, parent_pid: int) -> None:
-    """An evaluation worker process: ``TRIALS_PER_WORKER`` threads, each running trials from
-    ``jobs`` (index, job) until it takes None, and putting (index, record, error) on ``results``."""
-    die_with_parent(parent_pid)  # a killed evaluation leaves none scanning on, SIGKILL included
-
-    def serve() -> None:
-        while (item := jobs.get()) is not None:
-            index, job = item
-            try:
-                results.put((index, run_trial(job), None))
-            except BaseException as error:  # every job gets an answer: the evaluation never waits forever
-                results.put((index, None, f"{type(error).__name__}: {error}"))
-
-    threads = [threading.Thread(target=serve, name=f"trial-{i}") for i in range(TRIALS_PER_WORKER)]
-    for thread in threads:
-        thread.start()
-    for thread in threads:
-        thread.join()
-
-
-def _run_trials(phases: list[list[dict]], workers: int):
-    """Run each phase's jobs on ``workers`` processes, a phase after the one before has ended;
-    yields each trial's record as it ends. ``TrialError`` names a trial that failed or a worker
-    that died; the workers end with the generator (killed if it ends early)."""
-    context = multiprocessing.get_context("spawn")
-    jobs, results = context.Queue(), context.Queue()
-    processes = [context.Process(target=_worker, args=(jobs, results, os.getpid())) for _ in range(workers)]
-    for process in processes:
-        process.start()
-    finished = False
-    try:
-        for phase in phases:
-            for item in enumerate(phase):
-                jobs.put(item)
-            for _ in phase:
-                index, record, error = _next_result(results, processes)
-                if error is not None:
-                    j = phase[index]
-                    trial = f"{j['policy']} on {j['subject']['id']} (seed {j['seed']})"
-                    raise TrialError(f"trial of {trial} failed: {error}")
-                yield record
-        for _ in range(workers * TRIALS_PER_WORKER):
-            jobs.put(None)
-        finished = True
-    finally:
-        for process in processes:
-            if not finished:
-                process.kill()
-            process.join()
-
-
-def _next_result(results: multiprocessing.Queue, processes: list) -> tuple:
-    while True:
-        try:
-            return results.get(timeout=1.0)
-        except queue.Empty:
-            dead = [p.exitcode for p in processes if p.exitcode is not None]
-            if dead:
-                raise TrialError(f"an evaluation worker died (exit code {dead[0]})") from None
 
 
 def provenance(policy) -> dict:
@@ -490,20 +396,32 @@ def evaluate(
         job(REFERENCE, *p) for p in pairs if (REFERENCE, p[2].id, p[3]) not in have or lacks_reference(*p[2:])
     ]
     total = len(done) + len(references) + len(rest)
-    # every reference exists before a policy is compared with it
-    for record in _run_trials([references, rest], workers):
-        key = (record["policy"], record["subject"], record["seed"])
-        if any((r["policy"], r["subject"], r["seed"]) == key for r in done):  # a trial run again: replaced
-            done = [r for r in done if (r["policy"], r["subject"], r["seed"]) != key] + [record]
-            rewritten = records.with_name(records.name + ".new")  # replaced whole: never half written
-            rewritten.write_text("".join(json.dumps(r) + "\n" for r in done))
-            rewritten.replace(records)
-        else:
-            done.append(record)
-            with records.open("a") as f:
-                f.write(json.dumps(record) + "\n")
-        if progress:
-            progress(len(done), total)
+    context = multiprocessing.get_context("spawn")
+    # the workers die with this process, SIGKILL included: a killed evaluation leaves none scanning on
+    with ProcessPoolExecutor(workers, mp_context=context, initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
+        for phase in (references, rest):  # every reference exists before a policy is compared with it
+            futures = {pool.submit(run_trial, j): j for j in phase}
+            for future in as_completed(futures):
+                try:
+                    record = future.result()
+                except Exception as error:
+                    j = futures[future]
+                    raise TrialError(
+                        f"trial of {j['policy']} on {j['subject']['id']} (seed {j['seed']}) failed: "
+                        f"{type(error).__name__}: {error}"
+                    ) from error
+                key = (record["policy"], record["subject"], record["seed"])
+                if any((r["policy"], r["subject"], r["seed"]) == key for r in done):  # a trial run again: replaced
+                    done = [r for r in done if (r["policy"], r["subject"], r["seed"]) != key] + [record]
+                    rewritten = records.with_name(records.name + ".new")  # replaced whole: never half written
+                    rewritten.write_text("".join(json.dumps(r) + "\n" for r in done))
+                    rewritten.replace(records)
+                else:
+                    done.append(record)
+                    with records.open("a") as f:
+                        f.write(json.dumps(record) + "\n")
+                if progress:
+                    progress(len(done), total)
     wanted = {(name, s.id) for name in policies for s in subjects}
     summary = summarise([r for r in done if (r["policy"], r["subject"]) in wanted])
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")

@@ -38,16 +38,12 @@ the loop treats as a refused chunk (a hold).
 
 from __future__ import annotations
 
-import threading
-import time
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 import torch
-from diffusers import DDIMScheduler
 
 from ultradp.documents import file_sha256
 from ultradp.models.landmark import frames_tensor
@@ -81,103 +77,6 @@ def calibrate_guidance(checkpoint: Path, samples: list[dict[str, torch.Tensor]])
 
     amend_policy_checkpoint(checkpoint, store)
     return fraction
-
-
-def ddim(
-    denoiser: torch.nn.Module, scheduler: DDIMScheduler, x: torch.Tensor, cond: torch.Tensor, guidance: torch.Tensor
-) -> torch.Tensor:
-    """DDIM (η = 0) from the noise ``x`` (B × H × 15) under ``cond`` (B × cond_dim), each chunk
-    shifted by its ``guidance`` (B × 1 × 15, or 15 for all) at every step: before the prediction
-    of a noise-predicting network, scaled by √ᾱ_k (eq. 5), on the returned clean chunk of
-    the other kind (module docstring)."""
-    predicts_noise = scheduler.config.prediction_type == "epsilon"
-    for k in scheduler.timesteps:
-        if predicts_noise:
-            x = x + float(scheduler.alphas_cumprod[k]) ** 0.5 * guidance
-        prediction = denoiser(x, k, cond)
-        if not predicts_noise:
-            prediction = prediction + guidance
-        x = scheduler.step(prediction, k, x).prev_sample
-    return x
-
-
-@dataclass(eq=False)  # a request is itself: found in the queue by identity
-class _Request:
-    x: torch.Tensor  # 1 × H × 15
-    cond: torch.Tensor  # 1 × cond_dim
-    guidance: torch.Tensor  # 15
-    result: torch.Tensor | None = None
-    error: BaseException | None = None
-
-
-class SharedDenoiser:
-    """One network's DDIM denoising shared by the scans that a process runs at once (an
-    evaluation worker's trials, docs/evaluation.md "Workers"): a request waits until every
-    member has one waiting, ``slots`` are full or ``wait_s`` has passed, and those waiting are
-    denoised together as one batch of ``slots`` chunks, the free slots zeros. The U-Net's
-    weights are read once per step for the batch instead of once per chunk: four chunks cost
-    about 1.5 times one. A chunk's result does not depend on its slot or on what shares its
-    batch (tests/test_learned_policy.py), so a trial comes out the same whatever runs beside
-    it; it differs from a lone scan's one-chunk denoising by float rounding."""
-
-    def __init__(self, policy: LearnedPolicy, slots: int = 4, wait_s: float = 0.1):
-        self.key = policy.denoising_key
-        self.slots, self.wait_s = slots, wait_s
-        self._denoiser, self._scheduler = policy.net.denoiser, policy.scheduler
-        self._members = 0
-        self._waiting: list[_Request] = []
-        self._changed = threading.Condition()
-
-    def join(self) -> None:
-        with self._changed:
-            self._members += 1
-
-    def leave(self) -> None:
-        with self._changed:
-            self._members -= 1
-            self._changed.notify_all()  # those waiting may now be all the members there are
-
-    def denoise(self, x: torch.Tensor, cond: torch.Tensor, guidance: torch.Tensor) -> torch.Tensor:
-        """:func:`ddim` of one chunk (``x`` 1 × H × 15, ``cond`` 1 × cond_dim, ``guidance`` 15)
-        in the next batch; whichever waiting member finds the batch due runs it."""
-        request = _Request(x, cond, guidance)
-        deadline = time.monotonic() + self.wait_s
-        with self._changed:
-            self._waiting.append(request)
-            self._changed.notify_all()
-            while request.result is None and request.error is None:
-                if request not in self._waiting:  # in the batch another member is running
-                    self._changed.wait()
-                    continue
-                due = len(self._waiting) >= min(self.slots, max(self._members, 1))
-                if not due and (left := deadline - time.monotonic()) > 0:
-                    self._changed.wait(left)
-                    continue
-                batch, self._waiting = self._waiting[: self.slots], self._waiting[self.slots :]
-                self._changed.release()  # others queue their next requests while this batch runs
-                try:
-                    self._run(batch)
-                finally:
-                    self._changed.acquire()
-                    self._changed.notify_all()
-        if request.error is not None:
-            raise request.error
-        return request.result
-
-    @torch.inference_mode()
-    def _run(self, batch: list[_Request]) -> None:
-        free = self.slots - len(batch)
-        x = torch.cat([r.x for r in batch] + [torch.zeros_like(batch[0].x)] * free)
-        cond = torch.cat([r.cond for r in batch] + [torch.zeros_like(batch[0].cond)] * free)
-        guidance = torch.stack([r.guidance for r in batch] + [torch.zeros(15)] * free)[:, None]
-        try:
-            out = ddim(self._denoiser, self._scheduler, x, cond, guidance)
-        except Exception as error:
-            for r in batch:
-                r.error = error
-            return
-        for i, r in enumerate(batch):
-            r.result = out[i : i + 1]
 
 
 class LearnedPolicy(Policy):
@@ -218,7 +117,6 @@ class LearnedPolicy(Policy):
             )
         )
         self.guidance_gain = float(document.get("guidance_gain", 1.0))
-        self.shared_denoiser: SharedDenoiser | None = None
         self.width = self.landmark.config.image_width_px
         self.spacing_m = TOOL.face_length_m / self.width
         self.reset(0)
@@ -318,36 +216,25 @@ class LearnedPolicy(Policy):
 
     def denoise(self, cond: torch.Tensor, lateral_per_action_m: float = 0.0) -> torch.Tensor:
         """DDIM from noise to a normalised chunk (1 × H × 15), each action's lateral
-        translation guided by ``lateral_per_action_m`` (module docstring); in the batch of a
-        :class:`SharedDenoiser` when the policy shares one."""
+        translation guided by ``lateral_per_action_m`` (module docstring)."""
         c = self.config
         x = torch.randn((cond.shape[0], c.horizon, 15), generator=self.generator)
-        guidance = torch.zeros(15)  # per step: an equal share on the noisy chunk, the whole on the clean one
-        guidance[LATERAL] = (
+        steps = self.scheduler.timesteps
+        predicts_noise = c.prediction == "epsilon"
+        g = torch.zeros(15)  # per step: an equal share on the noisy chunk, the whole on the clean one
+        g[LATERAL] = (
             lateral_per_action_m
             * float(self.normalizers["action"].scale[LATERAL])
-            / (len(self.scheduler.timesteps) if c.prediction == "epsilon" else 1)
+            / (len(steps) if predicts_noise else 1)
         )
-        if self.shared_denoiser is not None:
-            return self.shared_denoiser.denoise(x, cond, guidance)
-        return ddim(self.net.denoiser, self.scheduler, x, cond, guidance)
-
-    def share_denoising(self, shared: SharedDenoiser) -> None:
-        """Denoise in ``shared``'s batches from now on, as one of its members until :meth:`close`."""
-        if shared.key != self.denoising_key:
-            raise ValueError(f"{self.name} cannot denoise with another network's shared denoiser ({shared.key})")
-        shared.join()
-        self.shared_denoiser = shared
-
-    @property
-    def denoising_key(self) -> tuple:
-        """What a shared denoiser must have in common with this policy: weights and sampler."""
-        return self.checkpoint_hash, self.config.prediction, tuple(self.scheduler.timesteps.tolist())
-
-    def close(self) -> None:
-        if self.shared_denoiser is not None:
-            self.shared_denoiser.leave()
-            self.shared_denoiser = None
+        for k in steps:
+            if predicts_noise:  # eq. (5)
+                x = x + float(self.scheduler.alphas_cumprod[k]) ** 0.5 * g
+            prediction = self.net.denoiser(x, k, cond)
+            if not predicts_noise:  # on the clean chunk the network returns
+                prediction = prediction + g
+            x = self.scheduler.step(prediction, k, x).prev_sample
+        return x
 
     @torch.inference_mode()
     def realized_guidance(self, cond: torch.Tensor, lateral_m: float = 0.004, seeds: int = 16) -> float:

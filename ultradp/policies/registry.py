@@ -68,10 +68,9 @@ def parse_spec(spec: str) -> tuple[str, dict]:
     return name, overrides
 
 
-def make_policy(spec: str, threads: int | Literal["all"] | None = "all") -> Policy:
+def make_policy(spec: str) -> Policy:
     """A fresh policy by name or spec; ``KeyError`` lists the registered names, ``ValueError``
-    names a malformed or invalid setting. ``threads``: a learned policy's torch CPU threads
-    (:class:`~ultradp.policies.learned.LearnedPolicy`)."""
+    names a malformed or invalid setting."""
     name, overrides = parse_spec(spec)
     if name in SCRIPTED:
         return SCRIPTED[name]()
@@ -82,8 +81,8 @@ def make_policy(spec: str, threads: int | Literal["all"] | None = "all") -> Poli
     from ultradp.policies.learned import LearnedPolicy
 
     if name.endswith(".pt"):
-        return LearnedPolicy(Path(name), overrides, name=spec, threads=threads)
-    return LearnedPolicy(checkpoint_path(name), {**LEARNED[name][1], **overrides}, name=spec, threads=threads)
+        return LearnedPolicy(Path(name), overrides, name=spec)
+    return LearnedPolicy(checkpoint_path(name), {**LEARNED[name][1], **overrides}, name=spec)
 
 
 def checkpoint_path(name: str) -> Path:
