@@ -36,8 +36,10 @@ class Conv1d(nn.Conv1d):
     """``nn.Conv1d`` (bias, no dilation or groups) as one matrix product of the unfolded input
     (B·L_out × C_in·k) with the weights (C_in·k × C_out): the same parameters and, to float
     rounding (under 1e-6 relative), the same result. For the one-sample, 4–16-step chunks of
-    inference, torch's own CPU path (an im2col kernel chosen below two samples) is 2–5× slower
-    than the product; in training (256 chunks) it is about 10 % faster than oneDNN's kernel."""
+    inference, torch's own CPU path (an im2col kernel chosen below two samples) is 1.7–5× slower
+    than the product in the layers of 128 channels and more (faster in the narrow first ones),
+    the whole U-Net 1.35–1.5× slower; in training (256 chunks) the product is about 10 % faster
+    than oneDNN's kernel."""
 
     def __init__(self, cin: int, cout: int, kernel: int, stride: int = 1, padding: int = 0):
         super().__init__(cin, cout, kernel, stride=stride, padding=padding)
