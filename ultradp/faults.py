@@ -81,7 +81,7 @@ def spike(at_s: float, duration_s: float, delta: Sequence[float]) -> SensorFault
 def drift(at_s: float, rate_per_s: Sequence[float]) -> SensorFault:
     """A bias growing at ``rate_per_s`` (per component) from ``at_s``."""
     rate = np.asarray(rate_per_s, dtype=float)
-    return _begins(at_s, lambda t, reading: reading + rate * max(t - at_s, 0.0) if t >= at_s else reading)
+    return _begins(at_s, lambda t, reading: reading + rate * (t - at_s) if t >= at_s else reading)
 
 
 def freeze(at_s: float) -> SensorFault:
