@@ -22,6 +22,8 @@ def test_wilson_interval_matches_known_values():
     assert lo == pytest.approx(0.7639, abs=1e-3) and hi == pytest.approx(0.9911, abs=1e-3)
     lo, hi = wilson_interval(0, 10)
     assert lo == pytest.approx(0.0, abs=1e-12) and hi == pytest.approx(0.2775, abs=1e-3)
+    for n in range(1, 60):  # within [0, 1]: rounding never prints "-0" or "100.0000001"
+        assert all(0.0 <= v <= 1.0 for v in (*wilson_interval(0, n), *wilson_interval(n, n)))
 
 
 def _trial(policy, subject, seed, success):
@@ -222,7 +224,7 @@ def test_a_resumed_evaluation_runs_only_what_is_missing_and_never_duplicates_a_r
     evaluate(["scripted"], subjects, 1, seed=0, out=out, workers=2, keep_first=True)
     rerun = [json.loads(r) for r in (out / "trials.jsonl").read_text().splitlines()]
     assert sorted(r["policy"] for r in rerun) == ["expert", "scripted"]
-    assert all(r["settings"] is None for r in rerun) and rerun != changed
+    assert all(r["settings"] is None for r in rerun if r["policy"] == "scripted") and rerun != changed
 
 
 def test_a_record_not_made_by_the_policy_as_it_is_now_is_run_again():
@@ -231,13 +233,18 @@ def test_a_record_not_made_by_the_policy_as_it_is_now_is_run_again():
     subject (a redrawn population) or without provenance is stale; one from another version of
     the project is refused (it cannot be compared with a rerun)."""
     from ultradp.eval.harness import provenance, stale_records
+    from ultradp.policies.expert import BEHAVIOUR
     from ultradp.policies.registry import make_policy
 
     specs = ("bc", "bc:kappa=0.5", "vs", "expert")
     current = {spec: provenance(make_policy(spec)) for spec in specs}
     assert len(current["bc"]["checkpoint_sha256"]) == 64 and current["bc"]["settings"]["kappa"] != 0.5
     assert current["bc:kappa=0.5"]["settings"]["kappa"] == 0.5 and current["vs"]["settings"]["servo_gain"] is not None
-    assert current["expert"] == {"checkpoint_sha256": None, "settings": None, "ultradp": current["bc"]["ultradp"]}
+    assert current["expert"] == {
+        "checkpoint_sha256": None,
+        "settings": {"behaviour": BEHAVIOUR},  # its behaviour model's date: an earlier model's records are stale
+        "ultradp": current["bc"]["ultradp"],
+    }
 
     subjects = {name: name * 64 for name in "abcdefgh"}  # id → the document's sha256 now
 
@@ -253,14 +260,16 @@ def test_a_record_not_made_by_the_policy_as_it_is_now_is_run_again():
         record("expert", "e"),
         record("bc:kappa=0.5", "f"),
         record("expert", "h", subject_sha256="0" * 64),  # scanned on an earlier draw of subject h
+        record("expert", "g", settings=None),  # by the demonstrator before its behaviour of 2026-12-22
     ]
     stale = stale_records(done, current, subjects)
-    assert set(stale) == {("bc", "b", 0), ("bc", "c", 0), ("vs", "d", 0), ("expert", "h", 0)}, stale
+    assert set(stale) == {("bc", "b", 0), ("bc", "c", 0), ("vs", "d", 0), ("expert", "h", 0), ("expert", "g", 0)}
+    assert stale[("expert", "g", 0)] == "settings changed (behaviour)"
     assert stale[("expert", "h", 0)] == "the subject's document changed"
     assert stale[("bc", "b", 0)].startswith("checkpoint 000000000000 → ")
     assert stale[("bc", "c", 0)] == "settings changed (kappa)"
     assert stale[("vs", "d", 0)] == "recorded without its provenance"
-    assert stale_records(done[:-1], {"expert": current["expert"]}, subjects) == {}  # only the policies run
+    assert stale_records(done[:-2], {"expert": current["expert"]}, subjects) == {}  # only the policies run
     with pytest.raises(ValueError, match="made by ultradp 0.0.1, this is"):
         stale_records([record("expert", "g", ultradp="0.0.1")], current, subjects)
 

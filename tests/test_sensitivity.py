@@ -119,7 +119,14 @@ def test_the_command_writes_the_maps_and_names_what_is_missing(tmp_path, capsys)
     assert main(["sensitivity", str(run), "--count", "12", "--out", str(tmp_path / "maps")]) == 0
     printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert printed["policies"] == ["ultradp"] and (tmp_path / "maps" / "sensitivity.md").is_file()
-    assert main(["sensitivity", str(run), "--count", "5"]) == 2  # the run's subjects 6-12 are not among 5
-    assert "no subject document for stratified-0006" in capsys.readouterr().err
+    assert main(["sensitivity", str(run), "--count", "5", "--out", str(tmp_path / "five")]) == 0
+    assert "left out 7 trials of subjects beyond the first 5" in capsys.readouterr().err  # subjects 6-12
+    five = json.loads((tmp_path / "five" / "sensitivity.json").read_text())
+    assert five["overall"]["ultradp"]["n_trials"] == 5 and five["left_out_trials"] == 7
+    (run / "trials.jsonl").write_text(
+        "".join(json.dumps(_trial("ultradp", s, True)) + "\n" for s in load_population("train").subjects()[:1])
+    )
+    assert main(["sensitivity", str(run), "--count", "5"]) == 2  # a subject of another population: refused
+    assert "no subject document for" in capsys.readouterr().err
     assert main(["sensitivity", str(tmp_path / "nothing")]) == 2
     assert "no trials" in capsys.readouterr().err

@@ -385,10 +385,15 @@ def _eval_subjects(args: argparse.Namespace) -> list:
 def _sensitivity(args: argparse.Namespace) -> int:
     from ultradp.eval.sensitivity import write
 
+    everyone = _eval_subjects(argparse.Namespace(**{**vars(args), "count": None}))
+    count = len(everyone) if args.count is None else args.count
+    later = frozenset(s.id for s in everyone[count:])  # their trials are left out, not refused
     try:
-        result = write(Path(args.folder), _eval_subjects(args), Path(args.out) if args.out else None)
+        result = write(Path(args.folder), everyone[:count], Path(args.out) if args.out else None, later)
     except (KeyError, FileNotFoundError) as error:
         raise UsageError(str(error).strip("'\"")) from None
+    if result["left_out_trials"]:
+        print(f"left out {result['left_out_trials']} trials of subjects beyond the first {count}", file=sys.stderr)
     print(json.dumps({"policies": result["policies"], "goal": result["goal"]}))
     return 0
 

@@ -221,12 +221,13 @@ def stale_records(done: list[dict], current: dict[str, dict], subjects: dict[str
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """The 95 % Wilson score interval of a success rate, within [0, 1] (no −0 from rounding)."""
     if n == 0:
         return float("nan"), float("nan")
     p = successes / n
     centre = (p + z * z / (2 * n)) / (1 + z * z / n)
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return centre - half, centre + half
+    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 def _mean(rows: list[dict], key: str) -> float | None:

@@ -184,14 +184,18 @@ def figure(result: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def write(run: Path, subjects: list[Subject], out: Path | None = None) -> dict:
+def write(run: Path, subjects: list[Subject], out: Path | None = None, beyond: frozenset[str] = frozenset()) -> dict:
     """The maps of the evaluation in ``run`` (its ``trials.jsonl``) into ``out`` (default ``run``):
-    ``sensitivity.json``, ``sensitivity.md`` and ``sensitivity.png``."""
+    ``sensitivity.json``, ``sensitivity.md`` and ``sensitivity.png``. ``beyond``: ids of the set's
+    subjects past those asked for (``--count``), whose trials are left out and counted
+    (``left_out_trials``); a trial of any other subject not in ``subjects`` is refused."""
     trials_path = run / "trials.jsonl"
     if not trials_path.is_file():
         raise FileNotFoundError(f"{trials_path}: no trials (run `ultradp eval --out {run}` first)")
     trials = [json.loads(line) for line in trials_path.read_text().splitlines() if line.strip()]
-    result = sensitivity(trials, {s.id: s for s in subjects})
+    kept = [t for t in trials if t["subject"] not in beyond]
+    result = sensitivity(kept, {s.id: s for s in subjects})
+    result["left_out_trials"] = len(trials) - len(kept)
     out = out or run
     out.mkdir(parents=True, exist_ok=True)
     (out / "sensitivity.json").write_text(json.dumps(result, indent=2) + "\n")

@@ -20,6 +20,7 @@ from ultradp.robot_description import TOOL
 from ultradp.sim.env import Observation, Oracle
 from ultradp.task import CENTRED_FRACTION_OF_WIDTH, CONTACT_CLEAR
 
+BEHAVIOUR = "2026-12-22"  # the date of the behaviour model's latest change (docs/expert.md, "Changes")
 STRATEGIES = ("press harder", "tilt", "slide back")
 STRATEGY_SHARES = (0.4, 0.3, 0.3)
 DEGRADED_FOR_S = 0.3  # before a correction is drawn
@@ -31,6 +32,10 @@ ALIGN_STEP_M = 0.003  # per Δt while aligning in the air
 LAPSES_PER_MIN = 2.0
 LAPSE_RECOVERY_S = 1.5  # a roll slip levels out with this time constant
 MAX_ROLL_RATE_RAD_S = 0.2  # how fast a hand rolls the probe (the face swings about the grip)
+CHEST_CLEARANCE_M = 0.005  # the probe's housing kept this far from the chest
+CLEAR_CHEST_STEP_M = 0.001  # per executed action: up the neck, away from the chest, while approaching
+JAW_CLEARANCE_M = 0.005  # the scan ends where the housing comes this close to the head
+MAX_KEPT_ROLL_RAD = math.radians(12.0)  # the most roll kept from tilts that restored the contact
 
 
 @dataclass(frozen=True)
@@ -92,7 +97,9 @@ class ExpertPolicy(Demonstrator):
         self._degraded_since: float | None = None
         self._correction: tuple[str, float] | None = None  # (strategy, start time)
         self._tilt_sign = 1.0
+        self._contact_lost = False  # whether the array was partly off the skin when the correction began
         self._roll = 0.0  # roll applied so far, relative to the start of the ascent
+        self._kept_roll = 0.0  # of tilts that restored the contact: the hand keeps that angle
         self.corrections: list[tuple[float, str]] = []
         times = np.cumsum(self._rng.exponential(60.0 / LAPSES_PER_MIN, size=16))
         self._lapses: list[tuple[float, str, float]] = []  # (start, "slip" | "roll", signed size)
@@ -105,6 +112,10 @@ class ExpertPolicy(Demonstrator):
                     (float(t), "roll", sign * float(self._rng.uniform(math.radians(6), math.radians(9))))
                 )
         self._lapse_index = 0
+
+    def settings(self) -> dict:
+        """Which behaviour model it scans with: records of an earlier one are run again."""
+        return {"behaviour": BEHAVIOUR}
 
     def diagnostics(self) -> dict:
         """What the recorder keeps of the expert: its style, every correction and every lapse
@@ -133,12 +144,17 @@ class ExpertPolicy(Demonstrator):
         if self.phase == "approach":
             if obs.wrench[2] >= 0.8 * st.force_n:
                 self.phase, self._since = "settle", t
+            elif self.oracle.clearance_m("torso") < CHEST_CLEARANCE_M:  # the chest is in the way: further up
+                step = _action(dx=CLEAR_CHEST_STEP_M, force=st.force_n)
+                return PolicyOutput(self._chunk([step] * self.n_exec, force=st.force_n))
             return PolicyOutput(self._chunk([], force=st.force_n))
         if self.phase == "settle":
             if t - self._since >= st.settle_s:
                 self.phase = "ascend"
             return PolicyOutput(self._chunk([], force=st.force_n))
         if truth.bifurcation_in_view and truth.bifurcation_offset_m >= st.stop_margin_m:
+            return PolicyOutput(None, done=True)
+        if self.oracle.clearance_m("head") < JAW_CLEARANCE_M:  # at the jaw: no further up the neck
             return PolicyOutput(None, done=True)
         return PolicyOutput(self._ascend(obs, truth, error))
 
@@ -153,10 +169,10 @@ class ExpertPolicy(Demonstrator):
                 force += PRESS_EXTRA_N
             elif kind == "tilt":
                 tilt = self._tilt_sign * TILT_RAD
-            else:  # slide back
+            elif self.oracle.clearance_m("torso") >= CHEST_CLEARANCE_M:  # slide back, unless at the chest
                 dx = -SLIDE_BACK_M * OBSERVATION_DT_S / CORRECTION_S
         slip, roll_slip = self._lapses_at(obs.t)
-        goal = st.roll_rad + tilt + roll_slip  # the probe's roll relative to the start of the ascent
+        goal = st.roll_rad + self._kept_roll + tilt + roll_slip  # the probe's roll relative to the start of the ascent
         step = MAX_ROLL_RATE_RAD_S * OBSERVATION_DT_S * self.n_exec  # over this chunk's executed actions
         roll = float(np.clip(goal - self._roll, -step, step))
         self._roll += roll
@@ -201,6 +217,10 @@ class ExpertPolicy(Demonstrator):
         if self._correction is not None:
             if t - self._correction[1] < CORRECTION_S - 1e-9:
                 return
+            restored = self._contact_lost and truth.contact_fraction >= CONTACT_CLEAR
+            if self._correction[0] == "tilt" and restored:  # the tilt brought the array back: kept
+                kept = self._kept_roll + self._tilt_sign * TILT_RAD
+                self._kept_roll = float(np.clip(kept, -MAX_KEPT_ROLL_RAD, MAX_KEPT_ROLL_RAD))
             self._correction, self._degraded_since = None, None
         if not degraded:
             self._degraded_since = None
@@ -210,6 +230,7 @@ class ExpertPolicy(Demonstrator):
             kind = STRATEGIES[int(self._rng.choice(len(STRATEGIES), p=STRATEGY_SHARES))]
             self._correction = (kind, t)
             self._tilt_sign = self._tilt_direction(obs, error)
+            self._contact_lost = truth.contact_fraction < CONTACT_CLEAR
             self.corrections.append((t, kind))
 
     def _chunk(self, actions: list[np.ndarray], force: float = 0.0, dx: float = 0.0) -> np.ndarray:

@@ -157,6 +157,11 @@ class Oracle:
     def truth(self):
         return self._env.truth
 
+    def clearance_m(self, part: str) -> float:
+        """How far (m, at most 0.05) the probe's housing is from the subject's torso or head now:
+        what a sonographer sees of the probe against the chest and the jaw (docs/expert.md)."""
+        return self._env.scene.probe_clearance_m(part)
+
 
 class EnvState(IntEnum):
     RUNNING = 0  # following the policy's chunks

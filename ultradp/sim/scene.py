@@ -494,6 +494,7 @@ class Scene:
         self.torque_limit = m.actuator_ctrlrange[:, 1].copy()
         self._other_names = {m.geom(name).id: name for name in (*SUBJECT_PARTS, "table")}
         self._robot_geoms = {g for g in range(m.ngeom) if m.geom_contype[g] == ROBOT_GROUP}
+        self._probe_geoms = [g for g in sorted(self._robot_geoms) if m.geom_bodyid[g] == self.probe_body]
         self._neck_geom = m.geom("neck").id
         self._neck_rest_offset = m.geom_pos[self._neck_geom].copy()  # the mesh's centre, subject frame
 
@@ -699,6 +700,13 @@ class Scene:
     def joint_state(self) -> JointState:
         d = self.data
         return JointState(d.qpos[self.qpos_adr].copy(), d.qvel[self.dof_adr].copy(), d.actuator_force.copy())
+
+    def probe_clearance_m(self, part: str, within_m: float = 0.05) -> float:
+        """The least distance (m) from the probe's housing (its collision geometry, which starts
+        ``TOOL.nose_length_m`` above the face) to a body part (``"torso"``, ``"head"``, ``"neck"``)
+        at the current state; ``within_m`` when farther; negative while they overlap."""
+        m, d, other = self.model, self.data, self.model.geom(part).id
+        return min(float(mujoco.mj_geomDistance(m, d, g, other, within_m, None)) for g in self._probe_geoms)
 
     def probe_transform(self) -> np.ndarray:
         """True world pose of the probe face (4×4)."""
