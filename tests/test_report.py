@@ -5,7 +5,7 @@ import json
 import pytest
 
 from ultradp.eval.harness import summarise
-from ultradp.eval.report import write_report
+from ultradp.eval.report import heading_anchor, write_report
 from ultradp.eval.reproduce import PAPER, PARTS, QUICK, expected_seconds, goals
 
 REQUIRED = (
@@ -74,6 +74,20 @@ def test_goals_compare_the_measured_figures_with_their_targets():
     assert _results({"ultradp": 8, "vs": 12})["goals"]["ablations_ordered"]["met"] is None  # not measured
 
 
+def test_a_goal_is_met_on_its_statistics_not_on_a_point_estimate_or_a_tie():
+    # Higher on both protocols, but 19 against 17 of 20 paired trials is 2 discordant pairs: McNemar p = 0.5.
+    g = _results({"ultradp": 19, "vs": 17, "bc": 10})["goals"]["ahead_of_vs_and_bc"]
+    assert g["measured"]["vs"]["mcnemar_p_large"] == pytest.approx(0.5) and g["met"] is False
+    assert g["measured"]["bc"]["mcnemar_p_large"] < 0.05  # 9 to 0
+    # The full model level with an ablation is a tie, not an order; so is the worst level with another.
+    g = _results({"ultradp": 14, "ultradp-no-wrench": 8, "ultradp-no-pose": 14, "ultradp-no-wrench-pose": 11})["goals"]
+    assert g["ablations_ordered"]["met"] is False
+    assert g["ablations_ordered"]["measured"]["ties"] == ["ultradp = ultradp-no-pose"]
+    g = _results({"ultradp": 16, "ultradp-no-wrench": 8, "ultradp-no-pose": 14, "ultradp-no-wrench-pose": 8})["goals"]
+    assert g["ablations_ordered"]["met"] is False
+    assert g["ablations_ordered"]["measured"]["ties"] == ["ultradp-no-wrench = ultradp-no-wrench-pose"]
+
+
 def test_the_report_holds_every_required_figure_per_protocol_and_policy(tmp_path):
     results = _results({"ultradp": 15, "vs": 12, "bc": 10})
     docs = tmp_path / "docs"
@@ -87,6 +101,14 @@ def test_the_report_holds_every_required_figure_per_protocol_and_policy(tmp_path
     text = (docs / "results.md").read_text()
     assert "`ultradp reproduce` at commit `abc`" in text and "Why they differ, measured." in text
     assert "| ultradp | 75 % |" in text and "| vs | 60 % |" in text
+    for name, heading in (("ahead_of_vs_and_bc", "## Paired comparisons"), ("paper_success_rate", "## Table II:")):
+        row = next(line for line in text.splitlines() if line.startswith(f"| {name} |"))
+        anchor = row.rsplit("](#", 1)[1].split(")")[0]  # the row links the table that shows its figure
+        title = next(line for line in text.splitlines() if line.startswith(heading))[3:]
+        assert anchor == heading_anchor(title) and " " not in anchor and anchor.islower()
+    assert heading_anchor("Table II: the paper protocol (4 unseen subjects × trials), UltraDP") == (
+        "table-ii-the-paper-protocol-4-unseen-subjects--trials-ultradp"
+    )
     assert (docs / "images" / "results-success-by-cohort.png").stat().st_size > 1000
     assert (docs / "images" / "results-failure-types.png").stat().st_size > 1000
 

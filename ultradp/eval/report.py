@@ -50,6 +50,12 @@ def _rounded(value):
     return float(f"{value:.3g}") if isinstance(value, float) and math.isfinite(value) else value
 
 
+def heading_anchor(heading: str) -> str:
+    """The anchor a Markdown renderer (GitHub's rule) gives a heading: lower case, every character
+    but letters, digits, spaces, hyphens and underscores dropped, spaces as hyphens."""
+    return "".join(c for c in heading.lower() if c.isalnum() or c in " -_").replace(" ", "-")
+
+
 def _ordered(policies: dict) -> list[str]:
     return sorted(policies, key=lambda p: TABLE_ORDER.index(p) if p in TABLE_ORDER else len(TABLE_ORDER))
 
@@ -240,10 +246,9 @@ def write_report(results: dict, out: Path, docs: Path) -> Path:
             f"done: {', '.join(r['parts_done'])}.",
             "",
         ]
-    lines += ["## Goals", "", "| goal | target | measured | met |", "|---|---|---|---|"]
-    for name, g in r["goals"].items():
-        met = {True: "yes", False: "**no**", None: "not measured"}[g["met"]]
-        lines.append(f"| {name} | {g['target']} | {json.dumps(_rounded(g['measured']))} | {met} |")
+    lines += ["## Goals", "", "| goal | target | measured | met | figure |", "|---|---|---|---|---|"]
+    goal_rows = len(lines)  # each row links its table's heading, once every heading is written
+    lines += [""] * len(r["goals"])
     table_i = open_loop_table(r["open_loop"]) if r["open_loop"] else ["(pending)"]
     lines += ["", "## Table I: open loop (UltraDP on held-out demonstrations)", "", *table_i]
     lines += [""]
@@ -297,6 +302,12 @@ def write_report(results: dict, out: Path, docs: Path) -> Path:
         "offline, so they are not quoted here rather than quoted from memory.",
         "",
     ]
+    headings = [line[3:] for line in lines if line.startswith("## ")]
+    for i, (name, g) in enumerate(r["goals"].items()):
+        met = {True: "yes", False: "**no**", None: "not measured"}[g["met"]]
+        heading = next(h for h in headings if h.startswith(g["figure"]))
+        link = f"[{g['figure']}](#{heading_anchor(heading)})"
+        lines[goal_rows + i] = f"| {name} | {g['target']} | {json.dumps(_rounded(g['measured']))} | {met} | {link} |"
     discussion = docs / "results-discussion.md"
     lines += ["## Discussion", "", discussion.read_text().strip() if discussion.is_file() else "(not written yet)", ""]
     path = docs / "results.md"

@@ -262,39 +262,70 @@ def carry(source: Path, target: Path, only_missing: bool) -> list[str]:
     return copied
 
 
+SIGNIFICANCE = 0.05  # McNemar's p below which "ahead of" is claimed (docs/evaluation.md, "Goals")
+
+
+def _ahead_of(results: dict, rival: str) -> dict:
+    """UltraDP against ``rival``: its success on the paper and large protocols, and McNemar's p
+    on the large protocol's pairs. Ahead means higher on both and p < SIGNIFICANCE there."""
+    protocols = results["protocols"]
+    rates = {
+        k: [protocols.get(k, {}).get(p, {}).get("success_rate") for p in ("ultradp", rival)] for k in ("paper", "large")
+    }
+    pair = results["paired"].get("large", {}).get(" vs ".join(sorted(("ultradp", rival))))
+    measured = {**rates, "mcnemar_p_large": pair["mcnemar_p"] if pair else None}
+    if pair is None or any(None in r for r in rates.values()):
+        return {"measured": measured, "met": None}
+    first = sorted(("ultradp", rival))[0] == "ultradp"
+    ours, theirs = (pair["only_first_succeeds"], pair["only_second_succeeds"])[:: 1 if first else -1]
+    higher = all(a > b for a, b in rates.values())
+    return {"measured": measured, "met": higher and ours > theirs and pair["mcnemar_p"] < SIGNIFICANCE}
+
+
+def _strictly_ordered(ablations: dict[str, float], full: float | None) -> dict:
+    """The full model strictly above every ablation and the one without the wrench strictly below
+    the others; equal rates are listed as ties, and a tie is not an order."""
+    if len(ablations) < 3 or full is None:
+        return {"measured": ablations, "met": None}
+    rates = {"ultradp": full, **ablations}
+    names = sorted(rates)
+    ties = [f"{a} = {b}" for i, a in enumerate(names) for b in names[i + 1 :] if rates[a] == rates[b]]
+    others = [v for k, v in ablations.items() if k != "ultradp-no-wrench"]
+    met = full > max(ablations.values()) and ablations["ultradp-no-wrench"] < min(others)
+    return {"measured": {**ablations, "ties": ties}, "met": met}
+
+
 def goals(results: dict) -> dict:
-    """Each goal of issue 7 with the measured figure and whether it was met."""
+    """Each goal with the measured figure, whether it was met, and the table that shows it
+    (``figure``: a heading of docs/results.md)."""
     paper, large = results["protocols"].get("paper", {}), results["protocols"].get("large", {})
     mine = paper.get("ultradp", {})
     rivals = [p for p in ("vs", "bc") if p in paper]
-    protocols = {k: results["protocols"][k] for k in ("paper", "large") if k in results["protocols"]}
     successes_max = mine.get("max_force_success_n")
     ablations = {p: paper[p]["success_rate"] for p in TABLE_III[1:4] if p in paper}
-    ordered = None
-    if len(ablations) == 3 and "ultradp" in paper:
-        ordered = paper["ultradp"]["success_rate"] >= max(ablations.values()) and ablations["ultradp-no-wrench"] <= min(
-            ablations.values()
-        )
+    ahead = {p: _ahead_of(results, p) for p in rivals}
+    ordered = _strictly_ordered(ablations, mine.get("success_rate"))
     return {
-        "paper_success_rate": {"target": f">= {GOALS['paper_success_rate']}", "measured": mine.get("success_rate"),
+        "paper_success_rate": {"target": f">= {GOALS['paper_success_rate']}", "figure": "Table II",
+                               "measured": mine.get("success_rate"),
                                "met": mine["success_rate"] >= GOALS["paper_success_rate"] if mine else None},
-        "large_success_rate": {"target": f">= {GOALS['large_success_rate']}",
+        "large_success_rate": {"target": f">= {GOALS['large_success_rate']}", "figure": "The large protocol",
                                "measured": large.get("ultradp", {}).get("success_rate"),
                                "met": large["ultradp"]["success_rate"] >= GOALS["large_success_rate"]
                                if "ultradp" in large else None},
-        "ahead_of_vs_and_bc": {"target": "paper and large success above VS and BC",
-                               "measured": {p: {k: protocols[k].get(p, {}).get("success_rate") for k in protocols}
-                                            for p in ["ultradp", *rivals]},
-                               "met": all(protocols[k].get("ultradp", {}).get("success_rate", 0)
-                                          > protocols[k].get(p, {}).get("success_rate", 1)
-                                          for k in protocols for p in rivals) if len(protocols) == 2 else None},
-        "force_rate_n_per_s": {"target": f"<= {GOALS['force_rate_n_per_s']}",
+        "ahead_of_vs_and_bc": {"target": f"success above VS and BC on the paper and large protocols, McNemar p < "
+                                         f"{SIGNIFICANCE} on the large one", "figure": "Paired comparisons",
+                               "measured": {p: a["measured"] for p, a in ahead.items()},
+                               "met": None if not ahead or None in [a["met"] for a in ahead.values()]
+                               else all(a["met"] for a in ahead.values())},
+        "force_rate_n_per_s": {"target": f"<= {GOALS['force_rate_n_per_s']}", "figure": "Table II",
                                "measured": mine.get("force_rate_n_per_s"),
                                "met": (mine.get("force_rate_n_per_s") or np.inf) <= GOALS["force_rate_n_per_s"]
                                if mine else None},
-        "max_force_in_successes_n": {"target": f"<= {GOALS['max_force_n']}", "measured": successes_max,
+        "max_force_in_successes_n": {"target": f"<= {GOALS['max_force_n']}", "figure": "Table II",
+                                     "measured": successes_max,
                                      "met": successes_max <= GOALS["max_force_n"] if successes_max is not None
                                      else None},
-        "ablations_ordered": {"target": "full model best, without wrench worst", "measured": ablations,
-                              "met": ordered},
+        "ablations_ordered": {"target": "full model strictly best, without wrench strictly worst (ties are no order)",
+                              "figure": "Table III", **ordered},
     }  # fmt: skip
