@@ -192,7 +192,12 @@ def test_the_expert_succeeds_on_training_subjects_and_is_its_own_ssim_reference(
         assert abs(record["landmark_distance_px"] - record["landmark_distance_gt_px"]) < 3.0  # the network agrees
         assert reference.is_file() and np.isnan(record["ssim"])  # the reference is not compared with itself
         again = measure(Episode(keep), reference, write_reference=False)
-        assert again["ssim"] == pytest.approx(1.0)
+        assert again["ssim"] == pytest.approx(1.0) and again["ssim_matched_fraction"] == 1.0
+    # The demonstrator with another hand on the last trial: SSIM's ceiling, below the video itself.
+    ceiling = run_trial({"subject": subject.model_dump(), "seed": 1000 * i, "policy": "expert-reseeded", "trial": 0,
+                         "start": "placed", "threads": 1, "reference": str(reference), "keep": None})  # fmt: skip
+    assert ceiling["ssim_matched_fraction"] > 0.5  # (its own scan may fail: lapses, docs/expert.md)
+    assert 0.2 < ceiling["ssim"] < 0.95, ceiling["ssim"]
 
 
 @pytest.mark.slow  # ≈ 2 min: make test-slow
@@ -232,7 +237,7 @@ def test_a_record_not_made_by_the_policy_as_it_is_now_is_run_again():
     subject's document; one from another checkpoint, other settings, another document of its
     subject (a redrawn population) or without provenance is stale; one from another version of
     the project is refused (it cannot be compared with a rerun)."""
-    from ultradp.eval.harness import provenance, stale_records
+    from ultradp.eval.harness import METRICS, provenance, stale_records
     from ultradp.policies.expert import BEHAVIOUR
     from ultradp.policies.registry import make_policy
 
@@ -244,6 +249,7 @@ def test_a_record_not_made_by_the_policy_as_it_is_now_is_run_again():
         "checkpoint_sha256": None,
         "settings": {"behaviour": BEHAVIOUR},  # its behaviour model's date: an earlier model's records are stale
         "ultradp": current["bc"]["ultradp"],
+        "metrics": METRICS,
     }
 
     subjects = {name: name * 64 for name in "abcdefgh"}  # id → the document's sha256 now
@@ -261,15 +267,19 @@ def test_a_record_not_made_by_the_policy_as_it_is_now_is_run_again():
         record("bc:kappa=0.5", "f"),
         record("expert", "h", subject_sha256="0" * 64),  # scanned on an earlier draw of subject h
         record("expert", "g", settings=None),  # by the demonstrator before its behaviour of 2026-12-22
+        record("vs", "a", metrics=None),  # SSIM matched by progress, before 2026-12-22
     ]
     stale = stale_records(done, current, subjects)
-    assert set(stale) == {("bc", "b", 0), ("bc", "c", 0), ("vs", "d", 0), ("expert", "h", 0), ("expert", "g", 0)}
+    assert set(stale) == {
+        ("bc", "b", 0), ("bc", "c", 0), ("vs", "d", 0), ("expert", "h", 0), ("expert", "g", 0), ("vs", "a", 0)
+    }  # fmt: skip
     assert stale[("expert", "g", 0)] == "settings changed (behaviour)"
+    assert stale[("vs", "a", 0)] == "measured by other metrics (before 2026-12-22)"
     assert stale[("expert", "h", 0)] == "the subject's document changed"
     assert stale[("bc", "b", 0)].startswith("checkpoint 000000000000 → ")
     assert stale[("bc", "c", 0)] == "settings changed (kappa)"
     assert stale[("vs", "d", 0)] == "recorded without its provenance"
-    assert stale_records(done[:-2], {"expert": current["expert"]}, subjects) == {}  # only the policies run
+    assert stale_records(done[:-3], {"expert": current["expert"]}, subjects) == {}  # only the policies run
     with pytest.raises(ValueError, match="made by ultradp 0.0.1, this is"):
         stale_records([record("expert", "g", ultradp="0.0.1")], current, subjects)
 

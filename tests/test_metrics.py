@@ -49,36 +49,35 @@ def test_landmark_distance_in_columns_and_mm():
     assert math.isnan(none["px"]) and none["found_fraction"] == 0.0
 
 
-def test_progress_runs_from_the_scan_start_to_the_bifurcation():
-    offset = np.array([-0.05, -0.04, -0.03, -0.02, 0.0, 0.01])
-    np.testing.assert_allclose(metrics.scan_progress(offset, 1), [-0.25, 0.0, 0.25, 0.5, 1.0, 1.25])
-    with pytest.raises(ValueError, match="past the bifurcation"):
-        metrics.scan_progress(np.array([0.002, 0.003]), 0)
-
-
-def _frame(progress: float) -> np.ndarray:
-    """A frame whose content depends only on progress: a bright bar moving down the image."""
+def _frame(offset_m: float) -> np.ndarray:
+    """A frame whose content depends only on where the plane is along the artery: a bright bar
+    that moves down the image 1 px per mm."""
     img = np.full((64, WIDTH), 40, np.uint8)
-    row = int(round(8 + 48 * progress))
+    row = int(round(56 + 1000 * offset_m))
     img[row : row + 6, 20:100] = 220
     return img
 
 
-def test_ssim_alignment_by_progress_matches_frames_at_equal_progress():
-    slow = np.linspace(0.0, 1.0, 96)  # the expert: 96 frames from start to bifurcation, every 5th at a policy frame
-    fast = np.linspace(0.0, 1.0, 20)  # the policy: about five times faster
-    reference = np.stack([_frame(p) for p in slow])
-    frames = np.stack([_frame(p) for p in fast])
-    match = metrics.match_by_progress(fast, slow)
-    np.testing.assert_allclose(slow[match], fast, atol=1e-12)
-    assert metrics.ssim_to_reference(frames, fast, reference, slow) == pytest.approx(1.0, abs=1e-6)
-    # paired by frame index instead, the same frames would not match
-    by_index = np.mean([metrics.ssim(f, reference[i]) for i, f in enumerate(frames)])
-    assert by_index < 0.9
+def test_ssim_compares_frames_at_the_same_place_along_the_artery():
+    reference_offsets = np.linspace(-0.050, 0.002, 105)  # the expert: from 50 mm below to 2 mm past
+    offsets = np.linspace(-0.040, 0.008, 25)  # a policy: from 10 mm higher, faster, 8 mm past the bifurcation
+    reference = np.stack([_frame(o) for o in reference_offsets])
+    frames = np.stack([_frame(o) for o in offsets])
+    score, matched = metrics.ssim_at_position(frames, offsets, reference, reference_offsets)
+    beyond = offsets > 0.002 + metrics.SSIM_MATCH_M  # where the expert never was: left out
+    assert matched == pytest.approx(1 - beyond.mean()) and 0 < beyond.sum() < len(offsets)
+    assert score > 0.97  # the same place: the same bar, within the 0.5 mm grid of the reference
+    # matched at equal fractions of each scan's progress, the same frames would be compared elsewhere
+    by_progress = reference[np.round(np.linspace(0, len(reference) - 1, len(frames))).astype(int)]
+    assert np.mean([metrics.ssim(f, r) for f, r in zip(frames, by_progress, strict=True)]) < 0.9
 
 
-def test_ssim_without_frames_is_nan():
-    assert math.isnan(metrics.ssim_to_reference(np.empty((0, 8, 8)), np.empty(0), np.ones((2, 8, 8)), np.zeros(2)))
+def test_ssim_without_frames_or_common_places_is_nan():
+    score, matched = metrics.ssim_at_position(np.empty((0, 8, 8)), np.empty(0), np.ones((2, 8, 8)), np.zeros(2))
+    assert math.isnan(score) and matched == 0.0
+    far = np.full(3, 0.05)  # 50 mm from every reference frame
+    score, matched = metrics.ssim_at_position(np.ones((3, 8, 8)), far, np.ones((2, 8, 8)), np.zeros(2))
+    assert math.isnan(score) and matched == 0.0
 
 
 def _scan(column_offset=0.0, stop_offset=0.0, end_reason="policy_stop", events=(), n=200, contact_from=10):

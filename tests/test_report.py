@@ -101,6 +101,10 @@ def test_the_report_holds_every_required_figure_per_protocol_and_policy(tmp_path
     text = (docs / "results.md").read_text()
     assert "`ultradp reproduce` at commit `abc`" in text and "Why they differ, measured." in text
     assert "| ultradp | 75 % |" in text and "| vs | 60 % |" in text
+    # the paper's figures beside ours: Tables II and III under each policy's row, Table I under each set's
+    assert "| *paper: ultradp* | 95 % (19/20) | – | 20 | 5.71 | – | 0.768 | 7.11 (people, 0–10) | 0.187 |" in text
+    assert "| *paper: bc* | 30 % (6/20) |" in text
+    assert "| *paper: unseen* | – | – | 13.5 / – / 22.1 (transverse) |" in text
     for name, heading in (("ahead_of_vs_and_bc", "## Paired comparisons"), ("paper_success_rate", "## Table II:")):
         row = next(line for line in text.splitlines() if line.startswith(f"| {name} |"))
         anchor = row.rsplit("](#", 1)[1].split(")")[0]  # the row links the table that shows its figure

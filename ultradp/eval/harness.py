@@ -4,13 +4,14 @@ Trials are paired across policies: trial j of subject i has the seed ``seed + 10
 for every policy, so every policy meets the same subjects, placements, breathing phases and
 sensor noise. The scripted expert scans every (subject, seed) first: its scan is the
 reference video of the SSIM metric (kept as ``<out>/references/<subject>-<seed>.npz``, the
-scan period's frames and their progress) and its trial is recorded as the ``expert``'s. Each
+scan period's frames and their offsets from the bifurcation) and its trial is recorded as the ``expert``'s. Each
 trial runs in lockstep in a spawned worker process, is judged
 (:func:`ultradp.task.judge_episode`), measured (:mod:`ultradp.eval.metrics`) and
 appended to ``<out>/trials.jsonl`` as soon as it ends; a rerun skips the trials already there
 (resumable). The summary per policy: success rate with a 95 % Wilson interval, failure types,
 landmark distance to the image centre (by the landmark network and by ground truth), SSIM with
-the expert's video, the expert-score proxy, mean and max F_z (and the max over successful
+the expert's video at the same places along the artery (and the share of frames that had one),
+the expert-score proxy, mean and max F_z (and the max over successful
 trials), the mean contact-force rate, duration and safety events, the mean and standard
 deviation of the stop offset over the trials the policy ended itself (``policy_stop``), the
 trials where a robot link touched the torso, and the settings not chosen for the policy's own
@@ -62,6 +63,8 @@ from ultradp.task import Verdict, episode_truth
 # exists: torchvision imported after MuJoCo has rendered segfaults.
 log = logging.getLogger("ultradp.eval")
 REFERENCE = "expert"
+CEILING = "expert-reseeded"  # the demonstrator with another hand: its SSIM with the reference is the metric's ceiling
+METRICS = "2026-12-22"  # the date the metrics last changed (SSIM at positions along the artery; docs/evaluation.md)
 # The simulator's force-rate floor: the scripted sweep holds a constant 2.5 N request through the
 # controller over the same subjects and seeds (docs/evaluation.md).
 FORCE_FLOOR_POLICY = "scripted"
@@ -104,16 +107,16 @@ def measure(episode: Episode, reference: Path | None, write_reference: bool) -> 
     by_network = metrics.landmark_distance(network_columns(us[period]) if has_period else np.empty(0), width, spacing)
     by_truth = metrics.landmark_distance(np.asarray(truth["cca_column"], float)[period], width, spacing)
     proxy = metrics.expert_score_proxy(truth, verdict, episode.attrs.get("end_reason", ""), rate, width)
-    ssim = float("nan")
-    if has_period and truth["bifurcation_offset_m"][start] < 0:
-        progress = metrics.scan_progress(truth["bifurcation_offset_m"], start)[period]
+    ssim, matched = float("nan"), 0.0
+    if has_period:
+        offsets = np.asarray(truth["bifurcation_offset_m"], float)[period]
         if write_reference and reference is not None:
             tmp = reference.with_suffix(".tmp.npz")
-            np.savez_compressed(tmp, frames=us[period], progress=progress)
+            np.savez_compressed(tmp, frames=us[period], offsets_m=offsets)
             tmp.replace(reference)
         elif reference is not None and reference.is_file():
             with np.load(reference) as ref:
-                ssim = metrics.ssim_to_reference(us[period], progress, ref["frames"], ref["progress"])
+                ssim, matched = metrics.ssim_at_position(us[period], offsets, ref["frames"], ref["offsets_m"])
     return {
         "force_rate_n_per_s": rate,
         "landmark_distance_px": by_network["px"],
@@ -122,6 +125,7 @@ def measure(episode: Episode, reference: Path | None, write_reference: bool) -> 
         "landmark_distance_gt_px": by_truth["px"],
         "landmark_distance_gt_mm": by_truth["mm"],
         "ssim": ssim,
+        "ssim_matched_fraction": matched,
         "expert_score_proxy": proxy["score"],
         "proxy_parts": {k: v for k, v in proxy.items() if k != "score"},
     }
@@ -177,11 +181,13 @@ def provenance(policy) -> dict:
     checkpoint's sha256 (None without weights), the settings it acted with (VS: its whole model
     and gains, what its parameters file gives), and the project's version (``ultradp``). A
     resumed evaluation reruns a record whose checkpoint or settings differ from the policy's now
-    (:func:`stale_records`)."""
+    (:func:`stale_records`), as it does one measured by other metrics (``metrics``: the date of
+    their latest change, docs/evaluation.md)."""
     return {
         "checkpoint_sha256": policy.checkpoint_hash,
         "settings": policy.settings(),
         "ultradp": ultradp.__version__,
+        "metrics": METRICS,
     }
 
 
@@ -211,6 +217,8 @@ def stale_records(done: list[dict], current: dict[str, dict], subjects: dict[str
             stale[key] = "recorded without its provenance"
         elif r["subject"] in subjects and r["subject_sha256"] != subjects[r["subject"]]:
             stale[key] = "the subject's document changed"
+        elif r.get("metrics") != now["metrics"]:
+            stale[key] = f"measured by other metrics ({r.get('metrics') or 'before 2026-12-22'})"
         elif r.get("checkpoint_sha256") != now["checkpoint_sha256"]:
             stale[key] = f"checkpoint {str(r.get('checkpoint_sha256'))[:12]} → {str(now['checkpoint_sha256'])[:12]}"
         elif r["settings"] != now["settings"]:
@@ -389,9 +397,14 @@ def evaluate(
     # The expert's reference of a pair is (re)made when the pair has trials to run and lacks it.
     needed = {(j["subject"]["id"], j["seed"]) for j in rest}
 
-    def lacks_reference(subject: Subject, trial_seed: int) -> bool:
+    def lacks_reference(subject: Subject, trial_seed: int) -> bool:  # or holds one the metrics cannot use
         reference = out / "references" / f"{subject.id}-{trial_seed}.npz"
-        return (subject.id, trial_seed) in needed and not reference.is_file()
+        if (subject.id, trial_seed) not in needed:
+            return False
+        if not reference.is_file():
+            return True
+        with np.load(reference) as kept:
+            return "offsets_m" not in kept.files
 
     references = [
         job(REFERENCE, *p) for p in pairs if (REFERENCE, p[2].id, p[3]) not in have or lacks_reference(*p[2:])

@@ -6,8 +6,12 @@ success, the failure type and the scan period they are taken over).
 - :func:`landmark_distance`: mean |artery centre column − image centre| over the frames where
   the artery is found, in columns and in mm; fed the landmark network's columns it is the
   paper's measure, fed the ground-truth columns it is the true one.
-- :func:`scan_progress` and :func:`ssim_to_reference`: SSIM with the expert's video, frames
-  matched at equal progress along the CCA.
+- :func:`ssim_at_position`: SSIM (blur σ = ``SSIM_BLUR_PX``) with the expert's video of the same
+  subject and start, each frame matched to the reference frame at the nearest position along
+  the artery (the ground-truth offset from the bifurcation), within ``SSIM_MATCH_M``; the frames
+  the reference never imaged there are left out. (Before 2026-12-22 frames were matched at equal
+  fractions of each scan's own progress, so scans that started at different heights were
+  compared at different places; that figure is gone.)
 - :func:`expert_score_proxy`: the automatic stand-in for a sonographer's 0–10 rating, its
   formula fixed below before any evaluation ran (docs/results.md reports it apart from the
   blinded human ratings of the console).
@@ -25,9 +29,11 @@ from ultradp.task import CONTACT_CLEAR, STOP_TOLERANCE_M, Verdict
 
 FORCE_LOWPASS_HZ = 2.0
 FORCE_SAMPLE_DT_S = 0.1
+SSIM_BLUR_PX = 2.0  # σ of the Gaussian blur before SSIM (px of the 128-px image, 0.3 mm)
+SSIM_MATCH_M = 0.001  # a frame is compared with a reference frame at most this far along the artery
 
 
-def ssim(a: np.ndarray, b: np.ndarray, blur_sigma_px: float = 2.0, window: int = 7) -> float:
+def ssim(a: np.ndarray, b: np.ndarray, blur_sigma_px: float = SSIM_BLUR_PX, window: int = 7) -> float:
     """Mean SSIM of two uint8 images after a Gaussian blur of σ = ``blur_sigma_px`` (so that
     identical speckle does not dominate), with a ``window``×``window`` uniform window."""
     x, y = (cv2.GaussianBlur(np.asarray(img, np.float64), (0, 0), blur_sigma_px) for img in (a, b))
@@ -65,32 +71,23 @@ def landmark_distance(columns: np.ndarray, width_px: int, spacing_m: float) -> d
     return {"px": px, "mm": px * spacing_m * 1e3, "found_fraction": float(found.mean())}
 
 
-def scan_progress(bifurcation_offset_m: np.ndarray, start_index: int) -> np.ndarray:
-    """Progress of each frame along the CCA: 0 at the scan period's first frame, 1 with the
-    image plane at the bifurcation (the probe's position along the centreline, which the
-    ``gt/bifurcation_offset_m`` stream gives relative to the bifurcation); beyond 1 past it."""
-    offset = np.asarray(bifurcation_offset_m, float)
-    start = offset[start_index]
-    if not start < 0:
-        raise ValueError(f"the scan period starts {start * 1e3:.1f} mm past the bifurcation: no progress to measure")
-    return 1.0 - offset / start
-
-
-def match_by_progress(progress: np.ndarray, reference_progress: np.ndarray) -> np.ndarray:
-    """For each frame, the index of the reference frame with the nearest progress."""
-    p, ref = np.asarray(progress, float)[:, None], np.asarray(reference_progress, float)[None, :]
-    return np.argmin(np.abs(p - ref), axis=1)
-
-
-def ssim_to_reference(
-    frames: np.ndarray, progress: np.ndarray, reference_frames: np.ndarray, reference_progress: np.ndarray
-) -> float:
-    """Mean SSIM (:func:`ssim`) of each frame with the reference frame at the nearest progress;
-    both sets are their scans' scan periods."""
+def ssim_at_position(
+    frames: np.ndarray, offsets_m: np.ndarray, reference_frames: np.ndarray, reference_offsets_m: np.ndarray
+) -> tuple[float, float]:
+    """Mean SSIM (:func:`ssim`) of each frame with the reference frame nearest to it along the
+    artery (``offsets_m``: each frame's ground-truth offset of the image plane from the
+    bifurcation, m), over the frames with a reference frame within ``SSIM_MATCH_M``; and the
+    fraction of frames so matched. (NaN, 0.0) when none is."""
+    offsets, reference = np.asarray(offsets_m, float), np.asarray(reference_offsets_m, float)
     if len(frames) == 0 or len(reference_frames) == 0:
-        return float("nan")
-    match = match_by_progress(progress, reference_progress)
-    return float(np.mean([ssim(f, reference_frames[m]) for f, m in zip(frames, match, strict=True)]))
+        return float("nan"), 0.0
+    distance = np.abs(offsets[:, None] - reference[None, :])
+    nearest = np.argmin(distance, axis=1)
+    matched = distance[np.arange(len(offsets)), nearest] <= SSIM_MATCH_M
+    if not matched.any():
+        return float("nan"), 0.0
+    scores = [ssim(frames[i], reference_frames[nearest[i]]) for i in np.flatnonzero(matched)]
+    return float(np.mean(scores)), float(matched.mean())
 
 
 # ---------------------------------------------------------------------- the expert-score proxy

@@ -17,13 +17,37 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ultradp.data.episode import Episode  # noqa: E402
-from ultradp.eval.harness import REFERENCE, network_columns  # noqa: E402
+from ultradp.eval.harness import CEILING, REFERENCE, network_columns  # noqa: E402
 
 
 def run_state_folder(docs: Path, start: str) -> Path:
     """Where a run from this start (docs/control.md, "The start") keeps its small state."""
     return docs / ("results-run" if start == "placed" else f"results-run-{start}")
 
+
+# The paper's Tables I–III (Chen et al.; a real robot, 2 female + 2 male unseen volunteers × 5 trials),
+# set beside ours. Table I: open loop; the transverse tracking error of the predicted pose (m in the paper, mm here),
+# the predicted force (N) and torque (N·m), mean and max, and the predicted force's rate (N/s).
+PAPER_TABLE_I = {
+    "unseen": {"position_error_mm": 13.5, "position_error_max_mm": 22.1, "predicted_fz_mean_n": 2.503,
+               "predicted_fz_max_n": 3.699, "predicted_torque_mean_nm": 0.259, "predicted_torque_max_nm": 0.526,
+               "force_rate_n_per_s": 0.159},
+    "known": {"position_error_mm": 10.4, "position_error_max_mm": 17.8, "predicted_fz_mean_n": 1.889,
+              "predicted_fz_max_n": 3.728, "predicted_torque_mean_nm": 0.262, "predicted_torque_max_nm": 0.533,
+              "force_rate_n_per_s": 0.154},
+}  # fmt: skip
+# Table II: successes of 20, the detector's landmark distance (px), SSIM with the expert's video, the
+# blinded expert score (0–10, people's ratings: beside our proxy, not the same measure), mean dF_z/dt.
+PAPER_TABLE_II = {
+    "ultradp": {"successes": 19, "landmark_distance_px": 5.71, "ssim": 0.7683, "expert_score": 7.11,
+                "force_rate_n_per_s": 0.187},
+    "vs": {"successes": 17, "landmark_distance_px": 6.52, "ssim": 0.7124, "expert_score": 6.76,
+           "force_rate_n_per_s": 0.329},
+    "bc": {"successes": 6, "landmark_distance_px": 25.44, "ssim": 0.6219, "expert_score": 6.14,
+           "force_rate_n_per_s": 0.189},
+}  # fmt: skip
+# Table III: successes of 20 (without pose and wrench: did not converge in training, not tested).
+PAPER_TABLE_III = {"ultradp": 19, "ultradp-no-wrench": 0, "ultradp-no-pose": 8, "ultradp-no-wrench-pose": None}
 
 TABLE_ORDER = [
     "ultradp",
@@ -34,6 +58,7 @@ TABLE_ORDER = [
     "ultradp-no-wrench-pose",
     "ultradp-no-guidance",
     REFERENCE,
+    CEILING,
 ]
 
 
@@ -60,11 +85,15 @@ def _ordered(policies: dict) -> list[str]:
     return sorted(policies, key=lambda p: TABLE_ORDER.index(p) if p in TABLE_ORDER else len(TABLE_ORDER))
 
 
-def closed_loop_table(policies: dict, names: list[str] | None = None) -> list[str]:
-    """One row per policy: success with its interval, then every metric of docs/evaluation.md."""
+def closed_loop_table(policies: dict, names: list[str] | None = None, paper: dict | None = None) -> list[str]:
+    """One row per policy: success with its interval, then every metric of docs/evaluation.md;
+    under it, the paper's row where ``paper`` (successes of 20 and what else it reports) has one.
+    SSIM (blur σ 2 px) is with the expert's video at the same places along the artery; the
+    ``expert-reseeded`` row, the demonstrator with another hand, is its ceiling."""
     lines = [
-        "| policy | success | 95 % CI | n | landmark dist. px (mm), network | … ground truth px | SSIM | proxy score "
-        "| force rate N/s | mean F_z N | max F_z N | max F_z in successes N | time s | failure types |",
+        "| policy | success | 95 % CI | n | landmark dist. px (mm), network | … ground truth px | SSIM (ceiling: "
+        "expert-reseeded) | proxy score | force rate N/s | mean F_z N | max F_z N | max F_z in successes N | time s "
+        "| failure types |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name in names or _ordered(policies):
@@ -79,7 +108,23 @@ def closed_loop_table(policies: dict, names: list[str] | None = None) -> list[st
             f"| {_f(p['force_rate_n_per_s'], 3)} | {_f(p['mean_fz_n'])} | {_f(p['max_force_n'])} "
             f"| {_f(p['max_force_success_n'])} | {_f(p['duration_s'], 1)} | {failures} |"
         )
+        if paper and name in paper:
+            lines.append(_paper_row(name, paper[name]))
     return lines
+
+
+def _paper_row(name: str, figures: dict | int | None) -> str:
+    """The paper's figures for ``name`` (its Table II's dict, or Table III's successes of 20)."""
+    if not isinstance(figures, dict):
+        figures = {"successes": figures}
+    wins = figures.get("successes")
+    success = "not tested (did not converge)" if wins is None else f"{100 * wins / 20:.0f} % ({wins}/20)"
+    score = figures.get("expert_score")
+    return (
+        f"| *paper: {name}* | {success} | – | 20 | {_f(figures.get('landmark_distance_px'), 2)} | – "
+        f"| {_f(figures.get('ssim'), 3)} | {'–' if score is None else f'{score} (people, 0–10)'} "
+        f"| {_f(figures.get('force_rate_n_per_s'), 3)} | – | – | – | – | – |"
+    )
 
 
 def open_loop_table(study: dict) -> list[str]:
@@ -92,14 +137,22 @@ def open_loop_table(study: dict) -> list[str]:
     for name, s in study.items():
         if not s.get("chunks"):
             lines.append(f"| {name} | {s.get('episodes', 0)} | 0 | – | – | – | – | – | – |")
-            continue
-        lines.append(
-            f"| {name} | {s['episodes']} | {s['chunks']} | {_f(s['position_error_mm'])} / "
-            f"{_f(s['position_error_end_mm'])} / {_f(s['position_error_max_mm'])} | {_f(s['rotation_error_deg'])} "
-            f"| {_f(s['predicted_fz_mean_n'])} / {_f(s['predicted_fz_max_n'])} | {_f(s['force_error_n'])} "
-            f"| {_f(s['predicted_torque_mean_nm'], 3)} / {_f(s['predicted_torque_max_nm'], 3)} "
-            f"| {_f(s['force_rate_n_per_s'])} / {_f(s['recorded_force_rate_n_per_s'])} |"
-        )
+        else:
+            lines.append(
+                f"| {name} | {s['episodes']} | {s['chunks']} | {_f(s['position_error_mm'])} / "
+                f"{_f(s['position_error_end_mm'])} / {_f(s['position_error_max_mm'])} | {_f(s['rotation_error_deg'])} "
+                f"| {_f(s['predicted_fz_mean_n'])} / {_f(s['predicted_fz_max_n'])} | {_f(s['force_error_n'])} "
+                f"| {_f(s['predicted_torque_mean_nm'], 3)} / {_f(s['predicted_torque_max_nm'], 3)} "
+                f"| {_f(s['force_rate_n_per_s'])} / {_f(s['recorded_force_rate_n_per_s'])} |"
+            )
+        if (p := PAPER_TABLE_I.get(name)) is not None:
+            lines.append(
+                f"| *paper: {name}* | – | – | {_f(p['position_error_mm'], 1)} / – / "
+                f"{_f(p['position_error_max_mm'], 1)} (transverse) | – "
+                f"| {_f(p['predicted_fz_mean_n'], 3)} / {_f(p['predicted_fz_max_n'], 3)} | – "
+                f"| {_f(p['predicted_torque_mean_nm'], 3)} / {_f(p['predicted_torque_max_nm'], 3)} "
+                f"| {_f(p['force_rate_n_per_s'], 3)} / – |"
+            )
     return lines
 
 
@@ -255,14 +308,19 @@ def write_report(results: dict, out: Path, docs: Path) -> Path:
     paper = r["protocols"].get("paper", {})
     sections = [
         ("## Table II: the paper protocol (4 unseen subjects × trials), UltraDP against VS and BC", "paper",
-         ["ultradp", "vs", "bc", REFERENCE]),
+         ["ultradp", "vs", "bc", REFERENCE, CEILING], PAPER_TABLE_II),
         ("## Table III: ablations, on the same trials", "paper",
-         ["ultradp", "ultradp-no-wrench", "ultradp-no-pose", "ultradp-no-wrench-pose", "ultradp-no-guidance"]),
-        ("## The large protocol (unseen population)", "large", None),
-        ("## The shifted cohort (all four populations together)", "shifted", None),
+         ["ultradp", "ultradp-no-wrench", "ultradp-no-pose", "ultradp-no-wrench-pose", "ultradp-no-guidance"],
+         PAPER_TABLE_III),
+        ("## The large protocol (unseen population)", "large", None, None),
+        ("## The shifted cohort (all four populations together)", "shifted", None, None),
     ]  # fmt: skip
-    for title, protocol, names in sections:
-        table = closed_loop_table(r["protocols"][protocol], names) if protocol in r["protocols"] else ["(pending)"]
+    for title, protocol, names, paper_rows in sections:
+        table = (
+            closed_loop_table(r["protocols"][protocol], names, paper_rows)
+            if protocol in r["protocols"]
+            else ["(pending)"]
+        )
         lines += [title, "", *table, ""]
     if r["shifted_by_cohort"]:
         shifted = _ordered(r["protocols"]["shifted"])
@@ -298,8 +356,9 @@ def write_report(results: dict, out: Path, docs: Path) -> Path:
         f"| training data | {reported['training_scans']} scans, {reported['training_sample_pairs']:,} sample "
         f"pairs, {reported['training_volunteers']} volunteers | 210 scans of 21 simulated subjects |",
         "",
-        "The other values of the paper's Tables I–III were not in the material this project could read "
-        "offline, so they are not quoted here rather than quoted from memory.",
+        "The paper's Tables I–III stand in the tables above (*paper:* rows): its figures are of a real robot "
+        "and volunteers, its expert score people's blinded ratings (ours an automatic proxy), its tracking "
+        "error transverse only.",
         "",
     ]
     headings = [line[3:] for line in lines if line.startswith("## ")]

@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ultradp.eval.harness import REFERENCE, evaluate, summarise
+from ultradp.eval.harness import CEILING, REFERENCE, evaluate, summarise
 from ultradp.policies.registry import LEARNED, checkpoint_path
 from ultradp.sim.population import POPULATION_SETS, load_population, subject_set
 
@@ -45,12 +45,11 @@ TABLE_III = ["ultradp", "ultradp-no-wrench", "ultradp-no-pose", "ultradp-no-wren
 COHORT_POLICIES = ["ultradp", "vs", "bc"]
 # Wall seconds per trial with 2 workers on this project's 2-core machines (runs/ of 2026-12-14; the
 # quick plan took 0.40 h against 0.26 h expected while a training run shared the cores).
-SECONDS_PER_TRIAL = {"expert": 9.0, "vs": 9.0, "bc": 22.0}
+SECONDS_PER_TRIAL = {"expert": 9.0, CEILING: 9.0, "vs": 9.0, "bc": 22.0}
 SECONDS_PER_LEARNED_TRIAL = 14.0
 SECONDS_PER_DEMO = 5.0
 SECONDS_PER_OPEN_LOOP_EPISODE = 30.0
-# What the paper reports (Chen et al., abstract; the tables' values were not in the material
-# this project could read, so they are not quoted).
+# What the paper reports (Chen et al., abstract; its Tables I–III are in ultradp.eval.report).
 PAPER = {
     "ultradp_success_rate_unseen": 0.95,
     "training_scans": 210,
@@ -130,9 +129,10 @@ def reproduce(
     from ultradp.generate import generate
     from ultradp.policies.registry import make_policy
 
-    paper_policies, missing = shipped(list(dict.fromkeys([*TABLE_II, *TABLE_III, REFERENCE])))
+    # The paper and large protocols run the demonstrator with another hand too: SSIM's ceiling.
+    paper_policies, missing = shipped(list(dict.fromkeys([*TABLE_II, *TABLE_III, REFERENCE, CEILING])))
     cohort_policies, _ = shipped([*COHORT_POLICIES, REFERENCE])
-    policies = {"paper": paper_policies, "large": cohort_policies, "shifted": cohort_policies}
+    policies = {"paper": paper_policies, "large": [*cohort_policies, CEILING], "shifted": cohort_policies}
     expected = expected_seconds(plan, policies)
     log(
         f"ultradp reproduce ({'quick' if plan == QUICK else 'full'}): expected wall time "

@@ -79,6 +79,7 @@ def _action(dx: float = 0.0, dy: float = 0.0, roll: float = 0.0, force: float = 
 
 class ExpertPolicy(Demonstrator):
     name = "expert"  # its scans are recorded in the data-collection mode (docs/expert.md)
+    hand = 0  # which of the seed's streams draws its style, hand noise and lapses
 
     def __init__(self, horizon: int = 16, n_exec: int = 4):
         self.horizon = horizon
@@ -90,7 +91,8 @@ class ExpertPolicy(Demonstrator):
         self.oracle = oracle
 
     def reset(self, seed: int | None) -> None:
-        self._rng = np.random.default_rng(np.random.SeedSequence([0xE4, 0x9E] + ([] if seed is None else [seed])))
+        stream = [0xE4, 0x9E] + ([] if seed is None else [seed]) + ([self.hand] if self.hand else [])
+        self._rng = np.random.default_rng(np.random.SeedSequence(stream))
         self.style = ExpertStyle.draw(self._rng)
         self.phase = "align"
         self._since = 0.0
@@ -237,3 +239,13 @@ class ExpertPolicy(Demonstrator):
         """The plan: the given actions, then the same motion continued, H actions in all."""
         rest = [_action(dx=dx, force=force) for _ in range(self.horizon - len(actions))]
         return np.stack(actions + rest)[: self.horizon]
+
+
+class ReseededExpert(ExpertPolicy):
+    """The same sonographer with another hand: its style, hand noise and lapses drawn from
+    another stream of the trial's seed, the trial (subject, placement, start, sensor noise) the
+    same. Its SSIM with the ``expert``'s video of the trial is the metric's ceiling: how alike two
+    scans of one subject by the demonstrator are (docs/evaluation.md)."""
+
+    name = "expert-reseeded"
+    hand = 1

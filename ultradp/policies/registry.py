@@ -26,7 +26,7 @@ from typing import Literal
 
 from ultradp.documents import file_sha256
 from ultradp.policies.base import Demonstrator, Policy
-from ultradp.policies.expert import ExpertPolicy
+from ultradp.policies.expert import ExpertPolicy, ReseededExpert
 from ultradp.policies.scripted import ScriptedPolicy
 from ultradp.policies.settings import InferenceConfig, VSConfig
 
@@ -41,7 +41,11 @@ LEARNED: dict[str, tuple[str, dict]] = {
     "ultradp-no-wrench-pose": ("ultradp-no-wrench-pose", {}),
     "bc": ("bc", {}),
 }
-SCRIPTED: dict[str, Callable[[], Policy]] = {"scripted": ScriptedPolicy, "expert": ExpertPolicy}
+SCRIPTED: dict[str, Callable[[], Policy]] = {
+    "scripted": ScriptedPolicy,
+    "expert": ExpertPolicy,
+    "expert-reseeded": ReseededExpert,
+}
 CONFIGURED = ("vs",)  # made from a parameters document, settings allowed
 POLICIES = sorted([*SCRIPTED, *CONFIGURED, *LEARNED])
 
