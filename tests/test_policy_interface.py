@@ -67,7 +67,7 @@ def test_describe_names_what_the_built_policy_names():
         description = describe(name)
         assert description.kind == (
             "demonstrator"
-            if name == "expert"
+            if name in ("expert", "expert-reseeded")
             else "scripted"
             if name in SCRIPTED
             else "vs"
