@@ -114,6 +114,13 @@ def test_the_report_holds_every_required_figure_per_protocol_and_policy(tmp_path
         "table-ii-the-paper-protocol-4-unseen-subjects--trials-ultradp"
     )
     assert (docs / "images" / "results-success-by-cohort.png").stat().st_size > 1000
+    assert "## Across the whole human range" not in text  # no maps made: no section
+    (docs / "sensitivity").mkdir()
+    (docs / "sensitivity" / "sensitivity.md").write_text("| overall | ultradp: 9/10 (60–98) |\n")
+    write_report(results, tmp_path / "runs", docs)
+    text = (docs / "results.md").read_text()
+    assert "![success against each subject field](sensitivity/sensitivity.png)" in text
+    assert "| overall | ultradp: 9/10 (60–98) |" in text
     assert (docs / "images" / "results-failure-types.png").stat().st_size > 1000
 
 

@@ -263,6 +263,25 @@ def figure_failure_types(results: dict, path: Path) -> Path:
 
 
 # ---------------------------------------------------------------------- the report
+SENSITIVITY = "sensitivity"  # docs/<this>/: the maps of `ultradp sensitivity --out docs/sensitivity`
+
+
+def sensitivity_section(docs: Path) -> list[str]:
+    """The sensitivity maps kept in ``docs/sensitivity/`` (their run's own command, docs/evaluation.md),
+    as a section of the report: the figure and the tables; none if they were not made."""
+    maps = docs / SENSITIVITY
+    if not (maps / "sensitivity.md").is_file():
+        return []
+    return [
+        "## Across the whole human range (sensitivity maps of the `stratified` population)",
+        "",
+        f"![success against each subject field]({SENSITIVITY}/sensitivity.png)",
+        "",
+        (maps / "sensitivity.md").read_text().strip(),
+        "",
+    ]
+
+
 def write_report(results: dict, out: Path, docs: Path) -> Path:
     images = docs / "images"
     images.mkdir(parents=True, exist_ok=True)
@@ -342,6 +361,7 @@ def write_report(results: dict, out: Path, docs: Path) -> Path:
     lines += ["## Figures", ""]
     for title, path in figures.items():
         lines += [f"![{title}](images/{path.name})", ""]
+    lines += sensitivity_section(docs)
     ours, reported = paper.get("ultradp", {}), r["paper_reported"]
     large = r["protocols"].get("large", {}).get("ultradp", {})
     lines += [
