@@ -117,8 +117,10 @@ def test_the_report_holds_every_required_figure_per_protocol_and_policy(tmp_path
     assert "## Across the whole human range" not in text  # no maps made: no section
     (docs / "sensitivity").mkdir()
     (docs / "sensitivity" / "sensitivity.md").write_text("| overall | ultradp: 9/10 (60–98) |\n")
+    (docs / "sensitivity" / "about.md").write_text("Measured at commit `abc`.\n")  # how the maps were made
     write_report(results, tmp_path / "runs", docs)
     text = (docs / "results.md").read_text()
+    assert "Measured at commit `abc`." in text
     assert "![success against each subject field](sensitivity/sensitivity.png)" in text
     assert "| overall | ultradp: 9/10 (60–98) |" in text
     assert (docs / "images" / "results-failure-types.png").stat().st_size > 1000

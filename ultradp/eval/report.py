@@ -267,14 +267,16 @@ SENSITIVITY = "sensitivity"  # docs/<this>/: the maps of `ultradp sensitivity --
 
 
 def sensitivity_section(docs: Path) -> list[str]:
-    """The sensitivity maps kept in ``docs/sensitivity/`` (their run's own command, docs/evaluation.md),
-    as a section of the report: the figure and the tables; none if they were not made."""
+    """The sensitivity maps kept in ``docs/sensitivity/`` as a section of the report: how they were
+    made (``about.md``, written with them), the figure and the tables; none if they were not made."""
     maps = docs / SENSITIVITY
     if not (maps / "sensitivity.md").is_file():
         return []
+    about = (maps / "about.md").read_text().strip() if (maps / "about.md").is_file() else ""
     return [
         "## Across the whole human range (sensitivity maps of the `stratified` population)",
         "",
+        *([about, ""] if about else []),
         f"![success against each subject field]({SENSITIVITY}/sensitivity.png)",
         "",
         (maps / "sensitivity.md").read_text().strip(),
