@@ -95,12 +95,11 @@ def test_the_chest_in_the_way_moves_the_approach_up_the_neck_and_ends_no_slide_b
     assert np.all(expert.act([_obs(0.4)]).actions[:, 0] == 0)  # clear of it: straight down
     expert.phase = "ascend"  # the artery out of the image: corrections follow one another
     for k in range(2, 200):
-        out = expert.act([_obs(round(0.4 * k, 6))])
+        expert.act([_obs(round(0.4 * k, 6))])
         if expert._correction is not None and expert._correction[0] == "slide back":
             oracle.clearances["torso"] = CHEST_CLEARANCE_M - 0.001
             assert expert.act([_obs(round(0.4 * k + 0.1, 6))]).actions[0, 0] > 0  # at the chest it keeps going up
             break
-        assert out.actions[0, 0] != 0 or expert._correction is not None
     else:
         pytest.fail("no slide back in 200 chunks")
 

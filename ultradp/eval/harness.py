@@ -397,14 +397,9 @@ def evaluate(
     # The expert's reference of a pair is (re)made when the pair has trials to run and lacks it.
     needed = {(j["subject"]["id"], j["seed"]) for j in rest}
 
-    def lacks_reference(subject: Subject, trial_seed: int) -> bool:  # or holds one the metrics cannot use
+    def lacks_reference(subject: Subject, trial_seed: int) -> bool:
         reference = out / "references" / f"{subject.id}-{trial_seed}.npz"
-        if (subject.id, trial_seed) not in needed:
-            return False
-        if not reference.is_file():
-            return True
-        with np.load(reference) as kept:
-            return "offsets_m" not in kept.files
+        return (subject.id, trial_seed) in needed and not reference.is_file()
 
     references = [
         job(REFERENCE, *p) for p in pairs if (REFERENCE, p[2].id, p[3]) not in have or lacks_reference(*p[2:])

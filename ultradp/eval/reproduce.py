@@ -272,12 +272,12 @@ def _ahead_of(results: dict, rival: str) -> dict:
     rates = {
         k: [protocols.get(k, {}).get(p, {}).get("success_rate") for p in ("ultradp", rival)] for k in ("paper", "large")
     }
-    pair = results["paired"].get("large", {}).get(" vs ".join(sorted(("ultradp", rival))))
+    first, second = sorted(("ultradp", rival))
+    pair = results["paired"].get("large", {}).get(f"{first} vs {second}")
     measured = {**rates, "mcnemar_p_large": pair["mcnemar_p"] if pair else None}
     if pair is None or any(None in r for r in rates.values()):
         return {"measured": measured, "met": None}
-    first = sorted(("ultradp", rival))[0] == "ultradp"
-    ours, theirs = (pair["only_first_succeeds"], pair["only_second_succeeds"])[:: 1 if first else -1]
+    ours, theirs = (pair["only_first_succeeds"], pair["only_second_succeeds"])[:: 1 if first == "ultradp" else -1]
     higher = all(a > b for a, b in rates.values())
     return {"measured": measured, "met": higher and ours > theirs and pair["mcnemar_p"] < SIGNIFICANCE}
 
