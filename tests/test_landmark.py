@@ -117,6 +117,8 @@ def test_pretrain_command_trains_evaluates_and_refuses_to_overwrite(tmp_path, mo
            for name, population in (("bifurcation_frames", "train"), ("validation_bifurcation_frames", "validation"),
                                     ("eval_bifurcation_frames", "unseen"))},
         "band_frames": {"population": "stratified", "subjects": 4, "per_subject": 3, "seed": 9},
+        "extra_train_frames": [
+            {"population": "train", "subjects": 1, "per_subject": 8, "seed": 9, "mix": "bifurcation"}],
         "epochs": 1, "bifurcation_epochs": 1, "batch_size": 16, "warmup_steps": 1, "augment_copies": 2,
     }  # fmt: skip
     (tmp_path / "recipe.json").write_text(json.dumps(recipe))
@@ -127,6 +129,8 @@ def test_pretrain_command_trains_evaluates_and_refuses_to_overwrite(tmp_path, mo
     assert weights.is_file() and weights.with_suffix(".md").is_file()
     assert len(list(tmp_path.glob("data/landmark/*.zarr"))) == 7  # train, validation, unseen frames twice; bands
     card = weights.with_suffix(".md").read_text()
+    # stage 1 also trained on the frames near the bifurcation (the stage-2 set, generated once)
+    assert "- Training: 56 frames, 2 subjects" in card and "and 1 × 8 of `train` (seed 9, near the bifurcation)" in card
     assert "## By band, on the `stratified` population" in card
     weights.with_suffix(".md").write_text(card.split("## By band")[0])
     assert main(["pretrain", "--evaluate", "--write-card", "--weights", str(weights), "--workers", "1"]) == 0

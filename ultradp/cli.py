@@ -287,8 +287,9 @@ def _dataset_generate(args: argparse.Namespace) -> int:
             args.policy,
             args.overwrite,
             progress,
+            args.ray,
         )
-    except (StoreError, KeyError) as error:
+    except (StoreError, KeyError, ValueError) as error:
         raise UsageError(str(error).strip("'\"")) from None
     if bar:
         bar.close()
@@ -362,7 +363,15 @@ def _eval(args: argparse.Namespace) -> int:
         out = Path(args.out) if args.out else Path("runs") / f"eval-{name}{'-blind' if args.start == 'blind' else ''}"
         bar, progress = _count_bar("trial")
         summary = evaluate(
-            args.policy or ["ultradp"], subjects, args.trials, args.seed, out, args.workers, progress, start=args.start
+            args.policy or ["ultradp"],
+            subjects,
+            args.trials,
+            args.seed,
+            out,
+            args.workers,
+            progress,
+            start=args.start,
+            ray=args.ray,
         )
         if bar:
             bar.close()
@@ -463,6 +472,7 @@ def _tune(args: argparse.Namespace) -> int:
             Path(args.out) if args.out else None,
             args.workers,
             progress,
+            args.ray,
         )
         if bar:
             bar.close()
@@ -611,7 +621,17 @@ def _trial_arguments(parser: argparse.ArgumentParser, trials: int) -> None:
     """The paired-trial options of ``eval`` and ``tune``."""
     parser.add_argument("--trials", type=int, default=trials, help="trials per subject (and candidate)")
     parser.add_argument("--seed", type=int, default=0, help="base seed of the paired trials")
-    parser.add_argument("--workers", type=int, default=2, help="worker processes")
+    _pool_arguments(parser)
+
+
+def _pool_arguments(parser: argparse.ArgumentParser) -> None:
+    """Where the jobs run (``eval``, ``tune``, ``dataset generate``): local processes or Ray."""
+    parser.add_argument("--workers", type=int, default=2, help="worker processes (without --ray)")
+    parser.add_argument(
+        "--ray",
+        metavar="ADDRESS",
+        help="run the jobs as tasks on a Ray cluster, one CPU each: auto (this machine's) or its head's host:port",
+    )
 
 
 def _subject_arguments(parser: argparse.ArgumentParser, default: str) -> None:
@@ -642,7 +662,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     gen.add_argument("--scans-per-subject", type=int, default=10)
     gen.add_argument("--seed", type=int, default=0)
-    gen.add_argument("--workers", type=int, default=2)
+    _pool_arguments(gen)
     gen.add_argument("--policy", default="expert")
     gen.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
     gen.set_defaults(run=_dataset_generate)

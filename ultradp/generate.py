@@ -2,7 +2,7 @@
 
 By default the paper-scale dataset: the 21 training subjects × 10 scans, each scan with its
 own seed (placement, sensor noise, the expert's style), recorded in the data-collection mode,
-in parallel over processes (spawned, so that no OpenGL context or thread is forked). Each scan
+in parallel over spawned processes or on a Ray cluster (:mod:`ultradp.pools`). Each scan
 is first a full episode under ``<out>/episodes/``; the
 main process appends finished episodes to ``<out>/replay.zarr`` in plan order, so the store
 is deterministic for a seed. Interrupted, it resumes: committed episodes are kept, an episode
@@ -12,16 +12,15 @@ left incomplete is recorded again.
 from __future__ import annotations
 
 import json
-import multiprocessing
 import shutil
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
 from ultradp.data.episode import Episode
 from ultradp.data.store import ReplayBuffer, StoreError, episode_pairs
 from ultradp.policies.registry import make_policy
+from ultradp.pools import job_pool
 from ultradp.scan import run_scan, scan_config
 from ultradp.sim.population import subject_set
 from ultradp.sim.subject import Subject
@@ -61,6 +60,23 @@ def _record(job: Job) -> bool:
     return True
 
 
+def _open_store(out: Path, manifest: dict, overwrite: bool) -> ReplayBuffer:
+    """The dataset's store at ``out``: made afresh (``overwrite``: replacing what is there) or, when
+    one made with the same ``manifest`` is there, opened to resume."""
+    store_path = out / "replay.zarr"
+    if overwrite and out.exists():
+        shutil.rmtree(out)
+    manifest_path = out / "dataset.json"
+    if store_path.exists():
+        previous = json.loads(manifest_path.read_text()) if manifest_path.is_file() else None
+        if previous != manifest:
+            raise StoreError(f"{store_path} was made with {previous}, not {manifest}; use --overwrite to replace it")
+        return ReplayBuffer.open(store_path, mode="a")
+    out.mkdir(parents=True, exist_ok=True)
+    manifest_path.write_text(json.dumps(manifest, indent=2) + "\n")
+    return ReplayBuffer.create(store_path)
+
+
 def generate(
     out: Path,
     subject_set_name: str = "train",
@@ -70,27 +86,17 @@ def generate(
     policy: str = "expert",
     overwrite: bool = False,
     progress=None,
+    ray: str | None = None,
 ) -> dict:
-    """Generate (or resume) a dataset; returns the figures of ``benchmarks/results/dataset.json``."""
-    store_path = out / "replay.zarr"
-    if overwrite and out.exists():
-        shutil.rmtree(out)
+    """Generate (or resume) a dataset; returns the figures of ``benchmarks/results/dataset.json``.
+    ``ray``: record the scans on that Ray cluster (``out`` on a filesystem its nodes share)."""
     jobs = plan(subject_set(subject_set_name), scans_per_subject, seed, out, policy)
     manifest = {"set": subject_set_name, "scans_per_subject": scans_per_subject, "seed": seed, "policy": policy}
-    manifest_path = out / "dataset.json"
-    if store_path.exists():
-        previous = json.loads(manifest_path.read_text()) if manifest_path.is_file() else None
-        if previous != manifest:
-            raise StoreError(f"{store_path} was made with {previous}, not {manifest}; use --overwrite to replace it")
-        store = ReplayBuffer.open(store_path, mode="a")
-    else:
-        out.mkdir(parents=True, exist_ok=True)
-        manifest_path.write_text(json.dumps(manifest, indent=2) + "\n")
-        store = ReplayBuffer.create(store_path)
-    done = store.n_episodes
-    started = time.perf_counter()
-    recorded = 0
-    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+    with job_pool(workers, ray) as pool:  # a Ray address is checked before the dataset is touched
+        store = _open_store(out, manifest, overwrite)
+        done = store.n_episodes
+        started = time.perf_counter()
+        recorded = 0
         for job, recorded_now in zip(jobs[done:], pool.map(_record, jobs[done:]), strict=True):
             rows, meta = episode_pairs(Episode(job.episode))
             store.append(rows, meta | {"job_seed": job.seed})
@@ -99,7 +105,7 @@ def generate(
                 progress(store.n_episodes, len(jobs))
     minutes = (time.perf_counter() - started) / 60
     store.write_normalization()
-    size = sum(p.stat().st_size for p in store_path.rglob("*") if p.is_file())
+    size = sum(p.stat().st_size for p in (out / "replay.zarr").rglob("*") if p.is_file())
     verdicts = [e["verdict"] for e in store.episodes]
     return {
         "episodes": store.n_episodes,

@@ -5,7 +5,7 @@ for every policy, so every policy meets the same subjects, placements, breathing
 sensor noise. The scripted expert scans every (subject, seed) first: its scan is the
 reference video of the SSIM metric (kept as ``<out>/references/<subject>-<seed>.npz``, the
 scan period's frames and their offsets from the bifurcation) and its trial is recorded as the ``expert``'s. Each
-trial runs in lockstep in a spawned worker process, is judged
+trial runs in lockstep in a spawned worker process (or a Ray task: :mod:`ultradp.pools`), is judged
 (:func:`ultradp.task.judge_episode`), measured (:mod:`ultradp.eval.metrics`) and
 appended to ``<out>/trials.jsonl`` as soon as it ends; a rerun skips the trials already there
 (resumable). The summary per policy: success rate with a 95 % Wilson interval, failure types,
@@ -25,6 +25,7 @@ distance with the Wilcoxon signed-rank test.
     ultradp eval --policy scripted --subjects unseen --trials 1    # how hard the task is untrained
     ultradp eval --policy ultradp --policy vs --policy expert --policy scripted   # force rates and their floor
     ultradp eval --policy ultradp --subjects paper --start blind    # the harder protocol
+    ultradp eval --policy ultradp --subjects stratified --ray auto   # on the Ray cluster of this machine
 """
 
 from __future__ import annotations
@@ -34,13 +35,11 @@ import itertools
 import json
 import logging
 import math
-import multiprocessing
-import os
 import re
 import shutil
 import sys
 import tempfile
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from functools import cache
 from pathlib import Path
 
@@ -52,7 +51,8 @@ from ultradp.data.episode import Episode
 from ultradp.eval import metrics
 from ultradp.models.landmark import LandmarkDetector
 from ultradp.policies.registry import make_policy
-from ultradp.processes import die_with_parent, inference_threads
+from ultradp.pools import job_pool
+from ultradp.processes import inference_threads
 from ultradp.robot_description import TOOL
 from ultradp.scan import run_scan, scan_config
 from ultradp.sim.env import EnvConfig, StartPlacement
@@ -334,12 +334,15 @@ def evaluate(
     progress=None,
     keep_first: bool = False,
     start: str = "placed",
+    ray: str | None = None,
 ) -> dict:
     """Run (or resume) every trial, the expert's references first, every one from the same
     ``start`` (docs/control.md, "The start"); writes ``trials.jsonl`` and ``summary.json`` under
     ``out``. ``keep_first`` keeps each policy's episode of the first subject's first trial under
     ``<out>/episodes/`` (for figures). A folder holds the trials of one start: records of the
-    other (those without a start were blind) are refused, not mixed."""
+    other (those without a start were blind) are refused, not mixed. ``ray``: run the trials on
+    that Ray cluster instead of ``workers`` local processes (:func:`ultradp.pools.job_pool`; ``out``
+    on a filesystem its nodes share)."""
     StartPlacement.from_dict({"mode": start}, source="the evaluation's start")  # a valid start before any work
     current = {}
     for name in [REFERENCE, *policies]:  # fail before any work on an unknown name or a missing checkpoint
@@ -348,7 +351,7 @@ def evaluate(
         policy.close()
     out.mkdir(parents=True, exist_ok=True)
     (out / "references").mkdir(exist_ok=True)
-    threads = inference_threads(workers)
+    threads = 1 if ray else inference_threads(workers)  # a Ray task holds one CPU
     records = out / "trials.jsonl"
     done = [json.loads(line) for line in records.read_text().splitlines()] if records.is_file() else []
     other = {r.get("start", "blind") for r in done} - {start}
@@ -405,9 +408,8 @@ def evaluate(
         job(REFERENCE, *p) for p in pairs if (REFERENCE, p[2].id, p[3]) not in have or lacks_reference(*p[2:])
     ]
     total = len(done) + len(references) + len(rest)
-    context = multiprocessing.get_context("spawn")
-    # the workers die with this process, SIGKILL included: a killed evaluation leaves none scanning on
-    with ProcessPoolExecutor(workers, mp_context=context, initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
+    # local workers die with this process, SIGKILL included: a killed evaluation leaves none scanning on
+    with job_pool(workers, ray) as pool:
         for phase in (references, rest):  # every reference exists before a policy is compared with it
             futures = {pool.submit(run_trial, j): j for j in phase}
             for future in as_completed(futures):

@@ -62,6 +62,7 @@ def tune_setting(
     out: Path | None = None,
     workers: int = 2,
     progress=None,
+    ray: str | None = None,
 ) -> dict:
     """Evaluate every value, store the winner with the policy; returns the tuning record. The
     trials go to ``out`` (default ``runs/tune-<policy>-<setting>-<settings file hash>``: a
@@ -83,7 +84,7 @@ def tune_setting(
         out = Path("runs") / f"tune-{name}-{setting}-{digest}"
     subjects = subject_set(TUNING_SET)[:count]
     specs = {v: f"{name}:{setting}={v}" for v in values}
-    summary = evaluate(list(specs.values()), subjects, trials, seed, out, workers, progress)
+    summary = evaluate(list(specs.values()), subjects, trials, seed, out, workers, progress, ray=ray)
     figures = {v: summary["policies"][spec] for v, spec in specs.items()}
     best = choose(figures)
     record = {

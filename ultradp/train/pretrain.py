@@ -97,6 +97,9 @@ class PretrainConfig(StrictModel):
 
     net: LandmarkConfig = LandmarkConfig()
     train_frames: FrameSetConfig = FrameSetConfig(population="train", subjects=100, per_subject=60, seed=1)
+    # Stage 1 trains on these beside train_frames: e.g. frames near the bifurcation, where "the CCA
+    # is present" has its edges (a CCA 10 mm past the bifurcation, an ICA alone above it).
+    extra_train_frames: list[FrameSetConfig] = []
     validation_frames: FrameSetConfig = FrameSetConfig(population="validation", subjects=20, per_subject=50, seed=3)
     eval_frames: FrameSetConfig = FrameSetConfig(population="unseen", subjects=40, per_subject=50, seed=2)
     epochs: Annotated[int, bounded(1, 1000, "epochs", "passes over the training frames")] = 24
@@ -198,7 +201,8 @@ def train(config: PretrainConfig, workers: int = 2, log=print) -> tuple[Landmark
     torch.manual_seed(config.seed)
     size = config.net.image_width_px
     t0 = time.perf_counter()
-    data = load_frames(config.train_frames, size, workers)
+    sets = [load_frames(frames, size, workers) for frames in [config.train_frames, *config.extra_train_frames]]
+    data = {key: np.concatenate([frames[key] for frames in sets]) for key in ("image", "present", "column")}
     frames_s = time.perf_counter() - t0
     images = frames_tensor(data["image"])
     present = torch.from_numpy(data["present"])
@@ -596,7 +600,13 @@ def write_model_card(weights: Path, m: dict) -> Path:
         "",
         "## Data (the simulator's ground truth; `ultradp.train.landmark_frames`)",
         f"- Training: {m['train_frames']} frames, {tf['subjects']} subjects of the `{tf['population']}` population "
-        f"× {tf['per_subject']} (seed {tf['seed']}); CCA visible in {m['train_present_fraction']:.1%}.",
+        f"× {tf['per_subject']} (seed {tf['seed']})"
+        + "".join(
+            f", and {x['subjects']} × {x['per_subject']} of `{x['population']}` (seed {x['seed']}"
+            + (", near the bifurcation)" if x["mix"] == "bifurcation" else ")")
+            for x in c.get("extra_train_frames", [])
+        )
+        + f"; CCA visible in {m['train_present_fraction']:.1%}.",
         f"- The bifurcation heads' extra frames: {bf['subjects']} subjects of `{bf['population']}` × "
         f"{bf['per_subject']} (seed {bf['seed']}) within ±25 mm of the bifurcation along the CCA, both sides; over "
         f"these and the training frames, the bifurcation in view in {b['bifurcation_fraction']:.1%}.",

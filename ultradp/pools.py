@@ -1,0 +1,90 @@
+"""Where a batch of independent jobs runs: the trials of ``ultradp eval`` and ``ultradp tune``
+and the scans of ``ultradp dataset generate``.
+
+By default in spawned processes on this machine (spawned, so that no OpenGL context or thread
+is forked; each dies with the process that started it). With ``ray`` (``--ray auto`` or a
+cluster's ``host:port``), as tasks on a running Ray cluster, one CPU each: the jobs, their
+seeds and their results are the same, so records, resume and determinism do not depend on
+where a job ran (docs/evaluation.md, "On a Ray cluster").
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import socket
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import Future, ProcessPoolExecutor
+
+from ultradp.processes import die_with_parent
+
+RAY_CONNECT_TIMEOUT_S = 5.0
+# What every Ray worker needs beyond the installed package: headless rendering (docs/simulation.md).
+RAY_ENV = ("MUJOCO_GL", "PYOPENGL_PLATFORM")
+
+
+class RayUnavailable(ValueError):
+    """``--ray`` names no cluster this process can use (raised before any job runs)."""
+
+
+class RayPool:
+    """A process pool's ``submit``/``map`` over the Ray cluster at ``address``: every job a task
+    of one CPU, its future a :class:`concurrent.futures.Future`. On leaving, the jobs still
+    queued or running are cancelled and this process disconnects."""
+
+    def __init__(self, address: str) -> None:
+        self._ray = connect_ray(address)
+        self._tasks: dict[Callable, object] = {}
+        self._refs: list = []
+
+    def submit(self, fn: Callable, *args) -> Future:
+        task = self._tasks.setdefault(fn, self._ray.remote(num_cpus=1)(fn))
+        ref = task.remote(*args)
+        self._refs.append(ref)
+        return ref.future()
+
+    def map(self, fn: Callable, items: Iterable) -> Iterator:
+        futures = [self.submit(fn, item) for item in items]
+        return (future.result() for future in futures)
+
+    def __enter__(self) -> RayPool:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        _, pending = self._ray.wait(self._refs, num_returns=len(self._refs), timeout=0)
+        for ref in pending:
+            self._ray.cancel(ref, force=True)
+        self._ray.shutdown()
+
+
+def connect_ray(address: str):
+    """Connect this process to the Ray cluster at ``address`` (``auto``: the one this machine
+    runs; else ``host:port`` of its head, optionally ``ray://host:port``); returns the ``ray``
+    module. Raises :class:`RayUnavailable` naming the address when Ray is not installed or
+    nothing answers there."""
+    try:
+        import ray
+    except ImportError:
+        raise RayUnavailable(f"--ray {address}: Ray is not installed (pip install 'ultradp[ray]')") from None
+    if address != "auto":
+        host, _, port = address.removeprefix("ray://").rpartition(":")
+        if not host or not port.isdigit():
+            raise RayUnavailable(f"--ray {address!r}: expected auto or host:port of a Ray cluster's head")
+        try:
+            socket.create_connection((host, int(port)), timeout=RAY_CONNECT_TIMEOUT_S).close()
+        except OSError as error:
+            raise RayUnavailable(f"--ray {address}: no Ray cluster answers there ({error})") from None
+    env = {name: os.environ[name] for name in RAY_ENV if name in os.environ}
+    try:
+        ray.init(address=address, runtime_env={"env_vars": env}, log_to_driver=False, logging_level="WARNING")
+    except (ConnectionError, RuntimeError, ValueError) as error:
+        raise RayUnavailable(f"--ray {address}: could not join the Ray cluster ({error})") from None
+    return ray
+
+
+def job_pool(workers: int, ray: str | None = None) -> ProcessPoolExecutor | RayPool:
+    """``workers`` spawned processes that die with this one, or (``ray``) the Ray cluster there."""
+    if ray:
+        return RayPool(ray)
+    context = multiprocessing.get_context("spawn")
+    return ProcessPoolExecutor(workers, mp_context=context, initializer=die_with_parent, initargs=(os.getpid(),))
