@@ -334,7 +334,7 @@ def write_report(results: dict, out: Path, docs: Path) -> Path:
          ["ultradp", "ultradp-no-wrench", "ultradp-no-pose", "ultradp-no-wrench-pose", "ultradp-no-guidance"],
          PAPER_TABLE_III),
         ("## The large protocol (unseen population)", "large", None, None),
-        ("## The shifted cohort (all four populations together)", "shifted", None, None),
+        ("## The shifted cohort (its six populations together)", "shifted", None, None),
     ]  # fmt: skip
     for title, protocol, names, paper_rows in sections:
         table = (
@@ -346,7 +346,8 @@ def write_report(results: dict, out: Path, docs: Path) -> Path:
     if r["shifted_by_cohort"]:
         shifted = _ordered(r["protocols"]["shifted"])
         lines += [
-            "Success by shifted population:",
+            "Success by shifted population (bmi, neck, bifurcation, angle: one subject field moved; combined: "
+            "several at once, near the edges of what the subject document accepts):",
             "",
             "| population | " + " | ".join(shifted) + " |",
             "|---|" + "---|" * len(shifted),

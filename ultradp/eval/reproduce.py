@@ -11,7 +11,8 @@ figures ``docs/images/results-*.png``.
 - **Table III, ablations**, on the same trials: without wrench, without pose, without both,
   guidance off. A learned policy whose checkpoint is not shipped is listed as missing.
 - **The large protocol**: the first 100 subjects of the unseen population × 1 trial.
-- **The shifted cohort**: 25 subjects of each of the four shifted populations × 1 trial.
+- **The shifted cohort**: 25 subjects of each shifted population × 1 trial: the four that move
+  one subject field each and the two combined ones that move several at once (``SHIFTED_COHORTS``).
 
 The paper protocol runs first, then Table I, then the large and shifted protocols; each runs in
 its own folder under ``--out`` and resumes (the harness skips trials on record), so an
@@ -43,6 +44,8 @@ DEMO_SEED = 9  # dataset seed of the open-loop demonstrations (training data use
 TABLE_II = ["ultradp", "vs", "bc"]
 TABLE_III = ["ultradp", "ultradp-no-wrench", "ultradp-no-pose", "ultradp-no-wrench-pose", "ultradp-no-guidance"]
 COHORT_POLICIES = ["ultradp", "vs", "bc"]
+# The shifted protocol's populations: one subject field moved each, then several at once.
+SHIFTED_COHORTS = (*POPULATION_SETS["shifted"], *POPULATION_SETS["combined"])
 # Wall seconds per trial with 2 workers on this project's 2-core machines (runs/ of 2026-12-14; the
 # quick plan took 0.40 h against 0.26 h expected while a training run shared the cores).
 SECONDS_PER_TRIAL = {"expert": 9.0, CEILING: 9.0, "vs": 9.0, "bc": 22.0}
@@ -92,7 +95,7 @@ def expected_seconds(plan: Plan, policies: dict[str, list[str]]) -> dict[str, fl
         "open_loop": SECONDS_PER_OPEN_LOOP_EPISODE * (plan.known_demos + unseen_demos),
         "paper": 4 * plan.paper_trials * per_trial(policies["paper"]),
         "large": plan.large_count * per_trial(policies["large"]),
-        "shifted": 4 * plan.shifted_per_cohort * per_trial(policies["shifted"]),
+        "shifted": len(SHIFTED_COHORTS) * plan.shifted_per_cohort * per_trial(policies["shifted"]),
     }
 
 
@@ -184,7 +187,7 @@ def reproduce(
         carry(out, saved, only_missing=False)
 
     # Tables II and III (the paper protocol), the large protocol and the shifted cohort
-    cohorts = {name: load_population(name).subjects()[: plan.shifted_per_cohort] for name in POPULATION_SETS["shifted"]}
+    cohorts = {name: load_population(name).subjects()[: plan.shifted_per_cohort] for name in SHIFTED_COHORTS}
     runs = {"paper": (subject_set("paper"), plan.paper_trials),
             "large": (load_population("unseen").subjects()[: plan.large_count], 1),
             "shifted": ([s for subjects in cohorts.values() for s in subjects], 1)}  # fmt: skip
