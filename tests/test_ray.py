@@ -62,9 +62,9 @@ def test_an_evaluation_on_ray_writes_the_records_the_process_pool_writes(ray_clu
     cluster, and the same four through two local processes: the same records, byte for byte;
     resumed on the cluster, nothing runs again."""
     from ultradp.eval.harness import evaluate
-    from ultradp.sim.population import subject_set
+    from ultradp.sim.population import load_population
 
-    subjects = subject_set("train")[:2]
+    subjects = load_population("combined-slim").subjects()[1:3]  # short scans: bifurcations 41 and 48 mm up
     evaluate(["scripted"], subjects, 1, seed=0, out=tmp_path / "local", workers=2)
     evaluate(["scripted"], subjects, 1, seed=0, out=tmp_path / "ray", ray=ray_cluster)
     local, on_ray = _records(tmp_path / "local"), _records(tmp_path / "ray")

@@ -30,10 +30,13 @@ class RayUnavailable(ValueError):
 class RayPool:
     """A process pool's ``submit``/``map`` over the Ray cluster at ``address``: every job a task
     of one CPU, its future a :class:`concurrent.futures.Future`. On leaving, the jobs still
-    queued or running are cancelled and this process disconnects."""
+    queued or running are cancelled and this process disconnects (unless it had joined a cluster
+    before, e.g. a notebook's ``ray.init()``: then that connection is used and kept)."""
 
     def __init__(self, address: str) -> None:
-        self._ray = connect_ray(address)
+        ray = _ray_module(address)
+        self._joined_before = ray.is_initialized()
+        self._ray = ray if self._joined_before else connect_ray(address)
         self._tasks: dict[Callable, object] = {}
         self._refs: list = []
 
@@ -54,7 +57,16 @@ class RayPool:
         _, pending = self._ray.wait(self._refs, num_returns=len(self._refs), timeout=0)
         for ref in pending:
             self._ray.cancel(ref, force=True)
-        self._ray.shutdown()
+        if not self._joined_before:
+            self._ray.shutdown()
+
+
+def _ray_module(address: str):
+    try:
+        import ray
+    except ImportError:
+        raise RayUnavailable(f"--ray {address}: Ray is not installed (pip install 'ultradp[ray]')") from None
+    return ray
 
 
 def connect_ray(address: str):
@@ -62,10 +74,7 @@ def connect_ray(address: str):
     runs; else ``host:port`` of its head, optionally ``ray://host:port``); returns the ``ray``
     module. Raises :class:`RayUnavailable` naming the address when Ray is not installed or
     nothing answers there."""
-    try:
-        import ray
-    except ImportError:
-        raise RayUnavailable(f"--ray {address}: Ray is not installed (pip install 'ultradp[ray]')") from None
+    ray = _ray_module(address)
     if address != "auto":
         host, _, port = address.removeprefix("ray://").rpartition(":")
         if not host or not port.isdigit():
