@@ -147,3 +147,25 @@ def test_vs_takes_validated_settings_by_spec(tmp_path):
     bad.write_text(json.dumps({"format": "something else"}))
     with pytest.raises(ValueError, match="not a visual-servoing parameters document"):
         read_parameters(bad)
+
+
+def test_the_servo_gain_changes_the_closed_loop_scan(tmp_path):
+    """Closed loop on a validation subject whose artery runs off the model's heading: without the
+    servo term the artery drifts off the image centre, with the shipped gain it is held near it,
+    and the two scans take different paths (a servo term that never engaged would give one)."""
+    from ultradp.data.episode import Episode
+    from ultradp.scan import run_scan, scan_config
+    from ultradp.sim.env import EnvConfig, StartPlacement
+
+    subject = subject_set("validation")[3]
+    paths, drift = {}, {}
+    for gain in (0.0, 1.5):
+        vs = make_policy(f"vs:servo_gain={gain}")
+        config = scan_config(vs, EnvConfig(start=StartPlacement(mode="placed")))
+        run_scan(subject, vs, config, 0, tmp_path / f"g{gain}.zarr")
+        episode = Episode(tmp_path / f"g{gain}.zarr")
+        paths[gain] = np.asarray(episode["obs/pose"])[:, :3]
+        drift[gain] = float(np.nanmean(np.abs(episode["gt/cca_lateral_m"])))
+    n = min(len(p) for p in paths.values())
+    assert np.abs(paths[0.0][:n] - paths[1.5][:n]).max() > 0.005
+    assert drift[1.5] < 0.5 * drift[0.0] and drift[1.5] < 0.005, drift
