@@ -41,7 +41,9 @@ class RayPool:
         self._refs: list = []
 
     def submit(self, fn: Callable, *args) -> Future:
-        task = self._tasks.setdefault(fn, self._ray.remote(num_cpus=1)(fn))
+        if fn not in self._tasks:  # one remote function per job function: exported to the cluster once
+            self._tasks[fn] = self._ray.remote(num_cpus=1)(fn)
+        task = self._tasks[fn]
         ref = task.remote(*args)
         self._refs.append(ref)
         return ref.future()
