@@ -309,12 +309,13 @@ def test_sigterm_retracts_and_ends_with_shutdown(tmp_path, database_url):
         server.kill()
 
 
-def test_sigkill_at_random_moments_leaves_interrupted_readable_scans(tmp_path, database_url):
+@pytest.mark.parametrize("kills", [2, pytest.param(5, marks=pytest.mark.slow)])  # five: make test-slow
+def test_sigkill_at_random_moments_leaves_interrupted_readable_scans(tmp_path, database_url, kills):
     server = LiveServer(tmp_path / "console", "--unpaced", database_url=database_url).start()
     rng = random.Random(7)
     killed = []
     try:
-        for _seed in range(5):
+        for _seed in range(kills):
             with server.client("clinician") as client:
                 scan = start(client, {**EXPERT, "options": {"seed": _seed}}).json()
             time.sleep(rng.uniform(0.2, 6.0))
@@ -330,7 +331,7 @@ def test_sigkill_at_random_moments_leaves_interrupted_readable_scans(tmp_path, d
                 for name in ("obs/t", "obs/us", "trace/t"):
                     assert len(episode[name]) == episode.committed[name]
         states = scan_states(server)
-        assert [states[i] for i in killed] == ["interrupted"] * 5
+        assert [states[i] for i in killed] == ["interrupted"] * kills
     finally:
         server.kill()
 

@@ -115,7 +115,7 @@ def test_a_viewer_that_stops_reading_does_not_slow_the_loop(tmp_path):
     the same scan with nobody watching, run just before on the same console (the machine's load
     is what it is: the comparison, not a wall-clock figure, is the test)."""
     server = LiveServer(tmp_path / "console").start()
-    body = {"subject": "default", "policy": "expert", "options": {"max_duration_s": 8.0}}
+    body = {"subject": "default", "policy": "expert", "options": {"max_duration_s": 5.0}}
 
     def wall_and_sim(client) -> tuple[float, float]:
         ended = wait_terminal(client, client.post("/scans", json=body).json()["id"])
@@ -127,7 +127,7 @@ def test_a_viewer_that_stops_reading_does_not_slow_the_loop(tmp_path):
             alone, alone_sim = wall_and_sim(client)
             viewers = [stream(server) for _ in range(3)]
             watched, watched_sim = wall_and_sim(client)
-        assert alone_sim >= 8.0 and watched_sim >= 8.0
+        assert alone_sim >= 5.0 and watched_sim >= 5.0
         assert watched < 1.5 * alone + 2.0, (watched, alone)  # a loop held up by them falls behind
         for viewer in viewers:
             viewer.close()

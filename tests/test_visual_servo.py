@@ -26,9 +26,10 @@ HOME_R = rot_z(0.3) @ rot_x(math.pi)  # probe z down into the skin
 
 
 class FakeEpisode:
-    """What calibration reads of an episode: poses, contact, the stop time, the subject."""
+    """What calibration reads of an episode: poses, contact, the stop time, the subject, the image
+    plane's height along the neck (here 30 mm at contact)."""
 
-    def __init__(self, subject: str, contact_xyz, ascent_xy, end_reason="policy_stop"):
+    def __init__(self, subject: str, contact_xyz, ascent_xy, end_reason="policy_stop", neck_length_m=0.1):
         n, touch, stop = 60, 20, 50
         home = np.array([0.6, 0.0, 0.5])
         local = np.zeros((n, 3))
@@ -40,8 +41,13 @@ class FakeEpisode:
             "obs/pose": np.stack([pose9_from_transform(transform(HOME_R, home + HOME_R @ p)) for p in local]),
             "gt/contact_fraction": np.where(np.arange(n) >= touch, 1.0, 0.0),
             "obs/t": np.arange(n) * 0.1,
+            "gt/plane_s_m": 0.01 + 0.001 * np.arange(n),
         }
-        self.attrs = {"subject": {"id": subject}, "end_reason": end_reason, "summary": {"stop_t_s": stop * 0.1}}
+        self.attrs = {
+            "subject": {"id": subject, "neck_length_m": neck_length_m},
+            "end_reason": end_reason,
+            "summary": {"stop_t_s": stop * 0.1},
+        }
         self.path = Path(f"{subject}.zarr")
 
     def __getitem__(self, name):
@@ -52,15 +58,15 @@ def test_one_demonstration_gives_its_model_in_the_home_probe_frame():
     model = episode_model(FakeEpisode("train-01", (-0.004, 0.002, 0.03), (0.045, 0.009)))
     assert model["target_offset_x_m"] == pytest.approx(-0.004) and model["target_offset_y_m"] == pytest.approx(0.002)
     assert model["z_offset_m"] == pytest.approx(0.03)
-    assert model["neck_length_m"] == pytest.approx(math.hypot(0.045, 0.009))
+    assert model["neck_length_m"] == pytest.approx(0.1 - 0.03)  # from the image plane at contact to the neck's top
     assert model["artery_angle_rad"] == pytest.approx(math.atan2(0.009, 0.045))
 
 
 def test_calibration_averages_per_subject_then_over_subjects():
     episodes = [
-        FakeEpisode("train-01", (0.0, 0.0, 0.03), (0.04, 0.0)),
-        FakeEpisode("train-01", (0.0, 0.0, 0.03), (0.06, 0.0)),  # train-01: 50 mm on average
-        FakeEpisode("train-02", (0.0, 0.0, 0.03), (0.03, 0.0)),
+        FakeEpisode("train-01", (0.0, 0.0, 0.03), (0.04, 0.0), neck_length_m=0.07),
+        FakeEpisode("train-01", (0.0, 0.0, 0.03), (0.06, 0.0), neck_length_m=0.09),  # train-01: 50 mm on average
+        FakeEpisode("train-02", (0.0, 0.0, 0.03), (0.03, 0.0), neck_length_m=0.06),
         FakeEpisode("train-02", (0.0, 0.0, 0.03), (0.2, 0.0), end_reason="did_not_stop"),
     ]
     result = calibrate(episodes, {"train-01", "train-02"})
@@ -89,13 +95,18 @@ def test_the_shipped_model_was_calibrated_on_training_subjects_only():
 
 
 class StubDetector:
+    """Finds the artery at ``column`` (or nowhere); the bifurcation in view with ``bifurcation``."""
+
     shape = (128, 128)
 
-    def __init__(self, column=None):
-        self.column = column
+    def __init__(self, column=None, bifurcation=0.0):
+        self.column, self.bifurcation = column, bifurcation
+        self.frames = 0  # frames read
 
-    def detect(self, frame):
-        return Landmark(self.column is not None, self.column, 1.0 if self.column is not None else 0.0, 0.0, -0.015)
+    def detect_batch(self, frames):
+        self.frames += len(frames)
+        found = self.column is not None
+        return [Landmark(found, self.column, float(found), self.bifurcation, -0.015) for _ in frames]
 
 
 def _obs(t, position, fz=0.0):
@@ -119,6 +130,28 @@ def test_the_scan_aligns_approaches_settles_ascends_and_stops_after_the_neck_len
     assert vs.phase == "ascend" and out.actions[0, 0] == pytest.approx(cfg.speed_m_s * 0.1)
     assert not vs.act([_obs(5.0, down + HOME_R @ [0.019, 0, 0], fz=2.5)]).done
     assert vs.act([_obs(6.0, down + HOME_R @ [0.021, 0, 0], fz=2.5)]).done
+    assert vs.diagnostics() == {"stop": "neck length"}  # never saw the bifurcation: up to the model's top
+
+
+def test_the_bifurcation_in_view_ends_the_ascent_after_the_stop_frames_and_the_minimum_time():
+    cfg = VSConfig(target_offset_x_m=0.0, target_offset_y_m=0.0, settle_s=0.0, stop_frames=3, min_scan_s=2.0)
+    detector = StubDetector(column=63.5, bifurcation=0.9)
+    vs = VisualServoPolicy(cfg, landmark=detector)
+    home = np.array([0.6, 0.0, 0.5])
+    vs.act([_obs(0.0, home)])
+    history = [_obs(1.0, home, fz=2.5)]  # contact at 1 s
+    vs.act(history)
+    for k in range(1, 10):  # frames every 0.1 s, each read once; the bifurcation is in every one
+        history = [*history, _obs(1.0 + 0.1 * k, home, fz=2.5)][-3:]
+        out = vs.act(history)
+        assert not out.done  # within the 2 s in contact that must pass first
+    assert detector.frames == 10  # from the contact frame on
+    history = [*history, *(_obs(1.0 + 0.1 * k, home, fz=2.5) for k in range(10, 21))][-3:]
+    assert vs.act(history).done and vs.diagnostics() == {"stop": "bifurcation"}
+    unseen = VisualServoPolicy(cfg, landmark=StubDetector(column=63.5, bifurcation=0.1))
+    unseen.act([_obs(0.0, home)])
+    for k in range(0, 40):
+        assert not unseen.act([_obs(1.0 + 0.1 * k, home, fz=2.5)]).done
 
 
 def test_servoing_moves_towards_the_detected_artery_and_a_missing_skin_ends_the_scan():

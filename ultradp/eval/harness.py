@@ -148,7 +148,7 @@ def run_trial(job: dict) -> dict:
             raise OSError(f"the trial's recording failed: {summary['recording_error']}")
         episode = Episode(path)
         measured = measure(episode, reference, write_reference=job["policy"] == REFERENCE)
-        corrections = episode.attrs.get("policy_diagnostics", {}).get("corrections")
+        diagnostics = episode.attrs.get("policy_diagnostics", {})
         if job.get("keep"):
             Path(job["keep"]).parent.mkdir(parents=True, exist_ok=True)
             shutil.rmtree(job["keep"], ignore_errors=True)
@@ -172,7 +172,8 @@ def run_trial(job: dict) -> dict:
         "inherited_settings": list(policy.inherited_settings),  # not chosen for its weights
         **provenance(policy),
         "subject_sha256": subject_hash(subject),
-        **({"corrections": len(corrections)} if corrections is not None else {}),  # the expert's (docs/expert.md)
+        **({"corrections": len(diagnostics["corrections"])} if "corrections" in diagnostics else {}),  # docs/expert.md
+        **({"stop": diagnostics["stop"]} if "stop" in diagnostics else {}),  # VS's: why it ended (docs/evaluation.md)
     }
 
 

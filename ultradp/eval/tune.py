@@ -43,7 +43,16 @@ TUNABLE = {  # per kind of policy: setting → type
         "inference_steps": int,
         "n_exec": int,
     },
-    "vs": {"servo_gain": float, "neck_length_m": float, "speed_m_s": float, "force_n": float, "settle_s": float},
+    "vs": {
+        "servo_gain": float,
+        "stop_probability": float,
+        "stop_offset_m": float,
+        "stop_frames": int,
+        "min_scan_s": float,
+        "speed_m_s": float,
+        "force_n": float,
+        "settle_s": float,
+    },
 }
 
 

@@ -131,9 +131,7 @@ class LearnedPolicy(Policy):
         self.generator = torch.Generator().manual_seed(0 if seed is None else int(seed))
         self._features: dict[float, torch.Tensor] = {}
         i = self.inference
-        self.bifurcation_stop = BifurcationStop(
-            i.stop_probability, i.stop_offset_m, i.stop_frames, i.min_scan_s, i.contact_n
-        )
+        self.bifurcation_stop = BifurcationStop.from_config(i)
         self.advance_stop = AdvanceStop(i.stop_motion_m, i.stop_patience, i.min_scan_s, i.contact_n)
         self.last_diagnostics: dict = {}
 

@@ -12,7 +12,18 @@ from ultradp.documents import StrictModel, bounded
 from ultradp.task import CONTACT_N
 
 
-class InferenceConfig(StrictModel):
+class BifurcationStopConfig(StrictModel):
+    """The landmark network's bifurcation stop (:class:`ultradp.policies.stopping.BifurcationStop`),
+    the same rule for every policy that ends its scan on it (the learned ones and VS)."""
+
+    stop_probability: Annotated[float, bounded(0.0, 1.0, "", "bifurcation-in-view probability that counts")] = 0.5
+    stop_offset_m: Annotated[float, bounded(-0.015, 0.015, "m", "regressed offset that counts (0.015: never)")] = 0.015
+    stop_frames: Annotated[int, bounded(1, 50, "frames", "consecutive frames at the bifurcation that end the scan")] = 3
+    min_scan_s: Annotated[float, bounded(0.0, 60.0, "s", "no stop before this long in contact")] = 2.0
+    contact_n: Annotated[float, bounded(0.0, 5.0, "N", "F_z that counts as touching the skin")] = CONTACT_N
+
+
+class InferenceConfig(BifurcationStopConfig):
     """How a trained policy runs (nothing here changes its weights)."""
 
     guidance: bool = True
@@ -20,22 +31,17 @@ class InferenceConfig(StrictModel):
     inference_steps: Annotated[int, bounded(1, 100, "steps", "DDIM steps (None: the recipe's)")] | None = None
     n_exec: Annotated[int, bounded(1, 16, "steps", "actions executed per chunk (None: the recipe's)")] | None = None
     stop_rule: Literal["detector", "advance"] = "detector"  # ultradp.policies.stopping
-    stop_probability: Annotated[float, bounded(0.0, 1.0, "", "bifurcation-in-view probability that counts")] = 0.5
-    stop_offset_m: Annotated[float, bounded(-0.015, 0.015, "m", "regressed offset that counts (0.015: never)")] = 0.015
-    stop_frames: Annotated[int, bounded(1, 50, "frames", "consecutive frames at the bifurcation that end the scan")] = 3
     stop_motion_m: Annotated[float, bounded(0.0, 0.05, "m", "chunk advance (x, z) counted as still (advance)")] = 0.002
     stop_patience: Annotated[int, bounded(1, 20, "queries", "consecutive still chunks that end it (advance)")] = 3
-    min_scan_s: Annotated[float, bounded(0.0, 60.0, "s", "no stop before this long in contact")] = 2.0
-    contact_n: Annotated[float, bounded(0.0, 5.0, "N", "F_z that counts as touching the skin")] = CONTACT_N
 
 
-class VSConfig(StrictModel):
-    """The model (calibrated) and the scan's gains (tuned)."""
+class VSConfig(BifurcationStopConfig):
+    """The model (calibrated), the scan's gains and its bifurcation stop (tuned)."""
 
     artery_angle_rad: Annotated[float, bounded(-0.6, 0.6, "rad", "ascent heading from the home probe +x")] = 0.0
     target_offset_x_m: Annotated[float, bounded(-0.05, 0.05, "m", "contact point from home, probe +x")] = 0.0
     target_offset_y_m: Annotated[float, bounded(-0.05, 0.05, "m", "contact point from home, probe +y")] = 0.0
-    neck_length_m: Annotated[float, bounded(0.01, 0.15, "m", "ascent from contact to the stop")] = 0.05
+    neck_length_m: Annotated[float, bounded(0.01, 0.15, "m", "ascent from contact to the neck's top (the end)")] = 0.05
     z_offset_m: Annotated[float, bounded(0.0, 0.1, "m", "descent from home to the skin")] = 0.03
     z_margin_m: Annotated[float, bounded(0.0, 0.1, "m", "extra descent allowed before giving up")] = 0.02
     force_n: Annotated[float, bounded(0.5, 8.0, "N", "contact force")] = 2.5

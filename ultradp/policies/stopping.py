@@ -1,4 +1,5 @@
-"""When a learned policy's scan is over: the bifurcation stop (docs/policy.md, "Stopping").
+"""When a scan is over: the bifurcation stop (docs/policy.md, "Stopping"), read by the learned
+policies and by the visual-servoing baseline.
 
 The scan ends at the carotid bifurcation, and the landmark network's bifurcation heads read it
 from each B-mode frame: the probability that the image shows it (two separate arterial lumens)
@@ -42,6 +43,12 @@ class BifurcationStop:
         self.stop_probability, self.stop_offset_m = stop_probability, stop_offset_m
         self.stop_frames, self.min_scan_s, self.contact_n = stop_frames, min_scan_s, contact_n
         self.reset()
+
+    @classmethod
+    def from_config(cls, config) -> BifurcationStop:
+        """From a :class:`ultradp.policies.settings.BifurcationStopConfig` (a policy's settings)."""
+        c = config
+        return cls(c.stop_probability, c.stop_offset_m, c.stop_frames, c.min_scan_s, c.contact_n)
 
     def reset(self) -> None:
         self.read_until: float | None = None  # the time of the newest frame read (s)

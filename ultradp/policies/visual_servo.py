@@ -1,6 +1,7 @@
 """The visual-servoing baseline (``vs``) the paper compares with, after Yan et al. (IROS 2024).
 
-A finite-state scan driven by a model of the neck, plus image-space servoing:
+A finite-state scan driven by a model of the neck, plus image-space servoing, with the same
+controller, the same start and the same landmark network as every policy:
 
 - **align** (in the air): move by the model's target offset, from the start pose to above
   the artery's usual contact point (home probe frame, x cranial, y lateral);
@@ -11,11 +12,14 @@ A finite-state scan driven by a model of the neck, plus image-space servoing:
   plane) at ``speed_m_s``, adding, when the landmark network finds the artery at column u, the
   lateral motion ``servo_gain · a·(u − u_c)`` per chunk (a the lateral pixel spacing: the Δy*
   of docs/control.md that centres it);
-- **stop** after ``neck_length_m`` of ascent from the contact point.
+- **stop** when the landmark network's bifurcation heads see the bifurcation (the bifurcation
+  stop of :mod:`ultradp.policies.stopping`, the learned policies' rule, with VS's own tuned
+  ``stop_*`` settings), or, where it never does, at the model's top of the neck:
+  ``neck_length_m`` of ascent from the contact point (on a shorter neck, the jaw).
 
 The model's parameters — artery angle, target offsets, neck length, z offset — are calibrated
 on the training subjects' demonstrations and averaged (:func:`calibrate`, as the paper did),
-then its gains are tuned on the validation population with the same budget as UltraDP
+then its gains and stop are tuned on the validation population with the same budget as UltraDP
 (``ultradp tune --policy vs``); both records live in ``ultradp/models/weights/vs.json``.
 It reads only its observations: pose, wrench and the ultrasound image.
 """
@@ -32,9 +36,10 @@ import numpy as np
 
 from ultradp.control.actions import OBSERVATION_DT_S
 from ultradp.geometry import matrix_from_rot6d
-from ultradp.models.landmark import LandmarkDetector
+from ultradp.models.landmark import Landmark, LandmarkDetector
 from ultradp.policies.base import Policy, PolicyOutput, constant_chunk
 from ultradp.policies.settings import VSConfig
+from ultradp.policies.stopping import BifurcationStop
 from ultradp.robot_description import TOOL
 from ultradp.sim.env import Observation
 from ultradp.task import CONTACT_CLEAR
@@ -86,6 +91,8 @@ class VisualServoPolicy(Policy):
         self._home: tuple[np.ndarray, np.ndarray] | None = None
         self._contact: np.ndarray | None = None  # position at contact (world)
         self._since = 0.0
+        self.bifurcation_stop = BifurcationStop.from_config(self.config)
+        self._newest: Landmark | None = None  # the newest frame's detection
 
     def act(self, history: Sequence[Observation]) -> PolicyOutput:
         cfg, obs = self.config, history[-1]
@@ -107,26 +114,52 @@ class VisualServoPolicy(Policy):
             if obs.wrench[2] >= cfg.contact_fraction * cfg.force_n:
                 self.phase, self._since, self._contact = "settle", obs.t, position
             elif from_home[2] > cfg.z_offset_m + cfg.z_margin_m:
-                return PolicyOutput(None, done=True)  # no skin where the model puts it
+                return self._stop("no skin")  # no skin where the model puts it
             return PolicyOutput(constant_chunk(cfg.horizon, np.zeros(3), cfg.force_n))
+        landmark = self._read_frames(history)
         if self.phase == "settle":
             if obs.t - self._since >= cfg.settle_s:
                 self.phase = "ascend"
             return PolicyOutput(constant_chunk(cfg.horizon, np.zeros(3), cfg.force_n))
+        if self.bifurcation_stop.done:
+            return self._stop("bifurcation")
         heading = home_R @ np.array([math.cos(cfg.artery_angle_rad), math.sin(cfg.artery_angle_rad), 0.0])
         if (position - self._contact) @ heading >= cfg.neck_length_m:
-            return PolicyOutput(None, done=True)
+            return self._stop("neck length")  # never saw the bifurcation: up to the model's top of the neck
         step = self._in_probe(R, heading * cfg.speed_m_s * OBSERVATION_DT_S)
         chunk = constant_chunk(cfg.horizon, step, cfg.force_n)
-        landmark = self.detector.detect(obs.us)
-        self.last_diagnostics = {
-            "landmark_found": landmark.found,
-            "landmark_column": landmark.column if landmark.found else None,
-        }
-        if landmark.found:  # image-space servoing: centre the artery over the executed actions
+        if landmark is not None and landmark.found:  # image-space servoing: centre the artery over the executed actions
             centring_m = self.spacing_m * (landmark.column - (self.width - 1) / 2)  # Δy* (docs/control.md)
             chunk[: cfg.n_exec, 1] += cfg.servo_gain * centring_m / cfg.n_exec
         return PolicyOutput(chunk)
+
+    def _read_frames(self, history: Sequence[Observation]) -> Landmark | None:
+        """Detect on every frame not read yet (in contact: settle and ascent), each once, feeding
+        the bifurcation stop; the newest frame's detection."""
+        unread = [history[i] for i in self.bifurcation_stop.unread([o.t for o in history])]
+        if unread:
+            readings = self.detector.detect_batch(np.stack([o.us for o in unread]))
+            for o, reading in zip(unread, readings, strict=True):
+                self.bifurcation_stop.update(
+                    o.t, float(o.wrench[2]), reading.bifurcation_probability, reading.bifurcation_offset_m
+                )
+            self._newest = readings[-1]
+            self.last_diagnostics = {
+                "landmark_found": self._newest.found,
+                "landmark_column": self._newest.column if self._newest.found else None,
+                "bifurcation_probability": self._newest.bifurcation_probability,
+                "bifurcation_offset_m": self._newest.bifurcation_offset_m,
+            }
+        return self._newest
+
+    def diagnostics(self) -> dict[str, Any] | None:
+        """Why the scan ended (bifurcation, neck length, no skin), when it ended on its own."""
+        return {"stop": self.last_diagnostics["stop"]} if "stop" in self.last_diagnostics else None
+
+    def _stop(self, reason: str) -> PolicyOutput:
+        """The scan is over; ``reason`` (bifurcation, neck length, no skin) goes with the diagnostics."""
+        self.last_diagnostics = {**self.last_diagnostics, "stop": reason}
+        return PolicyOutput(None, done=True)
 
     @staticmethod
     def _in_probe(R: np.ndarray, world: np.ndarray) -> np.ndarray:
@@ -145,8 +178,9 @@ def read_parameters(path: Path = PARAMETERS_PATH) -> dict:
 
 
 def episode_model(episode) -> dict[str, float]:
-    """The model parameters one demonstration shows: where it made contact and how far and
-    in which direction it ascended, in the probe frame of its first pose."""
+    """The model parameters one demonstration shows, in the probe frame of its first pose:
+    where it made contact, in which direction it ascended, and how far the neck's top (the
+    subject's neck length) was from the image plane at contact."""
     pose = episode["obs/pose"]
     home_p, home_R = _frame(pose[0])
     touching = np.nonzero(episode["gt/contact_fraction"] >= CONTACT_CLEAR)[0]
@@ -160,7 +194,7 @@ def episode_model(episode) -> dict[str, float]:
         "artery_angle_rad": math.atan2(ascent[1], ascent[0]),
         "target_offset_x_m": float(contact[0]),
         "target_offset_y_m": float(contact[1]),
-        "neck_length_m": float(math.hypot(ascent[0], ascent[1])),
+        "neck_length_m": float(episode.attrs["subject"]["neck_length_m"] - episode["gt/plane_s_m"][touching[0]]),
         "z_offset_m": float(contact[2]),
     }
 
