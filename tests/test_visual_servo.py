@@ -133,25 +133,27 @@ def test_the_scan_aligns_approaches_settles_ascends_and_stops_after_the_neck_len
     assert vs.diagnostics() == {"stop": "neck length"}  # never saw the bifurcation: up to the model's top
 
 
-def test_the_bifurcation_in_view_ends_the_ascent_after_the_stop_frames_and_the_minimum_time():
+def test_the_bifurcation_ends_the_ascent_on_its_stop_frames_th_frame_after_the_minimum_time():
     cfg = VSConfig(target_offset_x_m=0.0, target_offset_y_m=0.0, settle_s=0.0, stop_frames=3, min_scan_s=2.0)
-    detector = StubDetector(column=63.5, bifurcation=0.9)
+    detector = StubDetector(column=63.5)
     vs = VisualServoPolicy(cfg, landmark=detector)
     home = np.array([0.6, 0.0, 0.5])
-    vs.act([_obs(0.0, home)])
-    history = [_obs(1.0, home, fz=2.5)]  # contact at 1 s
-    vs.act(history)
-    for k in range(1, 10):  # frames every 0.1 s, each read once; the bifurcation is in every one
-        history = [*history, _obs(1.0 + 0.1 * k, home, fz=2.5)][-3:]
-        out = vs.act(history)
-        assert not out.done  # within the 2 s in contact that must pass first
-    assert detector.frames == 10  # from the contact frame on
-    history = [*history, *(_obs(1.0 + 0.1 * k, home, fz=2.5) for k in range(10, 21))][-3:]
-    assert vs.act(history).done and vs.diagnostics() == {"stop": "bifurcation"}
-    unseen = VisualServoPolicy(cfg, landmark=StubDetector(column=63.5, bifurcation=0.1))
-    unseen.act([_obs(0.0, home)])
-    for k in range(0, 40):
-        assert not unseen.act([_obs(1.0 + 0.1 * k, home, fz=2.5)]).done
+    history: list[Observation] = []
+
+    def frame(t: float, fz: float) -> bool:  # one new observation every 0.1 s, the latest 16 shown
+        history.append(_obs(t, home, fz))
+        return vs.act(history[-16:]).done
+
+    assert not any(frame(0.1 * k, 0.0) for k in range(5))  # in the air
+    assert not any(frame(0.1 * k, 2.5) for k in range(5, 30))  # contact at 0.5 s, no bifurcation
+    assert vs.phase == "ascend" and detector.frames == 30  # every frame read once (the approach's backlog too)
+    detector.bifurcation = 0.9  # in view from 3.0 s on: 2.5 s in contact
+    assert [frame(3.0 + 0.1 * k, 2.5) for k in range(3)] == [False, False, True]
+    assert vs.diagnostics() == {"stop": "bifurcation"}
+    vs, history = VisualServoPolicy(cfg, landmark=StubDetector(column=63.5, bifurcation=0.9)), []  # always in view
+    frame(0.0, 0.0)
+    done = [frame(0.5 + 0.1 * k, 2.5) for k in range(25)]
+    assert done.index(True) == 20  # the first frame 2 s after contact (0.5 s), not before
 
 
 def test_servoing_moves_towards_the_detected_artery_and_a_missing_skin_ends_the_scan():
@@ -168,6 +170,20 @@ def test_servoing_moves_towards_the_detected_artery_and_a_missing_skin_ends_the_
     lost = VisualServoPolicy(cfg, landmark=StubDetector())
     lost.act([_obs(0.0, home)])
     assert lost.act([_obs(5.0, home + HOME_R @ [0, 0, cfg.z_offset_m + cfg.z_margin_m + 0.001])]).done
+    assert lost.diagnostics() == {"stop": "no skin"}
+
+
+def test_a_non_finite_pose_while_ascending_is_refused_not_commanded():
+    cfg = VSConfig(target_offset_x_m=0.0, target_offset_y_m=0.0, settle_s=0.0)
+    vs = VisualServoPolicy(cfg, landmark=StubDetector(column=70.0))
+    home = np.array([0.6, 0.0, 0.5])
+    vs.act([_obs(0.0, home)])
+    vs.act([_obs(1.0, home, fz=2.5)])
+    assert vs.act([_obs(1.1, home, fz=2.5)]).actions is not None
+    broken = _obs(1.2, home, fz=2.5)
+    broken.pose[:3] = np.nan
+    out = vs.act([broken])
+    assert out.actions is None and not out.done and vs.last_diagnostics["refused"] == "non-finite observation"
 
 
 def test_vs_takes_validated_settings_by_spec(tmp_path):
@@ -184,7 +200,7 @@ def test_vs_takes_validated_settings_by_spec(tmp_path):
 
 def test_the_servo_gain_changes_the_closed_loop_scan(tmp_path):
     """Closed loop on a validation subject whose artery runs off the model's heading: without the
-    servo term the artery drifts off the image centre, with the shipped gain it is held near it,
+    servo term the artery drifts off the image centre, with gain 1.5 it is held near it,
     and the two scans take different paths (a servo term that never engaged would give one)."""
     from ultradp.data.episode import Episode
     from ultradp.scan import run_scan, scan_config
@@ -199,6 +215,7 @@ def test_the_servo_gain_changes_the_closed_loop_scan(tmp_path):
         episode = Episode(tmp_path / f"g{gain}.zarr")
         paths[gain] = np.asarray(episode["obs/pose"])[:, :3]
         drift[gain] = float(np.nanmean(np.abs(episode["gt/cca_lateral_m"])))
+        assert episode.attrs["policy_diagnostics"]["stop"] in ("bifurcation", "neck length")  # it ended the scan
     n = min(len(p) for p in paths.values())
     assert np.abs(paths[0.0][:n] - paths[1.5][:n]).max() > 0.005
     assert drift[1.5] < 0.5 * drift[0.0] and drift[1.5] < 0.005, drift

@@ -31,28 +31,17 @@ from ultradp.policies.settings import InferenceConfig, VSConfig
 from ultradp.sim.population import subject_set
 
 TUNING_SET = "validation"
-TUNABLE = {  # per kind of policy: setting → type
+STOP_SETTINGS = {"stop_probability": float, "stop_offset_m": float, "stop_frames": int, "min_scan_s": float}
+TUNABLE = {  # per kind of policy: setting → type; both stop on the bifurcation (BifurcationStopConfig)
     "learned": {
         "kappa": float,
-        "stop_probability": float,
-        "stop_offset_m": float,
-        "stop_frames": int,
+        **STOP_SETTINGS,
         "stop_motion_m": float,
         "stop_patience": int,
-        "min_scan_s": float,
         "inference_steps": int,
         "n_exec": int,
     },
-    "vs": {
-        "servo_gain": float,
-        "stop_probability": float,
-        "stop_offset_m": float,
-        "stop_frames": int,
-        "min_scan_s": float,
-        "speed_m_s": float,
-        "force_n": float,
-        "settle_s": float,
-    },
+    "vs": {"servo_gain": float, **STOP_SETTINGS, "speed_m_s": float, "force_n": float, "settle_s": float},
 }
 
 

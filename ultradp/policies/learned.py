@@ -156,14 +156,15 @@ class LearnedPolicy(Policy):
 
     def _read_bifurcation(self, history: Sequence[Observation]) -> bool:
         """Feed the stop every frame shown since the last query; whether the scan is over."""
-        unread = [history[i] for i in self.bifurcation_stop.unread([o.t for o in history])]
-        if not unread:
-            return self.bifurcation_stop.done
-        logit, offset = self.landmark.read_bifurcation(self._feature_maps(unread))
-        for o, p, d in zip(unread, torch.sigmoid(logit).tolist(), offset.tolist(), strict=True):
-            self.bifurcation_stop.update(o.t, float(o.wrench[2]), p, d)
-        self.last_diagnostics |= {"bifurcation_probability": p, "bifurcation_offset_m": d}
-        return self.bifurcation_stop.done
+
+        def heads(unread: list[Observation]) -> list[tuple[float, float]]:
+            logit, offset = self.landmark.read_bifurcation(self._feature_maps(unread))
+            readings = list(zip(torch.sigmoid(logit).tolist(), offset.tolist(), strict=True))
+            p, d = readings[-1]
+            self.last_diagnostics |= {"bifurcation_probability": p, "bifurcation_offset_m": d}
+            return readings
+
+        return self.bifurcation_stop.read(history, heads)
 
     def _batch(self, window: list[Observation]) -> dict[str, torch.Tensor]:
         n = self.normalizers

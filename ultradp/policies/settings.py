@@ -20,7 +20,7 @@ class BifurcationStopConfig(StrictModel):
     stop_offset_m: Annotated[float, bounded(-0.015, 0.015, "m", "regressed offset that counts (0.015: never)")] = 0.015
     stop_frames: Annotated[int, bounded(1, 50, "frames", "consecutive frames at the bifurcation that end the scan")] = 3
     min_scan_s: Annotated[float, bounded(0.0, 60.0, "s", "no stop before this long in contact")] = 2.0
-    contact_n: Annotated[float, bounded(0.0, 5.0, "N", "F_z that counts as touching the skin")] = CONTACT_N
+    contact_n: Annotated[float, bounded(0.0, 5.0, "N", "F_z that starts the stop's time in contact")] = CONTACT_N
 
 
 class InferenceConfig(BifurcationStopConfig):
@@ -45,7 +45,7 @@ class VSConfig(BifurcationStopConfig):
     z_offset_m: Annotated[float, bounded(0.0, 0.1, "m", "descent from home to the skin")] = 0.03
     z_margin_m: Annotated[float, bounded(0.0, 0.1, "m", "extra descent allowed before giving up")] = 0.02
     force_n: Annotated[float, bounded(0.5, 8.0, "N", "contact force")] = 2.5
-    contact_fraction: Annotated[float, bounded(0.3, 1.0, "", "measured F_z / force_n that counts as contact")] = 0.8
+    contact_fraction: Annotated[float, bounded(0.3, 1.0, "", "F_z / force_n that ends the approach")] = 0.8
     settle_s: Annotated[float, bounded(0.0, 5.0, "s", "wait in contact before ascending")] = 1.0
     speed_m_s: Annotated[float, bounded(0.0005, 0.02, "m/s", "ascent speed")] = 0.003
     servo_gain: Annotated[float, bounded(0.0, 2.0, "", "fraction of Δy* added per chunk")] = 0.5

@@ -18,6 +18,8 @@ same time in contact.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
+
 import numpy as np
 
 
@@ -47,8 +49,9 @@ class BifurcationStop:
     @classmethod
     def from_config(cls, config) -> BifurcationStop:
         """From a :class:`ultradp.policies.settings.BifurcationStopConfig` (a policy's settings)."""
-        c = config
-        return cls(c.stop_probability, c.stop_offset_m, c.stop_frames, c.min_scan_s, c.contact_n)
+        return cls(
+            config.stop_probability, config.stop_offset_m, config.stop_frames, config.min_scan_s, config.contact_n
+        )
 
     def reset(self) -> None:
         self.read_until: float | None = None  # the time of the newest frame read (s)
@@ -59,6 +62,15 @@ class BifurcationStop:
     def unread(self, times: list[float]) -> list[int]:
         """Which of these frame times (oldest first) have not been read yet."""
         return [i for i, t in enumerate(times) if self.read_until is None or t > self.read_until]
+
+    def read(self, history: Sequence, heads: Callable[[list], list[tuple[float, float]]]) -> bool:
+        """Read every observation of ``history`` (oldest first) not read yet, once: ``heads`` gives
+        each of those its (probability, offset m) reading; whether the scan is over."""
+        unread = [history[i] for i in self.unread([o.t for o in history])]
+        if unread:
+            for o, (probability, offset_m) in zip(unread, heads(unread), strict=True):
+                self.update(o.t, float(o.wrench[2]), probability, offset_m)
+        return self.done
 
     def update(self, t: float, fz_n: float, probability: float, offset_m: float) -> bool:
         """Read one frame (time s, measured F_z N, the heads' probability and offset m); whether

@@ -14,7 +14,7 @@ controller, the same start and the same landmark network as every policy:
   of docs/control.md that centres it);
 - **stop** when the landmark network's bifurcation heads see the bifurcation (the bifurcation
   stop of :mod:`ultradp.policies.stopping`, the learned policies' rule, with VS's own tuned
-  ``stop_*`` settings), or, where it never does, at the model's top of the neck:
+  ``stop_*`` and ``min_scan_s`` settings), or, where it never does, at the model's top of the neck:
   ``neck_length_m`` of ascent from the contact point (on a shorter neck, the jaw).
 
 The model's parameters — artery angle, target offsets, neck length, z offset — are calibrated
@@ -87,7 +87,7 @@ class VisualServoPolicy(Policy):
 
     def reset(self, seed: int | None) -> None:
         self.phase = "align"
-        self.last_diagnostics: dict = {}  # the latest detection, for watchers (the console's view)
+        self.last_diagnostics: dict = {}  # the latest detection and, at the end, the stop (the console's view)
         self._home: tuple[np.ndarray, np.ndarray] | None = None
         self._contact: np.ndarray | None = None  # position at contact (world)
         self._since = 0.0
@@ -96,6 +96,8 @@ class VisualServoPolicy(Policy):
 
     def act(self, history: Sequence[Observation]) -> PolicyOutput:
         cfg, obs = self.config, history[-1]
+        if not (np.all(np.isfinite(obs.pose)) and np.all(np.isfinite(obs.wrench))):
+            return self._refuse("non-finite observation")
         position, R = _frame(obs.pose)
         if self._home is None:
             self._home = (position, R)
@@ -131,30 +133,35 @@ class VisualServoPolicy(Policy):
         if landmark is not None and landmark.found:  # image-space servoing: centre the artery over the executed actions
             centring_m = self.spacing_m * (landmark.column - (self.width - 1) / 2)  # Δy* (docs/control.md)
             chunk[: cfg.n_exec, 1] += cfg.servo_gain * centring_m / cfg.n_exec
-        return PolicyOutput(chunk)
+        return PolicyOutput(chunk) if np.all(np.isfinite(chunk)) else self._refuse("non-finite chunk")
 
     def _read_frames(self, history: Sequence[Observation]) -> Landmark | None:
-        """Detect on every frame not read yet (in contact: settle and ascent), each once, feeding
-        the bifurcation stop; the newest frame's detection."""
-        unread = [history[i] for i in self.bifurcation_stop.unread([o.t for o in history])]
-        if unread:
+        """From the first query in contact on (settle and ascent), detect on every frame of the
+        history not read yet, each once (the approach's backlog included, as the learned policies
+        read every frame they are shown), feeding the bifurcation stop; the newest frame's detection."""
+
+        def heads(unread: list[Observation]) -> list[tuple[float, float]]:
             readings = self.detector.detect_batch(np.stack([o.us for o in unread]))
-            for o, reading in zip(unread, readings, strict=True):
-                self.bifurcation_stop.update(
-                    o.t, float(o.wrench[2]), reading.bifurcation_probability, reading.bifurcation_offset_m
-                )
-            self._newest = readings[-1]
+            self._newest = newest = readings[-1]
             self.last_diagnostics = {
-                "landmark_found": self._newest.found,
-                "landmark_column": self._newest.column if self._newest.found else None,
-                "bifurcation_probability": self._newest.bifurcation_probability,
-                "bifurcation_offset_m": self._newest.bifurcation_offset_m,
+                "landmark_found": newest.found,
+                "landmark_column": newest.column if newest.found else None,
+                "bifurcation_probability": newest.bifurcation_probability,
+                "bifurcation_offset_m": newest.bifurcation_offset_m,
             }
+            return [(r.bifurcation_probability, r.bifurcation_offset_m) for r in readings]
+
+        self.bifurcation_stop.read(history, heads)
         return self._newest
 
     def diagnostics(self) -> dict[str, Any] | None:
         """Why the scan ended (bifurcation, neck length, no skin), when it ended on its own."""
         return {"stop": self.last_diagnostics["stop"]} if "stop" in self.last_diagnostics else None
+
+    def _refuse(self, reason: str) -> PolicyOutput:
+        """No chunk (the loop holds: never a command from a fault), ``reason`` in the diagnostics."""
+        self.last_diagnostics = {**self.last_diagnostics, "refused": reason}
+        return PolicyOutput(None)
 
     def _stop(self, reason: str) -> PolicyOutput:
         """The scan is over; ``reason`` (bifurcation, neck length, no skin) goes with the diagnostics."""
@@ -180,7 +187,7 @@ def read_parameters(path: Path = PARAMETERS_PATH) -> dict:
 def episode_model(episode) -> dict[str, float]:
     """The model parameters one demonstration shows, in the probe frame of its first pose:
     where it made contact, in which direction it ascended, and how far the neck's top (the
-    subject's neck length) was from the image plane at contact."""
+    subject's neck length) was from the image plane at contact, along the CCA."""
     pose = episode["obs/pose"]
     home_p, home_R = _frame(pose[0])
     touching = np.nonzero(episode["gt/contact_fraction"] >= CONTACT_CLEAR)[0]
@@ -190,11 +197,14 @@ def episode_model(episode) -> dict[str, float]:
     stop = int(np.searchsorted(t, episode.attrs["summary"]["stop_t_s"] + 1e-9) - 1)
     contact = home_R.T @ (pose[touching[0], :3] - home_p)
     ascent = home_R.T @ (pose[stop, :3] - pose[touching[0], :3])
+    plane_s_m = float(episode["gt/plane_s_m"][touching[0]])
+    if not np.isfinite(plane_s_m):
+        raise ValueError(f"{episode.path}: the image plane's position along the CCA at contact is not finite")
     return {
         "artery_angle_rad": math.atan2(ascent[1], ascent[0]),
         "target_offset_x_m": float(contact[0]),
         "target_offset_y_m": float(contact[1]),
-        "neck_length_m": float(episode.attrs["subject"]["neck_length_m"] - episode["gt/plane_s_m"][touching[0]]),
+        "neck_length_m": float(episode.attrs["subject"]["neck_length_m"] - plane_s_m),
         "z_offset_m": float(contact[2]),
     }
 
