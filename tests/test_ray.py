@@ -57,7 +57,6 @@ def _records(folder: Path) -> list[str]:
     return sorted(json.dumps(r, sort_keys=True) for r in rows)  # NaN-safe: compared as text
 
 
-@pytest.mark.slow  # a real Ray head and 8 trials, ≈ 100 s: make test-slow (pytest -m slow -k ray)
 def test_an_evaluation_on_ray_writes_the_records_the_process_pool_writes(ray_cluster, tmp_path):
     """Four trials (the demonstrator's two references, the scripted scan's two) through the
     cluster, and the same four through two local processes: the same records, byte for byte;
