@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from reliability.live import ROOT, LiveServer, wait_for, wait_terminal
+from reliability.live import ROOT, LiveServer, telemetry, wait_for, wait_terminal
 
-__all__ = ["ROOT", "LiveServer", "module_server", "wait_for", "wait_terminal"]
+__all__ = ["ROOT", "LiveServer", "module_server", "telemetry", "wait_for", "wait_terminal"]
 
 
 def module_server(*args: str):

@@ -56,9 +56,9 @@ def test_tissue_command_tabulates_the_response(capsys):
     assert "3.0 N   10°" in out and "/ 64" in out
 
 
-def _scan_cli(*args, cwd=ROOT):
+def _scan_cli(*args):  # a process of its own: what a terminal (not) attached shows
     return subprocess.run(
-        [sys.executable, "-m", "ultradp.cli", "scan", *args], cwd=cwd, capture_output=True, text=True, timeout=600
+        [sys.executable, "-m", "ultradp.cli", "scan", *args], cwd=ROOT, capture_output=True, text=True, timeout=600
     )
 
 
@@ -82,25 +82,24 @@ def test_scan_command_records_and_prints_a_json_summary_last(tmp_path):
      ({"safety": {"abort_force": 10}}, "safety.abort_force: unknown field"),
      ({"n_exec": "4"}, "n_exec: Input should be a valid integer")],
 )  # fmt: skip
-def test_scan_with_a_bad_configuration_exits_2_and_writes_nothing(tmp_path, document, named):
+def test_scan_with_a_bad_configuration_exits_2_and_writes_nothing(tmp_path, capsys, document, named):
     config = tmp_path / "bad.json"
     config.write_text(json.dumps(document))
-    result = _scan_cli("--out", str(tmp_path / "out"), "--config", str(config))
-    assert result.returncode == 2
-    assert named in result.stderr
+    assert main(["scan", "--out", str(tmp_path / "out"), "--config", str(config)]) == 2
+    assert named in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
 
 
-def test_scan_with_a_bad_subject_exits_2_and_writes_nothing(tmp_path):
+def test_scan_with_a_bad_subject_exits_2_and_writes_nothing(tmp_path, capsys):
     bad = tmp_path / "bad.json"
     document = json.loads((ROOT / "ultradp/sim/subjects/default.json").read_text())
     document["neck_length_m"] = 0.5
     bad.write_text(json.dumps(document))
-    result = _scan_cli("--subject", str(bad), "--out", str(tmp_path / "out"))
-    assert result.returncode == 2 and "neck_length_m = 0.5 is out of range" in result.stderr
+    assert main(["scan", "--subject", str(bad), "--out", str(tmp_path / "out")]) == 2
+    assert "neck_length_m = 0.5 is out of range" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
-    result = _scan_cli("--policy", "nobody", "--out", str(tmp_path / "out"))
-    assert result.returncode == 2 and "unknown policy 'nobody'" in result.stderr
+    assert main(["scan", "--policy", "nobody", "--out", str(tmp_path / "out")]) == 2
+    assert "unknown policy 'nobody'" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
 
 
@@ -118,12 +117,6 @@ def test_us_sweep_writes_a_montage_and_an_h264_video(tmp_path, capsys):
         assert sum(1 for _ in container.decode(stream)) == 12
 
 
-def _eval_cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "ultradp.cli", "eval", *args], capture_output=True, text=True, cwd=ROOT, timeout=120
-    )
-
-
 @pytest.mark.parametrize(
     ("args", "reason"),
     [
@@ -132,19 +125,19 @@ def _eval_cli(*args: str) -> subprocess.CompletedProcess:
         (["--subjects", "everyone"], "unknown subject set 'everyone'"),
     ],
 )
-def test_eval_with_bad_input_exits_2_before_any_rollout(tmp_path, args, reason):
-    result = _eval_cli(*args, "--out", str(tmp_path / "out"))
-    assert result.returncode == 2 and reason in result.stderr
+def test_eval_with_bad_input_exits_2_before_any_rollout(tmp_path, capsys, args, reason):
+    assert main(["eval", *args, "--out", str(tmp_path / "out")]) == 2
+    assert reason in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
 
 
-def test_eval_with_an_invalid_population_names_the_field(tmp_path):
+def test_eval_with_an_invalid_population_names_the_field(tmp_path, capsys):
     document = json.loads((ROOT / "ultradp/sim/populations/validation.json").read_text())
     document["female_fraction"] = 1.7
     bad = tmp_path / "population.json"
     bad.write_text(json.dumps(document))
-    result = _eval_cli("--population", str(bad), "--policy", "scripted", "--out", str(tmp_path / "out"))
-    assert result.returncode == 2 and "female_fraction" in result.stderr
+    assert main(["eval", "--population", str(bad), "--policy", "scripted", "--out", str(tmp_path / "out")]) == 2
+    assert "female_fraction" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
 
 

@@ -1,8 +1,6 @@
-import subprocess
-import sys
-
 import pytest
 
+from ultradp.cli import main
 from ultradp.eval.approach import ApproachTrial, approach_fit, approach_trials
 from ultradp.policies.registry import make_policy
 from ultradp.sim.subject import load_subject
@@ -34,12 +32,7 @@ def test_the_expert_aligns_in_the_air_and_the_scripted_sweep_does_not():
     ("args", "reason"),
     [(["--policy", "nobody"], "unknown policy 'nobody'"), (["--policy", "expert", "--seeds", "2"], "--seeds 2")],
 )
-def test_approach_with_bad_input_exits_2_before_any_scan(tmp_path, args, reason):
+def test_approach_with_bad_input_exits_2_before_any_scan(tmp_path, capsys, args, reason):
     out = tmp_path / "approach.json"
-    result = subprocess.run(
-        [sys.executable, "-m", "ultradp.cli", "approach", *args, "--out", str(out)],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert result.returncode == 2 and reason in result.stderr and not out.exists()
+    assert main(["approach", *args, "--out", str(out)]) == 2
+    assert reason in capsys.readouterr().err and not out.exists()

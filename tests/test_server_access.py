@@ -215,27 +215,27 @@ def test_every_body_is_typed_and_a_wrong_method_names_all_the_right_ones(server)
 
 def test_a_browser_session_ends_on_the_server_when_idle_and_at_its_lifetime(tmp_path):
     """Issue 29, item 6: the cookie is a browser-session cookie; the server ends a session after
-    its idle time without a request (here 6 s) and at its absolute lifetime (here 18 s),
+    its idle time without a request (here 3 s) and at its absolute lifetime (here 9 s),
     whatever the page does; a request in time keeps an idle session alive."""
-    env = {"ULTRADP_SESSION_IDLE_MINUTES": "0.1", "ULTRADP_SESSION_HOURS": "0.005"}
+    env = {"ULTRADP_SESSION_IDLE_MINUTES": "0.05", "ULTRADP_SESSION_HOURS": "0.0025"}
     live = LiveServer(tmp_path / "console", "--unpaced", env=env).start()
     try:
         own, sign_in = live.url, {"json": {"token": live.tokens["operator"]}, "headers": {"Origin": live.url}}
         with httpx.Client(base_url=own) as browser:
             signed_at = time.monotonic()
             signed_in = browser.post("/api/v1/session", **sign_in)
-            assert signed_in.status_code == 200 and signed_in.json()["idle_minutes"] == 0.1
+            assert signed_in.status_code == 200 and signed_in.json()["idle_minutes"] == 0.05
             set_cookie = signed_in.headers["set-cookie"].lower()
             assert "max-age" not in set_cookie and "expires" not in set_cookie  # gone when the browser closes
-            while time.monotonic() - signed_at < 13.0:  # used every 1.5 s: alive well past the 6 s idle time
-                time.sleep(1.5)
+            while time.monotonic() - signed_at < 6.5:  # used every second: alive well past the 3 s idle time
+                time.sleep(1.0)
                 assert browser.get("/api/v1/session").status_code == 200
-            time.sleep(max(0.0, signed_at + 19.0 - time.monotonic()))
+            time.sleep(max(0.0, signed_at + 10.0 - time.monotonic()))
             ended = browser.get("/api/v1/session")
             assert ended.status_code == 401 and "lifetime" in ended.text, ended.text
             assert browser.post("/api/v1/session", **sign_in).status_code == 200
             cookie = browser.cookies[COOKIE]
-            time.sleep(7.0)  # idle past 6 s
+            time.sleep(4.0)  # idle past 3 s
             idle = browser.get("/api/v1/session")
             assert idle.status_code == 401 and "idle" in idle.text, idle.text
         with sqlalchemy.create_engine(f"sqlite:///{live.data / 'console.db'}").connect() as db:

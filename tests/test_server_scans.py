@@ -18,7 +18,7 @@ import httpx
 import numpy as np
 import pytest
 import sqlalchemy
-from live_server import ROOT, LiveServer, module_server, wait_for, wait_terminal
+from live_server import ROOT, LiveServer, module_server, telemetry, wait_for, wait_terminal
 
 from server.schemas import ScanCreate
 from ultradp.control.safety import SafetyLimits
@@ -402,27 +402,38 @@ def test_fault_injection_is_refused_unless_enabled(tmp_path):
 
 def test_live_pacing_follows_the_wall_clock(tmp_path):
     """The one paced test: 3 s of scan take about 3 s of wall time, the policy (in a process of
-    its own) is asked ``WallClockPacer.ask_ahead_steps`` steps ahead, and an abort reaches the
-    loop within a control step of simulated time."""
+    its own) is asked ``WallClockPacer.ask_ahead_steps`` steps ahead; the same scan with three
+    viewers that subscribe and never read takes not much longer (the machine's load is what it
+    is: the comparison, not a wall-clock figure, is the test); an abort reaches the loop within a
+    control step of simulated time."""
     server = LiveServer(tmp_path / "console").start()
+    body = {"subject": "default", "policy": "scripted", "options": {"max_duration_s": 3.0}}
     try:
         with server.client("clinician") as client:
-            scan = start(client, {"subject": "default", "policy": "scripted", "options": {"max_duration_s": 3.0}})
-            ended = wait_terminal(client, scan.json()["id"])
-            started, stopped = (datetime.fromisoformat(ended[k]) for k in ("started_at", "ended_at"))
-            assert (stopped - started).total_seconds() >= 0.95 * ended["metrics"]["sim_time_s"]
-            assert ended["metrics"]["sim_time_s"] >= 3.0
-            assert ended["metrics"]["wall_time_s"] >= 0.95 * ended["metrics"]["sim_time_s"]
+            alone = wait_terminal(client, start(client, body).json()["id"])
+            started, stopped = (datetime.fromisoformat(alone[k]) for k in ("started_at", "ended_at"))
+            alone_wall_s = (stopped - started).total_seconds()
+            assert alone_wall_s >= 0.95 * alone["metrics"]["sim_time_s"]
+            assert alone["metrics"]["sim_time_s"] >= 3.0
+            assert alone["metrics"]["wall_time_s"] >= 0.95 * alone["metrics"]["sim_time_s"]
             # how late steps ran (and how many a loop that fell behind skipped) depends on the machine's
             # load: benchmarks/console.py measures it; here only that the scan reports them
-            assert {"lag_p99_ms", "max_lag_ms", "skipped_steps"} <= ended["metrics"].keys()
-            episode = Episode(tmp_path / "console" / "recordings" / f"{ended['id']}.zarr")
+            assert {"lag_p99_ms", "max_lag_ms", "skipped_steps"} <= alone["metrics"].keys()
+            episode = Episode(tmp_path / "console" / "recordings" / f"{alone['id']}.zarr")
             asked_ahead = np.round(episode["chunks/t"] / 0.1) - episode["chunks/obs_index"]
             assert episode.attrs["paced"] is True and asked_ahead[0] == 0  # the first chunk: before the clock
             # asked up to the lead ahead, never after it was needed; how far ahead each request could be
             # made depends on how long the policy's previous answer took (wall time, the machine's load)
             lead = WallClockPacer().ask_ahead_steps
             assert asked_ahead.min() >= 0 and asked_ahead.max() <= lead and (asked_ahead[1:] >= 1).any()
+            viewers = [telemetry(server.url, server.tokens["clinician"]) for _ in range(3)]
+            watched = wait_terminal(client, start(client, body).json()["id"])
+            started, stopped = (datetime.fromisoformat(watched[k]) for k in ("started_at", "ended_at"))
+            watched_wall_s = (stopped - started).total_seconds()
+            assert watched["metrics"]["sim_time_s"] >= 3.0
+            assert watched_wall_s < 1.5 * alone_wall_s + 2.0, (watched_wall_s, alone_wall_s)  # held up: behind
+            for viewer in viewers:
+                viewer.close()
             scan = start(client, EXPERT).json()
             wait_for(client, scan["id"], lambda s: s["metrics"].get("sim_time_s", 0) > 1.0, what="ran 1 s")
             client.post(f"/scans/{scan['id']}/abort")

@@ -1,12 +1,11 @@
 """The telemetry stream (docs/api.md): authorised like the rest, events never lost and replayed on
-reconnect in order, frames that decode, and a viewer that stops reading does not slow the scan."""
+reconnect in order, frames that decode (a viewer that stops reading: the paced test in test_server_scans.py)."""
 
 from __future__ import annotations
 
 import base64
 import json
 import time
-from datetime import datetime
 
 import cv2
 import httpx
@@ -108,28 +107,3 @@ def test_frames_carry_decodable_images_and_forces(server):
         assert isinstance(frame["fz_n"], float) and len(frame["torque_nm"]) == 3
     times = [f["t"] for f in frames]
     assert times == sorted(times)
-
-
-def test_a_viewer_that_stops_reading_does_not_slow_the_loop(tmp_path):
-    """Paced: a scan with three viewers that subscribe and never read takes not much longer than
-    the same scan with nobody watching, run just before on the same console (the machine's load
-    is what it is: the comparison, not a wall-clock figure, is the test)."""
-    server = LiveServer(tmp_path / "console").start()
-    body = {"subject": "default", "policy": "expert", "options": {"max_duration_s": 5.0}}
-
-    def wall_and_sim(client) -> tuple[float, float]:
-        ended = wait_terminal(client, client.post("/scans", json=body).json()["id"])
-        started, stopped = (datetime.fromisoformat(ended[k]) for k in ("started_at", "ended_at"))
-        return (stopped - started).total_seconds(), ended["metrics"]["sim_time_s"]
-
-    try:
-        with server.client("clinician") as client:
-            alone, alone_sim = wall_and_sim(client)
-            viewers = [stream(server) for _ in range(3)]
-            watched, watched_sim = wall_and_sim(client)
-        assert alone_sim >= 5.0 and watched_sim >= 5.0
-        assert watched < 1.5 * alone + 2.0, (watched, alone)  # a loop held up by them falls behind
-        for viewer in viewers:
-            viewer.close()
-    finally:
-        server.kill()

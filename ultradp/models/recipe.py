@@ -22,7 +22,7 @@ class TrainConfig(StrictModel):
     name: Annotated[str, Field(pattern=r"^[a-z0-9][a-z0-9-]*$")]
     net: PolicyNetConfig = PolicyNetConfig()
     dataset: str = "data/paper/replay.zarr"
-    landmark_weights: str | None = None  # None: the shipped landmark network
+    landmark_weights: str | None = None  # None: the shipped landmark network; relative: to the project root
     epochs: Annotated[int, bounded(1, 10000, "epochs", "passes over the training rows")] = 20
     max_minutes: Annotated[float, bounded(0.1, 10000.0, "min", "stop and export after this wall time")] = 170.0
     batch_size: Annotated[int, bounded(1, 4096, "samples", "batch size per process")] = 64

@@ -35,9 +35,13 @@ class CheckpointError(ValueError):
     """A policy checkpoint that is missing, corrupt, or made for something else."""
 
 
+PROJECT_ROOT = Path(__file__).resolve().parents[2]  # the folder that holds ultradp/
+
+
 def landmark_path(config: TrainConfig) -> Path:
-    """The landmark network a recipe reads (its own file, else the shipped one)."""
-    return Path(config.landmark_weights) if config.landmark_weights else SHIPPED_WEIGHTS
+    """The landmark network a recipe reads: its own file (a relative path is the project root's,
+    so a shipped policy finds its network from any working directory), else the shipped one."""
+    return PROJECT_ROOT / config.landmark_weights if config.landmark_weights else SHIPPED_WEIGHTS
 
 
 def build_net(config: TrainConfig, landmark: LandmarkNet | None = None) -> PolicyNet:
