@@ -36,6 +36,7 @@ CHECKPOINTS_DIR = Path(__file__).resolve().parents[1] / "models" / "weights"
 LEARNED: dict[str, tuple[str, dict]] = {
     "ultradp": ("ultradp", {}),
     "ultradp-no-guidance": ("ultradp", {"guidance": False}),
+    "ultradp-wide": ("ultradp-wide", {}),  # the wide recipe: demonstrations over the whole accepted range
     "ultradp-no-wrench": ("ultradp-no-wrench", {}),
     "ultradp-no-pose": ("ultradp-no-pose", {}),
     "ultradp-no-wrench-pose": ("ultradp-no-wrench-pose", {}),
