@@ -187,9 +187,9 @@ def test_act_reads_every_frame_shown_once_and_stops_on_the_detector(tiny, tmp_pa
     assert out.actions is not None and not out.done and policy.bifurcation_stop.read_until == pytest.approx(1.5)
     assert policy.bifurcation_stop.run == 16  # all 16 frames read
     out = policy.act(history[4:20])  # 4 new frames: the run grows by 4, contact for 1.9 s
-    assert not out.done and policy.bifurcation_stop.run == 20
+    assert not out.done and policy.bifurcation_stop.run == 20 and policy.diagnostics() is None
     out = policy.act(history[8:24])
-    assert out.done and out.actions is None and policy.last_diagnostics["stop"] == "bifurcation"
+    assert out.done and out.actions is None and policy.diagnostics() == {"stop": "bifurcation"}  # in its record
     advance = LearnedPolicy(
         checkpoint, {"stop_rule": "advance", "stop_probability": 0.0, "min_scan_s": 0.0}, threads=None
     )

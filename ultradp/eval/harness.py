@@ -173,7 +173,7 @@ def run_trial(job: dict) -> dict:
         **provenance(policy),
         "subject_sha256": subject_hash(subject),
         **({"corrections": len(diagnostics["corrections"])} if "corrections" in diagnostics else {}),  # docs/expert.md
-        **({"stop": diagnostics["stop"]} if "stop" in diagnostics else {}),  # VS's: why it ended (docs/evaluation.md)
+        **({"stop": diagnostics["stop"]} if "stop" in diagnostics else {}),  # why it ended itself (docs/evaluation.md)
     }
 
 

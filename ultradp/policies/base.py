@@ -66,8 +66,10 @@ class Policy(ABC):
         return None
 
     def diagnostics(self) -> dict[str, Any] | None:
-        """What it reports of a finished scan, kept with the recording; None: nothing."""
-        return None
+        """What it reports of a finished scan, kept with the recording and its evaluation record:
+        by default why it ended (``last_diagnostics["stop"]``: bifurcation, advance, neck length,
+        no skin) when it ended on its own; None: nothing."""
+        return {"stop": self.last_diagnostics["stop"]} if "stop" in self.last_diagnostics else None
 
     def settings(self) -> dict[str, Any] | None:
         """The settings it acts with (plain JSON: a learned policy's inference settings, VS's

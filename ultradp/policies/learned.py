@@ -211,6 +211,8 @@ class LearnedPolicy(Policy):
         advance_stop = self.inference.stop_rule == "advance" and self.advance_stop.update(
             latest.t, float(latest.wrench[2]), actions
         )
+        if advance_stop:
+            self.last_diagnostics["stop"] = "advance"
         return PolicyOutput(actions, done=advance_stop)
 
     def denoise(self, cond: torch.Tensor, lateral_per_action_m: float = 0.0) -> torch.Tensor:

@@ -154,10 +154,6 @@ class VisualServoPolicy(Policy):
         self.bifurcation_stop.read(history, heads)
         return self._newest
 
-    def diagnostics(self) -> dict[str, Any] | None:
-        """Why the scan ended (bifurcation, neck length, no skin), when it ended on its own."""
-        return {"stop": self.last_diagnostics["stop"]} if "stop" in self.last_diagnostics else None
-
     def _refuse(self, reason: str) -> PolicyOutput:
         """No chunk (the loop holds: never a command from a fault), ``reason`` in the diagnostics."""
         self.last_diagnostics = {**self.last_diagnostics, "refused": reason}
