@@ -479,6 +479,7 @@ def test_a_checkpoint_path_is_a_policy_spec_and_its_trials_tabulate_along_traini
     target = ship_checkpoint(tmp_path / "run" / "policy.pt", tmp_path / "weights", evaluation=evaluation)
     card = target.with_suffix(".md").read_text()
     assert "## Validation along training (closed loop)" in card and "| 2 ← shipped |" in card and "67% (" in card
+    assert f"(`{tiny[2]}`, also the detector its guidance and stop read" in card  # the recipe's own network
     snapshot_target = ship_checkpoint(snapshot, tmp_path / "weights", evaluation=evaluation)  # a snapshot ships
     document = torch.load(snapshot_target, weights_only=True)
     assert [h["epoch"] for h in document["metadata"]["history"]] == [1]
