@@ -3,7 +3,7 @@
 Each run starts a fresh console (:class:`reliability.live.LiveServer`: ``ultradp serve`` paced to
 the wall clock, fault injection on) on a data folder of its own — on PostgreSQL for
 ``database-down``, with its recordings on a small tmpfs for ``disk-full`` — and one scan of the
-default policy (UltraDP) on ``unseen-f1`` with the trial's seed. The fault is applied at sim time
+paper recipe's UltraDP (``ultradp``) on ``unseen-f1`` with the trial's seed. The fault is applied at sim time
 8 s (read from ``GET /scans/{id}``) from outside, as a client, an operator or the machine would:
 heartbeats stop, a viewer's socket closes, an abort arrives, the server is killed or terminated,
 the database stops, the disk fills, the robot process dies; the paced policy faults go through

@@ -1,6 +1,6 @@
 """The campaign's load and soak rows (docs/reliability-plan.md, ``load-viewers`` and ``soak``).
 
-**Load**: a live console, paced, runs scans of the default policy on ``unseen-f1`` while a
+**Load**: a live console, paced, runs scans of UltraDP (``ultradp``) on ``unseen-f1`` while a
 process of its own holds ``viewers`` protocol-level telemetry streams (each reads and parses
 every message) and ``pollers`` clients that poll ``GET /scans/{id}`` of the running scan at
 5 Hz. Held when the scans' per-step lag behind the wall clock (the loop's own pacer) has p99 ≤

@@ -33,7 +33,7 @@ def add_serve(commands, usage_error: type[Exception]) -> None:
     serve.add_argument(
         "--default-policy",
         default=None,
-        help="the policy of a scan that names none, loaded before /readyz says ready (default ultradp)",
+        help="the policy of a scan that names none, loaded before /readyz says ready (default ultradp-wide)",
     )
     serve.set_defaults(run=lambda args: _serve(args, usage_error))
 

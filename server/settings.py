@@ -1,7 +1,7 @@
 """The server's settings: flags of ``ultradp serve``, else environment variables, else defaults.
 
 Defaults are the embedded ones: data under ``var/console`` (SQLite database, recordings, the
-tokens file), bound to 127.0.0.1:8000, the bundled UltraDP policy, real-time pacing.
+tokens file), bound to 127.0.0.1:8000, the bundled product policy (``ultradp-wide``), real-time pacing.
 """
 
 from __future__ import annotations
@@ -11,13 +11,15 @@ from pathlib import Path
 
 from pydantic import BaseModel, Field
 
+from ultradp.policies.registry import PRODUCT_POLICY
+
 
 class ServerSettings(BaseModel):
     data_dir: Path = Field(Path("var/console"), description="database (SQLite default), recordings, tokens file")
     database_url: str = Field("", description="SQLAlchemy URL; empty: SQLite in data_dir (DATABASE_URL)")
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)
-    default_policy: str = "ultradp"
+    default_policy: str = PRODUCT_POLICY
     queue_size: int = Field(4, ge=1, le=64, description="scans that may wait behind the running one")
     unpaced: bool = Field(False, description="run scans as fast as possible instead of in real time (tests)")
     fault_injection: bool = Field(False, description="accept options.faults (tests, the reliability campaign)")

@@ -466,15 +466,18 @@ def test_a_console_scan_is_the_command_lines_episode(server, clinician, tmp_path
             np.testing.assert_array_equal(console[name], expected[name], err_msg=name)
 
 
-def test_the_default_policy_is_the_bundled_ultradp(server, clinician):
+def test_the_default_policy_is_the_bundled_wide_recipe(server, clinician):
+    """A scan that names no policy runs the product's, the wide recipe (decision 72); the paper's
+    recipe is still offered."""
     response = start(clinician, {"subject": "default"})
     scan = response.json()
-    assert scan["policy"] == "ultradp" and scan["checkpoint_hash"]
+    assert scan["policy"] == "ultradp-wide" and scan["checkpoint_hash"] == file_sha256(checkpoint_path("ultradp-wide"))
     assert clinician.post(f"/scans/{scan['id']}/abort").status_code == 202
     assert wait_terminal(clinician, scan["id"])["state"] == "aborted"
     policies = clinician.get("/policies").json()
-    assert policies["default"] == "ultradp"
-    assert {"name": "ultradp", "kind": "learned", "available": True} in policies["items"]
+    assert policies["default"] == "ultradp-wide"
+    for name in ("ultradp-wide", "ultradp"):
+        assert {"name": name, "kind": "learned", "available": True} in policies["items"]
 
 
 def wait_until(ask, done, timeout_s: float = 120.0):

@@ -76,7 +76,7 @@ def test_sign_in_refuses_a_wrong_token_then_opens_the_scan_screen(chromium, serv
     sign_in(page, server, "clinician")
     expect(page.get_by_role("heading", name="Scan", exact=True)).to_be_visible()
     expect(page.get_by_role("button", name="Abort scan")).to_be_visible()
-    expect(page.locator("#policy")).to_have_value("ultradp")  # the default policy
+    expect(page.locator("#policy")).to_have_value("ultradp-wide")  # the default policy
     page.close()
 
 

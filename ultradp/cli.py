@@ -165,7 +165,7 @@ def _tissue(args: argparse.Namespace) -> int:
 
 
 def _scan(args: argparse.Namespace) -> int:
-    from ultradp.policies.registry import make_policy
+    from ultradp.policies.registry import PRODUCT_POLICY, make_policy
     from ultradp.scan import ScanHooks, run_scan, scan_config
     from ultradp.sim.env import ConfigError, EnvConfig
 
@@ -177,7 +177,7 @@ def _scan(args: argparse.Namespace) -> int:
     except OSError as error:
         raise UsageError(f"cannot read configuration {args.config}: {error.strerror}") from None
     try:
-        policy = make_policy(args.policy)
+        policy = make_policy(args.policy or PRODUCT_POLICY)
     except (KeyError, ValueError) as error:  # an unknown name, a missing or unfit checkpoint
         raise UsageError(str(error).strip("'\"")) from None
     if not (args.config and "mode" in json.loads(Path(args.config).read_text())):
@@ -804,7 +804,9 @@ def main(argv: list[str] | None = None) -> int:
     tissue.set_defaults(run=_tissue)
     scan = commands.add_parser("scan", help="run one scan in lockstep and record the episode")
     scan.add_argument("--subject", default="default", help="subject name or path to a subject document")
-    scan.add_argument("--policy", default="ultradp", help="registered policy name (or spec, ultradp:kappa=0.5)")
+    scan.add_argument(
+        "--policy", help="registered policy name (or spec, ultradp:kappa=0.5); default the product's, ultradp-wide"
+    )
     scan.add_argument("--out", required=True, help="folder to write the episode into")
     scan.add_argument("--seed", type=int, default=0, help="trial seed (placement, sensor noise, policy)")
     scan.add_argument("--config", help="JSON configuration (EnvConfig: controller, safety, scene, ...)")

@@ -49,6 +49,10 @@ SCRIPTED: dict[str, Callable[[], Policy]] = {
 }
 CONFIGURED = ("vs",)  # made from a parameters document, settings allowed
 POLICIES = sorted([*SCRIPTED, *CONFIGURED, *LEARNED])
+# The product's policy: what a console scan or `ultradp scan` runs when none is named. The paper's
+# recipe (`ultradp`) stays the reproduction; the wide recipe generalises better on the
+# `validation-wide` population (docs/decisions.md, decision 72).
+PRODUCT_POLICY = "ultradp-wide"
 
 
 def parse_spec(spec: str) -> tuple[str, dict]:

@@ -87,10 +87,11 @@ export class ScanScreen {
   }
 
   async loadPolicies() {
-    const { items } = await api("GET", "/policies");
+    const { default: preferred, items } = await api("GET", "/policies");
     const usable = items.filter((p) => p.kind !== "learned" || p.available);
     $("policy").replaceChildren(...usable.map((p) => new Option(p.name, p.name)));
-    $("policy").value = usable.some((p) => p.name === "ultradp") ? "ultradp" : usable[0]?.name;
+    // the server's default policy (the product's), else the first one usable
+    $("policy").value = usable.some((p) => p.name === preferred) ? preferred : usable[0]?.name;
   }
 
   async start(event) {
