@@ -31,8 +31,8 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
-# The console on embedded defaults: SQLite and recordings in var/console, the bundled UltraDP
-# policy, 127.0.0.1:8000. It prints where the API and the first start's tokens are.
+# The console on embedded defaults: SQLite and recordings in var/console, the bundled product
+# policy (ultradp-wide), 127.0.0.1:8000. It prints where the API and the first start's tokens are.
 run: deb venv
 	$(PY) -m ultradp.cli serve
 

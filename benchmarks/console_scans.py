@@ -32,7 +32,8 @@ RESULTS = Path(__file__).parent / "results" / "console_scans.json"
 def run(count: int, policy: str, timeout_s: float = 300.0) -> dict:
     rows = []
     with tempfile.TemporaryDirectory() as folder:
-        server = LiveServer(Path(folder) / "console").start(timeout_s=180.0)
+        # the console warms the policy its scans name
+        server = LiveServer(Path(folder) / "console", "--default-policy", policy).start(timeout_s=180.0)
         try:
             with server.client("clinician") as client:
                 for k, subject in enumerate(subject_set("unseen")[:count]):

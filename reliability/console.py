@@ -313,7 +313,8 @@ def run_console(scenario: Scenario, seed: int, out: Path) -> Run:
             database_url, extra = database.new_database(), (database,)
         if scenario.id == "disk-full":
             stack.enter_context(_small_file_system(folder / "recordings", size_mb=300))
-        server = LiveServer(folder, "--fault-injection", database_url=database_url)
+        # the console warms the policy its scans name
+        server = LiveServer(folder, "--fault-injection", "--default-policy", "ultradp", database_url=database_url)
         stack.callback(lambda: server.process and server.process.poll() is None and server.kill())
         server.start(timeout_s=180.0)
         trial = Trial(server, seed)

@@ -100,7 +100,8 @@ def load_viewers(out: Path, scans: int = 3, viewers: int = 10, pollers: int = 2,
     """The ``load-viewers`` row: see the module docstring."""
     folder = out / "load"
     folder.mkdir(parents=True, exist_ok=True)
-    server = LiveServer(folder / "console").start(timeout_s=180.0)
+    # the console warms the policy its scans name
+    server = LiveServer(folder / "console", "--default-policy", "ultradp").start(timeout_s=180.0)
     context = mp.get_context("spawn")
     stop = context.Event()
     load = context.Process(
@@ -182,7 +183,8 @@ def soak(out: Path, scans: int = 20, max_duration_s: float = 20.0, baseline: int
     """The ``soak`` row: see the module docstring."""
     folder = out / "soak"
     folder.mkdir(parents=True, exist_ok=True)
-    server = LiveServer(folder / "console").start(timeout_s=180.0)
+    # the console warms the policy its scans name
+    server = LiveServer(folder / "console", "--default-policy", "ultradp").start(timeout_s=180.0)
     samples: list[dict] = []
 
     def measure(k: int) -> None:

@@ -195,6 +195,11 @@ def test_act_reads_every_frame_shown_once_and_stops_on_the_detector(tiny, tmp_pa
     )
     advance.reset(0)
     assert advance.act(history[:16]).actions is not None and advance.bifurcation_stop.read_until is None
+    still = LearnedPolicy(  # every chunk counts as still: the earlier rule ends it at the first query
+        checkpoint, {"stop_rule": "advance", "stop_motion_m": 0.05, "stop_patience": 1, "min_scan_s": 0.0}, threads=None
+    )
+    still.reset(0)
+    assert still.act(history[:16]).done and still.diagnostics() == {"stop": "advance"}
 
 
 @pytest.mark.parametrize("prediction", ["epsilon", "sample"])

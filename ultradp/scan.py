@@ -218,8 +218,10 @@ def run_scan(
         "stop_t_s": env.stop_time,
         "episode": str(episode_path),
     }
-    diagnostics = policy.diagnostics()
-    if diagnostics is not None:
+    diagnostics = policy.diagnostics() or {}
+    if env.end_reason != "policy_stop":  # a paced answer "stop" that came after the scan ended otherwise
+        diagnostics.pop("stop", None)
+    if diagnostics:
         writer.set_metadata(policy_diagnostics=diagnostics)
     writer.close(env.end_reason, summary)
     env.scene.close()

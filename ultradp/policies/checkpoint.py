@@ -317,7 +317,7 @@ def write_policy_card(checkpoint: Path) -> Path:
     history = m.get("history", [])
     inputs = [name for name in ("us", "rgbd", "pose", "wrench") if net[f"use_{name}"]]
     landmark = c.get("landmark_weights") or SHIPPED_WEIGHTS.relative_to(PROJECT_ROOT).as_posix()
-    readers = "its guidance and stop" if net["kind"] == "diffusion" else "its stop"
+    readers = "its guidance and stop read" if net["kind"] == "diffusion" else "its stop reads"
     lines = [
         f"# {c['name']} — model card",
         "",
@@ -328,7 +328,7 @@ def write_policy_card(checkpoint: Path) -> Path:
         f"- `ultradp train --config {c['name']}` (configs/{c['name']}.json); the full recipe is stored in "
         "the checkpoint.",
         f"- n_obs {net['n_obs']}, horizon {net['horizon']}, n_exec {net['n_exec']}; ultrasound trunk: the landmark "
-        f"network's (`{landmark}`, also the detector {readers} read; frozen: {net['freeze_us']}); "
+        f"network's (`{landmark}`, also the detector {readers}; frozen: {net['freeze_us']}); "
         f"wrist RGB-D at {net['rgbd_px']} px, trunk width {net['rgbd_width']}; "
         + (
             f"U-Net down_dims {net['down_dims']}, kernel {net['kernel']}, predicting the "
