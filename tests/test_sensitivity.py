@@ -10,6 +10,7 @@ import pytest
 
 from ultradp.eval.harness import subject_hash
 from ultradp.eval.sensitivity import BANDS_PER_FIELD, FIELDS, sensitivity, write
+from ultradp.policies.registry import PRODUCT_POLICY
 from ultradp.sim.population import load_population, subject_set
 from ultradp.sim.subject import Subject, accepted_range, band_edges, band_of
 
@@ -75,25 +76,28 @@ def test_the_bands_add_up_to_the_overall_figures_and_the_goal_is_judged_per_band
     subjects = load_population("stratified").subjects()[:80]
     deep = {s.id for s in subjects if s.cca_depth_m >= 0.025}
     assert 10 <= len(deep) < 40
+    product = PRODUCT_POLICY  # judged by default
     trials = [_trial("expert", s, True) for s in subjects]
-    trials += [_trial("ultradp", s, s.id not in deep) for s in subjects]
-    trials.append(_trial("ultradp", subjects[0], True))  # a rerun of a trial counts once
+    trials += [_trial(product, s, s.id not in deep) for s in subjects]
+    trials.append(_trial(product, subjects[0], True))  # a rerun of a trial counts once
     result = sensitivity(trials, {s.id: s for s in subjects})
-    assert result["overall"]["ultradp"]["n_trials"] == 80
+    assert result["overall"][product]["n_trials"] == 80 and result["judged"] == product
     for field, data in result["fields"].items():
-        for name in ("ultradp", "expert"):
+        for name in (product, "expert"):
             bands = [b["policies"][name] for b in data["bands"] if name in b["policies"]]
             assert sum(b["n_trials"] for b in bands) == 80, field
             wins = sum(round(b["success_rate"] * b["n_trials"]) for b in bands)
             assert wins == round(result["overall"][name]["success_rate"] * 80), field
     deepest = result["fields"]["cca_depth_m"]["bands"][3]
-    assert deepest["policies"]["ultradp"]["success_rate"] == 0.0
-    assert deepest["policies"]["ultradp"]["landmark_found"] == pytest.approx(0.2)
+    assert deepest["policies"][product]["success_rate"] == 0.0
+    assert deepest["policies"][product]["landmark_found"] == pytest.approx(0.2)
     assert deepest["goal"]["held"] is False and deepest["goal"]["lead_over_expert_points"] == -100
     assert result["fields"]["cca_depth_m"]["bands"][0]["goal"]["held"] is True
     assert not result["goal"]["held"] and any(
         b.startswith("cca_depth_m 0.025") for b in result["goal"]["bands_failing"]
     )
+    the_expert = sensitivity(trials, {s.id: s for s in subjects}, judged="expert")  # as good everywhere
+    assert the_expert["goal"]["held"] and the_expert["goal"]["bands_judged"] == result["goal"]["bands_judged"]
 
     run = tmp_path / "run"
     run.mkdir()
@@ -101,7 +105,10 @@ def test_the_bands_add_up_to_the_overall_figures_and_the_goal_is_judged_per_band
     written = write(run, subjects)
     assert written["goal"] == result["goal"]
     assert (run / "sensitivity.png").stat().st_size > 10_000
-    assert "**missed**" in (run / "sensitivity.md").read_text()
+    assert (
+        "**missed**" in (run / "sensitivity.md").read_text()
+        and f"goal ({product})" in (run / "sensitivity.md").read_text()
+    )
     with pytest.raises(KeyError, match="no subject document"):
         sensitivity(trials, {s.id: s for s in subjects[1:]})
     redrawn = subjects[2].model_copy(update={"bmi": subjects[2].bmi + 1.0})  # the population drew it again
@@ -119,6 +126,8 @@ def test_the_command_writes_the_maps_and_names_what_is_missing(tmp_path, capsys)
     assert main(["sensitivity", str(run), "--count", "12", "--out", str(tmp_path / "maps")]) == 0
     printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert printed["policies"] == ["ultradp"] and (tmp_path / "maps" / "sensitivity.md").is_file()
+    assert main(["sensitivity", str(run), "--count", "12", "--out", str(tmp_path / "maps"), "--judged", "ultradp"]) == 0
+    assert "| goal (ultradp) |" in (tmp_path / "maps" / "sensitivity.md").read_text()
     assert main(["sensitivity", str(run), "--count", "5", "--out", str(tmp_path / "five")]) == 0
     assert "left out 7 trials of subjects beyond the first 5" in capsys.readouterr().err  # subjects 6-12
     five = json.loads((tmp_path / "five" / "sensitivity.json").read_text())

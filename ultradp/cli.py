@@ -393,12 +393,14 @@ def _eval_subjects(args: argparse.Namespace) -> list:
 
 def _sensitivity(args: argparse.Namespace) -> int:
     from ultradp.eval.sensitivity import write
+    from ultradp.policies.registry import PRODUCT_POLICY
 
     everyone = _eval_subjects(argparse.Namespace(**{**vars(args), "count": None}))
     count = len(everyone) if args.count is None else args.count
     later = frozenset(s.id for s in everyone[count:])  # their trials are left out, not refused
     try:
-        result = write(Path(args.folder), everyone[:count], Path(args.out) if args.out else None, later)
+        out = Path(args.out) if args.out else None
+        result = write(Path(args.folder), everyone[:count], out, later, args.judged or PRODUCT_POLICY)
     except (KeyError, FileNotFoundError) as error:
         raise UsageError(str(error).strip("'\"")) from None
     if result["left_out_trials"]:
@@ -730,6 +732,7 @@ def main(argv: list[str] | None = None) -> int:
     se.add_argument("folder", metavar="RUN", help="an `ultradp eval` output folder (its trials.jsonl)")
     _subject_arguments(se, "stratified")  # as the run was given
     se.add_argument("--out", help="folder for sensitivity.{json,md,png} (default: the run's)")
+    se.add_argument("--judged", help="the policy the goal is judged for (default the product's, ultradp-wide)")
     se.set_defaults(run=_sensitivity)
     ol = commands.add_parser("open-loop", help="recorded demonstrations fed to a policy (paper Table I)")
     ol.add_argument("--policy", default="ultradp", help="registered policy (or spec)")

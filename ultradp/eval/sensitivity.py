@@ -6,12 +6,13 @@ in the band of its subject's value; per band and policy: the summary of
 :func:`ultradp.eval.harness.summarise` (success with its 95 % Wilson interval, failure types,
 the landmark network's detection rate ``landmark_found``) over the band's trials. Every trial
 lies in exactly one band of each field, so the bands' trials and successes add up to the
-overall figures. The goal checked (docs/evaluation.md, "Sensitivity"): no band where UltraDP's
-success falls more than :data:`DROP_POINTS` below its overall rate, and none where it trails
-the demonstrator by more than :data:`BEHIND_EXPERT_POINTS`; a band with fewer than
-:data:`MIN_BAND_TRIALS` trials is reported, not judged.
+overall figures. The goal checked (docs/evaluation.md, "Sensitivity"), for one judged policy
+(``--judged``; default the product's, ``ultradp-wide``): no band where its success falls more
+than :data:`DROP_POINTS` below its overall rate, and none where it trails the demonstrator by
+more than :data:`BEHIND_EXPERT_POINTS`; a band with fewer than :data:`MIN_BAND_TRIALS` trials
+is reported, not judged.
 
-    ultradp eval --policy ultradp --policy bc --policy vs --policy expert --subjects stratified --trials 1 \
+    ultradp eval --policy ultradp-wide --policy bc --policy vs --policy expert --subjects stratified --trials 1 \
         --out runs/eval-stratified
     ultradp sensitivity runs/eval-stratified --subjects stratified     # sensitivity.{json,md,png} there
 """
@@ -28,6 +29,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ultradp.eval.harness import REFERENCE, subject_hash, summarise  # noqa: E402
+from ultradp.policies.registry import PRODUCT_POLICY  # noqa: E402
 from ultradp.sim.subject import Subject, band_edges, band_of  # noqa: E402
 
 FIELDS = (
@@ -42,16 +44,16 @@ FIELDS = (
     "breathing_amplitude_m",
 )
 BANDS_PER_FIELD = 4
-DROP_POINTS = 15.0  # UltraDP's success in a band at most this far below its overall rate
+DROP_POINTS = 15.0  # the judged policy's success in a band at most this far below its overall rate
 BEHIND_EXPERT_POINTS = 10.0  # and at most this far behind the demonstrator's in the band
 MIN_BAND_TRIALS = 10
-JUDGED = "ultradp"
 
 
-def sensitivity(trials: list[dict], subjects: dict[str, Subject]) -> dict:
+def sensitivity(trials: list[dict], subjects: dict[str, Subject], judged: str = PRODUCT_POLICY) -> dict:
     """Per field and band, each policy's summary over the trials of the band's subjects; the
-    overall summary; the goal's verdict per band. ``subjects``: by id, every trial's subject, the
-    document it was scanned on (``subject_sha256``: a KeyError names trials of another)."""
+    overall summary; the goal's verdict per band, for the policy ``judged`` (default the
+    product's). ``subjects``: by id, every trial's subject, the document it was scanned on
+    (``subject_sha256``: a KeyError names trials of another)."""
     missing = sorted({t["subject"] for t in trials} - set(subjects))
     if missing:
         raise KeyError(f"no subject document for {', '.join(missing[:5])} (pass the set the run evaluated)")
@@ -81,17 +83,18 @@ def sensitivity(trials: list[dict], subjects: dict[str, Subject]) -> dict:
             ],
         }
         for band in fields[field]["bands"]:
-            band["goal"] = _judge(band["policies"], overall)
-    return {"policies": sorted(overall), "overall": overall, "fields": fields, "goal": _goal(fields)}
+            band["goal"] = _judge(band["policies"], overall, judged)
+    return {"policies": sorted(overall), "judged": judged, "overall": overall, "fields": fields, "goal": _goal(fields)}
 
 
-def _judge(policies: dict, overall: dict) -> dict:
-    """One band's verdict: UltraDP's drop from its overall rate and its lead over the demonstrator
-    (points), and whether the band holds the goal (None: too few trials, or a policy missing)."""
-    judged = policies.get(JUDGED)
-    if judged is None or overall.get(JUDGED, {}).get("success_rate") is None or judged["n_judged"] < MIN_BAND_TRIALS:
+def _judge(policies: dict, overall: dict, name: str) -> dict:
+    """One band's verdict: policy ``name``'s drop from its overall rate and its lead over the
+    demonstrator (points), and whether the band holds the goal (None: too few trials, or a
+    policy missing)."""
+    judged = policies.get(name)
+    if judged is None or overall.get(name, {}).get("success_rate") is None or judged["n_judged"] < MIN_BAND_TRIALS:
         return {"drop_points": None, "lead_over_expert_points": None, "held": None}
-    drop = 100 * (overall[JUDGED]["success_rate"] - judged["success_rate"])
+    drop = 100 * (overall[name]["success_rate"] - judged["success_rate"])
     expert = policies.get(REFERENCE, {}).get("success_rate")
     lead = 100 * (judged["success_rate"] - expert) if expert is not None else None
     held = drop <= DROP_POINTS and (lead is None or lead >= -BEHIND_EXPERT_POINTS)
@@ -116,8 +119,9 @@ def _rate(summary: dict | None) -> str:
 
 def markdown(result: dict) -> list[str]:
     """The maps as markdown tables: one per field, a row per band, a column per policy (successes
-    of trials, 95 % interval), UltraDP's landmark detection rate and the goal's verdict."""
-    names = sorted(result["policies"], key=lambda n: (n != JUDGED, n == REFERENCE, n))
+    of trials, 95 % interval), the judged policy's landmark detection rate and the goal's verdict."""
+    judged_name = result["judged"]
+    names = sorted(result["policies"], key=lambda n: (n != judged_name, n == REFERENCE, n))
     lines = [
         "| overall | " + " | ".join(f"{n}: {_rate(result['overall'][n])}" for n in names) + " |",
         "|---|" + "---|" * len(names),
@@ -127,11 +131,11 @@ def markdown(result: dict) -> list[str]:
         lines += [
             f"**{field}**",
             "",
-            "| band | " + " | ".join(names) + " | UltraDP landmark found | goal |",
+            "| band | " + " | ".join(names) + f" | {judged_name} landmark found | goal ({judged_name}) |",
             "|---|" + "---|" * (len(names) + 2),
         ]
         for band in data["bands"]:
-            judged = band["policies"].get(JUDGED)
+            judged = band["policies"].get(judged_name)
             found = judged.get("landmark_found") if judged else None
             held = band["goal"]["held"]
             verdict = "–" if held is None else ("held" if held else f"**missed** ({band['goal']['drop_points']:+.0f})")
@@ -184,7 +188,13 @@ def figure(result: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def write(run: Path, subjects: list[Subject], out: Path | None = None, beyond: frozenset[str] = frozenset()) -> dict:
+def write(
+    run: Path,
+    subjects: list[Subject],
+    out: Path | None = None,
+    beyond: frozenset[str] = frozenset(),
+    judged: str = PRODUCT_POLICY,
+) -> dict:
     """The maps of the evaluation in ``run`` (its ``trials.jsonl``) into ``out`` (default ``run``):
     ``sensitivity.json``, ``sensitivity.md`` and ``sensitivity.png``. ``beyond``: ids of the set's
     subjects past those asked for (``--count``), whose trials are left out and counted
@@ -194,7 +204,7 @@ def write(run: Path, subjects: list[Subject], out: Path | None = None, beyond: f
         raise FileNotFoundError(f"{trials_path}: no trials (run `ultradp eval --out {run}` first)")
     trials = [json.loads(line) for line in trials_path.read_text().splitlines() if line.strip()]
     kept = [t for t in trials if t["subject"] not in beyond]
-    result = sensitivity(kept, {s.id: s for s in subjects})
+    result = sensitivity(kept, {s.id: s for s in subjects}, judged)
     result["left_out_trials"] = len(trials) - len(kept)
     out = out or run
     out.mkdir(parents=True, exist_ok=True)
