@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import zarr
 
+from ultradp.data import episode as episode_module
 from ultradp.data.episode import SCHEMA, Episode, EpisodeWriter, WriterProcess
 from ultradp.policies.scripted import ScriptedConfig, ScriptedPolicy
 from ultradp.scan import run_scan
@@ -80,8 +81,20 @@ def _observation(t: float) -> Observation:
 TRUTH = FrameTruth(True, 63.5, 0.0, 0.015, 0.05, -0.02, False, 1.0)
 
 
+class _Clock:
+    """The recorder's wall clock, advanced only by the test (a loaded machine cannot move it)."""
+
+    def __init__(self):
+        self.now = 1000.0
+
+    def monotonic(self):
+        return self.now
+
+
 @pytest.mark.parametrize("in_process", [False, True], ids=["thread", "writer-process"])
-def test_rows_are_committed_every_simulated_second(tmp_path, in_process, request):
+def test_rows_are_committed_every_simulated_second(tmp_path, in_process, request, monkeypatch):
+    clock = _Clock()
+    monkeypatch.setattr(episode_module, "time", clock)
     process = request.getfixturevalue("writer_process") if in_process else None
     writer = EpisodeWriter(tmp_path / "w.zarr", {"seed": 1}, (8, 8), (4, 4), 16, process)
     for k in range(25):
@@ -90,6 +103,10 @@ def test_rows_are_committed_every_simulated_second(tmp_path, in_process, request
         committed = Episode(tmp_path / "w.zarr").committed["obs/t"]
         assert committed >= k + 1 - 10  # never more than a second behind
     assert Episode(tmp_path / "w.zarr").committed["obs/t"] == 21  # flushed at t = 1.0 and 2.0
+    clock.now += 1.0  # a second of wall time without a simulated one (a paced loop that lags)
+    writer.add_observation(_observation(2.5), np.zeros(15), TRUTH)
+    writer.wait()
+    assert Episode(tmp_path / "w.zarr").committed["obs/t"] == 26
 
 
 def test_a_failed_background_write_raises_in_the_scans_thread(tmp_path, monkeypatch):

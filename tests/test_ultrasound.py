@@ -141,11 +141,21 @@ def test_the_artery_pulsates_seven_percent(scene, subject):
 
 
 @pytest.mark.parametrize("case", sorted(CASES))
-def test_frames_are_those_of_the_per_pixel_kernel(case):
-    """The shortcuts of the kernel (docs/ultrasound.md, "Speed") change no pixel: the tissue
-    map and the image equal those the kernel made before them (tests/bmode_reference.py)."""
+def test_frames_are_those_of_the_per_pixel_kernel_within_the_stated_tolerance(case):
+    """The fast kernels (docs/ultrasound.md, "Speed") change a frame only where the neck's
+    depth table moves a tissue boundary across a pixel centre (a label) or float32 rounds an
+    echo across a grey level: against the frames of the per-pixel kernel
+    (tests/bmode_reference.py), at most 1 pixel in 2,000 of the tissue map differs, no grey
+    level moves by more than 1 beyond the point-spread function's reach of a changed label,
+    and 99.9 % of the image's pixels are unchanged."""
     reference = np.load(Path(__file__).parent / "data" / "bmode_reference.npz")
     image, labels = render_case(case)
     assert image.max() > 0
-    np.testing.assert_array_equal(labels, reference[f"{case}/labels"])
-    np.testing.assert_array_equal(image, reference[f"{case}/image"])
+    changed = labels != reference[f"{case}/labels"]
+    assert changed.mean() <= 1 / 2000
+    rows, cols = image.shape  # the PSF's reach: ±5 rows and ±10 columns at 128 × 128
+    psf = np.ones((2 * (rows // 24) + 1, 2 * (cols // 12) + 1), np.uint8)
+    reach = cv2.dilate(changed.astype(np.uint8), psf).astype(bool)
+    difference = np.abs(image.astype(int) - reference[f"{case}/image"])
+    assert difference[~reach].max(initial=0) <= 1
+    assert (difference == 0).mean() >= 0.999

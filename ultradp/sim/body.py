@@ -136,6 +136,38 @@ def neck_distance(q, r_table, dr_table, step, length, distance, normal):  # prag
         normal[i, 2] = nz
 
 
+DEPTH_TABLE_SPACING_M = 0.0002  # the grid of :meth:`NeckSurface.depth_table` (error ≲ 4 µm, docs/ultrasound.md)
+
+
+@numba.njit(cache=True)
+def _depth_grid(r_table, dr_table, step, length, half, spacing, out):  # pragma: no cover - compiled
+    """D(y′, z′) on the grid y′, z′ = −half + k·spacing (m): the depth below the skin of the
+    point (x, y′, z′) at a height x where the taper s(x) = 1."""
+    x_unit = 0.5 * length
+    for a in range(out.shape[0]):
+        for b in range(out.shape[1]):
+            y, z = -half + a * spacing, -half + b * spacing
+            out[a, b] = -neck_point_distance(x_unit, y, z, r_table, dr_table, step, length)[0]
+
+
+@numba.njit(cache=True)
+def tabulated_depth(x, y, z, table, half, inverse_spacing, length):  # pragma: no cover - compiled
+    """The depth below the skin (m, negative outside) of a subject-frame point with
+    0 ≤ x ≤ ``length``: s(x)·D(y/s, z/s), D interpolated bilinearly in ``table``
+    (:meth:`NeckSurface.depth_table`). Within the neck's length the taper's slope is one
+    constant, so :func:`neck_point_distance` scales exactly with the section; beyond the
+    table's square a point lies outside the skin (depth −1)."""
+    s = 1.0 + NECK_TAPER * (0.5 - x / length)
+    fy, fz = (y / s + half) * inverse_spacing, (z / s + half) * inverse_spacing
+    a, b = int(math.floor(fy)), int(math.floor(fz))
+    if a < 0 or b < 0 or a >= table.shape[0] - 1 or b >= table.shape[1] - 1:
+        return -1.0
+    wy, wz = fy - a, fz - b
+    near = (1.0 - wz) * table[a, b] + wz * table[a, b + 1]
+    far = (1.0 - wz) * table[a + 1, b] + wz * table[a + 1, b + 1]
+    return s * ((1.0 - wy) * near + wy * far)
+
+
 class NeckSurface:
     """The neck's skin as one geometric object, queried in world coordinates.
 
@@ -149,6 +181,7 @@ class NeckSurface:
         self.length_m = geometry.neck_length_m
         self._theta, self._r, self._dr = _cross_section(geometry)
         self._step = self._theta[1] - self._theta[0]
+        self._depth_table: tuple[np.ndarray, float, float] | None = None
         self.set_pose(world_from_subject)
 
     def set_pose(self, world_from_subject: np.ndarray) -> None:
@@ -163,6 +196,17 @@ class NeckSurface:
     def kernel_args(self) -> tuple[np.ndarray, np.ndarray, float, float]:
         """The section table and lengths the compiled kernels take: (r, dr/dθ, Δθ, length)."""
         return self._r, self._dr, self._step, self.length_m
+
+    def depth_table(self) -> tuple[np.ndarray, float, float]:
+        """The neck's depth field for :func:`tabulated_depth`: (D on a square grid, float32;
+        its half-width, m; the inverse of its spacing, 1/m), built on first use (≈ 50 ms)."""
+        if self._depth_table is None:
+            half = float(self._r.max()) * (1.0 + NECK_TAPER) + 0.002  # past the widest section
+            n = int(math.ceil(2.0 * half / DEPTH_TABLE_SPACING_M)) + 2
+            table = np.empty((n, n), np.float32)
+            _depth_grid(*self.kernel_args[:3], self.length_m, half, DEPTH_TABLE_SPACING_M, table)
+            self._depth_table = (table, half, 1.0 / DEPTH_TABLE_SPACING_M)
+        return self._depth_table
 
     def section_radius(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Mean-section radius r(θ) and dr/dθ (m), linearly interpolated from the table."""

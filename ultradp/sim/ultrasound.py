@@ -1,12 +1,15 @@
 """A real-time B-mode simulator: a physics-inspired convolution model (after Bürger et al. 2013
 and SonoGym), from the probe pose, each array element's contact and the anatomy at that instant.
 
-Per frame (one compiled kernel, ``_render``):
+Per frame, four compiled kernels over column-major work arrays ([column, row]; docs/ultrasound.md,
+"Speed"): ``_tissue_map`` (steps 1 and 3), ``_echoes`` (2), ``_axial_psf`` and
+``_lateral_psf_and_compress`` (4).
 
 1. **Tissue map.** Every pixel of the image plane (the probe's x = 0 plane; column 0 at −y,
    row 0 at the face, 38 mm × 40 mm by default) is moved back to its rest position — toward
    the skin by the local indentation δ·exp(−depth / 15 mm), then untwisted by the head's motion
-   — and labelled from the anatomy (:mod:`ultradp.sim.anatomy`): skin, fat,
+   — and labelled from the anatomy (:mod:`ultradp.sim.anatomy`), its depth below the skin
+   read from the neck's depth table (:meth:`ultradp.sim.body.NeckSurface.depth_table`): skin, fat,
    sternocleidomastoid, muscle, arterial and venous blood, arterial wall, thyroid, tracheal
    cartilage and air, bone. Each label has an acoustic impedance Z, a scattering strength and
    an attenuation (dB/cm/MHz).
@@ -42,7 +45,7 @@ import numpy as np
 from ultradp.documents import StrictModel, bounded
 from ultradp.robot_description import TOOL
 from ultradp.sim.anatomy import Anatomy, AnatomyMotion, face_pressure_pa
-from ultradp.sim.body import NECK_TAPER, NeckSurface, neck_point_distance
+from ultradp.sim.body import NeckSurface, neck_point_distance, tabulated_depth
 from ultradp.sim.tissue import ContactState
 
 GEL, SKIN, FAT, MUSCLE, SCM, ARTERY, WALL, VEIN, THYROID, CARTILAGE, AIR, BONE = range(12)
@@ -112,22 +115,18 @@ class UltrasoundSimulator:
         self._speckle_seed = np.uint64(speckle_seed % (2**63))
         self._noise_seed = 0 if noise_seed is None else int(noise_seed)
         self._frame = 0
-        cfg = config
-        self._work = np.empty((10, cfg.height_px, cfg.width_px))  # the kernel's per-pixel fields
-        self._settings = np.array(
-            [
-                TOOL.face_length_m,
-                cfg.depth_m,
-                cfg.frequency_mhz,
-                cfg.gain_db,
-                cfg.dynamic_range_db,
-                cfg.tgc_db_per_cm,
-                cfg.focus_m,
-                cfg.noise_level,
-                cfg.specular_gain,
-                1.0 if cfg.speckle else 0.0,
-            ]
-        )
+        self._depth_table = neck.depth_table()
+        cols, rows = config.width_px, config.height_px
+        self._dz, self._dy = config.depth_m / rows, config.lateral_spacing_m
+        z = (np.arange(rows) + 0.5) * self._dz  # each row's depth below the face (m)
+        self._decay = np.exp(-z / self._packed[51])  # the tissue's compression, per row
+        self._loss = (10.0 ** (-2.0 * config.frequency_mhz * self._dz * 100.0 / 20.0)) ** ATTENUATION  # per row crossed
+        self._axial, self._lateral, self._inverse_norm = _point_spread(config, z, self._dy)
+        self._gain = 10.0 ** ((config.gain_db - 12.0 + config.tgc_db_per_cm * z * 100.0) / 20.0)
+        # the kernels' per-pixel fields, column-major: [column, row]
+        self._labels = np.empty((cols, rows), np.int8)
+        self._fields = np.empty((4, cols, rows), np.float32)  # the echo (re, im), then after the axial PSF
+        self._rows = np.empty((2, rows), np.float32)
 
     def _frame_key(self) -> int:
         """The electronic noise's key for this frame: the trial's seed and the frame count."""
@@ -150,26 +149,73 @@ class UltrasoundSimulator:
         element = column_elements(cfg.width_px, len(contact.element_coupling))
         coupling = column_coupling(contact, cfg.width_px)
         image = np.empty((cfg.height_px, cfg.width_px), dtype=np.uint8)
-        label_map = labels if labels is not None else np.empty((cfg.height_px, cfg.width_px), dtype=np.int8)
         self._frame += 1
-        _render(
+        re, im, axial_re, axial_im = self._fields
+        coupling = np.ascontiguousarray(coupling)
+        _tissue_map(
             np.ascontiguousarray(face_subject),
             self._packed,
             dynamic,
             *self.neck.kernel_args,
-            np.ascontiguousarray(coupling),
+            *self._depth_table,
             np.ascontiguousarray(contact.element_indentation_m[element]),
-            self._settings,
+            self._decay,
+            self._dz,
+            self._dy,
+            coupling,
+            SCATTERING,
+            cfg.speckle,
+            self._speckle_seed,
+            self._labels,
+            re,
+            im,
+        )
+        _echoes(
+            self._labels, coupling, IMPEDANCE, SCATTERING, self._loss, cfg.specular_gain, self._dz, self._dy, re, im
+        )
+        _axial_psf(re, im, self._axial, axial_re, axial_im)
+        _lateral_psf_and_compress(
+            axial_re,
+            axial_im,
+            self._lateral,
+            self._inverse_norm,
+            (coupling > 0.0).astype(np.float64),
+            self._gain,
+            10.0 ** (-cfg.dynamic_range_db / 20.0),
+            cfg.dynamic_range_db,
+            cfg.noise_level,
             self._speckle_seed,
             self._frame_key(),
-            IMPEDANCE,
-            SCATTERING,
-            ATTENUATION,
             image,
-            label_map,
-            self._work,
+            *self._rows,
         )
+        if labels is not None:
+            labels[:] = self._labels.T
         return image
+
+
+def _point_spread(config: UltrasoundConfig, z: np.ndarray, dy: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The separable Gaussian point-spread function: the axial taps (σ from the pulse length),
+    the lateral taps per row (``[tap, row]``, σ from the beam width, widening away from the
+    focus; zero beyond a row's 2.5 σ) and, per pixel (``[column, row]``), the inverse of the
+    lateral weight that falls inside the image."""
+    wavelength = SOUND_SPEED_M_S / (config.frequency_mhz * 1e6)
+    dz = config.depth_m / config.height_px
+    sigma_axial = 1.2 * wavelength / dz
+    half_a = max(1, math.ceil(2.5 * sigma_axial))
+    axial = np.exp(-0.5 * (np.arange(-half_a, half_a + 1) / sigma_axial) ** 2)
+    cols = config.width_px
+    sigma_lat = (0.6 * wavelength * 2.0 + 0.04 * np.abs(z - config.focus_m)) / dy
+    half_l = np.minimum(np.maximum(1, np.ceil(2.5 * sigma_lat).astype(int)), cols)
+    half = int(half_l.max())
+    taps = np.arange(-half, half + 1)[:, None]
+    lateral = np.where(np.abs(taps) <= half_l[None, :], np.exp(-0.5 * (taps / sigma_lat[None, :]) ** 2), 0.0)
+    column = np.arange(cols)[:, None]
+    norm = np.zeros((cols, len(z)))
+    for k in range(-half, half + 1):
+        inside = (column + k >= 0) & (column + k < cols)
+        norm += np.where(inside, lateral[k + half][None, :], 0.0)
+    return axial.astype(np.float32), np.ascontiguousarray(lateral, dtype=np.float32), (1.0 / norm).astype(np.float32)
 
 
 def column_elements(width_px: int, n_elements: int) -> np.ndarray:
@@ -198,95 +244,119 @@ def _pressure_over(anatomy: Anatomy, face_subject: np.ndarray, contact: ContactS
     return pressure * math.exp(-outside / 0.005)
 
 
+SPLITMIX_X, SPLITMIX_Y, SPLITMIX_Z = 0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9
+LATTICE_OFFSET = 1048576  # keeps lattice indices positive
+
+
 @numba.njit(cache=True, inline="always")
-def _hash(ix, iy, iz, seed):  # pragma: no cover - compiled
-    """A uniform value in [−1, 1) for an integer lattice point (splitmix64)."""
-    h = (np.uint64(ix) * np.uint64(0x9E3779B97F4A7C15)) ^ (np.uint64(iy) * np.uint64(0xC2B2AE3D27D4EB4F))
-    h = h ^ (np.uint64(iz) * np.uint64(0x165667B19E3779F9)) ^ seed
+def _finalise(h):  # pragma: no cover - compiled
+    """splitmix64's finaliser of ``h``, as a uniform value in [−1, 1)."""
     h = (h ^ (h >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
     h = (h ^ (h >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
     h = h ^ (h >> np.uint64(31))
-    return (h >> np.uint64(11)) * (2.0 / 9007199254740992.0) - 1.0
+    return np.int64(h >> np.uint64(11)) * (2.0 / 9007199254740992.0) - 1.0  # 53 bits: exact as int64
 
 
-@numba.njit(cache=True)
-def _speckle(qx, qy, qz, seed):  # pragma: no cover - compiled
-    """Complex scatterer amplitude at a subject-frame point: lattice values interpolated."""
-    fx, fy, fz = qx / SPECKLE_LATTICE_X_M, qy / SPECKLE_LATTICE_M, qz / SPECKLE_LATTICE_M
+@numba.njit(cache=True, inline="always")
+def _hash(ix, iy, iz, seed):  # pragma: no cover - compiled
+    """A uniform value in [−1, 1) for an integer lattice point (splitmix64)."""
+    h = (np.uint64(ix) * np.uint64(SPLITMIX_X)) ^ (np.uint64(iy) * np.uint64(SPLITMIX_Y))
+    return _finalise(h ^ (np.uint64(iz) * np.uint64(SPLITMIX_Z)) ^ seed)
+
+
+@numba.njit(cache=True, inline="always")
+def _speckle(qx, qy, qz, seed, seed2):  # pragma: no cover - compiled
+    """Complex scatterer amplitude at a subject-frame point: the lattice values (real part
+    hashed with ``seed``, imaginary with ``seed2``) interpolated trilinearly."""
+    fx, fy, fz = qx * (1.0 / SPECKLE_LATTICE_X_M), qy * (1.0 / SPECKLE_LATTICE_M), qz * (1.0 / SPECKLE_LATTICE_M)
     ix, iy, iz = math.floor(fx), math.floor(fy), math.floor(fz)
     tx, ty, tz = fx - ix, fy - iy, fz - iz
+    # each axis's share of the lattice point's hash, for both corners along it
+    a = np.uint64(int(ix) + LATTICE_OFFSET) * np.uint64(SPLITMIX_X)
+    b = np.uint64(int(iy) + LATTICE_OFFSET) * np.uint64(SPLITMIX_Y)
+    c = np.uint64(int(iz) + LATTICE_OFFSET) * np.uint64(SPLITMIX_Z)
+    hx = (a, a + np.uint64(SPLITMIX_X))
+    hy = (b, b + np.uint64(SPLITMIX_Y))
+    hz = (c, c + np.uint64(SPLITMIX_Z))
     re = 0.0
     im = 0.0
-    seed2 = seed ^ np.uint64(0x5DEECE66D)
     for dx in range(2):
         wx = tx if dx else 1.0 - tx
         for dy in range(2):
-            wy = ty if dy else 1.0 - ty
+            wxy = wx * (ty if dy else 1.0 - ty)
+            hxy = hx[dx] ^ hy[dy]
             for dz in range(2):
-                w = wx * wy * (tz if dz else 1.0 - tz)
-                a, b, c = ix + dx + 1048576, iy + dy + 1048576, iz + dz + 1048576
-                re += w * _hash(a, b, c, seed)
-                im += w * _hash(a, b, c, seed2)
+                w = wxy * (tz if dz else 1.0 - tz)
+                h = hxy ^ hz[dz]
+                re += w * _finalise(h ^ seed)
+                im += w * _finalise(h ^ seed2)
     return re * 1.8, im * 1.8  # ≈ unit mean power after interpolation
 
 
 @numba.njit(cache=True)
-def _label(qx, qy, qz, packed, cca_scale, ijv_scale, depth):  # pragma: no cover - compiled
-    """The tissue at rest-frame point (qx, qy, qz) whose depth below the skin is ``depth``."""
+def _label(qx, qy, qz, packed, cca_scale, ijv_scale, depth, near):  # pragma: no cover - compiled
+    """The tissue at rest-frame point (qx, qy, qz) whose depth below the skin is ``depth``;
+    bit k of ``near`` says whether the point lies within structure k's bound
+    (:func:`_structure_intervals`): a structure whose bound excludes it is not tested."""
     fat, scm_lo, scm_hi, scm_t, skin, wall = packed[43], packed[44], packed[45], packed[46], packed[47], packed[48]
     if depth < 0.0:
         return GEL
     if depth < skin:
         return SKIN
-    # bone and air
-    dy, dz = qy - packed[40], qz - packed[41]
-    if dy * dy + dz * dz < packed[42] * packed[42]:
-        return BONE
-    dy, dz = qy - packed[37], qz - packed[38]
-    rt = packed[39]
-    if dy * dy + dz * dz < rt * rt:
-        return AIR if dy * dy + dz * dz < (rt - 0.002) ** 2 else CARTILAGE
-    # arteries: the CCA with its bulb, then the ICA and ECA
-    vx, vy, vz = qx - packed[0], qy - packed[1], qz - packed[2]
-    s = vx * packed[3] + vy * packed[4] + vz * packed[5]
-    radial2 = vx * vx + vy * vy + vz * vz - s * s
-    s_b, bulb_len, widen = packed[13], packed[49], packed[50]
-    best = 1e9  # (distance to the nearest lumen surface) − wall
-    if s <= s_b:
-        r = packed[12] * cca_scale
-        if s > s_b - bulb_len:
-            r *= 1.0 + widen * 0.5 * (1.0 - math.cos(math.pi * (s - (s_b - bulb_len)) / bulb_len))
-        best = min(best, math.sqrt(max(radial2, 0.0)) - r)
-    for base in (14, 21):
-        wx, wy, wz = qx - packed[base], qy - packed[base + 1], qz - packed[base + 2]
-        sb = wx * packed[base + 3] + wy * packed[base + 4] + wz * packed[base + 5]
-        if sb >= 0.0:
-            rb = packed[base + 6] * cca_scale
-            best = min(best, math.sqrt(max(wx * wx + wy * wy + wz * wz - sb * sb, 0.0)) - rb)
-    if best < 0.0:
-        return ARTERY
-    if best < wall:
-        return WALL
-    # the IJV: an ellipse beside the CCA's axis, flattened along its superficial axis
-    a_l = vx * packed[6] + vy * packed[7] + vz * packed[8] - packed[28]
-    a_s = vx * packed[9] + vy * packed[10] + vz * packed[11] - packed[29]
-    r_ijv = packed[30]
-    el = a_l / (1.2 * r_ijv)
-    es = a_s / (0.8 * r_ijv * ijv_scale)
-    if el * el + es * es < 1.0:
-        return VEIN
-    # thyroid lobe
-    tx, ty, tz = qx - packed[31], qy - packed[32], qz - packed[33]
-    e1 = (tx * packed[3] + ty * packed[4] + tz * packed[5]) / packed[34]
-    e2 = (tx * packed[6] + ty * packed[7] + tz * packed[8]) / packed[35]
-    e3 = (tx * packed[9] + ty * packed[10] + tz * packed[11]) / packed[36]
-    if e1 * e1 + e2 * e2 + e3 * e3 < 1.0:
-        return THYROID
+    if near:
+        if near & 1:
+            dy, dz = qy - packed[40], qz - packed[41]
+            if dy * dy + dz * dz < packed[42] * packed[42]:
+                return BONE
+        if near & 2:
+            dy, dz = qy - packed[37], qz - packed[38]
+            rt = packed[39]
+            if dy * dy + dz * dz < rt * rt:
+                return AIR if dy * dy + dz * dz < (rt - 0.002) ** 2 else CARTILAGE
+        vx, vy, vz = qx - packed[0], qy - packed[1], qz - packed[2]
+        if near & 28:  # the CCA with its bulb, the ICA, the ECA
+            best = 1e9  # (distance to the nearest lumen surface) − wall
+            if near & 4:
+                s = vx * packed[3] + vy * packed[4] + vz * packed[5]
+                s_b, bulb_len, widen = packed[13], packed[49], packed[50]
+                if s <= s_b:
+                    radial2 = vx * vx + vy * vy + vz * vz - s * s
+                    r = packed[12] * cca_scale
+                    if s > s_b - bulb_len:
+                        r *= 1.0 + widen * 0.5 * (1.0 - math.cos(math.pi * (s - (s_b - bulb_len)) / bulb_len))
+                    best = min(best, math.sqrt(max(radial2, 0.0)) - r)
+            for k, base in ((3, 14), (4, 21)):
+                if near & (1 << k):
+                    wx, wy, wz = qx - packed[base], qy - packed[base + 1], qz - packed[base + 2]
+                    sb = wx * packed[base + 3] + wy * packed[base + 4] + wz * packed[base + 5]
+                    if sb >= 0.0:
+                        rb = packed[base + 6] * cca_scale
+                        best = min(best, math.sqrt(max(wx * wx + wy * wy + wz * wz - sb * sb, 0.0)) - rb)
+            if best < 0.0:
+                return ARTERY
+            if best < wall:
+                return WALL
+        if near & 32:  # the IJV: an ellipse beside the CCA's axis, flattened along its superficial axis
+            a_l = vx * packed[6] + vy * packed[7] + vz * packed[8] - packed[28]
+            a_s = vx * packed[9] + vy * packed[10] + vz * packed[11] - packed[29]
+            r_ijv = packed[30]
+            el = a_l / (1.2 * r_ijv)
+            es = a_s / (0.8 * r_ijv * ijv_scale)
+            if el * el + es * es < 1.0:
+                return VEIN
+        if near & 64:  # thyroid lobe
+            tx, ty, tz = qx - packed[31], qy - packed[32], qz - packed[33]
+            e1 = (tx * packed[3] + ty * packed[4] + tz * packed[5]) / packed[34]
+            e2 = (tx * packed[6] + ty * packed[7] + tz * packed[8]) / packed[35]
+            e3 = (tx * packed[9] + ty * packed[10] + tz * packed[11]) / packed[36]
+            if e1 * e1 + e2 * e2 + e3 * e3 < 1.0:
+                return THYROID
     if depth < fat:
         return FAT
-    theta = math.atan2(qy, qz)
-    if depth < fat + scm_t and scm_lo <= theta <= scm_hi:
-        return SCM
+    if depth < fat + scm_t:
+        theta = math.atan2(qy, qz)
+        if scm_lo <= theta <= scm_hi:
+            return SCM
     return MUSCLE
 
 
@@ -294,12 +364,9 @@ STRUCTURE_MARGIN_M = 1e-4  # how far beyond a structure's bound a column is stil
 
 
 @numba.njit(cache=True, inline="always")
-def _within(alpha, beta, radius, intervals, k):  # pragma: no cover - compiled
-    """Row k of ``intervals``: the u for which |alpha + beta·u| ≤ radius (vectors), empty
-    (lo > hi) if none."""
-    a = beta[0] * beta[0] + beta[1] * beta[1] + beta[2] * beta[2]
-    b = alpha[0] * beta[0] + alpha[1] * beta[1] + alpha[2] * beta[2]
-    c = alpha[0] * alpha[0] + alpha[1] * alpha[1] + alpha[2] * alpha[2] - radius * radius
+def _within(intervals, k, a, b, c):  # pragma: no cover - compiled
+    """Row k of ``intervals``: the u with a·u² + 2b·u + c ≤ 0 (a ≥ 0: |α + β·u|² ≤ radius²
+    with a = β·β, b = α·β, c = α·α − radius²), empty (lo > hi) if none."""
     if a < 1e-12:  # the column runs along the structure: all of it or none
         intervals[k, 0], intervals[k, 1] = (-1e9, 1e9) if c <= 0.0 else (1.0, -1.0)
         return
@@ -312,10 +379,17 @@ def _within(alpha, beta, radius, intervals, k):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, inline="always")
-def _off_axis(v, axis):  # pragma: no cover - compiled
-    """v without its component along the unit vector ``axis``."""
-    along = v[0] * axis[0] + v[1] * axis[1] + v[2] * axis[2]
-    return np.array([v[0] - along * axis[0], v[1] - along * axis[1], v[2] - along * axis[2]])
+def _within_cylinder(intervals, k, origin, direction, packed, base, radius):  # pragma: no cover - compiled
+    """Row k of ``intervals`` for the infinite cylinder of ``radius`` about the axis through
+    packed[base : base + 3] along the unit vector packed[base + 3 : base + 6]."""
+    wx, wy, wz = origin[0] - packed[base], origin[1] - packed[base + 1], origin[2] - packed[base + 2]
+    ax, ay, az = packed[base + 3], packed[base + 4], packed[base + 5]
+    w_a = wx * ax + wy * ay + wz * az
+    d_a = direction[0] * ax + direction[1] * ay + direction[2] * az
+    a = direction[0] ** 2 + direction[1] ** 2 + direction[2] ** 2 - d_a * d_a
+    b = wx * direction[0] + wy * direction[1] + wz * direction[2] - w_a * d_a
+    c = wx * wx + wy * wy + wz * wz - w_a * w_a - radius * radius
+    _within(intervals, k, a, b, c)
 
 
 @numba.njit(cache=True)
@@ -325,57 +399,128 @@ def _structure_intervals(origin, direction, packed, cca_scale, ijv_scale, interv
     ``intervals``: vertebra, trachea, CCA with its bulb, ICA, ECA, IJV, thyroid). Outside
     them a pixel's label depends on its depth alone."""
     m = STRUCTURE_MARGIN_M
-    x_axis = np.array([1.0, 0.0, 0.0])
+    dy, dz = direction[1], direction[2]
     for k, (cy, cz, radius) in enumerate(((packed[40], packed[41], packed[42]), (packed[37], packed[38], packed[39]))):
-        w = np.array([0.0, origin[1] - cy, origin[2] - cz])
-        _within(_off_axis(w, x_axis), _off_axis(direction, x_axis), radius + m, intervals, k)
+        wy, wz = origin[1] - cy, origin[2] - cz  # the vertebra and the trachea run along x
+        _within(intervals, k, dy * dy + dz * dz, wy * dy + wz * dz, wy * wy + wz * wz - (radius + m) ** 2)
     wall, widen = packed[48], packed[50]
     for k, base, radius in ((2, 0, packed[12] * (1.0 + max(widen, 0.0))), (3, 14, packed[20]), (4, 21, packed[27])):
-        axis = packed[base + 3 : base + 6]
-        w = origin - packed[base : base + 3]
-        _within(_off_axis(w, axis), _off_axis(direction, axis), radius * cca_scale + wall + m, intervals, k)
-    v = origin - packed[0:3]
-    lateral, superficial = packed[6:9], packed[9:12]
-    alpha = np.array([v @ lateral - packed[28], v @ superficial - packed[29], 0.0])
-    beta = np.array([direction @ lateral, direction @ superficial, 0.0])
-    _within(alpha, beta, max(1.2, 0.8 * ijv_scale) * packed[30] + m, intervals, 5)
-    t = origin - packed[31:34]
-    semi = packed[34:37] + m
-    axes = (packed[3:6], lateral, superficial)
-    alpha = np.array([t @ axes[k] / semi[k] for k in range(3)])
-    beta = np.array([direction @ axes[k] / semi[k] for k in range(3)])
-    _within(alpha, beta, 1.0, intervals, 6)
+        _within_cylinder(intervals, k, origin, direction, packed, base, radius * cca_scale + wall + m)
+    vx, vy, vz = origin[0] - packed[0], origin[1] - packed[1], origin[2] - packed[2]
+    a_l = vx * packed[6] + vy * packed[7] + vz * packed[8] - packed[28]  # the IJV: across its two axes
+    a_s = vx * packed[9] + vy * packed[10] + vz * packed[11] - packed[29]
+    b_l = direction[0] * packed[6] + direction[1] * packed[7] + direction[2] * packed[8]
+    b_s = direction[0] * packed[9] + direction[1] * packed[10] + direction[2] * packed[11]
+    radius = max(1.2, 0.8 * ijv_scale) * packed[30] + m
+    _within(intervals, 5, b_l * b_l + b_s * b_s, a_l * b_l + a_s * b_s, a_l * a_l + a_s * a_s - radius * radius)
+    tx, ty, tz = origin[0] - packed[31], origin[1] - packed[32], origin[2] - packed[33]
+    a, b, c = 0.0, 0.0, -1.0  # the thyroid: an ellipsoid along the CCA, lateral and superficial axes
+    for k, axis in enumerate((3, 6, 9)):
+        semi = packed[34 + k] + m
+        alpha = (tx * packed[axis] + ty * packed[axis + 1] + tz * packed[axis + 2]) / semi
+        beta = (direction[0] * packed[axis] + direction[1] * packed[axis + 1] + direction[2] * packed[axis + 2]) / semi
+        a, b, c = a + beta * beta, b + alpha * beta, c + alpha * alpha
+    _within(intervals, 6, a, b, c)
 
 
 @numba.njit(cache=True)
-def _section_bounds(origin, direction, u_first, u_last, r_table, dr_table, step):  # pragma: no cover - compiled
-    """Over one column — origin + u·direction, u_first ≤ u ≤ u_last, subject frame — the
-    least r(θ), the largest r(θ) and the largest |dr/dθ| of the neck's section table entries
-    that :func:`neck_point_distance` could interpolate between (every entry where the column
-    passes within 5 mm of the neck's axis)."""
-    n = r_table.shape[0]
-    y0, z0 = origin[1] + direction[1] * u_first, origin[2] + direction[2] * u_first
-    y1, z1 = origin[1] + direction[1] * u_last, origin[2] + direction[2] * u_last
-    dy, dz = y1 - y0, z1 - z0
-    span = dy * dy + dz * dz
-    t = min(max(-(y0 * dy + z0 * dz) / span, 0.0), 1.0) if span > 0.0 else 0.0
-    if (y0 + t * dy) ** 2 + (z0 + t * dz) ** 2 < 0.005**2:
-        first, count = 0, n
-    else:  # θ runs monotonically along a straight segment that misses the axis: its two ends bound it
-        f0 = (math.atan2(y0, z0) + math.pi) / step
-        f1 = (math.atan2(y1, z1) + math.pi) / step
-        if f1 < f0:
-            f0, f1 = f1, f0
-        if f1 - f0 > n / 2:  # the short way round crosses θ = ±π
-            f0, f1 = f1, f0 + n
-        # the entries floor(f) and floor(f) + 1 for every f between, and one more each side
-        # for the rounding of θ
-        first, count = int(math.floor(f0)) - 1, min(int(math.floor(f1)) - int(math.floor(f0)) + 4, n)
-    r_lo, r_hi, dr_hi = 1e9, 0.0, 0.0
-    for k in range(first, first + count):
-        r, dr = r_table[k % n], abs(dr_table[k % n])
-        r_lo, r_hi, dr_hi = min(r_lo, r), max(r_hi, r), max(dr_hi, dr)
-    return r_lo, r_hi, dr_hi
+def _tissue_map(
+    face,
+    packed,
+    dynamic,
+    r_table,
+    dr_table,
+    step,
+    length,
+    depth_table,
+    table_half,
+    table_inv_h,
+    indentation,
+    decay,
+    dz,
+    dy,
+    coupling,
+    scattering,
+    speckle_on,
+    seed,
+    labels,
+    re,
+    im,
+):  # pragma: no cover - compiled
+    """Per pixel — column-major, [column, row] — its tissue label and, where an echo can come
+    back (scattering tissue under a coupled element), its scatterer (``re``, ``im``: the
+    speckle at its rest-frame point, or 1 with speckle off), from the probe face (4×4, subject
+    frame) and each column's indentation (m), compressed by ``decay`` per row."""
+    cols, rows = labels.shape
+    width = cols * dy
+    cca_scale, ijv_scale, head_angle = dynamic[0], dynamic[1], dynamic[2]
+    R = face[:3, :3]
+    beam = R[:, 2]
+    # the head's twist, taken at the face's height for the whole image (it varies by < 1 %)
+    angle = head_angle * min(max(face[0, 3] / length, 0.0), 1.0)
+    c, s = math.cos(angle), math.sin(angle)
+    intervals = np.empty((7, 2))
+    deep = packed[43] + packed[46]  # fat + sternocleidomastoid: below it, depth decides nothing
+    rotated_beam = np.array([beam[0], c * beam[1] + s * beam[2], -s * beam[1] + c * beam[2]])
+    seed2 = seed ^ np.uint64(0x5DEECE66D)
+    for j in range(cols):
+        y = (j + 0.5) * dy - 0.5 * width
+        ox = face[0, 3] + R[0, 1] * y
+        oy = face[1, 3] + R[1, 1] * y
+        oz = face[2, 3] + R[2, 1] * y
+        rotated = np.array([ox, c * oy + s * oz, -s * oy + c * oz])
+        _structure_intervals(rotated, rotated_beam, packed, cca_scale, ijv_scale, intervals)
+        for i in range(rows):
+            u = (i + 0.5) * dz - indentation[j] * decay[i]  # along the beam, compression undone
+            px, py, pz = ox + beam[0] * u, oy + beam[1] * u, oz + beam[2] * u
+            near = 0
+            for k in range(7):
+                if intervals[k, 0] <= u <= intervals[k, 1]:
+                    near |= 1 << k
+            if 0.0 <= px <= length:
+                depth = tabulated_depth(px, py, pz, depth_table, table_half, table_inv_h, length)
+            else:
+                depth = -neck_point_distance(px, py, pz, r_table, dr_table, step, length)[0]
+            ry, rz = c * py + s * pz, -s * py + c * pz  # rotated by −angle about x: the rest frame
+            if near == 0 and depth >= deep:
+                label = MUSCLE
+            else:
+                label = _label(px, ry, rz, packed, cca_scale, ijv_scale, depth, near)
+            labels[j, i] = label
+            if coupling[j] == 0.0 or scattering[label] == 0.0:
+                re[j, i], im[j, i] = 0.0, 0.0
+            elif speckle_on:
+                re[j, i], im[j, i] = _speckle(px, ry, rz, seed, seed2)
+            else:
+                re[j, i], im[j, i] = 1.0, 0.0
+
+
+@numba.njit(cache=True)
+def _echoes(labels, coupling, impedance, scattering, loss, spec_gain, dz, dy, re, im):  # pragma: no cover - compiled
+    """The ray march down each column (column-major, [column, row]), in place over the
+    scatterers ``re``, ``im``: the transmitted amplitude (the element's coupling, less the
+    two-way attenuation ``loss`` per row of each tissue and √(1 − r²) at each impedance step)
+    scales each scatterer by its tissue's strength; each step adds its specular echo,
+    r = (Z₂ − Z₁)/(Z₂ + Z₁) weighted by the incidence of the impedance map's gradient."""
+    cols, rows = labels.shape
+    for j in range(cols):
+        jl, jr = max(j - 1, 0), min(j + 1, cols - 1)
+        amplitude = coupling[j]
+        for i in range(rows):
+            label = labels[j, i]
+            a = amplitude * scattering[label]
+            re[j, i] *= a
+            im[j, i] *= a
+            if i + 1 < rows and labels[j, i + 1] != label:
+                z1, z2 = impedance[label], impedance[labels[j, i + 1]]
+                if z2 != z1:
+                    r = (z2 - z1) / (z2 + z1)
+                    gz = (z2 - z1) / dz
+                    gy = (impedance[labels[jr, i]] - impedance[labels[jl, i]]) / ((jr - jl) * dy)
+                    incidence = abs(gz) / math.sqrt(gz * gz + gy * gy)
+                    re[j, i] += spec_gain * abs(r) * incidence * amplitude
+                    amplitude *= math.sqrt(max(1.0 - r * r, 0.0))
+            amplitude *= loss[label]
 
 
 @numba.njit(cache=True, inline="always")
@@ -386,158 +531,50 @@ def _accumulate(total, weight, values):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True)
-def _render(
-    face,
-    packed,
-    dynamic,
-    r_table,
-    dr_table,
-    step,
-    length,
-    coupling,
-    indentation,
-    settings,
-    seed,
-    frame,
-    impedance,
-    scattering,
-    attenuation,
-    image,
-    labels,
-    work,
+def _axial_psf(re, im, weights, out_re, out_im):  # pragma: no cover - compiled
+    """The axial point-spread function: each column convolved with ``weights`` (2h + 1 taps),
+    one tap at a time over the rows it reaches (contiguous: the loops vectorise)."""
+    cols, rows = re.shape
+    half = weights.shape[0] // 2
+    out_re[:] = 0.0
+    out_im[:] = 0.0
+    for j in range(cols):
+        for k in range(-half, half + 1):
+            w = weights[k + half]
+            i0, i1 = max(0, -k), min(rows, rows - k)
+            _accumulate(out_re[j, i0:i1], w, re[j, i0 + k : i1 + k])
+            _accumulate(out_im[j, i0:i1], w, im[j, i0 + k : i1 + k])
+
+
+@numba.njit(cache=True)
+def _lateral_psf_and_compress(
+    re, im, weights, inverse_norm, receive, gain, floor, range_db, noise_level, seed, frame, image, acc_re, acc_im
 ):  # pragma: no cover - compiled
-    rows, cols = image.shape
-    width, depth_m, f_mhz, gain_db, range_db, tgc, focus, noise_level, spec_gain, speckle_on = settings
-    cca_scale, ijv_scale, head_angle = dynamic[0], dynamic[1], dynamic[2]
-    dz = depth_m / rows
-    dy = width / cols
-    R = face[:3, :3]
-    beam = R[:, 2]
-    # C-contiguous views, one by one (unpacking the 3-D array would type them as strided: no SIMD)
-    re, im, Z, scat, passed = work[0], work[1], work[2], work[3], work[4]
-    qx, qy, qz, tre, tim = work[5], work[6], work[7], work[8], work[9]
-    loss_per_px = 10.0 ** (-2.0 * f_mhz * dz * 100.0 / 20.0)  # two-way, per dB/cm/MHz unit
-    loss = np.empty(attenuation.shape[0])  # the amplitude that crosses one row of each tissue
-    for label in range(attenuation.shape[0]):
-        loss[label] = loss_per_px ** attenuation[label]
-    decay = np.empty(rows)
-    for i in range(rows):
-        decay[i] = math.exp(-(i + 0.5) * dz / packed[51])
-    # the head's twist, taken at the face's height for the whole image (it varies by < 1 %)
-    angle = head_angle * min(max(face[0, 3] / length, 0.0), 1.0)
-    c, s = math.cos(angle), math.sin(angle)
-    # Each column is a straight line, face + y·R_y + u·beam with u = z − shift (m): where it
-    # may meet a structure (_structure_intervals), and bounds on the neck's section along it,
-    # let a pixel far below the sternocleidomastoid and clear of every structure be muscle
-    # without its depth or its label computed — the same label the full test gives.
-    intervals = np.empty((7, 2))
-    deep = packed[43] + packed[46] + 1e-9  # fat + SCM: below it, depth decides nothing
-    rotated_beam = np.array([beam[0], c * beam[1] + s * beam[2], -s * beam[1] + c * beam[2]])
-    for j in range(cols):
-        y = (j + 0.5) * dy - 0.5 * width
-        origin = face[:3, 3] + R[:, 1] * y
-        rotated = np.array([origin[0], c * origin[1] + s * origin[2], -s * origin[1] + c * origin[2]])
-        _structure_intervals(rotated, rotated_beam, packed, cca_scale, ijv_scale, intervals)
-        u_first = 0.5 * dz - indentation[j] * decay[0]
-        u_last = (rows - 0.5) * dz
-        r_lo, r_hi, dr_hi = _section_bounds(origin, beam, u_first, u_last, r_table, dr_table, step)
-        for i in range(rows):
-            z = (i + 0.5) * dz
-            shift = indentation[j] * decay[i]
-            px = face[0, 3] + R[0, 1] * y + R[0, 2] * z - beam[0] * shift
-            py = face[1, 3] + R[1, 1] * y + R[1, 2] * z - beam[1] * shift
-            pz = face[2, 3] + R[2, 1] * y + R[2, 2] * z - beam[2] * shift
-            ry, rz = c * py + s * pz, -s * py + c * pz  # rotated by −angle about x: the rest frame
-            label = -1
-            u = z - shift
-            clear = True
-            for k in range(7):
-                if intervals[k, 0] <= u <= intervals[k, 1]:
-                    clear = False
-                    break
-            if clear:  # depth ≥ (r_lo·s − ρ) / |∇F|max (docs/ultrasound.md)
-                rho = math.sqrt(py * py + pz * pz)
-                taper = 1.0 + NECK_TAPER * (0.5 - min(max(px, 0.0), length) / length)
-                slope = NECK_TAPER / length if 0.0 <= px <= length else 0.0
-                gradient = math.sqrt((r_hi * slope) ** 2 + 1.0 + (taper * dr_hi / max(rho, 1e-9)) ** 2)
-                if (r_lo * taper - rho) / gradient > deep:
-                    label = MUSCLE
-            if label < 0:
-                depth = -neck_point_distance(px, py, pz, r_table, dr_table, step, length)[0]
-                label = _label(px, ry, rz, packed, cca_scale, ijv_scale, depth)
-            labels[i, j] = label
-            Z[i, j] = impedance[label]
-            passed[i, j] = loss[label]
-            scat[i, j] = scattering[label]
-            qx[i, j], qy[i, j], qz[i, j] = px, ry, rz
-    # ray march: transmission, attenuation, scatterers (only where they are heard), specular echoes
-    for j in range(cols):
-        amplitude = coupling[j]
-        for i in range(rows):
-            a = amplitude * scat[i, j]
-            if a == 0.0:
-                re[i, j], im[i, j] = 0.0, 0.0
-            elif speckle_on > 0.5:
-                s_re, s_im = _speckle(qx[i, j], qy[i, j], qz[i, j], seed)
-                re[i, j], im[i, j] = s_re * a, s_im * a
-            else:
-                re[i, j], im[i, j] = a, 0.0
-            if i + 1 < rows and Z[i + 1, j] != Z[i, j]:
-                r = (Z[i + 1, j] - Z[i, j]) / (Z[i + 1, j] + Z[i, j])
-                gz = (Z[i + 1, j] - Z[i, j]) / dz
-                jl, jr = max(j - 1, 0), min(j + 1, cols - 1)
-                gy = (Z[i, jr] - Z[i, jl]) / ((jr - jl) * dy) if jr > jl else 0.0
-                incidence = abs(gz) / math.sqrt(gz * gz + gy * gy)
-                re[i, j] += spec_gain * abs(r) * incidence * amplitude
-                amplitude *= math.sqrt(max(1.0 - r * r, 0.0))
-            amplitude *= passed[i, j]
-    # point-spread function: separable Gaussian, beam widening away from the focus
-    wavelength = SOUND_SPEED_M_S / (f_mhz * 1e6)
-    sigma_axial = 1.2 * wavelength / dz
-    half_a = max(1, int(math.ceil(2.5 * sigma_axial)))
-    tre[:] = 0.0
-    tim[:] = 0.0
-    for i in range(rows):
-        for k in range(-half_a, half_a + 1):
-            ii = i + k
-            if 0 <= ii < rows:
-                w = math.exp(-0.5 * (k / sigma_axial) ** 2)
-                for j in range(cols):
-                    tre[i, j] += w * re[ii, j]
-                    tim[i, j] += w * im[ii, j]
-    floor = 10.0 ** (-range_db / 20.0)
-    receive = np.empty(cols)  # an element without contact receives nothing either
-    for j in range(cols):
-        receive[j] = 1.0 if coupling[j] > 0.0 else 0.0
-    weights = np.empty(2 * cols + 1)
-    sum_re = np.empty(cols)
-    sum_im = np.empty(cols)
-    norm = np.empty(cols)
+    """The lateral point-spread function (tap k of row i weighs ``weights[k + h, i]``; a
+    column's taps inside the image, normalised by ``inverse_norm[column, row]``), then the
+    envelope, electronic noise, depth gain (``gain`` per row) and log compression into
+    ``image`` (rows × columns, uint8)."""
+    cols, rows = re.shape
+    half = weights.shape[0] // 2
     noise_seed = seed ^ np.uint64(frame) * np.uint64(0x2545F4914F6CDD1D)
-    for i in range(rows):
-        z = (i + 0.5) * dz
-        sigma_lat = (0.6 * wavelength * 2.0 + 0.04 * abs(z - focus)) / dy
-        half_l = min(max(1, int(math.ceil(2.5 * sigma_lat))), cols)
-        for k in range(-half_l, half_l + 1):
-            weights[k + half_l] = math.exp(-0.5 * (k / sigma_lat) ** 2)
-        gain = 10.0 ** ((gain_db - 12.0 + tgc * z * 100.0) / 20.0)
-        sum_re[:] = 0.0
-        sum_im[:] = 0.0
-        norm[:] = 0.0
-        # each column's sum over its taps inside the image in ascending order, as one tap at a
-        # time over all the columns it reaches (contiguous slices: the loops vectorise)
-        for k in range(-half_l, half_l + 1):
-            w = weights[k + half_l]
-            j0, j1 = max(0, -k), min(cols, cols - k)
-            _accumulate(sum_re[j0:j1], w, tre[i, j0 + k : j1 + k])
-            _accumulate(sum_im[j0:j1], w, tim[i, j0 + k : j1 + k])
-            norm[j0:j1] += w
-        for j in range(cols):
-            envelope = math.sqrt(sum_re[j] * sum_re[j] + sum_im[j] * sum_im[j]) / norm[j]
+    for j in range(cols):
+        acc_re[:] = 0.0
+        acc_im[:] = 0.0
+        for k in range(max(-half, -j), min(half, cols - 1 - j) + 1):
+            w = weights[k + half]
+            src_re, src_im = re[j + k], im[j + k]
+            for i in range(rows):
+                acc_re[i] += w[i] * src_re[i]
+                acc_im[i] += w[i] * src_im[i]
+        if receive[j] == 0.0:  # an element without contact receives nothing either
+            image[:, j] = 0
+            continue
+        for i in range(rows):
+            envelope = math.sqrt(acc_re[i] * acc_re[i] + acc_im[i] * acc_im[i]) * inverse_norm[j, i]
             if noise_level > 0.0:
                 nr = noise_level * _hash(i, j, 1, noise_seed)
                 ni = noise_level * _hash(i, j, 2, noise_seed)
                 envelope = math.sqrt((envelope + nr) ** 2 + ni * ni)
-            level = envelope * gain * receive[j]
+            level = envelope * gain[i]
             value = 0.0 if level <= floor else 255.0 * (20.0 * math.log10(level) + range_db) / range_db
             image[i, j] = np.uint8(min(max(value, 0.0), 255.0))
