@@ -1,10 +1,15 @@
 """The compiled 1 kHz steps against ScanEnv.tick, the reference implementation, step for step."""
 
+import os
+import shutil
+import time
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from tests.conftest import harsh_env, hold_chunk
-from ultradp import faults
+from ultradp import COMPILED_SOURCES, STALE_CACHE_S, faults, numba_cache_dir
 from ultradp.policies.scripted import ScriptedPolicy
 from ultradp.sim.env import ScanEnv
 
@@ -147,3 +152,30 @@ def test_a_fault_that_does_not_say_when_it_begins_keeps_every_step_in_tick(subje
         setup=lambda env: env.inject_sensor_fault("wrench", lambda t, w: w),
     )
     assert untimed[4] == 0
+
+
+def test_machine_code_is_cached_per_version_of_every_compiled_source(tmp_path):
+    """Numba checks a cached function only against the file that defines it, and the compiled
+    steps inline offsets from other modules (decision 73): the cache folder is keyed by all of
+    them, so an edit to any one is never run with the machine code of before."""
+    source = Path(__file__).resolve().parents[1] / "ultradp"
+    compiled = {str(p.relative_to(source)) for p in source.rglob("*.py") if "import numba" in p.read_text()}
+    assert compiled <= set(COMPILED_SOURCES)  # every module with compiled code is keyed
+    package = tmp_path / "ultradp"
+    for name in (*COMPILED_SOURCES, "cli.py"):
+        (package / name).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(source / name, package / name)
+    first = numba_cache_dir(package)
+    assert first.parent == package / "__pycache__" and first.name.startswith("numba-")
+    (package / "cli.py").write_text("# no compiled code\n")
+    assert numba_cache_dir(package) == first
+    scene = package / "sim" / "scene.py"
+    scene.write_text(scene.read_text() + "\nBUFFER_SIZE_CHANGED = True\n")
+    second = numba_cache_dir(package)
+    assert second != first
+    first.mkdir(parents=True)  # another version's, in use lately: kept
+    old = package / "__pycache__" / "numba-0000000000000000"
+    old.mkdir()
+    os.utime(old, (time.time() - 2 * STALE_CACHE_S,) * 2)  # untouched for two days: removed
+    assert numba_cache_dir(package) == second and first.is_dir() and not old.exists()
+    assert os.environ["NUMBA_CACHE_DIR"] == str(numba_cache_dir())  # this process's folder

@@ -103,6 +103,23 @@ def test_reference_respects_the_speed_limit(subject):
     assert np.linalg.norm(env.reference.pose[:3, 3] - start[:3, 3]) > 0.01
 
 
+def test_the_oracle_reports_the_clearances_of_the_last_observation(subject):
+    """A paced scan asks a demonstrator from the policy's thread while the loop steps the
+    physics: its oracle reads what the loop measured when it observed, never the live MjData."""
+    env = harsh_env(subject)
+    env.reset(None)
+    oracle = env.oracle
+    observed = oracle.clearance_m("torso")
+    assert observed == env.scene.probe_clearance_m("torso") < 0.05  # near the chest at the start
+    env.submit(hold_chunk(env, 0.0, (-0.002, 0.0, 0.0)))  # towards the chest
+    for _ in range(400):
+        env.tick()
+    now = env.scene.probe_clearance_m("torso")
+    assert now < observed - 0.002 and oracle.clearance_m("torso") == observed
+    env.observe()
+    assert oracle.clearance_m("torso") == now and oracle.clearance_m("head") == env.scene.probe_clearance_m("head")
+
+
 def test_the_ultrasound_observation_comes_from_the_simulator(subject):
     env = harsh_env(subject)
     obs = env.reset(None)

@@ -1,6 +1,11 @@
 """UltraDP: autonomous robotic carotid ultrasound with a force-aware diffusion policy."""
 
+import hashlib
 import os
+import shutil
+import sys
+import time
+from pathlib import Path
 
 # MuJoCo picks its OpenGL backend at import; headless EGL unless the user chose another.
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -11,3 +16,61 @@ os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 os.environ.setdefault("LP_NUM_THREADS", "1")
 
 __version__ = "0.1.0"
+
+# The modules whose source numba's machine code is built from (decision 73): those with compiled
+# code and the ultradp modules they import constants from.
+COMPILED_SOURCES = (
+    "control/actions.py",
+    "control/controller.py",
+    "control/robot_model.py",
+    "control/safety.py",
+    "documents.py",
+    "geometry.py",
+    "robot_description.py",
+    "sim/anatomy.py",
+    "sim/body.py",
+    "sim/env.py",
+    "sim/hand.py",
+    "sim/native.py",
+    "sim/scene.py",
+    "sim/sensors.py",
+    "sim/subject.py",
+    "sim/tissue.py",
+    "sim/truth.py",
+    "sim/ultrasound.py",
+)
+
+
+STALE_CACHE_S = 86400.0  # another digest's folder untouched this long is removed
+
+
+def numba_cache_dir(package: Path = Path(__file__).resolve().parent) -> Path:
+    """Where numba keeps this source's machine code: a folder named by the digest of every
+    module in ``COMPILED_SOURCES``. Numba checks a cached function only against the file that
+    defines it, while the compiled 1 kHz steps inline offsets and sizes from other modules and
+    write MjData through raw addresses (``ultradp.sim.native``): machine code cached before one
+    of those modules changed would write at the old offsets. Under the package's
+    ``__pycache__`` where it is writable, else the user's cache; other digests' folders left
+    untouched for a day are removed."""
+    digest = hashlib.sha256()
+    for name in COMPILED_SOURCES:
+        digest.update(name.encode() + b"\0" + (package / name).read_bytes())
+    root = package / "__pycache__"
+    if not os.access(root if root.exists() else package, os.W_OK):
+        root = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "ultradp"
+    current = root / f"numba-{digest.hexdigest()[:16]}"
+    for stale in root.glob("numba-*") if root.is_dir() else ():
+        try:
+            if stale != current and time.time() - stale.stat().st_mtime > STALE_CACHE_S:
+                shutil.rmtree(stale, ignore_errors=True)
+        except OSError:
+            pass
+    return current
+
+
+# Ours unless the user chose a folder: a process of another checkout, or of this one since edited,
+# inherits the variable and is keyed again by its own sources.
+if os.environ.get("NUMBA_CACHE_DIR", "") == os.environ.get("ULTRADP_NUMBA_CACHE_DIR", ""):
+    os.environ["NUMBA_CACHE_DIR"] = os.environ["ULTRADP_NUMBA_CACHE_DIR"] = str(numba_cache_dir())
+    if "numba" in sys.modules:  # imported first: it read its settings already
+        sys.modules["numba"].core.config.reload_config()

@@ -148,7 +148,12 @@ class Observation:
 
 class Oracle:
     """Ground truth for demonstrators only (the scripted sonographer): the truth of the last
-    observation (``ultradp.sim.truth.FrameTruth``). Policies that learn never receive one."""
+    observation (``ultradp.sim.truth.FrameTruth``) and the probe's clearances then, both taken
+    on the loop's thread when it observed. A paced scan asks its policy from a thread of its own
+    while the loop steps the physics (``ultradp.scan``): nothing here touches the live MjData.
+    Policies that learn never receive one."""
+
+    PARTS = ("torso", "head")  # the body parts whose clearance it reports
 
     def __init__(self, env: ScanEnv):
         self._env = env
@@ -158,9 +163,10 @@ class Oracle:
         return self._env.truth
 
     def clearance_m(self, part: str) -> float:
-        """How far (m, at most 0.05) the probe's housing is from the subject's torso or head now:
-        what a sonographer sees of the probe against the chest and the jaw (docs/expert.md)."""
-        return self._env.scene.probe_clearance_m(part)
+        """How far (m, at most 0.05) the probe's housing was from the subject's torso or head at
+        the last observation: what a sonographer sees of the probe against the chest and the
+        jaw (docs/expert.md)."""
+        return self._env.clearances[part]
 
 
 class EnvState(IntEnum):
@@ -260,6 +266,7 @@ class ScanEnv:
         self._retract: dict | None = None
         self._abort_requested: str | None = None  # the end reason of a requested abort
         self._ticks = 0
+        self.clearances: dict[str, float] | None = None  # measured at each observation once an oracle is out
         self._traces: dict[str, list] = {name: [] for name in TRACE_FIELDS}
         self.executed_action = np.full(15, np.nan)
         self._pending: list[np.ndarray] = []
@@ -310,7 +317,14 @@ class ScanEnv:
 
     @property
     def oracle(self) -> Oracle:
+        """The trial's ground truth for a demonstrator; from now on each observation also
+        measures the probe's clearances (``clearances``)."""
+        if self.clearances is None:
+            self.clearances = self._measure_clearances()
         return Oracle(self)
+
+    def _measure_clearances(self) -> dict[str, float]:
+        return {part: self.scene.probe_clearance_m(part) for part in Oracle.PARTS}
 
     @property
     def done(self) -> bool:
@@ -431,6 +445,8 @@ class ScanEnv:
             shape = (self.config.scene.ultrasound.height_px, self.config.scene.ultrasound.width_px)
             us, labels = np.zeros(shape, np.uint8), np.zeros(shape, np.int8)
         self.truth = scene.ground_truth(labels)  # the simulator's truth, whatever the images delivered
+        if self.clearances is not None:
+            self.clearances = self._measure_clearances()
         frames = self._deliver_frames(scene.time, {"us": us, "rgbd": rgbd})
         return Observation(
             t=round(scene.time, 9),
