@@ -128,6 +128,13 @@ def test_the_command_writes_the_maps_and_names_what_is_missing(tmp_path, capsys)
     assert printed["policies"] == ["ultradp"] and (tmp_path / "maps" / "sensitivity.md").is_file()
     assert main(["sensitivity", str(run), "--count", "12", "--out", str(tmp_path / "maps"), "--judged", "ultradp"]) == 0
     assert "| goal (ultradp) |" in (tmp_path / "maps" / "sensitivity.md").read_text()
+    with (run / "trials.jsonl").open("a") as trials:  # a policy run on a few subjects only
+        trials.write("".join(json.dumps(_trial("vs", s, False)) + "\n" for s in subjects[:3]))
+    assert main(["sensitivity", str(run), "--count", "12", "--out", str(tmp_path / "one"), "--policy", "ultradp"]) == 0
+    one = json.loads((tmp_path / "one" / "sensitivity.json").read_text())
+    assert one["policies"] == ["ultradp"] and one["overall"]["ultradp"]["n_trials"] == 12
+    assert main(["sensitivity", str(run), "--count", "12", "--policy", "bc"]) == 2  # no trials of it: refused
+    assert "no trials of bc" in capsys.readouterr().err
     assert main(["sensitivity", str(run), "--count", "5", "--out", str(tmp_path / "five")]) == 0
     assert "left out 7 trials of subjects beyond the first 5" in capsys.readouterr().err  # subjects 6-12
     five = json.loads((tmp_path / "five" / "sensitivity.json").read_text())

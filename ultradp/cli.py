@@ -400,7 +400,9 @@ def _sensitivity(args: argparse.Namespace) -> int:
     later = frozenset(s.id for s in everyone[count:])  # their trials are left out, not refused
     try:
         out = Path(args.out) if args.out else None
-        result = write(Path(args.folder), everyone[:count], out, later, args.judged or PRODUCT_POLICY)
+        result = write(
+            Path(args.folder), everyone[:count], out, later, args.judged or PRODUCT_POLICY, tuple(args.policy)
+        )
     except (KeyError, FileNotFoundError) as error:
         raise UsageError(str(error).strip("'\"")) from None
     if result["left_out_trials"]:
@@ -733,6 +735,9 @@ def main(argv: list[str] | None = None) -> int:
     _subject_arguments(se, "stratified")  # as the run was given
     se.add_argument("--out", help="folder for sensitivity.{json,md,png} (default: the run's)")
     se.add_argument("--judged", help="the policy the goal is judged for (default the product's, ultradp-wide)")
+    se.add_argument(
+        "--policy", action="append", default=[], help="map only this policy's trials (repeat; default every one)"
+    )
     se.set_defaults(run=_sensitivity)
     ol = commands.add_parser("open-loop", help="recorded demonstrations fed to a policy (paper Table I)")
     ol.add_argument("--policy", default="ultradp", help="registered policy (or spec)")

@@ -194,15 +194,23 @@ def write(
     out: Path | None = None,
     beyond: frozenset[str] = frozenset(),
     judged: str = PRODUCT_POLICY,
+    policies: tuple[str, ...] = (),
 ) -> dict:
     """The maps of the evaluation in ``run`` (its ``trials.jsonl``) into ``out`` (default ``run``):
     ``sensitivity.json``, ``sensitivity.md`` and ``sensitivity.png``. ``beyond``: ids of the set's
     subjects past those asked for (``--count``), whose trials are left out and counted
-    (``left_out_trials``); a trial of any other subject not in ``subjects`` is refused."""
+    (``left_out_trials``); a trial of any other subject not in ``subjects`` is refused.
+    ``policies``: only these policies' trials (default every policy in the run; a name with
+    no trial there is refused)."""
     trials_path = run / "trials.jsonl"
     if not trials_path.is_file():
         raise FileNotFoundError(f"{trials_path}: no trials (run `ultradp eval --out {run}` first)")
     trials = [json.loads(line) for line in trials_path.read_text().splitlines() if line.strip()]
+    absent = sorted(set(policies) - {t["policy"] for t in trials})
+    if absent:
+        raise KeyError(f"no trials of {', '.join(absent)} in {trials_path}")
+    if policies:
+        trials = [t for t in trials if t["policy"] in policies]
     kept = [t for t in trials if t["subject"] not in beyond]
     result = sensitivity(kept, {s.id: s for s in subjects}, judged)
     result["left_out_trials"] = len(trials) - len(kept)
