@@ -35,27 +35,19 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from results_file import report
+from results_file import ROOT, baseline_worktree, current_revision, report, tree_environment
 
-ROOT = Path(__file__).resolve().parent.parent
 RESULTS = Path(__file__).parent / "results" / "eval_throughput.json"
 BASELINE = "0822a40"  # main before issue 31 (the fused physics step)
 EVAL = ["--policy", "ultradp", "--subjects", "paper", "--trials", "5", "--seed", "0", "--workers", "2"]
 PARTS = ("steps", "images", "policy", "recorder", "judge")
 
 
-def _environment(tree: Path) -> dict:
-    """The environment for a run from ``tree``: each version's own process defaults, so not
-    those this script's ``import ultradp`` has set (``LP_NUM_THREADS``)."""
-    inherited = {k: v for k, v in os.environ.items() if k != "LP_NUM_THREADS"}
-    return {**inherited, "PYTHONPATH": str(tree), "MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "egl"}
-
-
 def _evaluate(tree: Path, out: Path, *extra: str) -> float:
     """``ultradp eval`` from ``tree`` into ``out``; its wall time (s)."""
     t0 = time.perf_counter()
     command = [sys.executable, "-m", "ultradp.cli", "eval", *EVAL, *extra, "--out", str(out)]
-    subprocess.run(command, cwd=tree, env=_environment(tree), check=True, stdout=subprocess.DEVNULL)
+    subprocess.run(command, cwd=tree, env=tree_environment(tree), check=True, stdout=subprocess.DEVNULL)
     return time.perf_counter() - t0
 
 
@@ -64,7 +56,7 @@ def _measure(tree: Path, folder: Path, pairs: int) -> tuple[dict, dict]:
     the part-by-part breakdown (this script, run there), then the timed evaluation."""
     _evaluate(tree, folder / "warm-up", "--count", "1", "--trials", "1")
     script = [sys.executable, str(Path(__file__).resolve()), "--breakdown-only", "--breakdown-trials", str(pairs)]
-    parts = subprocess.run(script, cwd=tree, env=_environment(tree), check=True, capture_output=True, text=True)
+    parts = subprocess.run(script, cwd=tree, env=tree_environment(tree), check=True, capture_output=True, text=True)
     wall = _evaluate(tree, folder / "eval")
     records = (folder / "eval" / "trials.jsonl").read_text().splitlines()
     run = {"trials": len(records), "wall_s": wall, "trials_per_hour": len(records) / wall * 3600}
@@ -135,18 +127,12 @@ def main() -> None:
     if args.breakdown_only:
         print(json.dumps(breakdown(args.breakdown_trials)))
         return
-    revision = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True)
-    with tempfile.TemporaryDirectory() as folder:
-        before = Path(folder) / "baseline"
-        subprocess.run(["git", "worktree", "add", "--detach", str(before), args.baseline], cwd=ROOT, check=True)
-        try:
-            baseline_run, baseline_parts = _measure(before, Path(folder) / "runs-baseline", args.breakdown_trials)
-            current_run, current_parts = _measure(ROOT, Path(folder) / "runs-current", args.breakdown_trials)
-        finally:
-            subprocess.run(["git", "worktree", "remove", "--force", str(before)], cwd=ROOT, check=False)
+    with tempfile.TemporaryDirectory() as folder, baseline_worktree(args.baseline) as before:
+        baseline_run, baseline_parts = _measure(before, Path(folder) / "runs-baseline", args.breakdown_trials)
+        current_run, current_parts = _measure(ROOT, Path(folder) / "runs-current", args.breakdown_trials)
     results = {
         "baseline": args.baseline,
-        "version": revision.stdout.strip(),
+        "version": current_revision(),
         "protocol": " ".join(EVAL),
         "baseline_run": baseline_run,
         "current_run": current_run,

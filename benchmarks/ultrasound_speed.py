@@ -24,15 +24,13 @@ import os
 import platform
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numba
 import numpy as np
-from results_file import write_results
+from results_file import ROOT, baseline_worktree, current_revision, tree_environment, write_results
 
-ROOT = Path(__file__).resolve().parent.parent
 RESULTS = Path(__file__).parent / "results" / "ultrasound_speed.json"
 BASELINE = "90f3d6e"  # main before the column-major B-mode kernels (issue 31, item 2)
 
@@ -79,10 +77,8 @@ def measure(frames: int) -> dict[str, float]:
 
 def _measure_tree(tree: Path, frames: int) -> dict[str, float]:
     """:func:`measure` in a process that imports ``ultradp`` from ``tree``."""
-    environment = {k: v for k, v in os.environ.items() if k != "LP_NUM_THREADS"}
-    environment.update(PYTHONPATH=str(tree), MUJOCO_GL="egl", PYOPENGL_PLATFORM="egl")
     command = [sys.executable, str(Path(__file__).resolve()), "--measure-only", "--frames", str(frames)]
-    done = subprocess.run(command, cwd=tree, env=environment, check=True, capture_output=True, text=True)
+    done = subprocess.run(command, cwd=tree, env=tree_environment(tree), check=True, capture_output=True, text=True)
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
@@ -96,19 +92,13 @@ def main() -> None:
     if args.measure_only:
         print(json.dumps(measure(args.frames)))
         return
-    revision = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True)
-    with tempfile.TemporaryDirectory() as folder:
-        before = Path(folder) / "baseline"
-        subprocess.run(["git", "worktree", "add", "--detach", str(before), args.baseline], cwd=ROOT, check=True)
-        try:
-            baseline = _measure_tree(before, args.frames)
-            current = _measure_tree(ROOT, args.frames)
-        finally:
-            subprocess.run(["git", "worktree", "remove", "--force", str(before)], cwd=ROOT, check=False)
+    with baseline_worktree(args.baseline) as before:
+        baseline = _measure_tree(before, args.frames)
+        current = _measure_tree(ROOT, args.frames)
     results = {
         **current,
         "baseline": args.baseline,
-        "version": revision.stdout.strip(),
+        "version": current_revision(),
         "baseline_figures": baseline,
         "fps_128_ratio": current["fps_128"] / baseline["fps_128"],
         "fps_256_ratio": current["fps_256"] / baseline["fps_256"],
