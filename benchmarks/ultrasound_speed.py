@@ -7,7 +7,8 @@ indentation. A frame's time is the rendering thread's CPU time (``time.thread_ti
 that time the shared machine gives to other processes does not count; the wall-clock figure
 is printed beside it. The same measurement runs from a git worktree of ``--baseline``
 (default: the last commit before the column-major kernels) in a process of its own, and the
-ratio is reported; the rendering of the same scene's wrist camera is measured as well. Prints
+ratio is reported; the rendering of the same scene's wrist camera (wall clock: Mesa may
+rasterise in a thread of its own) is measured as well. Prints
 a table and writes ``benchmarks/results/ultrasound_speed.json``.
 
     python benchmarks/ultrasound_speed.py [--frames 300] [--baseline REV] [--out PATH]
@@ -55,10 +56,10 @@ def _fps(size: int, frames: int) -> dict[str, float]:
         cpu.append((frames // 5) / (time.thread_time() - t0))
         wall.append((frames // 5) / (time.perf_counter() - w0))
     scene.render_camera()
-    t0 = time.thread_time()
+    t0 = time.perf_counter()  # wall: Mesa may rasterise in a thread of its own
     for _ in range(20):
         scene.render_camera()
-    camera_fps = 20 / (time.thread_time() - t0)
+    camera_fps = 20 / (time.perf_counter() - t0)
     scene.close()
     return {"fps": float(np.median(cpu)), "fps_wall": float(np.median(wall)), "camera_fps": camera_fps}
 
@@ -104,7 +105,7 @@ def main() -> None:
         "fps_256_ratio": current["fps_256"] / baseline["fps_256"],
         "target_fps_128": 1000,  # issue 31
         "frames": args.frames,
-        "clock": "thread CPU time (fps_128_wall: wall clock)",
+        "clock": "thread CPU time (fps_128_wall and camera_rgbd_fps_128: wall clock)",
         "ultradp": ultradp.__version__,
         "numba": numba.__version__,
         "python": platform.python_version(),

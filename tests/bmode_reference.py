@@ -3,7 +3,8 @@
 ``tests/data/bmode_reference.npz`` holds, for each case of :data:`CASES`, the image and the
 tissue map that ``UltrasoundSimulator.render`` returned at commit e5ff5c2 (the per-pixel
 kernel that hashed every scatterer it used). ``tests/test_ultrasound.py`` renders the same
-cases with today's simulator and holds the frames equal to these, byte for byte.
+cases with today's simulator and holds its frames to these within the tolerance that
+docs/ultrasound.md ("Speed") states.
 The file was written by
 
     MUJOCO_GL=egl python tests/bmode_reference.py tests/data/bmode_reference.npz

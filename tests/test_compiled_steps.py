@@ -1,6 +1,7 @@
 """The compiled 1 kHz steps against ScanEnv.tick, the reference implementation, step for step."""
 
 import os
+import re
 import shutil
 import time
 from pathlib import Path
@@ -159,7 +160,8 @@ def test_machine_code_is_cached_per_version_of_every_compiled_source(tmp_path):
     steps inline offsets from other modules (decision 73): the cache folder is keyed by all of
     them, so an edit to any one is never run with the machine code of before."""
     source = Path(__file__).resolve().parents[1] / "ultradp"
-    compiled = {str(p.relative_to(source)) for p in source.rglob("*.py") if "import numba" in p.read_text()}
+    importing = re.compile(r"^(import|from) numba\b", re.MULTILINE)
+    compiled = {str(p.relative_to(source)) for p in source.rglob("*.py") if importing.search(p.read_text())}
     assert compiled <= set(COMPILED_SOURCES)  # every module with compiled code is keyed
     package = tmp_path / "ultradp"
     for name in (*COMPILED_SOURCES, "cli.py"):
@@ -172,10 +174,12 @@ def test_machine_code_is_cached_per_version_of_every_compiled_source(tmp_path):
     scene = package / "sim" / "scene.py"
     scene.write_text(scene.read_text() + "\nBUFFER_SIZE_CHANGED = True\n")
     second = numba_cache_dir(package)
-    assert second != first
-    first.mkdir(parents=True)  # another version's, in use lately: kept
-    old = package / "__pycache__" / "numba-0000000000000000"
+    assert second != first and first.is_dir() and second.is_dir()
+    old = package / "__pycache__" / "numba-0000000000000000"  # another version's, not imported for two days
     old.mkdir()
-    os.utime(old, (time.time() - 2 * STALE_CACHE_S,) * 2)  # untouched for two days: removed
-    assert numba_cache_dir(package) == second and first.is_dir() and not old.exists()
-    assert os.environ["NUMBA_CACHE_DIR"] == str(numba_cache_dir())  # this process's folder
+    for folder in (old, second):
+        os.utime(folder, (time.time() - 2 * STALE_CACHE_S,) * 2)
+    assert numba_cache_dir(package) == second and not old.exists()  # removed; `first`, used lately, kept
+    assert first.is_dir() and time.time() - second.stat().st_mtime < STALE_CACHE_S  # the current one renewed
+    if os.environ.get("ULTRADP_NUMBA_CACHE_DIR") == os.environ.get("NUMBA_CACHE_DIR"):  # not the user's own
+        assert os.environ["NUMBA_CACHE_DIR"] == str(numba_cache_dir())  # this process's folder

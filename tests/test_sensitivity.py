@@ -123,26 +123,28 @@ def test_the_command_writes_the_maps_and_names_what_is_missing(tmp_path, capsys)
     run = tmp_path / "run"
     run.mkdir()
     (run / "trials.jsonl").write_text("".join(json.dumps(_trial("ultradp", s, True)) + "\n" for s in subjects))
-    assert main(["sensitivity", str(run), "--count", "12", "--out", str(tmp_path / "maps")]) == 0
-    printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert printed["policies"] == ["ultradp"] and (tmp_path / "maps" / "sensitivity.md").is_file()
+    assert main(["sensitivity", str(run), "--count", "12", "--out", str(tmp_path / "maps")]) == 2
+    assert "no trials of ultradp-wide, the policy the goal is judged for" in capsys.readouterr().err
     assert main(["sensitivity", str(run), "--count", "12", "--out", str(tmp_path / "maps"), "--judged", "ultradp"]) == 0
+    printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert printed["policies"] == ["ultradp"]
     assert "| goal (ultradp) |" in (tmp_path / "maps" / "sensitivity.md").read_text()
     with (run / "trials.jsonl").open("a") as trials:  # a policy run on a few subjects only
         trials.write("".join(json.dumps(_trial("vs", s, False)) + "\n" for s in subjects[:3]))
-    assert main(["sensitivity", str(run), "--count", "12", "--out", str(tmp_path / "one"), "--policy", "ultradp"]) == 0
+    one_policy = ["--out", str(tmp_path / "one"), "--policy", "ultradp", "--judged", "ultradp"]
+    assert main(["sensitivity", str(run), "--count", "12", *one_policy]) == 0
     one = json.loads((tmp_path / "one" / "sensitivity.json").read_text())
     assert one["policies"] == ["ultradp"] and one["overall"]["ultradp"]["n_trials"] == 12
-    assert main(["sensitivity", str(run), "--count", "12", "--policy", "bc"]) == 2  # no trials of it: refused
+    assert main(["sensitivity", str(run), "--count", "12", "--policy", "bc", "--judged", "bc"]) == 2  # none of it
     assert "no trials of bc" in capsys.readouterr().err
-    assert main(["sensitivity", str(run), "--count", "5", "--out", str(tmp_path / "five")]) == 0
+    assert main(["sensitivity", str(run), "--count", "5", "--out", str(tmp_path / "five"), "--judged", "ultradp"]) == 0
     assert "left out 7 trials of subjects beyond the first 5" in capsys.readouterr().err  # subjects 6-12
     five = json.loads((tmp_path / "five" / "sensitivity.json").read_text())
     assert five["overall"]["ultradp"]["n_trials"] == 5 and five["left_out_trials"] == 7
     (run / "trials.jsonl").write_text(
         "".join(json.dumps(_trial("ultradp", s, True)) + "\n" for s in load_population("train").subjects()[:1])
     )
-    assert main(["sensitivity", str(run), "--count", "5"]) == 2  # a subject of another population: refused
+    assert main(["sensitivity", str(run), "--count", "5", "--judged", "ultradp"]) == 2  # another population's subject
     assert "no subject document for" in capsys.readouterr().err
     assert main(["sensitivity", str(tmp_path / "nothing")]) == 2
     assert "no trials" in capsys.readouterr().err

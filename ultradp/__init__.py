@@ -50,16 +50,22 @@ def numba_cache_dir(package: Path = Path(__file__).resolve().parent) -> Path:
     defines it, while the compiled 1 kHz steps inline offsets and sizes from other modules and
     write MjData through raw addresses (``ultradp.sim.native``): machine code cached before one
     of those modules changed would write at the old offsets. Under the package's
-    ``__pycache__`` where it is writable, else the user's cache; other digests' folders left
-    untouched for a day are removed."""
+    ``__pycache__`` where it is writable, else the user's cache; the folder's time is renewed at
+    each import, and other digests' folders not imported for a day are removed. The digest is
+    taken at import: a process that runs on while those modules are edited keeps its folder."""
     digest = hashlib.sha256()
     for name in COMPILED_SOURCES:
         digest.update(name.encode() + b"\0" + (package / name).read_bytes())
     root = package / "__pycache__"
     if not os.access(root if root.exists() else package, os.W_OK):
-        root = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "ultradp"
+        root = Path(os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache")) / "ultradp"
     current = root / f"numba-{digest.hexdigest()[:16]}"
-    for stale in root.glob("numba-*") if root.is_dir() else ():
+    try:
+        current.mkdir(parents=True, exist_ok=True)
+        os.utime(current)  # in use: numba writes one level below, which leaves this folder's time alone
+    except OSError:
+        return current  # numba finds a writable place of its own
+    for stale in root.glob("numba-*"):
         try:
             if stale != current and time.time() - stale.stat().st_mtime > STALE_CACHE_S:
                 shutil.rmtree(stale, ignore_errors=True)

@@ -201,7 +201,7 @@ def write(
     subjects past those asked for (``--count``), whose trials are left out and counted
     (``left_out_trials``); a trial of any other subject not in ``subjects`` is refused.
     ``policies``: only these policies' trials (default every policy in the run; a name with
-    no trial there is refused)."""
+    no trial there is refused, and so is a run without trials of ``judged``)."""
     trials_path = run / "trials.jsonl"
     if not trials_path.is_file():
         raise FileNotFoundError(f"{trials_path}: no trials (run `ultradp eval --out {run}` first)")
@@ -211,6 +211,8 @@ def write(
         raise KeyError(f"no trials of {', '.join(absent)} in {trials_path}")
     if policies:
         trials = [t for t in trials if t["policy"] in policies]
+    if judged not in {t["policy"] for t in trials}:
+        raise KeyError(f"no trials of {judged}, the policy the goal is judged for (name another with --judged)")
     kept = [t for t in trials if t["subject"] not in beyond]
     result = sensitivity(kept, {s.id: s for s in subjects}, judged)
     result["left_out_trials"] = len(trials) - len(kept)

@@ -225,6 +225,8 @@ class ScanEnv:
         self.robot = RobotModel(scanning_robot_urdf(tool))
         self.scene: Scene | None = None
         self.before_tick: Callable[[float], None] | None = None  # called at the start of every step (sim s)
+        self.clearances: dict[str, float] = {}  # the probe's, at the last observation once an oracle is out
+        self._oracle_out = False
 
     # ------------------------------------------------------------------ lifecycle
     def home_pose(self) -> np.ndarray:
@@ -266,7 +268,6 @@ class ScanEnv:
         self._retract: dict | None = None
         self._abort_requested: str | None = None  # the end reason of a requested abort
         self._ticks = 0
-        self.clearances: dict[str, float] | None = None  # measured at each observation once an oracle is out
         self._traces: dict[str, list] = {name: [] for name in TRACE_FIELDS}
         self.executed_action = np.full(15, np.nan)
         self._pending: list[np.ndarray] = []
@@ -319,7 +320,8 @@ class ScanEnv:
     def oracle(self) -> Oracle:
         """The trial's ground truth for a demonstrator; from now on each observation also
         measures the probe's clearances (``clearances``)."""
-        if self.clearances is None:
+        if not self._oracle_out:
+            self._oracle_out = True
             self.clearances = self._measure_clearances()
         return Oracle(self)
 
@@ -445,7 +447,7 @@ class ScanEnv:
             shape = (self.config.scene.ultrasound.height_px, self.config.scene.ultrasound.width_px)
             us, labels = np.zeros(shape, np.uint8), np.zeros(shape, np.int8)
         self.truth = scene.ground_truth(labels)  # the simulator's truth, whatever the images delivered
-        if self.clearances is not None:
+        if self._oracle_out:
             self.clearances = self._measure_clearances()
         frames = self._deliver_frames(scene.time, {"us": us, "rgbd": rgbd})
         return Observation(
