@@ -199,7 +199,7 @@ class NeckSurface:
 
     def depth_table(self) -> tuple[np.ndarray, float, float]:
         """The neck's depth field for :func:`tabulated_depth`: (D on a square grid, float32;
-        its half-width, m; the inverse of its spacing, 1/m), built on first use (≈ 50 ms)."""
+        its half-width, m; the inverse of its spacing, 1/m), built on first use (tens of milliseconds)."""
         if self._depth_table is None:
             half = float(self._r.max()) * (1.0 + NECK_TAPER) + 0.002  # past the widest section
             n = int(math.ceil(2.0 * half / DEPTH_TABLE_SPACING_M)) + 2

@@ -179,7 +179,7 @@ class UltrasoundSimulator:
             axial_im,
             self._lateral,
             self._inverse_norm,
-            (coupling > 0.0).astype(np.float64),
+            coupling,
             self._gain,
             10.0 ** (-cfg.dynamic_range_db / 20.0),
             cfg.dynamic_range_db,
@@ -548,7 +548,7 @@ def _axial_psf(re, im, weights, out_re, out_im):  # pragma: no cover - compiled
 
 @numba.njit(cache=True)
 def _lateral_psf_and_compress(
-    re, im, weights, inverse_norm, receive, gain, floor, range_db, noise_level, seed, frame, image, acc_re, acc_im
+    re, im, weights, inverse_norm, coupling, gain, floor, range_db, noise_level, seed, frame, image, acc_re, acc_im
 ):  # pragma: no cover - compiled
     """The lateral point-spread function (tap k of row i weighs ``weights[k + h, i]``; a
     column's taps inside the image, normalised by ``inverse_norm[column, row]``), then the
@@ -566,7 +566,7 @@ def _lateral_psf_and_compress(
             for i in range(rows):
                 acc_re[i] += w[i] * src_re[i]
                 acc_im[i] += w[i] * src_im[i]
-        if receive[j] == 0.0:  # an element without contact receives nothing either
+        if coupling[j] == 0.0:  # an element without contact receives nothing either
             image[:, j] = 0
             continue
         for i in range(rows):
