@@ -250,3 +250,50 @@ def test_a_cards_reproduce_line_names_the_recipe_file_it_was_trained_with():
     assert _recipe_option({**PretrainConfig().model_dump(), "artery_detector_from": "landmark-0.pt"}) == ""
     assert _recipe_option(wide) == " --config ultradp/train/configs/pretrain/landmark-wide.json"
     assert _recipe_option({**wide, "epochs": 3}).startswith(" --config FILE")
+
+
+def test_an_interrupted_first_stage_resumes_to_the_same_weights_and_refuses_another_recipe(tmp_path, monkeypatch):
+    """Stage 1 keeps its state after every epoch: stopped after its first epoch and resumed, it
+    ends bit for bit where an uninterrupted run does; a state is never continued by another
+    recipe, nor silently replaced by a new run."""
+    from ultradp.train.pretrain import PretrainConfig, pretrain, stage1_state_path, train
+
+    monkeypatch.chdir(tmp_path)
+    config = PretrainConfig(
+        net=LandmarkConfig(width=8),
+        train_frames={"population": "train", "subjects": 1, "per_subject": 24, "seed": 9},
+        epochs=3,
+        batch_size=8,
+        warmup_steps=1,
+    )
+    uninterrupted, record = train(config, workers=1, log=lambda line: None, state_path=tmp_path / "a.pt")
+
+    class Stopped(Exception):
+        pass
+
+    def stop_after_first_epoch(line: str) -> None:
+        if '"epoch": 1,' in line:
+            raise Stopped
+
+    state = tmp_path / "b.pt"
+    with pytest.raises(Stopped):
+        train(config, workers=1, log=stop_after_first_epoch, state_path=state)
+    assert len(torch.load(state, weights_only=True)["history"]) == 1
+    lines = []
+    resumed, resumed_record = train(config, workers=1, log=lines.append, state_path=state)
+    assert '"epochs_done": 1' in lines[0] and len(lines) == 3  # the notice, then epochs 2 and 3 only
+    for key, value in uninterrupted.state_dict().items():
+        assert torch.equal(value, resumed.state_dict()[key]), key
+    assert [h["loss"] for h in resumed_record["history"]] == [h["loss"] for h in record["history"]]
+    assert resumed_record["resumed_after_epoch"] == 1 and "resumed_after_epoch" not in record
+    with pytest.raises(ValueError, match=r"another recipe \(it differs in lr\)"):
+        train(config.model_copy(update={"lr": 1e-3}), workers=1, log=lambda line: None, state_path=state)
+
+    weights = tmp_path / "c" / "landmark.pt"
+    stage1_state_path(weights).parent.mkdir()
+    stage1_state_path(weights).write_bytes(b"torn")
+    with pytest.raises(FileExistsError, match="pass --resume to continue it or --overwrite"):
+        pretrain(config, weights, workers=1, log=lambda line: None)
+    with pytest.raises(ValueError, match="is not a readable landmark stage-1 state checkpoint"):
+        pretrain(config, weights, workers=1, log=lambda line: None, resume=True)
+    assert stage1_state_path(weights).read_bytes() == b"torn" and not weights.exists()  # nothing lost or written

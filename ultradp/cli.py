@@ -321,7 +321,14 @@ def _pretrain(args: argparse.Namespace) -> int:
                 if args.weights
                 else Path("runs") / time.strftime("pretrain-%Y%m%dT%H%M%SZ", time.gmtime()) / "landmark.pt"
             )
-            metrics = pretrain(config, out, args.workers, args.overwrite, log=lambda line: print(line, file=sys.stderr))
+            metrics = pretrain(
+                config,
+                out,
+                args.workers,
+                args.overwrite,
+                log=lambda line: print(line, file=sys.stderr),
+                resume=args.resume,
+            )
             metrics = {"weights": str(out), **metrics}
     except (DocumentError, FileNotFoundError, FileExistsError, ValueError, KeyError) as error:
         raise UsageError(str(error).strip("'\"")) from None
@@ -690,6 +697,9 @@ def main(argv: list[str] | None = None) -> int:
     pre.add_argument("--workers", type=int, default=2, help="processes generating frames")
     pre.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     pre.add_argument("--overwrite", action="store_true", help="replace an existing checkpoint at --weights")
+    pre.add_argument(
+        "--resume", action="store_true", help="continue an interrupted run from the stage-1 state beside --weights"
+    )
     pre.set_defaults(run=_pretrain)
     ih = commands.add_parser("inherit", help="shipped policies take over another's validated inference settings")
     ih.add_argument("names", nargs="+", metavar="NAME", help="shipped learned policies (the ablations, bc)")

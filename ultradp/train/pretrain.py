@@ -13,7 +13,10 @@ One run has two stages:
    gain/contrast jitter. Loss: binary cross-entropy on presence plus a Huber loss (δ = 1 px)
    on the column of frames that show the CCA, in pixels / 8. ``artery_detector_from`` takes
    this stage from an existing checkpoint instead, bit for bit, so the policies trained on
-   its trunk stay valid.
+   its trunk stay valid. After every epoch the stage's whole state (weights, optimiser,
+   schedule, random state, history) is written beside the checkpoint-to-be; an interrupted
+   run resumed from it (``ultradp pretrain --resume``, the same recipe only) ends bit for bit
+   where an uninterrupted one would.
 2. **The bifurcation heads** (:func:`train_bifurcation`) on the frozen trunk: its feature maps
    of the scan-mix frames and of frames near the bifurcation (both sides, ±25 mm) are
    computed once, for ``augment_copies`` copies of each frame (the first as it is, the others
@@ -48,6 +51,7 @@ from torch import Tensor, nn
 
 import ultradp
 from ultradp.documents import StrictModel, bounded, file_sha256
+from ultradp.models.checkpoints import read_checkpoint, write_checkpoint
 from ultradp.models.landmark import (
     BIFURCATION_WINDOW_M,
     SHIPPED_WEIGHTS,
@@ -172,16 +176,26 @@ def _fit(
     generator: torch.Generator,
     log,
     stage: str | None = None,
+    resumed: dict | None = None,
+    after_epoch=None,
 ) -> list[dict]:
     """AdamW with linear warm-up and cosine decay over ``epochs`` of shuffled batches of sample
     indices, each batch's loss from ``batch_loss``; one JSON line logged per epoch (under
-    ``stage``, if given), the history returned."""
+    ``stage``, if given), the history returned. ``after_epoch(state)`` receives, after each
+    epoch, what continues the run (optimiser, schedule, random state, history); ``resumed`` is
+    such a state, from which the run goes on exactly as if it had not stopped."""
     optimiser = torch.optim.AdamW(parameters, lr=lr, weight_decay=config.weight_decay)
     steps_per_epoch = n_samples // config.batch_size
     total = steps_per_epoch * epochs
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimiser, lambda s: _lr_factor(s, config.warmup_steps, total))
-    history, t0 = [], time.perf_counter()
-    for epoch in range(epochs):
+    history: list[dict] = []
+    if resumed is not None:
+        optimiser.load_state_dict(resumed["optimiser"])
+        scheduler.load_state_dict(resumed["scheduler"])
+        generator.set_state(resumed["generator"])
+        history = list(resumed["history"])
+    t0 = time.perf_counter() - (history[-1]["wall_s"] if history else 0.0)
+    for epoch in range(len(history), epochs):
         order = torch.randperm(n_samples, generator=generator)
         losses = []
         for k in range(steps_per_epoch):
@@ -192,12 +206,33 @@ def _fit(
             scheduler.step()
             losses.append(loss.item())
         history.append({"epoch": epoch + 1, "loss": float(np.mean(losses)), "wall_s": time.perf_counter() - t0})
+        if after_epoch is not None:
+            after_epoch(
+                {
+                    "optimiser": optimiser.state_dict(),
+                    "scheduler": scheduler.state_dict(),
+                    "generator": generator.get_state(),
+                    "history": history,
+                }
+            )
         log(json.dumps({stage: history[-1]} if stage else history[-1]))
     return history
 
 
-def train(config: PretrainConfig, workers: int = 2, log=print) -> tuple[LandmarkNet, dict]:
-    """Train the landmark network; returns it with the run's record (data, losses, wall time)."""
+STAGE1_STATE_FORMAT = "ultradp.landmark-stage1-state/1"
+
+
+def stage1_state_path(weights: Path) -> Path:
+    """Where a run writing ``weights`` keeps its first stage's state between epochs."""
+    return weights.with_name(weights.stem + ".stage1-state.pt")
+
+
+def train(
+    config: PretrainConfig, workers: int = 2, log=print, state_path: Path | None = None
+) -> tuple[LandmarkNet, dict]:
+    """Train the landmark network (stage 1); returns it with the run's record (data, losses,
+    wall time). With ``state_path`` the stage's state is written there after every epoch
+    (atomically), and a state already there, of the same recipe, is continued from."""
     torch.manual_seed(config.seed)
     size = config.net.image_width_px
     t0 = time.perf_counter()
@@ -221,18 +256,51 @@ def train(config: PretrainConfig, workers: int = 2, log=print) -> tuple[Landmark
             loss = loss + config.column_weight * huber(pixels, col[target]) / 8.0 / target.sum()
         return loss
 
-    t1 = time.perf_counter()
+    resumed = _read_stage1_state(state_path, config) if state_path is not None and state_path.exists() else None
+    if resumed is not None:
+        net.load_state_dict(resumed["net"])
+        log(json.dumps({"resumed": {"from": str(state_path), "epochs_done": len(resumed["history"])}}))
+
+    def keep(state: dict) -> None:
+        write_checkpoint(
+            state_path,
+            {"format": STAGE1_STATE_FORMAT, "recipe": config.model_dump(), "net": net.state_dict(), **state},
+        )
+
     net.train()
-    history = _fit(net.parameters(), batch_loss, len(images), config.epochs, config.lr, config, generator, log)
+    history = _fit(
+        net.parameters(),
+        batch_loss,
+        len(images),
+        config.epochs,
+        config.lr,
+        config,
+        generator,
+        log,
+        resumed=resumed,
+        after_epoch=keep if state_path is not None else None,
+    )
     net.eval()
     record = {
         "train_frames": len(images),
         "train_present_fraction": float(present.float().mean()),
         "frame_generation_s": frames_s,
-        "train_wall_s": time.perf_counter() - t1,
+        "train_wall_s": history[-1]["wall_s"] if history else 0.0,  # across a resume, the epochs' own time
         "history": history,
+        **({"resumed_after_epoch": len(resumed["history"])} if resumed is not None else {}),
     }
     return net, record
+
+
+def _read_stage1_state(path: Path, config: PretrainConfig) -> dict:
+    """A first stage's saved state, refused if it is unreadable, something else or another recipe's."""
+    state = read_checkpoint(path, STAGE1_STATE_FORMAT, "landmark stage-1 state")
+    if state["recipe"] != config.model_dump():
+        changed = sorted(k for k, v in config.model_dump().items() if state["recipe"].get(k) != v)
+        raise ValueError(
+            f"{path} was written by another recipe (it differs in {', '.join(changed)}); delete it to start again"
+        )
+    return state
 
 
 def bifurcation_targets(data: dict[str, np.ndarray]) -> tuple[Tensor, Tensor, Tensor]:
@@ -482,10 +550,28 @@ def provenance(net: torch.nn.Module) -> dict:
     }
 
 
-def pretrain(config: PretrainConfig, weights: Path, workers: int = 2, overwrite: bool = False, log=print) -> dict:
-    """Both stages, the checkpoint (fp16) and its model card, the evaluation on unseen frames."""
+def pretrain(
+    config: PretrainConfig,
+    weights: Path,
+    workers: int = 2,
+    overwrite: bool = False,
+    log=print,
+    resume: bool = False,
+) -> dict:
+    """Both stages, the checkpoint (fp16) and its model card, the evaluation on unseen frames.
+
+    The first stage keeps its state beside ``weights`` (:func:`stage1_state_path`) after every
+    epoch until the checkpoint is written; ``resume`` continues an interrupted run from it (the
+    same recipe only), ``overwrite`` starts again."""
     if weights.exists() and not overwrite:
         raise FileExistsError(f"{weights} already exists; pass --overwrite to replace it")
+    state_path = stage1_state_path(weights)
+    if state_path.exists() and not resume:
+        if not overwrite:
+            raise FileExistsError(
+                f"{state_path} holds an interrupted run; pass --resume to continue it or --overwrite to start again"
+            )
+        state_path.unlink()
     if config.artery_detector_from:
         source = Path(config.artery_detector_from)
         net, source_metadata = load_artery_detector(source)
@@ -504,7 +590,7 @@ def pretrain(config: PretrainConfig, weights: Path, workers: int = 2, overwrite:
             **{key: source_metadata.get(key) for key in ("commit", "trained_at", "config")},
         }
     else:
-        net, record = train(config, workers, log)
+        net, record = train(config, workers, log, state_path)
     net.load_state_dict(stored_precision(net.state_dict()))
     record["bifurcation"] = train_bifurcation(net, config, workers, log)
     net.load_state_dict(stored_precision(net.state_dict()))  # measure the network as it ships
@@ -529,6 +615,7 @@ def pretrain(config: PretrainConfig, weights: Path, workers: int = 2, overwrite:
     }
     save_checkpoint(net, weights, metadata)
     write_model_card(weights, metadata)
+    state_path.unlink(missing_ok=True)
     return metrics
 
 
