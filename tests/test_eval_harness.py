@@ -237,7 +237,7 @@ def test_a_record_not_made_by_the_policy_as_it_is_now_is_run_again():
     subject's document; one from another checkpoint, other settings, another document of its
     subject (a redrawn population) or without provenance is stale; one from another version of
     the project is refused (it cannot be compared with a rerun)."""
-    from ultradp.eval.harness import METRICS, provenance, stale_records
+    from ultradp.eval.harness import METRICS, provenance, stale_records, trial_code_sha256
     from ultradp.policies.expert import BEHAVIOUR
     from ultradp.policies.registry import make_policy
 
@@ -249,6 +249,7 @@ def test_a_record_not_made_by_the_policy_as_it_is_now_is_run_again():
         "checkpoint_sha256": None,
         "settings": {"behaviour": BEHAVIOUR},  # its behaviour model's date: an earlier model's records are stale
         "ultradp": current["bc"]["ultradp"],
+        "code_sha256": trial_code_sha256(),
         "metrics": METRICS,
     }
 
@@ -268,20 +269,45 @@ def test_a_record_not_made_by_the_policy_as_it_is_now_is_run_again():
         record("expert", "h", subject_sha256="0" * 64),  # scanned on an earlier draw of subject h
         record("expert", "g", settings=None),  # by the demonstrator before its behaviour of 2026-12-22
         record("vs", "a", metrics=None),  # SSIM matched by progress, before 2026-12-22
+        record("vs", "b", code_sha256="0" * 64),  # run by an edited simulator, policy or harness
+        record("vs", "c", code_sha256=None),  # before records named their code
     ]
     stale = stale_records(done, current, subjects)
     assert set(stale) == {
-        ("bc", "b", 0), ("bc", "c", 0), ("vs", "d", 0), ("expert", "h", 0), ("expert", "g", 0), ("vs", "a", 0)
+        ("bc", "b", 0), ("bc", "c", 0), ("vs", "d", 0), ("expert", "h", 0), ("expert", "g", 0), ("vs", "a", 0),
+        ("vs", "b", 0), ("vs", "c", 0),
     }  # fmt: skip
+    assert stale[("vs", "b", 0)] == f"run by other code (000000000000 → {trial_code_sha256()[:12]})"
+    assert stale[("vs", "c", 0)].startswith("run by other code (unnamed, before 2026-12-24 → ")
     assert stale[("expert", "g", 0)] == "settings changed (behaviour)"
     assert stale[("vs", "a", 0)] == "measured by other metrics (before 2026-12-22)"
     assert stale[("expert", "h", 0)] == "the subject's document changed"
     assert stale[("bc", "b", 0)].startswith("checkpoint 000000000000 → ")
     assert stale[("bc", "c", 0)] == "settings changed (kappa)"
     assert stale[("vs", "d", 0)] == "recorded without its provenance"
-    assert stale_records(done[:-3], {"expert": current["expert"]}, subjects) == {}  # only the policies run
+    assert stale_records(done[:-5], {"expert": current["expert"]}, subjects) == {}  # only the policies run
     with pytest.raises(ValueError, match="made by ultradp 0.0.1, this is"):
         stale_records([record("expert", "g", ultradp="0.0.1")], current, subjects)
+
+
+def test_the_code_digest_follows_every_source_it_names_and_nothing_else(tmp_path):
+    """A record's ``code_sha256`` (``ultradp.sources_sha256``) changes with any edit to a named
+    module or to a module inside a named folder, and with nothing else there."""
+    from ultradp import sources_sha256
+
+    (tmp_path / "sim").mkdir()
+    (tmp_path / "sim" / "scene.py").write_text("GAIN = 1\n")
+    (tmp_path / "scan.py").write_text("LOOP = 1\n")
+    (tmp_path / "cli.py").write_text("MENU = 1\n")
+    names = ("sim", "scan.py")
+    before = sources_sha256(names, tmp_path)
+    (tmp_path / "cli.py").write_text("MENU = 2\n")  # not named
+    (tmp_path / "sim" / "subject.json").write_text("{}")  # not a module
+    assert sources_sha256(names, tmp_path) == before
+    (tmp_path / "sim" / "scene.py").write_text("GAIN = 1  # a comment\n")
+    edited = sources_sha256(names, tmp_path)
+    (tmp_path / "sim" / "truth.py").write_text("")  # a new module
+    assert len({before, edited, sources_sha256(names, tmp_path)}) == 3
 
 
 def test_a_run_folder_holds_the_trials_of_one_start(tmp_path):

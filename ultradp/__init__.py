@@ -44,6 +44,17 @@ COMPILED_SOURCES = (
 STALE_CACHE_S = 86400.0  # another digest's folder untouched this long is removed
 
 
+def sources_sha256(names: tuple[str, ...], package: Path = Path(__file__).resolve().parent) -> str:
+    """The sha256 of the named sources of ``package``, each by its relative path and bytes: a
+    module, or a folder for every ``.py`` file below it (in sorted order)."""
+    digest = hashlib.sha256()
+    for name in names:
+        path = package / name
+        for source in sorted(path.rglob("*.py")) if path.is_dir() else [path]:
+            digest.update(source.relative_to(package).as_posix().encode() + b"\0" + source.read_bytes())
+    return digest.hexdigest()
+
+
 def numba_cache_dir(package: Path = Path(__file__).resolve().parent) -> Path:
     """Where numba keeps this source's machine code: a folder named by the digest of every
     module in ``COMPILED_SOURCES``. Numba checks a cached function only against the file that
@@ -53,13 +64,10 @@ def numba_cache_dir(package: Path = Path(__file__).resolve().parent) -> Path:
     ``__pycache__`` where it is writable, else the user's cache; the folder's time is renewed at
     each import, and other digests' folders not imported for a day are removed. The digest is
     taken at import: a process that runs on while those modules are edited keeps its folder."""
-    digest = hashlib.sha256()
-    for name in COMPILED_SOURCES:
-        digest.update(name.encode() + b"\0" + (package / name).read_bytes())
     root = package / "__pycache__"
     if not os.access(root if root.exists() else package, os.W_OK):
         root = Path(os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache")) / "ultradp"
-    current = root / f"numba-{digest.hexdigest()[:16]}"
+    current = root / f"numba-{sources_sha256(COMPILED_SOURCES, package)[:16]}"
     try:
         current.mkdir(parents=True, exist_ok=True)
         os.utime(current)  # in use: numba writes one level below, which leaves this folder's time alone

@@ -65,6 +65,25 @@ log = logging.getLogger("ultradp.eval")
 REFERENCE = "expert"
 CEILING = "expert-reseeded"  # the demonstrator with another hand: its SSIM with the reference is the metric's ceiling
 METRICS = "2026-12-22"  # the date the metrics last changed (SSIM at positions along the artery; docs/evaluation.md)
+# The code that runs a trial and judges and measures it: the simulator, the controller and safety
+# envelope, the policies and their networks, the scan loop, the recorder, the judge and the
+# metrics (docs/evaluation.md, "Resuming"). Subjects, checkpoints and settings are named apart.
+TRIAL_SOURCES = (
+    "control",
+    "data/episode.py",
+    "documents.py",
+    "eval/harness.py",
+    "eval/metrics.py",
+    "faults.py",
+    "geometry.py",
+    "models",
+    "policies",
+    "processes.py",
+    "robot_description.py",
+    "scan.py",
+    "sim",
+    "task.py",
+)
 # The simulator's force-rate floor: the scripted sweep holds a constant 2.5 N request through the
 # controller over the same subjects and seeds (docs/evaluation.md).
 FORCE_FLOOR_POLICY = "scripted"
@@ -177,17 +196,25 @@ def run_trial(job: dict) -> dict:
     }
 
 
+@cache
+def trial_code_sha256() -> str:
+    """The sha256 of :data:`TRIAL_SOURCES` as this process imported them."""
+    return ultradp.sources_sha256(TRIAL_SOURCES)
+
+
 def provenance(policy) -> dict:
     """What a trial's record says made it, beside its spec (``policy``) and ``start``: the
     checkpoint's sha256 (None without weights), the settings it acted with (VS: its whole model
-    and gains, what its parameters file gives), and the project's version (``ultradp``). A
-    resumed evaluation reruns a record whose checkpoint or settings differ from the policy's now
+    and gains, what its parameters file gives), the project's version (``ultradp``) and the
+    sha256 of the code that ran and judged it (``code_sha256``, :data:`TRIAL_SOURCES`). A
+    resumed evaluation reruns a record whose code, checkpoint or settings differ from now
     (:func:`stale_records`), as it does one measured by other metrics (``metrics``: the date of
     their latest change, docs/evaluation.md)."""
     return {
         "checkpoint_sha256": policy.checkpoint_hash,
         "settings": policy.settings(),
         "ultradp": ultradp.__version__,
+        "code_sha256": trial_code_sha256(),
         "metrics": METRICS,
     }
 
@@ -220,6 +247,9 @@ def stale_records(done: list[dict], current: dict[str, dict], subjects: dict[str
             stale[key] = "the subject's document changed"
         elif r.get("metrics") != now["metrics"]:
             stale[key] = f"measured by other metrics ({r.get('metrics') or 'before 2026-12-22'})"
+        elif r.get("code_sha256") != now["code_sha256"]:
+            before = str(r["code_sha256"])[:12] if r.get("code_sha256") else "unnamed, before 2026-12-24"
+            stale[key] = f"run by other code ({before} → {now['code_sha256'][:12]})"
         elif r.get("checkpoint_sha256") != now["checkpoint_sha256"]:
             stale[key] = f"checkpoint {str(r.get('checkpoint_sha256'))[:12]} → {str(now['checkpoint_sha256'])[:12]}"
         elif r["settings"] != now["settings"]:
