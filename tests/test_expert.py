@@ -10,6 +10,7 @@ from ultradp.policies.expert import (
     CHEST_CLEARANCE_M,
     CORRECTION_S,
     JAW_CLEARANCE_M,
+    OVERRUN_M,
     STRATEGIES,
     STRATEGY_SHARES,
     TILT_RAD,
@@ -104,16 +105,48 @@ def test_the_chest_in_the_way_moves_the_approach_up_the_neck_and_ends_no_slide_b
         pytest.fail("no slide back in 200 chunks")
 
 
-def test_the_scan_ends_at_the_jaw():
+def _ascending(oracle: _Oracle) -> ExpertPolicy:
+    """An expert of seed 0 in the ascent, bound to ``oracle``."""
     expert = ExpertPolicy()
     expert.reset(0)
-    oracle = _Oracle(head_m=JAW_CLEARANCE_M + 0.001)
     expert.bind(oracle)
     expert.phase = "ascend"
+    return expert
+
+
+def test_the_scan_ends_at_the_jaw():
+    oracle = _Oracle(head_m=JAW_CLEARANCE_M + 0.001)
+    expert = _ascending(oracle)
     assert not expert.act([_obs(0.0)]).done
     oracle.clearances["head"] = JAW_CLEARANCE_M - 0.001
     out = expert.act([_obs(0.4)])
     assert out.done and out.actions is None
+
+
+def test_a_plane_that_ran_past_the_bifurcation_is_brought_back_before_the_scan_ends():
+    oracle = _Oracle()
+    expert = _ascending(oracle)
+    margin = expert.style.stop_margin_m
+
+    def at(offset_m: float, in_view: bool) -> None:
+        oracle.truth = dataclasses.replace(oracle.truth, bifurcation_offset_m=offset_m, bifurcation_in_view=in_view)
+
+    at(-0.002, False)
+    assert expert.act([_obs(0.0)]).actions[0, 0] > 0  # below it: up the neck
+    at(margin + OVERRUN_M + 0.006, True)  # the probe jumped far past it between two looks
+    back = expert.act([_obs(0.4)])
+    assert not back.done and np.all(back.actions[: expert.n_exec, 0] < 0)  # caudally, not the end
+    at(margin + OVERRUN_M / 2, False)  # back at it, the branches out of this frame: it has seen them
+    assert expert.act([_obs(0.8)]).done
+
+
+def test_the_scan_ends_at_the_bifurcation_only_once_the_image_shows_it():
+    oracle = _Oracle()
+    expert = _ascending(oracle)
+    oracle.truth = dataclasses.replace(oracle.truth, bifurcation_offset_m=expert.style.stop_margin_m + 0.001)
+    assert not expert.act([_obs(0.0)]).done  # past the margin, the branches not yet apart in the image
+    oracle.truth = dataclasses.replace(oracle.truth, bifurcation_in_view=True)
+    assert expert.act([_obs(0.4)]).done
 
 
 @pytest.mark.parametrize("restored", [True, False])

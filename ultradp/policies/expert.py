@@ -20,7 +20,7 @@ from ultradp.robot_description import TOOL
 from ultradp.sim.env import Observation, Oracle
 from ultradp.task import CENTRED_FRACTION_OF_WIDTH, CONTACT_CLEAR
 
-BEHAVIOUR = "2026-12-22"  # the date of the behaviour model's latest change (docs/expert.md, "Changes")
+BEHAVIOUR = "2026-12-24"  # the date of the behaviour model's latest change (docs/expert.md, "Changes")
 STRATEGIES = ("press harder", "tilt", "slide back")
 STRATEGY_SHARES = (0.4, 0.3, 0.3)
 DEGRADED_FOR_S = 0.3  # before a correction is drawn
@@ -35,6 +35,8 @@ MAX_ROLL_RATE_RAD_S = 0.2  # how fast a hand rolls the probe (the face swings ab
 CHEST_CLEARANCE_M = 0.005  # the probe's housing kept this far from the chest
 CLEAR_CHEST_STEP_M = 0.001  # per executed action: up the neck, away from the chest, while approaching
 JAW_CLEARANCE_M = 0.005  # the scan ends where the housing comes this close to the head
+OVERRUN_M = 0.003  # past its stop margin by more than this, the plane is brought back before the scan ends
+RETURN_SPEED_M_S = 0.005  # caudally, while bringing the plane back to the bifurcation
 MAX_KEPT_ROLL_RAD = math.radians(12.0)  # the most roll kept from tilts that restored the contact
 
 
@@ -102,6 +104,7 @@ class ExpertPolicy(Demonstrator):
         self._contact_lost = False  # whether the array was partly off the skin when the correction began
         self._roll = 0.0  # roll applied so far, relative to the start of the ascent
         self._kept_roll = 0.0  # of tilts that restored the contact: the hand keeps that angle
+        self._bifurcation_seen = False  # whether the image has shown the bifurcation in this scan
         self.corrections: list[tuple[float, str]] = []
         times = np.cumsum(self._rng.exponential(60.0 / LAPSES_PER_MIN, size=16))
         self._lapses: list[tuple[float, str, float]] = []  # (start, "slip" | "roll", signed size)
@@ -154,11 +157,24 @@ class ExpertPolicy(Demonstrator):
             if t - self._since >= st.settle_s:
                 self.phase = "ascend"
             return PolicyOutput(self._chunk([], force=st.force_n))
-        if truth.bifurcation_in_view and truth.bifurcation_offset_m >= st.stop_margin_m:
+        self._bifurcation_seen |= truth.bifurcation_in_view
+        overrun = truth.bifurcation_offset_m - st.stop_margin_m
+        if overrun > OVERRUN_M and self.oracle.clearance_m("torso") >= CHEST_CLEARANCE_M:
+            return PolicyOutput(self._come_back(error))  # the plane ran past the bifurcation: back down to it
+        if self._bifurcation_seen and overrun >= 0.0:
             return PolicyOutput(None, done=True)
         if self.oracle.clearance_m("head") < JAW_CLEARANCE_M:  # at the jaw: no further up the neck
             return PolicyOutput(None, done=True)
         return PolicyOutput(self._ascend(obs, truth, error))
+
+    def _come_back(self, error: float) -> np.ndarray:
+        """Caudally at RETURN_SPEED_M_S, still centring, at the preferred force: the plane went
+        further past the bifurcation than the sonographer meant to stop (docs/expert.md, "Stop")."""
+        st, dx = self.style, -RETURN_SPEED_M_S * OBSERVATION_DT_S
+        actions = [
+            _action(dx=dx, dy=st.centring_gain * error / self.n_exec, force=st.force_n) for _ in range(self.n_exec)
+        ]
+        return self._chunk(actions, force=st.force_n, dx=dx)
 
     def _ascend(self, obs: Observation, truth, error: float) -> np.ndarray:
         st = self.style
