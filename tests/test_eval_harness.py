@@ -367,3 +367,21 @@ def test_a_killed_evaluation_takes_its_workers_with_it(tmp_path):
     while (alive := {pid for pid in workers if Path(f"/proc/{pid}").exists()}) and time.monotonic() < deadline:
         time.sleep(0.2)
     assert not alive
+
+
+def test_a_setting_is_chosen_only_on_a_validation_population(monkeypatch, tmp_path):
+    from ultradp.eval import tune
+
+    with pytest.raises(ValueError, match="'unseen': a setting is chosen on a validation population only"):
+        tune.tune_setting("ultradp", "kappa", [0.5], 2, 1, 0, tmp_path, subjects="unseen")
+    assert not any(tmp_path.iterdir())  # refused before any trial
+    seen = {}
+
+    def evaluate(specs, subjects, *args, **kwargs):
+        seen["subjects"] = [s.id for s in subjects]
+        raise RuntimeError("stop here")  # the choice of subjects is what is under test
+
+    monkeypatch.setattr(tune, "evaluate", evaluate)
+    with pytest.raises(RuntimeError, match="stop here"):
+        tune.tune_setting("ultradp-wide", "kappa", [0.5], 3, 1, 0, tmp_path, subjects="validation-wide")
+    assert seen["subjects"] == [s.id for s in tune.subject_set("validation-wide")[:3]]

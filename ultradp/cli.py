@@ -484,6 +484,7 @@ def _tune(args: argparse.Namespace) -> int:
             args.workers,
             progress,
             args.ray,
+            args.subjects,
         )
         if bar:
             bar.close()
@@ -767,9 +768,16 @@ def main(argv: list[str] | None = None) -> int:
     tu.add_argument("--policy", default="ultradp", help="learned policy (or vs) whose shipped settings get the choice")
     tu.add_argument("--setting", default="kappa", help="the setting to choose (kappa, stop_motion_m, servo_gain, …)")
     tu.add_argument("--values", type=float, nargs="+", default=[0.0, 0.5, 1.0], help="candidate values")
-    tu.add_argument("--count", type=int, default=12, help="the first N validation subjects")
+    tu.add_argument(
+        "--subjects",
+        default="validation",
+        help="the validation set that chooses: validation (the paper recipe's) or validation-wide (the wide recipe's)",
+    )
+    tu.add_argument("--count", type=int, default=12, help="the first N subjects of that set")
     _trial_arguments(tu, trials=1)
-    tu.add_argument("--out", help="folder for the trials (default runs/tune-<policy>-<setting>-<checkpoint hash>)")
+    tu.add_argument(
+        "--out", help="folder for the trials (default runs/tune-<policy>-<setting>-<set>-<checkpoint hash>)"
+    )
     tu.set_defaults(run=_tune)
     sh = commands.add_parser("ship", help="a training run's checkpoint into ultradp/models/weights, with its card")
     sh.add_argument("run_dir", metavar="RUN", help="the run folder (runs/train-<name>), holding policy.pt")

@@ -10,11 +10,13 @@ figures are written where the policy keeps its settings — a learned policy's c
 (``inference.<setting>``, the record appended to ``metadata.tuning``, reported in order by its
 model card), the baseline's ``vs.json`` (``parameters.<setting>``, the record appended to
 ``tuning``) — so every method's tuning budget is on record. Only validation subjects may be
-used: the set is fixed here, so test subjects can never choose a setting.
+used: the sets are fixed here (``validation``, the paper recipe's; ``validation-wide``, the wide
+recipe's, docs/policy.md), so test subjects can never choose a setting.
 
     ultradp tune --policy ultradp --setting kappa --values 0 0.25 0.5 1.0 --count 8
     ultradp tune --policy ultradp --setting stop_frames --values 2 4 8 --count 20
     ultradp tune --policy vs --setting servo_gain --values 0.25 0.5 1.0 1.5 --count 8
+    ultradp tune --policy ultradp-wide --subjects validation-wide --setting kappa --values 0.5 1.0 --count 60
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from ultradp.policies.registry import LEARNED, checkpoint_path, parse_spec
 from ultradp.policies.settings import InferenceConfig, VSConfig
 from ultradp.sim.population import subject_set
 
-TUNING_SET = "validation"
+TUNING_SETS = ("validation", "validation-wide")
 STOP_SETTINGS = {"stop_probability": float, "stop_offset_m": float, "stop_frames": int, "min_scan_s": float}
 TUNABLE = {  # per kind of policy: setting → type; both stop on the bifurcation (BifurcationStopConfig)
     "learned": {
@@ -61,10 +63,17 @@ def tune_setting(
     workers: int = 2,
     progress=None,
     ray: str | None = None,
+    subjects: str = "validation",
 ) -> dict:
-    """Evaluate every value, store the winner with the policy; returns the tuning record. The
-    trials go to ``out`` (default ``runs/tune-<policy>-<setting>-<settings file hash>``: a
+    """Evaluate every value on the first ``count`` subjects of the validation set ``subjects``
+    (one of TUNING_SETS), store the winner with the policy; returns the tuning record. The
+    trials go to ``out`` (default ``runs/tune-<policy>-<setting>-<set>-<settings file hash>``: a
     file changed by an earlier choice resumes nothing of a run made before it)."""
+    if subjects not in TUNING_SETS:
+        raise ValueError(
+            f"--subjects {subjects!r}: a setting is chosen on a validation population only, one of: "
+            + ", ".join(TUNING_SETS)
+        )
     name, overrides = parse_spec(policy)
     if (name not in LEARNED and name != "vs") or overrides:
         raise ValueError(f"--policy must name a learned policy or vs, without settings, got {policy!r}")
@@ -79,16 +88,16 @@ def tune_setting(
     stored = visual_servo.PARAMETERS_PATH if kind == "vs" else checkpoint_path(name)
     if out is None:
         digest = file_sha256(stored)[:10]
-        out = Path("runs") / f"tune-{name}-{setting}-{digest}"
-    subjects = subject_set(TUNING_SET)[:count]
+        out = Path("runs") / f"tune-{name}-{setting}-{subjects}-{digest}"
+    chosen_on = subject_set(subjects)[:count]
     specs = {v: f"{name}:{setting}={v}" for v in values}
-    summary = evaluate(list(specs.values()), subjects, trials, seed, out, workers, progress, ray=ray)
+    summary = evaluate(list(specs.values()), chosen_on, trials, seed, out, workers, progress, ray=ray)
     figures = {v: summary["policies"][spec] for v, spec in specs.items()}
     best = choose(figures)
     record = {
         "setting": setting,
-        "set": TUNING_SET,
-        "subjects": len(subjects),
+        "set": subjects,
+        "subjects": len(chosen_on),
         "trials": trials,
         "seed": seed,
         "chosen": best,
