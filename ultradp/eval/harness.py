@@ -198,7 +198,7 @@ def run_trial(job: dict) -> dict:
 
 @cache
 def trial_code_sha256() -> str:
-    """The sha256 of :data:`TRIAL_SOURCES` as this process imported them."""
+    """The sha256 of :data:`TRIAL_SOURCES` as this process first reads them (at its first record)."""
     return ultradp.sources_sha256(TRIAL_SOURCES)
 
 

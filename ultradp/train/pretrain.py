@@ -295,8 +295,9 @@ def train(
 def _read_stage1_state(path: Path, config: PretrainConfig) -> dict:
     """A first stage's saved state, refused if it is unreadable, something else or another recipe's."""
     state = read_checkpoint(path, STAGE1_STATE_FORMAT, "landmark stage-1 state")
-    if state["recipe"] != config.model_dump():
-        changed = sorted(k for k, v in config.model_dump().items() if state["recipe"].get(k) != v)
+    recipe, stored = config.model_dump(), state["recipe"]
+    if stored != recipe:
+        changed = sorted(k for k in recipe.keys() | stored.keys() if stored.get(k) != recipe.get(k))
         raise ValueError(
             f"{path} was written by another recipe (it differs in {', '.join(changed)}); delete it to start again"
         )
