@@ -6,8 +6,9 @@ import pytest
 from tests.conftest import harsh_env, hold_chunk, run_for
 from ultradp.control.actions import chain_targets
 from ultradp.control.controller import ControlMode
-from ultradp.geometry import transform
+from ultradp.geometry import rot_x, transform
 from ultradp.sim.env import EnvState
+from ultradp.sim.hand import HandConfig, hand_wrench
 
 
 def _subject_with(subject, **fields):
@@ -78,6 +79,21 @@ def test_data_collection_hand_drags_the_probe_along_the_neck(subject):
     assert env.state == EnvState.RUNNING and env.events == []
 
 
+def test_a_roll_of_the_hand_does_not_send_the_face_along_the_neck(subject):
+    """A lapse's roll (6°) swings the face across the neck, as a hand gripping above the face
+    does, but moves it less than 3 mm along it (gripped 140 mm up, at the mount, 9.8 mm)."""
+    env = harsh_env(subject, mode="data_collection")
+    _in_contact(env)
+    start = env.controller.pose.copy()
+    chunk = hold_chunk(env, 3.0)
+    roll = rot_x(np.radians(6.0))
+    chunk[0, 3:9] = np.concatenate([roll[:, 0], roll[:, 1]])
+    traces = run_for(env, 1.6, chunk)
+    along = (traces["pose_measured"][:, :3] - start[:3, 3]) @ start[:3, 0]
+    assert np.abs(along).max() <= 0.003, np.abs(along).max()
+    assert env.state == EnvState.RUNNING and env.events == []
+
+
 def test_chunk_targets_chain_from_the_measured_pose(subject):
     env = harsh_env(subject)
     env.reset(None)
@@ -128,3 +144,28 @@ def test_the_ultrasound_observation_comes_from_the_simulator(subject):
     run_for(env, 6.0, hold_chunk(env, 3.0))
     obs = env.observe()
     assert obs.us.mean() > 40 and env.truth.contact_fraction >= 0.8
+
+
+def _hand(height_m: float, face, target, mount_com):
+    out = np.empty(6)
+    hand_wrench(HandConfig(grip_height_m=height_m).kernel_params(), face, target, mount_com, np.zeros(6), out)
+    return out
+
+
+def test_the_hand_pulls_at_its_grip_and_turns_only_with_its_wrist():
+    """The spring acts on the grip's position (grip_height_m up the probe from the face); about
+    the grip, the hand's torque is its rotational spring alone, wherever the mount's mass is."""
+    cfg, face, mount_com = HandConfig(), np.eye(4), np.array([0.0, 0.0, -0.15])  # the mount 15 cm up the beam
+    moved = transform(np.eye(3), np.array([0.002, -0.003, 0.010]))  # across the beam, and 10 mm along it
+    wrench = _hand(cfg.grip_height_m, face, moved, mount_com)
+    across = cfg.stiffness_n_per_m * np.array([0.002, -0.003, 0.0])  # none along the beam
+    np.testing.assert_allclose(wrench[:3], across)
+    grip = np.array([0.0, 0.0, -cfg.grip_height_m])
+    np.testing.assert_allclose(wrench[3:] - np.cross(grip - mount_com, wrench[:3]), 0.0, atol=1e-12)
+    rolled = transform(rot_x(0.1), np.zeros(3))  # a roll about the face: the grip swings on its arc
+    for height in (0.0, cfg.grip_height_m, 0.14):
+        wrench = _hand(height, face, rolled, mount_com)
+        arc = height * np.sin(0.1)  # the grip's sideways error: −z rolled about x goes +y
+        np.testing.assert_allclose(wrench[:3], [0.0, cfg.stiffness_n_per_m * arc, 0.0], atol=1e-9)
+        about_grip = wrench[3:] - np.cross(np.array([0.0, 0.0, -height]) - mount_com, wrench[:3])
+        np.testing.assert_allclose(about_grip, [cfg.rotational_stiffness_nm_per_rad * 0.1, 0.0, 0.0], atol=1e-9)

@@ -7,7 +7,8 @@ import pytest
 
 from ultradp.data.episode import Episode
 from ultradp.data.store import ReplayBuffer, StoreError, episode_pairs
-from ultradp.generate import generate
+from ultradp.eval.harness import trial_code_sha256
+from ultradp.generate import _open_store, dataset_manifest, generate
 from ultradp.geometry import matrix_from_rot6d, rot6d_from_matrix, transform_from_pose9
 from ultradp.policies.expert import ExpertPolicy
 from ultradp.scan import run_scan
@@ -107,6 +108,15 @@ def test_generating_twice_with_one_seed_gives_identical_data(tmp_path):
     assert again["episodes"] == 4 and again["scans_per_minute"] is None
     with pytest.raises(StoreError, match="use --overwrite"):
         generate(tmp_path / "a", "paper", 1, seed=4, workers=2)
+
+
+def test_a_dataset_recorded_by_other_code_is_not_resumed(tmp_path):
+    manifest = dataset_manifest("paper", 1, 3, "expert")
+    assert manifest["code_sha256"] == trial_code_sha256()
+    _open_store(tmp_path / "d", {**manifest, "code_sha256": "0" * 64}, overwrite=False)  # recorded before an edit
+    with pytest.raises(StoreError, match=f"'code_sha256': '{'0' * 64}'.*use --overwrite"):
+        _open_store(tmp_path / "d", manifest, overwrite=False)
+    assert _open_store(tmp_path / "d", manifest, overwrite=True).n_episodes == 0
 
 
 def test_each_episode_in_the_store_carries_its_verdict(episodes):

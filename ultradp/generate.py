@@ -6,7 +6,9 @@ in parallel over spawned processes or on a Ray cluster (:mod:`ultradp.pools`). E
 is first a full episode under ``<out>/episodes/``; the
 main process appends finished episodes to ``<out>/replay.zarr`` in plan order, so the store
 is deterministic for a seed. Interrupted, it resumes: committed episodes are kept, an episode
-left incomplete is recorded again.
+left incomplete is recorded again. The store's manifest (``dataset.json``) names the code that
+records and judges a scan (``code_sha256``, decision 74), so a dataset is never resumed across a
+change to the simulator, the demonstrator or the judge.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from pathlib import Path
 
 from ultradp.data.episode import Episode
 from ultradp.data.store import ReplayBuffer, StoreError, episode_pairs
+from ultradp.eval.harness import trial_code_sha256
 from ultradp.policies.registry import make_policy
 from ultradp.pools import job_pool
 from ultradp.scan import run_scan, scan_config
@@ -60,6 +63,17 @@ def _record(job: Job) -> bool:
     return True
 
 
+def dataset_manifest(subject_set_name: str, scans_per_subject: int, seed: int, policy: str) -> dict:
+    """What a dataset is made of and by: its plan's arguments and the code's sha256."""
+    return {
+        "set": subject_set_name,
+        "scans_per_subject": scans_per_subject,
+        "seed": seed,
+        "policy": policy,
+        "code_sha256": trial_code_sha256(),
+    }
+
+
 def _open_store(out: Path, manifest: dict, overwrite: bool) -> ReplayBuffer:
     """The dataset's store at ``out``: made afresh (``overwrite``: replacing what is there) or, when
     one made with the same ``manifest`` is there, opened to resume."""
@@ -91,7 +105,7 @@ def generate(
     """Generate (or resume) a dataset; returns the figures of ``benchmarks/results/dataset.json``.
     ``ray``: record the scans on that Ray cluster (``out`` on a filesystem its nodes share)."""
     jobs = plan(subject_set(subject_set_name), scans_per_subject, seed, out, policy)
-    manifest = {"set": subject_set_name, "scans_per_subject": scans_per_subject, "seed": seed, "policy": policy}
+    manifest = dataset_manifest(subject_set_name, scans_per_subject, seed, policy)
     with job_pool(workers, ray) as pool:  # a Ray address is checked before the dataset is touched
         store = _open_store(out, manifest, overwrite)
         done = store.n_episodes

@@ -26,6 +26,7 @@ class HandConfig(StrictModel):
     beam_damping_n_s_per_m: Annotated[float, bounded(0, 300, "N·s/m", "along the beam")] = 10.0
     rotational_stiffness_nm_per_rad: Annotated[float, bounded(0, 50, "N·m/rad", "orientation")] = 4.0
     rotational_damping_nm_s_per_rad: Annotated[float, bounded(0, 5, "N·m·s/rad", "orientation")] = 0.4
+    grip_height_m: Annotated[float, bounded(0, 0.14, "m", "the grip above the face, along the probe")] = 0.03
 
     def kernel_params(self) -> np.ndarray:
         """The numbers :func:`hand_wrench` takes, in its order."""
@@ -36,6 +37,7 @@ class HandConfig(StrictModel):
                 self.beam_damping_n_s_per_m,
                 self.rotational_stiffness_nm_per_rad,
                 self.rotational_damping_nm_s_per_rad,
+                self.grip_height_m,
             ]
         )
 
@@ -46,17 +48,19 @@ def hand_wrench(params, face, face_target, mount_com, mount_velocity, out):  # p
     ``out``; ``params``: :meth:`HandConfig.kernel_params`.
 
     ``face`` and ``face_target`` are the probe face's pose and where the sonographer wants it
-    (4×4, world); the tool mount is rigid with the face, so the desired mount position is the
-    current one moved by the face's error. ``mount_velocity`` is the mount's [v; ω]."""
-    k, c, beam_c, k_rot, c_rot = params[0], params[1], params[2], params[3], params[4]
+    (4×4, world); the grip is rigid with the face, ``grip_height_m`` back along the beam (−z).
+    ``mount_velocity`` is the mount's [v; ω] at its centre of mass ``mount_com``."""
+    k, c, beam_c, k_rot, c_rot, height = params[0], params[1], params[2], params[3], params[4], params[5]
     R = np.ascontiguousarray(face[:3, :3])
-    R_d = np.ascontiguousarray(face_target[:3, :3]) @ np.ascontiguousarray(R.T)  # current face → target
-    error_rot = so3_log(R_d)
-    mount_target = face_target[:3, 3] + R_d @ (mount_com - face[:3, 3])
+    R_target = np.ascontiguousarray(face_target[:3, :3])
+    error_rot = so3_log(R_target @ np.ascontiguousarray(R.T))
+    grip = face[:3, 3] - height * R[:, 2]
+    grip_target = face_target[:3, 3] - height * R_target[:, 2]
+    lever = grip - mount_com
+    omega = np.ascontiguousarray(mount_velocity[3:])
     Rt = np.ascontiguousarray(R.T)
-    error = Rt @ (mount_target - mount_com)  # probe axes
-    v = Rt @ np.ascontiguousarray(mount_velocity[:3])
-    local = np.array([k * error[0] - c * v[0], k * error[1] - c * v[1], -beam_c * v[2]])
-    out[:3] = R @ local
-    for i in range(3):
-        out[3 + i] = k_rot * error_rot[i] - c_rot * mount_velocity[3 + i]
+    error = Rt @ (grip_target - grip)  # probe axes
+    v = Rt @ (np.ascontiguousarray(mount_velocity[:3]) + np.cross(omega, lever))  # the grip's velocity
+    force = R @ np.array([k * error[0] - c * v[0], k * error[1] - c * v[1], -beam_c * v[2]])
+    out[:3] = force
+    out[3:] = k_rot * error_rot - c_rot * omega + np.cross(lever, force)
