@@ -1,7 +1,9 @@
 """The results report of ``ultradp reproduce``: ``docs/results.json``, ``docs/results.md`` and
-its figures (``docs/images/results-*.png``). The discussion is written by people, after
-reading the figures, in ``docs/results-discussion.md``; the report includes it as it stands
-(``ultradp reproduce --report-only`` writes the report again from ``results.json`` after an edit).
+its figures (``docs/images/results-*.png``). Three kinds of text are written by people and
+included as they stand: what changed after the run (``docs/results-since.md``, under the banner),
+the sections measured apart from the run (``MEASURED_APART``) and the discussion, after reading
+the figures (``docs/results-discussion.md``). ``ultradp reproduce --report-only`` writes the report
+again from ``results.json`` after an edit to any of them.
 """
 
 from __future__ import annotations
@@ -263,25 +265,29 @@ def figure_failure_types(results: dict, path: Path) -> Path:
 
 
 # ---------------------------------------------------------------------- the report
-SENSITIVITY = "sensitivity"  # docs/<this>/: the maps of `ultradp sensitivity --out docs/sensitivity`
+# Sections measured apart from `ultradp reproduce`, each kept with its records in docs/<folder>/:
+# about.md, written by hand (its `## ` heading, the commands that measured it, what it shows) and,
+# for a set of sensitivity maps, the figure and tables that `ultradp sensitivity --out docs/<folder>`
+# wrote. The report carries them as they stand, so `--report-only` keeps them.
+MEASURED_APART = ("sensitivity", "sensitivity-wide", "combined")
 
 
-def sensitivity_section(docs: Path) -> list[str]:
-    """The sensitivity maps kept in ``docs/sensitivity/`` as a section of the report: how they were
-    made (``about.md``, written with them), the figure and the tables; none if they were not made."""
-    maps = docs / SENSITIVITY
-    if not (maps / "sensitivity.md").is_file():
-        return []
-    about = (maps / "about.md").read_text().strip() if (maps / "about.md").is_file() else ""
-    return [
-        "## Across the whole human range (sensitivity maps of the `stratified` population)",
-        "",
-        *([about, ""] if about else []),
-        f"![success against each subject field]({SENSITIVITY}/sensitivity.png)",
-        "",
-        (maps / "sensitivity.md").read_text().strip(),
-        "",
-    ]
+def measured_apart_sections(docs: Path) -> list[str]:
+    """The sections of ``MEASURED_APART`` kept under ``docs``, in that order; a folder without its
+    ``about.md`` is left out, and an ``about.md`` that does not begin with its heading is refused."""
+    lines = []
+    for name in MEASURED_APART:
+        about = docs / name / "about.md"
+        if not about.is_file():
+            continue
+        text = about.read_text().strip()
+        if not text.startswith("## "):
+            raise ValueError(f"{about}: a section measured apart begins with its '## ' heading")
+        lines += [text, ""]
+        maps = docs / name / "sensitivity.md"
+        if maps.is_file():
+            lines += [f"![success against each subject field]({name}/sensitivity.png)", "", maps.read_text().strip(), ""]
+    return lines
 
 
 def write_report(results: dict, out: Path, docs: Path) -> Path:
@@ -289,9 +295,14 @@ def write_report(results: dict, out: Path, docs: Path) -> Path:
     images.mkdir(parents=True, exist_ok=True)
     kept = _kept_episodes(out)
     figures = {}
-    if kept:
-        figures["force traces"] = figure_force_traces(kept, images / "results-force-traces.png")
-        figures["landmark distance"] = figure_landmark_distance(kept, images / "results-landmark-distance.png")
+    for title, draw, name in (
+        ("force traces", figure_force_traces, "results-force-traces.png"),
+        ("landmark distance", figure_landmark_distance, "results-landmark-distance.png"),
+    ):
+        if kept:
+            figures[title] = draw(kept, images / name)
+        elif (images / name).is_file():  # drawn by the run; its episodes are not in --out (--report-only)
+            figures[title] = images / name
     if results["protocols"]:
         figures["success by cohort"] = figure_success_by_cohort(results, images / "results-success-by-cohort.png")
         figures["failure types"] = figure_failure_types(results, images / "results-failure-types.png")
@@ -306,6 +317,9 @@ def write_report(results: dict, out: Path, docs: Path) -> Path:
         "figures are in `docs/results.json`; the metrics are defined in `docs/evaluation.md`.",
         "",
     ]
+    since = docs / "results-since.md"  # written by people: what changed after the run, which figures it dates
+    if since.is_file():
+        lines += [since.read_text().strip(), ""]
     if len({c for part in r.get("part_commits", {}).values() for c in part}) > 1:
         ran = "; ".join(f"{part} at {', '.join(f'`{c[:12]}`' for c in cs)}" for part, cs in r["part_commits"].items())
         saved = run_state_folder(Path("docs"), r.get("start", "blind")).as_posix()
@@ -364,7 +378,7 @@ def write_report(results: dict, out: Path, docs: Path) -> Path:
     lines += ["## Figures", ""]
     for title, path in figures.items():
         lines += [f"![{title}](images/{path.name})", ""]
-    lines += sensitivity_section(docs)
+    lines += measured_apart_sections(docs)
     ours, reported = paper.get("ultradp", {}), r["paper_reported"]
     large = r["protocols"].get("large", {}).get("ultradp", {})
     lines += [
