@@ -6,6 +6,7 @@ import pytest
 from tests.conftest import harsh_env, hold_chunk, run_for
 from ultradp.control.actions import chain_targets
 from ultradp.control.controller import ControlMode
+from ultradp.control.robot_model import READY_Q
 from ultradp.geometry import rot_x, transform
 from ultradp.sim.env import EnvState
 from ultradp.sim.hand import HandConfig, hand_wrench
@@ -92,6 +93,28 @@ def test_a_roll_of_the_hand_does_not_send_the_face_along_the_neck(subject):
     along = (traces["pose_measured"][:, :3] - start[:3, 3]) @ start[:3, 0]
     assert np.abs(along).max() <= 0.003, np.abs(along).max()
     assert env.state == EnvState.RUNNING and env.events == []
+
+
+def test_the_robot_takes_over_from_the_hand_without_a_jolt(subject):
+    """At a demonstration's end the robot retracts by itself from the posture the hand left it in.
+    The hand does not hold the elbow (no null-space stiffness), so that posture may be swung about
+    the face's pose: 0.7 rad here. No joint's torque then steps by more than 1.6 N·m in 10 ms
+    (the contact force's release, ~1.1 N·m); pulled back to the ready posture it stepped by 3.2."""
+    env = harsh_env(subject, mode="data_collection")
+    env.reset(None)
+    q = env.scene.joint_state().q
+    jacobian = env.robot.face_jacobian(q)
+    swivel = (np.eye(7) - np.linalg.pinv(jacobian) @ jacobian) @ (q - READY_Q)  # the elbow's swing
+    env.scene.reset(q + 0.7 * swivel / np.linalg.norm(swivel))
+    run_for(env, 6.0, hold_chunk(env, 3.0))
+    before = run_for(env, 2.0, hold_chunk(env, 3.0, (0.0005, 0.0, 0.0)))
+    assert env.controller.mode == ControlMode.CONTACT and env.events == []
+    env.finish("policy_stop")
+    after = run_for(env, 1.0)
+    tau = np.concatenate([before["tau"][-3:], after["tau"][:30]])  # 10 ms apart, over the switch
+    step = np.abs(np.diff(tau, axis=0)).max()
+    assert step <= 1.6, step
+    assert after["true_fz_n"][-1] < 0.05 and env.state in (EnvState.RETRACTING, EnvState.RESTING)
 
 
 def test_chunk_targets_chain_from_the_measured_pose(subject):

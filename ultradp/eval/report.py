@@ -286,7 +286,8 @@ def measured_apart_sections(docs: Path) -> list[str]:
         lines += [text, ""]
         maps = docs / name / "sensitivity.md"
         if maps.is_file():
-            lines += [f"![success against each subject field]({name}/sensitivity.png)", "", maps.read_text().strip(), ""]
+            figure = f"![success against each subject field]({name}/sensitivity.png)"
+            lines += [figure, "", maps.read_text().strip(), ""]
     return lines
 
 

@@ -665,9 +665,9 @@ class ScanEnv:
     def _start_retract(self, reason: str) -> None:
         if self.state in (EnvState.RETRACTING, EnvState.RESTING):
             return
-        if self.config.mode == "data_collection":  # the robot retracts by itself
+        if self.config.mode == "data_collection":  # the robot retracts by itself, from the posture it is in
             q = self.scene.joint_state().q
-            self.controller = HybridForceImpedanceController(self.robot, self._gains("autonomous"))
+            self.controller = HybridForceImpedanceController(self.robot, self._gains("autonomous"), q_rest=q)
             self.controller.reset(self.robot.gravity(q))
             self.controller.pose = self.robot.frame_pose(q)
         self.end_reason = self.end_reason or reason
