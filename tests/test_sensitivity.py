@@ -102,7 +102,7 @@ def test_the_bands_add_up_to_the_overall_figures_and_the_goal_is_judged_per_band
     run = tmp_path / "run"
     run.mkdir()
     (run / "trials.jsonl").write_text("".join(json.dumps(t) + "\n" for t in trials))
-    written = write(run, subjects)
+    written = write([(run, ())], subjects)
     assert written["goal"] == result["goal"]
     assert (run / "sensitivity.png").stat().st_size > 10_000
     assert (
@@ -148,3 +148,30 @@ def test_the_command_writes_the_maps_and_names_what_is_missing(tmp_path, capsys)
     assert "no subject document for" in capsys.readouterr().err
     assert main(["sensitivity", str(tmp_path / "nothing")]) == 2
     assert "no trials" in capsys.readouterr().err
+
+
+def test_several_runs_map_together_each_policy_from_one(tmp_path, capsys):
+    from ultradp.cli import main
+
+    subjects = load_population("stratified").subjects()[:12]
+    old, new = tmp_path / "old", tmp_path / "new"
+    for folder, rate in ((old, 6), (new, 10)):  # the product's policy before and after a retrain
+        folder.mkdir()
+        trials = [_trial(PRODUCT_POLICY, s, i < rate) for i, s in enumerate(subjects)]
+        trials += [_trial("vs", s, i < 4) for i, s in enumerate(subjects)] if folder == old else []
+        (folder / "trials.jsonl").write_text("".join(json.dumps(t) + "\n" for t in trials))
+    maps = tmp_path / "maps"
+    assert main(["sensitivity", str(new), f"{old}:vs", "--count", "12", "--out", str(maps)]) == 0
+    result = json.loads((maps / "sensitivity.json").read_text())
+    assert result["overall"][PRODUCT_POLICY]["n_trials"] == 12
+    assert round(result["overall"][PRODUCT_POLICY]["success_rate"] * 12) == 10  # the new run's, not both
+    assert round(result["overall"]["vs"]["success_rate"] * 12) == 4
+    assert result["sources"] == {PRODUCT_POLICY: str(new), "vs": str(old)}
+    assert f"vs `{old}`" in (maps / "sensitivity.md").read_text()
+    assert main(["sensitivity", str(new), str(old), "--count", "12", "--out", str(maps)]) == 2
+    assert f"trials of {PRODUCT_POLICY} in both {new} and {old}" in capsys.readouterr().err
+    assert main(["sensitivity", str(new), f"{old}:bc", "--count", "12", "--out", str(maps)]) == 2
+    assert "no trials of bc in" in capsys.readouterr().err
+    assert main(["sensitivity", str(new), f"{old}:vs", "--count", "12"]) == 2
+    assert "the maps of several runs need a folder of their own (--out)" in capsys.readouterr().err
+    assert json.loads((maps / "sensitivity.json").read_text()) == result  # a refused call wrote nothing

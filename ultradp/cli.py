@@ -21,7 +21,7 @@ Both print a JSON line last.
 resumable; prints the summary as JSON last. A learned policy may carry inference settings,
 ``--policy ultradp:kappa=1.0``.
 
-``ultradp sensitivity RUN``: an evaluation's figures band by band of each subject field
+``ultradp sensitivity RUN [RUN:policy,...]``: evaluations' figures band by band of each subject field
 (success, failure types, landmark detection; the goal per band), into ``sensitivity.{json,md,png}``.
 
 ``ultradp open-loop``: recorded demonstrations fed to a policy, its chunks compared with what
@@ -405,12 +405,14 @@ def _sensitivity(args: argparse.Namespace) -> int:
     everyone = _eval_subjects(argparse.Namespace(**{**vars(args), "count": None}))
     count = len(everyone) if args.count is None else args.count
     later = frozenset(s.id for s in everyone[count:])  # their trials are left out, not refused
+    runs = []
+    for run in args.folders:  # RUN or RUN:name,name
+        folder, _, names = run.rpartition(":") if ":" in run else (run, "", "")
+        runs.append((Path(folder), tuple(n for n in names.split(",") if n)))
     try:
         out = Path(args.out) if args.out else None
-        result = write(
-            Path(args.folder), everyone[:count], out, later, args.judged or PRODUCT_POLICY, tuple(args.policy)
-        )
-    except (KeyError, FileNotFoundError) as error:
+        result = write(runs, everyone[:count], out, later, args.judged or PRODUCT_POLICY, tuple(args.policy))
+    except (KeyError, FileNotFoundError, ValueError) as error:
         raise UsageError(str(error).strip("'\"")) from None
     if result["left_out_trials"]:
         print(f"left out {result['left_out_trials']} trials of subjects beyond the first {count}", file=sys.stderr)
@@ -742,7 +744,13 @@ def main(argv: list[str] | None = None) -> int:
     se = commands.add_parser(
         "sensitivity", help="an evaluation's success, failures and detection band by band of each subject field"
     )
-    se.add_argument("folder", metavar="RUN", help="an `ultradp eval` output folder (its trials.jsonl)")
+    se.add_argument(
+        "folders",
+        metavar="RUN",
+        nargs="+",
+        help="an `ultradp eval` output folder (its trials.jsonl); RUN:name,name maps only those policies' "
+        "trials of it; each policy's trials come from one run",
+    )
     _subject_arguments(se, "stratified")  # as the run was given
     se.add_argument("--out", help="folder for sensitivity.{json,md,png} (default: the run's)")
     se.add_argument("--judged", help="the policy the goal is judged for (default the product's, ultradp-wide)")

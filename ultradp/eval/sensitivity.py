@@ -15,6 +15,10 @@ is reported, not judged.
     ultradp eval --policy ultradp-wide --policy bc --policy vs --policy expert --subjects stratified --trials 1 \
         --out runs/eval-stratified
     ultradp sensitivity runs/eval-stratified --subjects stratified     # sensitivity.{json,md,png} there
+
+Several runs map together when each policy's trials come from one of them:
+``ultradp sensitivity runs/a runs/b:vs,bc --out maps`` takes every policy of ``runs/a`` and
+VS's and BC's trials of ``runs/b``.
 """
 
 from __future__ import annotations
@@ -146,6 +150,8 @@ def markdown(result: dict) -> list[str]:
                 + f" | {'–' if found is None else f'{found:.2f}'} | {verdict} |"
             )
         lines.append("")
+    if len(set(result.get("sources", {}).values())) > 1:
+        lines += ["Trials from: " + "; ".join(f"{n} `{result['sources'][n]}`" for n in names) + ".", ""]
     goal = result["goal"]
     lines.append(
         f"Goal over {goal['bands_judged']} bands: "
@@ -188,27 +194,53 @@ def figure(result: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def read_runs(runs: list[tuple[Path, tuple[str, ...]]]) -> tuple[list[dict], dict[str, str]]:
+    """The trials of several ``ultradp eval`` runs (each folder's ``trials.jsonl``): of a run that
+    names policies, only theirs (a name with no trial there is refused). Each policy's trials come
+    from one run, so a policy found in two is refused, naming both. Returns the trials and, per
+    policy, the folder they came from."""
+    trials, sources = [], {}
+    for folder, names in runs:
+        path = folder / "trials.jsonl"
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no trials (run `ultradp eval --out {folder}` first)")
+        records = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+        absent = sorted(set(names) - {t["policy"] for t in records})
+        if absent:
+            raise KeyError(f"no trials of {', '.join(absent)} in {path}")
+        records = [t for t in records if not names or t["policy"] in names]
+        for policy in sorted({t["policy"] for t in records}):
+            if policy in sources:
+                raise KeyError(
+                    f"trials of {policy} in both {sources[policy]} and {folder}: take them from one "
+                    f"({folder}:<policies> names which of a run's policies are mapped)"
+                )
+            sources[policy] = str(folder)
+        trials += records
+    return trials, sources
+
+
 def write(
-    run: Path,
+    runs: list[tuple[Path, tuple[str, ...]]],
     subjects: list[Subject],
     out: Path | None = None,
     beyond: frozenset[str] = frozenset(),
     judged: str = PRODUCT_POLICY,
     policies: tuple[str, ...] = (),
 ) -> dict:
-    """The maps of the evaluation in ``run`` (its ``trials.jsonl``) into ``out`` (default ``run``):
+    """The maps of the evaluations in ``runs`` (:func:`read_runs`: each folder with the policies
+    taken from it, none for all) into ``out`` (default the only run's folder):
     ``sensitivity.json``, ``sensitivity.md`` and ``sensitivity.png``. ``beyond``: ids of the set's
     subjects past those asked for (``--count``), whose trials are left out and counted
     (``left_out_trials``); a trial of any other subject not in ``subjects`` is refused.
-    ``policies``: only these policies' trials (default every policy in the run; a name with
-    no trial there is refused, and so is a run without trials of ``judged``)."""
-    trials_path = run / "trials.jsonl"
-    if not trials_path.is_file():
-        raise FileNotFoundError(f"{trials_path}: no trials (run `ultradp eval --out {run}` first)")
-    trials = [json.loads(line) for line in trials_path.read_text().splitlines() if line.strip()]
-    absent = sorted(set(policies) - {t["policy"] for t in trials})
+    ``policies``: only these policies' trials (default every policy read; a name with no trial
+    is refused, and so is a map without trials of ``judged``)."""
+    if out is None and len(runs) > 1:
+        raise ValueError("the maps of several runs need a folder of their own (--out)")
+    trials, sources = read_runs(runs)
+    absent = sorted(set(policies) - set(sources))
     if absent:
-        raise KeyError(f"no trials of {', '.join(absent)} in {trials_path}")
+        raise KeyError(f"no trials of {', '.join(absent)} in {', '.join(str(folder) for folder, _ in runs)}")
     if policies:
         trials = [t for t in trials if t["policy"] in policies]
     if judged not in {t["policy"] for t in trials}:
@@ -216,7 +248,8 @@ def write(
     kept = [t for t in trials if t["subject"] not in beyond]
     result = sensitivity(kept, {s.id: s for s in subjects}, judged)
     result["left_out_trials"] = len(trials) - len(kept)
-    out = out or run
+    result["sources"] = {name: sources[name] for name in result["policies"]}
+    out = out or runs[0][0]
     out.mkdir(parents=True, exist_ok=True)
     (out / "sensitivity.json").write_text(json.dumps(result, indent=2) + "\n")
     (out / "sensitivity.md").write_text("\n".join(markdown(result)) + "\n")
