@@ -190,3 +190,39 @@ def test_a_run_carried_in_the_repository_is_restored_only_where_the_run_folder_l
     assert carry(out, saved, only_missing=False) == ["wall_time.json", "paper/trials.jsonl", "large/trials.jsonl"]
     assert json.loads((saved / "wall_time.json").read_text()) == {"paper": 99.0}
     assert not (saved / "scratch.bin").exists() and "shifted/trials.jsonl" in RUN_STATE
+
+
+def test_the_report_opens_with_what_each_policy_ran_and_where_its_settings_were_chosen(tmp_path):
+    from ultradp.eval.reproduce import policies_run
+
+    def record(policy, sha, kappa, protocol_seed):
+        return {"policy": policy, "checkpoint_sha256": sha, "settings": {"kappa": kappa, "n_exec": None},
+                "inherited_settings": ["stop_frames"] if policy == "bc" else [], "seed": protocol_seed}  # fmt: skip
+
+    records = {
+        "paper": [record("ultradp", "a" * 64, 1.0, 0), record("bc", "b" * 64, 1.0, 0), record("vs", None, 0.5, 0)],
+        "large": [record("ultradp", "a" * 64, 1.0, 1), record("bc", "c" * 64, 1.0, 1)],  # bc's records mix two files
+    }
+    now = {
+        "ultradp": ("a" * 64, {"kappa": 1.0, "n_exec": None}),
+        "bc": ("c" * 64, {"kappa": 1.0, "n_exec": None}),
+        "vs": (None, {"kappa": 0.25, "n_exec": None}),
+    }  # fmt: skip — vs retuned since its records
+    tuned = {"ultradp": [{"setting": "kappa", "set": "validation", "subjects": 20, "trials": 1, "chosen": 1.0}]}
+    table = policies_run(records, shipped=now.__getitem__, tuning=lambda name: tuned.get(name, []))
+    assert table["ultradp"]["tuned_on"] == [{"setting": "kappa", "set": "validation", "subjects": 20, "trials": 1}]
+    assert table["ultradp"]["protocols"] == ["paper", "large"] and table["ultradp"]["ships_now"]
+    assert table["bc"]["checkpoint_sha256"] == ["b" * 64, "c" * 64] and not table["bc"]["ships_now"]
+    assert not table["vs"]["ships_now"] and table["vs"]["tuned_on"] == []
+    results = _results({"ultradp": 15, "vs": 12, "bc": 10})
+    results["policies_run"] = table
+    write_report(results, tmp_path / "runs", tmp_path / "docs")
+    text = (tmp_path / "docs" / "results.md").read_text()
+    assert text.index("## The policies run") < text.index("## Goals")
+    assert "| ultradp | `aaaaaaaaaaaa…` | kappa=1.0 | kappa on `validation` (20 subjects × 1) | paper, large |" in text
+    assert "| bc | `bbbbbbbbbbbb…`, `cccccccccccc…` | kappa=1.0 | not what ships now; taken over from other weights: " \
+        "stop_frames | paper, large |" in text  # fmt: skip
+    assert "| vs | – | kappa=0.5 | not what ships now | paper |" in text
+    del results["policies_run"]  # a run made before its records named their checkpoints
+    write_report(results, tmp_path / "runs", tmp_path / "docs")
+    assert "(not recorded by this run" in (tmp_path / "docs" / "results.md").read_text()

@@ -115,6 +115,35 @@ def closed_loop_table(policies: dict, names: list[str] | None = None, paper: dic
     return lines
 
 
+def policies_run_table(policies_run: dict) -> list[str]:
+    """Every policy the run's records name: the checkpoint sha256 they ran (VS and the scripted
+    policies carry their whole model in their settings), the inference settings, which of them
+    were chosen on validation for those weights and where, and the protocols."""
+    lines = [
+        "| policy | checkpoint sha256 | settings | chosen on validation for these weights | protocols |",
+        "|---|---|---|---|---|",
+    ]
+    for name, row in policies_run.items():
+        hashes = ", ".join(f"`{h[:12]}…`" if h else "–" for h in row["checkpoint_sha256"])
+        settings = " / ".join(
+            ", ".join(f"{k}={_rounded(v)}" for k, v in each.items() if v is not None) if each else "–"
+            for each in row["settings"]
+        )
+        inherited = set(row["inherited_settings"])
+        if row["tuned_on"]:
+            chosen = "; ".join(
+                f"{t['setting']} on `{t['set']}` ({t['subjects']} subjects × {t['trials']})" for t in row["tuned_on"]
+            )
+        elif not row["ships_now"]:
+            chosen = "not what ships now"
+        else:
+            chosen = "none"
+        if inherited:
+            chosen += f"; taken over from other weights: {', '.join(sorted(inherited))}"
+        lines.append(f"| {name} | {hashes} | {settings} | {chosen} | {', '.join(row['protocols'])} |")
+    return lines
+
+
 def _paper_row(name: str, figures: dict | int | None) -> str:
     """The paper's figures for ``name`` (its Table II's dict, or Table III's successes of 20)."""
     if not isinstance(figures, dict):
@@ -321,6 +350,12 @@ def write_report(results: dict, out: Path, docs: Path) -> Path:
     since = docs / "results-since.md"  # written by people: what changed after the run, which figures it dates
     if since.is_file():
         lines += [since.read_text().strip(), ""]
+    lines += ["## The policies run", ""]
+    if r.get("policies_run"):
+        lines += policies_run_table(r["policies_run"])
+    else:
+        lines.append("(not recorded by this run: its records predate the checkpoints' hashes)")
+    lines.append("")
     if len({c for part in r.get("part_commits", {}).values() for c in part}) > 1:
         ran = "; ".join(f"{part} at {', '.join(f'`{c[:12]}`' for c in cs)}" for part, cs in r["part_commits"].items())
         saved = run_state_folder(Path("docs"), r.get("start", "blind")).as_posix()

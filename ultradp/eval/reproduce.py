@@ -115,6 +115,61 @@ def _trials(folder: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines()] if path.is_file() else []
 
 
+def tuning_records(name: str) -> list[dict]:
+    """The ``ultradp tune`` records of the shipped policy ``name`` made for what ships now: a
+    learned checkpoint's for its very weights, VS's from its parameters document; none for the
+    scripted policies."""
+    from ultradp.policies import visual_servo
+    from ultradp.policies.checkpoint import read_policy_checkpoint, weights_sha256
+
+    if name == "vs":
+        return list(visual_servo.read_parameters(visual_servo.PARAMETERS_PATH).get("tuning", []))
+    if name not in LEARNED or not checkpoint_path(name).is_file():
+        return []
+    document = read_policy_checkpoint(checkpoint_path(name))
+    own = weights_sha256(document)
+    return [r for r in document["metadata"].get("tuning", []) if r.get("weights_sha256") == own]
+
+
+def shipped_provenance(name: str) -> tuple[str | None, dict]:
+    """The checkpoint sha256 and inference settings the registered policy ``name`` runs with now."""
+    from ultradp.policies.registry import make_policy
+
+    policy = make_policy(name)
+    return policy.checkpoint_hash, policy.settings()
+
+
+def policies_run(records: dict[str, list[dict]], shipped=shipped_provenance, tuning=tuning_records) -> dict:
+    """What each policy of the run's records (``records``: protocol → records) ran with: its
+    checkpoint's sha256 (none for VS and the scripted policies, whose whole model is in their
+    settings; several if the records mix), its inference settings, those not chosen on validation
+    for its weights, the protocols, and where its settings were chosen (``tuning``: the ``ultradp
+    tune`` records of what ships, given only while what ships is what the records ran:
+    ``shipped``)."""
+    table: dict[str, dict] = {}
+    for protocol, rows in records.items():
+        for r in rows:
+            row = table.setdefault(
+                r["policy"], {"checkpoint_sha256": [], "settings": [], "inherited_settings": [], "protocols": []}
+            )
+            for key, value in (("checkpoint_sha256", r.get("checkpoint_sha256")), ("settings", r.get("settings"))):
+                if value not in row[key]:
+                    row[key].append(value)
+            row["inherited_settings"] = sorted({*row["inherited_settings"], *r.get("inherited_settings", [])})
+            if protocol not in row["protocols"]:
+                row["protocols"].append(protocol)
+    for name, row in table.items():
+        hash_now, settings_now = shipped(name)
+        settings_now = json.loads(json.dumps(settings_now))  # as a record holds them
+        current = row["checkpoint_sha256"] == [hash_now] and row["settings"] == [settings_now]
+        row["tuned_on"] = [
+            {"setting": t["setting"], "set": t["set"], "subjects": t["subjects"], "trials": t["trials"]}
+            for t in (tuning(name) if current else [])
+        ]
+        row["ships_now"] = current
+    return table
+
+
 def reproduce(
     out: Path,
     docs: Path,
@@ -205,6 +260,8 @@ def reproduce(
             start=start,
         )
         results["protocols"][name], results["paired"][name] = summary["policies"], summary["paired"]
+        ran = {p: [r for r in _trials(out / p) if r["policy"] in policies[p]] for p in PROTOCOLS}
+        results["policies_run"] = policies_run(ran)
         if name == "shifted":
             rows = _trials(out / "shifted")
             for cohort, members in cohorts.items():
