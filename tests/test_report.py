@@ -225,4 +225,4 @@ def test_the_report_opens_with_what_each_policy_ran_and_where_its_settings_were_
     assert "| vs | – | kappa=0.5 | not what ships now | paper |" in text
     del results["policies_run"]  # a run made before its records named their checkpoints
     write_report(results, tmp_path / "runs", tmp_path / "docs")
-    assert "(not recorded by this run" in (tmp_path / "docs" / "results.md").read_text()
+    assert "(not in this run's results" in (tmp_path / "docs" / "results.md").read_text()

@@ -1,6 +1,6 @@
 """The results report of ``ultradp reproduce``: ``docs/results.json``, ``docs/results.md`` and
 its figures (``docs/images/results-*.png``). Three kinds of text are written by people and
-included as they stand: what changed after the run (``docs/results-since.md``, under the banner),
+included as they stand: what changed after the run (``docs/results-since.md``, under the run's lines),
 the sections measured apart from the run (``MEASURED_APART``) and the discussion, after reading
 the figures (``docs/results-discussion.md``). ``ultradp reproduce --report-only`` writes the report
 again from ``results.json`` after an edit to any of them.
@@ -347,15 +347,6 @@ def write_report(results: dict, out: Path, docs: Path) -> Path:
         "figures are in `docs/results.json`; the metrics are defined in `docs/evaluation.md`.",
         "",
     ]
-    since = docs / "results-since.md"  # written by people: what changed after the run, which figures it dates
-    if since.is_file():
-        lines += [since.read_text().strip(), ""]
-    lines += ["## The policies run", ""]
-    if r.get("policies_run"):
-        lines += policies_run_table(r["policies_run"])
-    else:
-        lines.append("(not recorded by this run: its records predate the checkpoints' hashes)")
-    lines.append("")
     if len({c for part in r.get("part_commits", {}).values() for c in part}) > 1:
         ran = "; ".join(f"{part} at {', '.join(f'`{c[:12]}`' for c in cs)}" for part, cs in r["part_commits"].items())
         saved = run_state_folder(Path("docs"), r.get("start", "blind")).as_posix()
@@ -370,6 +361,15 @@ def write_report(results: dict, out: Path, docs: Path) -> Path:
             f"done: {', '.join(r['parts_done'])}.",
             "",
         ]
+    since = docs / "results-since.md"  # written by people: what changed after the run, which figures it dates
+    if since.is_file():
+        lines += [since.read_text().strip(), ""]
+    lines += ["## The policies run", ""]
+    if r.get("policies_run"):
+        lines += policies_run_table(r["policies_run"])
+    else:
+        lines.append("(not in this run's results: made before they named each policy's checkpoint and settings)")
+    lines.append("")
     lines += ["## Goals", "", "| goal | target | measured | met | figure |", "|---|---|---|---|---|"]
     goal_rows = len(lines)  # each row links its table's heading, once every heading is written
     lines += [""] * len(r["goals"])
