@@ -118,12 +118,17 @@ def test_the_report_holds_every_required_figure_per_protocol_and_policy(tmp_path
     (docs / "sensitivity").mkdir()
     (docs / "sensitivity" / "sensitivity.md").write_text("| overall | ultradp: 9/10 (60–98) |\n")
     (docs / "sensitivity" / "about.md").write_text("Measured at commit `abc`.\n")  # how the maps were made
+    before = {name: (docs / name).read_text() for name in ("results.md", "results.json")}
     with pytest.raises(ValueError, match="about.md: a section measured apart begins with its '## ' heading"):
         write_report(results, tmp_path / "runs", docs)
+    assert {name: (docs / name).read_text() for name in before} == before  # refused before anything is written
     (docs / "sensitivity" / "about.md").write_text("## Across the whole human range\n\nMeasured at commit `abc`.\n")
     (docs / "combined").mkdir()  # a section measured apart without maps: its text alone
     (docs / "combined" / "about.md").write_text("## Several traits at once\n\n| combined-heavy | 18/25 |\n")
-    (docs / "results-since.md").write_text("> **Out of date**: a checkpoint changed after the run.\n")
+    (docs / "results-since.md").write_text("> **Out of date**: a checkpoint changed after the run at `def`.\n")
+    write_report(results, tmp_path / "runs", docs)
+    assert "Out of date" not in (docs / "results.md").read_text()  # a note of another run does not date this one
+    (docs / "results-since.md").write_text("> **Out of date**: a checkpoint changed after the run at `abc`.\n")
     write_report(results, tmp_path / "runs", docs)
     text = (docs / "results.md").read_text()
     assert "Measured at commit `abc`." in text
@@ -226,3 +231,12 @@ def test_the_report_opens_with_what_each_policy_ran_and_where_its_settings_were_
     del results["policies_run"]  # a run made before its records named their checkpoints
     write_report(results, tmp_path / "runs", tmp_path / "docs")
     assert "(not in this run's results" in (tmp_path / "docs" / "results.md").read_text()
+
+
+def test_where_settings_were_chosen_is_read_from_what_ships_for_what_a_spec_leaves_to_it():
+    from ultradp.eval.reproduce import tuning_records
+
+    shipped = {r["setting"] for r in tuning_records("ultradp")}
+    assert {"kappa", "stop_frames"} <= shipped  # docs/policy.md: both chosen on validation for its weights
+    assert {r["setting"] for r in tuning_records("ultradp:kappa=0.5")} == shipped - {"kappa"}  # the spec sets it
+    assert tuning_records("expert") == []

@@ -174,4 +174,32 @@ def test_several_runs_map_together_each_policy_from_one(tmp_path, capsys):
     assert "no trials of bc in" in capsys.readouterr().err
     assert main(["sensitivity", str(new), f"{old}:vs", "--count", "12"]) == 2
     assert "the maps of several runs need a folder of their own (--out)" in capsys.readouterr().err
+    assert not (new / "sensitivity.json").exists() and not (old / "sensitivity.json").exists()
     assert json.loads((maps / "sensitivity.json").read_text()) == result  # a refused call wrote nothing
+    # both runs hold the product's policy, but only VS is asked for: nothing to refuse
+    assert main(["sensitivity", str(new), str(old), "--policy", "vs", "--judged", "vs", "--count", "12",
+                 "--out", str(tmp_path / "vs")]) == 0  # fmt: skip
+    spec = "runs/train-x/policy-e017.pt:kappa=1.0,stop_frames=8"  # a spec with colons and commas
+    with (new / "trials.jsonl").open("a") as trials:
+        trials.write("".join(json.dumps(_trial(spec, s, True)) + "\n" for s in subjects))
+    assert (
+        main(
+            [
+                "sensitivity",
+                str(old),
+                f"{new}:{spec}+{PRODUCT_POLICY}",
+                "--count",
+                "12",
+                "--judged",
+                spec,
+                "--out",
+                str(tmp_path / "spec"),
+            ]
+        )
+        == 2
+    )  # the product's policy in both again
+    assert f"trials of {PRODUCT_POLICY} in both {old} and {new}" in capsys.readouterr().err
+    assert main(["sensitivity", f"{old}:vs", f"{new}:{spec}+{PRODUCT_POLICY}", "--count", "12", "--judged", spec,
+                 "--out", str(tmp_path / "spec")]) == 0  # fmt: skip
+    mapped = json.loads((tmp_path / "spec" / "sensitivity.json").read_text())
+    assert mapped["sources"] == {spec: str(new), PRODUCT_POLICY: str(new), "vs": str(old)}

@@ -21,7 +21,7 @@ Both print a JSON line last.
 resumable; prints the summary as JSON last. A learned policy may carry inference settings,
 ``--policy ultradp:kappa=1.0``.
 
-``ultradp sensitivity RUN [RUN:policy,...]``: evaluations' figures band by band of each subject field
+``ultradp sensitivity RUN [RUN:policy+...]``: evaluations' figures band by band of each subject field
 (success, failure types, landmark detection; the goal per band), into ``sensitivity.{json,md,png}``.
 
 ``ultradp open-loop``: recorded demonstrations fed to a policy, its chunks compared with what
@@ -406,9 +406,9 @@ def _sensitivity(args: argparse.Namespace) -> int:
     count = len(everyone) if args.count is None else args.count
     later = frozenset(s.id for s in everyone[count:])  # their trials are left out, not refused
     runs = []
-    for run in args.folders:  # RUN or RUN:name,name
-        folder, _, names = run.rpartition(":") if ":" in run else (run, "", "")
-        runs.append((Path(folder), tuple(n for n in names.split(",") if n)))
+    for run in args.folders:  # RUN, or RUN:spec+spec (a spec may hold colons and commas: ultradp:kappa=1,n_exec=4)
+        folder, _, names = (run, "", "") if Path(run).is_dir() else run.partition(":")
+        runs.append((Path(folder), tuple(n for n in names.split("+") if n)))
     try:
         out = Path(args.out) if args.out else None
         result = write(runs, everyone[:count], out, later, args.judged or PRODUCT_POLICY, tuple(args.policy))
@@ -748,7 +748,7 @@ def main(argv: list[str] | None = None) -> int:
         "folders",
         metavar="RUN",
         nargs="+",
-        help="an `ultradp eval` output folder (its trials.jsonl); RUN:name,name maps only those policies' "
+        help="an `ultradp eval` output folder (its trials.jsonl); RUN:spec+spec maps only those policies' "
         "trials of it; each policy's trials come from one run",
     )
     _subject_arguments(se, "stratified")  # as the run was given

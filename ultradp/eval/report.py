@@ -1,6 +1,7 @@
 """The results report of ``ultradp reproduce``: ``docs/results.json``, ``docs/results.md`` and
 its figures (``docs/images/results-*.png``). Three kinds of text are written by people and
-included as they stand: what changed after the run (``docs/results-since.md``, under the run's lines),
+included as they stand: what changed after the run (``docs/results-since.md``, under the run's lines
+while it names the run's commit),
 the sections measured apart from the run (``MEASURED_APART``) and the discussion, after reading
 the figures (``docs/results-discussion.md``). ``ultradp reproduce --report-only`` writes the report
 again from ``results.json`` after an edit to any of them.
@@ -321,6 +322,7 @@ def measured_apart_sections(docs: Path) -> list[str]:
 
 
 def write_report(results: dict, out: Path, docs: Path) -> Path:
+    measured_apart = measured_apart_sections(docs)  # refused before anything is written
     images = docs / "images"
     images.mkdir(parents=True, exist_ok=True)
     kept = _kept_episodes(out)
@@ -361,8 +363,10 @@ def write_report(results: dict, out: Path, docs: Path) -> Path:
             f"done: {', '.join(r['parts_done'])}.",
             "",
         ]
-    since = docs / "results-since.md"  # written by people: what changed after the run, which figures it dates
-    if since.is_file():
+    # written by people: what changed after the run, which of its figures that dates; it names the
+    # run's commit, so that a later run is not dated by it
+    since = docs / "results-since.md"
+    if since.is_file() and r["commit"][:12] in since.read_text():
         lines += [since.read_text().strip(), ""]
     lines += ["## The policies run", ""]
     if r.get("policies_run"):
@@ -414,7 +418,7 @@ def write_report(results: dict, out: Path, docs: Path) -> Path:
     lines += ["## Figures", ""]
     for title, path in figures.items():
         lines += [f"![{title}](images/{path.name})", ""]
-    lines += measured_apart_sections(docs)
+    lines += measured_apart
     ours, reported = paper.get("ultradp", {}), r["paper_reported"]
     large = r["protocols"].get("large", {}).get("ultradp", {})
     lines += [

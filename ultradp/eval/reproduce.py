@@ -115,20 +115,25 @@ def _trials(folder: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines()] if path.is_file() else []
 
 
-def tuning_records(name: str) -> list[dict]:
-    """The ``ultradp tune`` records of the shipped policy ``name`` made for what ships now: a
-    learned checkpoint's for its very weights, VS's from its parameters document; none for the
-    scripted policies."""
+def tuning_records(spec: str) -> list[dict]:
+    """The ``ultradp tune`` records of what the policy ``spec`` runs now, for the settings the spec
+    does not set itself: a learned checkpoint's (the shipped one, or the file the spec names)
+    made for its very weights, VS's from its parameters document; none for the scripted
+    policies."""
     from ultradp.policies import visual_servo
     from ultradp.policies.checkpoint import read_policy_checkpoint, weights_sha256
+    from ultradp.policies.registry import parse_spec
 
+    name, overrides = parse_spec(spec)
     if name == "vs":
-        return list(visual_servo.read_parameters(visual_servo.PARAMETERS_PATH).get("tuning", []))
-    if name not in LEARNED or not checkpoint_path(name).is_file():
+        records = visual_servo.read_parameters(visual_servo.PARAMETERS_PATH).get("tuning", [])
+    elif name in LEARNED or name.endswith(".pt"):
+        document = read_policy_checkpoint(checkpoint_path(name) if name in LEARNED else Path(name))
+        own = weights_sha256(document)
+        records = [r for r in document["metadata"].get("tuning", []) if r.get("weights_sha256") == own]
+    else:
         return []
-    document = read_policy_checkpoint(checkpoint_path(name))
-    own = weights_sha256(document)
-    return [r for r in document["metadata"].get("tuning", []) if r.get("weights_sha256") == own]
+    return [r for r in records if r["setting"] not in overrides]
 
 
 def shipped_provenance(name: str) -> tuple[str | None, dict]:
@@ -260,7 +265,8 @@ def reproduce(
             start=start,
         )
         results["protocols"][name], results["paired"][name] = summary["policies"], summary["paired"]
-        ran = {p: [r for r in _trials(out / p) if r["policy"] in policies[p]] for p in PROTOCOLS}
+        ids = {p: {s.id for s in runs[p][0]} for p in results["protocols"]}  # the protocols reported
+        ran = {p: [r for r in _trials(out / p) if r["policy"] in policies[p] and r["subject"] in ids[p]] for p in ids}
         results["policies_run"] = policies_run(ran)
         if name == "shifted":
             rows = _trials(out / "shifted")

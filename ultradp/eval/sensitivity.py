@@ -17,8 +17,9 @@ is reported, not judged.
     ultradp sensitivity runs/eval-stratified --subjects stratified     # sensitivity.{json,md,png} there
 
 Several runs map together when each policy's trials come from one of them:
-``ultradp sensitivity runs/a runs/b:vs,bc --out maps`` takes every policy of ``runs/a`` and
-VS's and BC's trials of ``runs/b``.
+``ultradp sensitivity runs/a runs/b:vs+bc --out maps`` takes every policy of ``runs/a`` and
+VS's and BC's trials of ``runs/b`` (a folder that exists is taken whole; otherwise the first
+colon ends the folder, and ``+`` separates the specs, which may hold colons and commas).
 """
 
 from __future__ import annotations
@@ -194,11 +195,13 @@ def figure(result: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def read_runs(runs: list[tuple[Path, tuple[str, ...]]]) -> tuple[list[dict], dict[str, str]]:
+def read_runs(
+    runs: list[tuple[Path, tuple[str, ...]]], policies: tuple[str, ...] = ()
+) -> tuple[list[dict], dict[str, str]]:
     """The trials of several ``ultradp eval`` runs (each folder's ``trials.jsonl``): of a run that
-    names policies, only theirs (a name with no trial there is refused). Each policy's trials come
-    from one run, so a policy found in two is refused, naming both. Returns the trials and, per
-    policy, the folder they came from."""
+    names policies, only theirs (a name with no trial there is refused), and of every run only
+    ``policies`` where given. Each policy's trials come from one run, so a policy found in two is
+    refused, naming both. Returns the trials and, per policy, the folder they came from."""
     trials, sources = [], {}
     for folder, names in runs:
         path = folder / "trials.jsonl"
@@ -208,12 +211,14 @@ def read_runs(runs: list[tuple[Path, tuple[str, ...]]]) -> tuple[list[dict], dic
         absent = sorted(set(names) - {t["policy"] for t in records})
         if absent:
             raise KeyError(f"no trials of {', '.join(absent)} in {path}")
-        records = [t for t in records if not names or t["policy"] in names]
+        records = [
+            t for t in records if (not names or t["policy"] in names) and (not policies or t["policy"] in policies)
+        ]
         for policy in sorted({t["policy"] for t in records}):
             if policy in sources:
                 raise KeyError(
                     f"trials of {policy} in both {sources[policy]} and {folder}: take them from one "
-                    f"({folder}:<policies> names which of a run's policies are mapped)"
+                    f"({folder}:<policy>+<policy> names which of a run's policies are mapped)"
                 )
             sources[policy] = str(folder)
         trials += records
@@ -237,12 +242,10 @@ def write(
     is refused, and so is a map without trials of ``judged``)."""
     if out is None and len(runs) > 1:
         raise ValueError("the maps of several runs need a folder of their own (--out)")
-    trials, sources = read_runs(runs)
+    trials, sources = read_runs(runs, policies)
     absent = sorted(set(policies) - set(sources))
     if absent:
         raise KeyError(f"no trials of {', '.join(absent)} in {', '.join(str(folder) for folder, _ in runs)}")
-    if policies:
-        trials = [t for t in trials if t["policy"] in policies]
     if judged not in {t["policy"] for t in trials}:
         raise KeyError(f"no trials of {judged}, the policy the goal is judged for (name another with --judged)")
     kept = [t for t in trials if t["subject"] not in beyond]
