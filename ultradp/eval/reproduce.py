@@ -32,6 +32,7 @@ import json
 import subprocess
 import time
 from dataclasses import asdict, dataclass
+from functools import cache
 from pathlib import Path
 
 import numpy as np
@@ -136,8 +137,10 @@ def tuning_records(spec: str) -> list[dict]:
     return [r for r in records if r["setting"] not in overrides]
 
 
+@cache
 def shipped_provenance(name: str) -> tuple[str | None, dict]:
-    """The checkpoint sha256 and inference settings the registered policy ``name`` runs with now."""
+    """The checkpoint sha256 and inference settings the registered policy ``name`` runs with now
+    (built once per process: the report is rewritten after every part)."""
     from ultradp.policies.registry import make_policy
 
     policy = make_policy(name)
@@ -269,10 +272,9 @@ def reproduce(
         ran = {p: [r for r in _trials(out / p) if r["policy"] in policies[p] and r["subject"] in ids[p]] for p in ids}
         results["policies_run"] = policies_run(ran)
         if name == "shifted":
-            rows = _trials(out / "shifted")
             for cohort, members in cohorts.items():
-                ids = {s.id for s in members}
-                chosen = [r for r in rows if r["subject"] in ids and r["policy"] in policies["shifted"]]
+                cohort_ids = {s.id for s in members}
+                chosen = [r for r in ran["shifted"] if r["subject"] in cohort_ids]
                 results["shifted_by_cohort"][cohort] = summarise(chosen)["policies"]
 
     # Table I: fresh demonstrations, then the open-loop study
