@@ -10,7 +10,7 @@ from bmode_reference import CASES, render_case
 from ultradp.eval.metrics import ssim
 from ultradp.sim.scene import Scene, SceneConfig
 from ultradp.sim.subject import Subject
-from ultradp.sim.ultrasound import ARTERY, VEIN, UltrasoundConfig
+from ultradp.sim.ultrasound import ARTERY, VEIN, UltrasoundConfig, _decibels
 
 ZERO = np.zeros(3)
 
@@ -159,3 +159,18 @@ def test_frames_are_those_of_the_per_pixel_kernel_within_the_stated_tolerance(ca
     difference = np.abs(image.astype(int) - reference[f"{case}/image"])
     assert difference[~reach].max(initial=0) <= 1
     assert (difference == 0).mean() >= 0.999
+
+
+def test_the_compression_logarithm_from_the_floats_bits_is_log10_to_a_billionth_of_a_grey_level():
+    """_decibels (docs/ultrasound.md, "Speed") against numpy's log10, over every binade a
+    level can take, the mantissas on either side of √2 and the powers of two themselves."""
+    rng = np.random.default_rng(0)
+    root2 = np.sqrt(2.0)
+    mantissas = np.r_[rng.uniform(1.0, 2.0, 400), 1.0, root2, np.nextafter(root2, 3.0), np.nextafter(2.0, 0.0)]
+    exponents = np.arange(-1000, 1001, 7)
+    level = (mantissas[None, :] * np.ldexp(1.0, exponents)[:, None]).ravel()
+    db = np.empty_like(level)
+    _decibels(level, np.empty(level.shape, np.int64), db)
+    expected = 20.0 * np.log10(level)
+    grey_levels = np.abs(db - expected) * 255.0 / UltrasoundConfig().dynamic_range_db
+    assert grey_levels.max() < 1e-9

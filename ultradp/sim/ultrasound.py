@@ -127,6 +127,7 @@ class UltrasoundSimulator:
         self._labels = np.empty((cols, rows), np.int8)
         self._fields = np.empty((4, cols, rows), np.float32)  # the echo (re, im), then after the axial PSF
         self._rows = np.empty((2, rows), np.float32)
+        self._work = np.empty((3, rows))  # the compression's float64 rows
 
     def _frame_key(self) -> int:
         """The electronic noise's key for this frame: the trial's seed and the frame count."""
@@ -188,6 +189,7 @@ class UltrasoundSimulator:
             self._frame_key(),
             image,
             *self._rows,
+            self._work,
         )
         if labels is not None:
             labels[:] = self._labels.T
@@ -291,6 +293,13 @@ def _speckle(qx, qy, qz, seed, seed2):  # pragma: no cover - compiled
                 re += w * _finalise(h ^ seed)
                 im += w * _finalise(h ^ seed2)
     return re * 1.8, im * 1.8  # ≈ unit mean power after interpolation
+
+
+@numba.njit(cache=True)
+def _column_speckle(points, seed, seed2, re, im):  # pragma: no cover - compiled
+    """The scatterers at one column's rest-frame points (``points``: 3 × rows, m)."""
+    for i in range(points.shape[1]):
+        re[i], im[i] = _speckle(points[0, i], points[1, i], points[2, i], seed, seed2)
 
 
 @numba.njit(cache=True)
@@ -460,6 +469,7 @@ def _tissue_map(
     angle = head_angle * min(max(face[0, 3] / length, 0.0), 1.0)
     c, s = math.cos(angle), math.sin(angle)
     intervals = np.empty((7, 2))
+    points = np.empty((3, rows))  # one column's rest-frame points (m)
     deep = packed[43] + packed[46]  # fat + sternocleidomastoid: below it, depth decides nothing
     rotated_beam = np.array([beam[0], c * beam[1] + s * beam[2], -s * beam[1] + c * beam[2]])
     seed2 = seed ^ np.uint64(0x5DEECE66D)
@@ -487,12 +497,16 @@ def _tissue_map(
             else:
                 label = _label(px, ry, rz, packed, cca_scale, ijv_scale, depth, near)
             labels[j, i] = label
-            if coupling[j] == 0.0 or scattering[label] == 0.0:
+            points[0, i], points[1, i], points[2, i] = px, ry, rz
+        # the scatterers in a pass of their own: a tight loop the labels' branches do not break up
+        if speckle_on and coupling[j] != 0.0:
+            _column_speckle(points, seed, seed2, re[j], im[j])
+        else:
+            re[j, :] = 1.0 if coupling[j] != 0.0 else 0.0
+            im[j, :] = 0.0
+        for i in range(rows):
+            if scattering[labels[j, i]] == 0.0:
                 re[j, i], im[j, i] = 0.0, 0.0
-            elif speckle_on:
-                re[j, i], im[j, i] = _speckle(px, ry, rz, seed, seed2)
-            else:
-                re[j, i], im[j, i] = 1.0, 0.0
 
 
 @numba.njit(cache=True)
@@ -546,18 +560,63 @@ def _axial_psf(re, im, weights, out_re, out_im):  # pragma: no cover - compiled
             _accumulate(out_im[j, i0:i1], w, im[j, i0 + k : i1 + k])
 
 
+MANTISSA_BITS = 0x000FFFFFFFFFFFFF
+ONE_BITS = 0x3FF0000000000000  # the exponent field of 1.0
+
+
+@numba.njit(cache=True)
+def _decibels(level, bits, out):  # pragma: no cover - compiled
+    """20·log10 of each ``level`` (a normal float64 > 0) into ``out``, in loops that vectorise
+    (``math.log10`` is a library call per value): level = m·2^e, with m in [√½, √2) from the
+    float's bits (``bits``, an int64 work row of the same length), and ln m = 2·atanh(s),
+    s = (m − 1)/(m + 1), |s| ≤ 0.172, from its series to s¹¹ (truncation < 2·10⁻¹¹)."""
+    raw = level.view(np.int64)
+    for i in range(level.shape[0]):
+        bits[i] = (raw[i] & MANTISSA_BITS) | ONE_BITS
+    mantissa = bits.view(np.float64)
+    for i in range(level.shape[0]):
+        e = ((raw[i] >> 52) & 0x7FF) - 1023
+        m = mantissa[i]
+        high = m > 1.4142135623730951
+        m = m * 0.5 if high else m
+        s = (m - 1.0) / (m + 1.0)
+        s2 = s * s
+        series = 1.0 + s2 * (1.0 / 3 + s2 * (1.0 / 5 + s2 * (1.0 / 7 + s2 * (1.0 / 9 + s2 * (1.0 / 11)))))
+        ln = (e + (1 if high else 0)) * 0.6931471805599453 + 2.0 * s * series
+        out[i] = ln * 8.685889638065037  # 20 / ln 10
+
+
 @numba.njit(cache=True)
 def _lateral_psf_and_compress(
-    re, im, weights, inverse_norm, coupling, gain, floor, range_db, noise_level, seed, frame, image, acc_re, acc_im
+    re,
+    im,
+    weights,
+    inverse_norm,
+    coupling,
+    gain,
+    floor,
+    range_db,
+    noise_level,
+    seed,
+    frame,
+    image,
+    acc_re,
+    acc_im,
+    work,
 ):  # pragma: no cover - compiled
     """The lateral point-spread function (tap k of row i weighs ``weights[k + h, i]``; a
     column's taps inside the image, normalised by ``inverse_norm[column, row]``), then the
     envelope, electronic noise, depth gain (``gain`` per row) and log compression into
-    ``image`` (rows × columns, uint8)."""
+    ``image`` (rows × columns, uint8); ``work`` is three float64 rows of scratch."""
     cols, rows = re.shape
     half = weights.shape[0] // 2
     noise_seed = seed ^ np.uint64(frame) * np.uint64(0x2545F4914F6CDD1D)
+    level, db = work[0], work[1]
+    bits = work[2].view(np.int64)
     for j in range(cols):
+        if coupling[j] == 0.0:  # an element without contact receives nothing either
+            image[:, j] = 0
+            continue
         acc_re[:] = 0.0
         acc_im[:] = 0.0
         for k in range(max(-half, -j), min(half, cols - 1 - j) + 1):
@@ -566,15 +625,14 @@ def _lateral_psf_and_compress(
             for i in range(rows):
                 acc_re[i] += w[i] * src_re[i]
                 acc_im[i] += w[i] * src_im[i]
-        if coupling[j] == 0.0:  # an element without contact receives nothing either
-            image[:, j] = 0
-            continue
         for i in range(rows):
             envelope = math.sqrt(acc_re[i] * acc_re[i] + acc_im[i] * acc_im[i]) * inverse_norm[j, i]
             if noise_level > 0.0:
                 nr = noise_level * _hash(i, j, 1, noise_seed)
                 ni = noise_level * _hash(i, j, 2, noise_seed)
                 envelope = math.sqrt((envelope + nr) ** 2 + ni * ni)
-            level = envelope * gain[i]
-            value = 0.0 if level <= floor else 255.0 * (20.0 * math.log10(level) + range_db) / range_db
+            level[i] = max(envelope * gain[i], floor)
+        _decibels(level, bits, db)
+        for i in range(rows):
+            value = 255.0 * (db[i] + range_db) / range_db if level[i] > floor else 0.0
             image[i, j] = np.uint8(min(max(value, 0.0), 255.0))
