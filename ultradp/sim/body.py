@@ -110,8 +110,9 @@ def neck_point_distance(x, y, z, r_table, dr_table, step, length):  # pragma: no
     f0 = math.floor(f)
     w = f - f0
     n_theta = r_table.shape[0]
-    i0 = int(f0) % n_theta
-    i1 = (i0 + 1) % n_theta
+    i0 = int(f0)  # 0 ≤ f ≤ n_theta: the wrap is a comparison, not an integer division
+    i0 = i0 - n_theta if i0 >= n_theta else i0
+    i1 = i0 + 1 if i0 + 1 < n_theta else 0
     r = (1.0 - w) * r_table[i0] + w * r_table[i1]
     dr = (1.0 - w) * dr_table[i0] + w * dr_table[i1]
     s = 1.0 + NECK_TAPER * (0.5 - min(max(x, 0.0), length) / length)

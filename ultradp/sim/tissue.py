@@ -173,42 +173,54 @@ def _elastic_bed(  # pragma: no cover - compiled
     n = elements.shape[0]
     Rs = world_from_subject[:3, :3]
     ps = world_from_subject[:3, 3]
-    any_touch = False
+    # Three passes over the elements, each loop doing what the one loop did for an element, in
+    # the same order, so the sums are bit for bit those of one loop: the points and their
+    # distances to the skin (a call per element); the springs, for every element, in a loop
+    # without calls or branches that LLVM vectorises; the sums over the elements that touch.
+    work = np.empty((10, n))  # offset (3), gap, normal in the subject frame (3), force (3)
+    ox, oy, oz, gap, sx, sy, sz, fx, fy, fz = work
     for i in range(n):
         ex, ey = elements[i, 0], elements[i, 1]  # the face is flat: element z = 0
-        ox = face_R[0, 0] * ex + face_R[0, 1] * ey
-        oy = face_R[1, 0] * ex + face_R[1, 1] * ey
-        oz = face_R[2, 0] * ex + face_R[2, 1] * ey
-        wx, wy, wz = face_pos[0] + ox - ps[0], face_pos[1] + oy - ps[1], face_pos[2] + oz - ps[2]
+        ox[i] = face_R[0, 0] * ex + face_R[0, 1] * ey
+        oy[i] = face_R[1, 0] * ex + face_R[1, 1] * ey
+        oz[i] = face_R[2, 0] * ex + face_R[2, 1] * ey
+        wx, wy, wz = face_pos[0] + ox[i] - ps[0], face_pos[1] + oy[i] - ps[1], face_pos[2] + oz[i] - ps[2]
         qx = Rs[0, 0] * wx + Rs[1, 0] * wy + Rs[2, 0] * wz  # into the subject frame
         qy = Rs[0, 1] * wx + Rs[1, 1] * wy + Rs[2, 1] * wz
         qz = Rs[0, 2] * wx + Rs[1, 2] * wy + Rs[2, 2] * wz
-        distance, sx, sy, sz = neck_point_distance(qx, qy, qz, r_table, dr_table, step, length)
-        d = -distance
+        distance, sx[i], sy[i], sz[i] = neck_point_distance(qx, qy, qz, r_table, dr_table, step, length)
+        gap[i] = -distance  # the indentation where positive
+    for i in range(n):
+        d = gap[i]
+        vx = lin_vel[0] + ang_vel[1] * oz[i] - ang_vel[2] * oy[i] - skin_vel[0]
+        vy = lin_vel[1] + ang_vel[2] * ox[i] - ang_vel[0] * oz[i] - skin_vel[1]
+        vz = lin_vel[2] + ang_vel[0] * oy[i] - ang_vel[1] * ox[i] - skin_vel[2]
+        nx = Rs[0, 0] * sx[i] + Rs[0, 1] * sy[i] + Rs[0, 2] * sz[i]  # the normal back into world
+        ny = Rs[1, 0] * sx[i] + Rs[1, 1] * sy[i] + Rs[1, 2] * sz[i]
+        nz = Rs[2, 0] * sx[i] + Rs[2, 1] * sy[i] + Rs[2, 2] * sz[i]
+        rate = -(vx * nx + vy * ny + vz * nz)  # δ̇
+        extra = max(d - onset, 0.0)
+        f_n = max(k_e * (d + extra * extra / (2.0 * stiffening_length)) + c_e * rate, 0.0)
+        tx, ty, tz = vx + rate * nx, vy + rate * ny, vz + rate * nz
+        drag = mu * f_n / np.sqrt(tx * tx + ty * ty + tz * tz + slip_speed * slip_speed)
+        fx[i], fy[i], fz[i] = f_n * nx - drag * tx, f_n * ny - drag * ty, f_n * nz - drag * tz
+    any_touch = False
+    force_x = force_y = force_z = torque_x = torque_y = torque_z = 0.0
+    for i in range(n):
+        d = gap[i]
         if d <= 0.0:
             continue
         any_touch = True
         j = i // n_elevation
         coupling[j] += 1.0 / n_elevation
         indentation[j] = max(indentation[j], d)
-        vx = lin_vel[0] + ang_vel[1] * oz - ang_vel[2] * oy - skin_vel[0]
-        vy = lin_vel[1] + ang_vel[2] * ox - ang_vel[0] * oz - skin_vel[1]
-        vz = lin_vel[2] + ang_vel[0] * oy - ang_vel[1] * ox - skin_vel[2]
-        nx = Rs[0, 0] * sx + Rs[0, 1] * sy + Rs[0, 2] * sz  # the normal back into world
-        ny = Rs[1, 0] * sx + Rs[1, 1] * sy + Rs[1, 2] * sz
-        nz = Rs[2, 0] * sx + Rs[2, 1] * sy + Rs[2, 2] * sz
-        rate = -(vx * nx + vy * ny + vz * nz)  # δ̇
-        extra = max(d - onset, 0.0)
-        f_n = max(k_e * (d + extra * extra / (2.0 * stiffening_length)) + c_e * rate, 0.0)
-        tx, ty, tz = vx + rate * nx, vy + rate * ny, vz + rate * nz
-        drag = mu * f_n / np.sqrt(tx * tx + ty * ty + tz * tz + slip_speed * slip_speed)
-        fx, fy, fz = f_n * nx - drag * tx, f_n * ny - drag * ty, f_n * nz - drag * tz
-        out[0] += fx
-        out[1] += fy
-        out[2] += fz
-        out[3] += oy * fz - oz * fy
-        out[4] += oz * fx - ox * fz
-        out[5] += ox * fy - oy * fx
+        force_x += fx[i]
+        force_y += fy[i]
+        force_z += fz[i]
+        torque_x += oy[i] * fz[i] - oz[i] * fy[i]
+        torque_y += oz[i] * fx[i] - ox[i] * fz[i]
+        torque_z += ox[i] * fy[i] - oy[i] * fx[i]
+    out[0], out[1], out[2], out[3], out[4], out[5] = force_x, force_y, force_z, torque_x, torque_y, torque_z
     for axis in range(3):  # −Rᵀ·(force, torque): the probe's wrench on the subject, probe frame
         out[6 + axis] = -(face_R[0, axis] * out[0] + face_R[1, axis] * out[1] + face_R[2, axis] * out[2])
         out[9 + axis] = -(face_R[0, axis] * out[3] + face_R[1, axis] * out[4] + face_R[2, axis] * out[5])
