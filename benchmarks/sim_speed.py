@@ -20,7 +20,10 @@ Prints a table and writes ``benchmarks/results/sim_speed.json``:
   Physics and dynamics are timed alone at the same states; control is the rest of a step.
 
 Each figure is a median over repeated blocks; the machines are shared and noisy, so compare
-ratios measured in one run.
+ratios measured in one run. The µs and ms figures are this process's CPU time
+(``time.process_time``, all its threads: Mesa renders in threads of its own), so that time
+the shared machine gives to other processes does not count; the real-time factors are wall
+clock, and the load average is recorded beside them.
 
     python benchmarks/sim_speed.py [--steps 3000] [--frames 200] [--scan-s 30] [--out PATH]
 """
@@ -31,6 +34,7 @@ import ultradp  # selects MuJoCo's headless EGL backend, so it must precede `imp
 
 # isort: split
 import argparse
+import os
 import platform
 import tempfile
 import time
@@ -52,38 +56,38 @@ RESULTS = Path(__file__).parent / "results" / "sim_speed.json"
 
 
 def _median_per_call(fn, calls: int, blocks: int = 5) -> float:
-    """Median over ``blocks`` of the mean time per call (s)."""
+    """Median over ``blocks`` of the mean CPU time per call (s)."""
     per_block = max(calls // blocks, 1)
     times = []
     for _ in range(blocks):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         for _ in range(per_block):
             fn()
-        times.append((time.perf_counter() - t0) / per_block)
+        times.append((time.process_time() - t0) / per_block)
     return float(np.median(times))
 
 
 def _timed_steps(scene: Scene, hold: JointHold, steps: int) -> float:
-    """Median time (s) of ``Scene.step`` alone, the holding torque computed outside the timer."""
+    """Median CPU time (s) of ``Scene.step`` alone, the holding torque computed outside the timer."""
     times = np.empty(steps)
     for k in range(steps):
         state = scene.joint_state()
         tau = hold.torque(state.q, state.dq)
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         scene.step(tau)
-        times[k] = time.perf_counter() - t0
+        times[k] = time.process_time() - t0
     return float(np.median(times))
 
 
 def _scan_real_time_factor(render: bool, seconds: float) -> tuple[float, float]:
-    """(real-time factor, mean control step µs) of the scripted scan loop for ``seconds``,
+    """(real-time factor, mean control step's CPU µs) of the scripted scan loop for ``seconds``,
     with or without the observation images (wrist RGB-D and B-mode)."""
     env = ScanEnv(load_subject("default"), EnvConfig(render_camera=render, render_ultrasound=render))
     policy = ScriptedPolicy()
     history = [env.reset(0)]
     policy.reset(0)
     ticks = 0
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     while env.time < seconds and not env.done:
         if env.state in (EnvState.RUNNING, EnvState.HOLDING):
             out = policy.act(history)
@@ -96,9 +100,9 @@ def _scan_real_time_factor(render: bool, seconds: float) -> tuple[float, float]:
             ticks += 100
             if env.done:
                 break
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
     env.scene.close()
-    return env.time / wall, wall / ticks * 1e6
+    return env.time / wall, cpu / ticks * 1e6
 
 
 def _recorded_real_time_factor() -> float:
@@ -175,6 +179,8 @@ def main() -> None:
         "mujoco": mujoco.__version__,
         "python": platform.python_version(),
         "machine": platform.machine(),
+        "clock": "process CPU time (the real-time factors: wall clock)",
+        "load_average": os.getloadavg()[0],
         "measured_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
     rows = [
