@@ -1,6 +1,6 @@
 """What sharing UltraDP's inference across a batch of trials would pay, and what it would cost.
 
-Times the shipped network's two per-query parts on one torch thread in this thread's CPU time
+Times the two parts of a query that a batch would share, on one torch thread in this thread's CPU time
 (``time.thread_time``, so other processes' time does not count): the observation encoder
 (wrist RGB-D trunk and the fusion of the cached ultrasound maps, the pose and the wrench) and
 one denoiser call (a query makes ``inference_steps`` of them), at batch sizes 1, 2, 4 and 8,
@@ -29,6 +29,7 @@ import numpy as np
 import torch
 from results_file import report
 
+from ultradp.control.actions import ACTION_DIM
 from ultradp.models.policy_net import ddim_scheduler
 from ultradp.policies.checkpoint import load_policy_checkpoint
 from ultradp.policies.registry import CHECKPOINTS_DIR
@@ -75,7 +76,7 @@ def main() -> None:
         for batch in BATCHES:
             observations = inputs(batch)
             cond = net.encoder(observations)
-            chunk = torch.randn(batch, c.horizon, 15, generator=generator)
+            chunk = torch.randn(batch, c.horizon, ACTION_DIM, generator=generator)
             calls[batch] = (lambda o=observations: net.encoder(o), lambda x=chunk, y=cond: net.denoiser(x, step, y))
         # rounds that visit every batch size in turn, so that a spell of load falls on all of them
         times = {(b, part): [] for b in BATCHES for part in range(2)}
@@ -90,7 +91,7 @@ def main() -> None:
         observations = inputs(4)
         cond = net.encoder(observations)
         alone = torch.cat([net.encoder({k: v[i : i + 1] for k, v in observations.items()}) for i in range(4)])
-        chunk = torch.randn(4, c.horizon, 15, generator=generator)
+        chunk = torch.randn(4, c.horizon, ACTION_DIM, generator=generator)
         denoised = net.denoiser(chunk, step, cond)
         denoised_alone = torch.cat([net.denoiser(chunk[i : i + 1], step, cond[i : i + 1]) for i in range(4)])
     one = per_sample[1]

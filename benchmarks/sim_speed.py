@@ -20,10 +20,13 @@ Prints a table and writes ``benchmarks/results/sim_speed.json``:
   Physics and dynamics are timed alone at the same states; control is the rest of a step.
 
 Each figure is a median over repeated blocks; the machines are shared and noisy, so compare
-ratios measured in one run. The µs and ms figures are this process's CPU time
-(``time.process_time``, all its threads: Mesa renders in threads of its own), so that time
-the shared machine gives to other processes does not count; the real-time factors are wall
-clock, and the load average is recorded beside them.
+ratios measured in one run. So that time the shared machine gives to other processes counts
+as little as it can: the short calls (``mj_step``, ``Scene.step``, the tissue model, Pinocchio)
+are timed one by one on the wall clock and their median taken (a call the scheduler
+interrupts is an outlier; a CPU clock is a system call of about a microsecond, a fair part of
+one step); the held step, the RGB-D frame and the scans' control steps are this process's CPU
+time over blocks (``time.process_time``, all its threads: Mesa renders in threads of its own).
+The real-time factors are wall clock, and the load average is recorded beside them.
 
     python benchmarks/sim_speed.py [--steps 3000] [--frames 200] [--scan-s 30] [--out PATH]
 """
@@ -55,6 +58,16 @@ from ultradp.sim.subject import load_subject
 RESULTS = Path(__file__).parent / "results" / "sim_speed.json"
 
 
+def _median_call(fn, calls: int) -> float:
+    """The median wall time (s) of ``calls`` calls of ``fn``, each timed alone."""
+    times = np.empty(calls)
+    for k in range(calls):
+        t0 = time.perf_counter()
+        fn()
+        times[k] = time.perf_counter() - t0
+    return float(np.median(times))
+
+
 def _median_per_call(fn, calls: int, blocks: int = 5) -> float:
     """Median over ``blocks`` of the mean CPU time per call (s)."""
     per_block = max(calls // blocks, 1)
@@ -68,14 +81,14 @@ def _median_per_call(fn, calls: int, blocks: int = 5) -> float:
 
 
 def _timed_steps(scene: Scene, hold: JointHold, steps: int) -> float:
-    """Median CPU time (s) of ``Scene.step`` alone, the holding torque computed outside the timer."""
+    """Median wall time (s) of ``Scene.step`` alone, the holding torque computed outside the timer."""
     times = np.empty(steps)
     for k in range(steps):
         state = scene.joint_state()
         tau = hold.torque(state.q, state.dq)
-        t0 = time.process_time()
+        t0 = time.perf_counter()
         scene.step(tau)
-        times[k] = time.process_time() - t0
+        times[k] = time.perf_counter() - t0
     return float(np.median(times))
 
 
@@ -130,7 +143,7 @@ def main() -> None:
 
     bare = mujoco.MjData(scene.model)
     bare.qpos[:] = scene.data.qpos
-    mj_step_s = _median_per_call(lambda: mujoco.mj_step(scene.model, bare), args.steps)
+    mj_step_s = _median_call(lambda: mujoco.mj_step(scene.model, bare), args.steps)
 
     def held_step() -> None:
         state = scene.joint_state()
@@ -141,11 +154,11 @@ def main() -> None:
     assert scene.contact.contact_fraction > 0, "the benchmark must step with the probe in contact"
     face, R = scene.probe_transform()[:3, 3], scene.probe_transform()[:3, :3]
     zero = np.zeros(3)
-    tissue_s = _median_per_call(lambda: scene.tissue.evaluate(face, R, zero, zero), args.steps)
+    tissue_s = _median_call(lambda: scene.tissue.evaluate(face, R, zero, zero), args.steps)
     scene.render_camera()  # creates the EGL context
     render_s = _median_per_call(scene.render_camera, args.frames)
     state = scene.joint_state()
-    dynamics_s = _median_per_call(lambda: robot.kinematics(state.q, state.dq), args.steps)
+    dynamics_s = _median_call(lambda: robot.kinematics(state.q, state.dq), args.steps)
 
     _scan_real_time_factor(False, 1.0)  # loads the compiled kernels
     control_rtf, control_tick_us = _scan_real_time_factor(False, args.scan_s)
@@ -179,7 +192,7 @@ def main() -> None:
         "mujoco": mujoco.__version__,
         "python": platform.python_version(),
         "machine": platform.machine(),
-        "clock": "process CPU time (the real-time factors: wall clock)",
+        "clock": "single calls: median wall; held step, render, scan steps: process CPU; real-time factors: wall",
         "load_average": os.getloadavg()[0],
         "measured_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }

@@ -110,8 +110,8 @@ def neck_point_distance(x, y, z, r_table, dr_table, step, length):  # pragma: no
     f0 = math.floor(f)
     w = f - f0
     n_theta = r_table.shape[0]
-    i0 = int(f0)  # 0 ≤ f ≤ n_theta: the wrap is a comparison, not an integer division
-    i0 = i0 - n_theta if i0 >= n_theta else i0
+    i0 = int(f0)  # 0 ≤ f ≤ n_theta, so the wrap is a comparison, not an integer division
+    i0 = 0 if i0 >= n_theta or i0 < 0 else i0  # (a NaN point reads row 0: its distance is NaN anyway)
     i1 = i0 + 1 if i0 + 1 < n_theta else 0
     r = (1.0 - w) * r_table[i0] + w * r_table[i1]
     dr = (1.0 - w) * dr_table[i0] + w * dr_table[i1]

@@ -164,7 +164,8 @@ def _elastic_bed(  # pragma: no cover - compiled
     subject on the probe (world), then the probe's wrench on the subject in the probe frame;
     per array element the max indentation and the fraction of its rows touching. Returns
     whether any element touches. ``params``: :attr:`TissueModel.kernel_params`; ``out``: 12 sums,
-    then the indentation and the coupling of each array element (:meth:`TissueModel.state`)."""
+    then the indentation and the coupling of each array element (:meth:`TissueModel.state`),
+    zeros on entry (the sums are written, the per-element rows accumulated)."""
     n_elevation = int(params[0])
     k_e, c_e, onset, stiffening_length, mu, slip_speed = params[1:7]
     n_array = (out.shape[0] - 12) // 2

@@ -22,8 +22,8 @@ Per frame, four compiled kernels over column-major work arrays ([column, row]; d
 3. **Scatterers** are complex Gaussian amplitudes on a lattice fixed in the tissue (subject)
    frame — 0.4 mm across the neck, 1 mm along it, standing in for the elevation beam width of
    a transverse scan — interpolated trilinearly, so speckle stays coherent as the probe moves;
-   boundary echoes are added coherently. Scatterers are drawn only where an echo can return
-   (scattering tissue under a coupled element).
+   boundary echoes are added coherently. Scatterers are drawn for every pixel under a coupled
+   element, in a pass of their own, and zeroed in tissue that does not scatter.
 4. **Point-spread function**: a separable Gaussian (axial σ from the pulse length, lateral
    from the beam width, widening away from the focus), then **envelope** detection (the
    modulus of the complex field), electronic noise, **depth gain** (TGC) and **log
