@@ -36,8 +36,9 @@ venv: $(STAMP)
 run: deb venv
 	$(PY) -m ultradp.cli serve
 
+# Two pytest workers (pytest-xdist), one per core: the suite's processes wait on each other often.
 test: deb venv
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 2
 
 test-slow: deb venv
 	$(PY) -m pytest -q -m slow

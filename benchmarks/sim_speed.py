@@ -2,11 +2,13 @@
 
 Prints a table and writes ``benchmarks/results/sim_speed.json``:
 
-- ``physics_step_us``: one 1 kHz ``Scene.step`` (MuJoCo, tissue model, F/T driver) in contact;
-  the bare ``mj_step`` of the same model is measured in the same run as the baseline.
+- ``physics_step_us``: one 1 kHz physics step (MuJoCo, tissue model, F/T driver) in contact, as
+  a compiled run executes it (``scene.step_from_table``), at a holding torque; the bare
+  ``mj_step`` of the same model is measured in the same run as the baseline.
+  ``scene_step_call_us``: one ``Scene.step`` called from Python (as ``ScanEnv.tick`` calls it).
 - ``full_step_us``: one whole 1 kHz step of a running scan without images (physics, tissue,
-  reference, safety checks, controller with Pinocchio, and the 10 Hz observation's share),
-  the compiled steps as a scan runs them (``EnvConfig.compiled_steps``);
+  reference, safety checks, controller and its kinematics, and the 10 Hz observation's
+  share), the compiled runs as a scan runs them (``EnvConfig.compiled_steps``);
   ``full_step_ratio_to_mj_step`` against the same bare ``mj_step``.
 - ``render_ms``: one 128×128 RGB-D frame with the depth mask.
 - ``real_time_factor``: simulated / wall time of a 30 s scripted scan with the wrist RGB-D and
@@ -14,10 +16,11 @@ Prints a table and writes ``benchmarks/results/sim_speed.json``:
   recorder excluded); ``recorded_real_time_factor`` the same with the episode recorder;
   ``control_only_real_time_factor`` without any observation images (physics, tissue and
   control alone).
-- ``step_us``: one control step split into physics, dynamics (Pinocchio), control (reference,
-  safety, control law) and rendering (wrist RGB-D and B-mode, amortised over the 100 steps of
-  an observation).
-  Physics and dynamics are timed alone at the same states; control is the rest of a step.
+- ``step_us``: one control step split into physics, dynamics (the controller's kinematics as a
+  compiled run takes them, ``ControllerKinematics``), control (reference, safety, control law,
+  the observation's share) and rendering (wrist RGB-D and B-mode, amortised over the 100 steps
+  of an observation). Physics and dynamics are timed alone at the same states; control is the
+  rest of a step. ``pinocchio_us``: ``RobotModel.kinematics``, what ``ScanEnv.tick`` calls.
 
 Each figure is a median over repeated blocks; the machines are shared and noisy, so compare
 ratios measured in one run. So that time the shared machine gives to other processes counts
@@ -44,15 +47,19 @@ import time
 from pathlib import Path
 
 import mujoco
+import numba
 import numpy as np
 from results_file import write_results
 
 from ultradp.control.joint_hold import JointHold
 from ultradp.control.robot_model import RobotModel
 from ultradp.policies.scripted import ScriptedPolicy
+from ultradp.robot_description import scanning_robot_urdf
 from ultradp.scan import run_scan
 from ultradp.sim.env import EnvConfig, EnvState, ScanEnv
-from ultradp.sim.scene import Scene
+from ultradp.sim.kinematics import ControllerKinematics, face_kinematics
+from ultradp.sim.native import FUNCTIONS
+from ultradp.sim.scene import TAU, Scene, step_from_table
 from ultradp.sim.subject import load_subject
 
 RESULTS = Path(__file__).parent / "results" / "sim_speed.json"
@@ -89,6 +96,39 @@ def _timed_steps(scene: Scene, hold: JointHold, steps: int) -> float:
         t0 = time.perf_counter()
         scene.step(tau)
         times[k] = time.perf_counter() - t0
+    return float(np.median(times))
+
+
+@numba.njit(nogil=True)  # not cached: it inlines the scene's offsets (decision 73)
+def _kinematics_block(table, q, dq, n):  # pragma: no cover - compiled
+    """``n`` evaluations of the controller's kinematics as a compiled run takes them."""
+    for _ in range(n):
+        face_kinematics(table, 0, FUNCTIONS, q, dq)
+
+
+@numba.njit(nogil=True)  # not cached: it inlines the scene's offsets (decision 73)
+def _physics_steps(table, n):  # pragma: no cover - compiled
+    """``n`` physics steps of a compiled run (the torques already in the scene's buffer);
+    whether the probe touches the skin after the last."""
+    touching = False
+    for k in range(n):
+        touching = step_from_table(table, 0, k)
+    return touching
+
+
+def _timed_compiled_steps(scene: Scene, hold: JointHold, steps: int) -> float:
+    """Median wall time (s) of one physics step as a compiled run executes it (its call from
+    Python included, ≈ 1 µs), the holding torque and the run's table made outside the timer (a
+    torque held longer, without feedback, pushes the probe off the skin)."""
+    times = np.empty(steps)
+    for k in range(steps):
+        state = scene.joint_state()
+        scene._buffer[TAU : TAU + 7] = hold.torque(state.q, state.dq)
+        table = np.array(scene.table_rows(1), dtype=np.int64)
+        t0 = time.perf_counter()
+        touching = _physics_steps(table, 1)
+        times[k] = time.perf_counter() - t0
+        scene.end_run(1, touching)
     return float(np.median(times))
 
 
@@ -150,7 +190,9 @@ def main() -> None:
         scene.step(hold.torque(state.q, state.dq))
 
     held_s = _median_per_call(held_step, args.steps)
-    step_s = _timed_steps(scene, hold, args.steps)
+    call_s = _timed_steps(scene, hold, args.steps)
+    _timed_compiled_steps(scene, hold, 10)  # compiles
+    step_s = _timed_compiled_steps(scene, hold, args.steps)
     assert scene.contact.contact_fraction > 0, "the benchmark must step with the probe in contact"
     face, R = scene.probe_transform()[:3, 3], scene.probe_transform()[:3, :3]
     zero = np.zeros(3)
@@ -158,7 +200,11 @@ def main() -> None:
     scene.render_camera()  # creates the EGL context
     render_s = _median_per_call(scene.render_camera, args.frames)
     state = scene.joint_state()
-    dynamics_s = _median_call(lambda: robot.kinematics(state.q, state.dq), args.steps)
+    pinocchio_s = _median_call(lambda: robot.kinematics(state.q, state.dq), args.steps)
+    kinematics = ControllerKinematics(scanning_robot_urdf())
+    rows = np.array(kinematics.table_rows(), dtype=np.int64)
+    q, dq = state.q.copy(), state.dq.copy()
+    dynamics_s = _median_call(lambda: _kinematics_block(rows, q, dq, 100), max(args.steps // 100, 5)) / 100
 
     _scan_real_time_factor(False, 1.0)  # loads the compiled kernels
     control_rtf, control_tick_us = _scan_real_time_factor(False, args.scan_s)
@@ -175,6 +221,8 @@ def main() -> None:
         "physics_step_us": step_s * 1e6,
         "mj_step_baseline_us": mj_step_s * 1e6,
         "physics_step_ratio_to_mj_step": step_s / mj_step_s,
+        "scene_step_call_us": call_s * 1e6,
+        "pinocchio_us": pinocchio_s * 1e6,
         "full_step_us": control_tick_us,
         "full_step_ratio_to_mj_step": control_tick_us / (mj_step_s * 1e6),
         "tissue_model_us": tissue_s * 1e6,
@@ -197,9 +245,11 @@ def main() -> None:
         "measured_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
     rows = [
-        ("physics_step_us", "one 1 kHz Scene.step (tissue, F/T, contacts)", results["physics_step_us"], "µs"),
+        ("physics_step_us", "one 1 kHz physics step in a compiled run", results["physics_step_us"], "µs"),
         ("mj_step_baseline_us", "bare mujoco.mj_step, same model", results["mj_step_baseline_us"], "µs"),
-        ("physics_step_ratio", "Scene.step / mj_step", results["physics_step_ratio_to_mj_step"], "×"),
+        ("physics_step_ratio", "physics step / mj_step", results["physics_step_ratio_to_mj_step"], "×"),
+        ("scene_step_call_us", "Scene.step called from Python", results["scene_step_call_us"], "µs"),
+        ("pinocchio_us", "RobotModel.kinematics (Pinocchio)", results["pinocchio_us"], "µs"),
         ("full_step_us", "a whole 1 kHz step of a scan, no images", control_tick_us, "µs"),
         ("full_step_ratio", "full step / mj_step", results["full_step_ratio_to_mj_step"], "×"),
         ("tissue_model_us", "TissueModel.evaluate alone", results["tissue_model_us"], "µs"),

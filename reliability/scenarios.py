@@ -89,6 +89,7 @@ def _surge(gain: float, at_s: float, duration_s: float, ramp_s: float = 0.3):
         up = min((t - at_s) / ramp_s, 1.0) if t < at_s + duration_s else 1.0 - (t - at_s - duration_s) / ramp_s
         return 1.0 + (gain - 1.0) * up
 
+    breathing_gain.at_s = at_s  # the breathing is the subject's own until then (Scene.perturbation_onset)
     return breathing_gain
 
 

@@ -340,7 +340,7 @@ def test_a_breathing_surge_scales_the_breathing_and_a_head_turn_adds_to_the_anat
 
     calm, surging = Scene(subject, seed=3), Scene(subject, seed=3)
     surging.perturb(breathing_gain=lambda t: 3.0)
-    rest = np.array(calm._rest_position)  # the body before breathing
+    rest = calm._rest_pose[:3, 3].copy()  # the body before breathing
     for _ in range(700):
         calm.step(np.zeros(7)), surging.step(np.zeros(7))
     rise = (calm.world_from_subject[:3, 3] - rest) @ calm.world_from_subject[:3, 2]

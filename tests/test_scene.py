@@ -144,6 +144,7 @@ def test_a_gentle_scan_posture_touches_nothing_but_the_skin(ideal_scene, robot):
     place_probe(ideal_scene, robot, 0.03, 0.003)
     assert ideal_scene.contact.contact_fraction == 1.0
     assert ideal_scene.robot_contacts == []
+    assert ideal_scene.data.sensor("subject_contacts").data[0] == 0  # what compiled runs check
 
 
 def test_a_robot_link_touching_the_subject_is_reported(subject, robot):
@@ -153,6 +154,7 @@ def test_a_robot_link_touching_the_subject_is_reported(subject, robot):
     assert touching, "the housing inside the neck must be reported"
     assert {c.link for c in touching} <= {"probe", "wrist_camera", "tool_mount", "ft_sensor"}
     assert all(c.other in ("neck", "torso", "head") and c.depth_m > 0 for c in touching)
+    assert scene.data.sensor("subject_contacts").data[0] > 0  # the compiled runs see them too
 
 
 def test_a_link_touching_the_jaw_is_reported(subject, robot):
@@ -161,6 +163,7 @@ def test_a_link_touching_the_jaw_is_reported(subject, robot):
     target = scene.neck.probe_pose(top, scene.scan_line_angle_rad, 0.0)
     scene.reset(robot.inverse_kinematics(target).q)
     assert any(c.other == "head" for c in scene.robot_contacts)
+    assert scene.data.sensor("subject_contacts").data[0] > 0
 
 
 def test_the_body_meshes_cover_the_simulated_geoms(subject):

@@ -447,7 +447,9 @@ def test_live_pacing_follows_the_wall_clock(tmp_path):
 
 def test_a_console_scan_is_the_command_lines_episode(server, clinician, tmp_path):
     """Same subject, policy and seed: the console's recording equals ``run_scan``'s, row for row,
-    also for the second scan of a policy the server keeps between scans."""
+    also for the second scan of a policy the server keeps between scans. A paced scan runs every
+    step through ``ScanEnv.tick`` (its pacer is a hook before each step), so the lockstep scan
+    it is compared with does too: compiled runs equal it to round-off only (docs/control.md)."""
     options = {"seed": 4, "max_duration_s": 3.0}
     ids = [
         start(clinician, {"subject": "default", "policy": "scripted", "options": options}).json()["id"]
@@ -457,7 +459,7 @@ def test_a_console_scan_is_the_command_lines_episode(server, clinician, tmp_path
         wait_terminal(clinician, scan_id)
     with server.client("admin") as admin:
         limits = SafetyLimits.from_json(admin.get("/safety").text)
-    config = EnvConfig(max_duration_s=3.0, safety=limits)
+    config = EnvConfig(max_duration_s=3.0, safety=limits, compiled_steps=False)
     run_scan(load_subject("default"), ScriptedPolicy(), config, 4, tmp_path / "cli.zarr")
     expected = Episode(tmp_path / "cli.zarr")
     for scan_id in ids:

@@ -31,6 +31,7 @@ COMPILED_SOURCES = (
     "sim/body.py",
     "sim/env.py",
     "sim/hand.py",
+    "sim/kinematics.py",
     "sim/native.py",
     "sim/scene.py",
     "sim/sensors.py",

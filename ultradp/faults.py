@@ -147,4 +147,5 @@ def excursion(
             return resolved[0]
         return resolved[0] * max(1.0 - (dt - out_s) / back_s, 0.0)
 
+    displacement.at_s = at_s  # the subject rests until then (Scene.perturbation_onset)
     return displacement

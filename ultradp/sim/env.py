@@ -37,7 +37,9 @@ from ultradp.control.actions import (
     reference_step,
 )
 from ultradp.control.controller import (
+    CTL_MODE,
     CTL_POSE,
+    CTL_SETPOINT,
     CTL_VELOCITY,
     ControllerGains,
     ControlMode,
@@ -52,10 +54,13 @@ from ultradp.robot_description import TOOL, scanning_robot_urdf
 from ultradp.sim import native
 from ultradp.sim.body import NeckSurface
 from ultradp.sim.hand import HandConfig, hand_wrench
+from ultradp.sim.kinematics import K_OUT as KIN_OUT
+from ultradp.sim.kinematics import OUT_BIAS, OUT_JACOBIAN, OUT_POSE, OUT_SIZE, ControllerKinematics, face_kinematics
 from ultradp.sim.scene import (
     DOF_ADR,
     Q_ADR,
     S_BUFFER,
+    S_FUNCTIONS,
     S_IDS,
     S_QPOS,
     S_QVEL,
@@ -65,8 +70,10 @@ from ultradp.sim.scene import (
     WRENCH,
     Scene,
     SceneConfig,
+    breathe_from_table,
     hand_from_table,
     step_from_table,
+    subject_contacts_from_table,
     subject_pose_in_world,
 )
 from ultradp.sim.subject import Subject
@@ -194,12 +201,32 @@ JOINT_SENSORS = ("wrench", "q", "dq")  # the 1 kHz readings a fault can be injec
 # ScanEnv.tick_state: F/T readings repeated in a row, when the last submitted action is due (s),
 # the true F_z's peak (N), the workspace excursion (m), the last F/T reading, the workspace box
 # (min, max; m), whether the sensor is noisy (1), whether a hand guides the probe (1: the
-# data-collection mode) — what the compiled steps read and keep.
+# data-collection mode), whether an abort was requested (1) — what the compiled steps read and keep.
 TK_REPEATS, TK_DUE, TK_PEAK, TK_EXCURSION, TK_LAST_WRENCH, TK_BOX, TK_NOISY, TK_COLLECTING = 0, 1, 2, 3, 4, 10, 16, 17
-TK_SIZE = 18
-# The environment's rows of a compiled run's address table; the scene's follow (Scene.table_rows).
-K_TICK, K_LIMITS, K_REF_STATE, K_REF_KEYS, K_CTL_STATE, K_CTL_PARAMS, K_HAND, K_SCENE = range(8)
+TK_ABORT, TK_SIZE = 18, 19
+# The environment's rows of a compiled run's address table; the controller's kinematics'
+# (ultradp.sim.kinematics) and then the scene's follow (Scene.table_rows).
+K_TICK, K_LIMITS, K_REF_STATE, K_REF_KEYS, K_CTL_STATE, K_CTL_PARAMS, K_HAND, K_RUN, K_TRACES, K_LAST_Q = range(10)
+K_KINEMATICS, K_SCENE = 10, 16
 NOMINAL, NOMINAL_TOUCHING = 0, 1  # a compiled step's outcomes; any other: left to ScanEnv.tick
+# A compiled run's counters: steps taken so far in the scan, trace rows written, whether the
+# probe touched the skin after the last step (1), the trace decimation (steps).
+RUN_TICKS, RUN_TRACED, RUN_TOUCHING, RUN_DECIMATION, RUN_SIZE = range(5)
+# A compiled run's trace row: time (s), the reference pose (4×4) and force (N), the F/T reading,
+# the torques, the joint reading, the measured pose (4×4), the controller's mode and F_d, true F_z.
+TR_T, TR_TARGET, TR_FORCE, TR_WRENCH, TR_TAU, TR_Q, TR_POSE, TR_MODE, TR_SETPOINT, TR_TRUE_FZ, TR_SIZE = (
+    0,
+    1,
+    17,
+    18,
+    24,
+    31,
+    38,
+    54,
+    55,
+    56,
+    57,
+)
 
 TRACE_FIELDS = {  # name → shape of one sample
     "t": (),
@@ -223,6 +250,7 @@ class ScanEnv:
         self.config = config
         tool = replace(TOOL, probe_mass_kg=TOOL.probe_mass_kg * config.controller_probe_mass_scale)
         self.robot = RobotModel(scanning_robot_urdf(tool))
+        self.kinematics = ControllerKinematics(scanning_robot_urdf(tool))  # the compiled runs' (docs/control.md)
         self.scene: Scene | None = None
         self.before_tick: Callable[[float], None] | None = None  # called at the start of every step (sim s)
         self.clearances: dict[str, float] = {}  # the probe's, at the last observation once an oracle is out
@@ -281,7 +309,7 @@ class ScanEnv:
         self.tick_state[TK_NOISY] = 1.0 if cfg.scene.force_torque.force_noise_n > 0 else 0.0
         self.tick_state[TK_COLLECTING] = 1.0 if cfg.mode == "data_collection" else 0.0
         self._hand_params = cfg.hand.kernel_params()
-        self._last_finite_q = q_home
+        self._last_finite_q = np.array(q_home, dtype=float)
         return self.observe()
 
     # The envelope as the simulator saw it, every 1 kHz step (for tests and the reliability campaign):
@@ -344,6 +372,7 @@ class ScanEnv:
         """Abort: the first control step that starts after this call commands the retract and
         ends the scan with ``reason`` (``abort_request``, ``robot_stop``, ``shutdown``, …)."""
         self._abort_requested = self._abort_requested or reason
+        self.tick_state[TK_ABORT] = 1.0  # what a compiled run checks before each step
 
     def finish(self, reason: str) -> None:
         """End the scan normally (``policy_stop``, ``did_not_stop``, ...): retract, then rest."""
@@ -544,14 +573,15 @@ class ScanEnv:
                 scene.hand_wrench = np.zeros(6)  # the robot retracts on its own
         if joints_ok:
             tau = ctl.update(state.q, state.dq, fz, target, force)
-            self._last_finite_q = state.q
+            self._last_finite_q[:] = state.q
         else:  # never a command from a faulty reading: gravity where the robot last was
             tau = self.robot.gravity(self._last_finite_q)
         scene.step(tau)
         _envelope_as_seen(self.tick_state, scene.true_contact_force_n(), ctl.pose)
         self._ticks += 1
         if self._ticks % cfg.trace_decimation == 0:
-            self._trace(t, target, force, wrench, tau, state.q)
+            pose, true_fz = ctl.pose.ravel(), scene.true_contact_force_n()
+            self._trace(t, target, force, wrench, tau, state.q, pose, ctl.mode, ctl.force_setpoint_n, true_fz)
 
     def _nominal(self) -> bool:
         """Whether the next steps may run compiled (:meth:`_compiled_ticks`): the scan follows
@@ -570,42 +600,41 @@ class ScanEnv:
 
     def _fault_onset(self) -> float:
         """The earliest sim time (s) at which an injected fault may change a 1 kHz reading
-        (``wrench``, ``q``, ``dq``; the image sources' faults act on observations alone): a
-        fault of :mod:`ultradp.faults` begins at its ``at_s``, any other from the start."""
+        (``wrench``, ``q``, ``dq``; the image sources' faults act on observations alone) or a
+        perturbation move the subject (:meth:`Scene.perturbation_onset`): a fault of
+        :mod:`ultradp.faults` begins at its ``at_s``, any other from the start."""
         onsets = (getattr(f, "at_s", -math.inf) for sensor, f in self._faults.items() if sensor in JOINT_SENSORS)
-        return min(onsets, default=math.inf)
+        return min(min(onsets, default=math.inf), self.scene.perturbation_onset())
 
     def _compiled_ticks(self, n: int) -> int:
-        """Up to ``n`` 1 kHz steps, each one compiled call (:func:`_nominal_tick`) beside the
-        robot's kinematics (Pinocchio), while they stay nominal: the first step whose checks
-        would report anything (docs/control.md) is left undone, for :meth:`tick`. Returns how
-        many ran; each did exactly what :meth:`tick` would have."""
+        """Up to ``n`` 1 kHz steps in one compiled call (:func:`_nominal_run`) while they stay
+        nominal: the first step whose checks would report anything (docs/control.md) is left
+        undone, for :meth:`tick`, and so are the steps from an abort's request or a fault's
+        onset on. Returns how many ran; each did what :meth:`tick` would have, the controller's
+        kinematics from :class:`ControllerKinematics` instead of Pinocchio."""
         scene, reference, controller = self.scene, self.reference, self.controller
-        rows = [
-            native.table_row(a) for a in (self.tick_state, self.monitor.reading_limits, reference.state, reference.keys)
-        ] + [native.table_row(a) for a in (controller.state, controller.params, self._hand_params)]
-        table = np.array(rows + scene.table_rows(n), dtype=np.int64)
-        q, dq = scene.data.qpos[scene.qpos_adr], scene.data.qvel[scene.dof_adr]  # views
-        decimation, done, onset = self.config.trace_decimation, 0, self._fault_onset()
-        # an abort from another thread, or a fault's onset, leaves the next step to tick()
-        while done < n and not self._abort_requested and scene.time < onset:
-            t = scene.time
-            T, J, nle = self.robot.kinematics(q, dq)
-            scene.prepare_run_step()
-            traced = (self._ticks + 1) % decimation == 0
-            q_before = q.copy()  # the step's joint reading: tick() keeps it as the last finite one
-            touching_subject = any(c.touches_subject for c in scene.robot_contacts)
-            outcome = _nominal_tick(table, done, t, T, J, nle, touching_subject)
-            if outcome not in (NOMINAL, NOMINAL_TOUCHING):
-                break
-            scene.finish_run_step(done, outcome == NOMINAL_TOUCHING)
-            self._last_finite_q = q_before  # a later faulty reading holds with gravity here, as after tick()
-            done += 1
-            self._ticks += 1
-            if traced:
-                tau = scene.buffer_torques()
-                self._trace(t, reference.pose, reference.force_n, self.last_wrench, tau, q_before)
-        scene.end_run(done)
+        decimation = self.config.trace_decimation
+        run = np.array([self._ticks, 0.0, 0.0, decimation])
+        traces = np.empty((n // decimation + 1, TR_SIZE))
+        arrays = (self.tick_state, self.monitor.reading_limits, reference.state, reference.keys, controller.state)
+        arrays += (controller.params, self._hand_params, run, traces, self._last_finite_q)
+        rows = [native.table_row(a) for a in arrays] + self.kinematics.table_rows() + scene.table_rows(n)
+        done = _nominal_run(np.array(rows, dtype=np.int64), n, scene.time, self._fault_onset())
+        scene.end_run(done, run[RUN_TOUCHING] == 1.0)
+        self._ticks = int(run[RUN_TICKS])
+        for row in traces[: int(run[RUN_TRACED])]:
+            self._trace(
+                row[TR_T],
+                row[TR_TARGET:TR_FORCE].reshape(4, 4),
+                row[TR_FORCE],
+                row[TR_WRENCH:TR_TAU],
+                row[TR_TAU:TR_Q],
+                row[TR_Q:TR_POSE],
+                row[TR_POSE:TR_MODE],
+                row[TR_MODE],
+                row[TR_SETPOINT],
+                row[TR_TRUE_FZ],
+            )
         return done
 
     def _wrench_repeats(self, wrench: np.ndarray) -> bool:
@@ -696,22 +725,21 @@ class ScanEnv:
             self.state = EnvState.RESTING
         return target, 0.0
 
-    def _trace(
-        self, t: float, target: np.ndarray, force: float, wrench: np.ndarray, tau: np.ndarray, q: np.ndarray
-    ) -> None:
+    def _trace(self, t, target, force, wrench, tau, q, pose, mode, setpoint, true_fz) -> None:
+        """One sample of the controller traces (``TRACE_FIELDS``): the step's time (s), its
+        reference pose (4×4) and force (N), F/T reading, torques and joint reading, and after the
+        step the measured pose (16, row-major), the controller's mode, F_d (N) and the true F_z."""
         tr = self._traces
-        tr["t"].append(t)
+        tr["t"].append(float(t))
         tr["pose_desired"].append(pose9_from_transform(target))
-        tr["pose_measured"].append(pose9_from_transform(self.controller.pose))
-        tr["force_desired_n"].append(
-            self.controller.force_setpoint_n if self.controller.mode == ControlMode.CONTACT else force
-        )
-        tr["wrench_measured"].append(wrench.copy())
-        tr["true_fz_n"].append(self.scene.true_contact_force_n())
-        tr["mode"].append(int(self.controller.mode))
+        tr["pose_measured"].append(pose9_from_transform(np.reshape(pose, (4, 4))))
+        tr["force_desired_n"].append(float(setpoint if int(mode) == ControlMode.CONTACT else force))
+        tr["wrench_measured"].append(np.array(wrench, dtype=float))
+        tr["true_fz_n"].append(float(true_fz))
+        tr["mode"].append(int(mode))
         tr["state"].append(int(self.state))
-        tr["tau"].append(tau)
-        tr["q"].append(q.copy())
+        tr["tau"].append(np.array(tau, dtype=float))
+        tr["q"].append(np.array(q, dtype=float))
 
 
 def _blank_rgbd(config: EnvConfig) -> np.ndarray:
@@ -751,18 +779,13 @@ def _nominal_tick(table, k, t, T, J, nle, touching_subject):  # pragma: no cover
     reference, the sonographer's hand (data-collection mode), the controller and the physics
     step; returns whether the probe touches the skin."""
 
-    def rows(row):
-        return native.float64_rows(table[row, 0], table[row, 1], table[row, 2])
-
-    def flat(row):
-        return native.float64_view(table[row, 0], table[row, 1] * table[row, 2])
-
-    tick, limits, ref_state, keys = flat(K_TICK), flat(K_LIMITS), flat(K_REF_STATE), rows(K_REF_KEYS)
-    ctl_state, ctl_params = flat(K_CTL_STATE), flat(K_CTL_PARAMS)
-    buffer = flat(K_SCENE + S_BUFFER)
-    ids = native.int64_view(table[K_SCENE + S_IDS, 0], table[K_SCENE + S_IDS, 2])
-    q = flat(K_SCENE + S_QPOS)[ids[Q_ADR] : ids[Q_ADR] + 7]
-    dq = flat(K_SCENE + S_QVEL)[ids[DOF_ADR] : ids[DOF_ADR] + 7]
+    tick, limits = native.table_flat(table, K_TICK), native.table_flat(table, K_LIMITS)
+    ref_state, keys = native.table_flat(table, K_REF_STATE), native.table_matrix(table, K_REF_KEYS)
+    ctl_state, ctl_params = native.table_flat(table, K_CTL_STATE), native.table_flat(table, K_CTL_PARAMS)
+    buffer = native.table_flat(table, K_SCENE + S_BUFFER)
+    ids = native.table_ints(table, K_SCENE + S_IDS)
+    q = native.table_flat(table, K_SCENE + S_QPOS)[ids[Q_ADR] : ids[Q_ADR] + 7]
+    dq = native.table_flat(table, K_SCENE + S_QVEL)[ids[DOF_ADR] : ids[DOF_ADR] + 7]
     wrench = buffer[WRENCH : WRENCH + 6]
     if not np.isfinite(q.sum() + dq.sum()):
         return 2  # a sensor fault
@@ -784,11 +807,58 @@ def _nominal_tick(table, k, t, T, J, nle, touching_subject):  # pragma: no cover
     reference_step(t, ref_state, keys)
     target = ref_state[REF_POSE : REF_POSE + 16].reshape(4, 4)
     if tick[TK_COLLECTING] == 1.0:
-        hand_from_table(table, K_SCENE, flat(K_HAND), pose, target)
+        hand_from_table(table, K_SCENE, native.table_flat(table, K_HAND), pose, target)
     control_update(
         ctl_state, ctl_params, T, J, nle, q, dq, wrench[2], target, ref_state[REF_FORCE], buffer[TAU : TAU + 7]
     )
     touching = step_from_table(table, K_SCENE, k)
-    results = rows(K_SCENE + S_RESULTS)
+    results = native.table_matrix(table, K_SCENE + S_RESULTS)
     _envelope_as_seen(tick, results[k + 1, 8] if touching else 0.0, pose)
     return NOMINAL_TOUCHING if touching else NOMINAL
+
+
+@numba.njit(cache=True, nogil=True)
+def _nominal_run(table, n, t, onset):  # pragma: no cover - compiled
+    """Up to ``n`` steps of :func:`_nominal_tick` from time ``t`` (s), in one call: before each,
+    the abort flag (``TK_ABORT``, set from any thread), the onset of a fault (``onset``, s),
+    the controller's kinematics (:func:`face_kinematics`), the subject's breathing over the
+    step and the robot's contacts with the subject; after each, the run's counters and, every
+    ``RUN_DECIMATION`` steps of the scan, a trace row. Ends before the first step that is not
+    nominal; returns how many ran. The clock advances as MuJoCo's does (``time += timestep``)."""
+    tick, run = native.table_flat(table, K_TICK), native.table_flat(table, K_RUN)
+    traces, last_q = native.table_matrix(table, K_TRACES), native.table_flat(table, K_LAST_Q)
+    ref_state, ctl_state = native.table_flat(table, K_REF_STATE), native.table_flat(table, K_CTL_STATE)
+    buffer, results = native.table_flat(table, K_SCENE + S_BUFFER), native.table_matrix(table, K_SCENE + S_RESULTS)
+    functions, ids = native.table_ints(table, K_SCENE + S_FUNCTIONS), native.table_ints(table, K_SCENE + S_IDS)
+    q = native.table_flat(table, K_SCENE + S_QPOS)[ids[Q_ADR] : ids[Q_ADR] + 7]
+    dq = native.table_flat(table, K_SCENE + S_QVEL)[ids[DOF_ADR] : ids[DOF_ADR] + 7]
+    kinematics = native.table_flat(table, K_KINEMATICS + KIN_OUT)
+    T = kinematics[OUT_POSE:OUT_JACOBIAN].reshape(4, 4)
+    J, nle = kinematics[OUT_JACOBIAN:OUT_BIAS].reshape(6, 7), kinematics[OUT_BIAS:OUT_SIZE]
+    done = 0
+    while done < n and tick[TK_ABORT] == 0.0 and t < onset:
+        face_kinematics(table, K_KINEMATICS, functions, q, dq)
+        breathe_from_table(table, K_SCENE, t + TIMESTEP_S)  # the subject where it is at the step's end
+        q_before = q.copy()  # the step's joint reading: the last finite one once it is done
+        outcome = _nominal_tick(table, done, t, T, J, nle, subject_contacts_from_table(table, K_SCENE) > 0.0)
+        if outcome != NOMINAL and outcome != NOMINAL_TOUCHING:
+            break
+        touching = outcome == NOMINAL_TOUCHING
+        last_q[:] = q_before
+        run[RUN_TICKS] += 1.0
+        run[RUN_TOUCHING] = 1.0 if touching else 0.0
+        if run[RUN_TICKS] % run[RUN_DECIMATION] == 0.0:
+            row = traces[int(run[RUN_TRACED])]
+            row[TR_T] = t
+            row[TR_TARGET:TR_FORCE] = ref_state[REF_POSE : REF_POSE + 16]
+            row[TR_FORCE] = ref_state[REF_FORCE]
+            row[TR_WRENCH:TR_TAU] = tick[TK_LAST_WRENCH : TK_LAST_WRENCH + 6]
+            row[TR_TAU:TR_Q] = buffer[TAU : TAU + 7]
+            row[TR_Q:TR_POSE] = q_before
+            row[TR_POSE:TR_MODE] = ctl_state[CTL_POSE : CTL_POSE + 16]
+            row[TR_MODE], row[TR_SETPOINT] = ctl_state[CTL_MODE], ctl_state[CTL_SETPOINT]
+            row[TR_TRUE_FZ] = results[done + 1, 8] if touching else 0.0
+            run[RUN_TRACED] += 1.0
+        done += 1
+        t = t + TIMESTEP_S
+    return done

@@ -11,7 +11,10 @@ from one process to the next.
 A run of compiled 1 kHz steps (``ScanEnv._compiled_ticks``) likewise receives one table of
 ``(address, rows, columns)`` for every array it works on (:func:`table_row`), built at the
 start of the run. An address is valid while its array, ``MjModel`` or ``MjData`` lives and is
-not reallocated: the table's owner keeps them, and builds a new table for every run.
+not reallocated: the table's owner keeps them, and builds a new table for every run. Compiled
+code views a row with :func:`table_flat`, :func:`table_matrix` or :func:`table_ints`, never with
+a closure of its own: numba drops the stores made through an array that a closure returned
+(found 2026-12-25: a closure's view written and not read again in the same function).
 """
 
 from __future__ import annotations
@@ -28,11 +31,21 @@ from numba.extending import intrinsic
 
 _LIBRARY = ctypes.CDLL(str(Path(mujoco.__file__).parent / f"libmujoco.so.{mujoco.__version__}"))
 # Indices into FUNCTIONS.
-STEP1, STEP2, OBJECT_VELOCITY, OBJECT_ACCELERATION = range(4)
+STEP1, STEP2, OBJECT_VELOCITY, OBJECT_ACCELERATION, KINEMATICS, COM_POS, COM_VEL, RNE, JAC_SITE = range(9)
 FUNCTIONS = np.array(
     [
         ctypes.cast(getattr(_LIBRARY, name), ctypes.c_void_p).value
-        for name in ("mj_step1", "mj_step2", "mj_objectVelocity", "mj_objectAcceleration")
+        for name in (
+            "mj_step1",
+            "mj_step2",
+            "mj_objectVelocity",
+            "mj_objectAcceleration",
+            "mj_kinematics",
+            "mj_comPos",
+            "mj_comVel",
+            "mj_rne",
+            "mj_jacSite",
+        )
     ],
     dtype=np.int64,
 )
@@ -82,6 +95,24 @@ def int64_view(address, n):  # pragma: no cover - compiled
     return numba.carray(_int64_pointer(address), (n,))
 
 
+@numba.njit(cache=True, inline="always")
+def table_flat(table, row):  # pragma: no cover - compiled
+    """The float64 array of row ``row`` of an address table (:func:`table_row`), flat (no copy)."""
+    return float64_view(table[row, 0], table[row, 1] * table[row, 2])
+
+
+@numba.njit(cache=True, inline="always")
+def table_matrix(table, row):  # pragma: no cover - compiled
+    """The float64 array of row ``row`` of an address table, rows × columns (no copy)."""
+    return float64_rows(table[row, 0], table[row, 1], table[row, 2])
+
+
+@numba.njit(cache=True, inline="always")
+def table_ints(table, row):  # pragma: no cover - compiled
+    """The int64 array of row ``row`` of an address table, flat (no copy)."""
+    return int64_view(table[row, 0], table[row, 1] * table[row, 2])
+
+
 def table_row(array: np.ndarray) -> tuple[int, int, int]:
     """``(address, rows, columns)`` of a contiguous float64 or int64 array (one row if 1-D), for
     an address table that a compiled function views with :func:`float64_rows` and the like."""
@@ -93,7 +124,8 @@ def table_row(array: np.ndarray) -> tuple[int, int, int]:
 
 @intrinsic
 def call_model_data(typingctx, function, model, data):
-    """``function(model, data)``: mj_step1, mj_step2 (all three are addresses)."""
+    """``function(model, data)``: mj_step1, mj_step2, mj_kinematics, mj_comPos, mj_comVel (all
+    three are addresses)."""
     signature = types.void(types.int64, types.int64, types.int64)
 
     def codegen(context, builder, sig, args):
@@ -124,6 +156,50 @@ def call_object_motion(typingctx, function, model, data, object_type, object_id,
                 builder.trunc(object_id, i32),
                 builder.inttoptr(result, ir.DoubleType().as_pointer()),
                 builder.trunc(local, i32),
+            ],
+        )
+        return context.get_dummy_value()
+
+    return signature, codegen
+
+
+@intrinsic
+def call_rne(typingctx, function, model, data, flg_acc, result):
+    """``mj_rne(model, data, flg_acc, result)``: ``result`` the address of nv float64."""
+    signature = types.void(types.int64, types.int64, types.int64, types.int64, types.int64)
+
+    def codegen(context, builder, sig, args):
+        i32, i64 = ir.IntType(32), ir.IntType(64)
+        kind = ir.FunctionType(ir.VoidType(), [i64, i64, i32, ir.DoubleType().as_pointer()])
+        function, model, data, flg_acc, result = args
+        builder.call(
+            builder.inttoptr(function, kind.as_pointer()),
+            [model, data, builder.trunc(flg_acc, i32), builder.inttoptr(result, ir.DoubleType().as_pointer())],
+        )
+        return context.get_dummy_value()
+
+    return signature, codegen
+
+
+@intrinsic
+def call_jac_site(typingctx, function, model, data, jacp, jacr, site):
+    """``mj_jacSite(model, data, jacp, jacr, site)``: ``jacp`` and ``jacr`` the addresses of
+    3 × nv float64 each."""
+    signature = types.void(types.int64, types.int64, types.int64, types.int64, types.int64, types.int64)
+
+    def codegen(context, builder, sig, args):
+        i32, i64 = ir.IntType(32), ir.IntType(64)
+        double_pointer = ir.DoubleType().as_pointer()
+        kind = ir.FunctionType(ir.VoidType(), [i64, i64, double_pointer, double_pointer, i32])
+        function, model, data, jacp, jacr, site = args
+        builder.call(
+            builder.inttoptr(function, kind.as_pointer()),
+            [
+                model,
+                data,
+                builder.inttoptr(jacp, double_pointer),
+                builder.inttoptr(jacr, double_pointer),
+                builder.trunc(site, i32),
             ],
         )
         return context.get_dummy_value()

@@ -127,7 +127,9 @@ def _apply_at_com(xfrc, force, torque, point, com):  # pragma: no cover - compil
 # The MjData arrays the compiled step reads and writes (their addresses, in this order), the
 # integers it needs, and its float64 buffer (Scene._buffer): inputs, scratch and the F/T reading.
 STEP_FIELDS = ("ctrl", "xfrc_applied", "site_xpos", "site_xmat", "xipos", "xmat", "ximat", "xpos", "sensordata")
+# Scene._step_ids, the last: the subject-contact sensor's address in sensordata.
 PROBE, MOUNT, FACE_SITE, FORCE_ADR, TORQUE_ADR, NU, OBJ_BODY, OBJ_SITE, Q_ADR, DOF_ADR, MODEL, DATA = range(12)
+CONTACTS_ADR = 12
 TAU, HAND, DRAWS, ACC, VEL, FACE_VEL, SKIN_VEL, WRENCH, MOUNT_VEL, BUFFER_SIZE = 0, 7, 13, 25, 31, 37, 43, 46, 52, 58
 # The scene's rows of a compiled run's address table (Scene.table_rows), from its first row on.
 (
@@ -146,8 +148,60 @@ TAU, HAND, DRAWS, ACC, VEL, FACE_VEL, SKIN_VEL, WRENCH, MOUNT_VEL, BUFFER_SIZE =
     S_TISSUE,
     S_QPOS,
     S_QVEL,
+    S_MOTION,
+    S_SUBJECT_POSE,
+    S_MOCAP,
     S_ROWS,
-) = range(16)
+) = range(19)
+# Scene._motion: whether the subject breathes (1), its rest position (world, m), its anterior axis
+# (world), the breathing's angular frequency (rad/s), phase (rad) and amplitude (m).
+M_BREATHES, M_REST, M_ANTERIOR, M_OMEGA, M_PHASE, M_AMPLITUDE, M_SIZE = 0, 1, 4, 7, 8, 9, 10
+
+
+@numba.njit(cache=True)
+def breathing_offset(motion, t, gain):  # pragma: no cover - compiled
+    """The subject's rise along its anterior axis (m) and its rate (m/s) at time ``t`` (s):
+    A·gain·sin(ω t + φ) and its derivative, the breathing of ``motion`` (``M_*``)."""
+    omega = motion[M_OMEGA]
+    phase = omega * t + motion[M_PHASE]
+    amplitude = motion[M_AMPLITUDE] * gain
+    return amplitude * math.sin(phase), amplitude * omega * math.cos(phase)
+
+
+@numba.njit(cache=True)
+def breathe(motion, t, subject_pose, neck_pose, mocap_position, skin_velocity):  # pragma: no cover - compiled
+    """The subject as it breathes at time ``t`` (s), without any perturbation: its pose and the
+    neck's (4×4, world; their translations), the mocap body's position and the skin's velocity
+    (world, m/s). Nothing moves unless ``motion[M_BREATHES]``."""
+    if motion[M_BREATHES] == 0.0:
+        return
+    rise, rate = breathing_offset(motion, t, 1.0)
+    for axis in range(3):
+        position = motion[M_REST + axis] + rise * motion[M_ANTERIOR + axis]
+        subject_pose[axis, 3] = neck_pose[axis, 3] = mocap_position[axis] = position
+        skin_velocity[axis] = rate * motion[M_ANTERIOR + axis]
+
+
+@numba.njit(cache=True, inline="always")
+def breathe_from_table(table, first, t):  # pragma: no cover - compiled
+    """:func:`breathe` at ``t`` for a compiled run (:meth:`Scene.table_rows` from row ``first``)."""
+    breathe(
+        native.table_flat(table, first + S_MOTION),
+        t,
+        native.table_matrix(table, first + S_SUBJECT_POSE),
+        native.table_matrix(table, first + S_NECK_POSE),
+        native.table_flat(table, first + S_MOCAP),
+        native.table_flat(table, first + S_BUFFER)[SKIN_VEL : SKIN_VEL + 3],
+    )
+
+
+@numba.njit(cache=True, inline="always")
+def subject_contacts_from_table(table, first):  # pragma: no cover - compiled
+    """How many contacts a robot part has with the subject (MuJoCo's contact sensor, as the last
+    mj_step1 or mj_forward found them), for a compiled run."""
+    ids = native.table_ints(table, first + S_IDS)
+    fields = native.table_ints(table, first + S_FIELDS)
+    return native.float64_view(fields[8] + 8 * ids[CONTACTS_ADR], 1)[0]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -236,33 +290,27 @@ def step_from_table(table, first, k):  # pragma: no cover - compiled
     :func:`_physics_step` with draws row ``k`` and the tissue's results row ``k`` (the last
     state's) → row ``k + 1``; the torques already in the buffer."""
 
-    def rows(row):
-        return native.float64_rows(table[first + row, 0], table[first + row, 1], table[first + row, 2])
-
-    def flat(row):
-        return native.float64_view(table[first + row, 0], table[first + row, 1] * table[first + row, 2])
-
-    ids = native.int64_view(table[first + S_IDS, 0], table[first + S_IDS, 2])
-    results, size = rows(S_RESULTS), flat(S_NECK_SIZE)
+    ids = native.table_ints(table, first + S_IDS)
+    results, size = native.table_matrix(table, first + S_RESULTS), native.table_flat(table, first + S_NECK_SIZE)
     return _physics_step(
-        native.int64_view(table[first + S_FUNCTIONS, 0], table[first + S_FUNCTIONS, 2]),
+        native.table_ints(table, first + S_FUNCTIONS),
         ids[MODEL],
         ids[DATA],
-        native.int64_view(table[first + S_FIELDS, 0], table[first + S_FIELDS, 2]),
+        native.table_ints(table, first + S_FIELDS),
         ids,
-        flat(S_BUFFER),
-        flat(S_FT),
-        rows(S_DRAWS)[k],
+        native.table_flat(table, first + S_BUFFER),
+        native.table_flat(table, first + S_FT),
+        native.table_matrix(table, first + S_DRAWS)[k],
         results[k, :3],
         results[k, 3:6],
         results[k + 1],
-        rows(S_NECK_POSE),
-        flat(S_R),
-        flat(S_DR),
+        native.table_matrix(table, first + S_NECK_POSE),
+        native.table_flat(table, first + S_R),
+        native.table_flat(table, first + S_DR),
         size[0],
         size[1],
-        rows(S_ELEMENTS),
-        flat(S_TISSUE),
+        native.table_matrix(table, first + S_ELEMENTS),
+        native.table_flat(table, first + S_TISSUE),
     )
 
 
@@ -271,10 +319,8 @@ def hand_from_table(table, first, params, face, face_target):  # pragma: no cove
     """The sonographer's hand for the next step of a compiled run (:meth:`Scene.table_rows`
     from row ``first``), into the buffer's ``HAND``: :func:`hand_wrench` with ``params`` for the
     probe face at ``face`` wanted at ``face_target``, from the tool mount's state now."""
-    ids = native.int64_view(table[first + S_IDS, 0], table[first + S_IDS, 2])
-    fields = native.int64_view(table[first + S_FIELDS, 0], table[first + S_FIELDS, 2])
-    functions = native.int64_view(table[first + S_FUNCTIONS, 0], table[first + S_FUNCTIONS, 2])
-    buffer = native.float64_view(table[first + S_BUFFER, 0], table[first + S_BUFFER, 2])
+    ids, fields = native.table_ints(table, first + S_IDS), native.table_ints(table, first + S_FIELDS)
+    functions, buffer = native.table_ints(table, first + S_FUNCTIONS), native.table_flat(table, first + S_BUFFER)
     mount = ids[MOUNT]
     xipos = native.float64_view(fields[4], 3 * (mount + 1))
     address = buffer.ctypes.data + 8 * MOUNT_VEL
@@ -318,8 +364,13 @@ class Scene:
         rng = np.random.default_rng(np.random.SeedSequence([0x5E45] + ([] if seed is None else [seed])))
         self._breathing_phase = float(rng.uniform(0.0, 2 * np.pi))
         self._rest_pose = self.world_from_subject.copy()
-        self._rest_position = tuple(self._rest_pose[:3, 3])
-        self._anterior = tuple(self._rest_pose[:3, 2])
+        self._motion = np.zeros(M_SIZE)
+        self._motion[M_BREATHES] = config.breathing and subject.breathing_amplitude_m != 0.0
+        self._motion[M_REST : M_REST + 3] = self._rest_pose[:3, 3]
+        self._motion[M_ANTERIOR : M_ANTERIOR + 3] = self._rest_pose[:3, 2]
+        self._motion[M_OMEGA] = 2 * math.pi * subject.breathing_rate_hz
+        self._motion[M_PHASE] = self._breathing_phase
+        self._motion[M_AMPLITUDE] = subject.breathing_amplitude_m
         self._buffer = np.zeros(BUFFER_SIZE)  # the compiled step's (_physics_step)
         self.skin_velocity = self._buffer[SKIN_VEL : SKIN_VEL + 3]  # the skin's own velocity (world, m/s)
         self._face_velocity = self._buffer[FACE_VEL : FACE_VEL + 6]
@@ -338,6 +389,7 @@ class Scene:
                 self.dof_adr.start,
                 self.model._address,
                 self.data._address,
+                self.model.sensor_adr[self.model.sensor("subject_contacts").id],
             ],
             dtype=np.int64,
         )
@@ -412,6 +464,17 @@ class Scene:
         )
         spec.add_sensor(
             name="ft_torque", type=mujoco.mjtSensor.mjSENS_TORQUE, objtype=mujoco.mjtObj.mjOBJ_SITE, objname="ft_site"
+        )
+        # How many contacts the robot (the subtree of its base) has with the subject's body: the
+        # compiled runs' check for a robot contact (robot_contacts lists them; table contacts aside).
+        spec.add_sensor(
+            name="subject_contacts",
+            type=mujoco.mjtSensor.mjSENS_CONTACT,
+            objtype=mujoco.mjtObj.mjOBJ_XBODY,
+            objname=spec.worldbody.first_body().name,
+            reftype=mujoco.mjtObj.mjOBJ_BODY,
+            refname="subject",
+            intprm=[1, 0, 1],  # data "found", no reduction, one slot
         )
         cam = self.config.camera
         # MuJoCo cameras look along their −z with +y up: the optical frame turned by π about x.
@@ -580,21 +643,19 @@ class Scene:
             self.tissue.kernel_params,
             self.data.qpos,
             self.data.qvel,
+            self._motion,
+            self.world_from_subject,
+            self.data.mocap_pos,
         ]
         return [native.table_row(a) for a in arrays]
 
-    def prepare_run_step(self) -> None:
-        """Before a compiled step: the subject where it will be at the step's end (idempotent:
-        a step the run leaves to :meth:`step` moves it again, to the same place)."""
-        self._move_subject(self.data.time + TIMESTEP_S)
-
-    def finish_run_step(self, k: int, touching: bool) -> None:
-        """After compiled step ``k`` of the run: as after :meth:`step`."""
-        self._stepped(self._run_results[k + 1], touching)
-
-    def end_run(self, steps: int) -> None:
-        """The run took ``steps`` steps: the F/T noise stream continues after their draws, as
-        had each been drawn by :meth:`step`; ``hand_wrench`` is the one the last step applied."""
+    def end_run(self, steps: int, touching: bool) -> None:
+        """The run took ``steps`` steps, the last of them ending with the probe on the skin or
+        not (``touching``): the contact and the robot's contacts as after :meth:`step`; the F/T
+        noise stream continues after their draws, as had each been drawn by :meth:`step`;
+        ``hand_wrench`` is the one the last step applied."""
+        if steps > 0:
+            self._stepped(self._run_results[steps], touching)
         self.hand_wrench = self._buffer[HAND : HAND + 6].copy()
         if steps < len(self._run_draws):
             rng = self.ft_sensor.rng
@@ -621,22 +682,33 @@ class Scene:
         self._displace_neck_only = neck_only
         self._head_rise = None if head_rise is None else {"at_s": head_rise[0], "speed_m_s": head_rise[1]}
 
+    def perturbation_onset(self) -> float:
+        """The start (sim s) of the first step that a perturbation (:meth:`perturb`) may move
+        otherwise than the subject's breathing: a displacement or breathing gain of
+        :mod:`ultradp.faults` or the reliability campaign says when it begins (``at_s``), any
+        other from the start; ∞ without any. A step reads the perturbation at its end and a
+        displacement's rate a step later, hence two steps before ``at_s``. Compiled runs of steps
+        end there (docs/control.md, "Compiled steps")."""
+        onsets = [getattr(f, "at_s", -math.inf) for f in (self._displacement, self._breathing_gain) if f is not None]
+        if self._head_rise is not None:
+            onsets.append(self._head_rise["at_s"])
+        return min(onsets, default=math.inf) - 2 * TIMESTEP_S
+
     def _move_subject(self, t: float) -> None:
         """The subject as it lies at time ``t`` (s). Breathing: the body rises and falls along its
         anterior axis (subject +z), d(t) = A sin(2π f t + φ), φ drawn from the trial's seed; plus
         an injected perturbation."""
-        breathing = self.config.breathing and self.subject.breathing_amplitude_m != 0.0
+        motion = self._motion
         if self._head_rise is not None:
             self._raise_head(t)
-        if not breathing and self._displacement is None:
+        if self._displacement is None and self._breathing_gain is None:  # as in a compiled run
+            neck, mocap = self.neck.world_from_subject, self.data.mocap_pos[0]
+            breathe(motion, t, self.world_from_subject, neck, mocap, self.skin_velocity)
             return
         rise = rate = 0.0
-        if breathing:
-            omega = 2 * math.pi * self.subject.breathing_rate_hz
-            phase = omega * t + self._breathing_phase
-            amplitude = self.subject.breathing_amplitude_m * (self._breathing_gain(t) if self._breathing_gain else 1.0)
-            rise, rate = amplitude * math.sin(phase), amplitude * omega * math.cos(phase)
-        (rx, ry, rz), (ax, ay, az) = self._rest_position, self._anterior
+        if motion[M_BREATHES]:
+            rise, rate = breathing_offset(motion, t, self._breathing_gain(t) if self._breathing_gain else 1.0)
+        (rx, ry, rz), (ax, ay, az) = motion[M_REST : M_REST + 3], motion[M_ANTERIOR : M_ANTERIOR + 3]
         position = (rx + rise * ax, ry + rise * ay, rz + rise * az)
         velocity = (rate * ax, rate * ay, rate * az)
         neck_position = position
