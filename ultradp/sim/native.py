@@ -122,86 +122,57 @@ def table_row(array: np.ndarray) -> tuple[int, int, int]:
     return array.ctypes.data, rows, cols
 
 
+# What a C function's argument is, for _call: a pointer to a MuJoCo struct (mjModel*, mjData*)
+# passed as the int64 address it is, an int, or an address of float64 values.
+_C_TYPES = {"struct*": ir.IntType(64), "int": ir.IntType(32), "double*": ir.DoubleType().as_pointer()}
+
+
+def _call(context, builder, function, kinds, values):
+    """Emit a call of the ``void`` C function at address ``function`` with the int64 ``values``,
+    each made the C type its entry of ``kinds`` names (:data:`_C_TYPES`)."""
+    converted = []
+    for kind, value in zip(kinds, values, strict=True):
+        if kind == "int":
+            value = builder.trunc(value, _C_TYPES[kind])
+        elif kind == "double*":
+            value = builder.inttoptr(value, _C_TYPES[kind])
+        converted.append(value)
+    callee = ir.FunctionType(ir.VoidType(), [_C_TYPES[kind] for kind in kinds])
+    builder.call(builder.inttoptr(function, callee.as_pointer()), converted)
+    return context.get_dummy_value()
+
+
+def _int64s(n: int):
+    """The typing of a call with ``n`` int64 arguments (the function's address first), void."""
+    return types.void(*[types.int64] * n)
+
+
 @intrinsic
 def call_model_data(typingctx, function, model, data):
     """``function(model, data)``: mj_step1, mj_step2, mj_kinematics, mj_comPos, mj_comVel (all
     three are addresses)."""
-    signature = types.void(types.int64, types.int64, types.int64)
-
-    def codegen(context, builder, sig, args):
-        i64 = ir.IntType(64)
-        callee = builder.inttoptr(args[0], ir.FunctionType(ir.VoidType(), [i64, i64]).as_pointer())
-        builder.call(callee, [args[1], args[2]])
-        return context.get_dummy_value()
-
-    return signature, codegen
+    kinds = ("struct*", "struct*")
+    return _int64s(3), lambda context, builder, sig, args: _call(context, builder, args[0], kinds, args[1:])
 
 
 @intrinsic
 def call_object_motion(typingctx, function, model, data, object_type, object_id, result, local):
     """``function(model, data, object_type, object_id, result, local)``: mj_objectVelocity or
     mj_objectAcceleration, ``result`` the address of 6 float64."""
-    signature = types.void(types.int64, types.int64, types.int64, types.int64, types.int64, types.int64, types.int64)
-
-    def codegen(context, builder, sig, args):
-        i32, i64 = ir.IntType(32), ir.IntType(64)
-        kind = ir.FunctionType(ir.VoidType(), [i64, i64, i32, i32, ir.DoubleType().as_pointer(), i32])
-        function, model, data, object_type, object_id, result, local = args
-        builder.call(
-            builder.inttoptr(function, kind.as_pointer()),
-            [
-                model,
-                data,
-                builder.trunc(object_type, i32),
-                builder.trunc(object_id, i32),
-                builder.inttoptr(result, ir.DoubleType().as_pointer()),
-                builder.trunc(local, i32),
-            ],
-        )
-        return context.get_dummy_value()
-
-    return signature, codegen
+    kinds = ("struct*", "struct*", "int", "int", "double*", "int")
+    return _int64s(7), lambda context, builder, sig, args: _call(context, builder, args[0], kinds, args[1:])
 
 
 @intrinsic
 def call_rne(typingctx, function, model, data, flg_acc, result):
     """``mj_rne(model, data, flg_acc, result)``: ``result`` the address of nv float64."""
-    signature = types.void(types.int64, types.int64, types.int64, types.int64, types.int64)
-
-    def codegen(context, builder, sig, args):
-        i32, i64 = ir.IntType(32), ir.IntType(64)
-        kind = ir.FunctionType(ir.VoidType(), [i64, i64, i32, ir.DoubleType().as_pointer()])
-        function, model, data, flg_acc, result = args
-        builder.call(
-            builder.inttoptr(function, kind.as_pointer()),
-            [model, data, builder.trunc(flg_acc, i32), builder.inttoptr(result, ir.DoubleType().as_pointer())],
-        )
-        return context.get_dummy_value()
-
-    return signature, codegen
+    kinds = ("struct*", "struct*", "int", "double*")
+    return _int64s(5), lambda context, builder, sig, args: _call(context, builder, args[0], kinds, args[1:])
 
 
 @intrinsic
 def call_jac_site(typingctx, function, model, data, jacp, jacr, site):
     """``mj_jacSite(model, data, jacp, jacr, site)``: ``jacp`` and ``jacr`` the addresses of
     3 × nv float64 each."""
-    signature = types.void(types.int64, types.int64, types.int64, types.int64, types.int64, types.int64)
-
-    def codegen(context, builder, sig, args):
-        i32, i64 = ir.IntType(32), ir.IntType(64)
-        double_pointer = ir.DoubleType().as_pointer()
-        kind = ir.FunctionType(ir.VoidType(), [i64, i64, double_pointer, double_pointer, i32])
-        function, model, data, jacp, jacr, site = args
-        builder.call(
-            builder.inttoptr(function, kind.as_pointer()),
-            [
-                model,
-                data,
-                builder.inttoptr(jacp, double_pointer),
-                builder.inttoptr(jacr, double_pointer),
-                builder.trunc(site, i32),
-            ],
-        )
-        return context.get_dummy_value()
-
-    return signature, codegen
+    kinds = ("struct*", "struct*", "double*", "double*", "int")
+    return _int64s(6), lambda context, builder, sig, args: _call(context, builder, args[0], kinds, args[1:])
