@@ -207,7 +207,8 @@ TK_ABORT, TK_SIZE = 18, 19
 # The environment's rows of a compiled run's address table; the controller's kinematics'
 # (ultradp.sim.kinematics) and then the scene's follow (Scene.table_rows).
 K_TICK, K_LIMITS, K_REF_STATE, K_REF_KEYS, K_CTL_STATE, K_CTL_PARAMS, K_HAND, K_RUN, K_TRACES, K_LAST_Q = range(10)
-K_KINEMATICS, K_SCENE = 10, 16
+K_KINEMATICS = 10
+K_SCENE = K_KINEMATICS + KIN_OUT + 1  # after the kinematics' rows, its output the last
 NOMINAL, NOMINAL_TOUCHING = 0, 1  # a compiled step's outcomes; any other: left to ScanEnv.tick
 # A compiled run's counters: steps taken so far in the scan, trace rows written, whether the
 # probe touched the skin after the last step (1), the trace decimation (steps).

@@ -12,8 +12,8 @@ control law reads from MuJoCo instead, from a robot-only model of the *same* URD
 - C(q, q̇)q̇ + g(q) (N·m: ``mj_rne`` without the inertial term, after ``mj_comVel``),
   Pinocchio's ``nonLinearEffects``.
 
-Both models read the URDF's inertias; they agree to round-off (≈ 2·10⁻¹⁵ relative;
-``tests/test_compiled_steps.py``). ``ScanEnv.tick``, the reference implementation, keeps
+Both models read the URDF's inertias; they agree to round-off (``tests/test_compiled_steps.py``
+holds them within 10⁻¹²). ``ScanEnv.tick``, the reference implementation, keeps
 Pinocchio.
 """
 
