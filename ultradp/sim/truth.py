@@ -22,8 +22,8 @@ from ultradp.sim.ultrasound import ARTERY
 
 # OpenCV's own thread pool runs its calls in parallel and its threads then spin: a scan's one
 # connected-components call per observation on a 128×128 map kept one busy on the other core
-# (≈ 7 µs of CPU per 1 kHz step, taken from whatever else runs there; benchmarks/sim_speed.py's
-# process CPU time against its wall clock). The project's images are small: sequential calls.
+# (≈ 7 µs of CPU per 1 kHz step in a scratch comparison of a scan's process CPU time with its
+# wall clock, taken from whatever else runs there). The project's images are small: sequential calls.
 cv2.setNumThreads(1)
 
 BIFURCATION_REGION_M = 0.010  # the CCA counts as "in the image" up to 10 mm past the bifurcation
