@@ -56,9 +56,9 @@ from ultradp.control.robot_model import RobotModel
 from ultradp.policies.scripted import ScriptedPolicy
 from ultradp.robot_description import scanning_robot_urdf
 from ultradp.scan import run_scan
+from ultradp.sim import native
 from ultradp.sim.env import EnvConfig, EnvState, ScanEnv
 from ultradp.sim.kinematics import ControllerKinematics, face_kinematics
-from ultradp.sim.native import FUNCTIONS
 from ultradp.sim.scene import TAU, Scene, step_from_table
 from ultradp.sim.subject import load_subject
 
@@ -103,7 +103,7 @@ def _timed_steps(scene: Scene, hold: JointHold, steps: int) -> float:
 def _kinematics_block(table, q, dq, n):  # pragma: no cover - compiled
     """``n`` evaluations of the controller's kinematics as a compiled run takes them."""
     for _ in range(n):
-        face_kinematics(table, 0, FUNCTIONS, q, dq)
+        face_kinematics(table, 0, native.FUNCTIONS, q, dq)
 
 
 @numba.njit(nogil=True)  # not cached: it inlines the scene's offsets (decision 73)
@@ -124,7 +124,7 @@ def _timed_compiled_steps(scene: Scene, hold: JointHold, steps: int) -> float:
     for k in range(steps):
         state = scene.joint_state()
         scene._buffer[TAU : TAU + 7] = hold.torque(state.q, state.dq)
-        table = np.array(scene.table_rows(1), dtype=np.int64)
+        table = native.address_table(scene.run_arrays(1))
         t0 = time.perf_counter()
         touching = _physics_steps(table, 1)
         times[k] = time.perf_counter() - t0
@@ -202,7 +202,7 @@ def main() -> None:
     state = scene.joint_state()
     pinocchio_s = _median_call(lambda: robot.kinematics(state.q, state.dq), args.steps)
     kinematics = ControllerKinematics(scanning_robot_urdf())
-    rows = np.array(kinematics.table_rows(), dtype=np.int64)
+    rows = native.address_table(kinematics.table_arrays())
     q, dq = state.q.copy(), state.dq.copy()
     dynamics_s = _median_call(lambda: _kinematics_block(rows, q, dq, 100), max(args.steps // 100, 5)) / 100
 

@@ -10,7 +10,8 @@ from bmode_reference import CASES, render_case
 from ultradp.eval.metrics import ssim
 from ultradp.sim.scene import Scene, SceneConfig
 from ultradp.sim.subject import Subject
-from ultradp.sim.ultrasound import ARTERY, VEIN, UltrasoundConfig, _decibels
+from ultradp.sim.truth import arterial_lumens
+from ultradp.sim.ultrasound import ARTERY, VEIN, WALL, UltrasoundConfig, _decibels
 
 ZERO = np.zeros(3)
 
@@ -59,6 +60,23 @@ def test_the_bifurcation_comes_into_view_at_the_subjects_height(scene, subject):
     first = heights[int(np.argmax(seen))]
     assert any(seen) and not seen[0]
     assert abs(first - subject.bifurcation_height_m) <= 0.005
+
+
+def test_lumens_are_4_connected_arterial_regions_of_at_least_six_pixels():
+    labels = np.zeros((128, 128), np.int8)
+    assert arterial_lumens(labels) == 0
+    labels[40:50, 30:40] = ARTERY  # one lumen of 100 px
+    labels[60:62, 30:32] = ARTERY  # a 4 px speck: not a lumen
+    labels[10:20, 90:100] = WALL  # tissue of another kind
+    assert arterial_lumens(labels) == 1
+    labels[60:62, 32:34] = ARTERY  # the speck grows to 8 px
+    assert arterial_lumens(labels) == 2
+    labels[50, 40] = ARTERY  # touches the first lumen at a corner only: a lone pixel
+    labels[51:54, 41:43] = ARTERY  # and a 6 px region touching that pixel at a corner
+    assert arterial_lumens(labels) == 3
+    labels[49:51, 40] = ARTERY  # now edge to edge: the first lumen, the pixel and the region are one
+    labels[50, 41] = ARTERY
+    assert arterial_lumens(labels) == 2
 
 
 def _pressed(scene, s_m, force_n):

@@ -50,8 +50,9 @@ def relative_pose(T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
 
 
 def rot6d_from_matrix(R: np.ndarray) -> np.ndarray:
-    """The 6-D rotation: the first two columns of ``R``, ``[R[:,0], R[:,1]]``."""
-    return np.concatenate([R[:, 0], R[:, 1]])
+    """The 6-D rotation: the first two columns of ``R``, ``[R[:,0], R[:,1]]`` (of each matrix
+    of a stack ``(..., 3, 3)``)."""
+    return np.concatenate([R[..., :, 0], R[..., :, 1]], axis=-1)
 
 
 def matrix_from_rot6d(r6: np.ndarray) -> np.ndarray:
@@ -64,8 +65,9 @@ def matrix_from_rot6d(r6: np.ndarray) -> np.ndarray:
 
 
 def pose9_from_transform(T: np.ndarray) -> np.ndarray:
-    """9-D pose vector (position m, 6-D rotation) of a transform."""
-    return np.concatenate([T[:3, 3], rot6d_from_matrix(T[:3, :3])])
+    """9-D pose vector (position m, 6-D rotation) of a transform, or ``(..., 9)`` of a stack of
+    transforms ``(..., 4, 4)``."""
+    return np.concatenate([T[..., :3, 3], rot6d_from_matrix(T[..., :3, :3])], axis=-1)
 
 
 def transform_from_pose9(x: np.ndarray) -> np.ndarray:

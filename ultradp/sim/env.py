@@ -205,7 +205,7 @@ JOINT_SENSORS = ("wrench", "q", "dq")  # the 1 kHz readings a fault can be injec
 TK_REPEATS, TK_DUE, TK_PEAK, TK_EXCURSION, TK_LAST_WRENCH, TK_BOX, TK_NOISY, TK_COLLECTING = 0, 1, 2, 3, 4, 10, 16, 17
 TK_ABORT, TK_SIZE = 18, 19
 # The environment's rows of a compiled run's address table; the controller's kinematics'
-# (ultradp.sim.kinematics) and then the scene's follow (Scene.table_rows).
+# (ultradp.sim.kinematics) and then the scene's follow (Scene.run_arrays).
 K_TICK, K_LIMITS, K_REF_STATE, K_REF_KEYS, K_CTL_STATE, K_CTL_PARAMS, K_HAND, K_RUN, K_TRACES, K_LAST_Q = range(10)
 K_KINEMATICS = 10
 K_SCENE = K_KINEMATICS + KIN_OUT + 1  # after the kinematics' rows, its output the last
@@ -311,6 +311,9 @@ class ScanEnv:
         self.tick_state[TK_COLLECTING] = 1.0 if cfg.mode == "data_collection" else 0.0
         self._hand_params = cfg.hand.kernel_params()
         self._last_finite_q = np.array(q_home, dtype=float)
+        # A compiled run's counters (RUN_*), trace rows (TR_*) and address table (_compiled_ticks)
+        self._run, self._run_traces = np.zeros(RUN_SIZE), np.empty((0, TR_SIZE))
+        self._run_table = native.CachedAddressTable()
         return self.observe()
 
     # The envelope as the simulator saw it, every 1 kHz step (for tests and the reliability campaign):
@@ -512,8 +515,8 @@ class ScanEnv:
     def drain_traces(self) -> dict[str, np.ndarray]:
         """The controller traces recorded since the last call (decimated), as arrays."""
         out = {
-            name: np.asarray(values, dtype=float).reshape(-1, *TRACE_FIELDS[name])
-            for name, values in self._traces.items()
+            name: np.concatenate(blocks).astype(float) if blocks else np.empty((0, *TRACE_FIELDS[name]))
+            for name, blocks in self._traces.items()
         }
         self._traces = {name: [] for name in TRACE_FIELDS}
         return out
@@ -581,8 +584,12 @@ class ScanEnv:
         _envelope_as_seen(self.tick_state, scene.true_contact_force_n(), ctl.pose)
         self._ticks += 1
         if self._ticks % cfg.trace_decimation == 0:
-            pose, true_fz = ctl.pose.ravel(), scene.true_contact_force_n()
-            self._trace(t, target, force, wrench, tau, state.q, pose, ctl.mode, ctl.force_setpoint_n, true_fz)
+            row = np.empty((1, TR_SIZE))
+            row[0, TR_T], row[0, TR_TARGET:TR_FORCE], row[0, TR_FORCE] = t, target.ravel(), force
+            row[0, TR_WRENCH:TR_TAU], row[0, TR_TAU:TR_Q], row[0, TR_Q:TR_POSE] = wrench, tau, state.q
+            row[0, TR_POSE:TR_MODE], row[0, TR_MODE] = ctl.pose.ravel(), ctl.mode
+            row[0, TR_SETPOINT], row[0, TR_TRUE_FZ] = ctl.force_setpoint_n, scene.true_contact_force_n()
+            self._append_traces(row)
 
     def _nominal(self) -> bool:
         """Whether the next steps may run compiled (:meth:`_compiled_ticks`): the scan follows
@@ -615,27 +622,18 @@ class ScanEnv:
         kinematics from :class:`ControllerKinematics` instead of Pinocchio."""
         scene, reference, controller = self.scene, self.reference, self.controller
         decimation = self.config.trace_decimation
-        run = np.array([self._ticks, 0.0, 0.0, decimation])
-        traces = np.empty((n // decimation + 1, TR_SIZE))
+        run = self._run
+        run[:] = self._ticks, 0.0, 0.0, decimation
+        if len(self._run_traces) < n // decimation + 1:
+            self._run_traces = np.empty((n // decimation + 1, TR_SIZE))
+        traces = self._run_traces
         arrays = (self.tick_state, self.monitor.reading_limits, reference.state, reference.keys, controller.state)
         arrays += (controller.params, self._hand_params, run, traces, self._last_finite_q)
-        rows = [native.table_row(a) for a in arrays] + self.kinematics.table_rows() + scene.table_rows(n)
-        done = _nominal_run(np.array(rows, dtype=np.int64), n, scene.time, self._fault_onset())
+        arrays += self.kinematics.table_arrays() + tuple(scene.run_arrays(n))
+        done = _nominal_run(self._run_table.of(arrays), n, scene.time, self._fault_onset())
         scene.end_run(done, run[RUN_TOUCHING] == 1.0)
         self._ticks = int(run[RUN_TICKS])
-        for row in traces[: int(run[RUN_TRACED])]:
-            self._trace(
-                row[TR_T],
-                row[TR_TARGET:TR_FORCE].reshape(4, 4),
-                row[TR_FORCE],
-                row[TR_WRENCH:TR_TAU],
-                row[TR_TAU:TR_Q],
-                row[TR_Q:TR_POSE],
-                row[TR_POSE:TR_MODE],
-                row[TR_MODE],
-                row[TR_SETPOINT],
-                row[TR_TRUE_FZ],
-            )
+        self._append_traces(traces[: int(run[RUN_TRACED])])
         return done
 
     def _wrench_repeats(self, wrench: np.ndarray) -> bool:
@@ -726,21 +724,26 @@ class ScanEnv:
             self.state = EnvState.RESTING
         return target, 0.0
 
-    def _trace(self, t, target, force, wrench, tau, q, pose, mode, setpoint, true_fz) -> None:
-        """One sample of the controller traces (``TRACE_FIELDS``): the step's time (s), its
-        reference pose (4×4) and force (N), F/T reading, torques and joint reading, and after the
-        step the measured pose (16, row-major), the controller's mode, F_d (N) and the true F_z."""
-        tr = self._traces
-        tr["t"].append(float(t))
-        tr["pose_desired"].append(pose9_from_transform(target))
-        tr["pose_measured"].append(pose9_from_transform(np.reshape(pose, (4, 4))))
-        tr["force_desired_n"].append(float(setpoint if int(mode) == ControlMode.CONTACT else force))
-        tr["wrench_measured"].append(np.array(wrench, dtype=float))
-        tr["true_fz_n"].append(float(true_fz))
-        tr["mode"].append(int(mode))
-        tr["state"].append(int(self.state))
-        tr["tau"].append(np.array(tau, dtype=float))
-        tr["q"].append(np.array(q, dtype=float))
+    def _append_traces(self, rows: np.ndarray) -> None:
+        """Samples of the controller traces (``TRACE_FIELDS``) from trace rows (``TR_*``, one
+        per sample): the step's time (s), its reference pose and force (N), F/T reading, torques
+        and joint reading, and after the step the measured pose, the controller's mode, F_d (N)
+        and the true F_z; the scan's state is the one now."""
+        contact = rows[:, TR_MODE] == ControlMode.CONTACT
+        fields = {
+            "t": rows[:, TR_T],
+            "pose_desired": pose9_from_transform(rows[:, TR_TARGET:TR_FORCE].reshape(-1, 4, 4)),
+            "pose_measured": pose9_from_transform(rows[:, TR_POSE:TR_MODE].reshape(-1, 4, 4)),
+            "force_desired_n": np.where(contact, rows[:, TR_SETPOINT], rows[:, TR_FORCE]),
+            "wrench_measured": rows[:, TR_WRENCH:TR_TAU],
+            "true_fz_n": rows[:, TR_TRUE_FZ],
+            "mode": rows[:, TR_MODE].astype(np.int64),
+            "state": np.full(len(rows), int(self.state)),
+            "tau": rows[:, TR_TAU:TR_Q],
+            "q": rows[:, TR_Q:TR_POSE],
+        }
+        for name, values in fields.items():
+            self._traces[name].append(values.copy())
 
 
 def _blank_rgbd(config: EnvConfig) -> np.ndarray:

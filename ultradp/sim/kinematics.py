@@ -50,15 +50,15 @@ class ControllerKinematics:
         self._ids = np.array([self.model._address, self.data._address, self.model.site("probe_face").id], np.int64)
         self.out = np.zeros(OUT_SIZE)
 
-    def table_rows(self) -> list[tuple[int, int, int]]:
-        """Its rows of a compiled run's address table (``K_*`` order; :func:`face_kinematics`)."""
+    def table_arrays(self) -> tuple[np.ndarray, ...]:
+        """The arrays of its rows of a compiled run's address table (``K_*`` order;
+        :func:`face_kinematics`)."""
         d = self.data
-        arrays = (self._ids, d.qpos, d.qvel, d.site_xpos, d.site_xmat, self.out)
-        return [native.table_row(a) for a in arrays]
+        return (self._ids, d.qpos, d.qvel, d.site_xpos, d.site_xmat, self.out)
 
     def __call__(self, q: np.ndarray, dq: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The face's pose, its Jacobian and C q̇ + g at ``q`` (rad), ``dq`` (rad/s): copies."""
-        table = np.array(self.table_rows(), dtype=np.int64)
+        table = native.address_table(self.table_arrays())
         face_kinematics(table, 0, native.FUNCTIONS, np.ascontiguousarray(q, float), np.ascontiguousarray(dq, float))
         out = self.out
         return (

@@ -20,6 +20,7 @@ a closure of its own: numba drops the stores made through an array that a closur
 from __future__ import annotations
 
 import ctypes
+from collections.abc import Sequence
 from pathlib import Path
 
 import mujoco
@@ -120,6 +121,32 @@ def table_row(array: np.ndarray) -> tuple[int, int, int]:
         raise TypeError(f"an address table takes contiguous float64 or int64 arrays, not {array.dtype}")
     rows, cols = (1, array.size) if array.ndim == 1 else (array.shape[0], array.size // array.shape[0])
     return array.ctypes.data, rows, cols
+
+
+def address_table(arrays: Sequence[np.ndarray]) -> np.ndarray:
+    """The address table of ``arrays``: a :func:`table_row` each, int64, one row per array."""
+    return np.array([table_row(a) for a in arrays], dtype=np.int64)
+
+
+class CachedAddressTable:
+    """An address table kept from one compiled run to the next: a row is made again only where
+    its array is another object than the last run's. The table holds every array it names, so
+    each one's data stays where its row says (a numpy array's data moves only if it is resized,
+    which its other references forbid; the arrays given are not reshaped in place)."""
+
+    def __init__(self):
+        self._arrays: list[np.ndarray | None] = []
+        self._table = np.empty((0, 3), np.int64)
+
+    def of(self, arrays: Sequence[np.ndarray]) -> np.ndarray:
+        """The table of ``arrays`` (as :func:`address_table` makes it); valid until the next call."""
+        if len(arrays) != len(self._arrays):
+            self._arrays, self._table = [None] * len(arrays), np.empty((len(arrays), 3), np.int64)
+        for i, array in enumerate(arrays):
+            if array is not self._arrays[i]:
+                self._table[i] = table_row(array)
+                self._arrays[i] = array
+        return self._table
 
 
 # What a C function's argument is, for _call: a pointer to a MuJoCo struct (mjModel*, mjData*)

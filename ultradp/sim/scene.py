@@ -131,7 +131,7 @@ STEP_FIELDS = ("ctrl", "xfrc_applied", "site_xpos", "site_xmat", "xipos", "xmat"
 PROBE, MOUNT, FACE_SITE, FORCE_ADR, TORQUE_ADR, NU, OBJ_BODY, OBJ_SITE, Q_ADR, DOF_ADR, MODEL, DATA = range(12)
 CONTACTS_ADR = 12
 TAU, HAND, DRAWS, ACC, VEL, FACE_VEL, SKIN_VEL, WRENCH, MOUNT_VEL, BUFFER_SIZE = 0, 7, 13, 25, 31, 37, 43, 46, 52, 58
-# The scene's rows of a compiled run's address table (Scene.table_rows), from its first row on.
+# The scene's rows of a compiled run's address table (Scene.run_arrays), from its first row on.
 (
     S_FUNCTIONS,
     S_FIELDS,
@@ -184,7 +184,7 @@ def breathe(motion, t, subject_pose, neck_pose, mocap_position, skin_velocity): 
 
 @numba.njit(cache=True, inline="always")
 def breathe_from_table(table, first, t):  # pragma: no cover - compiled
-    """:func:`breathe` at ``t`` for a compiled run (:meth:`Scene.table_rows` from row ``first``)."""
+    """:func:`breathe` at ``t`` for a compiled run (:meth:`Scene.run_arrays` from row ``first``)."""
     breathe(
         native.table_flat(table, first + S_MOTION),
         t,
@@ -286,7 +286,7 @@ def _physics_step(
 
 @numba.njit(cache=True, inline="always")
 def step_from_table(table, first, k):  # pragma: no cover - compiled
-    """Step ``k`` of a compiled run (:meth:`Scene.table_rows` from row ``first`` of ``table``):
+    """Step ``k`` of a compiled run (:meth:`Scene.run_arrays` from row ``first`` of ``table``):
     :func:`_physics_step` with draws row ``k`` and the tissue's results row ``k`` (the last
     state's) → row ``k + 1``; the torques already in the buffer."""
 
@@ -316,7 +316,7 @@ def step_from_table(table, first, k):  # pragma: no cover - compiled
 
 @numba.njit(cache=True, inline="always")
 def hand_from_table(table, first, params, face, face_target):  # pragma: no cover - compiled
-    """The sonographer's hand for the next step of a compiled run (:meth:`Scene.table_rows`
+    """The sonographer's hand for the next step of a compiled run (:meth:`Scene.run_arrays`
     from row ``first``), into the buffer's ``HAND``: :func:`hand_wrench` with ``params`` for the
     probe face at ``face`` wanted at ``face_target``, from the tool mount's state now."""
     ids, fields = native.table_ints(table, first + S_IDS), native.table_ints(table, first + S_FIELDS)
@@ -394,6 +394,9 @@ class Scene:
             dtype=np.int64,
         )
         self._fields = native.field_addresses(self.data, STEP_FIELDS)
+        # A compiled run's F/T draws, the tissue's results and the neck's (step, length) (:meth:`run_arrays`)
+        self._run_draws, self._run_results = np.empty((0, 12)), np.empty((1, self.tissue.result_size))
+        self._run_neck_size, self._run_rng_state, self._run_length = np.empty(2), None, 0
         self.camera = WristCamera(self.model, "wrist_camera", config.camera, rng)
         self.anatomy = Anatomy.from_subject(subject, self.body)
         self.motion = AnatomyMotion(subject, seed)
@@ -615,19 +618,23 @@ class Scene:
         self.robot_contacts = self._robot_contacts()
 
     # ------------------------------------------------------------ compiled runs of steps
-    def table_rows(self, n: int) -> list[tuple[int, int, int]]:
-        """The scene's rows of the address table of a run of up to ``n`` compiled steps
-        (``S_*`` order; :func:`step_from_table`). It draws the run's F/T noise ahead; the run
-        ends with :meth:`end_run`."""
+    def run_arrays(self, n: int) -> list[np.ndarray]:
+        """The arrays of the scene's rows of the address table of a run of up to ``n`` compiled
+        steps (``S_*`` order; :func:`step_from_table`): the same objects from run to run unless
+        a run is longer than any before (:class:`native.CachedAddressTable`). It draws the run's
+        F/T noise ahead; the run ends with :meth:`end_run`."""
         self._buffer[HAND : HAND + 6] = self.hand_wrench
+        if len(self._run_draws) < n:
+            self._run_draws = np.empty((n, 12))
+            self._run_results = np.empty((n + 1, self.tissue.result_size))  # the kernel writes each row whole
         rng = self.ft_sensor.rng
         self._run_rng_state = rng.bit_generator.state
-        self._run_draws = rng.standard_normal((n, 12))
-        self._run_results = np.zeros((n + 1, self.tissue.result_size))
+        self._run_length = n
+        rng.standard_normal(out=self._run_draws[:n])
         c = self.contact
-        self._run_results[0, :6] = np.r_[c.force_on_probe_world, c.torque_on_probe_world]
-        self._run_neck_size = np.array([self.neck.kernel_args[2], self.neck.kernel_args[3]])
-        arrays = [
+        self._run_results[0, :3], self._run_results[0, 3:6] = c.force_on_probe_world, c.torque_on_probe_world
+        self._run_neck_size[:] = self.neck.kernel_args[2], self.neck.kernel_args[3]
+        return [
             native.FUNCTIONS,
             self._fields,
             self._step_ids,
@@ -647,21 +654,21 @@ class Scene:
             self.world_from_subject,
             self.data.mocap_pos,
         ]
-        return [native.table_row(a) for a in arrays]
 
     def end_run(self, steps: int, touching: bool) -> None:
         """The run took ``steps`` steps, the last of them ending with the probe on the skin or
-        not (``touching``): the contact and the robot's contacts as after :meth:`step`; the F/T
-        noise stream continues after their draws, as had each been drawn by :meth:`step`;
-        ``hand_wrench`` is the one the last step applied."""
+        not (``touching``): the contact and the robot's contacts as after :meth:`step` (the
+        contact a copy: the next run reuses its rows); the F/T noise stream continues after
+        their draws, as had each been drawn by :meth:`step`; ``hand_wrench`` is the one the
+        last step applied."""
         if steps > 0:
-            self._stepped(self._run_results[steps], touching)
+            self._stepped(self._run_results[steps].copy(), touching)
         self.hand_wrench = self._buffer[HAND : HAND + 6].copy()
-        if steps < len(self._run_draws):
+        if steps < self._run_length:
             rng = self.ft_sensor.rng
             rng.bit_generator.state = self._run_rng_state
             rng.standard_normal((steps, 12))
-        del self._run_draws, self._run_results, self._run_rng_state
+        self._run_length = 0
 
     def perturb(
         self,

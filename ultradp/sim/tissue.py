@@ -109,7 +109,7 @@ class TissueModel:
         moving at ``lin_vel`` (m/s) and ``ang_vel`` (rad/s), both world; ``skin_vel`` is the
         skin's own velocity (world, m/s), zero by default."""
         surface = self.surface
-        out = np.zeros(self.result_size)
+        out = np.empty(self.result_size)
         touching = _elastic_bed(
             face_pos,
             face_R,
@@ -165,12 +165,14 @@ def _elastic_bed(  # pragma: no cover - compiled
     per array element the max indentation and the fraction of its rows touching. Returns
     whether any element touches. ``params``: :attr:`TissueModel.kernel_params`; ``out``: 12 sums,
     then the indentation and the coupling of each array element (:meth:`TissueModel.state`),
-    zeros on entry (the sums are written, the per-element rows accumulated)."""
+    written whole (the per-element rows zeroed, then accumulated)."""
     n_elevation = int(params[0])
     k_e, c_e, onset, stiffening_length, mu, slip_speed = params[1:7]
     n_array = (out.shape[0] - 12) // 2
     indentation = out[12 : 12 + n_array]
     coupling = out[12 + n_array :]
+    indentation[:] = 0.0
+    coupling[:] = 0.0
     n = elements.shape[0]
     Rs = world_from_subject[:3, :3]
     ps = world_from_subject[:3, 3]

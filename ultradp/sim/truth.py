@@ -93,6 +93,11 @@ def frame_truth(
 
 
 def arterial_lumens(labels: np.ndarray, min_pixels: int = 6) -> int:
-    """How many separate arterial lumens the tissue map shows."""
-    count, _, stats, _ = cv2.connectedComponentsWithStats((labels == ARTERY).astype(np.uint8), connectivity=4)
-    return int(np.sum(stats[1:, cv2.CC_STAT_AREA] >= min_pixels))
+    """How many separate arterial lumens (4-connected, ≥ ``min_pixels`` each) the tissue map
+    shows. The areas come from counting each component's pixels: OpenCV's statistics pass
+    (``connectedComponentsWithStats``) took several times the labelling's time on a 128 × 128 map."""
+    count, components = cv2.connectedComponents((labels == ARTERY).view(np.uint8), connectivity=4)
+    if count <= 1:
+        return 0
+    areas = np.bincount(components.ravel(), minlength=count)[1:]
+    return int(np.count_nonzero(areas >= min_pixels))
