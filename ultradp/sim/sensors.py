@@ -178,48 +178,86 @@ def _load_bundled_llvm_first() -> None:
 
 
 class WristCamera:
-    """Offscreen renderer of the wrist camera (created on first use, EGL headless)."""
+    """Offscreen renderer of the wrist camera (EGL headless, created on first use) through
+    MuJoCo's own rendering calls (``mjv_updateScene``, ``mjr_render``, ``mjr_readPixels``), so
+    that one render gives both the colour and the depth buffer: ``mujoco.Renderer`` renders the
+    scene a second time for depth (with its segmentation colours), which cost ≈ a third of a
+    frame. The depth is that of the surfaces the colour image shows (docs/simulation.md)."""
 
     def __init__(self, model: mujoco.MjModel, camera: str, config: CameraConfig, rng: np.random.Generator):
         self.config = config
         self._model = model
-        self._camera = camera
         self._rng = rng
-        self._renderer: mujoco.Renderer | None = None
+        self._camera = mujoco.MjvCamera()
+        self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._camera.fixedcamid = model.camera(camera).id
+        self._option = mujoco.MjvOption()
+        self._viewport = mujoco.MjrRect(0, 0, config.width, config.height)
+        self._gl: mujoco.GLContext | None = None
+        self._context: mujoco.MjrContext | None = None
+        self._scene: mujoco.MjvScene | None = None
+        # Window depth (reversed z, 1 at the near plane, 0 at the far) → metric z-depth (m):
+        # z = d / (w + c) from the perspective projection's near and far planes.
+        extent = model.stat.extent
+        near, far = np.float32(model.vis.map.znear * extent), np.float32(model.vis.map.zfar * extent)
+        self._depth_c = np.float32(-0.5) * (-(far + near) / (far - near)) - np.float32(0.5)
+        self._depth_d = np.float32(-0.5) * (-(np.float32(2) * far * near) / (far - near))
 
-    def _ensure(self) -> mujoco.Renderer:
-        if self._renderer is None:
+    def _ensure(self) -> mujoco.MjvScene:
+        if self._context is None:
             _load_bundled_llvm_first()
-            self._renderer = mujoco.Renderer(self._model, self.config.height, self.config.width)
+            self._gl = mujoco.GLContext(self.config.width, self.config.height)
+            self._gl.make_current()
+            self._context = mujoco.MjrContext(self._model, mujoco.mjtFontScale.mjFONTSCALE_150)
+            mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._context)
+            self._context.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
+            self._scene = mujoco.MjvScene(self._model, maxgeom=10000)
             # Shadows and reflections cost ≈20 ms a frame in software GL and a D405 needs neither.
-            self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
-            self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
-        return self._renderer
+            self._scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+            self._scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        self._gl.make_current()
+        return self._scene
+
+    def _render(self, data: mujoco.MjData, with_depth: bool) -> tuple[np.ndarray, np.ndarray | None]:
+        """One render at the current state: the colour image (H×W×3, uint8) and, if asked, the
+        window depth (H×W, float32), both top row first (OpenGL's rows run bottom up)."""
+        scene = self._ensure()
+        mujoco.mjv_updateScene(self._model, data, self._option, None, self._camera, mujoco.mjtCatBit.mjCAT_ALL, scene)
+        mujoco.mjr_render(self._viewport, scene, self._context)
+        shape = (self.config.height, self.config.width)
+        rgb, window = np.empty((*shape, 3), np.uint8), np.empty(shape, np.float32) if with_depth else None
+        mujoco.mjr_readPixels(rgb, window, self._viewport, self._context)
+        return np.flipud(rgb).copy(), None if window is None else np.flipud(window)
 
     def render(self, data: mujoco.MjData) -> CameraFrame:
         """Render RGB and depth at the current state and apply the depth mask."""
-        renderer = self._ensure()
-        renderer.update_scene(data, camera=self._camera)
-        renderer.disable_depth_rendering()
-        rgb = renderer.render()
-        renderer.enable_depth_rendering()
-        depth = renderer.render()
-        renderer.disable_depth_rendering()
+        rgb, window = self._render(data, with_depth=True)
+        depth = (self._depth_d / (window.astype(np.float64) + self._depth_c)).astype(np.float32)
         if self.config.depth_noise_m > 0:
             depth = depth + self._rng.normal(0.0, self.config.depth_noise_m, depth.shape).astype(np.float32)
         mask = (depth >= self.config.near_m) & (depth <= self.config.far_m)
         return CameraFrame(rgb=rgb, depth=np.where(mask, depth, 0.0).astype(np.float32), mask=mask)
 
     def segmentation(self, data: mujoco.MjData) -> np.ndarray:
-        """Geom id seen at each pixel (−1 for the background)."""
-        renderer = self._ensure()
-        renderer.update_scene(data, camera=self._camera)
-        renderer.enable_segmentation_rendering()
-        seg = renderer.render()
-        renderer.disable_segmentation_rendering()
-        return np.where(seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM, seg[..., 0], -1)
+        """Geom id seen at each pixel (−1 for the background): a render whose colours are the
+        scene's object ids (MuJoCo's segmentation flags)."""
+        flags = self._ensure().flags
+        saved = flags.copy()
+        flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = 1
+        try:
+            rgb = self._render(data, with_depth=False)[0].astype(np.int64)
+        finally:
+            flags[:] = saved
+        segid = rgb[..., 0] + (rgb[..., 1] << 8) + (rgb[..., 2] << 16)  # 0: nothing, else 1 + the scene geom's index
+        geoms = self._scene.geoms[: self._scene.ngeom]
+        lookup = np.full(len(geoms) + 2, -1, np.int64)  # the last: any id past the scene's
+        for g in geoms:
+            if g.segid >= 0 and g.objtype == mujoco.mjtObj.mjOBJ_GEOM:
+                lookup[g.segid + 1] = g.objid
+        return lookup[np.minimum(segid, len(geoms) + 1)]
 
     def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        if self._context is not None:
+            self._context.free()
+            self._gl.free()
+            self._context = self._gl = self._scene = None
