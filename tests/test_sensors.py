@@ -119,6 +119,16 @@ def test_depth_mask_removes_table_and_background(ideal_scene, robot, height_m):
     assert kept[:, 3].min() >= ideal_scene.camera.config.near_m and kept[:, :3].max() <= 1.0
 
 
+def test_closing_one_camera_leaves_another_rendering(subject):
+    first, second = Scene(subject, seed=0), Scene(subject, seed=0)
+    first.render_camera()
+    before = second.render_camera()  # the second camera's context is now the current one
+    first.close()
+    after = second.render_camera()
+    assert after.rgb.max() > 0 and np.array_equal(after.rgb, before.rgb)
+    second.close()
+
+
 def test_camera_size_is_configurable(subject):
     scene = Scene(subject, seed=0, config=SceneConfig(camera=CameraConfig(width=96, height=64)))
     frame = scene.render_camera()

@@ -9,9 +9,10 @@ Addresses, not pointers baked into the compiled code, so numba's on-disk cache s
 from one process to the next.
 
 A run of compiled 1 kHz steps (``ScanEnv._compiled_ticks``) likewise receives one table of
-``(address, rows, columns)`` for every array it works on (:func:`table_row`), built at the
-start of the run. An address is valid while its array, ``MjModel`` or ``MjData`` lives and is
-not reallocated: the table's owner keeps them, and builds a new table for every run. Compiled
+``(address, rows, columns)`` for every array it works on (:func:`table_row`), kept from run to
+run (:class:`CachedAddressTable`: a row is made again when its array is another object). An
+address is valid while its array, ``MjModel`` or ``MjData`` lives and is not reallocated: the
+table holds its arrays, and their owners keep the model and data. Compiled
 code views a row with :func:`table_flat`, :func:`table_matrix` or :func:`table_ints`, never with
 a closure of its own: numba drops the stores made through an array that a closure returned
 (found 2026-12-25: a closure's view written and not read again in the same function).

@@ -661,6 +661,8 @@ class Scene:
         contact a copy: the next run reuses its rows); the F/T noise stream continues after
         their draws, as had each been drawn by :meth:`step`; ``hand_wrench`` is the one the
         last step applied."""
+        if not 0 <= steps <= self._run_length:
+            raise RuntimeError(f"end_run: {steps} steps of a run of {self._run_length} (run_arrays first)")
         if steps > 0:
             self._stepped(self._run_results[steps].copy(), touching)
         self.hand_wrench = self._buffer[HAND : HAND + 6].copy()

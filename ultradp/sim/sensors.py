@@ -191,6 +191,8 @@ class WristCamera:
         self._camera = mujoco.MjvCamera()
         self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
         self._camera.fixedcamid = model.camera(camera).id
+        if model.cam_projection[self._camera.fixedcamid] != mujoco.mjtProjection.mjPROJ_PERSPECTIVE:
+            raise ValueError(f"camera {camera!r} is orthographic; the depth conversion assumes a perspective camera")
         self._option = mujoco.MjvOption()
         self._viewport = mujoco.MjrRect(0, 0, config.width, config.height)
         self._gl: mujoco.GLContext | None = None
@@ -206,9 +208,14 @@ class WristCamera:
     def _ensure(self) -> mujoco.MjvScene:
         if self._context is None:
             _load_bundled_llvm_first()
-            self._gl = mujoco.GLContext(self.config.width, self.config.height)
-            self._gl.make_current()
-            self._context = mujoco.MjrContext(self._model, mujoco.mjtFontScale.mjFONTSCALE_150)
+            gl = mujoco.GLContext(self.config.width, self.config.height)
+            gl.make_current()
+            try:
+                context = mujoco.MjrContext(self._model, mujoco.mjtFontScale.mjFONTSCALE_150)
+            except Exception:
+                gl.free()
+                raise
+            self._gl, self._context = gl, context
             mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._context)
             self._context.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
             self._scene = mujoco.MjvScene(self._model, maxgeom=10000)
@@ -257,7 +264,13 @@ class WristCamera:
         return lookup[np.minimum(segid, len(geoms) + 1)]
 
     def close(self) -> None:
+        """Free the renderer's GL resources, its own GL context current while they go (the names
+        of GL objects repeat from one context to the next)."""
         if self._context is not None:
-            self._context.free()
+            with self._gl.as_current():
+                self._context.free()
             self._gl.free()
             self._context = self._gl = self._scene = None
+
+    def __del__(self) -> None:
+        self.close()
