@@ -16,7 +16,7 @@ from ultradp.models.recipe import TrainConfig
 from ultradp.policies.checkpoint import CheckpointError, build_net
 from ultradp.policies.learned import LearnedPolicy
 from ultradp.sim.env import Observation
-from ultradp.train.policy import train
+from ultradp.train.policy import load_train_config, train
 
 TINY_NET = {
     "us_width": 8,
@@ -247,6 +247,20 @@ def test_ablations_really_drop_their_inputs():
         torch.testing.assert_close(net.encoder(changed), net.encoder(batch))
     full = PolicyNet(PolicyNetConfig.from_dict(TINY_NET)).eval()
     assert not torch.allclose(full.encoder({**batch, "wrench": batch["wrench"] + 5.0}), full.encoder(batch))
+
+
+@pytest.mark.parametrize(
+    "name, dropped",
+    [
+        ("ultradp-no-wrench", {"use_wrench": False}),
+        ("ultradp-no-pose", {"use_pose": False}),
+        ("ultradp-no-wrench-pose", {"use_wrench": False, "use_pose": False}),
+    ],
+)
+def test_an_ablation_recipe_is_ultradps_but_for_the_inputs_it_drops(name, dropped):
+    ultradp, ablation = load_train_config("ultradp"), load_train_config(name)
+    expected = ultradp.model_copy(update={"name": name, "net": ultradp.net.model_copy(update=dropped)})
+    assert ablation == expected
 
 
 def test_normalisation_round_trips(tiny):
