@@ -515,7 +515,7 @@ class ScanEnv:
     def drain_traces(self) -> dict[str, np.ndarray]:
         """The controller traces recorded since the last call (decimated), as arrays."""
         out = {
-            name: np.concatenate(blocks).astype(float) if blocks else np.empty((0, *TRACE_FIELDS[name]))
+            name: np.concatenate(blocks) if blocks else np.empty((0, *TRACE_FIELDS[name]))
             for name, blocks in self._traces.items()
         }
         self._traces = {name: [] for name in TRACE_FIELDS}
@@ -737,8 +737,8 @@ class ScanEnv:
             "force_desired_n": np.where(contact, rows[:, TR_SETPOINT], rows[:, TR_FORCE]),
             "wrench_measured": rows[:, TR_WRENCH:TR_TAU],
             "true_fz_n": rows[:, TR_TRUE_FZ],
-            "mode": rows[:, TR_MODE].astype(np.int64),
-            "state": np.full(len(rows), int(self.state)),
+            "mode": rows[:, TR_MODE],
+            "state": np.full(len(rows), float(self.state)),
             "tau": rows[:, TR_TAU:TR_Q],
             "q": rows[:, TR_Q:TR_POSE],
         }
