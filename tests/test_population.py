@@ -42,8 +42,8 @@ def test_named_subjects_are_the_populations_samples():
 
 def test_sets_are_disjoint():
     names = ("train", "paper", "validation", "unseen", "shifted", "combined", "stratified", "train-wide")
-    sets = {name: subject_set(name) for name in (*names, "validation-wide")}
-    assert [len(s) for s in sets.values()] == [21, 4, 200, 200, 100, 50, 240, 63, 100]
+    sets = {name: subject_set(name) for name in (*names, "validation-wide", "landmark-train")}
+    assert [len(s) for s in sets.values()] == [21, 4, 200, 200, 100, 50, 240, 63, 100, 240]
     ids = [s.id for subjects in sets.values() for s in subjects]
     assert len(ids) == len(set(ids))
     seeds = [json.loads(p.read_text())["seed"] for p in POPULATIONS_DIR.glob("*.json")]

@@ -29,7 +29,9 @@ protocol's four unseen subjects), ``validation``, ``unseen``, ``shifted`` (four 
 field moved each), ``combined`` (two populations with several fields near their accepted edges at
 once: heavy, deep and high; slim, shallow and low) and ``stratified`` (240 subjects spread evenly
 over every field's full accepted range), all populations; ``train-wide`` (63) and
-``validation-wide`` (100), stratified alike, train and choose the wide recipe (docs/policy.md).
+``validation-wide`` (100), stratified alike, train and choose the wide recipe (docs/policy.md);
+``landmark-train`` (240, stratified alike) gives the wide landmark network more subjects' frames
+than the 63 scanned for demonstrations (docs/policy.md, "The landmark network").
 """
 
 from __future__ import annotations
@@ -67,6 +69,7 @@ POPULATION_SETS = {
     "stratified": ("stratified",),
     "train-wide": ("train-wide",),
     "validation-wide": ("validation-wide",),
+    "landmark-train": ("landmark-train",),
 }
 SAMPLED_FIELDS = (
     "age_years",
