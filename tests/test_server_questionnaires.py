@@ -6,7 +6,7 @@ OperationOutcome naming the element and store nothing, a scan keeps one response
 from __future__ import annotations
 
 import json
-import statistics
+import math
 
 import pytest
 from live_server import module_server, wait_terminal
@@ -126,19 +126,31 @@ def test_a_scan_keeps_one_response_and_an_amended_one_replaces_it(server, scans)
     assert pains["n"] == summary_once["policies"]["scripted"]["pain"]["n"]  # replaced, not added
 
 
+def _pooled(before: dict, added: list[int]) -> dict:
+    """The mean, sample SD and n of a summary's answers (``before``: mean, sd, n) with ``added``."""
+    n_before = before["n"]
+    total = n_before * (before["mean"] or 0.0) + sum(added)
+    squares = (n_before - 1) * (before["sd"] or 0.0) ** 2 + n_before * (before["mean"] or 0.0) ** 2 if n_before else 0.0
+    n = n_before + len(added)
+    mean = total / n
+    squares += sum(v * v for v in added)
+    return {"mean": mean, "sd": math.sqrt((squares - n * mean * mean) / (n - 1)) if n > 1 else 0.0, "n": n}
+
+
 def test_the_summary_is_right_on_known_inputs(server, scans):
+    """Other tests of this module may have stored scripted responses on this server (or not:
+    pytest-xdist may run them on another worker), so the expectation pools what the summary
+    said before with the answers added here; no other test stores an expert response."""
     known = [("scripted", 1, 3), ("scripted", 2, 4), ("scripted", 3, 5), ("expert", 0, 2)]  # policy, scan, comfort
     with server.client("clinician") as client:
+        before = client.get("/questionnaires/summary").json()["policies"]
         for policy, k, comfort in known:
             sent = response(scans[policy][k], comfort=comfort)
             assert client.post("/fhir/QuestionnaireResponse", json=sent, headers=FHIR).status_code == 201
         document = client.get("/questionnaires/summary").json()["policies"]
         png = client.get("/questionnaires/summary", params={"format": "png"})
-    # before these: the round trip's scripted response and the amended one, comfort 4 each
-    scripted = [4, 4, 3, 4, 5]
-    assert document["scripted"]["comfort"] == pytest.approx(
-        {"mean": statistics.mean(scripted), "sd": statistics.stdev(scripted), "n": len(scripted)}
-    )
+    scripted_before = before.get("scripted", {}).get("comfort", {"mean": None, "sd": None, "n": 0})
+    assert document["scripted"]["comfort"] == pytest.approx(_pooled(scripted_before, [3, 4, 5]))
     assert document["expert"]["comfort"] == {"mean": 2.0, "sd": 0.0, "n": 1}
     assert png.headers["content-type"] == "image/png" and png.content.startswith(b"\x89PNG")
 
