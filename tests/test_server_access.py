@@ -246,9 +246,18 @@ def test_a_browser_session_ends_on_the_server_when_idle_and_at_its_lifetime(tmp_
 
 
 def test_no_token_in_any_log_line(server):
-    # Runs last in this module: every request above (tokens in headers, bodies, a query string,
-    # cookies) has been logged by now.
+    """The server's log after requests carrying every role's token each way it may arrive (a
+    header, a sign-in body, a query string, a session cookie), whatever else of this module ran
+    on this server (pytest-xdist may run the other tests on the other worker)."""
     secrets = list(server.tokens.values())
+    own = server.url
+    for secret in secrets:
+        assert call(server, "GET", "/api/v1/scans", {"Authorization": f"Bearer {secret}"}).status_code != 401  # read
+        assert httpx.get(f"{own}/api/v1/scans", params={"token": secret, "access_token": secret}).status_code == 401
+        with httpx.Client(base_url=own) as browser:
+            assert browser.post("/api/v1/session", json={"token": secret}, headers={"Origin": own}).status_code == 200
+            assert browser.get("/api/v1/scans").status_code != 401
+            assert browser.delete("/api/v1/session", headers={"Origin": own}).status_code == 204
     log = server.log.read_text()
     assert "/api/v1/scans" in log
     for secret in secrets:

@@ -237,17 +237,22 @@ def test_bad_input_names_the_field_and_changes_nothing(server, clinician):
 
 
 def test_safety_settings_only_tighten(server):
+    """The tightened limit is restored to the defaults afterwards, so the scans of the tests that
+    run after this one on the shared server (whichever they are) run at the defaults."""
     with server.client("admin") as admin:
         limits = admin.get("/safety").json()
-        looser = admin.put("/safety", json={"abort_force_n": limits["abort_force_n"] + 5})
-        assert looser.status_code == 422 and "abort_force_n" in looser.text
-        assert admin.get("/safety").json() == limits
-        tighter = admin.put("/safety", json={"abort_force_n": 12.0})
-        assert tighter.status_code == 200 and tighter.json()["abort_force_n"] == 12.0
-        back = admin.put("/safety", json={"abort_force_n": limits["abort_force_n"]})
-        assert back.status_code == 422 and admin.get("/safety").json()["abort_force_n"] == 12.0
-        unknown = admin.put("/safety", json={"bravery": 1})
-        assert unknown.status_code == 422 and "bravery" in unknown.text
+        try:
+            looser = admin.put("/safety", json={"abort_force_n": limits["abort_force_n"] + 5})
+            assert looser.status_code == 422 and "abort_force_n" in looser.text
+            assert admin.get("/safety").json() == limits
+            tighter = admin.put("/safety", json={"abort_force_n": 12.0})
+            assert tighter.status_code == 200 and tighter.json()["abort_force_n"] == 12.0
+            back = admin.put("/safety", json={"abort_force_n": limits["abort_force_n"]})
+            assert back.status_code == 422 and admin.get("/safety").json()["abort_force_n"] == 12.0
+            unknown = admin.put("/safety", json={"bravery": 1})
+            assert unknown.status_code == 422 and "bravery" in unknown.text
+        finally:
+            assert admin.post("/safety/defaults").status_code == 200
 
 
 def test_a_limit_stops_tightening_where_no_scan_could_run_and_the_defaults_come_back(server, clinician):
