@@ -31,7 +31,7 @@ once: heavy, deep and high; slim, shallow and low) and ``stratified`` (240 subje
 over every field's full accepted range), all populations; ``train-wide`` (63) and
 ``validation-wide`` (100), stratified alike, train and choose the wide recipe (docs/policy.md);
 ``landmark-train`` (240, stratified alike) gives the wide landmark network more subjects' frames
-than the 63 scanned for demonstrations (docs/policy.md, "The landmark network").
+than the 63 scanned for demonstrations (docs/decisions.md, 79; its model card, `weights/landmark-wide.md`).
 """
 
 from __future__ import annotations
