@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from ultradp.eval.harness import subject_hash
-from ultradp.eval.sensitivity import BANDS_PER_FIELD, FIELDS, sensitivity, write
+from ultradp.eval.sensitivity import BANDS_PER_FIELD, FIELDS, _shortfall, sensitivity, write
 from ultradp.policies.registry import PRODUCT_POLICY
 from ultradp.sim.population import load_population, subject_set
 from ultradp.sim.subject import Subject, accepted_range, band_edges, band_of
@@ -203,3 +203,11 @@ def test_several_runs_map_together_each_policy_from_one(tmp_path, capsys):
                  "--out", str(tmp_path / "spec")]) == 0  # fmt: skip
     mapped = json.loads((tmp_path / "spec" / "sensitivity.json").read_text())
     assert mapped["sources"] == {spec: str(new), PRODUCT_POLICY: str(new), "vs": str(old)}
+
+
+def test_a_missed_band_says_which_limit_it_crossed():
+    assert _shortfall({"drop_points": 20.0, "lead_over_expert_points": -12.0}) == (
+        "20 below overall; 12 behind the demonstrator"
+    )
+    assert _shortfall({"drop_points": 9.0, "lead_over_expert_points": -10.2}) == "10 behind the demonstrator"
+    assert _shortfall({"drop_points": 16.0, "lead_over_expert_points": None}) == "16 below overall"

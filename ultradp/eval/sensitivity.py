@@ -106,6 +106,16 @@ def _judge(policies: dict, overall: dict, name: str) -> dict:
     return {"drop_points": drop, "lead_over_expert_points": lead, "held": held}
 
 
+def _shortfall(goal: dict) -> str:
+    """Which of a missed band's two limits it crossed, in points."""
+    parts = []
+    if goal["drop_points"] > DROP_POINTS:
+        parts.append(f"{goal['drop_points']:.0f} below overall")
+    if goal["lead_over_expert_points"] is not None and goal["lead_over_expert_points"] < -BEHIND_EXPERT_POINTS:
+        parts.append(f"{-goal['lead_over_expert_points']:.0f} behind the demonstrator")
+    return "; ".join(parts)
+
+
 def _goal(fields: dict) -> dict:
     verdicts = [(f, b) for f, data in fields.items() for b in data["bands"] if b["goal"]["held"] is not None]
     failing = [f"{f} {b['low']:.4g}–{b['high']:.4g}" for f, b in verdicts if not b["goal"]["held"]]
@@ -143,7 +153,7 @@ def markdown(result: dict) -> list[str]:
             judged = band["policies"].get(judged_name)
             found = judged.get("landmark_found") if judged else None
             held = band["goal"]["held"]
-            verdict = "–" if held is None else ("held" if held else f"**missed** ({band['goal']['drop_points']:+.0f})")
+            verdict = "–" if held is None else ("held" if held else f"**missed** ({_shortfall(band['goal'])})")
             cells = [_rate(band["policies"].get(n)) for n in names]
             lines.append(
                 f"| {band['low']:.4g}–{band['high']:.4g} | "
