@@ -207,7 +207,7 @@ def test_several_runs_map_together_each_policy_from_one(tmp_path, capsys):
 
 def test_a_missed_band_says_which_limit_it_crossed():
     assert _shortfall({"drop_points": 20.0, "lead_over_expert_points": -12.0}) == (
-        "20 below overall; 12 behind the demonstrator"
+        "20.0 below overall; 12.0 behind the demonstrator"
     )
-    assert _shortfall({"drop_points": 9.0, "lead_over_expert_points": -10.2}) == "10 behind the demonstrator"
-    assert _shortfall({"drop_points": 16.0, "lead_over_expert_points": None}) == "16 below overall"
+    assert _shortfall({"drop_points": 9.0, "lead_over_expert_points": -10.2}) == "10.2 behind the demonstrator"
+    assert _shortfall({"drop_points": 16.0, "lead_over_expert_points": None}) == "16.0 below overall"

@@ -110,9 +110,9 @@ def _shortfall(goal: dict) -> str:
     """Which of a missed band's two limits it crossed, in points."""
     parts = []
     if goal["drop_points"] > DROP_POINTS:
-        parts.append(f"{goal['drop_points']:.0f} below overall")
+        parts.append(f"{goal['drop_points']:.1f} below overall")
     if goal["lead_over_expert_points"] is not None and goal["lead_over_expert_points"] < -BEHIND_EXPERT_POINTS:
-        parts.append(f"{-goal['lead_over_expert_points']:.0f} behind the demonstrator")
+        parts.append(f"{-goal['lead_over_expert_points']:.1f} behind the demonstrator")
     return "; ".join(parts)
 
 
