@@ -36,6 +36,19 @@ def test_a_wrapper_forwards_every_member_and_a_wrapped_demonstrator_is_still_bou
     assert demonstrator(faulty) is expert and faulty.mode == "data_collection"  # recorded as the expert's
 
 
+def test_the_scripted_sweep_takes_its_settings_from_the_spec():
+    slow = make_policy("scripted:speed_m_s=0.0005,sweep_length_m=0.1")
+    assert slow.name == "scripted:speed_m_s=0.0005,sweep_length_m=0.1"  # its trials stay apart
+    assert slow.recorded_config() == {
+        **make_policy("scripted").recorded_config(),
+        "speed_m_s": 0.0005,
+        "sweep_length_m": 0.1,
+    }
+    assert describe(slow.name).kind == "scripted"
+    with pytest.raises(ValueError, match="speed_m_s = 0.5 is out of range"):
+        describe("scripted:speed_m_s=0.5")
+
+
 def test_the_default_diagnostics_cannot_be_mutated_through_one_policy():
     policy = make_policy("scripted")
     with pytest.raises(TypeError):

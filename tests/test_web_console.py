@@ -114,6 +114,23 @@ def test_a_subject_with_an_invalid_field_shows_the_servers_message_inline(chromi
     page.close()
 
 
+SLOW_SWEEP = "scripted:speed_m_s=0.0005"  # its sweep takes 100 s (the shipped one ends after 33 s)
+
+
+def offer_slow_sweep(page: Page) -> None:
+    """List ``SLOW_SWEEP`` among the page's policies, for a test that must abort a scan still
+    running: a live scan follows the wall clock, and on a loaded machine the test's own steps
+    (frames, screenshots) outlast the shipped scripted sweep."""
+
+    def add(route) -> None:
+        response = route.fetch()
+        listing = response.json()
+        listing["items"].append({"name": SLOW_SWEEP, "kind": "scripted"})
+        route.fulfill(response=response, json=listing)
+
+    page.route("**/api/v1/policies", add)
+
+
 def _frame_times(page: Page, count: int) -> list[str]:
     """Wait for ``count`` different ultrasound frames to be shown; their times. (Polled from
     here: the console's Content-Security-Policy rightly refuses Playwright's string functions.)"""
@@ -131,8 +148,9 @@ def _frame_times(page: Page, count: int) -> list[str]:
 
 def test_a_scan_streams_is_aborted_from_inside_the_3d_view_and_gets_its_questionnaire(chromium, server):
     page = chromium.page()
+    offer_slow_sweep(page)
     sign_in(page, server, "clinician")
-    page.locator("#policy").select_option("scripted")
+    page.locator("#policy").select_option(SLOW_SWEEP)
     view = page.locator("#view3d")
     page.frame_locator("#view3d").locator("canvas").first.wait_for(timeout=TIMEOUT_MS)  # loaded before the scan
     heartbeats = _record_heartbeats(page)
@@ -166,7 +184,7 @@ def test_a_scan_streams_is_aborted_from_inside_the_3d_view_and_gets_its_question
     page.get_by_role("button", name="Submit questionnaire").click()
     expect(page.locator("#questionnaire-done")).to_contain_text("recorded")
     with server.client("clinician") as client:
-        summary = client.get("/questionnaires/summary").json()["policies"]["scripted"]
+        summary = client.get("/questionnaires/summary").json()["policies"][SLOW_SWEEP]
     assert summary["pain"] == {"mean": 1.0, "sd": 0.0, "n": 1}
     page.close()
 
@@ -177,8 +195,9 @@ def test_double_start_then_abort_retracts_the_running_scan_and_the_patient_is_na
     does (the running scan retracts, the queued one is cancelled), and the subject is named on
     the live, after-scan and replay screens."""
     page = chromium.page()
+    offer_slow_sweep(page)
     sign_in(page, server, "clinician")
-    page.locator("#policy").select_option("scripted")
+    page.locator("#policy").select_option(SLOW_SWEEP)
     page.get_by_role("button", name="Start scan").click()
     expect(page.locator("#live-state")).to_have_attribute("data-state", "running", timeout=TIMEOUT_MS)
     for control in ("#start", "#subject", "#policy"):
@@ -413,7 +432,9 @@ def test_results_show_per_policy_summaries_with_plots_on_a_laptop_and_a_tablet(c
         page = chromium.page(viewport)
         sign_in(page, server, "clinician")
         page.get_by_role("link", name="Results").click()
-        row = page.locator("#results-table tbody tr", has_text="scripted")
+        row = page.locator("#results-table tbody tr").filter(
+            has=page.get_by_role("rowheader", name="scripted", exact=True)
+        )
         expect(row).to_be_visible()
         expect(page.locator("#questionnaire-plot")).to_have_js_property("complete", True)
         assert page.evaluate("document.getElementById('questionnaire-plot').naturalWidth") > 100

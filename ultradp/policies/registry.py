@@ -27,7 +27,7 @@ from typing import Literal
 from ultradp.documents import file_sha256
 from ultradp.policies.base import Demonstrator, Policy
 from ultradp.policies.expert import ExpertPolicy, ReseededExpert
-from ultradp.policies.scripted import ScriptedPolicy
+from ultradp.policies.scripted import ScriptedConfig, ScriptedPolicy
 from ultradp.policies.settings import InferenceConfig, VSConfig
 
 CHECKPOINTS_DIR = Path(__file__).resolve().parents[1] / "models" / "weights"
@@ -48,6 +48,7 @@ SCRIPTED: dict[str, Callable[[], Policy]] = {
     "expert-reseeded": ReseededExpert,
 }
 CONFIGURED = ("vs",)  # made from a parameters document, settings allowed
+SETTABLE_SCRIPTED = ("scripted",)  # scripted, settings (ScriptedConfig fields) allowed
 POLICIES = sorted([*SCRIPTED, *CONFIGURED, *LEARNED])
 # The product's policy: what a console scan or `ultradp scan` runs when none is named. The paper's
 # recipe (`ultradp`) stays the reproduction; the wide recipe generalises better on the
@@ -63,7 +64,7 @@ def parse_spec(spec: str) -> tuple[str, dict]:
             raise KeyError(f"no policy checkpoint at {name!r}")
     elif name not in POLICIES:
         raise KeyError(f"unknown policy {name!r}; registered: {', '.join(POLICIES)}")
-    if settings and name in SCRIPTED:
+    if settings and name in SCRIPTED and name not in SETTABLE_SCRIPTED:
         raise ValueError(f"policy {name!r} takes no settings (got {settings!r})")
     overrides = {}
     for item in filter(None, settings.split(",")):
@@ -77,10 +78,16 @@ def parse_spec(spec: str) -> tuple[str, dict]:
     return name, overrides
 
 
+def _scripted_config(spec: str, overrides: dict) -> ScriptedConfig:
+    return ScriptedConfig.from_dict(overrides, source=f"settings of policy {spec!r}")
+
+
 def make_policy(spec: str) -> Policy:
     """A fresh policy by name or spec; ``KeyError`` lists the registered names, ``ValueError``
     names a malformed or invalid setting."""
     name, overrides = parse_spec(spec)
+    if name == "scripted":
+        return ScriptedPolicy(_scripted_config(spec, overrides), name=spec)
     if name in SCRIPTED:
         return SCRIPTED[name]()
     if name == "vs":
@@ -116,6 +123,8 @@ def describe(spec: str) -> PolicyDescription:
     """The spec checked as :func:`make_policy` checks it — ``KeyError`` for an unknown name or a
     missing checkpoint, ``ValueError`` for a malformed or invalid setting — without building it."""
     name, overrides = parse_spec(spec)
+    if name == "scripted":
+        _scripted_config(spec, overrides)
     if name in SCRIPTED:
         kind = "demonstrator" if issubclass(SCRIPTED[name], Demonstrator) else "scripted"
         return PolicyDescription(spec, name, kind)

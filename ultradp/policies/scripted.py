@@ -28,10 +28,9 @@ class ScriptedConfig(StrictModel):
 
 
 class ScriptedPolicy(Policy):
-    name = "scripted"
-
-    def __init__(self, config: ScriptedConfig = ScriptedConfig()):
+    def __init__(self, config: ScriptedConfig = ScriptedConfig(), name: str = "scripted"):
         self.config = config
+        self.name = name
         self.reset(None)
 
     def recorded_config(self) -> dict[str, Any]:
