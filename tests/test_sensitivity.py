@@ -9,10 +9,19 @@ import numpy as np
 import pytest
 
 from ultradp.eval.harness import subject_hash
-from ultradp.eval.sensitivity import BANDS_PER_FIELD, FIELDS, _shortfall, sensitivity, write
+from ultradp.eval.sensitivity import (
+    BANDS_PER_FIELD,
+    FIELDS,
+    START_EDGES,
+    START_FIELD,
+    _shortfall,
+    sensitivity,
+    start_offsets,
+    write,
+)
 from ultradp.policies.registry import PRODUCT_POLICY
 from ultradp.sim.population import load_population, subject_set
-from ultradp.sim.subject import Subject, accepted_range, band_edges, band_of
+from ultradp.sim.subject import Subject, accepted_range, band_edges, band_of, load_subject
 
 
 def test_bands_cut_the_accepted_range_as_the_issue_names_them():
@@ -211,3 +220,28 @@ def test_a_missed_band_says_which_limit_it_crossed():
     )
     assert _shortfall({"drop_points": 9.0, "lead_over_expert_points": -10.2}) == "10.2 behind the demonstrator"
     assert _shortfall({"drop_points": 16.0, "lead_over_expert_points": None}) == "16.0 below overall"
+
+
+def test_the_start_band_is_where_the_artery_lay_across_the_probe_at_the_start(tmp_path):
+    default = load_subject("default")
+    subjects = [
+        Subject.model_validate({**default.model_dump(), "id": f"lateral-{mm}", "lateral_offset_m": mm / 1000})
+        for mm in (4, 9, 15)
+    ]
+    trials = [_trial(PRODUCT_POLICY, s, s.lateral_offset_m < 0.01, seed) for s in subjects for seed in (0, 1)]
+    offsets = start_offsets(trials, {s.id: s for s in subjects})
+    for seed in (0, 1):  # the artery moves across the probe with the subject's offset, mm for mm
+        across = [offsets[s.id, seed, "placed"] for s in subjects]
+        assert np.diff(across) == pytest.approx([0.005, 0.006], abs=5e-4)
+    assert offsets["lateral-15", 0, "placed"] > START_EDGES[-2]  # out of the image at this start
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "trials.jsonl").write_text("".join(json.dumps(t) + "\n" for t in trials))
+    result = write([(run, ())], subjects)
+    start = result["fields"][START_FIELD]
+    assert start["edges"] == list(START_EDGES)
+    counted = [b["policies"].get(PRODUCT_POLICY, {}).get("n_trials", 0) for b in start["bands"]]
+    assert sum(counted) == 6 and counted[-1] >= 1
+    assert start["bands"][-1]["policies"][PRODUCT_POLICY]["success_rate"] == 0.0  # the failures began out of sight
+    assert all(b["goal"]["held"] is None for b in start["bands"])  # a property of the start: not judged
+    assert f"**{START_FIELD}** (the start, not judged" in (run / "sensitivity.md").read_text()

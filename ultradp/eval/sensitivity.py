@@ -16,6 +16,13 @@ is reported, not judged.
         --out runs/eval-stratified
     ultradp sensitivity runs/eval-stratified --subjects stratified     # sensitivity.{json,md,png} there
 
+Beside the subject's fields, one band of the trial's start: how far across the probe the
+artery's centre lay from the image centre when the probe waited above the neck
+(:data:`START_FIELD`, from the subject, the trial's seed and start, as the simulator places it;
+bands of a quarter of the image's half-width, and a last one past its edge, where the artery is
+out of the image). It says whether a failure began with the artery out of sight; it is a
+property of the placement, not of the subject, and not judged.
+
 Several runs map together when each policy's trials come from one of them:
 ``ultradp sensitivity runs/a runs/b:vs+bc --out maps`` takes every policy of ``runs/a`` and
 VS's and BC's trials of ``runs/b`` (a folder that exists is taken whole; otherwise the first
@@ -35,6 +42,7 @@ import numpy as np  # noqa: E402
 
 from ultradp.eval.harness import REFERENCE, subject_hash, summarise  # noqa: E402
 from ultradp.policies.registry import PRODUCT_POLICY  # noqa: E402
+from ultradp.robot_description import TOOL  # noqa: E402
 from ultradp.sim.subject import Subject, band_edges, band_of  # noqa: E402
 
 FIELDS = (
@@ -49,16 +57,47 @@ FIELDS = (
     "breathing_amplitude_m",
 )
 BANDS_PER_FIELD = 4
+START_FIELD = "start_artery_offset_m"  # |the artery's centre across the probe at the start| (m)
+START_EDGES = tuple(TOOL.face_length_m / 2 * k for k in (0.0, 0.25, 0.5, 0.75, 1.0, 1.5))  # the last: out of the image
 DROP_POINTS = 15.0  # the judged policy's success in a band at most this far below its overall rate
 BEHIND_EXPERT_POINTS = 10.0  # and at most this far behind the demonstrator's in the band
 MIN_BAND_TRIALS = 10
 
 
-def sensitivity(trials: list[dict], subjects: dict[str, Subject], judged: str = PRODUCT_POLICY) -> dict:
+_START_OFFSETS: dict[tuple[str, int, str], float] = {}  # (subject_sha256, seed, start) → offset (m)
+
+
+def start_offsets(trials: list[dict], subjects: dict[str, Subject]) -> dict[tuple[str, int, str], float]:
+    """Each trial's :data:`START_FIELD` by (subject id, seed, start): the simulator's truth when
+    the scene of its seed is reset (the probe at its home pose; docs/control.md, "The start")."""
+    from ultradp.sim.env import EnvConfig, ScanEnv, StartPlacement
+
+    offsets, envs = {}, {}
+    for subject, seed, start in sorted({(t["subject"], t["seed"], t.get("start", "placed")) for t in trials}):
+        key = (subject_hash(subjects[subject]), seed, start)
+        if key not in _START_OFFSETS:
+            if (subject, start) not in envs:
+                config = EnvConfig(start=StartPlacement(mode=start), render_camera=False)
+                envs[subject, start] = ScanEnv(subjects[subject], config)
+            envs[subject, start].reset(seed)
+            _START_OFFSETS[key] = abs(envs[subject, start].truth.cca_lateral_m)
+        offsets[subject, seed, start] = _START_OFFSETS[key]
+    for env in envs.values():
+        env.scene.close()
+    return offsets
+
+
+def sensitivity(
+    trials: list[dict],
+    subjects: dict[str, Subject],
+    judged: str = PRODUCT_POLICY,
+    with_start: bool = False,
+) -> dict:
     """Per field and band, each policy's summary over the trials of the band's subjects; the
     overall summary; the goal's verdict per band, for the policy ``judged`` (default the
     product's). ``subjects``: by id, every trial's subject, the document it was scanned on
-    (``subject_sha256``: a KeyError names trials of another)."""
+    (``subject_sha256``: a KeyError names trials of another). ``with_start``: the band of the
+    trials' start too (:func:`start_offsets`, which resets the simulator once a trial)."""
     missing = sorted({t["subject"] for t in trials} - set(subjects))
     if missing:
         raise KeyError(f"no subject document for {', '.join(missing[:5])} (pass the set the run evaluated)")
@@ -70,26 +109,34 @@ def sensitivity(trials: list[dict], subjects: dict[str, Subject], judged: str = 
             "of the subject (or name none): `ultradp eval` into the same folder runs them again"
         )
     overall = summarise(trials)["policies"]
+    values = {field: [getattr(subjects[t["subject"]], field) for t in trials] for field in FIELDS}
+    edges = {field: band_edges(field, BANDS_PER_FIELD) for field in FIELDS}
+    if with_start:
+        offsets = start_offsets(trials, subjects)
+        values[START_FIELD] = [offsets[t["subject"], t["seed"], t.get("start", "placed")] for t in trials]
+        edges[START_FIELD] = np.array(START_EDGES)
     fields = {}
-    for field in FIELDS:
-        edges = band_edges(field, BANDS_PER_FIELD)
-        bands = [[] for _ in range(BANDS_PER_FIELD)]
-        for t in trials:
-            bands[band_of(getattr(subjects[t["subject"]], field), edges)].append(t)
+    for field, field_values in values.items():
+        bands = [[] for _ in range(len(edges[field]) - 1)]
+        for t, value in zip(trials, field_values, strict=True):
+            bands[band_of(value, edges[field])].append(t)
         fields[field] = {
-            "edges": edges.tolist(),
+            "edges": edges[field].tolist(),
             "bands": [
                 {
-                    "low": float(edges[i]),
-                    "high": float(edges[i + 1]),
+                    "low": float(edges[field][i]),
+                    "high": float(edges[field][i + 1]),
                     "policies": summarise(rows)["policies"] if rows else {},
                 }
                 for i, rows in enumerate(bands)
             ],
         }
         for band in fields[field]["bands"]:
-            band["goal"] = _judge(band["policies"], overall, judged)
+            band["goal"] = _judge(band["policies"], overall, judged) if field in FIELDS else _UNJUDGED
     return {"policies": sorted(overall), "judged": judged, "overall": overall, "fields": fields, "goal": _goal(fields)}
+
+
+_UNJUDGED = {"drop_points": None, "lead_over_expert_points": None, "held": None}
 
 
 def _judge(policies: dict, overall: dict, name: str) -> dict:
@@ -98,7 +145,7 @@ def _judge(policies: dict, overall: dict, name: str) -> dict:
     policy missing)."""
     judged = policies.get(name)
     if judged is None or overall.get(name, {}).get("success_rate") is None or judged["n_judged"] < MIN_BAND_TRIALS:
-        return {"drop_points": None, "lead_over_expert_points": None, "held": None}
+        return _UNJUDGED
     drop = 100 * (overall[name]["success_rate"] - judged["success_rate"])
     expert = policies.get(REFERENCE, {}).get("success_rate")
     lead = 100 * (judged["success_rate"] - expert) if expert is not None else None
@@ -144,7 +191,12 @@ def markdown(result: dict) -> list[str]:
     ]
     for field, data in result["fields"].items():
         lines += [
-            f"**{field}**",
+            f"**{field}**"
+            + (
+                " (the start, not judged; the last band: the artery's centre out of the image)"
+                if field == START_FIELD
+                else ""
+            ),
             "",
             "| band | " + " | ".join(names) + f" | {judged_name} landmark found | goal ({judged_name}) |",
             "|---|" + "---|" * (len(names) + 2),
@@ -259,7 +311,7 @@ def write(
     if judged not in {t["policy"] for t in trials}:
         raise KeyError(f"no trials of {judged}, the policy the goal is judged for (name another with --judged)")
     kept = [t for t in trials if t["subject"] not in beyond]
-    result = sensitivity(kept, {s.id: s for s in subjects}, judged)
+    result = sensitivity(kept, {s.id: s for s in subjects}, judged, with_start=True)
     result["left_out_trials"] = len(trials) - len(kept)
     result["sources"] = {name: sources[name] for name in result["policies"]}
     out = out or runs[0][0]
