@@ -6,11 +6,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from ultradp.control.actions import OBSERVATION_DT_S
 from ultradp.policies.expert import (
     CHEST_CLEARANCE_M,
     CORRECTION_S,
-    FIND_SPEED_M_S,
     JAW_CLEARANCE_M,
     OVERRUN_M,
     STRATEGIES,
@@ -105,32 +103,6 @@ def test_the_chest_in_the_way_moves_the_approach_up_the_neck_and_ends_no_slide_b
             break
     else:
         pytest.fail("no slide back in 200 chunks")
-
-
-def test_it_finds_the_artery_in_contact_not_in_the_air():
-    """In the air it moves only along the neck; in contact it slides across toward the artery,
-    at its search speed and without going up, also from outside the image, then ascends."""
-    oracle = _Oracle()
-    oracle.truth = dataclasses.replace(oracle.truth, cca_lateral_m=-0.022, plane_s_m=0.0)  # out of the image
-    expert = ExpertPolicy()
-    expert.reset(0)
-    expert.bind(oracle)
-    air = expert.act([_obs(0.0)]).actions
-    assert air[0, 0] > 0 and np.all(air[:, 1] == 0)  # up the neck, not across
-    expert.phase = "find"
-    t, lateral = 0.4, -0.022
-    while expert.phase == "find":
-        actions = expert.act([_obs(t)]).actions
-        if expert.phase != "find":
-            break
-        moved = actions[: expert.n_exec, 1].sum()
-        assert np.all(actions[:, 0] == 0) and np.all(actions[: expert.n_exec, 11] == expert.style.force_n)
-        assert -FIND_SPEED_M_S * OBSERVATION_DT_S * expert.n_exec - 1e-12 <= moved < 0  # toward it, at its pace
-        lateral -= moved  # the artery comes toward the image's centre as the probe slides to it
-        oracle.truth = dataclasses.replace(oracle.truth, cca_lateral_m=lateral, cca_in_image=abs(lateral) < 0.019)
-        t = round(t + 0.4, 6)
-    assert abs(lateral + expert.style.lateral_bias_m) <= 0.0038 + 1e-9 and expert.phase == "ascend"
-    assert 4 <= round(t / 0.4) <= 8  # 22 mm at 10 mm/s: about 2 s
 
 
 def _ascending(oracle: _Oracle) -> ExpertPolicy:

@@ -20,7 +20,7 @@ from ultradp.robot_description import TOOL
 from ultradp.sim.env import Observation, Oracle
 from ultradp.task import CENTRED_FRACTION_OF_WIDTH, CONTACT_CLEAR
 
-BEHAVIOUR = "2026-12-25"  # the date of the behaviour model's latest change (docs/expert.md, "Changes")
+BEHAVIOUR = "2026-12-24"  # the date of the behaviour model's latest change (docs/expert.md, "Changes")
 STRATEGIES = ("press harder", "tilt", "slide back")
 STRATEGY_SHARES = (0.4, 0.3, 0.3)
 DEGRADED_FOR_S = 0.3  # before a correction is drawn
@@ -28,8 +28,7 @@ CORRECTION_S = 1.0
 PRESS_EXTRA_N = 1.2
 TILT_RAD = math.radians(4.0)
 SLIDE_BACK_M = 0.005
-ALIGN_STEP_M = 0.003  # per Δt while moving along the neck in the air
-FIND_SPEED_M_S = 0.010  # across the neck in contact, while bringing the artery into the image's centre
+ALIGN_STEP_M = 0.003  # per Δt while aligning in the air
 LAPSES_PER_MIN = 2.0
 LAPSE_RECOVERY_S = 1.5  # a roll slip levels out with this time constant
 MAX_ROLL_RATE_RAD_S = 0.2  # how fast a hand rolls the probe (the face swings about the grip)
@@ -140,12 +139,13 @@ class ExpertPolicy(Demonstrator):
         obs, truth, st = history[-1], self.oracle.truth, self.style
         t = obs.t
         error = truth.cca_lateral_m - st.lateral_bias_m  # Δy that centres the artery (docs/control.md)
-        if self.phase == "align":  # in the air: to the start height, across the neck where it was placed
+        if self.phase == "align":  # in the air: over the artery, at the start height
             along = st.start_s_m - truth.plane_s_m
-            if abs(along) <= 0.002:
+            if abs(error) <= 0.001 and abs(along) <= 0.002:
                 self.phase, self._since = "approach", t
             else:
-                return PolicyOutput(self._chunk([_action(dx=float(np.clip(along, -ALIGN_STEP_M, ALIGN_STEP_M)))]))
+                steps = np.clip([along, error], -ALIGN_STEP_M, ALIGN_STEP_M)
+                return PolicyOutput(self._chunk([_action(dx=float(steps[0]), dy=float(steps[1]))]))
         if self.phase == "approach":
             if obs.wrench[2] >= 0.8 * st.force_n:
                 self.phase, self._since = "settle", t
@@ -155,12 +155,8 @@ class ExpertPolicy(Demonstrator):
             return PolicyOutput(self._chunk([], force=st.force_n))
         if self.phase == "settle":
             if t - self._since >= st.settle_s:
-                self.phase = "find"
+                self.phase = "ascend"
             return PolicyOutput(self._chunk([], force=st.force_n))
-        if self.phase == "find":  # in contact: across the neck until the artery is centred in the image
-            if abs(error) > CENTRED_FRACTION_OF_WIDTH * TOOL.face_length_m:
-                return PolicyOutput(self._find(error))
-            self.phase = "ascend"
         self._bifurcation_seen |= truth.bifurcation_in_view
         overrun = truth.bifurcation_offset_m - st.stop_margin_m
         if overrun > OVERRUN_M and self.oracle.clearance_m("torso") >= CHEST_CLEARANCE_M:
@@ -170,13 +166,6 @@ class ExpertPolicy(Demonstrator):
         if self.oracle.clearance_m("head") < JAW_CLEARANCE_M:  # at the jaw: no further up the neck
             return PolicyOutput(None, done=True)
         return PolicyOutput(self._ascend(obs, truth, error))
-
-    def _find(self, error: float) -> np.ndarray:
-        """Across the neck toward the artery at FIND_SPEED_M_S, at the preferred force, no
-        further than ``error`` this chunk (docs/expert.md, "One scan", step 4)."""
-        st, reach = self.style, FIND_SPEED_M_S * OBSERVATION_DT_S * self.n_exec
-        dy = float(np.clip(error, -reach, reach)) / self.n_exec
-        return self._chunk([_action(dy=dy, force=st.force_n) for _ in range(self.n_exec)], force=st.force_n)
 
     def _come_back(self, error: float) -> np.ndarray:
         """Caudally at RETURN_SPEED_M_S, still centring, at the preferred force: the plane went
