@@ -10,13 +10,18 @@ where a job ran (docs/evaluation.md, "On a Ray cluster").
 
 from __future__ import annotations
 
+import logging
 import multiprocessing
 import os
 import socket
 from collections.abc import Callable, Iterable, Iterator
-from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 
 from ultradp.processes import die_with_parent
+
+log = logging.getLogger(__name__)
+POOL_RESTARTS = 2  # how often a pool whose worker died is started again for the jobs left
 
 RAY_CONNECT_TIMEOUT_S = 5.0
 # What every Ray worker needs beyond the installed package: headless rendering (docs/simulation.md).
@@ -99,3 +104,37 @@ def job_pool(workers: int, ray: str | None = None) -> ProcessPoolExecutor | RayP
         return RayPool(ray)
     context = multiprocessing.get_context("spawn")
     return ProcessPoolExecutor(workers, mp_context=context, initializer=die_with_parent, initargs=(os.getpid(),))
+
+
+def finished(
+    fn: Callable, phases: list[list], workers: int, ray: str | None = None, restarts: int = POOL_RESTARTS
+) -> Iterator[tuple[object, Future]]:
+    """Each job with its done future as it finishes, one phase after another (every job of a
+    phase ends before the next phase's begin), in one :func:`job_pool`. A local worker that dies
+    (a crash in native code: its process is gone, no exception of the job's) breaks the pool and
+    every job then in flight: the pool is started again for the phase's jobs not yet done, at
+    most ``restarts`` times in all, each logged. The jobs are seeded, so a job run again gives
+    what it would have given. Beyond that, ``BrokenProcessPool``."""
+    deaths = 0
+    pool = job_pool(workers, ray).__enter__()
+    try:
+        for jobs in phases:
+            left = list(range(len(jobs)))
+            while left:
+                futures = {pool.submit(fn, jobs[i]): i for i in left}
+                left = []
+                for future in as_completed(futures):
+                    if isinstance(future.exception(), BrokenProcessPool):
+                        left.append(futures[future])
+                    else:
+                        yield jobs[futures[future]], future
+                if left:
+                    deaths += 1
+                    if deaths > restarts:
+                        raise BrokenProcessPool(f"workers died {deaths} times; {len(left)} job(s) left undone")
+                    log.warning("a worker died (restart %d of %d): %d job(s) run again", deaths, restarts, len(left))
+                    pool.__exit__(None, None, None)
+                    pool = job_pool(workers, ray).__enter__()
+                    left.sort()
+    finally:
+        pool.__exit__(None, None, None)

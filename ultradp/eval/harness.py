@@ -39,7 +39,6 @@ import re
 import shutil
 import sys
 import tempfile
-from concurrent.futures import as_completed
 from functools import cache
 from pathlib import Path
 
@@ -51,7 +50,7 @@ from ultradp.data.episode import Episode
 from ultradp.eval import metrics
 from ultradp.models.landmark import LandmarkDetector
 from ultradp.policies.registry import make_policy
-from ultradp.pools import job_pool
+from ultradp.pools import finished
 from ultradp.processes import inference_threads
 from ultradp.robot_description import TOOL
 from ultradp.scan import run_scan, scan_config
@@ -372,8 +371,8 @@ def evaluate(
     ``out``. ``keep_first`` keeps each policy's episode of the first subject's first trial under
     ``<out>/episodes/`` (for figures). A folder holds the trials of one start: records of the
     other (those without a start were blind) are refused, not mixed. ``ray``: run the trials on
-    that Ray cluster instead of ``workers`` local processes (:func:`ultradp.pools.job_pool`; ``out``
-    on a filesystem its nodes share)."""
+    that Ray cluster instead of ``workers`` local processes (:func:`ultradp.pools.finished`, which
+    replaces a local worker that died; ``out`` on a filesystem its nodes share)."""
     StartPlacement.from_dict({"mode": start}, source="the evaluation's start")  # a valid start before any work
     current = {}
     for name in [REFERENCE, *policies]:  # fail before any work on an unknown name or a missing checkpoint
@@ -439,31 +438,28 @@ def evaluate(
         job(REFERENCE, *p) for p in pairs if (REFERENCE, p[2].id, p[3]) not in have or lacks_reference(*p[2:])
     ]
     total = len(done) + len(references) + len(rest)
-    # local workers die with this process, SIGKILL included: a killed evaluation leaves none scanning on
-    with job_pool(workers, ray) as pool:
-        for phase in (references, rest):  # every reference exists before a policy is compared with it
-            futures = {pool.submit(run_trial, j): j for j in phase}
-            for future in as_completed(futures):
-                try:
-                    record = future.result()
-                except Exception as error:
-                    j = futures[future]
-                    raise TrialError(
-                        f"trial of {j['policy']} on {j['subject']['id']} (seed {j['seed']}) failed: "
-                        f"{type(error).__name__}: {error}"
-                    ) from error
-                key = (record["policy"], record["subject"], record["seed"])
-                if any((r["policy"], r["subject"], r["seed"]) == key for r in done):  # a trial run again: replaced
-                    done = [r for r in done if (r["policy"], r["subject"], r["seed"]) != key] + [record]
-                    rewritten = records.with_name(records.name + ".new")  # replaced whole: never half written
-                    rewritten.write_text("".join(json.dumps(r) + "\n" for r in done))
-                    rewritten.replace(records)
-                else:
-                    done.append(record)
-                    with records.open("a") as f:
-                        f.write(json.dumps(record) + "\n")
-                if progress:
-                    progress(len(done), total)
+    # local workers die with this process, SIGKILL included: a killed evaluation leaves none scanning on;
+    # every reference exists before a policy is compared with it
+    for j, future in finished(run_trial, [references, rest], workers, ray):
+        try:
+            record = future.result()
+        except Exception as error:
+            raise TrialError(
+                f"trial of {j['policy']} on {j['subject']['id']} (seed {j['seed']}) failed: "
+                f"{type(error).__name__}: {error}"
+            ) from error
+        key = (record["policy"], record["subject"], record["seed"])
+        if any((r["policy"], r["subject"], r["seed"]) == key for r in done):  # a trial run again: replaced
+            done = [r for r in done if (r["policy"], r["subject"], r["seed"]) != key] + [record]
+            rewritten = records.with_name(records.name + ".new")  # replaced whole: never half written
+            rewritten.write_text("".join(json.dumps(r) + "\n" for r in done))
+            rewritten.replace(records)
+        else:
+            done.append(record)
+            with records.open("a") as f:
+                f.write(json.dumps(record) + "\n")
+        if progress:
+            progress(len(done), total)
     wanted = {(name, s.id) for name in policies for s in subjects}
     summary = summarise([r for r in done if (r["policy"], r["subject"]) in wanted])
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
