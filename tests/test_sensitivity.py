@@ -71,6 +71,7 @@ def _trial(policy: str, subject, success: bool, seed: int = 0) -> dict:
         "subject": subject.id,
         "subject_sha256": subject_hash(subject),
         "seed": seed,
+        "start": "placed",
         "success": success,
         "failure": None if success else "drifted_off",
         "max_fz_n": 5.0,
@@ -234,6 +235,8 @@ def test_the_start_band_is_where_the_artery_lay_across_the_probe_at_the_start(tm
         across = [offsets[s.id, seed, "placed"] for s in subjects]
         assert np.diff(across) == pytest.approx([0.005, 0.006], abs=5e-4)
     assert offsets["lateral-15", 0, "placed"] > START_EDGES[-2]  # out of the image at this start
+    unnamed = {k: v for k, v in trials[0].items() if k != "start"}  # written before records named their start
+    assert list(start_offsets([unnamed], {s.id: s for s in subjects})) == [("lateral-4", 0, "blind")]
     run = tmp_path / "run"
     run.mkdir()
     (run / "trials.jsonl").write_text("".join(json.dumps(t) + "\n" for t in trials))

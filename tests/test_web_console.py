@@ -114,7 +114,7 @@ def test_a_subject_with_an_invalid_field_shows_the_servers_message_inline(chromi
     page.close()
 
 
-SLOW_SWEEP = "scripted:speed_m_s=0.0005"  # its sweep takes 100 s (the shipped one ends after 33 s)
+SLOW_SWEEP = "scripted:speed_m_s=0.0005"  # a 100 s sweep, past the scan's 90 s limit (the shipped one ends after 33 s)
 
 
 def offer_slow_sweep(page: Page) -> None:

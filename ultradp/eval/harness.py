@@ -149,6 +149,11 @@ def measure(episode: Episode, reference: Path | None, write_reference: bool) -> 
     }
 
 
+def record_start(record: dict) -> str:
+    """The start a trial record ran from; records written before they named one were blind."""
+    return record.get("start", "blind")
+
+
 def run_trial(job: dict) -> dict:
     """One judged, measured trial; ``job``: subject (document), seed, policy (name), trial
     (index), start (``placed`` or ``blind``: docs/control.md, "The start"), threads, reference
@@ -384,7 +389,7 @@ def evaluate(
     threads = 1 if ray else inference_threads(workers)  # a Ray task holds one CPU
     records = out / "trials.jsonl"
     done = [json.loads(line) for line in records.read_text().splitlines()] if records.is_file() else []
-    other = {r.get("start", "blind") for r in done} - {start}
+    other = {record_start(r) for r in done} - {start}
     if other:
         raise ValueError(
             f"{records} holds trials from the {', '.join(sorted(other))} start; these are from the "

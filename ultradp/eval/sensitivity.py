@@ -40,7 +40,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ultradp.eval.harness import REFERENCE, subject_hash, summarise  # noqa: E402
+from ultradp.eval.harness import REFERENCE, record_start, subject_hash, summarise  # noqa: E402
 from ultradp.policies.registry import PRODUCT_POLICY  # noqa: E402
 from ultradp.robot_description import TOOL  # noqa: E402
 from ultradp.sim.subject import Subject, band_edges, band_of  # noqa: E402
@@ -62,6 +62,7 @@ START_EDGES = tuple(TOOL.face_length_m / 2 * k for k in (0.0, 0.25, 0.5, 0.75, 1
 DROP_POINTS = 15.0  # the judged policy's success in a band at most this far below its overall rate
 BEHIND_EXPERT_POINTS = 10.0  # and at most this far behind the demonstrator's in the band
 MIN_BAND_TRIALS = 10
+_UNJUDGED = {"drop_points": None, "lead_over_expert_points": None, "held": None}  # a band's verdict, none given
 
 
 _START_OFFSETS: dict[tuple[str, int, str], float] = {}  # (subject_sha256, seed, start) → offset (m)
@@ -73,7 +74,7 @@ def start_offsets(trials: list[dict], subjects: dict[str, Subject]) -> dict[tupl
     from ultradp.sim.env import EnvConfig, ScanEnv, StartPlacement
 
     offsets, envs = {}, {}
-    for subject, seed, start in sorted({(t["subject"], t["seed"], t.get("start", "placed")) for t in trials}):
+    for subject, seed, start in sorted({(t["subject"], t["seed"], record_start(t)) for t in trials}):
         key = (subject_hash(subjects[subject]), seed, start)
         if key not in _START_OFFSETS:
             if (subject, start) not in envs:
@@ -113,7 +114,7 @@ def sensitivity(
     edges = {field: band_edges(field, BANDS_PER_FIELD) for field in FIELDS}
     if with_start:
         offsets = start_offsets(trials, subjects)
-        values[START_FIELD] = [offsets[t["subject"], t["seed"], t.get("start", "placed")] for t in trials]
+        values[START_FIELD] = [offsets[t["subject"], t["seed"], record_start(t)] for t in trials]
         edges[START_FIELD] = np.array(START_EDGES)
     fields = {}
     for field, field_values in values.items():
@@ -134,9 +135,6 @@ def sensitivity(
         for band in fields[field]["bands"]:
             band["goal"] = _judge(band["policies"], overall, judged) if field in FIELDS else _UNJUDGED
     return {"policies": sorted(overall), "judged": judged, "overall": overall, "fields": fields, "goal": _goal(fields)}
-
-
-_UNJUDGED = {"drop_points": None, "lead_over_expert_points": None, "held": None}
 
 
 def _judge(policies: dict, overall: dict, name: str) -> dict:
